@@ -1,0 +1,7 @@
+//! LMSC runtime: everything needed to run LMSCNet semantic scene completion without libtorch.
+//!
+//! Pipeline, in module order: [`formats`] reads SemanticKITTI files, [`voxelize`] turns a LiDAR scan into
+//! an occupancy grid, [`engine`] completes it through ONNX Runtime at a chosen [`grid::Scale`], and
+//! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
+
+pub mod grid;

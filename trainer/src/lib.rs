@@ -1,0 +1,1 @@
+//! LMSC trainer: the LMSCNet network in libtorch (tch), its training loop and the ONNX export.
