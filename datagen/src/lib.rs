@@ -1,0 +1,1 @@
+//! Dataset generation: simulated LiDAR sequences and SemanticKITTI-style SSC labels built from them.
