@@ -1,1 +1,6 @@
 //! LMSC trainer: the LMSCNet network in libtorch (tch), its training loop and the ONNX export.
+//!
+//! Pipeline, in module order: [`data`] reads SemanticKITTI-layout datasets, [`model`] defines the
+//! network once, [`train`] fits it, [`export`] writes one ONNX graph per output scale.
+
+pub mod model;

@@ -1,0 +1,257 @@
+//! The tch module: creates the graph's parameters in a `VarStore` under their reference names and
+//! interprets the graph with libtorch ops.
+
+use super::graph::{Graph, Init, Op, ValueId, BN_EPS, BN_MOMENTUM};
+use super::lmscnet::{build, ModelConfig};
+use anyhow::{ensure, Context, Result};
+use lmsc_runtime::grid::Scale;
+use std::collections::HashMap;
+use tch::{nn, Device, Kind, Tensor};
+
+pub struct Net {
+    pub config: ModelConfig,
+    pub graph: Graph,
+    pub vs: nn::VarStore,
+    /// Every parameter and buffer by state-dict key (shallow clones sharing storage with `vs`).
+    params: HashMap<String, Tensor>,
+}
+
+impl Net {
+    /// A freshly initialized network (lmscnet.md 2.5). Seed with `tch::manual_seed` for repeatability.
+    pub fn new(config: ModelConfig, device: Device) -> Result<Net> {
+        let graph = build(&config)?;
+        let vs = nn::VarStore::new(device);
+        let mut params = HashMap::new();
+        for spec in graph.all_params() {
+            let mut path = vs.root();
+            let mut parts: Vec<&str> = spec.name.split('.').collect();
+            let leaf = parts.pop().context("empty parameter name")?;
+            for p in parts {
+                path = path.sub(p);
+            }
+            let dims: Vec<i64> = spec.shape.iter().map(|&d| d as i64).collect();
+            let t = if spec.trainable {
+                let init = match spec.init {
+                    Init::KaimingRelu { fan_in } => {
+                        let b = (6.0 / fan_in as f64).sqrt();
+                        nn::Init::Uniform { lo: -b, up: b }
+                    }
+                    Init::Uniform { bound } => nn::Init::Uniform {
+                        lo: -bound,
+                        up: bound,
+                    },
+                    Init::Zeros => nn::Init::Const(0.0),
+                    Init::Ones => nn::Init::Const(1.0),
+                };
+                path.f_var(leaf, &dims, init)?
+            } else if spec.init == Init::Ones {
+                path.ones_no_train(leaf, &dims)
+            } else {
+                path.zeros_no_train(leaf, &dims)
+            };
+            params.insert(spec.name.clone(), t);
+        }
+        Ok(Net {
+            config,
+            graph,
+            vs,
+            params,
+        })
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    pub fn param(&self, name: &str) -> Result<&Tensor> {
+        self.params
+            .get(name)
+            .with_context(|| format!("the network has no parameter {name:?}"))
+    }
+
+    /// Logits `[B, K, X/s, Y/s, Z/s]` (file layout) for each requested scale, computing only the nodes
+    /// they need. `train` selects batch statistics in BatchNorm (and updates the running ones).
+    pub fn forward(
+        &self,
+        occupancy: &Tensor,
+        scales: &[Scale],
+        train: bool,
+    ) -> Result<Vec<Tensor>> {
+        let g = &self.config.grid;
+        let size = occupancy.size();
+        ensure!(
+            size.len() == 4 && size[3] == g.z as i64 && size[1] % 8 == 0 && size[2] % 8 == 0,
+            "input of shape {size:?}: expected [B, X, Y, {}] with X and Y divisible by 8",
+            g.z
+        );
+        let need = self.graph.needed(scales)?;
+        // Free each value after its last consumer so eval at full size keeps few volumes alive.
+        let mut last_use = vec![0usize; self.graph.nodes.len()];
+        for (i, n) in self.graph.nodes.iter().enumerate() {
+            if need[i] {
+                for &j in &n.inputs {
+                    last_use[j] = i;
+                }
+            }
+        }
+        let outputs: Vec<ValueId> = scales
+            .iter()
+            .map(|s| self.graph.output(*s))
+            .collect::<Result<_>>()?;
+        let mut values: Vec<Option<Tensor>> = (0..self.graph.nodes.len()).map(|_| None).collect();
+        for (i, node) in self.graph.nodes.iter().enumerate() {
+            if !need[i] {
+                continue;
+            }
+            let ins: Vec<&Tensor> = node
+                .inputs
+                .iter()
+                .map(|&j| {
+                    values[j]
+                        .as_ref()
+                        .context("graph value used before it was computed")
+                })
+                .collect::<Result<_>>()?;
+            let p = |leaf: &str| self.param(&format!("{}.{leaf}", node.name));
+            let y = match node.op {
+                Op::Input => occupancy.to_kind(Kind::Float),
+                Op::HeightToChannels => ins[0].permute([0, 3, 1, 2]),
+                Op::Conv2d { pad, .. } => ins[0].f_conv2d(
+                    p("weight")?,
+                    Some(p("bias")?),
+                    [1, 1],
+                    [pad as i64; 2],
+                    [1, 1],
+                    1,
+                )?,
+                Op::ConvTranspose2d { stride, pad, .. } => ins[0].f_conv_transpose2d(
+                    p("weight")?,
+                    Some(p("bias")?),
+                    [stride as i64; 2],
+                    [pad as i64; 2],
+                    [0, 0],
+                    1,
+                    [1, 1],
+                )?,
+                Op::MaxPool2d { k } => {
+                    ins[0].f_max_pool2d([k as i64; 2], [k as i64; 2], [0, 0], [1, 1], false)?
+                }
+                Op::Relu => ins[0].relu(),
+                Op::Concat => Tensor::f_cat(&ins, 1)?,
+                Op::Add => ins[0] + ins[1],
+                Op::ChannelsToHeight => ins[0].unsqueeze(1),
+                Op::Conv3d {
+                    pad,
+                    dilation,
+                    bias,
+                    ..
+                } => {
+                    let b = if bias { Some(p("bias")?) } else { None };
+                    ins[0].f_conv3d(
+                        p("weight")?,
+                        b,
+                        [1, 1, 1],
+                        [pad as i64; 3],
+                        [dilation as i64; 3],
+                        1,
+                    )?
+                }
+                Op::BatchNorm3d { .. } => ins[0].f_batch_norm(
+                    Some(p("weight")?),
+                    Some(p("bias")?),
+                    Some(p("running_mean")?),
+                    Some(p("running_var")?),
+                    train,
+                    BN_MOMENTUM,
+                    BN_EPS,
+                    false,
+                )?,
+                Op::VolumeToFileLayout => ins[0].permute([0, 1, 3, 4, 2]),
+            };
+            drop(ins);
+            for &j in &node.inputs {
+                if last_use[j] == i && !outputs.contains(&j) {
+                    values[j] = None;
+                }
+            }
+            values[i] = Some(y);
+        }
+        outputs
+            .iter()
+            .map(|&v| values[v].take().context("output not computed"))
+            .collect()
+    }
+
+    /// Trainable parameter count of the subgraph that produces `scales`.
+    pub fn trainable_params(&self, scales: &[Scale]) -> Result<usize> {
+        Ok(self
+            .graph
+            .params(scales)?
+            .iter()
+            .filter(|p| p.trainable)
+            .map(|p| p.numel())
+            .sum())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Variant;
+    use lmsc_runtime::grid::GridDims;
+
+    fn tiny(variant: Variant) -> Net {
+        tch::manual_seed(0);
+        let cfg = ModelConfig {
+            grid: GridDims::new(32, 16, 8),
+            num_classes: 20,
+            variant,
+        };
+        Net::new(cfg, Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn every_output_has_its_scale_shape() {
+        let net = tiny(Variant::Multiscale);
+        let x = Tensor::rand([2, 32, 16, 8], (Kind::Float, Device::Cpu))
+            .ge(0.9)
+            .to_kind(Kind::Float);
+        let outs = net.forward(&x, &Scale::ALL, true).unwrap();
+        for (s, y) in Scale::ALL.iter().zip(&outs) {
+            let f = s.factor() as i64;
+            assert_eq!(y.size(), vec![2, 20, 32 / f, 16 / f, 8 / f], "{s}");
+        }
+        // An early-exit forward gives the same coarse logits as the full one (eval mode).
+        let full = net.forward(&x, &Scale::ALL, false).unwrap();
+        let only8 = net.forward(&x, &[Scale::S1_8], false).unwrap();
+        assert!(full[3].allclose(&only8[0], 1e-6, 1e-6, false));
+    }
+
+    #[test]
+    fn parameter_names_follow_the_reference_state_dict() {
+        let net = tiny(Variant::Multiscale);
+        let vars = net.vs.variables();
+        for key in [
+            "Encoder_block1.0.weight",
+            "Encoder_block2.1.bias",
+            "Encoder_block4.3.weight",
+            "conv_out_scale_1_8.weight",
+            "deconv_1_8__1_1.weight",
+            "seg_head_1_1.conv1.0.weight",
+            "seg_head_1_1.bn1.0.running_mean",
+            "seg_head_1_8.conv_classes.bias",
+        ] {
+            assert!(vars.contains_key(key), "missing {key}");
+        }
+        assert_eq!(vars.len(), net.graph.all_params().len());
+        let ss = tiny(Variant::SingleScale);
+        assert!(!ss.vs.variables().contains_key("seg_head_1_2.conv0.weight"));
+        assert!(ss
+            .forward(
+                &Tensor::zeros([1, 32, 16, 8], (Kind::Float, Device::Cpu)),
+                &[Scale::S1_2],
+                false
+            )
+            .is_err());
+    }
+}
