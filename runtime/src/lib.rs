@@ -4,4 +4,7 @@
 //! an occupancy grid, [`engine`] completes it through ONNX Runtime at a chosen [`grid::Scale`], and
 //! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
 
+pub mod formats;
+pub mod fsutil;
 pub mod grid;
+pub mod labels;

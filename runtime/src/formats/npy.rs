@@ -1,0 +1,194 @@
+//! NumPy `.npy` arrays (u8, u16, f32), used to exchange grids with the Python reference tooling.
+//!
+//! The declared shape is checked against the file length before anything is allocated, and only C-order
+//! arrays are accepted, so a hostile or mistaken header cannot make us allocate more than the file holds.
+
+use super::file_len;
+use crate::fsutil::write_atomic_with;
+use anyhow::{bail, Context, Result};
+use ndarray::{ArrayD, IxDyn};
+use npyz::WriterBuilder;
+use std::fs::File;
+use std::io::BufReader;
+use std::path::Path;
+
+/// Element types this project stores in `.npy` files.
+pub trait NpyElem: npyz::Deserialize + npyz::AutoSerialize + Copy + sealed::Sealed {
+    /// NumPy's name, for error messages.
+    const NAME: &'static str;
+}
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for u8 {}
+    impl Sealed for u16 {}
+    impl Sealed for f32 {}
+}
+
+impl NpyElem for u8 {
+    const NAME: &'static str = "uint8";
+}
+impl NpyElem for u16 {
+    const NAME: &'static str = "uint16";
+}
+impl NpyElem for f32 {
+    const NAME: &'static str = "float32";
+}
+
+/// Reads an array as a flat C-order `Vec` and its shape.
+pub fn read_npy_vec<T: NpyElem>(path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
+    let len = file_len(path)?;
+    let f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let npy = npyz::NpyFile::new(BufReader::new(f))
+        .with_context(|| format!("{}: not a valid .npy file", path.display()))?;
+    let shape: Vec<usize> = npy
+        .shape()
+        .iter()
+        .map(|&d| usize::try_from(d))
+        .collect::<Result<_, _>>()
+        .with_context(|| {
+            format!(
+                "{}: shape {:?} does not fit in memory",
+                path.display(),
+                npy.shape()
+            )
+        })?;
+    let elem = npy.dtype().num_bytes().with_context(|| {
+        format!(
+            "{}: unsupported dtype {:?}, expected {}",
+            path.display(),
+            npy.dtype(),
+            T::NAME
+        )
+    })?;
+    shape
+        .iter()
+        .try_fold(elem, |acc, &d| acc.checked_mul(d))
+        .filter(|&b| b as u64 <= len)
+        .with_context(|| {
+            format!(
+                "{}: header declares shape {shape:?} of {elem}-byte elements, more than the file's {len} bytes",
+                path.display()
+            )
+        })?;
+    if shape.len() > 1 && npy.order() == npyz::Order::Fortran {
+        bail!(
+            "{}: Fortran-order array; save it with np.ascontiguousarray(...) first",
+            path.display()
+        );
+    }
+    let data = npy.into_vec::<T>().with_context(|| {
+        format!(
+            "{}: reading as {} (is the dtype right?)",
+            path.display(),
+            T::NAME
+        )
+    })?;
+    Ok((data, shape))
+}
+
+/// Reads an array as an `ndarray::ArrayD`.
+pub fn read_npy<T: NpyElem>(path: &Path) -> Result<ArrayD<T>> {
+    let (data, shape) = read_npy_vec::<T>(path)?;
+    ArrayD::from_shape_vec(IxDyn(&shape), data)
+        .with_context(|| format!("{}: data does not match shape {shape:?}", path.display()))
+}
+
+/// Reads an array and checks it has exactly `expected` shape.
+pub fn read_npy_shaped<T: NpyElem>(path: &Path, expected: &[usize]) -> Result<ArrayD<T>> {
+    let a = read_npy::<T>(path)?;
+    if a.shape() != expected {
+        bail!(
+            "{}: expected shape {expected:?}, found {:?}",
+            path.display(),
+            a.shape()
+        );
+    }
+    Ok(a)
+}
+
+/// Writes a flat C-order buffer with the given shape.
+pub fn write_npy<T: NpyElem>(path: &Path, data: &[T], shape: &[usize]) -> Result<()> {
+    let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if n != Some(data.len()) {
+        bail!(
+            "cannot write {}: shape {shape:?} does not hold {} elements",
+            path.display(),
+            data.len()
+        );
+    }
+    let shape64: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+    write_atomic_with(path, |w| {
+        let mut npy = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape64)
+            .writer(w)
+            .begin_nd()?;
+        npy.extend(data.iter().copied())?;
+        npy.finish()?;
+        Ok(())
+    })
+}
+
+/// Writes an `ndarray` array (any layout; stored C-order).
+pub fn write_npy_array<T: NpyElem>(path: &Path, a: &ArrayD<T>) -> Result<()> {
+    let data: Vec<T> = a.iter().copied().collect();
+    write_npy(path, &data, a.shape())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_shape_checks() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.npy");
+        let data: Vec<u16> = (0..24).collect();
+        write_npy(&p, &data, &[2, 3, 4]).unwrap();
+        let (v, s) = read_npy_vec::<u16>(&p).unwrap();
+        assert_eq!((v, s), (data.clone(), vec![2, 3, 4]));
+        let a = read_npy_shaped::<u16>(&p, &[2, 3, 4]).unwrap();
+        assert_eq!(a[[1, 2, 3]], 23);
+        assert!(
+            format!("{:#}", read_npy_shaped::<u16>(&p, &[4, 3, 2]).unwrap_err())
+                .contains("expected shape")
+        );
+        // Wrong dtype is an error, not a silent cast.
+        assert!(read_npy_vec::<f32>(&p).is_err());
+        assert!(write_npy(&p, &data, &[5, 5]).is_err());
+
+        let f = dir.path().join("f.npy");
+        let arr =
+            ArrayD::from_shape_vec(IxDyn(&[3, 2]), vec![0.5f32, 1.0, -2.0, 3.0, 4.0, 5.0]).unwrap();
+        write_npy_array(&f, &arr.t().to_owned().into_dyn()).unwrap();
+        let back = read_npy::<f32>(&f).unwrap();
+        assert_eq!(back, arr.t().to_owned().into_dyn());
+        let b = dir.path().join("b.npy");
+        write_npy::<u8>(&b, &[1, 2, 3], &[3]).unwrap();
+        assert_eq!(read_npy_vec::<u8>(&b).unwrap().0, vec![1, 2, 3]);
+    }
+
+    #[test]
+    fn rejects_huge_declared_shape() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("huge.npy");
+        let header =
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000, 100000), }";
+        let mut h = header.to_string();
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(' ');
+        }
+        h.push('\n');
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(h.as_bytes());
+        bytes.extend_from_slice(&[0u8; 16]);
+        std::fs::write(&p, bytes).unwrap();
+        let e = format!("{:#}", read_npy_vec::<f32>(&p).unwrap_err());
+        assert!(
+            e.contains("huge.npy") && e.contains("more than the file"),
+            "{e}"
+        );
+    }
+}

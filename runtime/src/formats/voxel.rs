@@ -1,0 +1,320 @@
+//! Voxel grid files: bit-packed occupancy/masks (`.bin`, `.invalid`, `.occluded`, `.invalid_1_X`) and
+//! uint16 label grids (`.label` raw ids, `.label_1_X` already remapped), all in file layout (x, y, z).
+//!
+//! Grids in memory are always in the v1.1 convention; [`Release`] converts grids read from, or written for,
+//! the original v1.0 release, whose writer stored voxel `n` at position `n + 1`.
+
+use super::read_exact_size;
+use crate::fsutil::{write_atomic, write_atomic_with};
+use crate::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
+use anyhow::{bail, Result};
+use std::fmt;
+use std::io::Write;
+use std::path::Path;
+use std::str::FromStr;
+
+/// Byte `b` -> its 8 voxels as 0/1 bytes, in memory order (MSB first).
+static UNPACK_LUT: [[u8; 8]; 256] = build_unpack_lut();
+
+const fn build_unpack_lut() -> [[u8; 8]; 256] {
+    let mut lut = [[0u8; 8]; 256];
+    let mut b = 0;
+    while b < 256 {
+        let mut j = 0;
+        while j < 8 {
+            lut[b][j] = ((b >> (7 - j)) & 1) as u8;
+            j += 1;
+        }
+        b += 1;
+    }
+    lut
+}
+
+/// Packs one value per voxel (any non-zero = set) into bits, MSB first; a partial last byte is zero-padded.
+pub fn pack_bits(values: &[u8]) -> Vec<u8> {
+    const LOW7: u64 = 0x7f7f_7f7f_7f7f_7f7f;
+    const HIGH: u64 = 0x8080_8080_8080_8080;
+    // Moves bit 8i (byte i's flag) to bit 63 - i, so byte 0 ends up as the MSB of the top byte.
+    const GATHER: u64 = 0x8040_2010_0804_0201;
+    let mut out = Vec::with_capacity(values.len().div_ceil(8));
+    let mut chunks = values.chunks_exact(8);
+    for c in &mut chunks {
+        let x = u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
+        // High bit of each byte set iff that byte is non-zero (no carries cross bytes).
+        let nz = (((x & LOW7) + LOW7) | x) & HIGH;
+        out.push(((nz >> 7).wrapping_mul(GATHER) >> 56) as u8);
+    }
+    let rest = chunks.remainder();
+    if !rest.is_empty() {
+        let mut byte = 0u8;
+        for (j, &v) in rest.iter().enumerate() {
+            if v != 0 {
+                byte |= 0x80 >> j;
+            }
+        }
+        out.push(byte);
+    }
+    out
+}
+
+/// Unpacks `n` voxels (0/1) from MSB-first bits. Voxels beyond the end of `bytes` read as 0; the file
+/// readers check sizes first, so that only matters for hand-built inputs.
+pub fn unpack_bits(bytes: &[u8], n: usize) -> Vec<u8> {
+    let mut out = vec![0u8; n];
+    let full = (n / 8).min(bytes.len());
+    for (dst, &b) in out.chunks_exact_mut(8).zip(&bytes[..full]) {
+        dst.copy_from_slice(&UNPACK_LUT[b as usize]);
+    }
+    let done = full * 8;
+    if done < n {
+        if let Some(&b) = bytes.get(full) {
+            let lut = &UNPACK_LUT[b as usize];
+            for (j, dst) in out[done..].iter_mut().take(8).enumerate() {
+                *dst = lut[j];
+            }
+        }
+    }
+    out
+}
+
+/// Which SemanticKITTI voxel release a file follows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Release {
+    /// Original release (2019): every value stored one element late, i.e. one voxel too high in z.
+    V1_0,
+    /// Fixed release (Aug 2020) and everything this project writes.
+    #[default]
+    V1_1,
+}
+
+impl fmt::Display for Release {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Release::V1_0 => "v1.0",
+            Release::V1_1 => "v1.1",
+        })
+    }
+}
+
+impl FromStr for Release {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().trim_start_matches(['v', 'V']) {
+            "1.0" | "1" => Ok(Release::V1_0),
+            "1.1" => Ok(Release::V1_1),
+            _ => bail!("release {s:?}: expected v1.0 or v1.1"),
+        }
+    }
+}
+
+impl Release {
+    /// Converts a grid as read from a file of this release to v1.1, in place.
+    ///
+    /// v1.0 stored voxel `n` at `n + 1`, so `v11[n] = file[n + 1]`; the last voxel (the top of the far
+    /// corner column) was never written and becomes 0/`T::default()`. Because z is the fastest axis this is
+    /// "shift down one z layer", and it also moves each column's wrapped top voxel back where it belongs.
+    pub fn to_v11<T: Copy + Default>(self, grid: &mut [T]) {
+        if self == Release::V1_0 && !grid.is_empty() {
+            let n = grid.len();
+            grid.copy_within(1.., 0);
+            grid[n - 1] = T::default();
+        }
+    }
+
+    /// Converts a v1.1 grid to this release's file content, in place (the inverse of [`Self::to_v11`],
+    /// reproducing the v1.0 writer: position 0 is empty and the last voxel is dropped).
+    pub fn from_v11<T: Copy + Default>(self, grid: &mut [T]) {
+        if self == Release::V1_0 && !grid.is_empty() {
+            let n = grid.len();
+            grid.copy_within(..n - 1, 1);
+            grid[0] = T::default();
+        }
+    }
+}
+
+fn grid_desc(dims: GridDims) -> String {
+    format!("a {dims} grid")
+}
+
+/// Reads a bit-packed grid as one 0/1 byte per voxel, exactly as stored (no release conversion).
+pub fn read_packed(path: &Path, dims: GridDims) -> Result<Vec<u8>> {
+    let bytes = read_exact_size(path, dims.len().div_ceil(8), grid_desc(dims))?;
+    Ok(unpack_bits(&bytes, dims.len()))
+}
+
+/// Writes one value per voxel (non-zero = set) bit-packed.
+pub fn write_packed(path: &Path, grid: &[u8], dims: GridDims) -> Result<()> {
+    check_len(path, grid.len(), dims)?;
+    write_atomic(path, &pack_bits(grid))
+}
+
+/// Reads an input occupancy (`.bin`) or mask file of the given release, returned in v1.1 convention.
+pub fn read_occupancy(path: &Path, dims: GridDims, release: Release) -> Result<Vec<u8>> {
+    let mut grid = read_packed(path, dims)?;
+    release.to_v11(&mut grid);
+    Ok(grid)
+}
+
+/// Reads a raw uint16 little-endian label grid (`.label`: raw SemanticKITTI ids), exactly as stored.
+pub fn read_labels_raw(path: &Path, dims: GridDims) -> Result<Vec<u16>> {
+    let bytes = read_exact_size(path, dims.len() * 2, grid_desc(dims))?;
+    Ok(bytes
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect())
+}
+
+/// Writes a uint16 little-endian label grid.
+pub fn write_labels_raw(path: &Path, labels: &[u16], dims: GridDims) -> Result<()> {
+    check_len(path, labels.len(), dims)?;
+    write_atomic_with(path, |w| {
+        let mut buf = Vec::with_capacity(64 * 1024);
+        for chunk in labels.chunks(32 * 1024) {
+            buf.clear();
+            for &l in chunk {
+                buf.extend_from_slice(&l.to_le_bytes());
+            }
+            w.write_all(&buf)?;
+        }
+        Ok(())
+    })
+}
+
+/// Reads an LMSCNet downscaled label grid (`.label_1_X`): uint16 already holding classes 0..19 or 255.
+pub fn read_labels_remapped(path: &Path, dims: GridDims) -> Result<Vec<u8>> {
+    let raw = read_labels_raw(path, dims)?;
+    let mut out = Vec::with_capacity(raw.len());
+    for (i, &v) in raw.iter().enumerate() {
+        if (v as usize) < NUM_CLASSES || v == IGNORE_LABEL as u16 {
+            out.push(v as u8);
+        } else {
+            bail!(
+                "{}: voxel {i} holds {v}, but a remapped label file holds only 0..{} or {IGNORE_LABEL} \
+                 (is this a raw .label file?)",
+                path.display(),
+                NUM_CLASSES - 1
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// Writes training classes (0..19, 255) as a uint16 `.label_1_X` file.
+pub fn write_labels_remapped(path: &Path, labels: &[u8], dims: GridDims) -> Result<()> {
+    let wide: Vec<u16> = labels.iter().map(|&l| l as u16).collect();
+    write_labels_raw(path, &wide, dims)
+}
+
+fn check_len(path: &Path, found: usize, dims: GridDims) -> Result<()> {
+    if found != dims.len() {
+        bail!(
+            "cannot write {}: a {dims} grid needs {} voxels, got {found}",
+            path.display(),
+            dims.len()
+        );
+    }
+    Ok(())
+}
+
+/// File name of a per-scale companion file: `<stem>.<ext>` at 1:1, `<stem>.<ext>_1_X` below (LMSCNet's names).
+pub fn scaled_name(stem: &str, ext: &str, scale: Scale) -> String {
+    match scale {
+        Scale::S1_1 => format!("{stem}.{ext}"),
+        s => format!("{stem}.{ext}_{}", s.name()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pack_is_msb_first() {
+        let v = [1, 0, 0, 0, 0, 0, 0, 1, 0, 1];
+        assert_eq!(pack_bits(&v), vec![0b1000_0001, 0b0100_0000]);
+        // Any non-zero byte counts as set.
+        assert_eq!(pack_bits(&[0, 255, 0, 0, 0, 0, 0, 128]), vec![0b0100_0001]);
+        assert_eq!(unpack_bits(&[0b1010_0000], 3), vec![1, 0, 1]);
+        assert_eq!(unpack_bits(&[0xff], 10), vec![1, 1, 1, 1, 1, 1, 1, 1, 0, 0]);
+    }
+
+    #[test]
+    fn pack_round_trip() {
+        let mut state = 12345u32;
+        let v: Vec<u8> = (0..1003)
+            .map(|_| {
+                state = state.wrapping_mul(1_103_515_245).wrapping_add(12345);
+                ((state >> 16) & 1) as u8
+            })
+            .collect();
+        let p = pack_bits(&v);
+        assert_eq!(p.len(), 126);
+        assert_eq!(unpack_bits(&p, v.len()), v);
+        for (i, &x) in v.iter().enumerate() {
+            assert_eq!((p[i / 8] >> (7 - i % 8)) & 1, x);
+        }
+    }
+
+    #[test]
+    fn release_shift() {
+        let dims = GridDims::new(1, 2, 4);
+        // v1.1 truth: column 0 = [1,2,3,4], column 1 = [5,6,7,8].
+        let truth: Vec<u16> = (1..=8).collect();
+        let mut v10 = truth.clone();
+        Release::V1_0.from_v11(&mut v10);
+        assert_eq!(v10, vec![0, 1, 2, 3, 4, 5, 6, 7]);
+        let mut back = v10.clone();
+        Release::V1_0.to_v11(&mut back);
+        assert_eq!(back, vec![1, 2, 3, 4, 5, 6, 7, 0]);
+        let mut same = truth.clone();
+        Release::V1_1.to_v11(&mut same);
+        assert_eq!(same, truth);
+        assert_eq!(dims.len(), truth.len());
+        assert_eq!("v1.0".parse::<Release>().unwrap(), Release::V1_0);
+        assert_eq!("v1.1".parse::<Release>().unwrap(), Release::V1_1);
+        assert!("v2".parse::<Release>().is_err());
+    }
+
+    #[test]
+    fn readers_check_size() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = GridDims::new(8, 8, 8);
+        let p = dir.path().join("x.bin");
+        std::fs::write(&p, vec![0u8; 63]).unwrap();
+        let e = format!("{:#}", read_packed(&p, dims).unwrap_err());
+        assert!(
+            e.contains("x.bin") && e.contains("expected 64 bytes for a 8x8x8 grid, found 63"),
+            "{e}"
+        );
+        let e = format!("{:#}", read_labels_raw(&p, dims).unwrap_err());
+        assert!(e.contains("expected 1024 bytes"), "{e}");
+        let e = format!(
+            "{:#}",
+            read_packed(&dir.path().join("missing.bin"), dims).unwrap_err()
+        );
+        assert!(e.contains("missing.bin"), "{e}");
+    }
+
+    #[test]
+    fn grid_files_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let dims = GridDims::new(8, 8, 8);
+        let occ: Vec<u8> = (0..dims.len()).map(|i| (i % 3 == 0) as u8).collect();
+        let p = dir.path().join("g.bin");
+        write_packed(&p, &occ, dims).unwrap();
+        assert_eq!(read_packed(&p, dims).unwrap(), occ);
+        let lab: Vec<u16> = (0..dims.len()).map(|i| (i * 7 % 300) as u16).collect();
+        let q = dir.path().join("g.label");
+        write_labels_raw(&q, &lab, dims).unwrap();
+        assert_eq!(read_labels_raw(&q, dims).unwrap(), lab);
+        // Raw ids above 19 are not a remapped file.
+        let e = format!("{:#}", read_labels_remapped(&q, dims).unwrap_err());
+        assert!(e.contains("g.label") && e.contains("raw"), "{e}");
+        let cls: Vec<u8> = (0..dims.len())
+            .map(|i| if i % 5 == 0 { 255 } else { (i % 20) as u8 })
+            .collect();
+        write_labels_remapped(&q, &cls, dims).unwrap();
+        assert_eq!(read_labels_remapped(&q, dims).unwrap(), cls);
+        assert!(write_packed(&p, &occ[1..], dims).is_err());
+    }
+}
