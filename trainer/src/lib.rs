@@ -4,3 +4,4 @@
 //! network once, [`train`] fits it, [`export`] writes one ONNX graph per output scale.
 
 pub mod model;
+pub mod train;

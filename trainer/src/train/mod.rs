@@ -1,0 +1,3 @@
+//! Training: loss, optimizer schedule, the epoch loop and checkpoints.
+
+pub mod checkpoint;
