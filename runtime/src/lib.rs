@@ -4,7 +4,9 @@
 //! an occupancy grid, [`engine`] completes it through ONNX Runtime at a chosen [`grid::Scale`], and
 //! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
 
+pub mod engine;
 pub mod formats;
 pub mod fsutil;
 pub mod grid;
 pub mod labels;
+pub mod voxelize;
