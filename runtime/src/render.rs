@@ -1,0 +1,326 @@
+//! Pictures of a completion for people: a bird's-eye-view PNG (input beside prediction) and a coloured
+//! point cloud of the predicted voxels (PLY, opens in MeshLab/CloudCompare/Open3D).
+//!
+//! The BEV looks down the z axis with x (forward) pointing up the image and y (left) pointing left, so the
+//! picture matches what the car sees. Both panels are scaled up to the same on-screen size whatever the
+//! output scale, so a 1:8 prediction sits beside its 1:1 input.
+
+use crate::fsutil::write_atomic_with;
+use crate::grid::IGNORE_LABEL;
+use anyhow::{ensure, Context, Result};
+use ndarray::ArrayView3;
+use std::io::Write;
+use std::path::Path;
+
+/// Panels are scaled up by an integer factor until their long side reaches at least this many pixels.
+pub const PANEL_PIXELS: usize = 512;
+/// Pixels between the input and prediction panels.
+const GAP: usize = 8;
+const BACKGROUND: [u8; 3] = [24, 24, 28];
+const GAP_COLOR: [u8; 3] = [255, 255, 255];
+
+/// An 8-bit RGB image, row-major.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    fn new(width: usize, height: usize, fill: [u8; 3]) -> Self {
+        let mut data = Vec::with_capacity(width * height * 3);
+        for _ in 0..width * height {
+            data.extend_from_slice(&fill);
+        }
+        RgbImage {
+            width,
+            height,
+            data,
+        }
+    }
+
+    /// The colour at (`col`, `row`), `None` outside the image.
+    pub fn pixel(&self, col: usize, row: usize) -> Option<[u8; 3]> {
+        if col >= self.width || row >= self.height {
+            return None;
+        }
+        let i = (row * self.width + col) * 3;
+        self.data.get(i..i + 3).map(|p| [p[0], p[1], p[2]])
+    }
+
+    fn fill_rect(&mut self, col: usize, row: usize, w: usize, h: usize, c: [u8; 3]) {
+        for r in row..row + h {
+            let start = (r * self.width + col) * 3;
+            for px in self.data[start..start + w * 3].chunks_exact_mut(3) {
+                px.copy_from_slice(&c);
+            }
+        }
+    }
+
+    /// Writes the image as an 8-bit RGB PNG, atomically.
+    pub fn write_png(&self, path: &Path) -> Result<()> {
+        let (w, h) = (u32::try_from(self.width)?, u32::try_from(self.height)?);
+        write_atomic_with(path, |out| {
+            let mut enc = png::Encoder::new(&mut *out, w, h);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut writer = enc.write_header().context("writing the PNG header")?;
+            writer
+                .write_image_data(&self.data)
+                .context("writing the PNG pixels")?;
+            writer.finish().context("finishing the PNG")?;
+            Ok(())
+        })
+    }
+}
+
+/// The integer zoom that brings a `nx` x `ny` panel to about [`PANEL_PIXELS`].
+fn zoom(nx: usize, ny: usize) -> usize {
+    (PANEL_PIXELS / nx.max(ny).max(1)).max(1)
+}
+
+/// Draws one BEV panel: `column(x, y)` returns the colour of a column or `None` for background.
+fn draw_panel(
+    img: &mut RgbImage,
+    left: usize,
+    nx: usize,
+    ny: usize,
+    k: usize,
+    column: impl Fn(usize, usize) -> Option<[u8; 3]>,
+) {
+    for x in 0..nx {
+        for y in 0..ny {
+            if let Some(c) = column(x, y) {
+                // Forward (x) is up, left (y) is left.
+                img.fill_rect(left + (ny - 1 - y) * k, (nx - 1 - x) * k, k, k, c);
+            }
+        }
+    }
+}
+
+/// The highest z of a column whose value passes `keep`.
+fn top(
+    grid: &ArrayView3<'_, u8>,
+    x: usize,
+    y: usize,
+    keep: impl Fn(u8) -> bool,
+) -> Option<(usize, u8)> {
+    let nz = grid.shape()[2];
+    (0..nz)
+        .rev()
+        .map(|z| (z, grid[[x, y, z]]))
+        .find(|&(_, v)| keep(v))
+}
+
+/// The bird's-eye view: the input occupancy (grey, brighter = higher) on the left, the prediction (top-most
+/// non-empty class per column in its class colour) on the right, both at the same size on screen.
+pub fn bev_image(
+    occupancy: ArrayView3<'_, u8>,
+    labels: ArrayView3<'_, u8>,
+    colors: &[[u8; 3]],
+) -> Result<RgbImage> {
+    let (ox, oy, oz) = occupancy.dim();
+    let (lx, ly, _) = labels.dim();
+    ensure!(
+        lx > 0 && ly > 0 && ox % lx == 0 && oy % ly == 0 && ox / lx == oy / ly,
+        "cannot draw a {lx}x{ly} prediction beside a {ox}x{oy} input: not the same area at an integer scale"
+    );
+    let ki = zoom(ox, oy);
+    let kl = ki * ox / lx;
+    let (pw, ph) = (oy * ki, ox * ki);
+    let mut img = RgbImage::new(2 * pw + GAP, ph, BACKGROUND);
+    img.fill_rect(pw, 0, GAP, ph, GAP_COLOR);
+    draw_panel(&mut img, 0, ox, oy, ki, |x, y| {
+        top(&occupancy, x, y, |v| v != 0).map(|(z, _)| {
+            let g = (90 + 165 * (z + 1) / oz.max(1)) as u8;
+            [g, g, g]
+        })
+    });
+    draw_panel(&mut img, pw + GAP, lx, ly, kl, |x, y| {
+        top(&labels, x, y, |v| v != 0 && v != IGNORE_LABEL)
+            .map(|(_, c)| colors.get(c as usize).copied().unwrap_or([255, 255, 255]))
+    });
+    Ok(img)
+}
+
+/// Writes [`bev_image`] as a PNG.
+pub fn write_bev_png(
+    path: &Path,
+    occupancy: ArrayView3<'_, u8>,
+    labels: ArrayView3<'_, u8>,
+    colors: &[[u8; 3]],
+) -> Result<()> {
+    bev_image(occupancy, labels, colors)?.write_png(path)
+}
+
+/// Where voxel (0, 0, 0) sits and how big a voxel is at the labels' scale.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VoxelGeometry {
+    /// World position of the grid's minimum corner, metres.
+    pub origin: [f32; 3],
+    /// Edge length of one voxel of the label grid being written, metres.
+    pub voxel_size: f32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum PlyFormat {
+    #[default]
+    Binary,
+    Ascii,
+}
+
+/// Writes the centre of every non-empty voxel (class not 0 and not ignore) with its class colour and id.
+/// Returns the number of points written.
+pub fn write_ply(
+    path: &Path,
+    labels: ArrayView3<'_, u8>,
+    geometry: VoxelGeometry,
+    colors: &[[u8; 3]],
+    format: PlyFormat,
+) -> Result<usize> {
+    let points: Vec<([f32; 3], u8)> = labels
+        .indexed_iter()
+        .filter(|&(_, &c)| c != 0 && c != IGNORE_LABEL)
+        .map(|((x, y, z), &c)| {
+            let centre = |i: usize, o: f32| o + (i as f32 + 0.5) * geometry.voxel_size;
+            (
+                [
+                    centre(x, geometry.origin[0]),
+                    centre(y, geometry.origin[1]),
+                    centre(z, geometry.origin[2]),
+                ],
+                c,
+            )
+        })
+        .collect();
+    let color = |c: u8| colors.get(c as usize).copied().unwrap_or([255, 255, 255]);
+    write_atomic_with(path, |w| {
+        let fmt = match format {
+            PlyFormat::Binary => "binary_little_endian",
+            PlyFormat::Ascii => "ascii",
+        };
+        write!(
+            w,
+            "ply\nformat {fmt} 1.0\ncomment lmsc-runtime voxel centres, metres, sensor frame\n\
+             element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
+             property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar label\n\
+             end_header\n",
+            points.len()
+        )?;
+        for &(p, c) in &points {
+            let [r, g, b] = color(c);
+            match format {
+                PlyFormat::Ascii => writeln!(w, "{} {} {} {r} {g} {b} {c}", p[0], p[1], p[2])?,
+                PlyFormat::Binary => {
+                    for v in p {
+                        w.write_all(&v.to_le_bytes())?;
+                    }
+                    w.write_all(&[r, g, b, c])?;
+                }
+            }
+        }
+        Ok(())
+    })?;
+    Ok(points.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array3;
+
+    fn colors() -> Vec<[u8; 3]> {
+        (0..20u8).map(|c| [c * 10, 255 - c * 10, c]).collect()
+    }
+
+    #[test]
+    fn bev_puts_forward_up_and_left_left_and_uses_the_top_class() {
+        let mut occ = Array3::<u8>::zeros((16, 16, 8));
+        occ[[15, 15, 0]] = 1; // far-left corner, low
+        occ[[0, 0, 7]] = 1; // near-right corner, high
+        let mut lab = Array3::<u8>::zeros((4, 4, 2));
+        lab[[3, 3, 0]] = 5;
+        lab[[3, 3, 1]] = 9; // top-most wins
+        lab[[0, 0, 0]] = IGNORE_LABEL; // ignore is not drawn
+        let img = bev_image(occ.view(), lab.view(), &colors()).unwrap();
+        let k = PANEL_PIXELS / 16;
+        assert_eq!((img.width, img.height), (2 * 16 * k + GAP, 16 * k));
+        // Input: top-left pixel is x=15 (far), y=15 (left); low voxel is dimmer than the high one.
+        let far_left = img.pixel(0, 0).unwrap();
+        let near_right = img.pixel(16 * k - 1, 16 * k - 1).unwrap();
+        assert!(far_left[0] > BACKGROUND[0] && near_right[0] > far_left[0]);
+        assert_eq!(img.pixel(k * 8, k * 8), Some(BACKGROUND));
+        // Prediction panel: class 9 at its top-left, background where only ignore was.
+        let left = 16 * k + GAP;
+        assert_eq!(img.pixel(left, 0), Some(colors()[9]));
+        assert_eq!(img.pixel(img.width - 1, img.height - 1), Some(BACKGROUND));
+        assert_eq!(img.pixel(16 * k, 0), Some(GAP_COLOR));
+        assert_eq!(img.pixel(img.width, 0), None);
+    }
+
+    #[test]
+    fn bev_rejects_mismatched_areas() {
+        let occ = Array3::<u8>::zeros((16, 16, 8));
+        let lab = Array3::<u8>::zeros((3, 4, 2));
+        assert!(bev_image(occ.view(), lab.view(), &colors()).is_err());
+    }
+
+    #[test]
+    fn png_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.png");
+        let occ = Array3::<u8>::ones((8, 8, 4));
+        let lab = Array3::<u8>::from_elem((8, 8, 4), 3);
+        let img = bev_image(occ.view(), lab.view(), &colors()).unwrap();
+        img.write_png(&p).unwrap();
+        let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&p).unwrap()));
+        let mut reader = dec.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        assert_eq!(
+            (info.width as usize, info.height as usize),
+            (img.width, img.height)
+        );
+        assert_eq!(&buf[..info.buffer_size()], &img.data[..]);
+    }
+
+    #[test]
+    fn ply_has_one_vertex_per_non_empty_voxel_at_its_centre() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut lab = Array3::<u8>::zeros((4, 4, 2));
+        lab[[1, 2, 1]] = 7;
+        lab[[3, 0, 0]] = 1;
+        lab[[2, 2, 0]] = IGNORE_LABEL;
+        let geo = VoxelGeometry {
+            origin: [0.0, -25.6, -2.0],
+            voxel_size: 0.8,
+        };
+        let a = dir.path().join("a.ply");
+        assert_eq!(
+            write_ply(&a, lab.view(), geo, &colors(), PlyFormat::Ascii).unwrap(),
+            2
+        );
+        let text = std::fs::read_to_string(&a).unwrap();
+        let body: Vec<&str> = text.split("end_header\n").nth(1).unwrap().lines().collect();
+        assert!(text.contains("element vertex 2\n"));
+        let v: Vec<f32> = body[0]
+            .split(' ')
+            .take(3)
+            .map(|s| s.parse().unwrap())
+            .collect();
+        assert!(
+            (v[0] - 1.2).abs() < 1e-5 && (v[1] + 23.6).abs() < 1e-5 && (v[2] + 0.8).abs() < 1e-5
+        );
+        assert!(body[0].ends_with(" 7"));
+        let b = dir.path().join("b.ply");
+        write_ply(&b, lab.view(), geo, &colors(), PlyFormat::Binary).unwrap();
+        let bytes = std::fs::read(&b).unwrap();
+        let header_end = bytes
+            .windows(11)
+            .position(|w| w == b"end_header\n")
+            .unwrap()
+            + 11;
+        assert_eq!(bytes.len() - header_end, 2 * (12 + 4));
+    }
+}
