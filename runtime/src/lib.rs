@@ -9,4 +9,5 @@ pub mod formats;
 pub mod fsutil;
 pub mod grid;
 pub mod labels;
+pub mod render;
 pub mod voxelize;
