@@ -9,5 +9,7 @@ pub mod formats;
 pub mod fsutil;
 pub mod grid;
 pub mod labels;
+pub mod metrics;
+pub mod pooling;
 pub mod render;
 pub mod voxelize;
