@@ -1,3 +1,22 @@
+//! `trainer`: the libtorch side of LMSC. See `trainer --help`.
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use lmsc_trainer::cli::{Cli, Command};
+use lmsc_trainer::commands;
+
 fn main() {
-    println!("trainer: under construction");
+    let cli = Cli::parse();
+    let result: Result<()> = match cli.command {
+        None => commands::default_pipeline(),
+        Some(Command::Info(a)) => commands::info(&a),
+        Some(Command::Train(a)) => commands::train(&a),
+        Some(Command::Eval(a)) => commands::eval(&a),
+        Some(Command::BenchForward(a)) => commands::bench_forward(&a),
+        Some(Command::BenchTrain(a)) => commands::bench_train(&a),
+    };
+    if let Err(e) = result.context("trainer failed") {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
 }

@@ -182,6 +182,23 @@ impl Net {
             .collect()
     }
 
+    /// Trainable tensors by state-dict key (what the optimizer updates).
+    pub fn trainable_named(&self) -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = self
+            .graph
+            .all_params()
+            .into_iter()
+            .filter(|p| p.trainable)
+            .filter_map(|p| {
+                self.params
+                    .get(&p.name)
+                    .map(|t| (p.name.clone(), t.shallow_clone()))
+            })
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
     /// Trainable parameter count of the subgraph that produces `scales`.
     pub fn trainable_params(&self, scales: &[Scale]) -> Result<usize> {
         Ok(self

@@ -6,8 +6,9 @@ use crate::model::{ModelConfig, Net};
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::fsutil::write_atomic;
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use tch::Device;
+use tch::{Device, Tensor};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CheckpointMeta {
@@ -32,12 +33,21 @@ pub fn meta_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")
 }
 
-pub fn save(net: &Net, weights: &Path, meta: &CheckpointMeta) -> Result<()> {
+/// Writes weights (plus `extra` tensors such as the optimizer state, in the same file) and the JSON.
+pub fn save(
+    net: &Net,
+    weights: &Path,
+    meta: &CheckpointMeta,
+    extra: &[(String, Tensor)],
+) -> Result<()> {
     let tmp = weights.with_extension("safetensors.tmp");
-    net.vs
-        .save(&tmp)
+    let mut named: Vec<(String, Tensor)> = net.vs.variables().into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named.extend(extra.iter().map(|(n, t)| (n.clone(), t.shallow_clone())));
+    Tensor::write_safetensors(&named, &tmp)
         .with_context(|| format!("writing checkpoint weights {}", tmp.display()))?;
-    std::fs::rename(&tmp, weights).with_context(|| format!("renaming {} into place", tmp.display()))?;
+    std::fs::rename(&tmp, weights)
+        .with_context(|| format!("renaming {} into place", tmp.display()))?;
     let json = serde_json::to_vec_pretty(meta)?;
     write_atomic(&meta_path(weights), &json)
 }
@@ -45,12 +55,19 @@ pub fn save(net: &Net, weights: &Path, meta: &CheckpointMeta) -> Result<()> {
 pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {
     let mp = meta_path(weights);
     let text = std::fs::read(&mp).with_context(|| {
-        format!("reading {} (every checkpoint .safetensors needs its .json beside it)", mp.display())
+        format!(
+            "reading {} (every checkpoint .safetensors needs its .json beside it)",
+            mp.display()
+        )
     })?;
-    let meta: CheckpointMeta =
-        serde_json::from_slice(&text).with_context(|| format!("{} is not a trainer checkpoint state", mp.display()))?;
+    let meta: CheckpointMeta = serde_json::from_slice(&text)
+        .with_context(|| format!("{} is not a trainer checkpoint state", mp.display()))?;
     if meta.format != FORMAT {
-        bail!("{}: checkpoint format {} but this trainer reads format {FORMAT}", mp.display(), meta.format);
+        bail!(
+            "{}: checkpoint format {} but this trainer reads format {FORMAT}",
+            mp.display(),
+            meta.format
+        );
     }
     Ok(meta)
 }
@@ -61,7 +78,19 @@ pub fn load(weights: &Path, device: Device) -> Result<(Net, CheckpointMeta)> {
     let meta = read_meta(weights)?;
     let mut net = Net::new(meta.model, device)?;
     net.vs.load(weights).with_context(|| {
-        format!("loading {} into a {} network: the weights do not match", weights.display(), meta.model.variant.name())
+        format!(
+            "loading {} into a {} network: the weights do not match",
+            weights.display(),
+            meta.model.variant.name()
+        )
     })?;
     Ok((net, meta))
+}
+
+/// Every tensor in a checkpoint file by name (weights and any extra state).
+pub fn read_tensors(weights: &Path) -> Result<HashMap<String, Tensor>> {
+    Ok(Tensor::read_safetensors(weights)
+        .with_context(|| format!("reading {}", weights.display()))?
+        .into_iter()
+        .collect())
 }

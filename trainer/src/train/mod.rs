@@ -1,3 +1,7 @@
-//! Training: loss, optimizer schedule, the epoch loop and checkpoints.
+//! Training: loss, optimizer, the epoch loop with validation, checkpoints and the training curve.
 
 pub mod checkpoint;
+pub mod curve;
+pub mod fit;
+pub mod loss;
+pub mod optim;

@@ -1,0 +1,164 @@
+//! Command-line arguments of the `trainer` binary (parsed in main.rs, run by the library modules).
+
+use crate::model::Variant;
+use clap::{Args, Parser, Subcommand};
+use lmsc_runtime::grid::GridDims;
+use std::path::PathBuf;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "trainer",
+    version,
+    about = "Train, evaluate and export LMSCNet (libtorch)."
+)]
+#[command(
+    after_help = "Without a command, runs the whole default pipeline: simulated data -> train -> export -> run."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Parameters and FLOPs per output scale.
+    Info(InfoArgs),
+    /// Train LMSCNet on a SemanticKITTI-layout dataset.
+    Train(TrainArgs),
+    /// Evaluate a checkpoint on a dataset at every scale.
+    Eval(EvalArgs),
+    /// Time the tch eager forward per scale (the baseline the runtime bench compares against).
+    BenchForward(BenchForwardArgs),
+    /// Time full-size training steps and peak memory.
+    BenchTrain(BenchTrainArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct InfoArgs {
+    #[arg(long)]
+    pub json: bool,
+    /// Input grid (x, y, z); z is the network's channel count.
+    #[arg(long, default_value = "256x256x32")]
+    pub grid: GridDims,
+    #[arg(long)]
+    pub single_scale: bool,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Dataset root holding sequences/NN/voxels/.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Run directory (checkpoints, metrics.jsonl, curve.png).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this directory from its last completed epoch.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    #[arg(long, default_value_t = 80)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Train on random x-y crops of this many voxels (multiple of 8); validation stays full size.
+    #[arg(long)]
+    pub crop: Option<usize>,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0.98)]
+    pub lr_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Train LMSCNet-SS (the 1:1 head only).
+    #[arg(long)]
+    pub single_scale: bool,
+    /// cpu, cuda or auto.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    #[arg(long, default_value = "256x256x32")]
+    pub grid: GridDims,
+    /// SemanticKITTI release of the voxel files (v1.0 files sit one voxel higher).
+    #[arg(long, default_value = "v1.1")]
+    pub release: String,
+    /// Comma-separated training sequences.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "00,01,02,03,04,05,06,07,09,10"
+    )]
+    pub train_sequences: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "08")]
+    pub val_sequences: Vec<String>,
+    #[arg(long)]
+    pub no_flips: bool,
+    /// Data loader threads.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// At most this many training samples per epoch.
+    #[arg(long)]
+    pub max_train: Option<usize>,
+    /// At most this many validation frames.
+    #[arg(long)]
+    pub max_val: Option<usize>,
+    /// libtorch intra-op threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, value_delimiter = ',', default_value = "08")]
+    pub sequences: Vec<String>,
+    #[arg(long, default_value = "v1.1")]
+    pub release: String,
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchForwardArgs {
+    /// Checkpoint to time (default: a freshly initialized LMSCNet).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Scales to time (default: all the model has).
+    #[arg(long, value_delimiter = ',')]
+    pub scale: Vec<String>,
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[arg(long, default_value = "256x256x32")]
+    pub grid: GridDims,
+    /// One JSON line per scale.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchTrainArgs {
+    #[arg(long, value_delimiter = ',', default_value = "1,4")]
+    pub batch: Vec<usize>,
+    #[arg(long, default_value_t = 2)]
+    pub iters: usize,
+    #[arg(long, default_value = "256x256x32")]
+    pub grid: GridDims,
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+impl TrainArgs {
+    pub fn variant(&self) -> Variant {
+        if self.single_scale {
+            Variant::SingleScale
+        } else {
+            Variant::Multiscale
+        }
+    }
+}

@@ -1,0 +1,151 @@
+//! The `trainer` subcommands: thin glue from parsed arguments to the library.
+
+use crate::bench;
+use crate::cli::{BenchForwardArgs, BenchTrainArgs, EvalArgs, InfoArgs, TrainArgs};
+use crate::data::dataset::Dataset;
+use crate::model::info::{default_variants, model_info};
+use crate::model::{ModelConfig, Variant};
+use crate::train::checkpoint;
+use crate::train::fit::{self, parse_device, TrainOptions};
+use anyhow::{bail, Context, Result};
+use lmsc_runtime::grid::{Scale, NUM_CLASSES};
+
+pub fn info(a: &InfoArgs) -> Result<()> {
+    let variant = if a.single_scale {
+        Variant::SingleScale
+    } else {
+        Variant::Multiscale
+    };
+    let cfgs = if a.grid == lmsc_runtime::grid::GridDims::SEMANTIC_KITTI && !a.single_scale {
+        default_variants().to_vec()
+    } else {
+        vec![ModelConfig {
+            grid: a.grid,
+            num_classes: NUM_CLASSES,
+            variant,
+        }]
+    };
+    for cfg in cfgs {
+        let i = model_info(&cfg)?;
+        if a.json {
+            println!("{}", serde_json::to_string(&i)?);
+        } else {
+            println!("{}", i.table());
+        }
+    }
+    Ok(())
+}
+
+pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
+    let (out, resume) = match (&a.out, &a.resume) {
+        (_, Some(r)) => (r.clone(), true),
+        (Some(o), None) => (o.clone(), false),
+        (None, None) => {
+            bail!("give --out RUN_DIR for a new run or --resume RUN_DIR to continue one")
+        }
+    };
+    let data = match (&a.data, resume) {
+        (Some(d), _) => d.clone(),
+        (None, true) => Default::default(), // taken from the run's options.json
+        (None, false) => {
+            bail!("give --data ROOT (a SemanticKITTI-layout dataset; `trainer synth` makes one)")
+        }
+    };
+    Ok((
+        TrainOptions {
+            data,
+            out,
+            epochs: a.epochs,
+            batch: a.batch,
+            crop: a.crop,
+            lr: a.lr,
+            lr_decay: a.lr_decay,
+            seed: a.seed,
+            variant: a.variant(),
+            grid: a.grid,
+            release: a.release.clone(),
+            train_sequences: a.train_sequences.clone(),
+            val_sequences: a.val_sequences.clone(),
+            flips: !a.no_flips,
+            workers: a.workers,
+            max_train: a.max_train,
+            max_val: a.max_val,
+            threads: a.threads,
+            device: a.device.clone(),
+            progress: true,
+        },
+        resume,
+    ))
+}
+
+pub fn train(a: &TrainArgs) -> Result<()> {
+    let (opts, resume) = train_options(a)?;
+    let s = fit::train(opts, resume)?;
+    let last = s.records.last().context("no epoch ran")?;
+    println!(
+        "trained {} epochs; best checkpoint {}, last {}",
+        last.epoch,
+        s.best.display(),
+        s.last.display()
+    );
+    Ok(())
+}
+
+pub fn eval(a: &EvalArgs) -> Result<()> {
+    let device = parse_device(&a.device)?;
+    let (net, _meta) = checkpoint::load(&a.checkpoint, device)?;
+    let ds = Dataset::open(&a.data, &a.sequences, net.config.grid, a.release.parse()?)?;
+    let r = fit::evaluate(&net, &ds, a.max_frames, 1, !a.json)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&r.metrics())?);
+    } else {
+        println!(
+            "{} frames of {:?}:\n{}",
+            a.max_frames.unwrap_or(ds.len()).min(ds.len()),
+            a.sequences,
+            r.table()
+        );
+    }
+    Ok(())
+}
+
+pub fn bench_forward(a: &BenchForwardArgs) -> Result<()> {
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t as i32);
+    }
+    let scales: Vec<Scale> = a.scale.iter().map(|s| s.parse()).collect::<Result<_>>()?;
+    let timings = bench::bench_forward(a.checkpoint.as_deref(), &scales, a.iters, a.grid)?;
+    for t in timings {
+        if a.json {
+            println!("{}", serde_json::to_string(&t)?);
+        } else {
+            println!(
+                "tch eager forward {}: median {:.1} ms, min {:.1} ms ({} iters)",
+                t.scale, t.median_ms, t.min_ms, t.iters
+            );
+        }
+    }
+    Ok(())
+}
+
+pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t as i32);
+    }
+    for &b in &a.batch {
+        let t = bench::bench_train(b, a.iters, a.grid)?;
+        let rss = t
+            .peak_rss_mib
+            .map(|m| format!("{m:.0} MiB"))
+            .unwrap_or_else(|| "n/a".into());
+        println!(
+            "training step, batch {b}, grid {}: median {:.2} s, peak RSS so far {rss}",
+            a.grid, t.median_s
+        );
+    }
+    Ok(())
+}
+
+pub fn default_pipeline() -> Result<()> {
+    bail!("the default pipeline is not wired yet; run `trainer --help`")
+}

@@ -1,0 +1,171 @@
+//! Flips and crops applied identically to the input and to every label scale, so they stay aligned.
+
+use super::dataset::Sample;
+use anyhow::{ensure, Result};
+use lmsc_runtime::grid::{GridDims, Scale};
+use rand::Rng;
+
+/// The reference's `data_augmentation_3Dflips`: none, x (forward), y (lateral) or both, each 1/4.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Flip {
+    pub x: bool,
+    pub y: bool,
+}
+
+impl Flip {
+    pub fn random(rng: &mut impl Rng) -> Flip {
+        let c: u8 = rng.random_range(0..4);
+        Flip {
+            x: c & 1 == 1,
+            y: c & 2 == 2,
+        }
+    }
+}
+
+/// Mirrors a file-layout grid along x and/or y (z, the height, is never flipped).
+pub fn flip_grid<T: Copy>(grid: &mut [T], dims: GridDims, flip: Flip) {
+    let (nx, ny, nz) = (dims.x, dims.y, dims.z);
+    if flip.y {
+        for x in 0..nx {
+            for y in 0..ny / 2 {
+                let (a, b) = (dims.index(x, y, 0), dims.index(x, ny - 1 - y, 0));
+                for z in 0..nz {
+                    grid.swap(a + z, b + z);
+                }
+            }
+        }
+    }
+    if flip.x {
+        let row = ny * nz;
+        for x in 0..nx / 2 {
+            let (a, b) = (x * row, (nx - 1 - x) * row);
+            let (lo, hi) = grid.split_at_mut(b);
+            lo[a..a + row].swap_with_slice(&mut hi[..row]);
+        }
+    }
+}
+
+/// Cuts the x-y window `[x0, x0+sx) x [y0, y0+sy)` (full height) out of a file-layout grid.
+pub fn crop_grid<T: Copy>(
+    grid: &[T],
+    dims: GridDims,
+    x0: usize,
+    y0: usize,
+    sx: usize,
+    sy: usize,
+) -> Vec<T> {
+    let mut out = Vec::with_capacity(sx * sy * dims.z);
+    for x in x0..x0 + sx {
+        let start = dims.index(x, y0, 0);
+        out.extend_from_slice(&grid[start..start + sy * dims.z]);
+    }
+    out
+}
+
+/// A random x-y crop of `side` voxels: the offset is a multiple of 8 so the 1:8 labels crop exactly.
+pub fn random_crop(sample: &Sample, side: usize, rng: &mut impl Rng) -> Result<Sample> {
+    let d = sample.dims;
+    ensure!(
+        side % 8 == 0 && side > 0,
+        "crop size {side} must be a positive multiple of 8"
+    );
+    if side >= d.x && side >= d.y {
+        return Ok(sample.clone());
+    }
+    let (sx, sy) = (side.min(d.x), side.min(d.y));
+    let x0 = 8 * rng.random_range(0..=(d.x - sx) / 8);
+    let y0 = 8 * rng.random_range(0..=(d.y - sy) / 8);
+    let dims = GridDims::new(sx, sy, d.z);
+    let occupancy = crop_grid(&sample.occupancy, d, x0, y0, sx, sy);
+    let mut labels = Vec::new();
+    for (scale, l) in Scale::ALL.iter().zip(&sample.labels) {
+        let f = scale.factor();
+        labels.push(crop_grid(l, d.at(*scale)?, x0 / f, y0 / f, sx / f, sy / f));
+    }
+    Ok(Sample {
+        dims,
+        occupancy,
+        labels,
+    })
+}
+
+/// Flips the whole sample consistently.
+pub fn flip_sample(sample: &mut Sample, flip: Flip) -> Result<()> {
+    let d = sample.dims;
+    flip_grid(&mut sample.occupancy, d, flip);
+    for (scale, l) in Scale::ALL.iter().zip(sample.labels.iter_mut()) {
+        flip_grid(l, d.at(*scale)?, flip);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lmsc_runtime::pooling::pool_labels;
+    use rand::SeedableRng;
+
+    /// A sample whose labels are the pooled occupancy, so alignment can be checked after any transform.
+    fn sample(dims: GridDims, seed: u64) -> Sample {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let occupancy: Vec<u8> = (0..dims.len())
+            .map(|_| (rng.random::<f32>() < 0.1) as u8)
+            .collect();
+        let fine: Vec<u8> = occupancy.iter().map(|&o| o * 3).collect();
+        let mut labels = vec![fine.clone()];
+        for s in &Scale::ALL[1..] {
+            labels.push(pool_labels(&fine, dims, *s).unwrap());
+        }
+        Sample {
+            dims,
+            occupancy,
+            labels,
+        }
+    }
+
+    fn assert_aligned(s: &Sample) {
+        let fine: Vec<u8> = s.occupancy.iter().map(|&o| o * 3).collect();
+        assert_eq!(s.labels[0], fine);
+        for (i, sc) in Scale::ALL.iter().enumerate().skip(1) {
+            assert_eq!(
+                s.labels[i],
+                pool_labels(&fine, s.dims, *sc).unwrap(),
+                "scale {sc}"
+            );
+        }
+    }
+
+    #[test]
+    fn flips_keep_input_and_every_label_scale_aligned() {
+        let dims = GridDims::new(32, 16, 8);
+        for (x, y) in [(true, false), (false, true), (true, true)] {
+            let mut s = sample(dims, 1);
+            let before = s.occupancy.clone();
+            flip_sample(&mut s, Flip { x, y }).unwrap();
+            assert_ne!(s.occupancy, before);
+            assert_aligned(&s);
+            // Exact mirror: voxel (i, j, k) moved to its mirrored position.
+            let (i, j, k) = (3, 5, 2);
+            let (mi, mj) = (if x { 31 - i } else { i }, if y { 15 - j } else { j });
+            assert_eq!(
+                s.occupancy[dims.index(mi, mj, k)],
+                before[dims.index(i, j, k)]
+            );
+            flip_sample(&mut s, Flip { x, y }).unwrap();
+            assert_eq!(s.occupancy, before, "a flip is its own inverse");
+        }
+    }
+
+    #[test]
+    fn crops_keep_every_scale_aligned() {
+        let s = sample(GridDims::new(64, 48, 8), 2);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..5 {
+            let c = random_crop(&s, 16, &mut rng).unwrap();
+            assert_eq!(c.dims, GridDims::new(16, 16, 8));
+            assert_eq!(c.labels[3].len(), 2 * 2);
+            assert_aligned(&c);
+        }
+        assert!(random_crop(&s, 12, &mut rng).is_err());
+    }
+}

@@ -1,0 +1,502 @@
+//! The training loop: epochs of Adam over the loader, validation at every scale with the runtime's
+//! metrics, a JSON-lines log, `last`/`best` checkpoints and the training-curve PNG in the run directory.
+//!
+//! Crash safety: every file is replaced atomically, the log before the checkpoint, and the checkpoint
+//! file carries weights and optimizer state together. `--resume` takes the epoch from the checkpoint and
+//! drops any log line written after it, so a killed run continues from its last completed epoch.
+
+use super::checkpoint::{self, CheckpointMeta};
+use super::curve;
+use super::loss::{class_weight_tensor, total_loss};
+use super::optim::Adam;
+use crate::data::dataset::{Dataset, Sample};
+use crate::data::loader::{EpochLoader, LoaderOptions};
+use crate::model::{ModelConfig, Net, Variant};
+use anyhow::{bail, ensure, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use lmsc_runtime::formats::voxel::Release;
+use lmsc_runtime::fsutil::write_atomic;
+use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::metrics::{Confusion, Report};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub epochs: usize,
+    pub batch: usize,
+    /// Random x-y crop side for training samples (the network is fully convolutional in x and y).
+    pub crop: Option<usize>,
+    pub lr: f64,
+    /// Learning-rate factor per epoch (the reference's 0.98).
+    pub lr_decay: f64,
+    pub seed: u64,
+    pub variant: Variant,
+    pub grid: GridDims,
+    pub release: String,
+    pub train_sequences: Vec<String>,
+    pub val_sequences: Vec<String>,
+    pub flips: bool,
+    pub workers: usize,
+    /// Cap on training samples per epoch and on validation frames (None = all).
+    pub max_train: Option<usize>,
+    pub max_val: Option<usize>,
+    pub threads: Option<usize>,
+    /// cpu, cuda or auto (cuda when libtorch sees a GPU).
+    pub device: String,
+    #[serde(skip)]
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ScaleMetrics {
+    pub scale: String,
+    pub loss: f64,
+    pub iou: f64,
+    pub miou: f64,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EpochRecord {
+    pub epoch: usize,
+    pub lr: f64,
+    pub train_loss: f64,
+    pub train_samples: usize,
+    pub train_seconds: f64,
+    pub val: Vec<ScaleMetrics>,
+    pub val_seconds: f64,
+}
+
+impl EpochRecord {
+    pub fn val_at(&self, scale: Scale) -> Option<&ScaleMetrics> {
+        self.val.iter().find(|m| m.scale == scale.name())
+    }
+}
+
+pub struct TrainSummary {
+    pub run: PathBuf,
+    pub best: PathBuf,
+    pub last: PathBuf,
+    pub records: Vec<EpochRecord>,
+}
+
+pub fn parse_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        "cuda" => bail!("--device cuda: libtorch sees no CUDA GPU here; use --device cpu"),
+        "auto" => Ok(Device::cuda_if_available()),
+        other => bail!("--device {other:?}: expected cpu, cuda or auto"),
+    }
+}
+
+/// Converts samples to the network's input `[B, X, Y, Z]` float and int64 targets per scale.
+pub fn batch_tensors(
+    batch: &[Sample],
+    scales: &[Scale],
+    device: Device,
+) -> Result<(Tensor, Vec<Tensor>)> {
+    ensure!(!batch.is_empty(), "empty batch");
+    let d = batch[0].dims;
+    ensure!(
+        batch.iter().all(|s| s.dims == d),
+        "samples of one batch differ in size"
+    );
+    let b = batch.len() as i64;
+    let occ: Vec<u8> = batch
+        .iter()
+        .flat_map(|s| s.occupancy.iter().copied())
+        .collect();
+    let x = Tensor::from_slice(&occ)
+        .view([b, d.x as i64, d.y as i64, d.z as i64])
+        .to_kind(Kind::Float)
+        .to_device(device);
+    let mut targets = Vec::new();
+    for scale in scales {
+        let i = Scale::ALL
+            .iter()
+            .position(|s| s == scale)
+            .context("unknown scale")?;
+        let cd = d.at(*scale)?;
+        let lab: Vec<u8> = batch
+            .iter()
+            .flat_map(|s| s.labels[i].iter().copied())
+            .collect();
+        let t = Tensor::from_slice(&lab)
+            .view([b, cd.x as i64, cd.y as i64, cd.z as i64])
+            .to_kind(Kind::Int64);
+        targets.push(t.to_device(device));
+    }
+    Ok((x, targets))
+}
+
+/// Scales trained and validated for a variant, finest first.
+pub fn trained_scales(variant: Variant) -> Vec<Scale> {
+    match variant {
+        Variant::Multiscale => Scale::ALL.to_vec(),
+        Variant::SingleScale => vec![Scale::S1_1],
+    }
+}
+
+pub struct EvalResult {
+    pub per_scale: Vec<(Scale, f64, Report)>,
+}
+
+impl EvalResult {
+    pub fn metrics(&self) -> Vec<ScaleMetrics> {
+        self.per_scale
+            .iter()
+            .map(|(s, loss, r)| ScaleMetrics {
+                scale: s.name().into(),
+                loss: *loss,
+                iou: r.iou_completion,
+                miou: r.miou,
+            })
+            .collect()
+    }
+
+    pub fn table(&self) -> String {
+        let mut s = String::from("scale    loss     IoU    mIoU\n");
+        for (scale, loss, r) in &self.per_scale {
+            s += &format!(
+                "1:{:<5} {:>6.4} {:>7.2} {:>7.2}\n",
+                scale.factor(),
+                loss,
+                100.0 * r.iou_completion,
+                100.0 * r.miou
+            );
+        }
+        s
+    }
+}
+
+/// Eval-mode forward over a dataset at full size, scored with the runtime's metrics.
+pub fn evaluate(
+    net: &Net,
+    ds: &Dataset,
+    limit: Option<usize>,
+    batch: usize,
+    progress: bool,
+) -> Result<EvalResult> {
+    let scales = trained_scales(net.config.variant);
+    let weights = class_weight_tensor(net.config.num_classes, net.device())?;
+    let opts = LoaderOptions {
+        batch,
+        shuffle: false,
+        flips: false,
+        crop: None,
+        seed: 0,
+        workers: 2,
+        limit,
+    };
+    let loader = EpochLoader::new(Arc::new(ds.clone()), opts, 0);
+    let bar = bar(loader.len_samples() as u64, "validate", progress);
+    let mut confs: Vec<Confusion> = scales.iter().map(|_| Confusion::new()).collect();
+    let mut losses = vec![0.0; scales.len()];
+    let mut n = 0usize;
+    for b in loader {
+        let b = b?;
+        let (x, targets) = batch_tensors(&b, &scales, net.device())?;
+        let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
+        for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
+            losses[i] += super::loss::scale_loss(logits, target, &weights).double_value(&[])
+                * b.len() as f64;
+            let pred = Vec::<u8>::try_from(
+                logits
+                    .argmax(1, false)
+                    .to_kind(Kind::Uint8)
+                    .flatten(0, -1)
+                    .to_device(Device::Cpu),
+            )?;
+            let gt = Vec::<u8>::try_from(
+                target
+                    .to_kind(Kind::Uint8)
+                    .flatten(0, -1)
+                    .to_device(Device::Cpu),
+            )?;
+            confs[i].add(&pred, &gt, None)?;
+        }
+        n += b.len();
+        bar.inc(b.len() as u64);
+    }
+    bar.finish_and_clear();
+    ensure!(n > 0, "no validation frames");
+    Ok(EvalResult {
+        per_scale: scales
+            .iter()
+            .zip(confs)
+            .zip(losses)
+            .map(|((s, c), l)| (*s, l / n as f64, c.report()))
+            .collect(),
+    })
+}
+
+fn bar(len: u64, what: &str, visible: bool) -> ProgressBar {
+    if !visible {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len);
+    let style = ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    pb.set_style(style);
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+fn read_log(path: &Path) -> Result<Vec<EpochRecord>> {
+    if !path.exists() {
+        return Ok(vec![]);
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{} line {}: not an epoch record", path.display(), i + 1))
+        })
+        .collect()
+}
+
+fn write_log(path: &Path, records: &[EpochRecord]) -> Result<()> {
+    let mut s = String::new();
+    for r in records {
+        s += &serde_json::to_string(r)?;
+        s.push('\n');
+    }
+    write_atomic(path, s.as_bytes())
+}
+
+pub struct RunPaths {
+    pub dir: PathBuf,
+    pub options: PathBuf,
+    pub log: PathBuf,
+    pub last: PathBuf,
+    pub best: PathBuf,
+    pub curve: PathBuf,
+}
+
+impl RunPaths {
+    pub fn new(dir: &Path) -> RunPaths {
+        let ck = dir.join("checkpoints");
+        RunPaths {
+            dir: dir.to_path_buf(),
+            options: dir.join("options.json"),
+            log: dir.join("metrics.jsonl"),
+            last: ck.join("last.safetensors"),
+            best: ck.join("best.safetensors"),
+            curve: dir.join("curve.png"),
+        }
+    }
+}
+
+/// Trains a fresh run in `opts.out`, or continues the run there when `resume` is set.
+pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
+    let paths = RunPaths::new(&opts.out);
+    if resume {
+        let saved = std::fs::read(&paths.options).with_context(|| {
+            format!(
+                "--resume {}: no options.json (not a run directory?)",
+                opts.out.display()
+            )
+        })?;
+        let mut prev: TrainOptions = serde_json::from_slice(&saved)
+            .with_context(|| format!("parsing {}", paths.options.display()))?;
+        // The schedule may be extended on resume; everything else must stay as it was.
+        prev.epochs = opts.epochs.max(prev.epochs);
+        prev.progress = opts.progress;
+        prev.out = opts.out.clone();
+        opts = prev;
+    } else if paths.last.exists() {
+        bail!(
+            "{} already holds a run; pass --resume {0} to continue it or choose another --out",
+            opts.out.display()
+        );
+    }
+    if let Some(t) = opts.threads {
+        tch::set_num_threads(t as i32);
+    }
+    let device = parse_device(&opts.device)?;
+    let release: Release = opts.release.parse()?;
+    // Open the data before creating anything, so a bad root leaves no run directory behind.
+    let train_ds = Arc::new(
+        Dataset::open(&opts.data, &opts.train_sequences, opts.grid, release)
+            .context("training set")?,
+    );
+    let val_ds = Dataset::open(&opts.data, &opts.val_sequences, opts.grid, release)
+        .context("validation set")?;
+    if let Some(c) = opts.crop {
+        ensure!(
+            c % 8 == 0 && c > 0,
+            "--crop {c}: must be a positive multiple of 8"
+        );
+    }
+    train_ds
+        .load(0)
+        .context("reading the first training frame")?;
+
+    tch::manual_seed(opts.seed as i64);
+    let cfg = ModelConfig {
+        grid: opts.grid,
+        num_classes: lmsc_runtime::grid::NUM_CLASSES,
+        variant: opts.variant,
+    };
+    let mut net = Net::new(cfg, device)?;
+    let trainable: Vec<(String, Tensor)> = net.trainable_named();
+    let mut adam = Adam::new(trainable, opts.lr);
+    let mut records = Vec::new();
+    let mut start_epoch = 0;
+    if resume {
+        let named = checkpoint::read_tensors(&paths.last)?;
+        net.vs
+            .load(&paths.last)
+            .with_context(|| format!("loading {}", paths.last.display()))?;
+        adam.load_state(&named, &paths.last)?;
+        start_epoch = named
+            .get("train.epoch")
+            .context("checkpoint has no train.epoch")?
+            .int64_value(&[0]) as usize;
+        records = read_log(&paths.log)?;
+        records.retain(|r| r.epoch <= start_epoch);
+        eprintln!("resuming {} after epoch {start_epoch}", opts.out.display());
+    } else {
+        std::fs::create_dir_all(paths.last.parent().context("run dir")?)
+            .with_context(|| format!("creating run directory {}", opts.out.display()))?;
+        write_atomic(&paths.options, &serde_json::to_vec_pretty(&opts)?)?;
+    }
+
+    let scales = trained_scales(opts.variant);
+    let weights = class_weight_tensor(cfg.num_classes, device)?;
+    let loader_opts = LoaderOptions {
+        batch: opts.batch,
+        shuffle: true,
+        flips: opts.flips,
+        crop: opts.crop,
+        seed: opts.seed,
+        workers: opts.workers,
+        limit: opts.max_train,
+    };
+    let best_of = |rs: &[EpochRecord]| {
+        rs.iter()
+            .filter_map(|r| r.val_at(Scale::S1_1).map(|m| (m.miou, r.epoch)))
+            .fold((f64::NEG_INFINITY, 0), |a, b| if b.0 > a.0 { b } else { a })
+    };
+    for epoch in start_epoch + 1..=opts.epochs {
+        let lr = opts.lr * opts.lr_decay.powi(epoch as i32 - 1);
+        adam.lr = lr;
+        tch::manual_seed(opts.seed as i64 + epoch as i64);
+        let loader = EpochLoader::new(train_ds.clone(), loader_opts, epoch);
+        let total = loader.len_samples();
+        let pb = bar(total as u64, &format!("epoch {epoch}"), opts.progress);
+        let t0 = Instant::now();
+        let (mut loss_sum, mut seen) = (0.0, 0usize);
+        for b in loader {
+            let b = b?;
+            let (x, targets) = batch_tensors(&b, &scales, device)?;
+            let outs = net.forward(&x, &scales, true)?;
+            let (loss, _) = total_loss(&outs, &targets, &weights)?;
+            adam.zero_grad();
+            loss.backward();
+            adam.step();
+            let l = loss.double_value(&[]);
+            ensure!(
+                l.is_finite(),
+                "epoch {epoch}: loss became {l}; try a lower --lr"
+            );
+            loss_sum += l * b.len() as f64;
+            seen += b.len();
+            pb.inc(b.len() as u64);
+            let rate = seen as f64 / t0.elapsed().as_secs_f64();
+            pb.set_message(format!(
+                "loss {:.4} lr {lr:.2e} {rate:.2} samples/s",
+                loss_sum / seen as f64
+            ));
+        }
+        pb.finish_and_clear();
+        let train_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let eval = evaluate(
+            &net,
+            &val_ds,
+            opts.max_val,
+            opts.batch.min(2),
+            opts.progress,
+        )?;
+        let rec = EpochRecord {
+            epoch,
+            lr,
+            train_loss: loss_sum / seen.max(1) as f64,
+            train_samples: seen,
+            train_seconds,
+            val: eval.metrics(),
+            val_seconds: t1.elapsed().as_secs_f64(),
+        };
+        if opts.progress {
+            eprintln!(
+                "epoch {epoch}/{}: train loss {:.4} ({seen} samples, {:.0} s), validation ({:.0} s):\n{}",
+                opts.epochs,
+                rec.train_loss,
+                train_seconds,
+                rec.val_seconds,
+                eval.table()
+            );
+        }
+        records.push(rec);
+        let (best_miou, best_epoch) = best_of(&records);
+        let meta = CheckpointMeta {
+            format: checkpoint::FORMAT,
+            model: cfg,
+            epoch,
+            lr: opts.lr * opts.lr_decay.powi(epoch as i32),
+            best_miou,
+            best_epoch,
+            run: run_description(&opts, &records),
+        };
+        write_log(&paths.log, &records)?;
+        let mut extra = adam.state();
+        extra.push(("train.epoch".into(), Tensor::from_slice(&[epoch as i64])));
+        if best_epoch == epoch {
+            checkpoint::save(&net, &paths.best, &meta, &[])?;
+        }
+        checkpoint::save(&net, &paths.last, &meta, &extra)?;
+        if let Err(e) = curve::write_curve(&paths.curve, &records) {
+            eprintln!("warning: training curve not drawn: {e:#}");
+        }
+    }
+    if records.is_empty() {
+        bail!(
+            "nothing to do: the run already completed {} epochs (raise --epochs to continue)",
+            start_epoch
+        );
+    }
+    Ok(TrainSummary {
+        run: paths.dir.clone(),
+        best: paths.best.clone(),
+        last: paths.last.clone(),
+        records,
+    })
+}
+
+/// What exported graphs record about the run that produced them.
+fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::Value {
+    serde_json::json!({
+        "data": opts.data,
+        "run": opts.out,
+        "epochs": records.last().map(|r| r.epoch),
+        "batch": opts.batch,
+        "crop": opts.crop,
+        "lr": opts.lr,
+        "seed": opts.seed,
+        "train_sequences": opts.train_sequences,
+        "val_sequences": opts.val_sequences,
+        "val": records.last().map(|r| &r.val),
+    })
+}
