@@ -12,4 +12,5 @@ pub mod labels;
 pub mod metrics;
 pub mod pooling;
 pub mod render;
+pub mod run;
 pub mod voxelize;
