@@ -5,6 +5,7 @@
 //! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
 
 pub mod engine;
+pub mod eval;
 pub mod formats;
 pub mod fsutil;
 pub mod grid;

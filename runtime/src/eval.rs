@@ -1,0 +1,192 @@
+//! Dataset-level SSC evaluation, following `evaluate_completion.py`: every `sequences/NN/voxels/*.label`
+//! must have `PRED/sequences/NN/predictions/<same>.label` (raw ids, remapped with the same LUT as the truth),
+//! scored where truth is not ignore and not invalid. Lower scales use LMSCNet's `.label_1_X` /
+//! `.invalid_1_X` when present and pool the 1:1 truth otherwise.
+
+use crate::formats::voxel::{
+    read_labels_raw, read_labels_remapped, read_packed, scaled_name, Release,
+};
+use crate::grid::{GridDims, Scale, IGNORE_LABEL};
+use crate::labels::remap_slice;
+use crate::metrics::{Confusion, Report};
+use crate::pooling::{pool_invalid, pool_labels};
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// What to evaluate.
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    /// SemanticKITTI root holding `sequences/NN/voxels/`.
+    pub dataset: PathBuf,
+    /// Root holding `sequences/NN/predictions/`.
+    pub predictions: PathBuf,
+    /// Sequence folder names, e.g. `["08"]`.
+    pub sequences: Vec<String>,
+    pub scale: Scale,
+    /// Release of the *dataset* files; predictions are always v1.1 (what this project writes).
+    pub release: Release,
+    /// Full-resolution grid.
+    pub dims: GridDims,
+}
+
+/// Scores plus what they were computed over.
+#[derive(Clone, Debug)]
+pub struct EvalResult {
+    pub report: Report,
+    pub confusion: Confusion,
+    pub frames: usize,
+}
+
+/// Accepts "8" or "08" and returns the folder name "08".
+pub fn sequence_name(s: &str) -> Result<String> {
+    let t = s.trim();
+    match t.parse::<u32>() {
+        Ok(n) if t.chars().all(|c| c.is_ascii_digit()) => Ok(format!("{n:02}")),
+        _ => bail!("sequence {s:?}: expected a number such as 08"),
+    }
+}
+
+/// Frame stems (e.g. "000000") that have a 1:1 ground-truth `.label`, sorted. `.label_1_X` are skipped.
+pub fn list_frames(voxels_dir: &Path) -> Result<Vec<String>> {
+    let entries = std::fs::read_dir(voxels_dir).with_context(|| {
+        format!(
+            "cannot list ground truth in {} (expected DATASET/sequences/NN/voxels)",
+            voxels_dir.display()
+        )
+    })?;
+    let mut stems = Vec::new();
+    for e in entries {
+        let e = e.with_context(|| format!("listing {}", voxels_dir.display()))?;
+        let name = e.file_name();
+        let name = name.to_string_lossy();
+        if let Some(stem) = name.strip_suffix(".label") {
+            if !stem.is_empty() && !stem.starts_with('.') {
+                stems.push(stem.to_string());
+            }
+        }
+    }
+    stems.sort();
+    Ok(stems)
+}
+
+/// Ground truth of one frame at `scale`: training classes (invalid already 255) and the invalid mask,
+/// in v1.1 convention and file layout.
+pub fn load_ground_truth(
+    voxels_dir: &Path,
+    stem: &str,
+    scale: Scale,
+    release: Release,
+    dims: GridDims,
+) -> Result<(Vec<u8>, Vec<u8>)> {
+    let coarse = dims.at(scale)?;
+    let pre_label = voxels_dir.join(scaled_name(stem, "label", scale));
+    // Precomputed coarse files of a v1.0 dataset were pooled from shifted grids, which no 1-element
+    // shift undoes, so for v1.0 we always pool the corrected 1:1 truth.
+    if scale != Scale::S1_1 && release == Release::V1_1 && pre_label.is_file() {
+        let labels = read_labels_remapped(&pre_label, coarse)?;
+        let pre_invalid = voxels_dir.join(scaled_name(stem, "invalid", scale));
+        let invalid = if pre_invalid.is_file() {
+            read_packed(&pre_invalid, coarse)?
+        } else {
+            pool_invalid(&labels)
+        };
+        return Ok((labels, invalid));
+    }
+    let label_path = voxels_dir.join(format!("{stem}.label"));
+    let invalid_path = voxels_dir.join(format!("{stem}.invalid"));
+    let mut raw = read_labels_raw(&label_path, dims)?;
+    release.to_v11(&mut raw);
+    let mut invalid = read_packed(&invalid_path, dims).with_context(|| {
+        format!("every ground-truth .label needs its .invalid mask beside it ({stem})")
+    })?;
+    release.to_v11(&mut invalid);
+    let mut labels = remap_slice(&raw);
+    for (l, &i) in labels.iter_mut().zip(&invalid) {
+        if i != 0 {
+            *l = IGNORE_LABEL;
+        }
+    }
+    if scale == Scale::S1_1 {
+        return Ok((labels, invalid));
+    }
+    let pooled = pool_labels(&labels, dims, scale)?;
+    let inv = pool_invalid(&pooled);
+    Ok((pooled, inv))
+}
+
+/// Path of a frame's prediction: `<stem>.label`, or at a lower scale `<stem>.label_1_X` when present.
+pub fn prediction_path(pred_dir: &Path, stem: &str, scale: Scale) -> PathBuf {
+    let scaled = pred_dir.join(scaled_name(stem, "label", scale));
+    if scale != Scale::S1_1 && scaled.is_file() {
+        return scaled;
+    }
+    pred_dir.join(format!("{stem}.label"))
+}
+
+/// Runs the evaluation over all frames of the chosen sequences.
+pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
+    opts.dims.at(opts.scale)?;
+    if opts.sequences.is_empty() {
+        bail!("no sequences to evaluate");
+    }
+    let mut conf = Confusion::new();
+    let mut frames = 0;
+    for seq in &opts.sequences {
+        let seq = sequence_name(seq)?;
+        let voxels_dir = opts.dataset.join("sequences").join(&seq).join("voxels");
+        let pred_dir = opts
+            .predictions
+            .join("sequences")
+            .join(&seq)
+            .join("predictions");
+        let stems = list_frames(&voxels_dir)?;
+        if stems.is_empty() {
+            bail!(
+                "{}: no ground-truth .label files (test sequences ship only inputs)",
+                voxels_dir.display()
+            );
+        }
+        let coarse = opts.dims.at(opts.scale)?;
+        for stem in &stems {
+            let pred_path = prediction_path(&pred_dir, stem, opts.scale);
+            if !pred_path.is_file() {
+                bail!(
+                    "missing prediction {} for ground truth {}; every frame needs one",
+                    pred_path.display(),
+                    voxels_dir.join(format!("{stem}.label")).display()
+                );
+            }
+            let (gt, invalid) =
+                load_ground_truth(&voxels_dir, stem, opts.scale, opts.release, opts.dims)
+                    .with_context(|| format!("sequence {seq} frame {stem}"))?;
+            let pred = remap_slice(&read_labels_raw(&pred_path, coarse)?);
+            conf.add(&pred, &gt, Some(&invalid)).with_context(|| {
+                format!(
+                    "scoring {}: predictions must hold raw ids of real classes \
+                     (learning_map_inv values such as 0, 10, 40), not ids that map to ignore",
+                    pred_path.display()
+                )
+            })?;
+            frames += 1;
+        }
+    }
+    Ok(EvalResult {
+        report: conf.report(),
+        confusion: conf,
+        frames,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sequence_names() {
+        assert_eq!(sequence_name("8").unwrap(), "08");
+        assert_eq!(sequence_name("08").unwrap(), "08");
+        assert_eq!(sequence_name("21").unwrap(), "21");
+        assert!(sequence_name("x").is_err());
+        assert!(sequence_name("-1").is_err());
+    }
+}
