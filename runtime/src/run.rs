@@ -298,6 +298,19 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
     Ok(summary)
 }
 
+/// [`run`], then prints the summary; a run with failed frames (`--keep-going`) still ends in an error.
+pub fn run_command(args: &RunArgs) -> Result<()> {
+    let summary = run(args)?;
+    println!("{summary}");
+    ensure!(
+        summary.failed == 0,
+        "{} of {} frames failed (see the errors above); fix or remove them and rerun: completed frames are skipped",
+        summary.failed,
+        summary.frames
+    );
+    Ok(())
+}
+
 struct RunContext<'a> {
     args: &'a RunArgs,
     engine: &'a Engine,

@@ -155,7 +155,7 @@ fn main() -> ExitCode {
             let _ = Cli::command().print_help();
             return ExitCode::from(2);
         }
-        None => lmsc_runtime::run::run(&cli.run).map(|summary| println!("{summary}")),
+        None => lmsc_runtime::run::run_command(&cli.run),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
