@@ -1,0 +1,556 @@
+//! End-to-end tests of the `lmsc-runtime` run mode on the tiny contract graphs (16x16x8 grid).
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const GRID_LEN: usize = 16 * 16 * 8;
+/// Raw ids the contract graphs can write (their inverse learning map).
+const RAW_IDS: [u16; 20] = [
+    0, 10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72, 80, 81,
+];
+
+fn contract() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract")
+}
+
+fn lmsc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .args(args)
+        .output()
+        .expect("run lmsc-runtime")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A failed run: non-zero exit, exactly one `error:` line on stderr, no panic.
+fn assert_clean_failure(o: &Output, needle: &str) {
+    let err = stderr(o);
+    assert!(
+        !o.status.success(),
+        "expected failure, stdout: {}",
+        stdout(o)
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 1, "want one line, got: {err}");
+    assert!(
+        lines[0].starts_with("error: ") && lines[0].contains(needle),
+        "{err}"
+    );
+}
+
+/// Deterministic packed 16x16x8 occupancy (256 bytes), roughly 10% occupied.
+fn packed_grid(seed: u32) -> Vec<u8> {
+    let mut x = seed.wrapping_mul(2_654_435_761) | 1;
+    (0..GRID_LEN / 8)
+        .map(|_| {
+            let mut b = 0u8;
+            for bit in 0..8 {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                if x % 10 == 0 {
+                    b |= 1 << bit;
+                }
+            }
+            b
+        })
+        .collect()
+}
+
+/// ROOT/sequences/{00,01}/voxels/{000000,000005}.bin
+fn dataset(root: &Path) -> Vec<PathBuf> {
+    let mut files = Vec::new();
+    for (i, seq) in ["00", "01"].iter().enumerate() {
+        let dir = root.join("sequences").join(seq).join("voxels");
+        fs::create_dir_all(&dir).unwrap();
+        for (j, frame) in ["000000", "000005"].iter().enumerate() {
+            let p = dir.join(format!("{frame}.bin"));
+            fs::write(&p, packed_grid((i * 2 + j) as u32 + 1)).unwrap();
+            files.push(p);
+        }
+    }
+    files
+}
+
+fn read_u16(p: &Path) -> Vec<u16> {
+    fs::read(p)
+        .unwrap()
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect()
+}
+
+#[test]
+fn directory_run_writes_whole_outputs_with_valid_raw_ids() {
+    let t = tempfile::tempdir().unwrap();
+    dataset(&t.path().join("ds"));
+    let out = t.path().join("out");
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--scale",
+        "1_2",
+        "--input",
+        s(&t.path().join("ds")),
+        "--output",
+        s(&out),
+        "--png",
+        "--ply",
+        "--npy",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("frames: 4 (4 processed, 0 skipped"), "{text}");
+    assert!(
+        text.contains("p50") && text.contains("p95") && text.contains("FPS"),
+        "{text}"
+    );
+    let mut any_semantic = false;
+    for seq in ["00", "01"] {
+        for frame in ["000000", "000005"] {
+            let dir = out.join("sequences").join(seq).join("predictions");
+            let label = dir.join(format!("{frame}_1_2.label"));
+            let raw = read_u16(&label);
+            assert_eq!(raw.len(), 8 * 8 * 4, "{}", label.display());
+            assert!(
+                raw.iter().all(|r| RAW_IDS.contains(r)),
+                "invalid raw id in {}",
+                label.display()
+            );
+            any_semantic |= raw.iter().any(|&r| r != 0);
+            let png = fs::read(dir.join(format!("{frame}_1_2.png"))).unwrap();
+            assert_eq!(&png[1..4], b"PNG");
+            let ply = fs::read(dir.join(format!("{frame}_1_2.ply"))).unwrap();
+            assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
+            let npy = fs::read(dir.join(format!("{frame}_1_2.npy"))).unwrap();
+            assert!(npy.starts_with(b"\x93NUMPY"));
+        }
+    }
+    assert!(
+        any_semantic,
+        "the fixture graphs should predict some non-empty voxels"
+    );
+    // No temporary files anywhere.
+    for e in walk(&out) {
+        assert!(
+            !e.file_name().unwrap().to_string_lossy().starts_with('.'),
+            "{}",
+            e.display()
+        );
+    }
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    for e in fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            v.extend(walk(&p));
+        } else {
+            v.push(p);
+        }
+    }
+    v
+}
+
+#[test]
+fn submission_layout_is_what_the_benchmark_expects() {
+    let t = tempfile::tempdir().unwrap();
+    dataset(&t.path().join("ds"));
+    let out = t.path().join("sub");
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--scale",
+        "1_1",
+        "--submission",
+        "--input",
+        s(&t.path().join("ds")),
+        "--output",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut files: Vec<String> = walk(&out)
+        .iter()
+        .map(|p| p.strip_prefix(&out).unwrap().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    assert_eq!(
+        files,
+        [
+            "sequences/00/predictions/000000.label",
+            "sequences/00/predictions/000005.label",
+            "sequences/01/predictions/000000.label",
+            "sequences/01/predictions/000005.label",
+        ]
+    );
+    for f in &files {
+        assert_eq!(
+            fs::metadata(out.join(f)).unwrap().len(),
+            2 * GRID_LEN as u64
+        );
+    }
+    // The benchmark takes 1:1 only, and no extra files.
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--scale",
+        "1_4",
+        "--submission",
+        "--input",
+        s(&t.path().join("ds")),
+        "--output",
+        s(&t.path().join("sub2")),
+    ]);
+    assert_clean_failure(&o, "use --scale 1_1");
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--submission",
+        "--png",
+        "--input",
+        s(&t.path().join("ds")),
+        "--output",
+        s(&t.path().join("sub3")),
+    ]);
+    assert_clean_failure(&o, "--submission writes only the .label files");
+}
+
+#[test]
+fn rerun_after_a_killed_run_redoes_only_missing_frames() {
+    let t = tempfile::tempdir().unwrap();
+    dataset(&t.path().join("ds"));
+    let out = t.path().join("out");
+    let (models, ds) = (contract(), t.path().join("ds"));
+    let args = [
+        "--models",
+        s(&models),
+        "--scale",
+        "1_4",
+        "--input",
+        s(&ds),
+        "--output",
+        s(&out),
+        "--png",
+    ];
+    assert!(lmsc(&args).status.success());
+    let dir = out.join("sequences/00/predictions");
+    // A kill mid-frame leaves that frame without some outputs and maybe a temporary file.
+    fs::remove_file(dir.join("000005_1_4.png")).unwrap();
+    fs::write(dir.join(".000005_1_4.png.tmp.999.0"), b"partial").unwrap();
+    let kept = dir.join("000000_1_4.label");
+    let before = fs::metadata(&kept).unwrap().modified().unwrap();
+    let o = lmsc(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("1 processed, 3 skipped"),
+        "{}",
+        stdout(&o)
+    );
+    assert!(dir.join("000005_1_4.png").is_file());
+    assert_eq!(fs::metadata(&kept).unwrap().modified().unwrap(), before);
+    // A truncated .label is not complete either.
+    fs::write(dir.join("000000_1_4.label"), b"xx").unwrap();
+    let o = lmsc(&args);
+    assert!(
+        stdout(&o).contains("1 processed, 3 skipped"),
+        "{}",
+        stdout(&o)
+    );
+    assert_eq!(
+        fs::metadata(dir.join("000000_1_4.label")).unwrap().len(),
+        4 * 4 * 2 * 2
+    );
+    let mut forced = args.to_vec();
+    forced.push("--overwrite");
+    assert!(stdout(&lmsc(&forced)).contains("4 processed, 0 skipped"));
+}
+
+#[test]
+fn single_files_of_each_kind() {
+    let t = tempfile::tempdir().unwrap();
+    let out = t.path().join("out");
+    // Voxel .bin in a voxels/ folder outside any sequences/ tree.
+    let vox = t.path().join("voxels");
+    fs::create_dir_all(&vox).unwrap();
+    fs::write(vox.join("a.bin"), packed_grid(3)).unwrap();
+    let o = lmsc(&[
+        "--model",
+        s(&contract().join("lmsc_1_8.onnx")),
+        "--input",
+        s(&vox.join("a.bin")),
+        "--output",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        fs::metadata(out.join("a_1_8.label")).unwrap().len(),
+        2 * 2 * 1 * 2
+    );
+
+    // .npy grid.
+    let npy = t.path().join("g.npy");
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    let mut header = "{'descr': '|u1', 'fortran_order': False, 'shape': (16, 16, 8), }".to_string();
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    bytes.extend((header.len() as u16).to_le_bytes());
+    bytes.extend(header.as_bytes());
+    bytes.extend((0..GRID_LEN).map(|i| u8::from(i % 7 == 0)));
+    fs::write(&npy, bytes).unwrap();
+    let o = lmsc(&[
+        "--model",
+        s(&contract().join("lmsc_1_1.onnx")),
+        "--input",
+        s(&npy),
+        "--output",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        fs::metadata(out.join("g.label")).unwrap().len(),
+        2 * GRID_LEN as u64
+    );
+
+    // Velodyne scan with a NaN point: voxelized, the NaN is skipped and counted.
+    let velo = t.path().join("velodyne");
+    fs::create_dir_all(&velo).unwrap();
+    let mut pts: Vec<[f32; 4]> = (0..200)
+        .map(|i| {
+            [
+                0.1 + (i % 16) as f32 * 0.2,
+                -25.5 + (i / 16) as f32 * 0.2,
+                -1.9 + (i % 5) as f32 * 0.2,
+                0.5,
+            ]
+        })
+        .collect();
+    pts.push([f32::NAN, 0.0, 0.0, 0.0]);
+    let raw: Vec<u8> = pts.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    fs::write(velo.join("s.bin"), raw).unwrap();
+    let o = lmsc(&[
+        "--model",
+        s(&contract().join("lmsc_1_1.onnx")),
+        "--input",
+        s(&velo.join("s.bin")),
+        "--output",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("skipped 1 non-finite points"),
+        "{}",
+        stdout(&o)
+    );
+    let labels = read_u16(&out.join("s.label"));
+    assert!(
+        labels.iter().any(|&l| l != 0),
+        "the scan's points should produce non-empty predictions"
+    );
+}
+
+#[test]
+fn eval_scores_against_ground_truth_beside_the_inputs() {
+    let t = tempfile::tempdir().unwrap();
+    let files = dataset(&t.path().join("ds"));
+    for f in &files {
+        // Ground truth: road (raw 40) wherever the input is occupied, empty elsewhere; nothing invalid.
+        let occ: Vec<u8> = fs::read(f)
+            .unwrap()
+            .iter()
+            .flat_map(|b| (0..8).map(move |j| (b >> (7 - j)) & 1))
+            .collect();
+        let gt: Vec<u8> = occ
+            .iter()
+            .flat_map(|&o| (if o == 1 { 40u16 } else { 0 }).to_le_bytes())
+            .collect();
+        fs::write(f.with_extension("label"), gt).unwrap();
+        fs::write(f.with_extension("invalid"), vec![0u8; GRID_LEN / 8]).unwrap();
+    }
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--scale",
+        "1_2",
+        "--eval",
+        "--input",
+        s(&t.path().join("ds")),
+        "--output",
+        s(&t.path().join("out")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(
+        text.contains("evaluation at scale 1_2 over 4 frames (0 without ground truth)"),
+        "{text}"
+    );
+    assert!(text.contains("mIoU") && text.contains("road"), "{text}");
+
+    // At 1:1 the in-run scores must equal the `eval` subcommand's on the written predictions.
+    let out11 = t.path().join("out11");
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--scale",
+        "1_1",
+        "--eval",
+        "--input",
+        s(&t.path().join("ds")),
+        "--output",
+        s(&out11),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let in_run = stdout(&o);
+    let table = &in_run[in_run.find("---").unwrap()..];
+    let o = lmsc(&[
+        "eval",
+        "--dataset",
+        s(&t.path().join("ds")),
+        "--predictions",
+        s(&out11),
+        "--sequences",
+        "00,01",
+        "--grid",
+        "16x16x8",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains(table.trim_end()),
+        "run:\n{in_run}\neval:\n{}",
+        stdout(&o)
+    );
+
+    // Without any ground truth --eval is an error, not silent zeros.
+    let bare = t.path().join("bare");
+    dataset(&bare);
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--eval",
+        "--input",
+        s(&bare),
+        "--output",
+        s(&t.path().join("o2")),
+    ]);
+    assert_clean_failure(&o, "no ground truth found");
+}
+
+#[test]
+fn bad_inputs_fail_cleanly_without_partial_files() {
+    let t = tempfile::tempdir().unwrap();
+    let ds = t.path().join("ds");
+    let files = dataset(&ds);
+    let out = t.path().join("out");
+
+    // Wrong file size.
+    fs::write(&files[1], vec![0u8; 100]).unwrap();
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--input",
+        s(&ds),
+        "--output",
+        s(&out),
+    ]);
+    assert_clean_failure(&o, "expected 256 bytes");
+    assert!(!out.join("sequences/00/predictions/000005.label").exists());
+    for e in walk(&out) {
+        assert!(
+            !e.file_name().unwrap().to_string_lossy().starts_with('.'),
+            "{}",
+            e.display()
+        );
+    }
+    // --keep-going finishes the good frames (the first was done before the fail-fast stop) and still fails.
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--input",
+        s(&ds),
+        "--output",
+        s(&out),
+        "--keep-going",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stdout(&o).contains("2 processed, 1 skipped as complete, 1 failed"),
+        "{}",
+        stdout(&o)
+    );
+    assert!(stderr(&o).contains("expected 256 bytes") && !stderr(&o).contains("panicked"));
+    fs::write(&files[1], packed_grid(9)).unwrap();
+
+    // A graph that is not ours.
+    let foreign = contract().parent().unwrap().join("not_lmsc.onnx");
+    let o = lmsc(&[
+        "--model",
+        s(&foreign),
+        "--input",
+        s(&ds),
+        "--output",
+        s(&out),
+    ]);
+    assert_clean_failure(&o, "not_lmsc.onnx is not an LMSC graph: metadata key lmsc.");
+    // A scale the model lacks.
+    let o = lmsc(&[
+        "--model",
+        s(&contract().join("lmsc_1_4.onnx")),
+        "--scale",
+        "1_1",
+        "--input",
+        s(&ds),
+        "--output",
+        s(&out),
+    ]);
+    assert_clean_failure(&o, "no graph for scale 1_1; available scales: 1_4");
+    // An output directory that cannot be created (its parent is a file).
+    let file = t.path().join("plain-file");
+    fs::write(&file, b"x").unwrap();
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--input",
+        s(&ds),
+        "--output",
+        s(&file.join("out")),
+    ]);
+    assert_clean_failure(&o, "cannot create output directory");
+    // An input that is neither voxels nor a scan.
+    let odd = t.path().join("odd.bin");
+    fs::write(&odd, vec![0u8; 17]).unwrap();
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--input",
+        s(&odd),
+        "--output",
+        s(&out),
+    ]);
+    assert_clean_failure(&o, "pass --input-kind");
+    // A missing input and no model at all.
+    let o = lmsc(&[
+        "--models",
+        s(&contract()),
+        "--input",
+        s(&t.path().join("nope")),
+        "--output",
+        s(&out),
+    ]);
+    assert_clean_failure(&o, "no such file or directory");
+    let o = lmsc(&["--input", s(&ds), "--output", s(&out)]);
+    assert_clean_failure(&o, "no model given");
+}
