@@ -1,0 +1,535 @@
+//! The SemanticKITTI SSC label builder: from a labelled KITTI-odometry sequence, write
+//! `voxels/NNNNNN.{bin,label,invalid,occluded}` for every anchor frame the way `jbehley/voxelizer`'s
+//! `gen_data` did (spec: /work/shared/reference/voxelizer.md).
+//!
+//! Per anchor `a` (every `stride`-th scan): the input grid holds the anchor scan alone; the target grid
+//! holds the anchor plus the next `future_scans` scans, moved into the anchor's LiDAR frame; labels are the
+//! per-voxel majority of raw ids; `.occluded` / `.invalid` come from ray traversal on the target grid
+//! ([`raycast`]). Frames run in parallel (one per worker thread); within a frame the passes are
+//! sequential because each future pass depends on the previous ones.
+
+pub mod pose;
+pub mod raycast;
+pub mod sequence;
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use lmsc_runtime::formats::poses::Mat4;
+use lmsc_runtime::formats::voxel::{write_labels_raw, write_packed, Release};
+use lmsc_runtime::grid::{GridDims, GRID_ORIGIN, VOXEL_SIZE};
+use lmsc_runtime::voxelize::{point_to_voxel, LabelVotes};
+use pose::M4;
+use sequence::{LabelledScan, Sequence};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+/// Grid placement in the anchor's LiDAR frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GridFrame {
+    pub dims: GridDims,
+    /// Minimum corner (m).
+    pub origin: [f32; 3],
+    /// Voxel edge (m).
+    pub voxel: f32,
+}
+
+impl GridFrame {
+    /// The SemanticKITTI placement for any grid size: x from 0 ahead of the sensor, y centred on it,
+    /// z from 2 m below it (so the sensor stays on the boundary of layers 9/10). 256x256x32 gives the
+    /// official extent exactly.
+    pub fn for_dims(dims: GridDims) -> Self {
+        GridFrame {
+            dims,
+            origin: [
+                GRID_ORIGIN[0],
+                -(dims.y as f32) * VOXEL_SIZE / 2.0,
+                GRID_ORIGIN[2],
+            ],
+            voxel: VOXEL_SIZE,
+        }
+    }
+
+    pub(crate) fn n(&self) -> [i32; 3] {
+        [self.dims.x as i32, self.dims.y as i32, self.dims.z as i32]
+    }
+
+    /// Voxel (file-layout index) of a point in the anchor frame, if inside the grid. This is the
+    /// runtime's [`point_to_voxel`] (f32 like the reference) after moving the point by this grid's
+    /// offset from the official origin, which is zero for every grid as wide as the official one.
+    #[inline]
+    pub fn voxel_of(&self, q: [f32; 3]) -> Option<usize> {
+        let shift = self.origin[1] - GRID_ORIGIN[1];
+        if shift == 0.0 {
+            point_to_voxel(q, self.dims)
+        } else {
+            point_to_voxel([q[0], q[1] - shift, q[2]], self.dims)
+        }
+    }
+
+    /// The reference's "sensor voxel": truncation toward zero, not floor (voxelizer.md §9.1).
+    pub(crate) fn sensor_voxel(&self, s: [f32; 3]) -> [i32; 3] {
+        std::array::from_fn(|a| ((s[a] - self.origin[a]) / self.voxel) as i32)
+    }
+}
+
+/// How the input `.bin` decides occupancy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize)]
+pub enum InputRule {
+    /// The reference: the voxel's majority raw label is non-zero (voxelizer.md §8).
+    #[default]
+    MajorityLabelled,
+    /// Any point makes the voxel occupied (for scans without labels).
+    AnyPoint,
+}
+
+/// Builder settings; [`Default`] is the official `semantic_kitti.cfg`.
+#[derive(Clone, Debug)]
+pub struct SscOptions {
+    pub grid: GridDims,
+    /// Later scans aggregated into each target (`past scans` in the reference config).
+    pub future_scans: usize,
+    /// Scans between anchor frames.
+    pub stride: usize,
+    pub input_rule: InputRule,
+    /// v1.1 writes the true grid; v1.0 reproduces the original release's one-voxel z shift.
+    pub release: Release,
+    /// Worker threads (frames in parallel); 0 = one per available core.
+    pub threads: usize,
+    /// Output directory; `None` = `<sequence>/voxels`.
+    pub out_dir: Option<PathBuf>,
+    /// Velodyne-to-camera transform to use instead of `calib.txt`'s `Tr`.
+    pub tr: Option<Mat4>,
+}
+
+impl Default for SscOptions {
+    fn default() -> Self {
+        SscOptions {
+            grid: GridDims::SEMANTIC_KITTI,
+            future_scans: 70,
+            stride: 5,
+            input_rule: InputRule::MajorityLabelled,
+            release: Release::V1_1,
+            threads: 0,
+            out_dir: None,
+            tr: None,
+        }
+    }
+}
+
+/// One scan of a frame's window with its transform into the anchor's LiDAR frame.
+#[derive(Clone, Copy)]
+pub struct WindowScan<'a> {
+    pub scan: &'a LabelledScan,
+    pub to_anchor: M4,
+}
+
+/// The four grids of one frame, v1.1 layout, one value per voxel.
+pub struct FrameVoxels {
+    /// 0/1 input occupancy.
+    pub input: Vec<u8>,
+    /// Raw SemanticKITTI ids.
+    pub labels: Vec<u16>,
+    pub occluded: Vec<u8>,
+    pub invalid: Vec<u8>,
+    pub stats: FrameStats,
+}
+
+/// Where a frame's time went (seconds, one thread).
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct FrameStats {
+    /// Moving points into the anchor frame and voting.
+    pub aggregate_s: f64,
+    /// The anchor pass and all future passes.
+    pub visibility_s: f64,
+    pub traces: u64,
+    pub steps: u64,
+}
+
+/// Per-thread state for building frames: the grid placement and the shared visiting order.
+pub struct FrameBuilder {
+    frame: GridFrame,
+    input_rule: InputRule,
+    order: Arc<[u32]>,
+}
+
+impl FrameBuilder {
+    pub fn new(grid: GridDims, input_rule: InputRule) -> Result<Self> {
+        raycast::check_dims(grid)?;
+        Ok(Self::with_order(
+            GridFrame::for_dims(grid),
+            input_rule,
+            raycast::shell_order(grid).into(),
+        ))
+    }
+
+    fn with_order(frame: GridFrame, input_rule: InputRule, order: Arc<[u32]>) -> Self {
+        FrameBuilder {
+            frame,
+            input_rule,
+            order,
+        }
+    }
+
+    pub fn grid_frame(&self) -> &GridFrame {
+        &self.frame
+    }
+
+    fn insert(&self, w: &WindowScan, votes: &mut LabelVotes) {
+        for (p, &l) in w.scan.xyz.iter().zip(&w.scan.labels) {
+            if let Some(v) = self.frame.voxel_of(pose::apply(&w.to_anchor, *p)) {
+                votes.push(v, l);
+            }
+        }
+    }
+
+    /// Builds one frame. `future` are the later scans of the window in time order; their sensor positions
+    /// (the translations of `to_anchor`) are the extra view points of `.invalid`.
+    pub fn build(&mut self, anchor: &WindowScan, future: &[WindowScan]) -> FrameVoxels {
+        let t0 = Instant::now();
+        let n = self.frame.dims.len();
+        let mut votes = LabelVotes::with_capacity(anchor.scan.xyz.len());
+        self.insert(anchor, &mut votes);
+        let mut input = vec![0u8; n];
+        for v in votes.majority() {
+            input[v.voxel] = match self.input_rule {
+                InputRule::MajorityLabelled => (v.label != 0) as u8,
+                InputRule::AnyPoint => 1,
+            };
+        }
+        let total: usize = future.iter().map(|w| w.scan.xyz.len()).sum();
+        let mut votes = LabelVotes::with_capacity(anchor.scan.xyz.len() + total);
+        self.insert(anchor, &mut votes);
+        for w in future {
+            self.insert(w, &mut votes);
+        }
+        let mut labels = vec![0u16; n];
+        let mut occupied = vec![0u8; n];
+        for v in votes.majority() {
+            labels[v.voxel] = v.label;
+            occupied[v.voxel] = 1;
+        }
+        let sensors: Vec<[f32; 3]> = future
+            .iter()
+            .map(|w| pose::translation(&w.to_anchor))
+            .collect();
+        let t1 = Instant::now();
+        let masks = raycast::visibility(&self.frame, &occupied, &sensors, &self.order);
+        let stats = FrameStats {
+            aggregate_s: (t1 - t0).as_secs_f64(),
+            visibility_s: t1.elapsed().as_secs_f64(),
+            traces: masks.stats.traces,
+            steps: masks.stats.steps,
+        };
+        FrameVoxels {
+            input,
+            labels,
+            occluded: masks.occluded,
+            invalid: masks.invalid,
+            stats,
+        }
+    }
+}
+
+/// Writes a frame's four files (`<stem>.bin/.label/.invalid/.occluded`), each atomically.
+pub fn write_frame(
+    dir: &Path,
+    stem: &str,
+    v: &FrameVoxels,
+    dims: GridDims,
+    release: Release,
+) -> Result<()> {
+    let shifted = |g: &[u8]| {
+        let mut g = g.to_vec();
+        release.from_v11(&mut g);
+        g
+    };
+    let mut labels = v.labels.clone();
+    release.from_v11(&mut labels);
+    write_packed(&dir.join(format!("{stem}.bin")), &shifted(&v.input), dims)?;
+    write_labels_raw(&dir.join(format!("{stem}.label")), &labels, dims)?;
+    write_packed(
+        &dir.join(format!("{stem}.invalid")),
+        &shifted(&v.invalid),
+        dims,
+    )?;
+    write_packed(
+        &dir.join(format!("{stem}.occluded")),
+        &shifted(&v.occluded),
+        dims,
+    )?;
+    Ok(())
+}
+
+/// Scan indices of a frame's future window: `a+1 ..= min(a+n, N-1)`, or the anchor itself for the last
+/// scan (the reference's degenerate window, voxelizer.md §5).
+pub fn future_window(
+    anchor: usize,
+    future_scans: usize,
+    n_scans: usize,
+) -> std::ops::RangeInclusive<usize> {
+    if anchor + 1 >= n_scans {
+        anchor..=anchor
+    } else {
+        anchor + 1..=(anchor + future_scans).min(n_scans - 1)
+    }
+}
+
+/// What a run produced.
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub sequence: PathBuf,
+    pub out_dir: PathBuf,
+    pub scans: usize,
+    /// Frame indices written, ascending.
+    pub frames: Vec<usize>,
+    /// Anchors skipped because their future window holds no labelled point.
+    pub skipped: Vec<usize>,
+    pub threads: usize,
+    pub seconds: f64,
+    /// Mean wall time of one frame on one thread (load, aggregate, trace, write).
+    pub seconds_per_frame: f64,
+    /// Means over the written frames.
+    pub mean_frame: FrameStats,
+}
+
+/// Loaded scans shared by the workers; a scan is read once and dropped when no pending frame needs it.
+struct ScanCache<'s> {
+    seq: &'s Sequence,
+    slots: Vec<Mutex<Option<Arc<LabelledScan>>>>,
+}
+
+impl ScanCache<'_> {
+    fn get(&self, t: usize) -> Result<Arc<LabelledScan>> {
+        let mut slot = self.slots[t]
+            .lock()
+            .map_err(|_| anyhow::anyhow!("scan cache poisoned by a failed worker"))?;
+        if let Some(s) = slot.as_ref() {
+            return Ok(s.clone());
+        }
+        let s = Arc::new(self.seq.load(t)?);
+        *slot = Some(s.clone());
+        Ok(s)
+    }
+
+    fn evict_below(&self, t: usize) {
+        for slot in &self.slots[..t.min(self.slots.len())] {
+            if let Ok(mut s) = slot.lock() {
+                *s = None;
+            }
+        }
+    }
+}
+
+/// Builds the voxel files of a whole sequence (see the module docs).
+pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Result<Summary> {
+    let start = Instant::now();
+    if opts.stride == 0 || opts.future_scans == 0 {
+        bail!(
+            "stride ({}) and future scans ({}) must be at least 1",
+            opts.stride,
+            opts.future_scans
+        );
+    }
+    raycast::check_dims(opts.grid)?;
+    let seq = Sequence::open(seq_dir, opts.tr.as_ref())?;
+    let n = seq.len();
+    let anchors: Vec<usize> = (0..n).step_by(opts.stride).collect();
+    let out_dir = opts
+        .out_dir
+        .clone()
+        .unwrap_or_else(|| seq_dir.join("voxels"));
+    std::fs::create_dir_all(&out_dir)
+        .with_context(|| format!("cannot create the output directory {}", out_dir.display()))?;
+
+    let threads = match opts.threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        t => t,
+    }
+    .min(anchors.len())
+    .max(1);
+    let frame = GridFrame::for_dims(opts.grid);
+    let order: Arc<[u32]> = raycast::shell_order(opts.grid).into();
+    let cache = ScanCache {
+        seq: &seq,
+        slots: (0..n).map(|_| Mutex::new(None)).collect(),
+    };
+    let bar = if progress {
+        let b = ProgressBar::new(anchors.len() as u64);
+        if let Ok(style) = ProgressStyle::with_template(
+            "{msg} [{bar:40}] {pos}/{len} frames, {elapsed} (eta {eta})",
+        ) {
+            b.set_style(style);
+        }
+        b.set_message(format!("ssc labels {}", seq_dir.display()));
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let active = Mutex::new(Vec::<usize>::new());
+    let results: Mutex<Vec<(usize, Option<FrameStats>, f64)>> = Mutex::new(Vec::new());
+    let errors: Mutex<Vec<anyhow::Error>> = Mutex::new(Vec::new());
+
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                let mut builder = FrameBuilder::with_order(frame, opts.input_rule, order.clone());
+                loop {
+                    if failed.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let a = {
+                        let Ok(mut act) = active.lock() else { break };
+                        let k = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(&a) = anchors.get(k) else { break };
+                        act.push(a);
+                        a
+                    };
+                    let t0 = Instant::now();
+                    let res = run_frame(&mut builder, &cache, &seq, a, opts, &out_dir);
+                    if let Ok(mut act) = active.lock() {
+                        act.retain(|&x| x != a);
+                        let low = act.iter().copied().min().unwrap_or_else(|| {
+                            anchors
+                                .get(next.load(Ordering::Relaxed))
+                                .copied()
+                                .unwrap_or(n)
+                        });
+                        cache.evict_below(low);
+                    }
+                    match res {
+                        Ok(written) => {
+                            if let Ok(mut r) = results.lock() {
+                                r.push((a, written, t0.elapsed().as_secs_f64()));
+                            }
+                            bar.inc(1);
+                        }
+                        Err(e) => {
+                            failed.store(true, Ordering::Relaxed);
+                            if let Ok(mut errs) = errors.lock() {
+                                errs.push(
+                                    e.context(format!("frame {a:06} of {}", seq_dir.display())),
+                                );
+                            }
+                            break;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    let mut errors = errors
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a worker thread panicked"))?;
+    if let Some(e) = errors.pop() {
+        return Err(e);
+    }
+    let mut results = results
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a worker thread panicked"))?;
+    results.sort_by_key(|r| r.0);
+    let written: Vec<(usize, FrameStats, f64)> = results
+        .iter()
+        .filter_map(|r| r.1.map(|s| (r.0, s, r.2)))
+        .collect();
+    let k = written.len().max(1) as f64;
+    let seconds_per_frame = written.iter().map(|r| r.2).sum::<f64>() / k;
+    let mean_frame = FrameStats {
+        aggregate_s: written.iter().map(|r| r.1.aggregate_s).sum::<f64>() / k,
+        visibility_s: written.iter().map(|r| r.1.visibility_s).sum::<f64>() / k,
+        traces: written.iter().map(|r| r.1.traces).sum::<u64>() / k as u64,
+        steps: written.iter().map(|r| r.1.steps).sum::<u64>() / k as u64,
+    };
+    Ok(Summary {
+        sequence: seq_dir.to_path_buf(),
+        out_dir,
+        scans: n,
+        frames: written.iter().map(|r| r.0).collect(),
+        skipped: results
+            .iter()
+            .filter(|r| r.1.is_none())
+            .map(|r| r.0)
+            .collect(),
+        threads,
+        seconds: start.elapsed().as_secs_f64(),
+        seconds_per_frame,
+        mean_frame,
+    })
+}
+
+/// Loads the window of anchor `a`, builds and writes it; `Ok(None)` when the frame is skipped.
+fn run_frame(
+    builder: &mut FrameBuilder,
+    cache: &ScanCache,
+    seq: &Sequence,
+    a: usize,
+    opts: &SscOptions,
+    out_dir: &Path,
+) -> Result<Option<FrameStats>> {
+    let window = future_window(a, opts.future_scans, seq.len());
+    let anchor_scan = cache.get(a)?;
+    let future_scans: Vec<(usize, Arc<LabelledScan>)> = window
+        .map(|t| cache.get(t).map(|s| (t, s)))
+        .collect::<Result<_>>()?;
+    // The reference's frame test: some labelled point in the future window (outliers count).
+    let labelled: usize = future_scans.iter().map(|(_, s)| s.n_labelled).sum();
+    if labelled == 0 {
+        return Ok(None);
+    }
+    let va_inv = pose::invert_pose(&seq.poses[a], a)?;
+    let anchor = WindowScan {
+        scan: &anchor_scan,
+        to_anchor: pose::relative(&va_inv, &seq.poses[a]),
+    };
+    let future: Vec<WindowScan> = future_scans
+        .iter()
+        .map(|(t, s)| WindowScan {
+            scan: s,
+            to_anchor: pose::relative(&va_inv, &seq.poses[*t]),
+        })
+        .collect();
+    let voxels = builder.build(&anchor, &future);
+    write_frame(
+        out_dir,
+        &format!("{a:06}"),
+        &voxels,
+        opts.grid,
+        opts.release,
+    )?;
+    Ok(Some(voxels.stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_grids_are_centred_on_the_sensor() {
+        let f = GridFrame::for_dims(GridDims::new(64, 64, 16));
+        assert_eq!(f.origin, [0.0, -6.4, -2.0]);
+        assert_eq!(f.voxel_of([0.1, 0.1, 0.1]), Some(f.dims.index(0, 32, 10)));
+        assert_eq!(f.voxel_of([0.1, -0.1, -0.1]), Some(f.dims.index(0, 31, 9)));
+        assert_eq!(f.voxel_of([12.9, 0.0, 0.0]), None);
+        assert_eq!(f.voxel_of([1.0, 6.5, 0.0]), None);
+        let full = GridFrame::for_dims(GridDims::SEMANTIC_KITTI);
+        assert_eq!(full.origin, GRID_ORIGIN);
+        assert_eq!(
+            full.voxel_of([0.1, 0.1, 0.1]),
+            Some(full.dims.index(0, 128, 10))
+        );
+        assert_eq!(full.sensor_voxel([0.0; 3]), [0, 128, 10]);
+    }
+
+    #[test]
+    fn future_window_follows_the_reference() {
+        assert_eq!(future_window(0, 70, 10), 1..=9);
+        assert_eq!(future_window(5, 3, 100), 6..=8);
+        // The last scan's window is the anchor itself.
+        assert_eq!(future_window(9, 70, 10), 9..=9);
+    }
+}
