@@ -4,6 +4,7 @@
 //! an occupancy grid, [`engine`] completes it through ONNX Runtime at a chosen [`grid::Scale`], and
 //! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
 
+pub mod bench;
 pub mod engine;
 pub mod eval;
 pub mod formats;

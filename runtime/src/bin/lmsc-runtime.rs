@@ -34,6 +34,8 @@ enum Command {
     Voxelize(VoxelizeArgs),
     /// Score predictions against SemanticKITTI ground truth, like evaluate_completion.py.
     Eval(EvalArgs),
+    /// Print per-scale latency, FPS and peak memory of the ONNX graphs (and libtorch, when available).
+    Bench(lmsc_runtime::bench::BenchArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -151,6 +153,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Some(Command::Voxelize(a)) => run_voxelize(a),
         Some(Command::Eval(a)) => run_eval(a),
+        Some(Command::Bench(a)) => lmsc_runtime::bench::bench(a),
         None if cli.run.input.is_none() && cli.run.model.is_none() && cli.run.models.is_none() => {
             let _ = Cli::command().print_help();
             return ExitCode::from(2);

@@ -1,0 +1,602 @@
+//! `lmsc-runtime bench`: per-scale latency, throughput, session start and peak memory of the ONNX graphs on
+//! seeded random sparse occupancy, an ONNX Runtime options study, and the libtorch eager forward of the same
+//! weights for comparison. It prints figures; nothing here asserts a speed.
+//!
+//! Each scale is measured in a fresh child process of this executable, so its peak RSS (VmHWM) is that
+//! scale's alone rather than the high-water mark of everything measured before it.
+
+use crate::engine::{loaded_ort_library, Engine, EngineOptions, Manifest, Optimization, Want};
+use crate::grid::{GridDims, Scale};
+use crate::run::percentile_ms;
+use anyhow::{anyhow, bail, ensure, Context, Result};
+use ndarray::Array4;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// Options of `lmsc-runtime bench`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchArgs {
+    /// A models directory (manifest.json + lmsc_*.onnx) or one .onnx graph.
+    #[arg(long, value_name = "DIR")]
+    pub models: PathBuf,
+    /// Scales to measure, comma-separated [default: all the models offer].
+    #[arg(long, value_delimiter = ',')]
+    pub scales: Vec<Scale>,
+    /// Intra-op threads for ONNX Runtime and libtorch [default: all available cores].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Timed runs per measurement (after one untimed warm-up run).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    /// One JSON object per line instead of tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Input grid; must match the graphs [default: the graphs' grid].
+    #[arg(long)]
+    pub grid: Option<GridDims>,
+    /// Fraction of occupied voxels in the random input (real single scans: ~0.006).
+    #[arg(long, default_value_t = 0.006)]
+    pub density: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also compare ORT options: optimization levels, 1 vs 2 threads, saved optimized model.
+    #[arg(long)]
+    pub study: bool,
+    /// Timed runs per setting in the options study.
+    #[arg(long, default_value_t = 3)]
+    pub study_iters: usize,
+    /// Measure in this process instead of one child per scale (peak RSS is then cumulative).
+    #[arg(long)]
+    pub in_process: bool,
+    /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
+    #[arg(long, value_name = "FILE")]
+    pub ort_library: Option<PathBuf>,
+    /// Internal: this process is the per-scale child; print JSON records only.
+    #[arg(long, hide = true)]
+    pub child: bool,
+}
+
+/// One line of bench output.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Record {
+    /// The default configuration at one scale.
+    Scale {
+        scale: String,
+        graph: String,
+        params: Option<u64>,
+        threads: usize,
+        iters: usize,
+        occupied: usize,
+        session_start_ms: f64,
+        p50_ms: f64,
+        min_ms: f64,
+        fps: f64,
+        /// Labels plus the float logits tensor copied out.
+        p50_with_logits_ms: f64,
+        peak_rss_mib: Option<f64>,
+    },
+    /// One ORT setting from the options study.
+    Setting {
+        scale: String,
+        setting: String,
+        session_start_ms: f64,
+        p50_ms: f64,
+        min_ms: f64,
+    },
+    /// The libtorch eager forward of the same checkpoint (`trainer bench-forward`).
+    Libtorch {
+        scale: String,
+        median_ms: f64,
+        min_ms: f64,
+        ort_p50_ms: f64,
+        /// libtorch median / ORT p50: above 1 means ORT is faster.
+        speedup: f64,
+    },
+    /// Something not measured, and why.
+    Note { text: String },
+}
+
+/// Peak resident memory of this process so far (VmHWM), in MiB; `None` where /proc is unavailable.
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+/// Seeded random occupancy with about `density` of the voxels set (splitmix64; no rand dependency).
+pub fn random_occupancy(grid: GridDims, density: f64, seed: u64) -> Array4<u8> {
+    let mut state = seed ^ 0x5851_F42D_4C95_7F2D;
+    let threshold = (density.clamp(0.0, 1.0) * u64::MAX as f64) as u64;
+    Array4::from_shape_fn((1, grid.x, grid.y, grid.z), |_| {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        u8::from(z < threshold)
+    })
+}
+
+struct Timing {
+    p50_ms: f64,
+    min_ms: f64,
+}
+
+fn time_runs(
+    engine: &Engine,
+    occ: &Array4<u8>,
+    scale: Scale,
+    want: Want,
+    iters: usize,
+) -> Result<Timing> {
+    engine.complete(occ.view(), scale, want)?; // warm-up: first-run allocations and thread start
+    let mut d: Vec<Duration> = Vec::with_capacity(iters);
+    for _ in 0..iters.max(1) {
+        let t = Instant::now();
+        engine.complete(occ.view(), scale, want)?;
+        d.push(t.elapsed());
+    }
+    let p50_ms = percentile_ms(&d, 50.0).context("no timings")?;
+    let min_ms = d
+        .iter()
+        .min()
+        .map(|m| m.as_secs_f64() * 1e3)
+        .context("no timings")?;
+    Ok(Timing { p50_ms, min_ms })
+}
+
+fn resolved_threads(args: &BenchArgs) -> usize {
+    args.threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+fn options(args: &BenchArgs, scale: Scale) -> EngineOptions {
+    EngineOptions {
+        ort_library: args.ort_library.clone(),
+        threads: Some(resolved_threads(args)),
+        scales: Some(vec![scale]),
+        ..Default::default()
+    }
+}
+
+fn open_timed(args: &BenchArgs, opts: &EngineOptions, scale: Scale) -> Result<(Engine, f64)> {
+    let engine = Engine::open_with(&args.models, opts)?;
+    let start = engine.session_start_time(scale)?.as_secs_f64() * 1e3;
+    if let Some(g) = args.grid {
+        ensure!(
+            g == engine.grid(),
+            "--grid {g} but {} expects input grid {}; the graphs' X/Y/Z are fixed at export",
+            args.models.display(),
+            engine.grid()
+        );
+    }
+    Ok((engine, start))
+}
+
+/// Measures one scale in this process: the default configuration, then (with `--study`) the ORT options.
+fn measure_scale(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
+    let threads = resolved_threads(args);
+    let (engine, start) = open_timed(args, &options(args, scale), scale)?;
+    let info = engine.info(scale)?.clone();
+    let occ = random_occupancy(engine.grid(), args.density, args.seed);
+    let occupied = occ.iter().filter(|&&v| v != 0).count();
+    let labels = time_runs(&engine, &occ, scale, Want::LABELS, args.iters)?;
+    let with_logits = time_runs(&engine, &occ, scale, Want::LOGITS, args.iters.min(3))?;
+    let mut records = vec![Record::Scale {
+        scale: scale.name().to_string(),
+        graph: info
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        params: info.params,
+        threads,
+        iters: args.iters,
+        occupied,
+        session_start_ms: start,
+        p50_ms: labels.p50_ms,
+        min_ms: labels.min_ms,
+        fps: 1e3 / labels.p50_ms,
+        p50_with_logits_ms: with_logits.p50_ms,
+        peak_rss_mib: peak_rss_mib(),
+    }];
+    drop(engine);
+    if args.study {
+        records.extend(study(args, scale, &occ)?);
+    }
+    Ok(records)
+}
+
+fn setting(
+    args: &BenchArgs,
+    scale: Scale,
+    name: String,
+    opts: &EngineOptions,
+    occ: &Array4<u8>,
+) -> Result<Record> {
+    let (engine, start) = open_timed(args, opts, scale)?;
+    let t = time_runs(&engine, occ, scale, Want::LABELS, args.study_iters)?;
+    Ok(Record::Setting {
+        scale: scale.name().to_string(),
+        setting: name,
+        session_start_ms: start,
+        p50_ms: t.p50_ms,
+        min_ms: t.min_ms,
+    })
+}
+
+/// The ORT options study at one scale.
+fn study(args: &BenchArgs, scale: Scale, occ: &Array4<u8>) -> Result<Vec<Record>> {
+    let base = options(args, scale);
+    let mut out = Vec::new();
+    for level in Optimization::ALL_LEVELS {
+        let opts = EngineOptions {
+            optimization: level,
+            ..base.clone()
+        };
+        out.push(setting(
+            args,
+            scale,
+            format!("optimization={level}"),
+            &opts,
+            occ,
+        )?);
+    }
+    for threads in [1, 2] {
+        let opts = EngineOptions {
+            threads: Some(threads),
+            ..base.clone()
+        };
+        out.push(setting(
+            args,
+            scale,
+            format!("threads={threads}"),
+            &opts,
+            occ,
+        )?);
+    }
+    for spin in [false, true] {
+        let opts = EngineOptions {
+            spinning: Some(spin),
+            ..base.clone()
+        };
+        out.push(setting(
+            args,
+            scale,
+            format!("spinning={spin}"),
+            &opts,
+            occ,
+        )?);
+    }
+    let cache = std::env::temp_dir().join(format!("lmsc-bench-cache-{}", std::process::id()));
+    for level in [Optimization::Extended, Optimization::All] {
+        let opts = EngineOptions {
+            optimization: level,
+            optimized_cache_dir: Some(cache.clone()),
+            ..base.clone()
+        };
+        out.push(setting(
+            args,
+            scale,
+            format!("optimized model {level}: first start (optimize + save)"),
+            &opts,
+            occ,
+        )?);
+        out.push(setting(
+            args,
+            scale,
+            format!("optimized model {level}: cached start"),
+            &opts,
+            occ,
+        )?);
+    }
+    // Best effort: the cache was only for this measurement.
+    let _ = std::fs::remove_dir_all(&cache);
+    Ok(out)
+}
+
+/// Runs one scale in a fresh child process and parses its records.
+fn measure_in_child(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
+    let exe = std::env::current_exe()
+        .context("cannot find this executable to measure in a child process")?;
+    let mut cmd = Command::new(&exe);
+    cmd.arg("bench")
+        .arg("--child")
+        .arg("--json")
+        .arg("--models")
+        .arg(&args.models)
+        .arg("--scales")
+        .arg(scale.name())
+        .arg("--threads")
+        .arg(resolved_threads(args).to_string())
+        .arg("--iters")
+        .arg(args.iters.to_string())
+        .arg("--study-iters")
+        .arg(args.study_iters.to_string())
+        .arg("--density")
+        .arg(args.density.to_string())
+        .arg("--seed")
+        .arg(args.seed.to_string());
+    if let Some(g) = args.grid {
+        cmd.arg("--grid").arg(g.to_string());
+    }
+    if args.study {
+        cmd.arg("--study");
+    }
+    if let Some(l) = &args.ort_library {
+        cmd.arg("--ort-library").arg(l);
+    }
+    let out = cmd
+        .output()
+        .with_context(|| format!("cannot start {} for scale {scale}", exe.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        bail!(
+            "measuring scale {scale} failed: {}",
+            err.lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("no error output")
+        );
+    }
+    parse_records(&String::from_utf8_lossy(&out.stdout))
+}
+
+fn parse_records(text: &str) -> Result<Vec<Record>> {
+    text.lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).with_context(|| format!("unreadable bench record {l:?}")))
+        .collect()
+}
+
+#[derive(Deserialize)]
+struct TorchTiming {
+    scale: String,
+    median_ms: f64,
+    min_ms: f64,
+}
+
+/// Times the same weights in libtorch through the trainer next to this executable, when possible.
+fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)]) -> Vec<Record> {
+    let note = |text: String| vec![Record::Note { text }];
+    let Some(trainer) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(|d| d.join("trainer")))
+        .filter(|t| t.is_file())
+    else {
+        return note(
+            "libtorch comparison skipped: no `trainer` binary next to lmsc-runtime (build it with \
+             `cargo build --release -p lmsc-trainer` into the same target directory)"
+                .to_string(),
+        );
+    };
+    let checkpoint = match manifest.and_then(|m| m.checkpoint_in(&args.models)) {
+        Some(c) if c.exists() => c,
+        Some(c) => {
+            return note(format!(
+                "libtorch comparison skipped: the manifest's checkpoint {} does not exist",
+                c.display()
+            ))
+        }
+        None => {
+            return note(format!(
+                "libtorch comparison skipped: {} has no manifest with a \"checkpoint\" entry",
+                args.models.display()
+            ))
+        }
+    };
+    let mut records = Vec::new();
+    for &(scale, ort_p50) in ort {
+        let run = Command::new(&trainer)
+            .arg("bench-forward")
+            .arg("--checkpoint")
+            .arg(&checkpoint)
+            .arg("--scale")
+            .arg(scale.name())
+            .arg("--iters")
+            .arg(args.iters.to_string())
+            .arg("--threads")
+            .arg(resolved_threads(args).to_string())
+            .args(
+                args.grid
+                    .map(|g| vec!["--grid".to_string(), g.to_string()])
+                    .unwrap_or_default(),
+            )
+            .arg("--json")
+            .output();
+        let result = run
+            .map_err(|e| anyhow!("cannot start {}: {e}", trainer.display()))
+            .and_then(|o| {
+                if o.status.success() {
+                    Ok(String::from_utf8_lossy(&o.stdout).into_owned())
+                } else {
+                    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+                    Err(anyhow!(
+                        "{}",
+                        err.lines()
+                            .rev()
+                            .find(|l| !l.trim().is_empty())
+                            .unwrap_or("failed")
+                            .to_string()
+                    ))
+                }
+            })
+            .and_then(|text| {
+                text.lines()
+                    .filter_map(|l| serde_json::from_str::<TorchTiming>(l).ok())
+                    .find(|t| t.scale.parse::<Scale>().ok() == Some(scale))
+                    .ok_or_else(|| anyhow!("no JSON line for scale {scale} in its output"))
+            });
+        records.push(match result {
+            Ok(t) => Record::Libtorch {
+                scale: scale.name().to_string(),
+                median_ms: t.median_ms,
+                min_ms: t.min_ms,
+                ort_p50_ms: ort_p50,
+                speedup: t.median_ms / ort_p50,
+            },
+            Err(e) => Record::Note {
+                text: format!("libtorch comparison at {scale} failed: trainer bench-forward: {e}"),
+            },
+        });
+    }
+    records
+}
+
+/// Runs the bench and prints its figures (tables, or JSON lines with `--json`).
+pub fn bench(args: &BenchArgs) -> Result<()> {
+    ensure!(args.iters >= 1, "--iters must be at least 1");
+    ensure!(
+        (0.0..=1.0).contains(&args.density),
+        "--density {} is not a fraction in 0..=1",
+        args.density
+    );
+    if args.child {
+        let scale = match args.scales[..] {
+            [s] => s,
+            _ => bail!("internal: a bench child measures exactly one scale"),
+        };
+        for r in measure_scale(args, scale)? {
+            println!("{}", serde_json::to_string(&r)?);
+        }
+        return Ok(());
+    }
+    // Read the graphs once up front (cheap for the small heads) to learn scales and the manifest.
+    let probe = Engine::open_with(
+        &args.models,
+        &EngineOptions {
+            ort_library: args.ort_library.clone(),
+            threads: Some(1),
+            optimization: Optimization::Disable,
+            scales: (!args.scales.is_empty()).then(|| args.scales.clone()),
+            ..Default::default()
+        },
+    )?;
+    let scales = if args.scales.is_empty() {
+        probe.scales()
+    } else {
+        args.scales.clone()
+    };
+    for &s in &scales {
+        probe.info(s)?;
+    }
+    let manifest = probe.manifest().cloned();
+    let grid = probe.grid();
+    drop(probe);
+    if !args.json {
+        println!(
+            "lmsc-runtime bench: {} (grid {grid}), ONNX Runtime {}, {} threads, {} iters, occupancy {:.2}% (seed {}), \
+             {}",
+            args.models.display(),
+            loaded_ort_library().map_or("?".into(), |p| p.display().to_string()),
+            resolved_threads(args),
+            args.iters,
+            100.0 * args.density,
+            args.seed,
+            if args.in_process {
+                "in one process (peak RSS cumulative)"
+            } else {
+                "one child process per scale"
+            }
+        );
+    }
+    let mut all = Vec::new();
+    for &s in &scales {
+        let records = if args.in_process {
+            measure_scale(args, s)?
+        } else {
+            measure_in_child(args, s)?
+        };
+        all.extend(records);
+    }
+    let ort: Vec<(Scale, f64)> = all
+        .iter()
+        .filter_map(|r| match r {
+            Record::Scale { scale, p50_ms, .. } => scale.parse().ok().map(|s| (s, *p50_ms)),
+            _ => None,
+        })
+        .collect();
+    all.extend(libtorch(args, manifest.as_ref(), &ort));
+    if args.json {
+        for r in &all {
+            println!("{}", serde_json::to_string(r)?);
+        }
+    } else {
+        print_tables(&all);
+    }
+    Ok(())
+}
+
+fn print_tables(records: &[Record]) {
+    println!(
+        "{:<6}{:<16}{:>9}{:>10}{:>9}{:>9}{:>10}{:>13}{:>10}",
+        "scale", "graph", "params", "start ms", "p50 ms", "min ms", "FPS", "+logits ms", "peak MiB"
+    );
+    for r in records {
+        if let Record::Scale {
+            scale,
+            graph,
+            params,
+            session_start_ms,
+            p50_ms,
+            min_ms,
+            fps,
+            p50_with_logits_ms,
+            peak_rss_mib,
+            ..
+        } = r
+        {
+            println!(
+                "{scale:<6}{graph:<16}{:>9}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}{fps:>10.1}\
+                 {p50_with_logits_ms:>13.1}{:>10}",
+                params.map_or("-".to_string(), |p| p.to_string()),
+                peak_rss_mib.map_or("-".to_string(), |m| format!("{m:.0}"))
+            );
+        }
+    }
+    let settings: Vec<&Record> = records
+        .iter()
+        .filter(|r| matches!(r, Record::Setting { .. }))
+        .collect();
+    if !settings.is_empty() {
+        println!("\nONNX Runtime options (labels only):");
+        println!(
+            "{:<6}{:<56}{:>10}{:>9}{:>9}",
+            "scale", "setting", "start ms", "p50 ms", "min ms"
+        );
+        for r in settings {
+            if let Record::Setting {
+                scale,
+                setting,
+                session_start_ms,
+                p50_ms,
+                min_ms,
+            } = r
+            {
+                println!(
+                    "{scale:<6}{setting:<56}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}"
+                );
+            }
+        }
+    }
+    for r in records {
+        match r {
+            Record::Libtorch {
+                scale,
+                median_ms,
+                min_ms,
+                ort_p50_ms,
+                speedup,
+            } => println!(
+                "libtorch eager {scale}: median {median_ms:.1} ms, min {min_ms:.1} ms; ORT p50 {ort_p50_ms:.1} ms; \
+                 ORT is {speedup:.2}x the speed"
+            ),
+            Record::Note { text } => println!("{text}"),
+            _ => {}
+        }
+    }
+}

@@ -1,0 +1,76 @@
+//! Smoke test of `lmsc-runtime bench` on the tiny contract graphs: it runs, measures each requested scale in
+//! a child process and emits well-formed records. No timing is asserted (figures come from real runs).
+
+use std::path::PathBuf;
+use std::process::Command;
+
+#[test]
+fn bench_emits_one_record_per_scale_and_explains_a_skipped_comparison() {
+    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract");
+    let out = Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .args([
+            "bench",
+            "--models",
+            models.to_str().unwrap(),
+            "--scales",
+            "1_4,1_8",
+        ])
+        .args([
+            "--iters",
+            "2",
+            "--threads",
+            "1",
+            "--json",
+            "--density",
+            "0.1",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let records: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let scales: Vec<&str> = records
+        .iter()
+        .filter(|r| r["kind"] == "scale")
+        .map(|r| r["scale"].as_str().unwrap())
+        .collect();
+    assert_eq!(scales, ["1_4", "1_8"]);
+    for r in records.iter().filter(|r| r["kind"] == "scale") {
+        assert_eq!(r["threads"], 1);
+        assert!(r["p50_ms"].as_f64().unwrap() > 0.0);
+        assert!(r["min_ms"].as_f64().unwrap() <= r["p50_ms"].as_f64().unwrap());
+        // ~10% of the 2,048 voxels of the 16x16x8 grid, seeded.
+        let occ = r["occupied"].as_u64().unwrap();
+        assert!((150..=260).contains(&occ), "{occ}");
+        if cfg!(target_os = "linux") {
+            assert!(r["peak_rss_mib"].as_f64().unwrap() > 1.0);
+        }
+    }
+    // The fixture manifest names no checkpoint, so the libtorch comparison must say why it was skipped.
+    assert!(records.iter().any(|r| r["kind"] == "note"
+        && r["text"]
+            .as_str()
+            .unwrap()
+            .contains("libtorch comparison skipped")));
+
+    let bad = Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .args([
+            "bench",
+            "--models",
+            models.to_str().unwrap(),
+            "--grid",
+            "8x8x8",
+            "--iters",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("expects input grid 16x16x8"),
+        "{err}"
+    );
+}
