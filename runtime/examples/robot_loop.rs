@@ -1,9 +1,11 @@
 //! A robot's perception loop: LiDAR scans arrive at 10 Hz; each is voxelized and completed at the finest
 //! scale whose expected latency fits what is left of the scan's deadline (anytime inference).
 //!
-//! Per-scale latency is tracked as an exponential moving average, seeded by one calibration run per scale
-//! at start-up. When a scan is late the loop skips to the newest one, as a real consumer of a sensor topic
-//! would, and counts the scans it dropped.
+//! Latency model: one calibration run per scale at start-up, then a single "load factor" (observed time /
+//! calibrated time, as an exponential moving average) learned from whichever scale runs. Only one scale
+//! runs per scan, so per-scale averages would go stale for the scales not chosen; a shared factor lets a
+//! busy or idle CPU move every estimate at once. When a scan is late the loop skips to the newest one, as a
+//! real consumer of a sensor topic would, and counts the scans it dropped.
 //!
 //! ```text
 //! cargo run --release -p lmsc-runtime --example robot_loop -- --models DIR [--scans DIR | --synthetic]
@@ -43,30 +45,40 @@ struct Args {
     frames: usize,
     #[arg(long)]
     threads: Option<usize>,
-    /// Weight of the newest latency in the moving average.
+    /// Fraction of the remaining budget kept free for latency jitter.
+    #[arg(long, default_value_t = 0.1)]
+    margin: f64,
+    /// Weight of the newest scan in the load-factor moving average.
     #[arg(long, default_value_t = 0.3)]
     ema: f64,
 }
 
-/// Expected latency per scale, learned online.
+/// Expected latency per scale: calibrated time x a shared load factor learned online.
 struct LatencyModel {
-    ema: BTreeMap<Scale, f64>,
+    calibrated: BTreeMap<Scale, f64>,
+    load: f64,
     alpha: f64,
 }
 
 impl LatencyModel {
+    fn estimate(&self, scale: Scale) -> Option<f64> {
+        self.calibrated.get(&scale).map(|c| c * self.load)
+    }
+
     fn update(&mut self, scale: Scale, ms: f64) {
-        let e = self.ema.entry(scale).or_insert(ms);
-        *e = self.alpha * ms + (1.0 - self.alpha) * *e;
+        if let Some(c) = self.calibrated.get(&scale) {
+            self.load = self.alpha * (ms / c) + (1.0 - self.alpha) * self.load;
+        }
     }
 
     /// The finest scale expected to finish within `budget_ms`, else the coarsest (something beats nothing).
     fn pick(&self, budget_ms: f64) -> Option<Scale> {
-        self.ema
+        let scales: Vec<Scale> = self.calibrated.keys().copied().collect();
+        scales
             .iter()
-            .find(|(_, &ms)| ms <= budget_ms)
-            .or_else(|| self.ema.iter().last())
-            .map(|(&s, _)| s)
+            .copied()
+            .find(|&s| self.estimate(s).is_some_and(|e| e <= budget_ms))
+            .or(scales.last().copied())
     }
 }
 
@@ -167,7 +179,8 @@ fn main() -> Result<()> {
     let calib = voxelize(&scans[0].1, None, grid)?;
     let calib_view = ArrayView3::from_shape(grid.shape(), &calib.grid)?;
     let mut model = LatencyModel {
-        ema: BTreeMap::new(),
+        calibrated: BTreeMap::new(),
+        load: 1.0,
         alpha: args.ema,
     };
     for s in engine.scales() {
@@ -175,7 +188,7 @@ fn main() -> Result<()> {
         let t = Instant::now();
         engine.complete_one(calib_view, s, Want::LABELS)?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        model.update(s, ms);
+        model.calibrated.insert(s, ms);
         println!("calibration {s}: {ms:.1} ms");
     }
 
@@ -201,10 +214,10 @@ fn main() -> Result<()> {
         let v = voxelize(points, None, grid)?;
         let voxelize_ms = t0.elapsed().as_secs_f64() * 1e3;
         let spent_ms = (start.elapsed().saturating_sub(arrival)).as_secs_f64() * 1e3;
-        let budget = deadline_ms - spent_ms;
+        let budget = (deadline_ms - spent_ms) * (1.0 - args.margin);
         let scale = model.pick(budget).context("the engine has no scales")?;
         let view = ArrayView3::from_shape(grid.shape(), &v.grid)?;
-        let estimate = model.ema.get(&scale).copied().unwrap_or(f64::NAN);
+        let estimate = model.estimate(scale).unwrap_or(f64::NAN);
         let t1 = Instant::now();
         let c = engine.complete_one(view, scale, Want::LABELS)?;
         let infer = t1.elapsed();
@@ -223,8 +236,9 @@ fn main() -> Result<()> {
         next += 1;
     }
     println!(
-        "{} scans completed, {dropped} dropped while busy, {missed} past the {deadline_ms:.0} ms deadline",
-        args.frames
+        "{} scans completed, {dropped} dropped while busy, {missed} past the {deadline_ms:.0} ms deadline; \
+         final load factor {:.2}",
+        args.frames, model.load
     );
     for (s, d) in &per_scale {
         println!(
