@@ -8,5 +8,6 @@ pub mod bench;
 pub mod cli;
 pub mod commands;
 pub mod data;
+pub mod export;
 pub mod model;
 pub mod train;

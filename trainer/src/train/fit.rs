@@ -69,6 +69,9 @@ pub struct EpochRecord {
     pub train_loss: f64,
     pub train_samples: usize,
     pub train_seconds: f64,
+    /// Completion IoU and mIoU at 1:1 of the train-mode outputs over the epoch (as the reference logs).
+    pub train_iou: f64,
+    pub train_miou: f64,
     pub val: Vec<ScaleMetrics>,
     pub val_seconds: f64,
 }
@@ -79,6 +82,7 @@ impl EpochRecord {
     }
 }
 
+#[derive(Debug)]
 pub struct TrainSummary {
     pub run: PathBuf,
     pub best: PathBuf,
@@ -235,6 +239,17 @@ pub fn evaluate(
             .map(|((s, c), l)| (*s, l / n as f64, c.report()))
             .collect(),
     })
+}
+
+fn labels_of(logits: &Tensor) -> Tensor {
+    tch::no_grad(|| logits.argmax(1, false))
+}
+
+/// A label tensor (any integer kind, any device) as bytes in memory order.
+fn to_u8(t: &Tensor) -> Result<Vec<u8>> {
+    Ok(Vec::<u8>::try_from(
+        t.to_kind(Kind::Uint8).flatten(0, -1).to_device(Device::Cpu),
+    )?)
 }
 
 fn bar(len: u64, what: &str, visible: bool) -> ProgressBar {
@@ -398,6 +413,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let pb = bar(total as u64, &format!("epoch {epoch}"), opts.progress);
         let t0 = Instant::now();
         let (mut loss_sum, mut seen) = (0.0, 0usize);
+        let mut train_conf = Confusion::new();
         for b in loader {
             let b = b?;
             let (x, targets) = batch_tensors(&b, &scales, device)?;
@@ -406,6 +422,8 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             adam.zero_grad();
             loss.backward();
             adam.step();
+            let (pred, gt) = (labels_of(&outs[0]), &targets[0]);
+            train_conf.add(&to_u8(&pred)?, &to_u8(gt)?, None)?;
             let l = loss.double_value(&[]);
             ensure!(
                 l.is_finite(),
@@ -436,6 +454,8 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             train_loss: loss_sum / seen.max(1) as f64,
             train_samples: seen,
             train_seconds,
+            train_iou: train_conf.report().iou_completion,
+            train_miou: train_conf.report().miou,
             val: eval.metrics(),
             val_seconds: t1.elapsed().as_secs_f64(),
         };

@@ -1,0 +1,249 @@
+//! `trainer export`: one ONNX graph per output scale plus `manifest.json` (what `lmsc-runtime` runs), or
+//! the weights as a reference-named PyTorch state dict.
+//!
+//! Each graph is the early-exit subgraph of the one network definition ([`crate::model::graph`]),
+//! lowered op by op in [`onnx`]: `lmsc_1_8.onnx` holds only the encoder, `conv_out_scale_1_8` and
+//! its head; `lmsc_1_1.onnx` has no auxiliary heads.
+
+pub mod manifest;
+pub mod metadata;
+pub mod onnx;
+pub mod proto;
+pub mod state_dict;
+
+pub use manifest::{Manifest, ManifestGraph};
+pub use onnx::{Conv3dLowering, LowerOptions};
+
+use crate::model::Net;
+use crate::train::checkpoint::{self, CheckpointMeta};
+use anyhow::{bail, ensure, Context, Result};
+use clap::{Args, ValueEnum};
+use lmsc_runtime::fsutil::write_atomic;
+use lmsc_runtime::grid::Scale;
+use protobuf::Message;
+use std::path::{Path, PathBuf};
+use tch::Device;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, ValueEnum)]
+pub enum ExportFormat {
+    /// `lmsc_<scale>.onnx` per output scale and `manifest.json`.
+    #[default]
+    Onnx,
+    /// `<checkpoint>.state_dict.safetensors` with the reference LMSCNet key names.
+    TorchStateDict,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ExportOptions {
+    pub format: ExportFormat,
+    pub lower: LowerOptions,
+    /// Scales to write; `None` writes every scale the model has.
+    pub scales: Option<Vec<Scale>>,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct ExportArgs {
+    /// Trainer checkpoint (`.safetensors` with its `.json` beside it).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Output directory (created if missing).
+    #[arg(long, default_value = "models")]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = ExportFormat::Onnx)]
+    pub format: ExportFormat,
+    /// How the heads' Conv3d layers are written: 2D convolutions over z-folded volumes (faster in ONNX
+    /// Runtime on CPU) or ONNX Conv3d.
+    #[arg(long, value_enum, default_value_t = Conv3dLowering::default())]
+    pub conv3d: Conv3dLowering,
+    /// Only these scales, comma-separated (e.g. 1_1,1_8); default: all the model has.
+    #[arg(long, value_delimiter = ',')]
+    pub scales: Option<Vec<Scale>>,
+    /// As-conv2d only: z slices per 2D convolution (a divisor of every head height); default per layer.
+    #[arg(long, hide = true)]
+    pub z_group: Option<usize>,
+}
+
+/// Where exported weights came from; recorded in the graphs' `lmsc.training_run` and the manifest.
+#[derive(Clone, Debug, Default)]
+pub struct Provenance {
+    pub checkpoint: Option<PathBuf>,
+    pub training_run: serde_json::Value,
+}
+
+impl Provenance {
+    /// The checkpoint's run description plus its epoch, best validation mIoU and path.
+    pub fn of_checkpoint(path: &Path, meta: &CheckpointMeta) -> Provenance {
+        let abs = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+        let mut run = match &meta.run {
+            serde_json::Value::Object(m) => m.clone(),
+            serde_json::Value::Null => serde_json::Map::new(),
+            other => {
+                let mut m = serde_json::Map::new();
+                m.insert("run".into(), other.clone());
+                m
+            }
+        };
+        run.insert("epoch".into(), meta.epoch.into());
+        run.insert("best_miou".into(), meta.best_miou.into());
+        run.insert("best_epoch".into(), meta.best_epoch.into());
+        run.insert("checkpoint".into(), abs.display().to_string().into());
+        Provenance {
+            checkpoint: Some(abs),
+            training_run: serde_json::Value::Object(run),
+        }
+    }
+}
+
+/// The graph file name for a scale.
+pub fn graph_file_name(scale: Scale) -> String {
+    format!("lmsc_{}.onnx", scale.name())
+}
+
+/// Exports a checkpoint's ONNX graphs and manifest into `out_dir`.
+pub fn export_checkpoint(ckpt: &Path, out_dir: &Path, opts: &ExportOptions) -> Result<Manifest> {
+    ensure!(
+        opts.format == ExportFormat::Onnx,
+        "export_checkpoint writes ONNX; use export_state_dict for the torch state dict"
+    );
+    let (net, meta) = checkpoint::load(ckpt, Device::Cpu)
+        .with_context(|| format!("loading checkpoint {}", ckpt.display()))?;
+    export_net(&net, &Provenance::of_checkpoint(ckpt, &meta), out_dir, opts)
+}
+
+/// The ONNX bytes of one scale's graph, with its metadata.
+pub fn onnx_bytes(
+    net: &Net,
+    scale: Scale,
+    lower: &LowerOptions,
+    training_run: &serde_json::Value,
+) -> Result<Vec<u8>> {
+    let graph =
+        onnx::lower(net, scale, lower).with_context(|| format!("lowering the {scale} graph"))?;
+    let meta = metadata::metadata(&net.config, scale, training_run)?;
+    let model = proto::model(graph, &meta, env!("CARGO_PKG_VERSION"));
+    model
+        .write_to_bytes()
+        .with_context(|| format!("serializing the {scale} graph"))
+}
+
+/// Writes `lmsc_<scale>.onnx` for each scale and then `manifest.json` (last, so a manifest only ever
+/// lists complete graphs). Files are written atomically.
+pub fn export_net(
+    net: &Net,
+    source: &Provenance,
+    out_dir: &Path,
+    opts: &ExportOptions,
+) -> Result<Manifest> {
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("creating the output directory {}", out_dir.display()))?;
+    let available = net.graph.scales();
+    let mut scales = match &opts.scales {
+        Some(s) => {
+            for scale in s {
+                ensure!(
+                    available.contains(scale),
+                    "{} has no {scale} output (it has {}); pick from those",
+                    net.config.variant.name(),
+                    available
+                        .iter()
+                        .map(|s| s.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+            s.clone()
+        }
+        None => available,
+    };
+    ensure!(!scales.is_empty(), "no scales to export");
+    scales.sort_by_key(|s| std::cmp::Reverse(s.factor()));
+    scales.dedup();
+
+    let grid = net.config.grid;
+    let mut graphs = Vec::new();
+    for &scale in &scales {
+        let bytes = onnx_bytes(net, scale, &opts.lower, &source.training_run)?;
+        let file = graph_file_name(scale);
+        write_atomic(&out_dir.join(&file), &bytes)?;
+        let params = net.trainable_params(&[scale])?;
+        let gflops = 2.0 * net.graph.macs(scale, grid.shape())? as f64 / 1e9;
+        graphs.push(ManifestGraph {
+            scale: scale.name().to_string(),
+            file,
+            params,
+            gflops: (gflops * 100.0).round() / 100.0,
+            sha256: manifest::sha256_hex(&bytes),
+        });
+    }
+    let manifest = Manifest {
+        format: manifest::MANIFEST_FORMAT,
+        model: net.config.variant.name().to_string(),
+        grid_dims: grid.shape(),
+        num_classes: net.config.num_classes,
+        graphs,
+        checkpoint: source.checkpoint.as_ref().map(|p| p.display().to_string()),
+        conv3d: opts.lower.conv3d.name().to_string(),
+    };
+    manifest.write(out_dir)?;
+    Ok(manifest)
+}
+
+/// Writes a checkpoint's weights as `<out_dir>/<checkpoint stem>.state_dict.safetensors` with reference
+/// key names; returns the path.
+pub fn export_state_dict(ckpt: &Path, out_dir: &Path) -> Result<PathBuf> {
+    let (net, _meta) = checkpoint::load(ckpt, Device::Cpu)
+        .with_context(|| format!("loading checkpoint {}", ckpt.display()))?;
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("creating the output directory {}", out_dir.display()))?;
+    let stem = ckpt
+        .file_stem()
+        .with_context(|| format!("{} has no file name", ckpt.display()))?;
+    let path = out_dir.join(format!("{}.state_dict.safetensors", stem.to_string_lossy()));
+    state_dict::write(&net, &path, 0)?;
+    Ok(path)
+}
+
+/// `trainer export`.
+pub fn run(args: &ExportArgs) -> Result<()> {
+    if args.z_group.is_some() && args.conv3d != Conv3dLowering::AsConv2d {
+        bail!("--z-group applies to --conv3d as-conv2d only");
+    }
+    match args.format {
+        ExportFormat::TorchStateDict => {
+            let path = export_state_dict(&args.checkpoint, &args.out)?;
+            println!("wrote {}", path.display());
+        }
+        ExportFormat::Onnx => {
+            let opts = ExportOptions {
+                format: ExportFormat::Onnx,
+                lower: LowerOptions {
+                    conv3d: args.conv3d,
+                    z_group: args.z_group,
+                },
+                scales: args.scales.clone(),
+            };
+            let m = export_checkpoint(&args.checkpoint, &args.out, &opts)?;
+            println!(
+                "{} {}x{}x{} ({} Conv3d) -> {}",
+                m.model,
+                m.grid_dims[0],
+                m.grid_dims[1],
+                m.grid_dims[2],
+                m.conv3d,
+                args.out.display()
+            );
+            for g in &m.graphs {
+                println!(
+                    "  {:<14} scale {}  {:>7} params  {:>6.2} GFLOPs  sha256 {}",
+                    g.file,
+                    g.scale,
+                    g.params,
+                    g.gflops,
+                    &g.sha256[..16]
+                );
+            }
+            println!("  {}", manifest::MANIFEST_NAME);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,208 @@
+//! Training on a tiny grid: one step lowers the loss, a short run overfits, runs resume, bad data fails
+//! cleanly without leaving a run directory behind.
+
+mod common;
+
+use common::{write_dataset, DIMS};
+use lmsc_runtime::metrics::Confusion;
+use lmsc_trainer::data::dataset::Dataset;
+use lmsc_trainer::model::{ModelConfig, Net, Variant};
+use lmsc_trainer::train::fit::{self, batch_tensors, trained_scales, TrainOptions};
+use lmsc_trainer::train::loss::{class_weight_tensor, total_loss};
+use lmsc_trainer::train::optim::Adam;
+use std::path::Path;
+use tch::Device;
+
+fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
+    TrainOptions {
+        data: data.to_path_buf(),
+        out: out.to_path_buf(),
+        epochs,
+        batch: 2,
+        crop: None,
+        lr: 5e-3,
+        lr_decay: 0.98,
+        seed: 0,
+        variant: Variant::Multiscale,
+        grid: DIMS,
+        release: "v1.1".into(),
+        train_sequences: vec!["00".into()],
+        val_sequences: vec!["00".into()],
+        flips: false,
+        workers: 2,
+        max_train: None,
+        max_val: None,
+        threads: Some(2),
+        device: "cpu".into(),
+        progress: false,
+    }
+}
+
+#[test]
+fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path(), &["00"], 2);
+    let ds = Dataset::open(tmp.path(), &["00".into()], DIMS, "v1.1".parse().unwrap()).unwrap();
+    let batch = vec![ds.load(0).unwrap(), ds.load(1).unwrap()];
+    tch::manual_seed(0);
+    let net = Net::new(
+        ModelConfig {
+            grid: DIMS,
+            num_classes: 20,
+            variant: Variant::Multiscale,
+        },
+        Device::Cpu,
+    )
+    .unwrap();
+    let scales = trained_scales(Variant::Multiscale);
+    let (x, t) = batch_tensors(&batch, &scales, Device::Cpu).unwrap();
+    let w = class_weight_tensor(20, Device::Cpu).unwrap();
+    let mut adam = Adam::new(net.trainable_named(), 1e-3);
+    let loss = |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w).unwrap();
+    let (l0, _) = loss(&net);
+    adam.zero_grad();
+    l0.backward();
+    adam.step();
+    let (l1, _) = loss(&net);
+    assert!(l1.double_value(&[]) < l0.double_value(&[]), "{l1} !< {l0}");
+}
+
+#[test]
+fn adam_overfits_two_tiny_samples_to_train_miou_above_0_9() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path(), &["00"], 2);
+    let ds = Dataset::open(tmp.path(), &["00".into()], DIMS, "v1.1".parse().unwrap()).unwrap();
+    let batch = vec![ds.load(0).unwrap(), ds.load(1).unwrap()];
+    tch::manual_seed(0);
+    let net = Net::new(
+        ModelConfig {
+            grid: DIMS,
+            num_classes: 20,
+            variant: Variant::Multiscale,
+        },
+        Device::Cpu,
+    )
+    .unwrap();
+    let scales = trained_scales(Variant::Multiscale);
+    let (x, t) = batch_tensors(&batch, &scales, Device::Cpu).unwrap();
+    let w = class_weight_tensor(20, Device::Cpu).unwrap();
+    let lr = std::env::var("OVERFIT_LR")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1e-2);
+    let steps: usize = std::env::var("OVERFIT_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(300);
+    let mut adam = Adam::new(net.trainable_named(), lr);
+    let mut miou = 0.0;
+    for step in 1..=steps {
+        let outs = net.forward(&x, &scales, true).unwrap();
+        let (loss, _) = total_loss(&outs, &t, &w).unwrap();
+        adam.zero_grad();
+        loss.backward();
+        adam.step();
+        if step % 25 == 0 {
+            let pred = Vec::<u8>::try_from(
+                outs[0]
+                    .argmax(1, false)
+                    .to_kind(tch::Kind::Uint8)
+                    .flatten(0, -1),
+            )
+            .unwrap();
+            let gt = Vec::<u8>::try_from(t[0].to_kind(tch::Kind::Uint8).flatten(0, -1)).unwrap();
+            let mut c = Confusion::new();
+            c.add(&pred, &gt, None).unwrap();
+            miou = c.report().miou;
+            eprintln!(
+                "step {step}: loss {:.4} train IoU {:.3} mIoU {miou:.3}",
+                loss.double_value(&[]),
+                c.report().iou_completion
+            );
+            if miou >= 0.9 {
+                break;
+            }
+        }
+    }
+    assert!(miou >= 0.9, "train mIoU after {steps} steps: {miou:.3}");
+}
+
+#[test]
+fn a_short_run_writes_a_complete_run_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, run) = (tmp.path().join("data"), tmp.path().join("run"));
+    write_dataset(&data, &["00"], 2);
+    let s = fit::train(options(&data, &run, 2), false).unwrap();
+    assert_eq!(s.records.len(), 2);
+    for f in [
+        "options.json",
+        "metrics.jsonl",
+        "curve.png",
+        "checkpoints/last.safetensors",
+        "checkpoints/best.json",
+    ] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 2);
+    let png = std::fs::read(run.join("curve.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+}
+
+#[test]
+fn resume_continues_after_the_last_completed_epoch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (data, run) = (tmp.path().join("data"), tmp.path().join("run"));
+    write_dataset(&data, &["00"], 2);
+    let straight = fit::train(options(&data, &tmp.path().join("straight"), 3), false).unwrap();
+    fit::train(options(&data, &run, 2), false).unwrap();
+    let resumed = fit::train(options(&data, &run, 3), true).unwrap();
+    assert_eq!(
+        resumed.records.iter().map(|r| r.epoch).collect::<Vec<_>>(),
+        vec![1, 2, 3]
+    );
+    // Same seed, same data order, optimizer state restored: the resumed run matches the straight one.
+    let (a, b) = (
+        straight.records[2].train_loss,
+        resumed.records[2].train_loss,
+    );
+    assert!(
+        (a - b).abs() < 1e-4 * a.abs().max(1.0),
+        "straight {a} vs resumed {b}"
+    );
+    let err = fit::train(options(&data, &run, 3), false).unwrap_err();
+    assert!(format!("{err:#}").contains("--resume"), "{err:#}");
+}
+
+#[test]
+fn bad_datasets_fail_with_the_file_named_and_no_run_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    // No sequences/ at all.
+    let err = fit::train(options(tmp.path(), &run, 1), false).unwrap_err();
+    assert!(format!("{err:#}").contains("sequences"), "{err:#}");
+    assert!(!run.exists());
+    // A frame without its .label.
+    let data = tmp.path().join("data");
+    write_dataset(&data, &["00"], 2);
+    let voxels = data.join("sequences/00/voxels");
+    std::fs::remove_file(voxels.join("000005.label")).unwrap();
+    let err = format!(
+        "{:#}",
+        fit::train(options(&data, &run, 1), false).unwrap_err()
+    );
+    assert!(err.contains("000005.label"), "{err}");
+    assert!(!run.exists());
+    // A label file of the wrong size.
+    write_dataset(&data, &["00"], 2);
+    std::fs::write(voxels.join("000000.label"), [0u8; 100]).unwrap();
+    let err = format!(
+        "{:#}",
+        fit::train(options(&data, &run, 1), false).unwrap_err()
+    );
+    assert!(err.contains("000000.label"), "{err}");
+    assert!(
+        !run.exists(),
+        "nothing may be written for a dataset that fails to load"
+    );
+}
