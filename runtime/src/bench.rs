@@ -421,7 +421,6 @@ fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)])
                             .rev()
                             .find(|l| !l.trim().is_empty())
                             .unwrap_or("failed")
-                            .to_string()
                     ))
                 }
             })

@@ -60,7 +60,7 @@ fn packed_grid(seed: u32) -> Vec<u8> {
                 x ^= x << 13;
                 x ^= x >> 17;
                 x ^= x << 5;
-                if x % 10 == 0 {
+                if x.is_multiple_of(10) {
                     b |= 1 << bit;
                 }
             }
@@ -297,14 +297,14 @@ fn single_files_of_each_kind() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(
         fs::metadata(out.join("a_1_8.label")).unwrap().len(),
-        2 * 2 * 1 * 2
+        2 * 2 * 2 // 2x2x1 voxels, uint16
     );
 
     // .npy grid.
     let npy = t.path().join("g.npy");
     let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
     let mut header = "{'descr': '|u1', 'fortran_order': False, 'shape': (16, 16, 8), }".to_string();
-    while (10 + header.len() + 1) % 64 != 0 {
+    while !(10 + header.len() + 1).is_multiple_of(64) {
         header.push(' ');
     }
     header.push('\n');

@@ -246,10 +246,11 @@ fn four_threads_at_once_match_sequential_results() {
                 .map(|o| {
                     let e = &e;
                     scope.spawn(move || {
-                        (0..5)
-                            .map(|_| e.complete(o.view(), Scale::S1_1, Want::LOGITS).unwrap())
-                            .last()
-                            .unwrap()
+                        let mut last = None;
+                        for _ in 0..5 {
+                            last = Some(e.complete(o.view(), Scale::S1_1, Want::LOGITS).unwrap());
+                        }
+                        last.unwrap()
                     })
                 })
                 .collect();
