@@ -32,7 +32,8 @@ pub enum InputKind {
     Auto,
     /// Bit-packed occupancy `.bin` (262,144 bytes for 256x256x32).
     Voxels,
-    /// KITTI scan `.bin`: f32 x, y, z, intensity per point; voxelized first.
+    /// KITTI scan `.bin`: f32 x, y, z, intensity per point; voxelized first (any point occupies its voxel;
+    /// NaN/inf points are skipped and counted in the summary).
     Velodyne,
     /// `.npy` uint8 grid [X, Y, Z] or [1, X, Y, Z] of 0/1.
     Npy,
