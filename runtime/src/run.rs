@@ -79,6 +79,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub submission: bool,
     /// Score against FRAME.label + FRAME.invalid in each sequence's voxels/ folder (pooled to the scale).
+    /// Frames whose outputs already exist are inferred again for scoring but not rewritten.
     #[arg(long)]
     pub eval: bool,
     /// Recompute frames whose outputs already exist.
