@@ -31,6 +31,8 @@ pub enum Command {
     BenchForward(BenchForwardArgs),
     /// Time full-size training steps and peak memory.
     BenchTrain(BenchTrainArgs),
+    /// The default job with its knobs: simulated data -> train -> export -> run.
+    Pipeline(crate::pipeline::PipelineArgs),
 }
 
 #[derive(Args, Debug)]

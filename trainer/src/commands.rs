@@ -147,5 +147,5 @@ pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
 }
 
 pub fn default_pipeline() -> Result<()> {
-    bail!("the default pipeline is not wired yet; run `trainer --help`")
+    crate::pipeline::run_pipeline(&crate::pipeline::PipelineArgs::default())
 }

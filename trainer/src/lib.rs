@@ -10,4 +10,5 @@ pub mod commands;
 pub mod data;
 pub mod export;
 pub mod model;
+pub mod pipeline;
 pub mod train;

@@ -14,6 +14,7 @@ fn main() {
         Some(Command::Eval(a)) => commands::eval(&a),
         Some(Command::BenchForward(a)) => commands::bench_forward(&a),
         Some(Command::BenchTrain(a)) => commands::bench_train(&a),
+        Some(Command::Pipeline(a)) => lmsc_trainer::pipeline::run_pipeline(&a),
     };
     if let Err(e) = result.context("trainer failed") {
         eprintln!("error: {e:#}");

@@ -181,7 +181,12 @@ pub fn export_net(
         grid_dims: grid.shape(),
         num_classes: net.config.num_classes,
         graphs,
-        checkpoint: source.checkpoint.as_ref().map(|p| p.display().to_string()),
+        // A checkpoint kept inside the models directory is recorded relative to it, so the directory
+        // can be moved or committed as a whole.
+        checkpoint: source.checkpoint.as_ref().map(|p| {
+            let dir = std::fs::canonicalize(out_dir).unwrap_or_else(|_| out_dir.to_path_buf());
+            p.strip_prefix(&dir).unwrap_or(p).display().to_string()
+        }),
         conv3d: opts.lower.conv3d.name().to_string(),
     };
     manifest.write(out_dir)?;
