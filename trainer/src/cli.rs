@@ -27,10 +27,18 @@ pub enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint on a dataset at every scale.
     Eval(EvalArgs),
+    /// Export a checkpoint: one ONNX graph per scale plus manifest.json (or a reference state dict).
+    Export(crate::export::ExportArgs),
     /// Time the tch eager forward per scale (the baseline the runtime bench compares against).
     BenchForward(BenchForwardArgs),
     /// Time full-size training steps and peak memory.
     BenchTrain(BenchTrainArgs),
+    /// Build SemanticKITTI SSC voxels (.bin/.label/.invalid/.occluded) from a labelled scan sequence.
+    SscLabels(lmsc_datagen::cli::SscLabelsArgs),
+    /// Generate a simulated LiDAR dataset (KITTI-odometry layout plus SSC voxels).
+    Synth(lmsc_datagen::cli::SynthArgs),
+    /// Input density, known-voxel fraction and class histogram of a dataset.
+    SynthStats(lmsc_datagen::cli::SynthStatsArgs),
     /// The default job with its knobs: simulated data -> train -> export -> run.
     Pipeline(crate::pipeline::PipelineArgs),
 }

@@ -12,8 +12,12 @@ fn main() {
         Some(Command::Info(a)) => commands::info(&a),
         Some(Command::Train(a)) => commands::train(&a),
         Some(Command::Eval(a)) => commands::eval(&a),
+        Some(Command::Export(a)) => lmsc_trainer::export::run(&a),
         Some(Command::BenchForward(a)) => commands::bench_forward(&a),
         Some(Command::BenchTrain(a)) => commands::bench_train(&a),
+        Some(Command::SscLabels(a)) => lmsc_datagen::cli::run_ssc_labels(&a),
+        Some(Command::Synth(a)) => lmsc_datagen::cli::run_synth(&a),
+        Some(Command::SynthStats(a)) => lmsc_datagen::cli::run_synth_stats(&a),
         Some(Command::Pipeline(a)) => lmsc_trainer::pipeline::run_pipeline(&a),
     };
     if let Err(e) = result.context("trainer failed") {
