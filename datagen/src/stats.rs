@@ -1,0 +1,239 @@
+//! `synth-stats`: how a generated (or real) dataset compares with SemanticKITTI: input density, known
+//! (not invalid) fraction and the class histogram of the voxel labels after the learning map, beside the
+//! reference counts LMSCNet's loss weights come from.
+
+use anyhow::{bail, Context, Result};
+use lmsc_runtime::formats::voxel::{read_labels_raw, read_packed};
+use lmsc_runtime::grid::{GridDims, NUM_CLASSES};
+use lmsc_runtime::labels::{class_name, remap};
+use serde::Serialize;
+use std::fmt::Write;
+use std::path::{Path, PathBuf};
+
+/// SemanticKITTI voxel counts per training class (lmscnet.md §3, LMSCNet's `class_frequencies`), counted
+/// over the valid (not invalid) voxels of the training set.
+pub const REFERENCE_COUNTS: [f64; NUM_CLASSES] = [
+    5.41773033e+09,
+    1.57835390e+07,
+    1.25136000e+05,
+    1.18809000e+05,
+    6.46799000e+05,
+    8.21951000e+05,
+    2.62978000e+05,
+    2.83696000e+05,
+    2.04750000e+05,
+    6.16887030e+07,
+    4.50296100e+06,
+    4.48836500e+07,
+    2.26992300e+06,
+    5.68402180e+07,
+    1.57196520e+07,
+    1.58442623e+08,
+    2.06162300e+06,
+    3.69705220e+07,
+    1.15198800e+06,
+    3.34146000e+05,
+];
+
+#[derive(Clone, Copy, Debug, Default, Serialize, PartialEq)]
+pub struct Range {
+    pub mean: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl Range {
+    fn of(v: &[f64]) -> Range {
+        if v.is_empty() {
+            return Range::default();
+        }
+        Range {
+            mean: v.iter().sum::<f64>() / v.len() as f64,
+            min: v.iter().copied().fold(f64::INFINITY, f64::min),
+            max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ClassRow {
+    pub class: u8,
+    pub name: String,
+    /// Valid voxels of this class over all frames.
+    pub voxels: u64,
+    /// Share of all valid voxels.
+    pub share: f64,
+    /// SemanticKITTI's share.
+    pub reference_share: f64,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct DatasetStats {
+    pub root: PathBuf,
+    pub dims: GridDims,
+    pub frames: usize,
+    /// Occupied fraction of the grid in the input `.bin`, per frame.
+    pub input_occupancy: Range,
+    /// Fraction of the grid that is not `.invalid`, per frame.
+    pub known_fraction: Range,
+    /// Voxels mapped to 255 (outlier, other-structure, other-object, unused ids) among the valid ones.
+    pub ignored_voxels: u64,
+    pub classes: Vec<ClassRow>,
+}
+
+/// Every `sequences/*/voxels/*.bin` under `root` with its `.label` and `.invalid`, sorted.
+fn frames(root: &Path) -> Result<Vec<PathBuf>> {
+    let seqs = root.join("sequences");
+    let mut out = Vec::new();
+    let entries = std::fs::read_dir(&seqs).with_context(|| {
+        format!(
+            "cannot list {}: expected a dataset root holding sequences/NN/voxels/",
+            seqs.display()
+        )
+    })?;
+    for e in entries {
+        let vox = e?.path().join("voxels");
+        if !vox.is_dir() {
+            continue;
+        }
+        for f in
+            std::fs::read_dir(&vox).with_context(|| format!("cannot list {}", vox.display()))?
+        {
+            let p = f?.path();
+            if p.extension().is_some_and(|x| x == "bin") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        bail!(
+            "no voxel frames under {} (expected sequences/NN/voxels/NNNNNN.bin with .label and .invalid)",
+            seqs.display()
+        );
+    }
+    Ok(out)
+}
+
+/// Scans a dataset of v1.1 voxel files on grid `dims`.
+pub fn dataset_stats(root: &Path, dims: GridDims) -> Result<DatasetStats> {
+    let n = dims.len() as f64;
+    let mut occupancy = Vec::new();
+    let mut known = Vec::new();
+    let mut counts = [0u64; NUM_CLASSES];
+    let mut ignored = 0u64;
+    let files = frames(root)?;
+    for bin in &files {
+        let input = read_packed(bin, dims)?;
+        let invalid = read_packed(&bin.with_extension("invalid"), dims)?;
+        let labels = read_labels_raw(&bin.with_extension("label"), dims)?;
+        occupancy.push(input.iter().filter(|&&v| v != 0).count() as f64 / n);
+        known.push(invalid.iter().filter(|&&v| v == 0).count() as f64 / n);
+        for (&raw, &inv) in labels.iter().zip(&invalid) {
+            if inv != 0 {
+                continue;
+            }
+            match remap(raw) as usize {
+                c if c < NUM_CLASSES => counts[c] += 1,
+                _ => ignored += 1,
+            }
+        }
+    }
+    let total: u64 = counts.iter().sum::<u64>().max(1);
+    let ref_total: f64 = REFERENCE_COUNTS.iter().sum();
+    let classes = (0..NUM_CLASSES)
+        .map(|c| ClassRow {
+            class: c as u8,
+            name: class_name(c as u8).to_string(),
+            voxels: counts[c],
+            share: counts[c] as f64 / total as f64,
+            reference_share: REFERENCE_COUNTS[c] / ref_total,
+        })
+        .collect();
+    Ok(DatasetStats {
+        root: root.to_path_buf(),
+        dims,
+        frames: files.len(),
+        input_occupancy: Range::of(&occupancy),
+        known_fraction: Range::of(&known),
+        ignored_voxels: ignored,
+        classes,
+    })
+}
+
+impl DatasetStats {
+    /// Classes (1..19) with no valid voxel.
+    pub fn missing_classes(&self) -> Vec<&str> {
+        self.classes
+            .iter()
+            .skip(1)
+            .filter(|c| c.voxels == 0)
+            .map(|c| c.name.as_str())
+            .collect()
+    }
+
+    /// Semantic classes ordered by voxel count, largest first.
+    pub fn ranking(&self) -> Vec<&str> {
+        let mut rows: Vec<&ClassRow> = self.classes.iter().skip(1).collect();
+        rows.sort_by(|a, b| b.voxels.cmp(&a.voxels));
+        rows.into_iter().map(|c| c.name.as_str()).collect()
+    }
+
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        let pct = |r: &Range| {
+            format!(
+                "mean {:.3}%  min {:.3}%  max {:.3}%",
+                r.mean * 100.0,
+                r.min * 100.0,
+                r.max * 100.0
+            )
+        };
+        let _ = writeln!(
+            s,
+            "{} frames of {} in {}",
+            self.frames,
+            self.dims,
+            self.root.display()
+        );
+        let _ = writeln!(
+            s,
+            "input occupancy: {}   (SemanticKITTI: 0.45-1.1%)",
+            pct(&self.input_occupancy)
+        );
+        let _ = writeln!(s, "known (not invalid): {}", pct(&self.known_fraction));
+        let _ = writeln!(s, "ignored (255) valid voxels: {}", self.ignored_voxels);
+        let _ = writeln!(
+            s,
+            "{:>3} {:<14} {:>12} {:>9} {:>9} {:>6}",
+            "id", "class", "voxels", "share%", "ref%", "ratio"
+        );
+        for c in &self.classes {
+            let ratio = if c.reference_share > 0.0 {
+                c.share / c.reference_share
+            } else {
+                0.0
+            };
+            let _ = writeln!(
+                s,
+                "{:>3} {:<14} {:>12} {:>9.4} {:>9.4} {:>6.2}",
+                c.class,
+                c.name,
+                c.voxels,
+                c.share * 100.0,
+                c.reference_share * 100.0,
+                ratio
+            );
+        }
+        let _ = writeln!(
+            s,
+            "largest classes: {}",
+            self.ranking()[..5.min(self.ranking().len())].join(", ")
+        );
+        let missing = self.missing_classes();
+        if !missing.is_empty() {
+            let _ = writeln!(s, "missing classes: {}", missing.join(", "));
+        }
+        s
+    }
+}
