@@ -42,14 +42,6 @@ pub fn random_occupancy(batch: usize, grid: GridDims, fraction: f64, seed: i64) 
         .to_kind(Kind::Float)
 }
 
-/// Peak resident memory of this process so far (VmHWM), in MiB.
-pub fn peak_rss_mib() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
-}
-
 pub fn bench_forward(
     checkpoint_path: Option<&Path>,
     scales: &[Scale],
