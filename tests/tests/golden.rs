@@ -1,0 +1,104 @@
+//! Golden tests: the exported ONNX graphs, run through `lmsc_runtime::engine` (ONNX Runtime), against the
+//! tch eval-mode forward of the same weights, at every scale, on a small grid.
+//! Full-size figures: `cargo run --release -p lmsc-tests --example golden_full`.
+
+use lmsc_runtime::engine::{Engine, EngineOptions, Want};
+use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_tests::{argmax_classes, briefly_train, occupancy, random_net, tch_logits, Agreement};
+use lmsc_trainer::export::{export_net, Conv3dLowering, ExportOptions, LowerOptions, Provenance};
+use lmsc_trainer::model::{Net, Variant};
+
+const GRID: GridDims = GridDims::new(32, 32, 16);
+
+fn lowerings() -> [LowerOptions; 3] {
+    [
+        LowerOptions {
+            conv3d: Conv3dLowering::Native,
+            z_group: None,
+        },
+        LowerOptions {
+            conv3d: Conv3dLowering::AsConv2d,
+            z_group: None,
+        },
+        // One z slice per 2D convolution: the plain three-slice gather.
+        LowerOptions {
+            conv3d: Conv3dLowering::AsConv2d,
+            z_group: Some(1),
+        },
+    ]
+}
+
+/// Exports `net` with `lower`, runs every scale through the engine and compares with tch.
+fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = ExportOptions {
+        lower,
+        ..Default::default()
+    };
+    let manifest = export_net(net, &Provenance::default(), dir.path(), &opts).unwrap();
+    let engine = Engine::open_with(
+        dir.path(),
+        &EngineOptions {
+            threads: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut scales = engine.scales();
+    scales.sort();
+    let mut expected_scales = net.graph.scales();
+    expected_scales.sort();
+    assert_eq!(scales, expected_scales, "{what}: manifest {manifest:?}");
+
+    let (x, occ) = occupancy(2, GRID, 0.01, 11).unwrap();
+    for scale in scales {
+        let expected = tch_logits(net, &x, scale).unwrap();
+        let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
+        let got = c.logits.as_ref().unwrap();
+        let a = Agreement::of(expected.view(), got.view()).unwrap();
+        assert!(a.passes(), "{what}, {lower:?}, scale {scale}: {a}");
+        assert_eq!(
+            c.labels,
+            argmax_classes(got.view()),
+            "{what} {scale}: labels are not the arg-max of the logits"
+        );
+    }
+}
+
+#[test]
+fn random_init_matches_tch_at_every_scale() {
+    let net = random_net(GRID, Variant::Multiscale, 1).unwrap();
+    for lower in lowerings() {
+        assert_golden(&net, lower, "random init");
+    }
+}
+
+#[test]
+fn briefly_trained_matches_tch_at_every_scale() {
+    let net = random_net(GRID, Variant::Multiscale, 2).unwrap();
+    briefly_train(&net, 3, 2, 20).unwrap();
+    // Training must have moved the BatchNorm statistics, or BN folding is not being tested.
+    let var = net.param("seg_head_1_1.bn2.1.running_var").unwrap();
+    assert!((var - 1.0).abs().max().double_value(&[]) > 1e-3);
+    for lower in lowerings() {
+        assert_golden(&net, lower, "briefly trained");
+    }
+}
+
+#[test]
+fn single_scale_model_exports_only_1_1() {
+    let net = random_net(GRID, Variant::SingleScale, 3).unwrap();
+    briefly_train(&net, 2, 1, 30).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let m = export_net(
+        &net,
+        &Provenance::default(),
+        dir.path(),
+        &ExportOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(m.model, "LMSCNet-SS");
+    assert_eq!(m.graphs.len(), 1);
+    assert_eq!(m.graphs[0].scale, Scale::S1_1.name());
+    assert_golden(&net, LowerOptions::default(), "single scale");
+}
