@@ -505,7 +505,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
     let length = 2.0 * margin + ego_speed * duration;
     let (pts, hds) = centreline(rng, length);
     let road_half_width = if layout.lateral < 0.5 {
-        3.0
+        3.25
     } else {
         *[3.5, 4.0, 4.5, 6.0]
             .get((rng.next_u32() % 4) as usize)
@@ -519,21 +519,29 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
     let mut s = 0.0;
     let mut k = 0usize;
     while s < length {
-        let s1 = (s + uniform(rng, 25.0, 60.0)).min(length + 1.0);
+        let mut s1 = (s + uniform(rng, 25.0, 60.0)).min(length + 1.0);
+        let at_start = s < margin + 60.0 && s1 > margin - 10.0;
+        if at_start {
+            // One long section where the ego starts, with the rare-class showcase below.
+            s1 = s1.max(margin + 70.0);
+        }
         let median = road_half_width >= 4.5 && chance(rng, 0.3);
         let mut zones = Vec::new();
         let mut sides = Vec::new();
         for sign in [-1.0, 1.0] {
             // Alternate sections always give the right side parking, so parked vehicles appear often.
-            let has_parking = (sign < 0.0 && k % 2 == 0) || chance(rng, 0.4);
+            // Alternate sections, and the ego's start, always give the right side parking, so parked
+            // vehicles (and the rare classes placed there) appear early and often.
+            let has_parking = (sign < 0.0 && (k % 2 == 0 || at_start)) || chance(rng, 0.4);
             let parking = road_half_width + if has_parking { layout.w(2.3, 2.0) } else { 0.0 };
-            let sidewalk = parking + layout.w(uniform(rng, 1.8, 3.2), 1.2);
+            let sidewalk = parking + layout.w(uniform(rng, 1.8, 3.2), 1.0);
             let strip_kind = match rng.next_u32() % 10 {
+                _ if at_start && sign < 0.0 => Strip::Paved,
                 0..=3 => Strip::Grass,
                 4..=5 => Strip::Paved,
                 _ => Strip::Planted,
             };
-            let strip = sidewalk + layout.w(uniform(rng, 1.5, 5.0), 0.8);
+            let strip = sidewalk + layout.w(uniform(rng, 1.5, 5.0), 0.5);
             sides.push(Side {
                 sign,
                 road: road_half_width,
@@ -651,39 +659,107 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
         movers: Vec::new(),
         instance: 0,
     };
-    let mut rare_cycle = 0usize;
-    let rare_spacing = (35.0 * layout.lateral).max(8.0);
-    let mut next_rare = margin * 0.5;
+    // Rare classes on a fixed rhythm, ego side first, so every class shows up in short sequences and on
+    // small grids; the parking rows below leave their slots free.
+    let rare_spacing = (35.0 * layout.lateral).max(4.0);
+    let mut reserved: Vec<(f64, f64, f64)> = Vec::new();
+    let mut cycle = 0usize;
+    let mut attempts = 0;
+    let mut s = margin + 3.0;
+    while s < length - 20.0 {
+        let k = sides_per_section
+            .partition_point(|sec| sec.1 <= s)
+            .min(sides_per_section.len() - 1);
+        let (s0, s1, sides) = &sides_per_section[k];
+        let slot = (cycle + 5) % 7;
+        let placed = if slot == 5 {
+            let sd = &sides[0];
+            b.sign(&road, s, sd.sign * (sd.parking + 0.35));
+            true
+        } else if slot == 6 {
+            let sd = &sides[0];
+            let fence = Material::Mesh { p_hit: 0.65 };
+            b.run(
+                &road,
+                s,
+                s + 6.0,
+                sd.sign * (sd.strip + 0.4),
+                0.03,
+                (0.0, 1.6),
+                ids::FENCE,
+                fence,
+                2.0,
+            );
+            true
+        } else {
+            let kind = [
+                Kind::OtherVehicle,
+                Kind::Truck,
+                Kind::Motorcyclist,
+                Kind::Motorcycle,
+                Kind::Bicycle,
+            ][slot];
+            let hl = kind.half_length();
+            let spot = sides
+                .iter()
+                .find(|sd| sd.has_parking && s - hl > *s0 && s + hl < *s1);
+            match spot {
+                Some(sd) => {
+                    b.place(
+                        &road,
+                        kind,
+                        s,
+                        sd.sign * 0.5 * (sd.road + sd.parking),
+                        false,
+                    );
+                    reserved.push((s - hl - 0.5, s + hl + 0.5, sd.sign));
+                    true
+                }
+                None if hl <= 1.0 => {
+                    let sd = &sides[0];
+                    b.place(&road, kind, s, sd.sign * (sd.sidewalk - 0.5), false);
+                    true
+                }
+                None => false,
+            }
+        };
+        // A kind that does not fit (no parking strip here) is tried a little further on, then waits for
+        // the next round.
+        if placed || attempts >= 4 {
+            cycle += 1;
+            attempts = 0;
+            s += if placed { rare_spacing } else { 0.0 };
+        } else {
+            attempts += 1;
+            s += 3.0;
+        }
+    }
     for (s0, s1, sides) in &sides_per_section {
         let (s0, s1) = (*s0, *s1);
         for side in sides {
             let sg = side.sign;
-            // Parking strip: rows of parked vehicles, one rare kind every `rare_spacing` metres.
+            // Parking strip: rows of parked vehicles around the reserved rare slots.
             if side.has_parking {
                 let d = sg * 0.5 * (side.road + side.parking);
                 let mut s = s0 + uniform(b.rng, 0.5, 4.0);
                 while s < s1 - 2.5 {
-                    let kind = if s >= next_rare {
-                        next_rare = s + rare_spacing;
-                        rare_cycle += 1;
-                        [
-                            Kind::Truck,
-                            Kind::OtherVehicle,
-                            Kind::Motorcycle,
-                            Kind::Bicycle,
-                        ][rare_cycle % 4]
-                    } else {
-                        match b.rng.next_u32() % 100 {
-                            0..=84 => Kind::Car,
-                            85..=89 => Kind::Truck,
-                            90..=93 => Kind::OtherVehicle,
-                            94..=96 => Kind::Motorcycle,
-                            _ => Kind::Bicycle,
-                        }
+                    let kind = match b.rng.next_u32() % 100 {
+                        0..=84 => Kind::Car,
+                        85..=89 => Kind::Truck,
+                        90..=93 => Kind::OtherVehicle,
+                        94..=96 => Kind::Motorcycle,
+                        _ => Kind::Bicycle,
                     };
                     let hl = kind.half_length();
                     if s + 2.0 * hl > s1 {
                         break;
+                    }
+                    if let Some(r) = reserved
+                        .iter()
+                        .find(|r| r.2 == sg && r.0 < s + 2.0 * hl && r.1 > s)
+                    {
+                        s = r.1 + 0.3;
+                        continue;
                     }
                     let reverse = chance(b.rng, 0.3);
                     if chance(b.rng, 0.8) || kind != Kind::Car {
@@ -731,7 +807,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                 }
                 s += uniform(b.rng, tree_gap.0, tree_gap.1);
             }
-            let boundary = side.strip + 0.4;
+            let boundary = side.strip + layout.w(0.4, 0.2);
             let kind = b.rng.next_u32() % 10;
             let (cut0, cut1) = (uniform(b.rng, 0.0, 6.0), uniform(b.rng, 0.0, 5.0));
             let (width, height) = (uniform(b.rng, 0.8, 1.5), uniform(b.rng, 0.9, 2.2));
@@ -763,7 +839,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                 _ => {}
             }
             // Beyond: buildings with gaps, or open land with trees; vegetation behind.
-            let front = boundary + layout.w(uniform(b.rng, 1.0, 8.0), 0.6);
+            let front = boundary + layout.w(uniform(b.rng, 1.0, 8.0), 0.3);
             if chance(b.rng, 0.7) {
                 let mut s = s0 + uniform(b.rng, 0.0, 8.0);
                 while s < s1 {
@@ -824,7 +900,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
     let mut s = ego_s0 + uniform(b.rng, 5.0, 30.0);
     while s < length {
         let v = uniform(b.rng, 3.0, 5.5);
-        b.mover(Kind::Bicyclist, s, -(road_half_width - 0.45), v);
+        b.mover(Kind::Bicyclist, s, -(road_half_width - 0.35), v);
         s += uniform(b.rng, 40.0, 100.0);
     }
     let mut s = uniform(b.rng, 0.0, 20.0);

@@ -1,0 +1,158 @@
+//! The label builder on hand-made sequences: a wall in front of the sensor, and bad inputs.
+
+use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
+use lmsc_runtime::formats::poses::{write_calib, write_poses, Calib, Mat4};
+use lmsc_runtime::formats::velodyne::{write_point_labels, write_scan};
+use lmsc_runtime::formats::voxel::{read_labels_raw, read_packed};
+use lmsc_runtime::grid::GridDims;
+use std::path::Path;
+
+const DIMS: GridDims = GridDims::new(64, 64, 16);
+const IDENTITY: Mat4 = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
+
+/// A 5 m x 3 m wall 6 m ahead (building, 50) and a patch of road below the sensor (40), seen by
+/// `scans` identical scans from the same place (the sequence's poses are all identity).
+fn wall_sequence(dir: &Path, scans: usize) {
+    std::fs::create_dir_all(dir.join("velodyne")).unwrap();
+    std::fs::create_dir_all(dir.join("labels")).unwrap();
+    let mut pts = Vec::new();
+    let mut labels = Vec::new();
+    for iy in 0..50 {
+        for iz in 0..30 {
+            pts.push([6.05, -2.5 + iy as f32 * 0.1, -1.5 + iz as f32 * 0.1, 0.5]);
+            labels.push(50u32 | 7 << 16);
+        }
+    }
+    for ix in 0..40 {
+        for iy in 0..20 {
+            pts.push([3.05 + ix as f32 * 0.07, -1.0 + iy as f32 * 0.1, -1.73, 0.2]);
+            labels.push(40);
+        }
+    }
+    for t in 0..scans {
+        write_scan(&dir.join(format!("velodyne/{t:06}.bin")), &pts).unwrap();
+        write_point_labels(&dir.join(format!("labels/{t:06}.label")), &labels).unwrap();
+    }
+    write_poses(&dir.join("poses.txt"), &vec![IDENTITY; scans]).unwrap();
+    write_calib(&dir.join("calib.txt"), &Calib { tr: IDENTITY }).unwrap();
+}
+
+fn opts() -> SscOptions {
+    SscOptions {
+        grid: DIMS,
+        threads: 1,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn wall_occludes_what_is_behind_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("00");
+    wall_sequence(&seq, 2);
+    let s = build_sequence(&seq, &opts(), false).unwrap();
+    assert_eq!(s.frames, vec![0]);
+    let vox = seq.join("voxels");
+    let bin = read_packed(&vox.join("000000.bin"), DIMS).unwrap();
+    let label = read_labels_raw(&vox.join("000000.label"), DIMS).unwrap();
+    let occ = read_packed(&vox.join("000000.occluded"), DIMS).unwrap();
+    let inv = read_packed(&vox.join("000000.invalid"), DIMS).unwrap();
+    // Grid: x from 0, y from -6.4, z from -2; 0.2 m voxels. The wall is at x index 30.
+    let at = |x: f32, y: f32, z: f32| {
+        DIMS.index(
+            (x / 0.2) as usize,
+            ((y + 6.4) / 0.2) as usize,
+            ((z + 2.0) / 0.2) as usize,
+        )
+    };
+    let wall = at(6.05, 0.05, 0.05);
+    assert_eq!(
+        (bin[wall], label[wall], occ[wall], inv[wall]),
+        (1, 50, 1, 0)
+    );
+    let road = at(4.0, 0.05, -1.73);
+    assert_eq!((bin[road], label[road]), (1, 40));
+    // Straight behind the wall: hidden from the only view point, so occluded and invalid.
+    for x in [7.0, 9.0, 12.0] {
+        let v = at(x, 0.05, 0.05);
+        assert_eq!(
+            (bin[v], occ[v], inv[v]),
+            (0, 1, 1),
+            "behind the wall at x = {x}"
+        );
+    }
+    // Between the sensor and the wall: seen free.
+    let front = at(4.0, 0.05, 0.05);
+    assert_eq!((occ[front], inv[front]), (0, 0));
+    // Beside the wall's shadow, at sensor height: seen free.
+    let side = at(9.0, 5.0, 0.05);
+    assert_eq!((occ[side], inv[side]), (0, 0));
+    // Under the road patch: unobserved.
+    let under = at(4.0, 0.05, -1.95);
+    assert_eq!(inv[under], 1);
+    assert!(
+        inv.iter().zip(&bin).all(|(&i, &b)| !(i == 1 && b == 1)),
+        "invalid and occupied overlap"
+    );
+}
+
+fn listing(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = walk(dir).into_iter().collect();
+    v.sort();
+    v
+}
+
+fn walk(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p.to_string_lossy().into_owned());
+        }
+    }
+    out
+}
+
+#[test]
+fn missing_poses_is_a_clear_error_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("00");
+    wall_sequence(&seq, 2);
+    std::fs::remove_file(seq.join("poses.txt")).unwrap();
+    let before = listing(&seq);
+    let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
+    assert!(
+        e.contains("poses.txt") && e.contains("does not exist"),
+        "{e}"
+    );
+    assert_eq!(listing(&seq), before);
+    assert!(!seq.join("voxels").exists());
+}
+
+#[test]
+fn label_count_mismatch_names_the_file_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("00");
+    wall_sequence(&seq, 7);
+    // The last scan's labels lose a point: found before any frame is written.
+    let bad = seq.join("labels/000006.label");
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() - 4]).unwrap();
+    let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
+    assert!(e.contains("000006.label") && e.contains("points"), "{e}");
+    assert!(!seq.join("voxels").exists(), "no output may be written");
+
+    // More poses than scans.
+    std::fs::write(&bad, &bytes).unwrap();
+    write_poses(&seq.join("poses.txt"), &vec![IDENTITY; 8]).unwrap();
+    let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
+    assert!(e.contains("8 poses") && e.contains("7 scans"), "{e}");
+    assert!(!seq.join("voxels").exists());
+}
