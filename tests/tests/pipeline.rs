@@ -1,0 +1,45 @@
+//! The default job end to end on a tiny grid: simulated data -> train -> export -> runtime prediction,
+//! then a rerun that reuses every completed stage.
+
+use lmsc_trainer::pipeline::{run_pipeline, PipelineArgs};
+
+#[test]
+fn the_default_pipeline_runs_end_to_end_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut a = PipelineArgs::default();
+    a.data = tmp.path().join("data/synth");
+    a.run = tmp.path().join("runs/default");
+    a.models = tmp.path().join("models");
+    a.grid = "64x64x16".parse().unwrap();
+    a.sequences = 2;
+    a.scans = 10;
+    a.epochs = 1;
+    a.crop = 32;
+    a.val_frames = 1;
+    run_pipeline(&a).unwrap();
+    for f in [
+        "lmsc_1_1.onnx",
+        "lmsc_1_2.onnx",
+        "lmsc_1_4.onnx",
+        "lmsc_1_8.onnx",
+        "manifest.json",
+        "MODEL_CARD.md",
+        "checkpoint.safetensors",
+    ] {
+        assert!(a.models.join(f).is_file(), "missing models/{f}");
+    }
+    let pred = a.run.join("prediction/sequences/01/predictions");
+    assert!(pred.join("000000.label").is_file() && pred.join("000000.png").is_file());
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.models.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["checkpoint"], "checkpoint.safetensors");
+    let card = std::fs::read_to_string(a.models.join("MODEL_CARD.md")).unwrap();
+    assert!(card.contains("not trained on real SemanticKITTI"));
+    // Rerun: data and training are reused (the log keeps one epoch), export and prediction redone.
+    let log = std::fs::read_to_string(a.run.join("metrics.jsonl")).unwrap();
+    run_pipeline(&a).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(a.run.join("metrics.jsonl")).unwrap(),
+        log
+    );
+}
