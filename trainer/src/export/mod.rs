@@ -10,6 +10,7 @@ pub mod metadata;
 pub mod onnx;
 pub mod proto;
 pub mod state_dict;
+pub mod zfold;
 
 pub use manifest::{Manifest, ManifestGraph};
 pub use onnx::{Conv3dLowering, LowerOptions};

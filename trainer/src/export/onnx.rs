@@ -9,9 +9,10 @@
 //! * BatchNorm folds into the bias-free Conv3d before it (computed in f64, then cast), so the graph has
 //!   fewer ops and there is no BN node whose fusion the runtime's optimizer could miss.
 //! * With [`Conv3dLowering::AsConv2d`] the 3D head runs as 2D convolutions: ONNX Runtime's fast NCHWc
-//!   kernels exist only for 2D convolutions, while a Conv3d runs as vol2col + SGEMM.
+//!   kernels exist only for 2D convolutions, while a Conv3d runs as vol2col + SGEMM (see [`super::zfold`]).
 
 use super::proto::{attr_float, attr_int, attr_ints, value_info, Dim, GraphBuilder};
+use super::zfold::{self, FoldedConv, ZOrder};
 use crate::model::graph::{Graph, Node, Op, ValueId, BN_EPS};
 use crate::model::Net;
 use anyhow::{bail, ensure, Context, Result};
@@ -35,7 +36,7 @@ pub enum Conv3dLowering {
     /// One ONNX `Conv` with a rank-5 weight per Conv3d, on `[B, C, Z, X, Y]`.
     Native,
     /// The head in layout `[B*Z, C, X, Y]`; each Conv3d becomes a gather of z-shifted slices and one
-    /// 2D `Conv` (see [`conv3d_as_conv2d`]).
+    /// 2D `Conv` (see [`super::zfold`]).
     #[default]
     AsConv2d,
 }
@@ -69,13 +70,13 @@ impl FromStr for Conv3dLowering {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub struct LowerOptions {
     pub conv3d: Conv3dLowering,
-    /// As-conv2d only: how many consecutive z slices one 2D convolution produces (a divisor of the
-    /// head's height). `None` picks per layer so the gathered channel count suits NCHWc kernels.
+    /// As-conv2d only: force this many consecutive z slices per 2D convolution; `None` picks the
+    /// grouping per layer ([`zfold::choose_grouping`]).
     pub z_group: Option<usize>,
 }
 
 /// Where a value's axes are. Only the heads' layout depends on the lowering.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 enum Layout {
     /// `[B, X, Y, Z]`: the occupancy grid.
     Grid,
@@ -83,8 +84,8 @@ enum Layout {
     Bev,
     /// `[B, C, Z, X, Y]`.
     Volume,
-    /// `[B*Z, C, X, Y]`, i.e. `[B, Z, C, X, Y]` in memory.
-    Folded,
+    /// `[B*L, C, X, Y]`, i.e. `[B, L, C, X, Y]` in memory, with the heights in slot order.
+    Folded(ZOrder),
 }
 
 struct Val {
@@ -176,47 +177,6 @@ impl Conv3dWeights {
         }
         Ok(())
     }
-
-    fn at(&self, o: usize, c: usize, kz: usize, kx: usize, ky: usize) -> f64 {
-        let k = self.k;
-        self.weight[(((o * self.cin + c) * k + kz) * k + kx) * k + ky]
-    }
-}
-
-/// The z offset each kernel tap reads, relative to the output slice.
-fn tap_offsets(k: usize, pad: usize, dilation: usize) -> Vec<i64> {
-    (0..k)
-        .map(|kz| (kz * dilation) as i64 - pad as i64)
-        .collect()
-}
-
-/// Input slice offsets one group of `g` consecutive output slices reads, restricted to offsets that
-/// reach at least one real slice (the others only ever see zero padding).
-fn group_offsets(offsets: &[i64], g: usize, z: usize) -> Vec<i64> {
-    let mut s: Vec<i64> = (0..g as i64)
-        .flat_map(|j| offsets.iter().map(move |o| j + o))
-        .filter(|&s| (0..z / g).any(|base| (0..z as i64).contains(&((base * g) as i64 + s))))
-        .collect();
-    s.sort_unstable();
-    s.dedup();
-    s
-}
-
-/// Picks how many z slices one 2D convolution produces. ONNX Runtime's NCHWc convolution needs an
-/// input channel count below 16 or a multiple of 16; gathering two slices per group turns the heads'
-/// 3x8 = 24 channels into 4x8 = 32 (dilation 1) or 6x8 = 48 (dilation 2, 3).
-fn auto_z_group(w: &Conv3dWeights, z: usize) -> usize {
-    let offsets = tap_offsets(w.k, w.pad, w.dilation);
-    for g in [1, 2, 4] {
-        if z % g != 0 {
-            continue;
-        }
-        let cin = group_offsets(&offsets, g, z).len() * w.cin;
-        if cin < 16 || cin % 16 == 0 {
-            return g;
-        }
-    }
-    1
 }
 
 /// Lowers `scale`'s subgraph of `net` to an ONNX graph (no metadata).
@@ -382,7 +342,7 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
             }
             Op::Relu => {
                 let x = input(0)?;
-                let layout = x.layout;
+                let layout = x.layout.clone();
                 let name = b.node("Relu", hint, &[&x.name], vec![]);
                 Val { name, layout }
             }
@@ -401,13 +361,26 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
             }
             Op::Add => {
                 let (x, y) = (input(0)?, input(1)?);
-                ensure!(
-                    x.layout == y.layout,
-                    "{hint}: Add of values in different layouts"
-                );
-                let layout = x.layout;
-                let name = b.node("Add", hint, &[&x.name, &y.name], vec![]);
-                Val { name, layout }
+                match (&x.layout, &y.layout) {
+                    (Layout::Folded(ox), Layout::Folded(oy)) if ox != oy => {
+                        // Two z orders meet: bring both to natural order.
+                        let s = &shapes[i]; // [1, C, Z, X, Y]
+                        let (c, z, xy) = (s[1], s[2], (s[3], s[4]));
+                        let xn = zfold::to_natural(&mut b, hint, &x.name, ox, z, c, xy)?;
+                        let yn = zfold::to_natural(&mut b, hint, &y.name, oy, z, c, xy)?;
+                        let name = b.node("Add", hint, &[&xn, &yn], vec![]);
+                        Val {
+                            name,
+                            layout: Layout::Folded(ZOrder::natural(z)),
+                        }
+                    }
+                    (lx, ly) => {
+                        ensure!(lx == ly, "{hint}: Add of values in different layouts");
+                        let layout = lx.clone();
+                        let name = b.node("Add", hint, &[&x.name, &y.name], vec![]);
+                        Val { name, layout }
+                    }
+                }
             }
             Op::ChannelsToHeight => {
                 let x = input(0)?;
@@ -434,7 +407,7 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
                         let name = b.node("Reshape", hint, &[&x.name, &shape], vec![]);
                         Val {
                             name,
-                            layout: Layout::Folded,
+                            layout: Layout::Folded(ZOrder::natural(s[2])),
                         }
                     }
                 }
@@ -472,7 +445,7 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
                 } else {
                     // Channels are axis 1 in both head layouts, so ONNX BatchNormalization applies as is.
                     let x = input(0)?;
-                    let layout = x.layout;
+                    let layout = x.layout.clone();
                     let ins: Vec<String> = ["weight", "bias", "running_mean", "running_var"]
                         .iter()
                         .map(|leaf| -> Result<String> {
@@ -540,10 +513,16 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
 /// IR terms). The arg-max runs on the head's own layout so `labels` never waits for the big transpose.
 fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Result<()> {
     let (k, z, xs, ys) = (s[1] as i64, s[2] as i64, s[3] as i64, s[4] as i64);
+    let logits = match &x.layout {
+        Layout::Folded(order) => {
+            zfold::to_natural(b, hint, &x.name, order, s[2], s[1], (s[3], s[4]))?
+        }
+        _ => x.name.clone(),
+    };
     let argmax = b.node(
         "ArgMax",
         hint,
-        &[&x.name],
+        &[&logits],
         vec![
             attr_int("axis", 1),
             attr_int("keepdims", 0),
@@ -556,46 +535,31 @@ fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Resul
         &[&argmax],
         vec![attr_int("to", DataType::UINT8 as i64)],
     );
+    let transpose = |b: &mut GraphBuilder, x: &str, perm: &[i64], out: &str| {
+        b.node_named(
+            "Transpose",
+            hint,
+            &[x],
+            vec![attr_ints("perm", perm)],
+            Some(out),
+        );
+    };
     match x.layout {
         Layout::Volume => {
             // [B, K, Z, X, Y] -> [B, K, X, Y, Z]; classes [B, Z, X, Y] -> [B, X, Y, Z].
-            b.node_named(
-                "Transpose",
-                hint,
-                &[&x.name],
-                vec![attr_ints("perm", &[0, 1, 3, 4, 2])],
-                Some(LOGITS),
-            );
-            b.node_named(
-                "Transpose",
-                hint,
-                &[&classes],
-                vec![attr_ints("perm", &[0, 2, 3, 1])],
-                Some(LABELS),
-            );
+            transpose(b, &logits, &[0, 1, 3, 4, 2], LOGITS);
+            transpose(b, &classes, &[0, 2, 3, 1], LABELS);
         }
-        Layout::Folded => {
+        Layout::Folded(_) => {
             // [B*Z, K, X, Y] = [B, Z, K, X, Y] -> [B, K, X, Y, Z]; classes [B*Z, X, Y] -> [B, X, Y, Z].
             let shape = b.i64_tensor(&format!("{hint}.shape"), &[-1, z, k, xs, ys]);
-            let l5 = b.node("Reshape", hint, &[&x.name, &shape], vec![]);
-            b.node_named(
-                "Transpose",
-                hint,
-                &[&l5],
-                vec![attr_ints("perm", &[0, 2, 3, 4, 1])],
-                Some(LOGITS),
-            );
+            let l5 = b.node("Reshape", hint, &[&logits, &shape], vec![]);
+            transpose(b, &l5, &[0, 2, 3, 4, 1], LOGITS);
             let shape = b.i64_tensor(&format!("{hint}.labels_shape"), &[-1, z, xs, ys]);
             let c4 = b.node("Reshape", hint, &[&classes, &shape], vec![]);
-            b.node_named(
-                "Transpose",
-                hint,
-                &[&c4],
-                vec![attr_ints("perm", &[0, 2, 3, 1])],
-                Some(LABELS),
-            );
+            transpose(b, &c4, &[0, 2, 3, 1], LABELS);
         }
-        other => bail!("{hint}: logits in layout {other:?}, expected a head volume"),
+        ref other => bail!("{hint}: logits in layout {other:?}, expected a head volume"),
     }
     Ok(())
 }
@@ -610,7 +574,7 @@ fn conv3d(
     sout: &[usize],
     opts: &LowerOptions,
 ) -> Result<Val> {
-    match (opts.conv3d, x.layout) {
+    match (opts.conv3d, &x.layout) {
         (Conv3dLowering::Native, Layout::Volume) => {
             let k = w.k;
             let wt = b.f32_tensor(
@@ -634,142 +598,33 @@ fn conv3d(
                 layout: Layout::Volume,
             })
         }
-        (Conv3dLowering::AsConv2d, Layout::Folded) => {
-            conv3d_as_conv2d(b, hint, x, w, sin, sout, opts.z_group)
+        (Conv3dLowering::AsConv2d, Layout::Folded(order)) => {
+            ensure!(
+                sout[2] == sin[2],
+                "{hint}: the as-conv2d lowering needs a Conv3d that keeps the height ({} -> {})",
+                sin[2],
+                sout[2]
+            );
+            let conv = FoldedConv {
+                cin: w.cin,
+                cout: w.cout,
+                k: w.k,
+                pad: w.pad,
+                dilation: w.dilation,
+                weight: &w.weight,
+                bias: &w.bias,
+                z: sin[2],
+                xy_in: (sin[3], sin[4]),
+                xy_out: (sout[3], sout[4]),
+            };
+            let (name, order) = zfold::conv3d(b, hint, &x.name, order, &conv, opts.z_group)?;
+            Ok(Val {
+                name,
+                layout: Layout::Folded(order),
+            })
         }
         (lowering, layout) => {
             bail!("{hint}: a Conv3d on a {layout:?} value under {lowering} lowering")
         }
-    }
-}
-
-/// A 3D convolution on `[B*Z, C, X, Y]` as one 2D convolution, exactly:
-/// `out[z] = sum_kz W[kz] *2D* in[z + kz*d - pad]`. For a group of `g` consecutive output slices
-/// `z = g*j + r`, the input slices it reads, `g*j + s` for `s` in S = {r + kz*d - pad}, are gathered
-/// (Pad along z, one strided Slice per s, Concat on channels) into `[B*Z/g, |S|*C, X, Y]`; a Conv2d with
-/// weight `[g*Cout, |S|*C, k, k]` (zero where a tap does not apply) then yields `[B*Z/g, g*Cout, X, Y]`,
-/// which is `[B*Z, Cout, X, Y]` in memory.
-fn conv3d_as_conv2d(
-    b: &mut GraphBuilder,
-    hint: &str,
-    x: &Val,
-    w: &Conv3dWeights,
-    sin: &[usize],
-    sout: &[usize],
-    z_group: Option<usize>,
-) -> Result<Val> {
-    let (c, z, xs, ys) = (w.cin, sin[2], sin[3], sin[4]);
-    ensure!(
-        sout[2] == z,
-        "{hint}: as-conv2d lowering needs a Conv3d that keeps the height ({z} -> {})",
-        sout[2]
-    );
-    let g = z_group.unwrap_or_else(|| auto_z_group(w, z));
-    ensure!(
-        g >= 1 && z % g == 0,
-        "{hint}: z group {g} does not divide the head height {z}"
-    );
-    let offsets = tap_offsets(w.k, w.pad, w.dilation);
-    let s = group_offsets(&offsets, g, z);
-    ensure!(!s.is_empty(), "{hint}: no kernel tap reaches the input");
-    let lo = (-s[0]).max(0);
-    let hi = (s[s.len() - 1] - (g as i64 - 1)).max(0);
-
-    let shape5 = b.i64_tensor(
-        &format!("{hint}.shape5"),
-        &[-1, z as i64, c as i64, xs as i64, ys as i64],
-    );
-    let x5 = b.node("Reshape", hint, &[&x.name, &shape5], vec![]);
-    let padded = if lo > 0 || hi > 0 {
-        let pads = b.i64_tensor(&format!("{hint}.zpads"), &[0, lo, 0, 0, 0, 0, hi, 0, 0, 0]);
-        b.node("Pad", hint, &[&x5, &pads], vec![])
-    } else {
-        x5
-    };
-    let axes = b.i64_tensor(&format!("{hint}.axes"), &[1]);
-    let steps = b.i64_tensor(&format!("{hint}.steps"), &[g as i64]);
-    let mut parts = Vec::with_capacity(s.len());
-    for &off in &s {
-        let start = b.i64_tensor(&format!("{hint}.start"), &[lo + off]);
-        let end = b.i64_tensor(&format!("{hint}.end"), &[lo + off + z as i64]);
-        parts.push(b.node(
-            "Slice",
-            hint,
-            &[&padded, &start, &end, &axes, &steps],
-            vec![],
-        ));
-    }
-    let gathered = if parts.len() == 1 {
-        parts.remove(0)
-    } else {
-        let names: Vec<&str> = parts.iter().map(String::as_str).collect();
-        b.node("Concat", hint, &names, vec![attr_int("axis", 2)])
-    };
-    let cin2 = s.len() * c;
-    let shape4 = b.i64_tensor(
-        &format!("{hint}.shape4"),
-        &[-1, cin2 as i64, xs as i64, ys as i64],
-    );
-    let x4 = b.node("Reshape", hint, &[&gathered, &shape4], vec![]);
-
-    let (k, cout) = (w.k, w.cout);
-    let mut w2 = vec![0f32; g * cout * cin2 * k * k];
-    for r in 0..g {
-        for (kz, &o) in offsets.iter().enumerate() {
-            let Some(si) = s.iter().position(|&v| v == r as i64 + o) else {
-                continue; // this tap only ever reads zero padding
-            };
-            for oc in 0..cout {
-                for ic in 0..c {
-                    for kx in 0..k {
-                        for ky in 0..k {
-                            let dst = (((r * cout + oc) * cin2 + si * c + ic) * k + kx) * k + ky;
-                            w2[dst] = w.at(oc, ic, kz, kx, ky) as f32;
-                        }
-                    }
-                }
-            }
-        }
-    }
-    let bias2: Vec<f32> = (0..g)
-        .flat_map(|_| w.bias.iter().map(|&v| v as f32))
-        .collect();
-    let wt = b.f32_tensor(&format!("{hint}.weight2d"), &[g * cout, cin2, k, k], &w2);
-    let bias = b.f32_tensor(&format!("{hint}.bias2d"), &[g * cout], &bias2);
-    let y = b.node(
-        "Conv",
-        hint,
-        &[&x4, &wt, &bias],
-        vec![
-            attr_ints("kernel_shape", &[k as i64; 2]),
-            attr_ints("pads", &[w.pad as i64; 4]),
-            attr_ints("dilations", &[w.dilation as i64; 2]),
-        ],
-    );
-    let (xo, yo) = (sout[3] as i64, sout[4] as i64);
-    let name = if g == 1 {
-        y
-    } else {
-        let shape = b.i64_tensor(&format!("{hint}.unfold"), &[-1, cout as i64, xo, yo]);
-        b.node("Reshape", hint, &[&y, &shape], vec![])
-    };
-    Ok(Val {
-        name,
-        layout: Layout::Folded,
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn group_offsets_cover_every_tap_once() {
-        let taps = tap_offsets(3, 2, 2);
-        assert_eq!(taps, vec![-2, 0, 2]);
-        assert_eq!(group_offsets(&taps, 1, 32), vec![-2, 0, 2]);
-        assert_eq!(group_offsets(&taps, 2, 32), vec![-2, -1, 0, 1, 2, 3]);
-        // A single slice never sees its dilated neighbours: only the centre tap survives.
-        assert_eq!(group_offsets(&tap_offsets(3, 3, 3), 1, 1), vec![0]);
     }
 }

@@ -134,8 +134,13 @@ impl GraphBuilder {
 
     /// A 1-D int64 initializer (shapes, pads, axes).
     pub fn i64_tensor(&mut self, hint: &str, data: &[i64]) -> String {
+        self.i64_tensor_shaped(hint, &[data.len()], data)
+    }
+
+    /// An int64 initializer of any shape (gather indices).
+    pub fn i64_tensor_shaped(&mut self, hint: &str, dims: &[usize], data: &[i64]) -> String {
         let raw = data.iter().flat_map(|v| v.to_le_bytes()).collect();
-        self.initializer(hint, &[data.len()], DataType::INT64, raw)
+        self.initializer(hint, dims, DataType::INT64, raw)
     }
 
     fn initializer(&mut self, hint: &str, dims: &[usize], dt: DataType, raw: Vec<u8>) -> String {
