@@ -32,7 +32,7 @@ pub struct PipelineArgs {
     /// LiDAR scans per simulated sequence (every 5th gets SSC labels, as in SemanticKITTI).
     #[arg(long, default_value_t = 100)]
     pub scans: usize,
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 8)]
     pub epochs: usize,
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
