@@ -5,11 +5,11 @@
 
 use super::file_len;
 use crate::fsutil::write_atomic_with;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use ndarray::{ArrayD, IxDyn};
 use npyz::WriterBuilder;
 use std::fs::File;
-use std::io::BufReader;
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
 
 /// Element types this project stores in `.npy` files.
@@ -38,6 +38,7 @@ impl NpyElem for f32 {
 /// Reads an array as a flat C-order `Vec` and its shape.
 pub fn read_npy_vec<T: NpyElem>(path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
     let len = file_len(path)?;
+    check_header(path, len)?;
     let f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let npy = npyz::NpyFile::new(BufReader::new(f))
         .with_context(|| format!("{}: not a valid .npy file", path.display()))?;
@@ -85,6 +86,111 @@ pub fn read_npy_vec<T: NpyElem>(path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
         )
     })?;
     Ok((data, shape))
+}
+
+/// Largest header we read. NumPy itself refuses headers above 10 000 bytes unless told otherwise.
+const MAX_HEADER_BYTES: u64 = 64 << 10;
+/// Deepest bracket nesting a header may have; ours need two (the dict and the shape tuple).
+const MAX_HEADER_NESTING: usize = 8;
+
+/// Validates the preamble and the declared shape before npyz parses the file. npyz allocates whatever
+/// header length the preamble declares (a 12-byte file can ask for 4 GiB), its parser backtracks for
+/// minutes on deeply nested brackets, and it multiplies the dimensions unchecked (a panic in debug builds,
+/// a wrapped count in release), so it must only ever see a header we have bounded.
+fn check_header(path: &Path, file_len: u64) -> Result<()> {
+    let not_npy = || {
+        format!(
+            "{}: not a .npy file (it should start with \\x93NUMPY and a version); save it with numpy.save",
+            path.display()
+        )
+    };
+    let mut f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut pre = Vec::with_capacity(12);
+    (&mut f)
+        .take(12)
+        .read_to_end(&mut pre)
+        .with_context(|| format!("reading {}", path.display()))?;
+    ensure!(pre.len() >= 10 && pre.starts_with(b"\x93NUMPY"), not_npy());
+    let (start, header_len) = match (pre[6], pre.len()) {
+        (1, _) => (10u64, u16::from_le_bytes([pre[8], pre[9]]) as u64),
+        (2 | 3, 12) => (
+            12,
+            u32::from_le_bytes([pre[8], pre[9], pre[10], pre[11]]) as u64,
+        ),
+        (v, _) => bail!(
+            "{}: .npy format version {v}.{} is not supported (expected 1.0, 2.0 or 3.0)",
+            path.display(),
+            pre[7]
+        ),
+    };
+    ensure!(
+        header_len <= MAX_HEADER_BYTES && start + header_len <= file_len,
+        "{}: the header declares {header_len} bytes but the file holds {file_len} (at most {MAX_HEADER_BYTES} \
+         are accepted); the file is truncated or not a .npy array",
+        path.display()
+    );
+    let mut raw = vec![0u8; header_len as usize];
+    f.seek(SeekFrom::Start(start))
+        .and_then(|_| f.read_exact(&mut raw))
+        .with_context(|| format!("reading the header of {}", path.display()))?;
+    let text = std::str::from_utf8(&raw)
+        .ok()
+        .with_context(|| format!("{}: the header is not text", path.display()))?;
+    let mut depth = 0usize;
+    for c in text.chars() {
+        match c {
+            '(' | '[' | '{' => depth += 1,
+            ')' | ']' | '}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+        ensure!(
+            depth <= MAX_HEADER_NESTING,
+            "{}: the header nests brackets deeper than {MAX_HEADER_NESTING}; not a plain numeric array",
+            path.display()
+        );
+    }
+    let shape = declared_shape(text).with_context(|| {
+        format!(
+            "{}: the header has no readable 'shape': (d0, d1, ...) entry of non-negative integers; it \
+             begins {:?}",
+            path.display(),
+            text.chars().take(120).collect::<String>()
+        )
+    })?;
+    // Zero-sized axes count as 1 here: npyz also multiplies the other axes (for strides).
+    let fits = shape
+        .iter()
+        .try_fold(1u64, |acc, &d| acc.checked_mul(d.max(1)))
+        .is_some_and(|n| n <= file_len);
+    ensure!(
+        fits,
+        "{}: the header declares shape {shape:?}, more elements than the file's {file_len} bytes can hold",
+        path.display()
+    );
+    Ok(())
+}
+
+/// The dimensions of the header's single `'shape': (...)` entry, if it is one.
+fn declared_shape(text: &str) -> Option<Vec<u64>> {
+    let mut keys = text
+        .match_indices("'shape'")
+        .chain(text.match_indices("\"shape\""));
+    let (at, key) = keys.next()?;
+    if keys.next().is_some() {
+        return None;
+    }
+    let rest = text[at + key.len()..].trim_start().strip_prefix(':')?;
+    let inner = rest.trim_start().strip_prefix('(')?;
+    let inner = &inner[..inner.find(')')?];
+    let mut dims = Vec::new();
+    let mut parts: Vec<&str> = inner.split(',').map(str::trim).collect();
+    if parts.last() == Some(&"") {
+        parts.pop();
+    }
+    for p in parts {
+        dims.push(p.parse::<u64>().ok()?);
+    }
+    Some(dims)
 }
 
 /// Reads an array as an `ndarray::ArrayD`.
