@@ -59,28 +59,63 @@ pub fn pool_labels(labels: &[u8], dims: GridDims, scale: Scale) -> Result<Vec<u8
         return Ok(labels.to_vec());
     }
     let mut out = vec![IGNORE_LABEL; coarse.len()];
-    let mut bad = false;
-    for cx in 0..coarse.x {
-        for cy in 0..coarse.y {
-            for cz in 0..coarse.z {
-                let mut counts = [0u32; NUM_CLASSES + 2];
-                for x in cx * s..(cx + 1) * s {
-                    for y in cy * s..(cy + 1) * s {
-                        let start = dims.index(x, y, cz * s);
-                        for &v in &labels[start..start + s] {
-                            counts[BUCKET[v as usize] as usize] += 1;
-                        }
-                    }
-                }
-                bad |= counts[BAD_BUCKET] != 0;
-                out[coarse.index(cx, cy, cz)] = block_label(&counts);
-            }
-        }
-    }
+    let bad = match s {
+        2 => pool_fixed::<2>(labels, dims, coarse, &mut out),
+        4 => pool_fixed::<4>(labels, dims, coarse, &mut out),
+        _ => pool_fixed::<8>(labels, dims, coarse, &mut out),
+    };
     if bad {
         check_values(labels)?;
     }
     Ok(out)
+}
+
+/// Pools with a compile-time block edge `S` (so the per-run loops unroll); returns whether any value was
+/// outside 0..19/255. Uniform blocks, most of a real grid, skip the histogram.
+fn pool_fixed<const S: usize>(
+    labels: &[u8],
+    dims: GridDims,
+    coarse: GridDims,
+    out: &mut [u8],
+) -> bool {
+    let mut bad = false;
+    let mut counts = [0u32; NUM_CLASSES + 2];
+    let x_stride = dims.y * dims.z;
+    for cx in 0..coarse.x {
+        for cy in 0..coarse.y {
+            for cz in 0..coarse.z {
+                let base = dims.index(cx * S, cy * S, cz * S);
+                let first = labels[base];
+                let mut uniform = true;
+                for dx in 0..S {
+                    for dy in 0..S {
+                        let start = base + dx * x_stride + dy * dims.z;
+                        for &v in &labels[start..start + S] {
+                            uniform &= v == first;
+                        }
+                    }
+                }
+                out[coarse.index(cx, cy, cz)] = if uniform {
+                    bad |= BUCKET[first as usize] as usize == BAD_BUCKET;
+                    first
+                } else {
+                    for dx in 0..S {
+                        for dy in 0..S {
+                            let start = base + dx * x_stride + dy * dims.z;
+                            for &v in &labels[start..start + S] {
+                                counts[BUCKET[v as usize] as usize] += 1;
+                            }
+                        }
+                    }
+                    bad |= counts[BAD_BUCKET] != 0;
+                    let l = block_label(&counts);
+                    counts = [0; NUM_CLASSES + 2];
+                    l
+                };
+            }
+        }
+    }
+    bad
 }
 
 fn check_values(labels: &[u8]) -> Result<()> {
@@ -103,14 +138,25 @@ pub fn pool_invalid(pooled: &[u8]) -> Vec<u8> {
     pooled.iter().map(|&l| (l == IGNORE_LABEL) as u8).collect()
 }
 
+/// One coarse scale of the ground truth, as LMSCNet's `.label_1_X` / `.invalid_1_X` pair.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Pooled {
+    pub scale: Scale,
+    pub labels: Vec<u8>,
+    pub invalid: Vec<u8>,
+}
+
 /// Coarse labels and invalid masks for 1:2, 1:4 and 1:8, in that order.
-pub fn pool_all(labels: &[u8], dims: GridDims) -> Result<Vec<(Scale, Vec<u8>, Vec<u8>)>> {
+pub fn pool_all(labels: &[u8], dims: GridDims) -> Result<Vec<Pooled>> {
     Scale::ALL[1..]
         .iter()
-        .map(|&s| {
-            let l = pool_labels(labels, dims, s)?;
-            let inv = pool_invalid(&l);
-            Ok((s, l, inv))
+        .map(|&scale| {
+            let l = pool_labels(labels, dims, scale)?;
+            Ok(Pooled {
+                scale,
+                invalid: pool_invalid(&l),
+                labels: l,
+            })
         })
         .collect()
 }
@@ -170,7 +216,12 @@ mod tests {
         let c4 = d.at(Scale::S1_4).unwrap();
         assert_eq!(p4[c4.index(1, 1, 0)], 255);
         assert_eq!(p4[c4.index(1, 0, 0)], 5);
-        assert_eq!(pool_all(&g, d).unwrap().len(), 3);
+        let all = pool_all(&g, d).unwrap();
+        assert_eq!(all.len(), 3);
+        assert_eq!(
+            (all[0].scale, &all[0].labels, &all[0].invalid),
+            (Scale::S1_2, &p2, &inv)
+        );
     }
 
     #[test]

@@ -12,6 +12,10 @@ use anyhow::{bail, Result};
 pub const MIN_RANGE: f32 = 2.5;
 /// Points farther than this are dropped.
 pub const MAX_RANGE: f32 = 70.0;
+/// `MIN_RANGE <= sqrt(r2) <= MAX_RANGE` with f32 rounding is exactly `MIN_RANGE2 <= r2 <= MAX_RANGE2`
+/// (checked in the tests), which spares a square root per point.
+const MIN_RANGE2: f32 = f32::from_bits(0x40c7_ffff);
+const MAX_RANGE2: f32 = f32::from_bits(0x4599_2001);
 /// Ego-car box, sensor frame, open bounds: points with `x` in (-2, 3) and `|y| < 2` are the car itself.
 pub const EGO_X: (f32, f32) = (-2.0, 3.0);
 /// Half-width of the ego-car box in y.
@@ -33,8 +37,8 @@ pub fn filter_reason(p: [f32; 3]) -> Option<DropReason> {
     if !(x.is_finite() && y.is_finite() && z.is_finite()) {
         return Some(DropReason::NonFinite);
     }
-    let r = (x * x + y * y + z * z).sqrt();
-    if !(MIN_RANGE..=MAX_RANGE).contains(&r) {
+    let r2 = x * x + y * y + z * z;
+    if !(MIN_RANGE2..=MAX_RANGE2).contains(&r2) {
         return Some(DropReason::Range);
     }
     if x > EGO_X.0 && x < EGO_X.1 && y.abs() < EGO_HALF_Y {
@@ -47,19 +51,22 @@ pub fn filter_reason(p: [f32; 3]) -> Option<DropReason> {
 /// The arithmetic is f32 like the reference, so points on voxel boundaries land where they did there.
 #[inline]
 pub fn point_to_voxel(p: [f32; 3], dims: GridDims) -> Option<usize> {
-    let axis = |v: f32, o: f32, n: usize| -> Option<usize> {
-        let f = ((v - o) / VOXEL_SIZE).floor();
-        // NaN fails both comparisons.
-        if f >= 0.0 && f < n as f32 {
-            Some(f as usize)
-        } else {
-            None
-        }
-    };
-    let i = axis(p[0], GRID_ORIGIN[0], dims.x)?;
-    let j = axis(p[1], GRID_ORIGIN[1], dims.y)?;
-    let k = axis(p[2], GRID_ORIGIN[2], dims.z)?;
+    let i = axis_index(p[0], GRID_ORIGIN[0], dims.x)?;
+    let j = axis_index(p[1], GRID_ORIGIN[1], dims.y)?;
+    let k = axis_index(p[2], GRID_ORIGIN[2], dims.z)?;
     Some(dims.index(i, j, k))
+}
+
+/// `floor((v - o) / h)` if it lies in `0..n`. For `t >= 0` truncation equals floor, and
+/// `0 <= floor(t) < n` iff `0 <= t < n`, so no (libm) floor call is needed; NaN fails both tests.
+#[inline(always)]
+fn axis_index(v: f32, o: f32, n: usize) -> Option<usize> {
+    let t = (v - o) / VOXEL_SIZE;
+    if t >= 0.0 && t < n as f32 {
+        Some(t as usize)
+    } else {
+        None
+    }
 }
 
 /// Majority label of one voxel's histogram: the most points wins, ties go to the smaller label id,
@@ -92,6 +99,8 @@ pub struct VoxelVote {
 #[derive(Clone, Debug, Default)]
 pub struct LabelVotes {
     keys: Vec<u64>,
+    /// OR of all keys: how many voxel and label bits are really used.
+    used: u64,
 }
 
 impl LabelVotes {
@@ -102,12 +111,15 @@ impl LabelVotes {
     pub fn with_capacity(n: usize) -> Self {
         LabelVotes {
             keys: Vec::with_capacity(n),
+            used: 0,
         }
     }
 
     #[inline]
     pub fn push(&mut self, voxel: usize, label: u16) {
-        self.keys.push(((voxel as u64) << 16) | label as u64);
+        let key = ((voxel as u64) << 16) | label as u64;
+        self.used |= key;
+        self.keys.push(key);
     }
 
     pub fn len(&self) -> usize {
@@ -119,80 +131,100 @@ impl LabelVotes {
     }
 
     /// Majority label of every voxel that got a vote, in ascending voxel order (ties to the smaller id).
-    pub fn majority(mut self) -> Vec<VoxelVote> {
-        radix_sort(&mut self.keys);
-        let mut out = Vec::new();
-        let mut it = self.keys.iter().peekable();
-        while let Some(&first) = it.next() {
-            let voxel = first >> 16;
-            let (mut label, mut run) = ((first & 0xFFFF) as u16, 1u32);
-            let (mut best, mut best_n, mut total) = (label, 0u32, 1u32);
-            loop {
-                let next = it.peek().map(|&&k| k);
-                match next {
-                    Some(k) if k == ((voxel << 16) | label as u64) => {
-                        run += 1;
-                        total += 1;
-                        it.next();
-                    }
-                    _ => {
-                        // Labels ascend within a voxel, so a strict `>` keeps the smaller id on ties.
-                        if run > best_n {
-                            best = label;
-                            best_n = run;
-                        }
-                        match next {
-                            Some(k) if k >> 16 == voxel => {
-                                label = (k & 0xFFFF) as u16;
-                                run = 1;
-                                total += 1;
-                                it.next();
-                            }
-                            _ => break,
-                        }
-                    }
-                }
-            }
-            out.push(VoxelVote {
-                voxel: voxel as usize,
-                label: best,
-                points: total,
-            });
+    pub fn majority(self) -> Vec<VoxelVote> {
+        let bits = |v: u64| 64 - v.leading_zeros();
+        let label_bits = bits(self.used & 0xFFFF);
+        let voxel_bits = bits(self.used >> 16);
+        if label_bits + voxel_bits <= 32 {
+            // Real scans: 21 voxel bits + 9 label bits (ids < 512) fit a u32, which halves the memory the
+            // sort moves.
+            let mut keys: Vec<u32> = self
+                .keys
+                .iter()
+                .map(|&k| (((k >> 16) << label_bits) | (k & 0xFFFF)) as u32)
+                .collect();
+            radix_sort(&mut keys);
+            resolve_runs(&keys, label_bits, |l| l as u16)
+        } else {
+            let mut keys = self.keys;
+            radix_sort(&mut keys);
+            resolve_runs(&keys, 16, |l| l as u16)
         }
-        out
     }
 }
 
-/// LSD radix sort on the bits actually used (11-bit digits); ~5x faster than a comparison sort here.
-fn radix_sort(keys: &mut Vec<u64>) {
+/// Walks sorted `voxel << label_bits | label` keys and picks each voxel's most frequent label; labels
+/// ascend within a voxel, so a strict `>` keeps the smaller id on ties.
+fn resolve_runs<K: Copy + Into<u64>>(
+    keys: &[K],
+    label_bits: u32,
+    decode: impl Fn(u64) -> u16,
+) -> Vec<VoxelVote> {
+    let mask = (1u64 << label_bits) - 1;
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < keys.len() {
+        let voxel = keys[i].into() >> label_bits;
+        let (mut best, mut best_n, mut total) = (0u64, 0u32, 0u32);
+        while i < keys.len() && keys[i].into() >> label_bits == voxel {
+            let key = keys[i].into();
+            let mut run = 0u32;
+            while i < keys.len() && keys[i].into() == key {
+                run += 1;
+                i += 1;
+            }
+            if run > best_n {
+                best = key & mask;
+                best_n = run;
+            }
+            total += run;
+        }
+        out.push(VoxelVote {
+            voxel: voxel as usize,
+            label: decode(best),
+            points: total,
+        });
+    }
+    out
+}
+
+/// LSD radix sort on the bits actually used (11-bit digits, all histograms from one read pass, passes
+/// where every key shares the digit skipped); several times faster than a comparison sort for the ~60k
+/// keys of a scan.
+fn radix_sort<K: Copy + Default + Ord + Into<u64>>(keys: &mut Vec<K>) {
     const BITS: u32 = 11;
     const BUCKETS: usize = 1 << BITS;
-    let max = keys.iter().copied().fold(0u64, |a, k| a | k);
-    let used = 64 - max.leading_zeros();
     if keys.len() < 256 {
         keys.sort_unstable();
         return;
     }
-    let mut tmp = vec![0u64; keys.len()];
-    let mut shift = 0;
-    while shift < used {
-        let mut counts = [0usize; BUCKETS];
-        for &k in keys.iter() {
-            counts[((k >> shift) as usize) & (BUCKETS - 1)] += 1;
+    let used = 64 - keys.iter().fold(0u64, |a, &k| a | k.into()).leading_zeros();
+    let digits = used.div_ceil(BITS) as usize;
+    let mut hist = vec![0u32; digits * BUCKETS];
+    for &k in keys.iter() {
+        let k = k.into();
+        for (d, h) in hist.chunks_exact_mut(BUCKETS).enumerate() {
+            h[((k >> (d as u32 * BITS)) as usize) & (BUCKETS - 1)] += 1;
         }
-        let mut sum = 0;
-        for c in counts.iter_mut() {
+    }
+    let mut tmp = vec![K::default(); keys.len()];
+    for (d, h) in hist.chunks_exact_mut(BUCKETS).enumerate() {
+        if h.iter().any(|&c| c as usize == keys.len()) {
+            continue;
+        }
+        let mut sum = 0u32;
+        for c in h.iter_mut() {
             let n = *c;
             *c = sum;
             sum += n;
         }
+        let shift = d as u32 * BITS;
         for &k in keys.iter() {
-            let d = ((k >> shift) as usize) & (BUCKETS - 1);
-            tmp[counts[d]] = k;
-            counts[d] += 1;
+            let b = ((k.into() >> shift) as usize) & (BUCKETS - 1);
+            tmp[h[b] as usize] = k;
+            h[b] += 1;
         }
         std::mem::swap(keys, &mut tmp);
-        shift += BITS;
     }
 }
 
@@ -236,43 +268,158 @@ pub fn voxelize(points: &[[f32; 4]], labels: Option<&[u32]>, dims: GridDims) -> 
         ..Default::default()
     };
     let mut grid = vec![0u8; dims.len()];
-    let mut votes = labels.map(|_| LabelVotes::with_capacity(points.len() / 2));
-    for (n, p) in points.iter().enumerate() {
-        let xyz = [p[0], p[1], p[2]];
-        let reason = filter_reason(xyz);
-        let voxel = match reason {
-            None => point_to_voxel(xyz, dims),
-            Some(_) => None,
-        };
-        let Some(v) = voxel else {
-            match reason.unwrap_or(DropReason::OutsideGrid) {
-                DropReason::NonFinite => stats.dropped_non_finite += 1,
-                DropReason::Range => stats.dropped_range += 1,
-                DropReason::EgoCar => stats.dropped_ego_car += 1,
-                DropReason::OutsideGrid => stats.dropped_outside_grid += 1,
-            }
-            continue;
-        };
-        stats.kept += 1;
-        match (&mut votes, labels) {
-            (Some(votes), Some(l)) => votes.push(v, semantic(l[n])),
-            _ => grid[v] = 1,
+    match labels {
+        None => {
+            let mut occupied = 0;
+            for_each_kept(points, dims, &mut stats, |_, v| {
+                occupied += (grid[v] == 0) as usize;
+                grid[v] = 1;
+            });
+            stats.occupied = occupied;
         }
-    }
-    match votes {
-        Some(votes) => {
-            for vote in votes.majority() {
-                if vote.label != 0 {
-                    grid[vote.voxel] = 1;
-                    stats.occupied += 1;
-                } else {
-                    stats.majority_unlabeled += 1;
+        Some(labels) => {
+            // Most voxels hold points of a single label, so the grid bytes first track "one label so
+            // far" per voxel and only the points of mixed voxels go through the sorting vote.
+            let mut kept = Vec::with_capacity(points.len());
+            let mut codes = LabelCodes::new();
+            let mut out_of_codes = false;
+            for_each_kept(points, dims, &mut stats, |n, v| {
+                let l = semantic(labels[n]);
+                kept.push((v, l));
+                match codes.code(l) {
+                    Some(c) => {
+                        let st = grid[v];
+                        grid[v] = if st == 0 || st == c { c } else { MIXED };
+                    }
+                    None => out_of_codes = true,
                 }
-            }
+            });
+            resolve_labelled(&kept, &codes, out_of_codes, &mut grid, &mut stats);
         }
-        None => stats.occupied = grid.iter().filter(|&&g| g != 0).count(),
     }
     Ok(Voxelized { dims, grid, stats })
+}
+
+/// Applies the input filters and the grid bounds, counting drops, and calls `f(point index, voxel)` for
+/// every point that lands in the grid.
+#[inline(always)]
+fn for_each_kept(
+    points: &[[f32; 4]],
+    dims: GridDims,
+    stats: &mut VoxelizeStats,
+    mut f: impl FnMut(usize, usize),
+) {
+    for (n, p) in points.iter().enumerate() {
+        let xyz = [p[0], p[1], p[2]];
+        match filter_reason(xyz) {
+            None => match point_to_voxel(xyz, dims) {
+                Some(v) => {
+                    stats.kept += 1;
+                    f(n, v);
+                }
+                None => stats.dropped_outside_grid += 1,
+            },
+            Some(DropReason::NonFinite) => stats.dropped_non_finite += 1,
+            Some(DropReason::Range) => stats.dropped_range += 1,
+            Some(DropReason::EgoCar) => stats.dropped_ego_car += 1,
+            Some(DropReason::OutsideGrid) => stats.dropped_outside_grid += 1,
+        }
+    }
+}
+
+/// Grid byte states while resolving labelled votes: 0 untouched, `FIRST_CODE..MIXED` "every point so far
+/// has this label code", `MIXED` "several labels". Final values are 0/1, below every code.
+const FIRST_CODE: u8 = 2;
+const MIXED: u8 = 255;
+
+/// Small dense codes for the raw labels of one scan (a scan holds a few dozen distinct ids).
+struct LabelCodes {
+    direct: [u8; 512],
+    wide: Vec<(u16, u8)>,
+    labels: Vec<u16>,
+}
+
+impl LabelCodes {
+    fn new() -> Self {
+        LabelCodes {
+            direct: [0; 512],
+            wide: Vec::new(),
+            labels: Vec::new(),
+        }
+    }
+
+    /// The code of `label`, assigning one on first sight; `None` once codes run out.
+    #[inline]
+    fn code(&mut self, label: u16) -> Option<u8> {
+        let slot = match self.direct.get(label as usize) {
+            Some(&c) if c != 0 => return Some(c),
+            Some(_) => None,
+            None => match self.wide.iter().find(|(l, _)| *l == label) {
+                Some(&(_, c)) => return Some(c),
+                None => Some(()),
+            },
+        };
+        let code = FIRST_CODE as usize + self.labels.len();
+        if code >= MIXED as usize {
+            return None;
+        }
+        let code = code as u8;
+        self.labels.push(label);
+        match slot {
+            None => self.direct[label as usize] = code,
+            Some(()) => self.wide.push((label, code)),
+        }
+        Some(code)
+    }
+
+    fn label(&self, code: u8) -> u16 {
+        code.checked_sub(FIRST_CODE)
+            .and_then(|i| self.labels.get(i as usize))
+            .copied()
+            .unwrap_or(0)
+    }
+}
+
+/// Turns the per-voxel states left by the first pass into "majority label non-zero": mixed voxels are
+/// voted on, single-label voxels read their label's code. Without codes (more than 253 labels in a scan)
+/// every point votes.
+fn resolve_labelled(
+    kept: &[(usize, u16)],
+    codes: &LabelCodes,
+    out_of_codes: bool,
+    grid: &mut [u8],
+    stats: &mut VoxelizeStats,
+) {
+    let mut votes = LabelVotes::new();
+    for &(v, l) in kept {
+        if out_of_codes || grid[v] == MIXED {
+            votes.push(v, l);
+        }
+    }
+    if out_of_codes {
+        for &(v, _) in kept {
+            grid[v] = 0;
+        }
+    }
+    for vote in votes.majority() {
+        let occupied = vote.label != 0;
+        grid[vote.voxel] = occupied as u8;
+        stats.occupied += occupied as usize;
+        stats.majority_unlabeled += !occupied as usize;
+    }
+    if out_of_codes {
+        return;
+    }
+    for &(v, _) in kept {
+        let st = grid[v];
+        // Every MIXED voxel was voted on above, so only codes remain.
+        if (FIRST_CODE..MIXED).contains(&st) {
+            let occupied = codes.label(st) != 0;
+            grid[v] = occupied as u8;
+            stats.occupied += occupied as usize;
+            stats.majority_unlabeled += !occupied as usize;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -298,6 +445,27 @@ mod tests {
             filter_reason([5.0, f32::INFINITY, 0.0]),
             Some(DropReason::NonFinite)
         );
+    }
+
+    #[test]
+    fn squared_range_bounds_equal_sqrt_test() {
+        let in_range = |r2: f32| (MIN_RANGE..=MAX_RANGE).contains(&r2.sqrt());
+        for bound in [MIN_RANGE2, MAX_RANGE2] {
+            let mut v = bound;
+            for _ in 0..64 {
+                v = v.next_down();
+            }
+            for _ in 0..128 {
+                assert_eq!(
+                    (MIN_RANGE2..=MAX_RANGE2).contains(&v),
+                    in_range(v),
+                    "r2 = {v:e}"
+                );
+                v = v.next_up();
+            }
+        }
+        assert!(in_range(MIN_RANGE2) && !in_range(MIN_RANGE2.next_down()));
+        assert!(in_range(MAX_RANGE2) && !in_range(MAX_RANGE2.next_up()));
     }
 
     #[test]
@@ -357,6 +525,86 @@ mod tests {
                 },
             ]
         );
+    }
+
+    /// `LabelVotes` against a brute-force histogram per voxel, on both the compact (<= 256 labels) and the
+    /// wide (> 256 labels) path.
+    #[test]
+    fn votes_match_brute_force() {
+        // (labels, voxel spacing): the second needs more than 32 key bits, exercising the u64 path.
+        for (n_labels, spacing) in [(5u64, 677usize), (300, 677_000_000)] {
+            let mut s = 1u64 + n_labels;
+            let mut next = move || {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                s >> 33
+            };
+            let mut votes = LabelVotes::new();
+            let mut hist =
+                std::collections::BTreeMap::<usize, std::collections::BTreeMap<u16, u32>>::new();
+            for _ in 0..20_000 {
+                let voxel = (next() % 3000) as usize * spacing;
+                let label = (next() % n_labels) as u16 * 3;
+                votes.push(voxel, label);
+                *hist.entry(voxel).or_default().entry(label).or_default() += 1;
+            }
+            let got = votes.majority();
+            assert_eq!(got.len(), hist.len());
+            for (g, (voxel, h)) in got.iter().zip(&hist) {
+                assert_eq!(g.voxel, *voxel);
+                assert_eq!(
+                    Some(g.label),
+                    majority_label(h.iter().map(|(&l, &c)| (l, c)))
+                );
+                assert_eq!(g.points, h.values().sum::<u32>());
+            }
+        }
+    }
+
+    /// The single-label shortcut (few labels) and the all-points vote (more labels than codes) agree with
+    /// a plain vote over every kept point.
+    #[test]
+    fn labelled_fast_path_matches_plain_vote() {
+        let d = GridDims::new(16, 16, 8);
+        for n_labels in [3u32, 400] {
+            let mut s = 5u64 + n_labels as u64;
+            let mut next = move |m: u32| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 33) % m as u64) as u32
+            };
+            let pts: Vec<[f32; 4]> = (0..4000)
+                .map(|_| {
+                    let x = next(340) as f32 * 0.01;
+                    let y = -25.6 + next(340) as f32 * 0.01;
+                    [x, y, -2.0 + next(170) as f32 * 0.01, 0.0]
+                })
+                .collect();
+            let labels: Vec<u32> = (0..pts.len()).map(|_| next(n_labels)).collect();
+            let got = voxelize(&pts, Some(&labels), d).unwrap();
+            let mut votes = LabelVotes::new();
+            for (p, &l) in pts.iter().zip(&labels) {
+                let xyz = [p[0], p[1], p[2]];
+                if let (None, Some(v)) = (filter_reason(xyz), point_to_voxel(xyz, d)) {
+                    votes.push(v, l as u16);
+                }
+            }
+            let mut want = vec![0u8; d.len()];
+            let (mut occ, mut unl) = (0, 0);
+            for vote in votes.majority() {
+                want[vote.voxel] = (vote.label != 0) as u8;
+                occ += (vote.label != 0) as usize;
+                unl += (vote.label == 0) as usize;
+            }
+            assert_eq!(got.grid, want, "{n_labels} labels");
+            assert_eq!(
+                (got.stats.occupied, got.stats.majority_unlabeled),
+                (occ, unl)
+            );
+            assert!(occ > 100 && unl > 0, "{occ} {unl}");
+        }
     }
 
     #[test]
