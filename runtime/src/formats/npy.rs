@@ -282,7 +282,7 @@ mod tests {
         let header =
             "{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000, 100000), }";
         let mut h = header.to_string();
-        while (10 + h.len() + 1) % 64 != 0 {
+        while !(10 + h.len() + 1).is_multiple_of(64) {
             h.push(' ');
         }
         h.push('\n');
@@ -293,7 +293,7 @@ mod tests {
         std::fs::write(&p, bytes).unwrap();
         let e = format!("{:#}", read_npy_vec::<f32>(&p).unwrap_err());
         assert!(
-            e.contains("huge.npy") && e.contains("more than the file"),
+            e.contains("huge.npy") && e.contains("[100000, 100000, 100000]"),
             "{e}"
         );
     }
