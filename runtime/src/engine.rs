@@ -34,6 +34,10 @@ pub const GRAPH_FORMAT: &str = "1";
 
 /// A manifest far larger than this is not ours; refuse it before reading it into memory.
 const MAX_MANIFEST_BYTES: u64 = 1 << 20;
+/// Largest input grid a graph may declare (64 times SemanticKITTI's). Callers allocate grids of the size
+/// the metadata states, and a graph with symbolic axes cannot be checked against its shapes, so the
+/// metadata alone must not be able to ask for gigabytes.
+const MAX_GRID_VOXELS: usize = 1 << 27;
 
 /// ONNX Runtime graph optimization level (ORT's own names in parentheses).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
@@ -542,6 +546,16 @@ impl Engine {
                 "{}: manifest grid_dims {mg} but the graphs expect {grid}; re-export the models",
                 path.display()
             );
+            for g in &graphs {
+                ensure!(
+                    g.info.num_classes == m.num_classes,
+                    "{}: manifest num_classes {} but {} has {}; re-export the models",
+                    path.display(),
+                    m.num_classes,
+                    g.info.file_name(),
+                    g.info.num_classes
+                );
+            }
         }
         offered.sort();
         offered.dedup();
@@ -946,7 +960,19 @@ fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
     let grid_s = get("lmsc.grid_dims")?;
     let grid: GridDims = grid_s
         .parse()
-        .map_err(|_| bad("lmsc.grid_dims", &grid_s, "like 256x256x32"))?;
+        .ok()
+        .filter(|g: &GridDims| {
+            g.x.checked_mul(g.y)
+                .and_then(|xy| xy.checked_mul(g.z))
+                .is_some_and(|n| (1..=MAX_GRID_VOXELS).contains(&n))
+        })
+        .ok_or_else(|| {
+            bad(
+                "lmsc.grid_dims",
+                &grid_s,
+                &format!("like 256x256x32, at most {MAX_GRID_VOXELS} voxels"),
+            )
+        })?;
     let output_s = get("lmsc.output_dims")?;
     let output: GridDims = output_s
         .parse()
@@ -966,7 +992,15 @@ fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
         .ok_or_else(|| bad("lmsc.voxel_size", &vs, "a positive number of metres"))?;
     let origin_s = get("lmsc.grid_origin")?;
     let grid_origin: [f32; 3] = serde_json::from_str(&origin_s)
-        .map_err(|_| bad("lmsc.grid_origin", &origin_s, "a JSON array of 3 numbers"))?;
+        .ok()
+        .filter(|o: &[f32; 3]| o.iter().all(|v| v.is_finite()))
+        .ok_or_else(|| {
+            bad(
+                "lmsc.grid_origin",
+                &origin_s,
+                "a JSON array of 3 finite numbers",
+            )
+        })?;
     let nc_s = get("lmsc.num_classes")?;
     let num_classes: usize = nc_s
         .parse()
