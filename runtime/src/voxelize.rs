@@ -280,21 +280,32 @@ pub fn voxelize(points: &[[f32; 4]], labels: Option<&[u32]>, dims: GridDims) -> 
         Some(labels) => {
             // Most voxels hold points of a single label, so the grid bytes first track "one label so
             // far" per voxel and only the points of mixed voxels go through the sorting vote.
-            let mut kept = Vec::with_capacity(points.len());
+            if u32::try_from(dims.len()).is_err() {
+                bail!("grid {dims} has more than 2^32 voxels; labelled voxelization needs fewer");
+            }
+            let mut kept: Vec<(u32, u16)> = Vec::with_capacity(points.len());
+            let mut touched: Vec<u32> = Vec::with_capacity(points.len() / 4);
             let mut codes = LabelCodes::new();
             let mut out_of_codes = false;
             for_each_kept(points, dims, &mut stats, |n, v| {
                 let l = semantic(labels[n]);
-                kept.push((v, l));
+                kept.push((v as u32, l));
                 match codes.code(l) {
                     Some(c) => {
                         let st = grid[v];
+                        if st == 0 {
+                            touched.push(v as u32);
+                        }
                         grid[v] = if st == 0 || st == c { c } else { MIXED };
                     }
                     None => out_of_codes = true,
                 }
             });
-            resolve_labelled(&kept, &codes, out_of_codes, &mut grid, &mut stats);
+            let lists = Kept {
+                kept: &kept,
+                touched: &touched,
+            };
+            resolve_labelled(lists, &codes, out_of_codes, &mut grid, &mut stats);
         }
     }
     Ok(Voxelized { dims, grid, stats })
@@ -380,25 +391,31 @@ impl LabelCodes {
     }
 }
 
+/// What the first labelled pass collected: every kept `(voxel, raw label)` and each voxel it touched once.
+struct Kept<'a> {
+    kept: &'a [(u32, u16)],
+    touched: &'a [u32],
+}
+
 /// Turns the per-voxel states left by the first pass into "majority label non-zero": mixed voxels are
 /// voted on, single-label voxels read their label's code. Without codes (more than 253 labels in a scan)
 /// every point votes.
 fn resolve_labelled(
-    kept: &[(usize, u16)],
+    lists: Kept<'_>,
     codes: &LabelCodes,
     out_of_codes: bool,
     grid: &mut [u8],
     stats: &mut VoxelizeStats,
 ) {
     let mut votes = LabelVotes::new();
-    for &(v, l) in kept {
-        if out_of_codes || grid[v] == MIXED {
-            votes.push(v, l);
+    for &(v, l) in lists.kept {
+        if out_of_codes || grid[v as usize] == MIXED {
+            votes.push(v as usize, l);
         }
     }
     if out_of_codes {
-        for &(v, _) in kept {
-            grid[v] = 0;
+        for &(v, _) in lists.kept {
+            grid[v as usize] = 0;
         }
     }
     for vote in votes.majority() {
@@ -410,12 +427,12 @@ fn resolve_labelled(
     if out_of_codes {
         return;
     }
-    for &(v, _) in kept {
-        let st = grid[v];
+    for &v in lists.touched {
+        let st = grid[v as usize];
         // Every MIXED voxel was voted on above, so only codes remain.
         if (FIRST_CODE..MIXED).contains(&st) {
             let occupied = codes.label(st) != 0;
-            grid[v] = occupied as u8;
+            grid[v as usize] = occupied as u8;
             stats.occupied += occupied as usize;
             stats.majority_unlabeled += !occupied as usize;
         }
