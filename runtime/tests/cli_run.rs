@@ -1,5 +1,8 @@
 //! End-to-end tests of the `lmsc-runtime` run mode on the tiny contract graphs (16x16x8 grid).
 
+mod common;
+
+use common::{contract, packed_grid, walk};
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -9,10 +12,6 @@ const GRID_LEN: usize = 16 * 16 * 8;
 const RAW_IDS: [u16; 20] = [
     0, 10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72, 80, 81,
 ];
-
-fn contract() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract")
-}
 
 fn lmsc(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
@@ -48,25 +47,6 @@ fn assert_clean_failure(o: &Output, needle: &str) {
         lines[0].starts_with("error: ") && lines[0].contains(needle),
         "{err}"
     );
-}
-
-/// Deterministic packed 16x16x8 occupancy (256 bytes), roughly 10% occupied.
-fn packed_grid(seed: u32) -> Vec<u8> {
-    let mut x = seed.wrapping_mul(2_654_435_761) | 1;
-    (0..GRID_LEN / 8)
-        .map(|_| {
-            let mut b = 0u8;
-            for bit in 0..8 {
-                x ^= x << 13;
-                x ^= x >> 17;
-                x ^= x << 5;
-                if x.is_multiple_of(10) {
-                    b |= 1 << bit;
-                }
-            }
-            b
-        })
-        .collect()
 }
 
 /// ROOT/sequences/{00,01}/voxels/{000000,000005}.bin
@@ -150,19 +130,6 @@ fn directory_run_writes_whole_outputs_with_valid_raw_ids() {
             e.display()
         );
     }
-}
-
-fn walk(dir: &Path) -> Vec<PathBuf> {
-    let mut v = Vec::new();
-    for e in fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.is_dir() {
-            v.extend(walk(&p));
-        } else {
-            v.push(p);
-        }
-    }
-    v
 }
 
 #[test]

@@ -1,4 +1,5 @@
-//! Shared helpers for the runtime's integration tests and benches: the gzip-compressed SemanticKITTI fixture.
+//! Shared helpers for the runtime's integration tests and benches: the gzip-compressed SemanticKITTI fixture,
+//! the contract graphs and synthetic grids for them.
 #![allow(dead_code)]
 
 use std::io::Read;
@@ -24,4 +25,45 @@ pub fn fixture_file(dir: &Path, name: &str) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, fixture_bytes(name)).unwrap();
     path
+}
+
+/// The tiny contract graphs written by `fixtures/make_contract_graph.py` (16x16x8 grid, every scale).
+pub fn contract() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract")
+}
+
+/// Voxels of the contract graphs' input grid.
+pub const CONTRACT_GRID_LEN: usize = 16 * 16 * 8;
+
+/// Deterministic packed 16x16x8 occupancy (256 bytes), roughly 10% occupied.
+pub fn packed_grid(seed: u32) -> Vec<u8> {
+    let mut x = seed.wrapping_mul(2_654_435_761) | 1;
+    (0..CONTRACT_GRID_LEN / 8)
+        .map(|_| {
+            let mut b = 0u8;
+            for bit in 0..8 {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                if x.is_multiple_of(10) {
+                    b |= 1 << bit;
+                }
+            }
+            b
+        })
+        .collect()
+}
+
+/// Every file below `dir`, recursively.
+pub fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            v.extend(walk(&p));
+        } else {
+            v.push(p);
+        }
+    }
+    v
 }
