@@ -12,7 +12,7 @@
 //!   kernels exist only for 2D convolutions, while a Conv3d runs as vol2col + SGEMM (see [`super::zfold`]).
 
 use super::proto::{attr_float, attr_int, attr_ints, value_info, Dim, GraphBuilder};
-use super::zfold::{self, FoldedConv, ZOrder};
+use super::zfold::{self, Folded, FoldedConv, PadCache, ZOrder};
 use crate::model::graph::{Graph, Node, Op, ValueId, BN_EPS};
 use crate::model::Net;
 use anyhow::{bail, ensure, Context, Result};
@@ -84,13 +84,38 @@ enum Layout {
     Bev,
     /// `[B, C, Z, X, Y]`.
     Volume,
-    /// `[B*L, C, X, Y]`, i.e. `[B, L, C, X, Y]` in memory, with the heights in slot order.
-    Folded(ZOrder),
+    /// `[B*L/group, group*C, X, Y]`, i.e. `[B, L, C, X, Y]` in memory, heights in slot `order`.
+    Folded { order: ZOrder, group: usize },
 }
 
 struct Val {
     name: String,
     layout: Layout,
+}
+
+impl Val {
+    fn folded(&self) -> Option<Folded> {
+        match &self.layout {
+            Layout::Folded { order, group } => Some(Folded {
+                name: self.name.clone(),
+                order: order.clone(),
+                group: *group,
+            }),
+            _ => None,
+        }
+    }
+}
+
+impl From<Folded> for Val {
+    fn from(f: Folded) -> Val {
+        Val {
+            name: f.name,
+            layout: Layout::Folded {
+                order: f.order,
+                group: f.group,
+            },
+        }
+    }
 }
 
 /// Parameter access with the shape the IR promises checked, as f64 for exact folding.
@@ -205,7 +230,17 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
             })
     };
 
+    // Convolutions feeding an Add produce natural z order, so sums of them need no re-ordering.
+    let feeds_add = |j: ValueId| {
+        graph
+            .nodes
+            .iter()
+            .enumerate()
+            .any(|(i, node)| need[i] && matches!(node.op, Op::Add) && node.inputs.contains(&j))
+    };
+
     let mut b = GraphBuilder::default();
+    let mut pads = PadCache::default();
     let mut values: Vec<Option<Val>> = (0..n).map(|_| None).collect();
     for (i, node) in graph.nodes.iter().enumerate() {
         if !need[i] || (matches!(node.op, Op::Conv3d { .. }) && folds_into_bn(i)) {
@@ -361,20 +396,27 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
             }
             Op::Add => {
                 let (x, y) = (input(0)?, input(1)?);
-                match (&x.layout, &y.layout) {
-                    (Layout::Folded(ox), Layout::Folded(oy)) if ox != oy => {
-                        // Two z orders meet: bring both to natural order.
+                match (x.folded(), y.folded()) {
+                    (Some(fx), Some(fy)) if fx.order != fy.order || fx.group != fy.group => {
+                        // Bring both to one z order and grouping: natural order when the orders differ.
                         let s = &shapes[i]; // [1, C, Z, X, Y]
                         let (c, z, xy) = (s[1], s[2], (s[3], s[4]));
-                        let xn = zfold::to_natural(&mut b, hint, &x.name, ox, z, c, xy)?;
-                        let yn = zfold::to_natural(&mut b, hint, &y.name, oy, z, c, xy)?;
-                        let name = b.node("Add", hint, &[&xn, &yn], vec![]);
-                        Val {
-                            name,
-                            layout: Layout::Folded(ZOrder::natural(z)),
-                        }
+                        let (fx, fy) = if fx.order != fy.order {
+                            (
+                                zfold::to_natural(&mut b, hint, &fx, z, c, xy)?,
+                                zfold::to_natural(&mut b, hint, &fy, z, c, xy)?,
+                            )
+                        } else {
+                            (
+                                zfold::regroup(&mut b, hint, &fx, 1, c, xy),
+                                zfold::regroup(&mut b, hint, &fy, 1, c, xy),
+                            )
+                        };
+                        let name = b.node("Add", hint, &[&fx.name, &fy.name], vec![]);
+                        Val::from(Folded { name, ..fx })
                     }
-                    (lx, ly) => {
+                    _ => {
+                        let (lx, ly) = (&x.layout, &y.layout);
                         ensure!(lx == ly, "{hint}: Add of values in different layouts");
                         let layout = lx.clone();
                         let name = b.node("Add", hint, &[&x.name, &y.name], vec![]);
@@ -407,20 +449,25 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
                         let name = b.node("Reshape", hint, &[&x.name, &shape], vec![]);
                         Val {
                             name,
-                            layout: Layout::Folded(ZOrder::natural(s[2])),
+                            layout: Layout::Folded {
+                                order: ZOrder::natural(s[2]),
+                                group: 1,
+                            },
                         }
                     }
                 }
             }
             Op::Conv3d { .. } => {
                 let w = Conv3dWeights::read(net, node)?;
+                let shapes_io = (&shapes[node.inputs[0]][..], &shapes[i][..]);
                 conv3d(
                     &mut b,
+                    &mut pads,
                     hint,
                     input(0)?,
                     &w,
-                    &shapes[node.inputs[0]],
-                    &shapes[i],
+                    shapes_io,
+                    feeds_add(i),
                     opts,
                 )?
             }
@@ -433,14 +480,10 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
                     let x = values[conv.inputs[0]]
                         .as_ref()
                         .with_context(|| format!("{}: input not lowered", conv.name))?;
+                    let shapes_io = (&shapes[conv.inputs[0]][..], &shapes[j][..]);
+                    let natural = feeds_add(i);
                     conv3d(
-                        &mut b,
-                        &conv.name,
-                        x,
-                        &w,
-                        &shapes[conv.inputs[0]],
-                        &shapes[j],
-                        opts,
+                        &mut b, &mut pads, &conv.name, x, &w, shapes_io, natural, opts,
                     )?
                 } else {
                     // Channels are axis 1 in both head layouts, so ONNX BatchNormalization applies as is.
@@ -513,11 +556,10 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
 /// IR terms). The arg-max runs on the head's own layout so `labels` never waits for the big transpose.
 fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Result<()> {
     let (k, z, xs, ys) = (s[1] as i64, s[2] as i64, s[3] as i64, s[4] as i64);
-    let logits = match &x.layout {
-        Layout::Folded(order) => {
-            zfold::to_natural(b, hint, &x.name, order, s[2], s[1], (s[3], s[4]))?
-        }
-        _ => x.name.clone(),
+    // ArgMax needs the classes alone on axis 1: natural order, one height per batch item.
+    let logits = match x.folded() {
+        Some(f) => zfold::to_natural(b, hint, &f, s[2], s[1], (s[3], s[4]))?.name,
+        None => x.name.clone(),
     };
     let argmax = b.node(
         "ArgMax",
@@ -550,7 +592,7 @@ fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Resul
             transpose(b, &logits, &[0, 1, 3, 4, 2], LOGITS);
             transpose(b, &classes, &[0, 2, 3, 1], LABELS);
         }
-        Layout::Folded(_) => {
+        Layout::Folded { .. } => {
             // [B*Z, K, X, Y] = [B, Z, K, X, Y] -> [B, K, X, Y, Z]; classes [B*Z, X, Y] -> [B, X, Y, Z].
             let shape = b.i64_tensor(&format!("{hint}.shape"), &[-1, z, k, xs, ys]);
             let l5 = b.node("Reshape", hint, &[&logits, &shape], vec![]);
@@ -564,16 +606,20 @@ fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Resul
     Ok(())
 }
 
-/// Lowers one Conv3d (weights already folded). `sin`/`sout` are the IR shapes `[1, C, Z, X, Y]`.
+/// Lowers one Conv3d (weights already folded). `shapes` are the IR shapes `[1, C, Z, X, Y]` of its input
+/// and output; `natural` asks the as-conv2d lowering for an output in natural z order.
+#[allow(clippy::too_many_arguments)]
 fn conv3d(
     b: &mut GraphBuilder,
+    pads: &mut PadCache,
     hint: &str,
     x: &Val,
     w: &Conv3dWeights,
-    sin: &[usize],
-    sout: &[usize],
+    shapes: (&[usize], &[usize]),
+    natural: bool,
     opts: &LowerOptions,
 ) -> Result<Val> {
+    let (sin, sout) = shapes;
     match (opts.conv3d, &x.layout) {
         (Conv3dLowering::Native, Layout::Volume) => {
             let k = w.k;
@@ -598,7 +644,7 @@ fn conv3d(
                 layout: Layout::Volume,
             })
         }
-        (Conv3dLowering::AsConv2d, Layout::Folded(order)) => {
+        (Conv3dLowering::AsConv2d, Layout::Folded { .. }) => {
             ensure!(
                 sout[2] == sin[2],
                 "{hint}: the as-conv2d lowering needs a Conv3d that keeps the height ({} -> {})",
@@ -615,13 +661,9 @@ fn conv3d(
                 bias: &w.bias,
                 z: sin[2],
                 xy_in: (sin[3], sin[4]),
-                xy_out: (sout[3], sout[4]),
             };
-            let (name, order) = zfold::conv3d(b, hint, &x.name, order, &conv, opts.z_group)?;
-            Ok(Val {
-                name,
-                layout: Layout::Folded(order),
-            })
+            let x = x.folded().context("folded input")?;
+            Ok(zfold::conv3d(b, pads, hint, &x, &conv, opts.z_group, natural)?.into())
         }
         (lowering, layout) => {
             bail!("{hint}: a Conv3d on a {layout:?} value under {lowering} lowering")

@@ -13,9 +13,13 @@
 //! a 32 -> 16 channel 2D convolution: channel counts that are multiples of 16 are what the NCHWc kernels
 //! need, and 6 of its 8 taps are used. Output slots may therefore hold heights out of order; each folded
 //! value carries its [`ZOrder`], and a later Gather reads through it.
+//!
+//! A convolution's output stays in its grouped shape `[B*P, |rel|*Cout, X, Y]` (no Reshape after it), so
+//! ONNX Runtime can fuse the following Relu, and Adds of equally grouped values stay in NCHWc layout.
 
 use super::proto::{attr_int, attr_ints, GraphBuilder};
 use anyhow::{ensure, Result};
+use std::collections::HashMap;
 
 /// Which height each z slot of a folded value `[B, L, C, X, Y]` holds. `None` marks a slot past the top
 /// of the volume (a group that overhangs it); its contents are garbage and never read.
@@ -141,6 +145,8 @@ pub fn tap_offsets(k: usize, pad: usize, dilation: usize) -> Vec<i64> {
 }
 
 /// The cheapest grouping by [`Grouping::cost`], or `forced` consecutive heights per group.
+/// `natural` restricts the choice to groupings whose output is in natural z order.
+#[allow(clippy::too_many_arguments)]
 pub fn choose_grouping(
     taps: &[i64],
     dilation: usize,
@@ -149,6 +155,7 @@ pub fn choose_grouping(
     k: usize,
     z: usize,
     forced: Option<usize>,
+    natural: bool,
 ) -> Grouping {
     if let Some(g) = forced {
         return Grouping::consecutive(g, z);
@@ -157,7 +164,7 @@ pub fn choose_grouping(
         .iter()
         .map(|&g| Grouping::consecutive(g, z))
         .collect();
-    if dilation > 1 {
+    if dilation > 1 && !natural {
         candidates.push(Grouping::pairs(dilation, z));
     }
     let mut best = candidates.remove(0);
@@ -182,22 +189,37 @@ pub struct FoldedConv<'a> {
     /// `[cout, cin, k, k, k]` over (z, x, y), BatchNorm already folded.
     pub weight: &'a [f64],
     pub bias: &'a [f64],
-    /// Height of the volume, and (x, y) in and out.
+    /// Height of the volume, and its (x, y) sides.
     pub z: usize,
     pub xy_in: (usize, usize),
-    pub xy_out: (usize, usize),
 }
 
-/// Emits the gather and the 2D convolution for one Conv3d on the folded value `x` (z order `order`);
-/// returns the output name and its z order.
+/// A folded volume: tensor `name` of shape `[B*L/group, group*C, X, Y]` whose L slots hold the heights
+/// in `order`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Folded {
+    pub name: String,
+    pub order: ZOrder,
+    pub group: usize,
+}
+
+/// Per-graph memo of the zero-padded `[B, L+1, C, X, Y]` copy of each folded value, so the three head
+/// branches that gather from the same input pad it once.
+#[derive(Default)]
+pub struct PadCache(HashMap<String, String>);
+
+/// Emits the gather and the 2D convolution for one Conv3d on `x`. `natural` asks for an output in
+/// natural z order (cheaper where it meets a naturally ordered value in an Add).
 pub fn conv3d(
     b: &mut GraphBuilder,
+    pads: &mut PadCache,
     hint: &str,
-    x: &str,
-    order: &ZOrder,
+    x: &Folded,
     conv: &FoldedConv,
     forced_group: Option<usize>,
-) -> Result<(String, ZOrder)> {
+    natural: bool,
+) -> Result<Folded> {
+    let order = &x.order;
     let FoldedConv {
         cin: c,
         cout,
@@ -212,7 +234,7 @@ pub fn conv3d(
         "{hint}: z group must be at least 1"
     );
     let taps = tap_offsets(k, pad, dilation);
-    let grouping = choose_grouping(&taps, dilation, c, cout, k, z, forced_group);
+    let grouping = choose_grouping(&taps, dilation, c, cout, k, z, forced_group, natural);
     let offsets = grouping.input_offsets(&taps, z);
     ensure!(
         !offsets.is_empty(),
@@ -233,16 +255,24 @@ pub fn conv3d(
     }
 
     let (xs, ys) = conv.xy_in;
-    let shape5 = b.i64_tensor(
-        &format!("{hint}.shape5"),
-        &[-1, zero_slot as i64, c as i64, xs as i64, ys as i64],
-    );
-    let mut data = b.node("Reshape", hint, &[x, &shape5], vec![]);
-    if indices.contains(&(zero_slot as i64)) {
+    let dims5 = [-1, zero_slot as i64, c as i64, xs as i64, ys as i64];
+    let data = if indices.contains(&(zero_slot as i64)) {
         // One zero slot after the last: where every out-of-range tap reads.
-        let pads = b.i64_tensor(&format!("{hint}.zpad"), &[0, 0, 0, 0, 0, 0, 1, 0, 0, 0]);
-        data = b.node("Pad", hint, &[&data, &pads], vec![]);
-    }
+        match pads.0.get(&x.name) {
+            Some(p) => p.clone(),
+            None => {
+                let shape5 = b.i64_tensor(&format!("{hint}.shape5"), &dims5);
+                let x5 = b.node("Reshape", hint, &[&x.name, &shape5], vec![]);
+                let zpad = b.i64_tensor(&format!("{hint}.zpad"), &[0, 0, 0, 0, 0, 0, 1, 0, 0, 0]);
+                let p = b.node("Pad", hint, &[&x5, &zpad], vec![]);
+                pads.0.insert(x.name.clone(), p.clone());
+                p
+            }
+        }
+    } else {
+        let shape5 = b.i64_tensor(&format!("{hint}.shape5"), &dims5);
+        b.node("Reshape", hint, &[&x.name, &shape5], vec![])
+    };
     let idx = b.i64_tensor_shaped(
         &format!("{hint}.gather"),
         &[grouping.bases.len(), offsets.len()],
@@ -291,31 +321,48 @@ pub fn conv3d(
             attr_ints("dilations", &[dilation as i64; 2]),
         ],
     );
-    let name = if g == 1 {
-        y
-    } else {
-        let (xo, yo) = conv.xy_out;
-        let shape = b.i64_tensor(
-            &format!("{hint}.unfold"),
-            &[-1, cout as i64, xo as i64, yo as i64],
-        );
-        b.node("Reshape", hint, &[&y, &shape], vec![])
-    };
-    Ok((name, grouping.output_order(z)))
+    Ok(Folded {
+        name: y,
+        order: grouping.output_order(z),
+        group: g,
+    })
 }
 
-/// Puts a folded value `[B*L, C, X, Y]` with z order `order` into natural order `[B*Z, C, X, Y]`.
+/// `x` reshaped (free) to `group` slots per batch item.
+pub fn regroup(
+    b: &mut GraphBuilder,
+    hint: &str,
+    x: &Folded,
+    group: usize,
+    c: usize,
+    xy: (usize, usize),
+) -> Folded {
+    if x.group == group {
+        return x.clone();
+    }
+    let shape = b.i64_tensor(
+        &format!("{hint}.regroup"),
+        &[-1, (group * c) as i64, xy.0 as i64, xy.1 as i64],
+    );
+    Folded {
+        name: b.node("Reshape", hint, &[&x.name, &shape], vec![]),
+        order: x.order.clone(),
+        group,
+    }
+}
+
+/// `x` in natural z order, one slot per batch item: `[B*Z, C, X, Y]`.
 pub fn to_natural(
     b: &mut GraphBuilder,
     hint: &str,
-    x: &str,
-    order: &ZOrder,
+    x: &Folded,
     z: usize,
     c: usize,
     xy: (usize, usize),
-) -> Result<String> {
+) -> Result<Folded> {
+    let order = &x.order;
     if order.is_natural() {
-        return Ok(x.to_string());
+        return Ok(regroup(b, hint, x, 1, c, xy));
     }
     let slot = order.slot_of(z)?;
     let (xs, ys) = (xy.0 as i64, xy.1 as i64);
@@ -323,12 +370,16 @@ pub fn to_natural(
         &format!("{hint}.shape5"),
         &[-1, order.slots() as i64, c as i64, xs, ys],
     );
-    let x5 = b.node("Reshape", hint, &[x, &shape5], vec![]);
+    let x5 = b.node("Reshape", hint, &[&x.name, &shape5], vec![]);
     let idx: Vec<i64> = slot.iter().map(|&s| s as i64).collect();
     let idx = b.i64_tensor(&format!("{hint}.order"), &idx);
     let g = b.node("Gather", hint, &[&x5, &idx], vec![attr_int("axis", 1)]);
     let shape4 = b.i64_tensor(&format!("{hint}.shape4"), &[-1, c as i64, xs, ys]);
-    Ok(b.node("Reshape", hint, &[&g, &shape4], vec![]))
+    Ok(Folded {
+        name: b.node("Reshape", hint, &[&g, &shape4], vec![]),
+        order: ZOrder::natural(z),
+        group: 1,
+    })
 }
 
 #[cfg(test)]
@@ -365,7 +416,7 @@ mod tests {
     #[test]
     fn the_cost_model_picks_aligned_groupings_for_the_head() {
         let pick = |d: usize, cin: usize, cout: usize, z: usize| {
-            choose_grouping(&tap_offsets(3, d, d), d, cin, cout, 3, z, None)
+            choose_grouping(&tap_offsets(3, d, d), d, cin, cout, 3, z, None, false)
         };
         assert_eq!(pick(1, 8, 8, 32), Grouping::consecutive(2, 32));
         assert_eq!(pick(2, 8, 8, 32), Grouping::pairs(2, 32));
