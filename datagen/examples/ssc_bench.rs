@@ -1,5 +1,5 @@
 //! Times the SSC label builder on a sequence: `cargo run --release -p lmsc-datagen --example ssc_bench --
-//! SEQ_DIR [THREADS] [MAX_SCANS]`. Writes into a temporary directory, never into SEQ_DIR.
+//! SEQ_DIR [THREADS] [MAX_FRAMES]`. Writes into a temporary directory, never into SEQ_DIR.
 
 use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use std::path::PathBuf;
@@ -10,10 +10,12 @@ fn main() -> anyhow::Result<()> {
         anyhow::bail!("usage: ssc_bench SEQ_DIR [THREADS]");
     };
     let threads: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(2);
+    let max_frames: Option<usize> = args.get(3).map(|s| s.parse()).transpose()?;
     let out = tempfile::tempdir()?;
     let opts = SscOptions {
         threads,
         out_dir: Some(out.path().to_path_buf()),
+        max_frames,
         ..Default::default()
     };
     let s = build_sequence(&PathBuf::from(seq), &opts, true)?;

@@ -53,6 +53,7 @@ pub fn run_ssc_labels(a: &SscLabelsArgs) -> Result<()> {
         threads: a.threads,
         out_dir: a.out.clone(),
         tr: None,
+        max_frames: None,
     };
     let s = build_sequence(&a.sequence, &opts, true)?;
     println!(

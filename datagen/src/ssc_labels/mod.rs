@@ -11,6 +11,7 @@
 pub mod pose;
 pub mod raycast;
 pub mod sequence;
+pub mod votes;
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -25,6 +26,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
+use votes::Votes;
 
 /// Grid placement in the anchor's LiDAR frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -102,6 +104,8 @@ pub struct SscOptions {
     pub out_dir: Option<PathBuf>,
     /// Velodyne-to-camera transform to use instead of `calib.txt`'s `Tr`.
     pub tr: Option<Mat4>,
+    /// Build only the first `n` anchor frames (quick checks and benchmarks).
+    pub max_frames: Option<usize>,
 }
 
 impl Default for SscOptions {
@@ -115,6 +119,7 @@ impl Default for SscOptions {
             threads: 0,
             out_dir: None,
             tr: None,
+            max_frames: None,
         }
     }
 }
@@ -148,11 +153,13 @@ pub struct FrameStats {
     pub steps: u64,
 }
 
-/// Per-thread state for building frames: the grid placement and the shared visiting order.
+/// Per-thread state for building frames: the grid placement, the shared visiting order and the reusable
+/// target histogram.
 pub struct FrameBuilder {
     frame: GridFrame,
     input_rule: InputRule,
     order: Arc<[u32]>,
+    target: Votes,
 }
 
 impl FrameBuilder {
@@ -170,6 +177,7 @@ impl FrameBuilder {
             frame,
             input_rule,
             order,
+            target: Votes::new(frame.dims.len()),
         }
     }
 
@@ -177,10 +185,11 @@ impl FrameBuilder {
         &self.frame
     }
 
-    fn insert(&self, w: &WindowScan, votes: &mut LabelVotes) {
+    /// Calls `f(voxel, label)` for every point of `w` that lands in the grid.
+    fn for_each_vote(&self, w: &WindowScan, mut f: impl FnMut(usize, u16)) {
         for (p, &l) in w.scan.xyz.iter().zip(&w.scan.labels) {
             if let Some(v) = self.frame.voxel_of(pose::apply(&w.to_anchor, *p)) {
-                votes.push(v, l);
+                f(v, l);
             }
         }
     }
@@ -191,7 +200,7 @@ impl FrameBuilder {
         let t0 = Instant::now();
         let n = self.frame.dims.len();
         let mut votes = LabelVotes::with_capacity(anchor.scan.xyz.len());
-        self.insert(anchor, &mut votes);
+        self.for_each_vote(anchor, |v, l| votes.push(v, l));
         let mut input = vec![0u8; n];
         for v in votes.majority() {
             input[v.voxel] = match self.input_rule {
@@ -199,18 +208,14 @@ impl FrameBuilder {
                 InputRule::AnyPoint => 1,
             };
         }
-        let total: usize = future.iter().map(|w| w.scan.xyz.len()).sum();
-        let mut votes = LabelVotes::with_capacity(anchor.scan.xyz.len() + total);
-        self.insert(anchor, &mut votes);
-        for w in future {
-            self.insert(w, &mut votes);
+        let mut target = std::mem::replace(&mut self.target, Votes::new(0));
+        target.clear();
+        for w in std::iter::once(anchor).chain(future) {
+            self.for_each_vote(w, |v, l| target.add(v, l));
         }
-        let mut labels = vec![0u16; n];
-        let mut occupied = vec![0u8; n];
-        for v in votes.majority() {
-            labels[v.voxel] = v.label;
-            occupied[v.voxel] = 1;
-        }
+        let labels = target.majority();
+        let occupied = target.occupied();
+        self.target = target;
         let sensors: Vec<[f32; 3]> = future
             .iter()
             .map(|w| pose::translation(&w.to_anchor))
@@ -336,7 +341,10 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
     raycast::check_dims(opts.grid)?;
     let seq = Sequence::open(seq_dir, opts.tr.as_ref())?;
     let n = seq.len();
-    let anchors: Vec<usize> = (0..n).step_by(opts.stride).collect();
+    let anchors: Vec<usize> = (0..n)
+        .step_by(opts.stride)
+        .take(opts.max_frames.unwrap_or(usize::MAX))
+        .collect();
     let out_dir = opts
         .out_dir
         .clone()

@@ -352,8 +352,8 @@ impl Builder<'_> {
 
     fn tree(&mut self, road: &Road, s: f64, d: f64) {
         let p = road.point(s, d);
-        let trunk_h = uniform(self.rng, 1.6, 3.2);
-        let r = uniform(self.rng, 0.12, 0.3);
+        let trunk_h = uniform(self.rng, 1.2, 2.8);
+        let r = uniform(self.rng, 0.1, 0.22);
         self.prims.push(solid(
             Shape::Cylinder {
                 c: p,
@@ -364,8 +364,8 @@ impl Builder<'_> {
             ids::TRUNK,
             0.35,
         ));
-        let rx = uniform(self.rng, 1.4, 3.4);
-        let rz = uniform(self.rng, 1.6, 3.5);
+        let rx = uniform(self.rng, 1.8, 4.0);
+        let rz = uniform(self.rng, 1.8, 3.8);
         self.prims.push(Prim {
             material: Material::Porous {
                 mean_free_path: 0.45,
@@ -383,8 +383,8 @@ impl Builder<'_> {
 
     fn bush(&mut self, road: &Road, s: f64, d: f64) {
         let p = road.point(s, d);
-        let r = uniform(self.rng, 0.5, 1.3);
-        let rz = uniform(self.rng, 0.5, 1.2);
+        let r = uniform(self.rng, 0.7, 1.8);
+        let rz = uniform(self.rng, 0.6, 1.4);
         self.prims.push(Prim {
             material: Material::Porous {
                 mean_free_path: 0.3,
@@ -507,7 +507,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
     let road_half_width = if layout.lateral < 0.5 {
         3.25
     } else {
-        *[3.5, 4.0, 4.5, 6.0]
+        *[4.0, 5.0, 6.0, 7.0]
             .get((rng.next_u32() % 4) as usize)
             .unwrap_or(&4.0)
     };
@@ -517,7 +517,6 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
     let mut sections = Vec::new();
     let mut sides_per_section = Vec::new();
     let mut s = 0.0;
-    let mut k = 0usize;
     while s < length {
         let mut s1 = (s + uniform(rng, 25.0, 60.0)).min(length + 1.0);
         let at_start = s < margin + 60.0 && s1 > margin - 10.0;
@@ -532,13 +531,14 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             // Alternate sections always give the right side parking, so parked vehicles appear often.
             // Alternate sections, and the ego's start, always give the right side parking, so parked
             // vehicles (and the rare classes placed there) appear early and often.
-            let has_parking = (sign < 0.0 && (k % 2 == 0 || at_start)) || chance(rng, 0.4);
+            let has_parking = (sign < 0.0 && at_start) || chance(rng, 0.35);
             let parking = road_half_width + if has_parking { layout.w(2.3, 2.0) } else { 0.0 };
             let sidewalk = parking + layout.w(uniform(rng, 1.8, 3.2), 1.0);
             let strip_kind = match rng.next_u32() % 10 {
-                _ if at_start && sign < 0.0 => Strip::Paved,
+                // Paved ground where the ego starts: on its side on small grids, across the road otherwise.
+                _ if at_start && (sign < 0.0) == (layout.lateral < 0.5) => Strip::Paved,
                 0..=3 => Strip::Grass,
-                4..=5 => Strip::Paved,
+                4 => Strip::Paved,
                 _ => Strip::Planted,
             };
             let strip = sidewalk + layout.w(uniform(rng, 1.5, 5.0), 0.5);
@@ -649,7 +649,6 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
         });
         sides_per_section.push((s, s1, sides));
         s = s1;
-        k += 1;
     }
     let road = Road::new(pts, hds, sections);
 
@@ -661,7 +660,9 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
     };
     // Rare classes on a fixed rhythm, ego side first, so every class shows up in short sequences and on
     // small grids; the parking rows below leave their slots free.
-    let rare_spacing = (35.0 * layout.lateral).max(4.0);
+    let rare_spacing = (60.0 * layout.lateral).max(4.0);
+    // The first round is a showcase just ahead of the ego's start, so even short sequences see every class.
+    let showcase_spacing = (5.0 * layout.lateral).max(4.0);
     let mut reserved: Vec<(f64, f64, f64)> = Vec::new();
     let mut cycle = 0usize;
     let mut attempts = 0;
@@ -671,64 +672,80 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             .partition_point(|sec| sec.1 <= s)
             .min(sides_per_section.len() - 1);
         let (s0, s1, sides) = &sides_per_section[k];
-        let slot = (cycle + 5) % 7;
+        // Small things first: they are the easiest to lose behind parked cars or beyond 50 m.
+        let slot = [2, 3, 4, 7, 8, 5, 1, 0, 6][cycle % 9];
         let placed = if slot == 5 {
             let sd = &sides[0];
             b.sign(&road, s, sd.sign * (sd.parking + 0.35));
+            reserved.push((s - 4.0, s + 4.0, sd.sign));
             true
         } else if slot == 6 {
             let sd = &sides[0];
-            let fence = Material::Mesh { p_hit: 0.65 };
+            let fence = Material::Mesh { p_hit: 0.8 };
             b.run(
                 &road,
                 s,
-                s + 6.0,
+                s + 10.0,
                 sd.sign * (sd.strip + 0.4),
-                0.03,
-                (0.0, 1.6),
+                0.04,
+                (0.0, 1.8),
                 ids::FENCE,
                 fence,
                 2.0,
             );
             true
         } else {
-            let kind = [
-                Kind::OtherVehicle,
-                Kind::Truck,
-                Kind::Motorcyclist,
-                Kind::Motorcycle,
-                Kind::Bicycle,
-            ][slot];
+            let kind = match slot {
+                0 => Kind::OtherVehicle,
+                1 => Kind::Truck,
+                2 => Kind::Motorcyclist,
+                3 => Kind::Motorcycle,
+                4 => Kind::Bicycle,
+                7 => Kind::Person,
+                _ => Kind::Bicyclist,
+            };
             let hl = kind.half_length();
+            // The object covers [s, s + 2 hl]; the next one starts after it.
+            let c = s + hl;
             let spot = sides
                 .iter()
-                .find(|sd| sd.has_parking && s - hl > *s0 && s + hl < *s1);
-            match spot {
+                .find(|sd| sd.has_parking && s > *s0 && c + hl < *s1);
+            let placed = match spot {
                 Some(sd) => {
                     b.place(
                         &road,
                         kind,
-                        s,
+                        c,
                         sd.sign * 0.5 * (sd.road + sd.parking),
                         false,
                     );
-                    reserved.push((s - hl - 0.5, s + hl + 0.5, sd.sign));
+                    // A clear gap around it, so parked cars do not hide it.
+                    reserved.push((s - 2.5, c + hl + 2.5, sd.sign));
                     true
                 }
                 None if hl <= 1.0 => {
                     let sd = &sides[0];
-                    b.place(&road, kind, s, sd.sign * (sd.sidewalk - 0.5), false);
+                    b.place(&road, kind, c, sd.sign * (sd.sidewalk - 0.5), false);
                     true
                 }
                 None => false,
+            };
+            if placed {
+                s += 2.0 * hl;
             }
+            placed
         };
         // A kind that does not fit (no parking strip here) is tried a little further on, then waits for
         // the next round.
         if placed || attempts >= 4 {
             cycle += 1;
             attempts = 0;
-            s += if placed { rare_spacing } else { 0.0 };
+            let spacing = if cycle <= 9 {
+                showcase_spacing
+            } else {
+                rare_spacing
+            };
+            s += if placed { spacing } else { 0.0 };
         } else {
             attempts += 1;
             s += 3.0;
@@ -762,10 +779,10 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                         continue;
                     }
                     let reverse = chance(b.rng, 0.3);
-                    if chance(b.rng, 0.8) || kind != Kind::Car {
+                    if chance(b.rng, 0.45) || kind != Kind::Car {
                         b.place(&road, kind, s + hl, d, reverse);
                     }
-                    s += 2.0 * hl + uniform(b.rng, 0.6, 5.0);
+                    s += 2.0 * hl + uniform(b.rng, 1.0, 8.0);
                 }
             }
             // Sidewalk: lamp poles, signs near the kerb, standing people, parked bicycles.
@@ -783,13 +800,13 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             let mut s = s0 + uniform(b.rng, 0.0, 10.0);
             while s < s1 {
                 let reverse = chance(b.rng, 0.5);
-                match b.rng.next_u32() % 10 {
-                    0 | 1 => b.place(&road, Kind::Person, s, sg * walk_mid, reverse),
-                    2 => b.place(&road, Kind::Bicycle, s, sg * (side.sidewalk - 0.3), false),
-                    3 => b.place(&road, Kind::Bicyclist, s, sg * (side.sidewalk - 0.5), false),
+                match b.rng.next_u32() % 30 {
+                    0..=2 => b.place(&road, Kind::Person, s, sg * walk_mid, reverse),
+                    3 => b.place(&road, Kind::Bicycle, s, sg * (side.sidewalk - 0.3), false),
+                    4 => b.place(&road, Kind::Bicyclist, s, sg * (side.sidewalk - 0.5), false),
                     _ => {}
                 }
-                s += uniform(b.rng, 6.0, 18.0);
+                s += uniform(b.rng, 8.0, 20.0);
             }
             // Strip beside the sidewalk: trees and bushes, hedges on its outer edge.
             let strip_mid = 0.5 * (side.sidewalk + side.strip);
@@ -802,7 +819,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             while s < s1 {
                 b.tree(&road, s, sg * strip_mid);
                 let offset = uniform(b.rng, 1.5, 3.5);
-                if side.strip_kind != Strip::Paved && chance(b.rng, 0.6) {
+                if side.strip_kind != Strip::Paved && chance(b.rng, 0.85) {
                     b.bush(&road, s + offset, sg * strip_mid);
                 }
                 s += uniform(b.rng, tree_gap.0, tree_gap.1);
@@ -812,7 +829,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             let (cut0, cut1) = (uniform(b.rng, 0.0, 6.0), uniform(b.rng, 0.0, 5.0));
             let (width, height) = (uniform(b.rng, 0.8, 1.5), uniform(b.rng, 0.9, 2.2));
             match kind {
-                0..=3 => b.run(
+                0..=2 => b.run(
                     &road,
                     s0,
                     s1 - cut0,
@@ -825,25 +842,41 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                     },
                     2.0,
                 ),
-                4..=6 => b.run(
+                3..=7 => b.run(
                     &road,
                     s0 + cut1,
                     s1,
                     sg * boundary,
-                    0.03,
-                    (0.0, height.min(2.0)),
+                    0.04,
+                    (0.0, height.max(1.2)),
                     ids::FENCE,
-                    Material::Mesh { p_hit: 0.65 },
+                    Material::Mesh { p_hit: 0.8 },
                     2.0,
                 ),
                 _ => {}
             }
             // Beyond: buildings with gaps, or open land with trees; vegetation behind.
-            let front = boundary + layout.w(uniform(b.rng, 1.0, 8.0), 0.3);
-            if chance(b.rng, 0.7) {
-                let mut s = s0 + uniform(b.rng, 0.0, 8.0);
+            let front = boundary + layout.w(uniform(b.rng, 0.5, 4.0), 0.3);
+            if chance(b.rng, 0.8) {
+                // Front yards fenced off in half the streets.
+                if chance(b.rng, 0.5) {
+                    let h = uniform(b.rng, 1.0, 2.0);
+                    let fence = Material::Mesh { p_hit: 0.8 };
+                    b.run(
+                        &road,
+                        s0,
+                        s1,
+                        sg * (front - 0.25),
+                        0.04,
+                        (0.0, h),
+                        ids::FENCE,
+                        fence,
+                        2.0,
+                    );
+                }
+                let mut s = s0 + uniform(b.rng, 0.0, 5.0);
                 while s < s1 {
-                    let len = uniform(b.rng, 8.0, 28.0).min(s1 - s + 4.0);
+                    let len = uniform(b.rng, 10.0, 32.0).min(s1 - s + 4.0);
                     if len > 4.0 {
                         let depth = uniform(b.rng, 8.0, 18.0);
                         b.building(&road, s, len, front, depth, sg);
@@ -852,7 +885,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                             b.tree(&road, s + len + 2.0, sg * (front + back));
                         }
                     }
-                    s += len + uniform(b.rng, 3.0, 15.0);
+                    s += len + uniform(b.rng, 2.0, 9.0);
                 }
             } else {
                 let mut s = s0;
@@ -869,9 +902,10 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             // A band of trees far out, as in suburban KITTI.
             let mut s = s0 + uniform(b.rng, 0.0, 6.0);
             while s < s1 {
-                let d = front + layout.w(uniform(b.rng, 18.0, 30.0), 6.0);
+                let d = front + layout.w(uniform(b.rng, 8.0, 22.0), 6.0);
                 b.tree(&road, s, sg * d);
-                s += uniform(b.rng, 3.0, 8.0);
+                b.bush(&road, s + 1.5, sg * (d - 2.0));
+                s += uniform(b.rng, 2.5, 6.0);
             }
         }
     }
@@ -890,18 +924,18 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
         let kind = match b.rng.next_u32() % 20 {
             0 | 1 => Kind::Truck,
             2 => Kind::OtherVehicle,
-            3 | 4 => Kind::Motorcyclist,
+            3 => Kind::Motorcyclist,
             _ => Kind::Car,
         };
         let v = -uniform(b.rng, 7.0, 13.0);
         b.mover(kind, s, -ego_d, v);
         s += uniform(b.rng, 25.0, 70.0);
     }
-    let mut s = ego_s0 + uniform(b.rng, 5.0, 30.0);
+    let mut s = ego_s0 + uniform(b.rng, 60.0, 300.0);
     while s < length {
         let v = uniform(b.rng, 3.0, 5.5);
         b.mover(Kind::Bicyclist, s, -(road_half_width - 0.35), v);
-        s += uniform(b.rng, 40.0, 100.0);
+        s += uniform(b.rng, 200.0, 500.0);
     }
     let mut s = uniform(b.rng, 0.0, 20.0);
     while s < length {
@@ -915,7 +949,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
         let d = if chance(b.rng, 0.5) { side_d } else { -side_d };
         let v = uniform(b.rng, 0.9, 1.6) * if chance(b.rng, 0.5) { 1.0 } else { -1.0 };
         b.mover(Kind::Person, s, d, v);
-        s += uniform(b.rng, 15.0, 40.0);
+        s += uniform(b.rng, 60.0, 150.0);
     }
     let Builder { prims, movers, .. } = b;
     Scene {
