@@ -135,8 +135,6 @@ pub fn export_net(
     out_dir: &Path,
     opts: &ExportOptions,
 ) -> Result<Manifest> {
-    std::fs::create_dir_all(out_dir)
-        .with_context(|| format!("creating the output directory {}", out_dir.display()))?;
     let available = net.graph.scales();
     let mut scales = match &opts.scales {
         Some(s) => {
@@ -159,6 +157,8 @@ pub fn export_net(
     ensure!(!scales.is_empty(), "no scales to export");
     scales.sort_by_key(|s| std::cmp::Reverse(s.factor()));
     scales.dedup();
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("creating the output directory {}", out_dir.display()))?;
 
     let grid = net.config.grid;
     let mut graphs = Vec::new();
