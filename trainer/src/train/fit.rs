@@ -369,7 +369,13 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     let mut adam = Adam::new(trainable, opts.lr);
     let mut records = Vec::new();
     let mut start_epoch = 0;
-    if resume {
+    if resume && !paths.last.exists() {
+        // Killed during its first epoch: nothing to load, and any log line has no checkpoint behind it.
+        eprintln!(
+            "resuming {} after epoch 0 (no checkpoint yet)",
+            opts.out.display()
+        );
+    } else if resume {
         let named = checkpoint::read_tensors(&paths.last)?;
         net.vs
             .load(&paths.last)
