@@ -330,3 +330,16 @@ fn four_threads_match_sequential(models: &Path) {
 fn four_threads_at_every_scale_match_sequential_contract_graphs() {
     four_threads_match_sequential(&fixtures().join("contract"));
 }
+
+/// The same on real exported LMSCNet graphs (the golden fixture: trainer export of a briefly trained
+/// network on 16x16x8).
+#[test]
+fn four_threads_at_every_scale_match_sequential_exported_graphs() {
+    let golden = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/golden");
+    assert!(
+        golden.join("manifest.json").is_file(),
+        "missing {}",
+        golden.display()
+    );
+    four_threads_match_sequential(&golden);
+}
