@@ -670,3 +670,81 @@ fn conv3d(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{ModelConfig, Variant};
+    use lmsc_runtime::grid::GridDims;
+    use tch::Device;
+
+    fn tiny() -> Net {
+        tch::manual_seed(0);
+        let cfg = ModelConfig {
+            grid: GridDims::new(16, 16, 8),
+            num_classes: 20,
+            variant: Variant::Multiscale,
+        };
+        Net::new(cfg, Device::Cpu).unwrap()
+    }
+
+    /// Module prefixes of the weights a lowered graph stores.
+    fn modules(g: &GraphProto) -> Vec<String> {
+        let mut m: Vec<String> = g
+            .initializer
+            .iter()
+            .filter(|t| t.name.contains(".weight"))
+            .map(|t| {
+                t.name
+                    .split(".weight")
+                    .next()
+                    .unwrap_or_default()
+                    .to_string()
+            })
+            .collect();
+        m.sort();
+        m.dedup();
+        m
+    }
+
+    #[test]
+    fn each_scale_holds_only_its_early_exit_subgraph() {
+        let net = tiny();
+        for conv3d in [Conv3dLowering::Native, Conv3dLowering::AsConv2d] {
+            let opts = LowerOptions {
+                conv3d,
+                z_group: None,
+            };
+            let g8 = lower(&net, Scale::S1_8, &opts).unwrap();
+            let m8 = modules(&g8);
+            assert!(m8.iter().any(|m| m.starts_with("seg_head_1_8.")));
+            assert!(m8.iter().any(|m| m == "conv_out_scale_1_8"));
+            for absent in [
+                "deconv1_8",
+                "conv1_4",
+                "conv1_1",
+                "seg_head_1_1.",
+                "seg_head_1_4.",
+            ] {
+                assert!(
+                    !m8.iter().any(|m| m.starts_with(absent)),
+                    "1_8 has {absent}"
+                );
+            }
+            let m1 = modules(&lower(&net, Scale::S1_1, &opts).unwrap());
+            assert!(m1.iter().any(|m| m == "conv1_1"));
+            for absent in ["seg_head_1_8.", "seg_head_1_4.", "seg_head_1_2."] {
+                assert!(
+                    !m1.iter().any(|m| m.starts_with(absent)),
+                    "1_1 has {absent}"
+                );
+            }
+            // BatchNorm is folded: no BN node and no BN parameters in the graph.
+            assert!(g8.node.iter().all(|n| n.op_type != "BatchNormalization"));
+            assert!(!m8.iter().any(|m| m.contains(".bn")));
+            let inputs: Vec<&str> = g8.input.iter().map(|v| v.name.as_str()).collect();
+            let outputs: Vec<&str> = g8.output.iter().map(|v| v.name.as_str()).collect();
+            assert_eq!((inputs, outputs), (vec![INPUT], vec![LOGITS, LABELS]));
+        }
+    }
+}
