@@ -32,7 +32,7 @@ pub struct PipelineArgs {
     /// LiDAR scans per simulated sequence (every 5th gets SSC labels, as in SemanticKITTI).
     #[arg(long, default_value_t = 100)]
     pub scans: usize,
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 5)]
     pub epochs: usize,
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
@@ -188,7 +188,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         "\nDone in {:.1} min. Best epoch {} of {} (validation on sequence {}, {} frames):\n",
         t0.elapsed().as_secs_f64() / 60.0,
         best.best_epoch,
-        best.epoch,
+        checkpoint::read_meta(&paths.last)?.epoch,
         val_seqs[0],
         a.val_frames
     );

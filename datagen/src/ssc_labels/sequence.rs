@@ -131,10 +131,22 @@ impl Sequence {
                 poses_path.display()
             );
         }
-        let cam_poses = read_poses(&poses_path)?;
+        let mut cam_poses = read_poses(&poses_path)?;
+        // A partial copy of a sequence (its first scans) keeps the full poses.txt; pose i belongs to
+        // scan i, so that works only when the scans present are exactly 000000..N-1.
+        let prefix = scans.iter().enumerate().all(|(i, p)| {
+            p.file_stem()
+                .and_then(|s| s.to_str())
+                .and_then(|s| s.parse::<usize>().ok())
+                == Some(i)
+        });
+        if cam_poses.len() > scans.len() && prefix {
+            cam_poses.truncate(scans.len());
+        }
         if cam_poses.len() != scans.len() {
             bail!(
-                "{} has {} poses but {} has {} scans; they must match one to one",
+                "{} has {} poses but {} has {} scans; they must match one to one \
+                 (or the scans must be the sequence's first ones, numbered from 000000)",
                 poses_path.display(),
                 cam_poses.len(),
                 vel_dir.display(),
