@@ -311,7 +311,7 @@ fn calib_text() {
 fn npy_with_header(version: (u8, u8), declared: Option<u32>, header: &str, data: &[u8]) -> Vec<u8> {
     let mut text = header.to_string();
     let pre = if version.0 == 1 { 10 } else { 12 };
-    while (pre + text.len() + 1) % 64 != 0 {
+    while !(pre + text.len() + 1).is_multiple_of(64) {
         text.push(' ');
     }
     text.push('\n');
@@ -478,7 +478,7 @@ fn manifest_texts() -> impl Strategy<Value = Vec<u8>> {
             let mut text = base.clone();
             // Apply from the back so earlier offsets stay valid.
             let mut edits = edits;
-            edits.sort_by(|a, b| b.0.cmp(&a.0));
+            edits.sort_by_key(|e| std::cmp::Reverse(e.0));
             edits.dedup_by_key(|e| e.0);
             for (at, v) in edits {
                 let rest = &text[at..];
