@@ -128,7 +128,7 @@ impl Grouping {
         let groups = self.bases.len() as f64;
         let cin2 = self.input_offsets(taps, z).len() * cin;
         let cout2 = (self.rel.len() * cout).div_ceil(16) * 16;
-        let penalty = if cin2 < 16 || cin2 % 16 == 0 {
+        let penalty = if cin2 < 16 || cin2.is_multiple_of(16) {
             1.0
         } else {
             3.0
