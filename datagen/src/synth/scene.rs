@@ -123,6 +123,8 @@ struct Side {
     strip: f64,
     strip_kind: Strip,
     has_parking: bool,
+    /// Where the ego starts: always built up, like KITTI's residential streets.
+    at_start: bool,
 }
 
 struct Builder<'a> {
@@ -541,7 +543,14 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                 4 => Strip::Paved,
                 _ => Strip::Planted,
             };
-            let strip = sidewalk + layout.w(uniform(rng, 1.5, 5.0), 0.5);
+            let strip_w = uniform(rng, 1.5, 5.0);
+            // The start's paved strip stays narrow: other-ground is a small class.
+            let strip_w = if strip_kind == Strip::Paved && at_start {
+                strip_w.min(1.5)
+            } else {
+                strip_w
+            };
+            let strip = sidewalk + layout.w(strip_w, 0.5);
             sides.push(Side {
                 sign,
                 road: road_half_width,
@@ -550,6 +559,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                 strip,
                 strip_kind,
                 has_parking,
+                at_start,
             });
         }
         // Build the zones from -inf to +inf.
@@ -673,7 +683,13 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             .min(sides_per_section.len() - 1);
         let (s0, s1, sides) = &sides_per_section[k];
         // Small things first: they are the easiest to lose behind parked cars or beyond 50 m.
-        let slot = [2, 3, 4, 7, 8, 5, 1, 0, 6][cycle % 9];
+        // Small grids see a shorter stretch and plenty of fences and people anyway.
+        let order: [usize; 9] = if layout.lateral < 0.5 {
+            [2, 3, 4, 7, 8, 5, 1, 0, 6]
+        } else {
+            [2, 3, 6, 4, 7, 8, 5, 1, 0]
+        };
+        let slot = order[cycle % 9];
         let placed = if slot == 5 {
             let sd = &sides[0];
             b.sign(&road, s, sd.sign * (sd.parking + 0.35));
@@ -857,7 +873,7 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
             }
             // Beyond: buildings with gaps, or open land with trees; vegetation behind.
             let front = boundary + layout.w(uniform(b.rng, 0.5, 4.0), 0.3);
-            if chance(b.rng, 0.8) {
+            if side.at_start || chance(b.rng, 0.8) {
                 // Front yards fenced off in half the streets.
                 if chance(b.rng, 0.5) {
                     let h = uniform(b.rng, 1.0, 2.0);
