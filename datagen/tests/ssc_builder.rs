@@ -149,9 +149,27 @@ fn label_count_mismatch_names_the_file_and_writes_nothing() {
     assert!(e.contains("000006.label") && e.contains("points"), "{e}");
     assert!(!seq.join("voxels").exists(), "no output may be written");
 
-    // More poses than scans.
+    // Fewer poses than scans.
     std::fs::write(&bad, &bytes).unwrap();
+    write_poses(&seq.join("poses.txt"), &vec![IDENTITY; 6]).unwrap();
+    let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
+    assert!(e.contains("6 poses") && e.contains("7 scans"), "{e}");
+    assert!(!seq.join("voxels").exists());
+
+    // More poses than scans is a partial copy (the first scans, numbered from 000000) and is accepted;
+    // with the numbering broken it is an error again.
     write_poses(&seq.join("poses.txt"), &vec![IDENTITY; 8]).unwrap();
+    assert_eq!(
+        build_sequence(&seq, &opts(), false).unwrap().frames,
+        vec![0, 5]
+    );
+    std::fs::remove_dir_all(seq.join("voxels")).unwrap();
+    std::fs::rename(
+        seq.join("velodyne/000006.bin"),
+        seq.join("velodyne/000009.bin"),
+    )
+    .unwrap();
+    std::fs::rename(&bad, seq.join("labels/000009.label")).unwrap();
     let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
     assert!(e.contains("8 poses") && e.contains("7 scans"), "{e}");
     assert!(!seq.join("voxels").exists());
