@@ -175,7 +175,7 @@ impl DatasetStats {
     /// Semantic classes ordered by voxel count, largest first.
     pub fn ranking(&self) -> Vec<&str> {
         let mut rows: Vec<&ClassRow> = self.classes.iter().skip(1).collect();
-        rows.sort_by(|a, b| b.voxels.cmp(&a.voxels));
+        rows.sort_by_key(|c| std::cmp::Reverse(c.voxels));
         rows.into_iter().map(|c| c.name.as_str()).collect()
     }
 

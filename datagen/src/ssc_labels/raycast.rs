@@ -307,7 +307,7 @@ mod tests {
             for &v in &order {
                 seen[v as usize] += 1;
             }
-            assert!(seen.iter().all(|&c| c >= 1 && c <= 2), "{dims}");
+            assert!(seen.iter().all(|c| (1..=2).contains(c)), "{dims}");
             // The first voxel visited is the far plane's corner.
             assert_eq!(order[0] as usize, work_index(dims, dims.x - 1, 0, 0));
         }
