@@ -10,30 +10,8 @@ use serde::Serialize;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
 
-/// SemanticKITTI voxel counts per training class (lmscnet.md §3, LMSCNet's `class_frequencies`), counted
-/// over the valid (not invalid) voxels of the training set.
-pub const REFERENCE_COUNTS: [f64; NUM_CLASSES] = [
-    5.41773033e+09,
-    1.57835390e+07,
-    1.25136000e+05,
-    1.18809000e+05,
-    6.46799000e+05,
-    8.21951000e+05,
-    2.62978000e+05,
-    2.83696000e+05,
-    2.04750000e+05,
-    6.16887030e+07,
-    4.50296100e+06,
-    4.48836500e+07,
-    2.26992300e+06,
-    5.68402180e+07,
-    1.57196520e+07,
-    1.58442623e+08,
-    2.06162300e+06,
-    3.69705220e+07,
-    1.15198800e+06,
-    3.34146000e+05,
-];
+/// SemanticKITTI voxel counts per class, the reference the histogram is compared with.
+pub use lmsc_runtime::labels::VOXEL_COUNTS as REFERENCE_COUNTS;
 
 #[derive(Clone, Copy, Debug, Default, Serialize, PartialEq)]
 pub struct Range {

@@ -3,42 +3,19 @@
 
 use anyhow::{ensure, Result};
 use lmsc_runtime::grid::IGNORE_LABEL;
+use lmsc_runtime::labels::VOXEL_COUNTS;
 use tch::{Device, Kind, Reduction, Tensor};
-
-/// SemanticKITTI voxel counts per training class (lmscnet.md section 3), the basis of the weights.
-pub const CLASS_COUNTS: [f64; 20] = [
-    5.41773033e+09,
-    1.57835390e+07,
-    1.25136000e+05,
-    1.18809000e+05,
-    6.46799000e+05,
-    8.21951000e+05,
-    2.62978000e+05,
-    2.83696000e+05,
-    2.04750000e+05,
-    6.16887030e+07,
-    4.50296100e+06,
-    4.48836500e+07,
-    2.26992300e+06,
-    5.68402180e+07,
-    1.57196520e+07,
-    1.58442623e+08,
-    2.06162300e+06,
-    3.69705220e+07,
-    1.15198800e+06,
-    3.34146000e+05,
-];
 
 /// `1 / ln(count + 0.001)` in float64, as the reference computes them (nearly flat: 0.045 to 0.086).
 pub fn class_weights() -> [f64; 20] {
-    CLASS_COUNTS.map(|c| 1.0 / (c + 0.001).ln())
+    VOXEL_COUNTS.map(|c| 1.0 / (c + 0.001).ln())
 }
 
 pub fn class_weight_tensor(num_classes: usize, device: Device) -> Result<Tensor> {
     ensure!(
-        num_classes == CLASS_COUNTS.len(),
+        num_classes == VOXEL_COUNTS.len(),
         "class weights are defined for {} classes, the model has {num_classes}",
-        CLASS_COUNTS.len()
+        VOXEL_COUNTS.len()
     );
     Ok(Tensor::from_slice(&class_weights())
         .to_kind(Kind::Float)
