@@ -183,7 +183,7 @@ fn fuzz_metadata(graph: &str, cases: u32, static_shapes: bool) {
         .run(
             &edits(base.iter().map(|e| e.0.clone()).collect()),
             |edits| {
-                std::fs::write(&path, graph_meta::join(&rest, &apply(&base, &edits))).unwrap();
+                hostile::write_case(&path, &graph_meta::join(&rest, &apply(&base, &edits)));
                 let r = Engine::open_with(&path, &options());
                 tally.record(&r)?;
                 let Ok(engine) = r else { return Ok(()) };
@@ -250,7 +250,7 @@ fn graph_files_that_are_not_graphs() {
     let cases = cases(400);
     runner(cases)
         .run(&strategy, |bytes| {
-            std::fs::write(&path, &bytes).unwrap();
+            hostile::write_case(&path, &bytes);
             let r = Engine::open_with(&path, &options());
             tally.record(&r)?;
             if let Ok(engine) = r {

@@ -42,7 +42,7 @@ fn fuzz_file<T>(
     let tally = Tally::default();
     runner(cases)
         .run(strategy, |bytes| {
-            std::fs::write(&path, &bytes).unwrap();
+            hostile::write_case(&path, &bytes);
             let r = read(&path);
             tally.record(&r)?;
             if let Ok(v) = &r {
@@ -209,7 +209,7 @@ fn per_point_labels() {
     let cases = cases(4000);
     runner(cases)
         .run(&strategy, |(bytes, points)| {
-            std::fs::write(&path, &bytes).unwrap();
+            hostile::write_case(&path, &bytes);
             let r = read_point_labels(&path, points);
             tally.record(&r)?;
             if let Ok(l) = r {
@@ -504,7 +504,7 @@ fn manifest_json() {
     let cases = cases(4000);
     runner(cases)
         .run(&manifest_texts(), |bytes| {
-            std::fs::write(dir.path().join("manifest.json"), &bytes).unwrap();
+            hostile::write_case(&dir.path().join("manifest.json"), &bytes);
             let r = Manifest::read(dir.path());
             tally.record(&r)?;
             if let Ok(m) = r {

@@ -256,3 +256,10 @@ pub fn hostile_text(valid: Vec<String>) -> impl Strategy<Value = String> {
         4 => edited,
     ]
 }
+
+/// Writes one case's file. Removes it first: rewriting a file in place by truncation makes ext4 flush it
+/// on close (its `auto_da_alloc` heuristic), which costs milliseconds per case.
+pub fn write_case(path: &std::path::Path, bytes: &[u8]) {
+    let _ = std::fs::remove_file(path);
+    std::fs::write(path, bytes).unwrap();
+}
