@@ -26,7 +26,11 @@ pub struct GridDims {
 
 impl GridDims {
     /// The SemanticKITTI grid: 256 x 256 x 32 voxels of 0.2 m.
-    pub const SEMANTIC_KITTI: GridDims = GridDims { x: 256, y: 256, z: 32 };
+    pub const SEMANTIC_KITTI: GridDims = GridDims {
+        x: 256,
+        y: 256,
+        z: 32,
+    };
 
     pub const fn new(x: usize, y: usize, z: usize) -> Self {
         GridDims { x, y, z }
@@ -83,7 +87,9 @@ impl FromStr for GridDims {
             .iter()
             .map(|p| p.parse::<usize>())
             .collect::<Result<_, _>>()
-            .map_err(|_| anyhow::anyhow!("grid dims {s:?}: expected three integers like 256x256x32"))?;
+            .map_err(|_| {
+                anyhow::anyhow!("grid dims {s:?}: expected three integers like 256x256x32")
+            })?;
         match dims[..] {
             [x, y, z] => Ok(GridDims::new(x, y, z)),
             _ => bail!("grid dims {s:?}: expected three integers like 256x256x32"),
@@ -142,7 +148,10 @@ impl FromStr for Scale {
     /// Accepts "1_4", "1:4", "4".
     fn from_str(s: &str) -> Result<Self> {
         let t = s.trim();
-        let f = t.strip_prefix("1_").or_else(|| t.strip_prefix("1:")).unwrap_or(t);
+        let f = t
+            .strip_prefix("1_")
+            .or_else(|| t.strip_prefix("1:"))
+            .unwrap_or(t);
         match f.parse::<usize>() {
             Ok(f) => Scale::from_factor(f),
             Err(_) => bail!("scale {s:?}: expected one of 1_1, 1_2, 1_4, 1_8"),
