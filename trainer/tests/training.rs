@@ -38,8 +38,16 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
     }
 }
 
-#[test]
-fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
+/// A seeded tiny network and both frames of the tiny dataset as one batch, with the loss weights.
+struct FixedBatch {
+    net: Net,
+    scales: Vec<lmsc_runtime::grid::Scale>,
+    x: tch::Tensor,
+    t: Vec<tch::Tensor>,
+    w: tch::Tensor,
+}
+
+fn fixed_batch() -> FixedBatch {
     let tmp = tempfile::tempdir().unwrap();
     write_dataset(tmp.path(), &["00"], 2);
     let ds = Dataset::open(tmp.path(), &["00".into()], DIMS, "v1.1".parse().unwrap()).unwrap();
@@ -57,6 +65,24 @@ fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
     let scales = trained_scales(Variant::Multiscale);
     let (x, t) = batch_tensors(&batch, &scales, Device::Cpu).unwrap();
     let w = class_weight_tensor(20, Device::Cpu).unwrap();
+    FixedBatch {
+        net,
+        scales,
+        x,
+        t,
+        w,
+    }
+}
+
+#[test]
+fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
+    let FixedBatch {
+        net,
+        scales,
+        x,
+        t,
+        w,
+    } = fixed_batch();
     let mut adam = Adam::new(net.trainable_named(), 1e-3);
     let loss = |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w).unwrap();
     let (l0, _) = loss(&net);
@@ -69,23 +95,13 @@ fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
 
 #[test]
 fn adam_overfits_two_tiny_samples_to_train_miou_above_0_9() {
-    let tmp = tempfile::tempdir().unwrap();
-    write_dataset(tmp.path(), &["00"], 2);
-    let ds = Dataset::open(tmp.path(), &["00".into()], DIMS, "v1.1".parse().unwrap()).unwrap();
-    let batch = vec![ds.load(0).unwrap(), ds.load(1).unwrap()];
-    tch::manual_seed(0);
-    let net = Net::new(
-        ModelConfig {
-            grid: DIMS,
-            num_classes: 20,
-            variant: Variant::Multiscale,
-        },
-        Device::Cpu,
-    )
-    .unwrap();
-    let scales = trained_scales(Variant::Multiscale);
-    let (x, t) = batch_tensors(&batch, &scales, Device::Cpu).unwrap();
-    let w = class_weight_tensor(20, Device::Cpu).unwrap();
+    let FixedBatch {
+        net,
+        scales,
+        x,
+        t,
+        w,
+    } = fixed_batch();
     let lr = std::env::var("OVERFIT_LR")
         .ok()
         .and_then(|v| v.parse().ok())
