@@ -3,27 +3,52 @@
 //! skip rule for voxels already seen, and the traversal quirks (low-side stop at index 0, sensor voxel by
 //! truncation, no `t <= 1` limit). Reproducing these is what makes the masks match the released files.
 //!
-//! Speed comes from memory layout, since a frame walks ~10^8 ray steps: all state lives in one byte per
-//! voxel (bit 7 = occupied, bit 6 = not yet observed, bits 0-1 = the per-pass ray cache), stored x-fastest
-//! then z then y. Rays run mostly along x toward the sensor, so most steps stay in one cache line, and the
-//! shell order (z fastest) reads consecutive lines. Occupied voxels are never traced: their trace returns
+//! Speed comes from a short inner loop, since a frame walks ~10^8 ray steps: all state lives in one byte
+//! per voxel (bit 7 = occupied, bit 6 = not yet observed, bits 0-1 = the per-pass ray cache, the rest
+//! marks where a walk stops), stored x-fastest then z then y with a one-voxel border. Every way a walk
+//! ends (an occupied voxel, leaving the grid, the low-side quirk, the sensor voxel) is a bit of the voxel
+//! it steps into, so one load and one test per step decide it. Occupied voxels are never traced: their trace returns
 //! themselves and touches nothing else, and they can be neither free-and-visible nor invalid, so skipping
 //! them leaves every other result unchanged.
 
 use super::GridFrame;
 use lmsc_runtime::grid::GridDims;
+use std::hint::select_unpredictable;
 
 const OCC: u8 = 0x80;
 const BLOCKED: u8 = 0x40;
+/// The border around the grid, and the sensor voxel during its pass: a walk that steps in ends seen.
+const EXIT: u8 = 0x20;
+/// Index 0 on x, y, z: a walk that steps in going down ends seen (the reference's low-side quirk).
+const LOW: [u8; 3] = [0x10, 0x08, 0x04];
 const CACHE: u8 = 0x03;
 const UNSET: u8 = 0;
 const SEEN: u8 = 1;
 const HIDDEN: u8 = 2;
 
-/// Index of voxel (i, j, k) in the tracer's working layout (x fastest, then z, then y).
+/// Index of voxel (i, j, k) in the tracer's working layout (x fastest, then z, then y, with a one-voxel
+/// border on every side).
 #[inline]
 fn work_index(d: GridDims, i: usize, j: usize, k: usize) -> usize {
-    (j * d.z + k) * d.x + i
+    ((j + 1) * (d.z + 2) + k + 1) * (d.x + 2) + i + 1
+}
+
+/// `[i, j, k]` of a working index (-1 and the axis length are the border).
+#[inline]
+fn work_coords(d: GridDims, w: usize) -> [i32; 3] {
+    // u32 division is the cheaper instruction; check_dims keeps indices below 2^31.
+    let (w, wx, wz) = (w as u32, (d.x + 2) as u32, (d.z + 2) as u32);
+    let row = w / wx;
+    [
+        (w - row * wx) as i32 - 1,
+        (row / wz) as i32 - 1,
+        (row % wz) as i32 - 1,
+    ]
+}
+
+/// Cells in the working layout, border included.
+fn work_len(d: GridDims) -> usize {
+    (d.x + 2) * (d.y + 2) * (d.z + 2)
 }
 
 /// The order in which the reference visits voxels, as working-layout indices: shells from the far
@@ -54,10 +79,10 @@ pub fn shell_order(dims: GridDims) -> Vec<u32> {
 
 /// Grids the shell order can handle (every voxel visited, indices fit in u32).
 pub fn check_dims(dims: GridDims) -> anyhow::Result<()> {
-    if dims.is_empty() || dims.x < dims.y.div_ceil(2) || dims.len() >= u32::MAX as usize / 2 {
+    if dims.is_empty() || dims.x < dims.y.div_ceil(2) || work_len(dims) >= u32::MAX as usize / 2 {
         anyhow::bail!(
             "grid {dims} is not supported by the visibility pass: it needs x >= y/2 (the reference's \
-             shell order) and fewer than 2^31 voxels"
+             shell order) and fewer than 2^31 voxels, a one-voxel border included"
         );
     }
     Ok(())
@@ -100,16 +125,20 @@ fn for_each_voxel(d: GridDims, mut f: impl FnMut(usize, usize)) {
 /// the future sensor positions in the anchor frame, in time order. The anchor sensor is the origin.
 pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order: &[u32]) -> Masks {
     let d = frame.dims;
-    let mut cells = vec![0u8; d.len()];
-    for_each_voxel(d, |f, w| {
-        if occupied[f] != 0 {
-            cells[w] = OCC;
+    let mut cells = vec![EXIT; work_len(d)];
+    for_each_voxel(d, |f, w| cells[w] = if occupied[f] != 0 { OCC } else { 0 });
+    for_each_voxel(d, |_, w| {
+        let [i, j, k] = work_coords(d, w);
+        for (a, c) in [i, j, k].into_iter().enumerate() {
+            if c == 0 {
+                cells[w] |= LOW[a];
+            }
         }
     });
     let mut tracer = Tracer::new(frame);
 
     // Anchor pass: every visit re-reads the cache, so a duplicate visit sees later rewrites.
-    tracer.set_sensor([0.0; 3]);
+    tracer.set_sensor(&mut cells, [0.0; 3]);
     for &v in order {
         let v = v as usize;
         let c = cells[v];
@@ -128,6 +157,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order
             c & !BLOCKED
         };
     }
+    tracer.clear_sensor(&mut cells);
     let mut occluded = vec![0u8; d.len()];
     for_each_voxel(d, |f, w| {
         occluded[f] = (cells[w] & (OCC | BLOCKED) != 0) as u8
@@ -148,9 +178,12 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order
         for c in cells.iter_mut() {
             *c &= !CACHE;
         }
-        tracer.set_sensor(s);
-        for &v in &candidates {
-            let v = v as usize;
+        tracer.set_sensor(&mut cells, s);
+        // The list is compacted as it is walked. A voxel listed twice that the second visit unblocks
+        // keeps its first entry one pass longer; that entry is then skipped like any observed voxel.
+        let mut kept = 0;
+        for n in 0..candidates.len() {
+            let v = candidates[n] as usize;
             let c = cells[v];
             if c & BLOCKED == 0 {
                 continue;
@@ -162,9 +195,13 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order
             };
             if state == SEEN {
                 cells[v] &= !BLOCKED;
+            } else {
+                candidates[kept] = v as u32;
+                kept += 1;
             }
         }
-        candidates.retain(|&v| cells[v as usize] & BLOCKED != 0);
+        candidates.truncate(kept);
+        tracer.clear_sensor(&mut cells);
     }
     let mut invalid = vec![0u8; d.len()];
     for_each_voxel(d, |f, w| invalid[f] = (cells[w] & BLOCKED != 0) as u8);
@@ -182,8 +219,9 @@ struct Tracer {
     /// Working-layout strides of x, y, z.
     stride: [isize; 3],
     sensor: [f32; 3],
-    /// Working index of the sensor voxel, or -1 when it lies outside the grid (then it is never reached).
-    sensor_idx: isize,
+    /// Working index of the sensor voxel while it carries EXIT; `None` when it lies outside the grid
+    /// (then it is never reached).
+    sensor_idx: Option<usize>,
     /// Voxels of the current walk; a walk is monotone per axis, so it never exceeds x + y + z + 1.
     path: Vec<u32>,
     stats: TraceStats,
@@ -195,93 +233,102 @@ impl Tracer {
         Tracer {
             frame: *frame,
             n: frame.n(),
-            stride: [1, (d.z * d.x) as isize, d.x as isize],
+            stride: [1, ((d.z + 2) * (d.x + 2)) as isize, (d.x + 2) as isize],
             sensor: [0.0; 3],
-            sensor_idx: -1,
+            sensor_idx: None,
             path: vec![0; d.x + d.y + d.z + 4],
             stats: TraceStats::default(),
         }
     }
 
-    fn set_sensor(&mut self, s: [f32; 3]) {
+    /// Sets up a pass toward `s`: marks its sensor voxel (voxelizer.md §9.1: truncation) as a stop.
+    fn set_sensor(&mut self, cells: &mut [u8], s: [f32; 3]) {
+        self.clear_sensor(cells);
         self.sensor = s;
         let e = self.frame.sensor_voxel(s);
         let inside = (0..3).all(|a| e[a] >= 0 && e[a] < self.n[a]);
-        self.sensor_idx = if inside {
-            (0..3).map(|a| e[a] as isize * self.stride[a]).sum()
-        } else {
-            -1
-        };
+        if inside {
+            let w = work_index(self.frame.dims, e[0] as usize, e[1] as usize, e[2] as usize);
+            cells[w] |= EXIT;
+            self.sensor_idx = Some(w);
+        }
+    }
+
+    /// Removes the sensor mark of the last pass (real voxels never carry EXIT otherwise).
+    fn clear_sensor(&mut self, cells: &mut [u8]) {
+        if let Some(w) = self.sensor_idx.take() {
+            cells[w] &= !EXIT;
+        }
     }
 
     /// Walks from the centre of free voxel `v` (working index) toward the sensor and stores the outcome
     /// in the cache of every voxel walked (overwriting earlier entries, as the reference does). Returns
     /// SEEN or HIDDEN.
     fn trace(&mut self, cells: &mut [u8], v: usize) -> u8 {
-        let d = self.frame.dims;
-        let p0 = [
-            (v % d.x) as i32,
-            (v / (d.x * d.z)) as i32,
-            ((v / d.x) % d.z) as i32,
-        ];
+        let p0 = work_coords(self.frame.dims, v);
         let h = self.frame.voxel;
         let half = 0.5 * h;
         let mut t_next = [0f32; 3];
         let mut t_delta = [0f32; 3];
-        // Steps left on each axis before the walk stops (leaves the grid, or the low-side quirk).
-        let mut left = [0i32; 3];
         let mut dstep = [0isize; 3];
+        // What ends the walk besides an occupied voxel: the border and the sensor (EXIT), and index 0
+        // of an axis walked downward from above it (the quirk; a start at 0 leaves into the border).
+        let mut stop = EXIT;
         for a in 0..3 {
             let c = self.frame.origin[a] + (p0[a] as f32 + 0.5) * h;
             let dir = self.sensor[a] - c;
             if dir < 0.0 {
                 t_next[a] = half / -dir;
                 t_delta[a] = h / -dir;
-                // The reference stops on reaching index 0 (a quirk); a start at 0 leaves the grid at -1.
-                left[a] = p0[a].max(1);
+                if p0[a] > 0 {
+                    stop |= LOW[a];
+                }
                 dstep[a] = -self.stride[a];
             } else {
                 t_next[a] = half / dir;
                 t_delta[a] = h / dir;
-                left[a] = self.n[a] - p0[a];
                 dstep[a] = self.stride[a];
             }
         }
         let [mut tx, mut ty, mut tz] = t_next;
         let [dx, dy, dz] = t_delta;
-        let [mut lx, mut ly, mut lz] = left;
         let [sx, sy, sz] = dstep;
-        let sensor_idx = self.sensor_idx;
+        let mask = stop | OCC;
         let path = &mut self.path;
         let mut len = 0usize;
         let mut idx = v as isize;
-        let state = loop {
-            if cells[idx as usize] & OCC != 0 {
-                break HIDDEN;
-            }
+        // The start voxel is free (occupied voxels are never traced) and is not tested for a stop: the
+        // reference tests stops only after a step. Most walks end hidden, so the walked voxels get HIDDEN
+        // as they are passed and only a walk that ends seen goes over its path again.
+        let mut c = cells[v];
+        let end = loop {
+            cells[idx as usize] = (c & !CACHE) | HIDDEN;
             path[len] = idx as u32;
             len += 1;
-            // Smallest tNext; ties go to the higher axis (z, then y, then x). Branch-free: the winner
-            // changes unpredictably from step to step.
-            let bx = tx < ty && tx < tz;
-            let by = !bx && ty < tz;
-            let bz = !bx && !by;
-            tx += if bx { dx } else { 0.0 };
-            ty += if by { dy } else { 0.0 };
-            tz += if bz { dz } else { 0.0 };
-            lx -= bx as i32;
-            ly -= by as i32;
-            lz -= bz as i32;
-            idx += (bx as isize) * sx + (by as isize) * sy + (bz as isize) * sz;
-            if (lx == 0) | (ly == 0) | (lz == 0) | (idx == sensor_idx) {
-                break SEEN;
+            // Smallest tNext; ties go to the higher axis (z, then y, then x). Branch-free, since the
+            // winner changes unpredictably from step to step: the losers add +0.0, which leaves a
+            // positive tNext bit-identical.
+            let bx = (tx < ty) & (tx < tz);
+            let by = !bx & (ty < tz);
+            let bz = !(bx | by);
+            tx += f32::from_bits(dx.to_bits() & 0u32.wrapping_sub(bx as u32));
+            ty += f32::from_bits(dy.to_bits() & 0u32.wrapping_sub(by as u32));
+            tz += f32::from_bits(dz.to_bits() & 0u32.wrapping_sub(bz as u32));
+            idx += select_unpredictable(bx, sx, select_unpredictable(by, sy, sz));
+            c = cells[idx as usize];
+            if c & mask != 0 {
+                break c;
             }
         };
+        // Leaving the grid or reaching the sensor voxel comes before that voxel's occupancy test.
+        let state = if end & stop != 0 { SEEN } else { HIDDEN };
         self.stats.traces += 1;
         self.stats.steps += len as u64;
-        for &u in &path[..len] {
-            let c = &mut cells[u as usize];
-            *c = (*c & !CACHE) | state;
+        if state == SEEN {
+            for &u in &path[..len] {
+                let c = &mut cells[u as usize];
+                *c = (*c & !CACHE) | SEEN;
+            }
         }
         state
     }
@@ -303,15 +350,153 @@ mod tests {
             GridDims::new(10, 7, 2),
         ] {
             let order = shell_order(dims);
-            let mut seen = vec![0u32; dims.len()];
+            let mut seen = vec![0u32; work_len(dims)];
             for &v in &order {
                 seen[v as usize] += 1;
             }
-            assert!(seen.iter().all(|c| (1..=2).contains(c)), "{dims}");
+            for_each_voxel(dims, |_, w| assert!((1..=2).contains(&seen[w]), "{dims}"));
+            assert_eq!(
+                seen.iter().sum::<u32>() as usize,
+                order.len(),
+                "border visited"
+            );
+            for (w, _) in seen.iter().enumerate().filter(|c| *c.1 > 0) {
+                let [i, j, k] = work_coords(dims, w);
+                assert_eq!(work_index(dims, i as usize, j as usize, k as usize), w);
+            }
             // The first voxel visited is the far plane's corner.
             assert_eq!(order[0] as usize, work_index(dims, dims.x - 1, 0, 0));
         }
         assert!(check_dims(GridDims::new(4, 16, 4)).is_err());
+    }
+
+    /// The spec's pseudocode (voxelizer.md §9.1-§9.4) written plainly: file layout, per-axis stop
+    /// indices, an explicit sensor-voxel compare, occluder ids in the cache.
+    fn reference_masks(f: &GridFrame, occ: &[u8], future: &[[f32; 3]]) -> (Vec<u8>, Vec<u8>) {
+        const NONE: i64 = -1;
+        const UNSET: i64 = -2;
+        let d = f.dims;
+        let n = f.n();
+        let id = |p: [i32; 3]| d.index(p[0] as usize, p[1] as usize, p[2] as usize) as i64;
+        let trace = |cache: &mut [i64], v: [i32; 3], s: [f32; 3]| -> i64 {
+            let (h, half) = (f.voxel, 0.5 * f.voxel);
+            let (mut step, mut t_next, mut t_delta, mut stop) =
+                ([0; 3], [0f32; 3], [0f32; 3], [0; 3]);
+            for a in 0..3 {
+                let dir = s[a] - (f.origin[a] + (v[a] as f32 + 0.5) * h);
+                let (sg, ad, st) = if dir < 0.0 {
+                    (-1, -dir, 0)
+                } else {
+                    (1, dir, n[a])
+                };
+                (step[a], t_next[a], t_delta[a], stop[a]) = (sg, half / ad, h / ad, st);
+            }
+            let e = f.sensor_voxel(s);
+            let mut path = Vec::new();
+            let mut p = v;
+            let hit = loop {
+                if (0..3).any(|a| p[a] < 0 || p[a] >= n[a]) {
+                    break NONE;
+                }
+                if occ[id(p) as usize] != 0 {
+                    break id(p);
+                }
+                path.push(id(p) as usize);
+                let a = if t_next[0] < t_next[1] && t_next[0] < t_next[2] {
+                    0
+                } else if t_next[1] < t_next[2] {
+                    1
+                } else {
+                    2
+                };
+                p[a] += step[a];
+                t_next[a] += t_delta[a];
+                if p[a] == stop[a] || p == e {
+                    break NONE;
+                }
+            };
+            for u in path {
+                cache[u] = hit;
+            }
+            hit
+        };
+        let mut order = Vec::new();
+        let (nx, ny, nz) = (n[0], n[1], n[2]);
+        for o in 0..nx.min((ny + 1) / 2) {
+            for j in 0..ny {
+                for k in 0..nz {
+                    order.push([nx - 1 - o, j, k]);
+                }
+            }
+            for j in [o, ny - 1 - o] {
+                for i in 0..nx - o - 1 {
+                    for k in 0..nz {
+                        order.push([i, j, k]);
+                    }
+                }
+            }
+        }
+        let mut cache = vec![UNSET; d.len()];
+        let mut res = vec![UNSET; d.len()];
+        for &v in &order {
+            let u = id(v) as usize;
+            if cache[u] == UNSET {
+                cache[u] = trace(&mut cache, v, [0.0; 3]);
+            }
+            res[u] = cache[u];
+        }
+        let occluded = res.iter().map(|&r| (r != NONE) as u8).collect();
+        for &s in future {
+            cache.fill(UNSET);
+            for &v in &order {
+                let u = id(v) as usize;
+                if res[u] == NONE {
+                    continue;
+                }
+                if cache[u] == UNSET {
+                    cache[u] = trace(&mut cache, v, s);
+                }
+                res[u] = res[u].min(cache[u]);
+            }
+        }
+        let invalid = (0..d.len())
+            .map(|u| (res[u] != NONE && res[u] != u as i64) as u8)
+            .collect();
+        (occluded, invalid)
+    }
+
+    /// The fast pass gives the reference's masks bit for bit on random scenes, with future sensors
+    /// inside the grid, on voxel corners (tNext ties), below, beside and beyond it.
+    #[test]
+    fn matches_the_reference_pseudocode() {
+        let dims = GridDims::new(24, 24, 16);
+        let f = frame(dims);
+        let order = shell_order(dims);
+        let future = [
+            [1.0, 0.0, 0.0],
+            [2.3, 0.5, -0.3],
+            [3.1, -1.9, -1.95],
+            [4.0, 0.2, -2.1],
+            [5.5, 0.1, 0.2],
+            [1.5, 2.6, 0.0],
+            [0.1, -0.1, -1.0],
+        ];
+        let mut x = 99u64;
+        for density in [3u64, 8, 20] {
+            let occ: Vec<u8> = (0..dims.len())
+                .map(|_| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((x >> 33) % 100 < density) as u8
+                })
+                .collect();
+            let m = visibility(&f, &occ, &future, &order);
+            let (occluded, invalid) = reference_masks(&f, &occ, &future);
+            assert_eq!(m.occluded, occluded, "density {density}");
+            assert_eq!(m.invalid, invalid, "density {density}");
+            assert!(m.invalid.contains(&1) && m.occluded.contains(&0));
+        }
     }
 
     /// A wall across the grid at x index 10: behind it is hidden from the anchor (occluded and, with no
