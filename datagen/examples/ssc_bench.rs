@@ -1,5 +1,6 @@
 //! Times the SSC label builder on a sequence: `cargo run --release -p lmsc-datagen --example ssc_bench --
-//! SEQ_DIR [THREADS] [MAX_FRAMES]`. Writes into a temporary directory, never into SEQ_DIR.
+//! SEQ_DIR [THREADS] [MAX_FRAMES]`. Writes into a temporary directory, never into SEQ_DIR, or into
+//! `$SSC_BENCH_OUT` when set (to compare outputs across builder versions).
 
 use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use std::path::PathBuf;
@@ -7,14 +8,16 @@ use std::path::PathBuf;
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let Some(seq) = args.get(1) else {
-        anyhow::bail!("usage: ssc_bench SEQ_DIR [THREADS]");
+        anyhow::bail!("usage: ssc_bench SEQ_DIR [THREADS] [MAX_FRAMES]");
     };
     let threads: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(2);
     let max_frames: Option<usize> = args.get(3).map(|s| s.parse()).transpose()?;
     let out = tempfile::tempdir()?;
+    let out_dir =
+        std::env::var_os("SSC_BENCH_OUT").map_or_else(|| out.path().to_path_buf(), PathBuf::from);
     let opts = SscOptions {
         threads,
-        out_dir: Some(out.path().to_path_buf()),
+        out_dir: Some(out_dir),
         max_frames,
         ..Default::default()
     };
