@@ -5,7 +5,9 @@
 //! Each scale is measured in a fresh child process of this executable, so its peak RSS (VmHWM) is that
 //! scale's alone rather than the high-water mark of everything measured before it.
 
-use crate::engine::{loaded_ort_library, Engine, EngineOptions, Manifest, Optimization, Want};
+use crate::engine::{
+    loaded_ort_library, Engine, EngineOptions, Kernels, Manifest, Optimization, Want,
+};
 use crate::grid::{GridDims, Scale};
 use crate::run::percentile_ms;
 use anyhow::{anyhow, bail, ensure, Context, Result};
@@ -41,6 +43,10 @@ pub struct BenchArgs {
     pub density: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Which execution paths to measure, comma-separated: `native` (the runtime's stem and head kernels
+    /// around ORT, the default path) and `onnx` (ORT end to end, the baseline), each in its own process.
+    #[arg(long, value_delimiter = ',', default_values_t = [Kernels::Native, Kernels::Onnx])]
+    pub kernels: Vec<Kernels>,
     /// Also compare ORT options: optimization levels, 1 vs 2 threads, saved optimized model.
     #[arg(long)]
     pub study: bool,
@@ -66,6 +72,9 @@ pub enum Record {
     Scale {
         scale: String,
         graph: String,
+        /// `native (ISA)` or `onnx`.
+        #[serde(default)]
+        kernels: String,
         params: Option<u64>,
         threads: usize,
         iters: usize,
@@ -154,11 +163,12 @@ fn resolved_threads(args: &BenchArgs) -> usize {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
-fn options(args: &BenchArgs, scale: Scale) -> EngineOptions {
+fn options(args: &BenchArgs, scale: Scale, kernels: Kernels) -> EngineOptions {
     EngineOptions {
         ort_library: args.ort_library.clone(),
         threads: Some(resolved_threads(args)),
         scales: Some(vec![scale]),
+        kernels,
         ..Default::default()
     }
 }
@@ -178,9 +188,9 @@ fn open_timed(args: &BenchArgs, opts: &EngineOptions, scale: Scale) -> Result<(E
 }
 
 /// Measures one scale in this process: the default configuration, then (with `--study`) the ORT options.
-fn measure_scale(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
+fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec<Record>> {
     let threads = resolved_threads(args);
-    let (engine, start) = open_timed(args, &options(args, scale), scale)?;
+    let (engine, start) = open_timed(args, &options(args, scale, kernels), scale)?;
     let info = engine.info(scale)?.clone();
     let occ = random_occupancy(engine.grid(), args.density, args.seed);
     let occupied = occ.iter().filter(|&&v| v != 0).count();
@@ -193,6 +203,10 @@ fn measure_scale(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
+        kernels: match info.native_isa {
+            Some(isa) => format!("native ({isa})"),
+            None => Kernels::Onnx.name().to_string(),
+        },
         params: info.params,
         threads,
         iters: args.iters,
@@ -205,7 +219,7 @@ fn measure_scale(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
         peak_rss_mib: peak_rss_mib(),
     }];
     drop(engine);
-    if args.study {
+    if args.study && kernels == Kernels::Onnx {
         records.extend(study(args, scale, &occ)?);
     }
     Ok(records)
@@ -231,7 +245,7 @@ fn setting(
 
 /// The ORT options study at one scale.
 fn study(args: &BenchArgs, scale: Scale, occ: &Array4<u8>) -> Result<Vec<Record>> {
-    let base = options(args, scale);
+    let base = options(args, scale, Kernels::Onnx);
     let mut out = Vec::new();
     for level in Optimization::ALL_LEVELS {
         let opts = EngineOptions {
@@ -300,7 +314,7 @@ fn study(args: &BenchArgs, scale: Scale, occ: &Array4<u8>) -> Result<Vec<Record>
 }
 
 /// Runs one scale in a fresh child process and parses its records.
-fn measure_in_child(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
+fn measure_in_child(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec<Record>> {
     let exe = std::env::current_exe()
         .context("cannot find this executable to measure in a child process")?;
     let mut cmd = Command::new(&exe);
@@ -311,6 +325,8 @@ fn measure_in_child(args: &BenchArgs, scale: Scale) -> Result<Vec<Record>> {
         .arg(&args.models)
         .arg("--scales")
         .arg(scale.name())
+        .arg("--kernels")
+        .arg(kernels.name())
         .arg("--threads")
         .arg(resolved_threads(args).to_string())
         .arg("--iters")
@@ -455,11 +471,11 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         args.density
     );
     if args.child {
-        let scale = match args.scales[..] {
-            [s] => s,
-            _ => bail!("internal: a bench child measures exactly one scale"),
+        let (scale, kernels) = match (&args.scales[..], &args.kernels[..]) {
+            ([s], [k]) => (*s, *k),
+            _ => bail!("internal: a bench child measures exactly one scale and one kernel choice"),
         };
-        for r in measure_scale(args, scale)? {
+        for r in measure_scale(args, scale, kernels)? {
             println!("{}", serde_json::to_string(&r)?);
         }
         return Ok(());
@@ -504,21 +520,31 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         );
     }
     let mut all = Vec::new();
+    ensure!(
+        !args.kernels.is_empty(),
+        "--kernels lists nothing to measure"
+    );
     for &s in &scales {
-        let records = if args.in_process {
-            measure_scale(args, s)?
-        } else {
-            measure_in_child(args, s)?
-        };
-        all.extend(records);
+        for &k in &args.kernels {
+            let records = if args.in_process {
+                measure_scale(args, s, k)?
+            } else {
+                measure_in_child(args, s, k)?
+            };
+            all.extend(records);
+        }
     }
-    let ort: Vec<(Scale, f64)> = all
-        .iter()
-        .filter_map(|r| match r {
-            Record::Scale { scale, p50_ms, .. } => scale.parse().ok().map(|s| (s, *p50_ms)),
-            _ => None,
-        })
-        .collect();
+    // libtorch is compared with the first path measured (the default path unless --kernels says otherwise).
+    let mut ort: Vec<(Scale, f64)> = Vec::new();
+    for r in &all {
+        if let Record::Scale { scale, p50_ms, .. } = r {
+            if let Ok(s) = scale.parse::<Scale>() {
+                if !ort.iter().any(|(t, _)| *t == s) {
+                    ort.push((s, *p50_ms));
+                }
+            }
+        }
+    }
     all.extend(libtorch(args, manifest.as_ref(), &ort));
     if args.json {
         for r in &all {
@@ -532,13 +558,23 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
 
 fn print_tables(records: &[Record]) {
     println!(
-        "{:<6}{:<16}{:>9}{:>10}{:>9}{:>9}{:>10}{:>13}{:>10}",
-        "scale", "graph", "params", "start ms", "p50 ms", "min ms", "FPS", "+logits ms", "peak MiB"
+        "{:<6}{:<16}{:<17}{:>9}{:>10}{:>9}{:>9}{:>8}{:>13}{:>10}",
+        "scale",
+        "graph",
+        "kernels",
+        "params",
+        "start ms",
+        "p50 ms",
+        "min ms",
+        "FPS",
+        "+logits ms",
+        "peak MiB"
     );
     for r in records {
         if let Record::Scale {
             scale,
             graph,
+            kernels,
             params,
             session_start_ms,
             p50_ms,
@@ -550,11 +586,38 @@ fn print_tables(records: &[Record]) {
         } = r
         {
             println!(
-                "{scale:<6}{graph:<16}{:>9}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}{fps:>10.1}\
-                 {p50_with_logits_ms:>13.1}{:>10}",
+                "{scale:<6}{graph:<16}{kernels:<17}{:>9}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}\
+                 {fps:>8.1}{p50_with_logits_ms:>13.1}{:>10}",
                 params.map_or("-".to_string(), |p| p.to_string()),
                 peak_rss_mib.map_or("-".to_string(), |m| format!("{m:.0}"))
             );
+        }
+    }
+    // The same scale on both paths, measured in this run: the ratio is what survives a noisy machine.
+    let p50 = |scale: &str, native: bool| {
+        records.iter().find_map(|r| match r {
+            Record::Scale {
+                scale: s,
+                kernels,
+                p50_ms,
+                ..
+            } if s == scale && kernels.starts_with("native") == native => Some(*p50_ms),
+            _ => None,
+        })
+    };
+    let mut seen = Vec::new();
+    for r in records {
+        if let Record::Scale { scale, .. } = r {
+            if seen.contains(scale) {
+                continue;
+            }
+            seen.push(scale.clone());
+            if let (Some(n), Some(o)) = (p50(scale, true), p50(scale, false)) {
+                println!(
+                    "{scale}: native kernels {n:.1} ms vs ONNX Runtime end to end {o:.1} ms: {:.2}x",
+                    o / n
+                );
+            }
         }
     }
     let settings: Vec<&Record> = records

@@ -9,6 +9,8 @@
 //! calls beyond the pool size wait for a free session instead of failing.
 
 use crate::grid::{GridDims, Scale};
+use crate::native::runner::NativeRunner;
+use crate::native::{simd::Isa, NativePlan, NativeSpec};
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4, Ix5, Zip};
 use ort::environment::Environment;
@@ -20,7 +22,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Mutex, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 /// Input and output names fixed by the graph contract.
@@ -98,6 +100,43 @@ impl FromStr for Optimization {
     }
 }
 
+/// Which code runs a graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Kernels {
+    /// The native stem and head kernels around an ORT trunk, when the graph describes them
+    /// (`lmsc.native`) and the CPU has AVX2+FMA or AVX-512; ORT end to end otherwise.
+    #[default]
+    Native,
+    /// ONNX Runtime end to end, the graph as exported.
+    Onnx,
+}
+
+impl Kernels {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Kernels::Native => "native",
+            Kernels::Onnx => "onnx",
+        }
+    }
+}
+
+impl fmt::Display for Kernels {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Kernels {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "native" => Ok(Kernels::Native),
+            "onnx" | "ort" => Ok(Kernels::Onnx),
+            _ => bail!("kernels {s:?}: expected native or onnx"),
+        }
+    }
+}
+
 /// How to create sessions. `Default` gives ORT's defaults (one intra-op thread per physical core, all
 /// optimizations), one session per graph, every graph loaded.
 #[derive(Clone, Debug)]
@@ -116,6 +155,7 @@ pub struct EngineOptions {
     pub sessions_per_graph: usize,
     /// Load only the graphs for these scales (start-up time and memory); `None` loads all.
     pub scales: Option<Vec<Scale>>,
+    pub kernels: Kernels,
 }
 
 impl Default for EngineOptions {
@@ -128,6 +168,7 @@ impl Default for EngineOptions {
             optimized_cache_dir: None,
             sessions_per_graph: 1,
             scales: None,
+            kernels: Kernels::default(),
         }
     }
 }
@@ -249,6 +290,8 @@ pub struct GraphInfo {
     pub params: Option<u64>,
     /// Size of the graph file, the tie-breaker when no parameter count is known.
     pub file_bytes: u64,
+    /// The instruction set of the native kernels running this graph; `None` when ORT runs all of it.
+    pub native_isa: Option<&'static str>,
 }
 
 impl GraphInfo {
@@ -271,10 +314,12 @@ impl GraphInfo {
     }
 }
 
-/// One loaded graph: its description and a pool of sessions.
+/// One loaded graph: its description and a pool of sessions (of the whole graph, or of the ORT trunk
+/// when native kernels run the rest).
 struct Graph {
     info: GraphInfo,
     sessions: Vec<Mutex<Session>>,
+    native: Option<NativeRunner>,
     next: AtomicUsize,
     start_time: Duration,
 }
@@ -490,6 +535,16 @@ impl Engine {
         };
         // Load ONNX Runtime first: a missing library is the likeliest failure and has its own fix.
         environment(options.ort_library.as_deref())?;
+        let threads = options
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let pool = Arc::new(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("lmsc-kernel-{i}"))
+                .build()
+                .context("cannot start the native kernels' worker threads")?,
+        );
 
         let mut graphs = Vec::new();
         let mut offered = Vec::new();
@@ -500,7 +555,7 @@ impl Engine {
                     continue;
                 }
             }
-            let graph = load_graph(&file, params, options)?;
+            let graph = load_graph(&file, params, options, &pool)?;
             if let Some(s) = claimed {
                 ensure!(
                     s == graph.info.scale,
@@ -660,6 +715,26 @@ impl Engine {
         ensure!(n >= 1, "empty batch: the occupancy tensor holds no grid");
         if let Some(v) = occupancy.iter().find(|&&v| v > 1) {
             bail!("occupancy values must be 0 or 1, found {v}: pass a binary grid (unpacked, not bit-packed)");
+        }
+        if let Some(native) = &graph.native {
+            let (labels, logits) = native.run(
+                &info.file_name(),
+                occupancy,
+                info.num_classes,
+                want.needs_logits(),
+            )?;
+            let probabilities = match (&logits, want.contains(Want::PROBABILITIES)) {
+                (Some(l), true) => Some(softmax_classes(&l.view())),
+                _ => None,
+            };
+            let logits = logits.filter(|_| want.contains(Want::LOGITS));
+            return Ok(Completion {
+                scale,
+                dims: info.output,
+                labels,
+                logits,
+                probabilities,
+            });
         }
         let input = occupancy.as_standard_layout();
         let tensor = TensorRef::from_array_view(&input)
@@ -909,16 +984,42 @@ fn cache_name(path: &Path, level: Optimization) -> Result<String> {
     ))
 }
 
-fn load_graph(path: &Path, params: Option<u64>, options: &EngineOptions) -> Result<Graph> {
+fn load_graph(
+    path: &Path,
+    params: Option<u64>,
+    options: &EngineOptions,
+    pool: &Arc<rayon::ThreadPool>,
+) -> Result<Graph> {
     let file_bytes = std::fs::metadata(path)
         .with_context(|| format!("cannot open {}", path.display()))?
         .len();
     let started = Instant::now();
     let first = create_session(path, options)?;
-    let start_time = started.elapsed();
     let mut info = read_info(&first, path)?;
     info.params = params;
     info.file_bytes = file_bytes;
+    // Without AVX2+FMA the portable kernels are slower than ORT's own, so ORT runs everything.
+    let spec = match options.kernels {
+        Kernels::Native if Isa::detect() == Isa::Portable => None,
+        Kernels::Native => first
+            .metadata()
+            .ok()
+            .and_then(|m| m.custom(crate::native::METADATA_KEY)),
+        Kernels::Onnx => None,
+    };
+    if let Some(spec) = spec {
+        drop(first);
+        let native = load_native(path, &info, &spec, options, pool)?;
+        info.native_isa = Some(native.plan().isa.name());
+        return Ok(Graph {
+            info,
+            sessions: Vec::new(),
+            native: Some(native),
+            next: AtomicUsize::new(0),
+            start_time: started.elapsed(),
+        });
+    }
+    let start_time = started.elapsed();
     let mut sessions = vec![Mutex::new(first)];
     for _ in 1..options.sessions_per_graph {
         sessions.push(Mutex::new(create_session(path, options)?));
@@ -926,9 +1027,47 @@ fn load_graph(path: &Path, params: Option<u64>, options: &EngineOptions) -> Resu
     Ok(Graph {
         info,
         sessions,
+        native: None,
         next: AtomicUsize::new(0),
         start_time,
     })
+}
+
+/// The native plan and trunk sessions of a graph that carries `lmsc.native`.
+fn load_native(
+    path: &Path,
+    info: &GraphInfo,
+    spec: &str,
+    options: &EngineOptions,
+    pool: &Arc<rayon::ThreadPool>,
+) -> Result<NativeRunner> {
+    let name = display_name(path);
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let spec = NativeSpec::parse(spec).with_context(|| {
+        format!("{name}: bad native kernel description (open it with Kernels::Onnx to bypass)")
+    })?;
+    let g = info.grid;
+    let o = info.output;
+    let plan = NativePlan::new(
+        &bytes,
+        &spec,
+        [g.x, g.y, g.z],
+        [o.x, o.y, o.z],
+        Isa::detect(),
+    )
+    .with_context(|| format!("{name}: cannot set up the native kernels"))?;
+    // ORT's idle workers spin by default; here they would steal the cores the head kernels run on
+    // right after every trunk run.
+    let mut trunk_options = options.clone();
+    trunk_options.spinning.get_or_insert(false);
+    let sessions = (0..options.sessions_per_graph)
+        .map(|_| {
+            configure(path, &trunk_options, options.optimization)?
+                .commit_from_memory(&plan.trunk)
+                .map_err(|e| anyhow!("ONNX Runtime cannot load the trunk of {name}: {e}"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(NativeRunner::new(plan, sessions, Arc::clone(pool)))
 }
 
 /// Reads and validates the `lmsc.*` metadata and the input/output signature.
@@ -1058,6 +1197,7 @@ fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
         training_run,
         params: None,
         file_bytes: 0,
+        native_isa: None,
     })
 }
 

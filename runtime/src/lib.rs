@@ -12,6 +12,7 @@ pub mod fsutil;
 pub mod grid;
 pub mod labels;
 pub mod metrics;
+pub mod native;
 pub mod pooling;
 pub mod render;
 pub mod run;

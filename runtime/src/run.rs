@@ -7,7 +7,7 @@
 //! Non-finite LiDAR points (NaN/inf coordinates) are skipped and counted, never an error: real drivers emit
 //! them for missing returns. The count is printed in the summary.
 
-use crate::engine::{Engine, EngineOptions, GraphInfo, Manifest, Optimization, Want};
+use crate::engine::{Engine, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, Want};
 use crate::formats::{npy, velodyne, voxel};
 use crate::fsutil::write_atomic;
 use crate::grid::{GridDims, Scale, GRID_ORIGIN, IGNORE_LABEL, VOXEL_SIZE};
@@ -94,6 +94,10 @@ pub struct RunArgs {
     /// Graph optimization level: disable, basic, extended, all.
     #[arg(long, default_value = "all")]
     pub optimization: Optimization,
+    /// `native`: the runtime's stem and 3D-head kernels around ONNX Runtime (AVX2/AVX-512 CPUs);
+    /// `onnx`: ONNX Runtime end to end.
+    #[arg(long, default_value = "native")]
+    pub kernels: Kernels,
     /// Keep optimized graphs here so later runs start faster.
     #[arg(long, value_name = "DIR")]
     pub optimized_cache: Option<PathBuf>,
@@ -369,6 +373,7 @@ fn open_engine(args: &RunArgs) -> Result<(Engine, Scale)> {
         threads: args.threads,
         optimization: args.optimization,
         optimized_cache_dir: args.optimized_cache.clone(),
+        kernels: args.kernels,
         ..Default::default()
     };
     let (source, scale) = match (&args.model, &args.models) {

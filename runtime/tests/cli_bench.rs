@@ -37,7 +37,15 @@ fn bench_emits_one_record_per_scale_and_explains_a_skipped_comparison() {
         .filter(|r| r["kind"] == "scale")
         .map(|r| r["scale"].as_str().unwrap())
         .collect();
-    assert_eq!(scales, ["1_4", "1_8"]);
+    // Each scale on both paths (native first); these contract graphs predate `lmsc.native`, so both
+    // report ONNX Runtime end to end.
+    assert_eq!(scales, ["1_4", "1_4", "1_8", "1_8"]);
+    let kernels: Vec<&str> = records
+        .iter()
+        .filter(|r| r["kind"] == "scale")
+        .map(|r| r["kernels"].as_str().unwrap())
+        .collect();
+    assert_eq!(kernels, ["onnx"; 4]);
     for r in records.iter().filter(|r| r["kind"] == "scale") {
         assert_eq!(r["threads"], 1);
         assert!(r["p50_ms"].as_f64().unwrap() > 0.0);

@@ -343,3 +343,38 @@ fn four_threads_at_every_scale_match_sequential_exported_graphs() {
     );
     four_threads_match_sequential(&golden);
 }
+
+/// A graph whose `lmsc.native` description is broken: a clear error naming the fix, and the ORT path
+/// (`Kernels::Onnx`) still opens it.
+#[test]
+fn broken_native_description_is_refused_with_a_way_out() {
+    use lmsc_runtime::engine::Kernels;
+    let dir = tempfile::tempdir().unwrap();
+    let golden = "../../../tests/fixtures/golden/lmsc_1_8.onnx";
+    let honest = std::fs::read(fixtures().join(golden)).unwrap();
+    let spec =
+        graph_meta::key(&honest, "lmsc.native").expect("the golden graphs carry lmsc.native");
+    let missing_tensor = spec.replacen("\"input\":\"", "\"input\":\"no-such-tensor", 1);
+    assert_ne!(missing_tensor, spec);
+    for (value, expected) in [
+        ("{not json", "not a valid kernel description"),
+        (missing_tensor.as_str(), "no node produces tensor"),
+    ] {
+        let path = lying_graph(dir.path(), golden, &[("lmsc.native", value)]);
+        let err = open_err(&path);
+        assert!(
+            err.contains(expected) && err.contains("lmsc_1_2.onnx"),
+            "{err}"
+        );
+        let ort = Engine::open_with(
+            &path,
+            &EngineOptions {
+                kernels: Kernels::Onnx,
+                ..options()
+            },
+        )
+        .unwrap();
+        let occ = Array4::<u8>::zeros((1, 16, 16, 8));
+        ort.complete(occ.view(), Scale::S1_8, Want::LABELS).unwrap();
+    }
+}

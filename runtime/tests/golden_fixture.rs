@@ -2,18 +2,26 @@
 //! trainer from a briefly trained tiny LMSCNet (16x16x8), an input grid and the tch eval-mode logits per
 //! scale. Regenerate with `cargo run -p lmsc-tests --example make_golden`.
 
-use lmsc_runtime::engine::{Engine, EngineOptions, Want};
+use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::formats::npy::read_npy;
+use lmsc_runtime::native::simd::Isa;
 use ndarray::{Axis, Ix4, Ix5};
 use std::path::PathBuf;
 
 #[test]
 fn engine_reproduces_tch_logits_at_every_scale() {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/golden");
+    for kernels in [Kernels::Native, Kernels::Onnx] {
+        check_fixture(&dir, kernels);
+    }
+}
+
+fn check_fixture(dir: &std::path::Path, kernels: Kernels) {
     let engine = Engine::open_with(
-        &dir,
+        dir,
         &EngineOptions {
             threads: Some(1),
+            kernels,
             ..Default::default()
         },
     )
@@ -24,6 +32,12 @@ fn engine_reproduces_tch_logits_at_every_scale() {
         .into_dimensionality::<Ix4>()
         .unwrap();
     for scale in engine.scales() {
+        let native = engine.info(scale).unwrap().native_isa.is_some();
+        assert_eq!(
+            native,
+            kernels == Kernels::Native && Isa::detect() != Isa::Portable,
+            "scale {scale}, kernels {kernels}: the fixture must carry lmsc.native (regenerate it)"
+        );
         let expected = read_npy::<f32>(&dir.join(format!("expected_logits_{scale}.npy")))
             .unwrap()
             .into_dimensionality::<Ix5>()
@@ -38,7 +52,7 @@ fn engine_reproduces_tch_logits_at_every_scale() {
             .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
         assert!(
             max_diff <= 1e-4 * (1.0 + max_logit),
-            "scale {scale}: max |logit diff| {max_diff} (max |logit| {max_logit})"
+            "scale {scale} ({kernels}): max |logit diff| {max_diff} (max |logit| {max_logit})"
         );
         // First index wins ties, as in torch.argmax and the graphs' ArgMax.
         let argmax = |a: &ndarray::Array5<f32>| {

@@ -2,8 +2,9 @@
 //! tch eval-mode forward of the same weights, at every scale, on a small grid.
 //! Full-size figures: `cargo run --release -p lmsc-tests --example golden_full`.
 
-use lmsc_runtime::engine::{Engine, EngineOptions, Want};
+use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::native::simd::Isa;
 use lmsc_tests::{argmax_classes, briefly_train, occupancy, random_net, tch_logits, Agreement};
 use lmsc_trainer::export::{export_net, Conv3dLowering, ExportOptions, LowerOptions, Provenance};
 use lmsc_trainer::model::{Net, Variant};
@@ -36,32 +37,48 @@ fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
         ..Default::default()
     };
     let manifest = export_net(net, &Provenance::default(), dir.path(), &opts).unwrap();
-    let engine = Engine::open_with(
-        dir.path(),
-        &EngineOptions {
-            threads: Some(1),
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    let mut scales = engine.scales();
-    scales.sort();
-    let mut expected_scales = net.graph.scales();
-    expected_scales.sort();
-    assert_eq!(scales, expected_scales, "{what}: manifest {manifest:?}");
-
     let (x, occ) = occupancy(2, GRID, 0.01, 11).unwrap();
-    for scale in scales {
-        let expected = tch_logits(net, &x, scale).unwrap();
-        let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
-        let got = c.logits.as_ref().unwrap();
-        let a = Agreement::of(expected.view(), got.view()).unwrap();
-        assert!(a.passes(), "{what}, {lower:?}, scale {scale}: {a}");
-        assert_eq!(
-            c.labels,
-            argmax_classes(got.view()),
-            "{what} {scale}: labels are not the arg-max of the logits"
-        );
+    for kernels in [Kernels::Native, Kernels::Onnx] {
+        let engine = Engine::open_with(
+            dir.path(),
+            &EngineOptions {
+                threads: Some(1),
+                kernels,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut scales = engine.scales();
+        scales.sort();
+        let mut expected_scales = net.graph.scales();
+        expected_scales.sort();
+        assert_eq!(scales, expected_scales, "{what}: manifest {manifest:?}");
+
+        for scale in scales {
+            // The native path must really run where the CPU allows it, not fall back silently.
+            let native = engine.info(scale).unwrap().native_isa.is_some();
+            let expect_native = kernels == Kernels::Native && Isa::detect() != Isa::Portable;
+            assert_eq!(native, expect_native, "{what} {scale}: kernels {kernels}");
+            let expected = tch_logits(net, &x, scale).unwrap();
+            let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
+            let got = c.logits.as_ref().unwrap();
+            let a = Agreement::of(expected.view(), got.view()).unwrap();
+            assert!(
+                a.passes(),
+                "{what}, {lower:?}, {kernels}, scale {scale}: {a}"
+            );
+            assert_eq!(
+                c.labels,
+                argmax_classes(got.view()),
+                "{what} {kernels} {scale}: labels are not the arg-max of the logits"
+            );
+            // Labels alone (the fast path) must be the same labels.
+            let l = engine.complete(occ.view(), scale, Want::LABELS).unwrap();
+            assert_eq!(
+                l.labels, c.labels,
+                "{what} {kernels} {scale}: labels-only call differs"
+            );
+        }
     }
 }
 

@@ -102,3 +102,12 @@ pub fn with_key(model: &[u8], key: &str, value: Option<&str>) -> Vec<u8> {
     }
     join(&rest, &meta)
 }
+
+/// The value of metadata `key`, if present.
+pub fn key(model: &[u8], key: &str) -> Option<String> {
+    split(model)
+        .1
+        .into_iter()
+        .find(|(k, _)| k == key)
+        .map(|(_, v)| v)
+}

@@ -118,9 +118,15 @@ pub fn onnx_bytes(
     lower: &LowerOptions,
     training_run: &serde_json::Value,
 ) -> Result<Vec<u8>> {
-    let graph =
-        onnx::lower(net, scale, lower).with_context(|| format!("lowering the {scale} graph"))?;
-    let meta = metadata::metadata(&net.config, scale, training_run)?;
+    let (graph, native) = onnx::lower_with_native(net, scale, lower)
+        .with_context(|| format!("lowering the {scale} graph"))?;
+    let mut meta = metadata::metadata(&net.config, scale, training_run)?;
+    if let Some(native) = native {
+        meta.push((
+            lmsc_runtime::native::METADATA_KEY.to_string(),
+            serde_json::to_string(&native)?,
+        ));
+    }
     let model = proto::model(graph, &meta, env!("CARGO_PKG_VERSION"));
     model
         .write_to_bytes()

@@ -17,6 +17,7 @@ use crate::model::graph::{Graph, Node, Op, ValueId, BN_EPS};
 use crate::model::Net;
 use anyhow::{bail, ensure, Context, Result};
 use lmsc_runtime::grid::Scale;
+use lmsc_runtime::native::{Blob, HeadSpec, NativeSpec, StemSpec, SPEC_VERSION};
 use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::GraphProto;
 use std::fmt;
@@ -206,6 +207,16 @@ impl Conv3dWeights {
 
 /// Lowers `scale`'s subgraph of `net` to an ONNX graph (no metadata).
 pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto> {
+    Ok(lower_with_native(net, scale, opts)?.0)
+}
+
+/// [`lower`], plus the description of the graph's stem and head for the runtime's native kernels
+/// (`None` when the subgraph does not have their shape).
+pub fn lower_with_native(
+    net: &Net,
+    scale: Scale,
+    opts: &LowerOptions,
+) -> Result<(GraphProto, Option<NativeSpec>)> {
     let graph: &Graph = &net.graph;
     let grid = net.config.grid;
     let out_id = graph.output(scale)?;
@@ -549,7 +560,135 @@ pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto>
             &[batch, f(out[2]), f(out[3]), f(out[4])],
         ),
     ];
-    Ok(b.finish(&format!("lmsc_{}", scale.name()), inputs, outputs))
+    let native = native_spec(net, &need, out_id, |id| {
+        values[id].as_ref().map(|v| v.name.clone())
+    })?;
+    Ok((
+        b.finish(&format!("lmsc_{}", scale.name()), inputs, outputs),
+        native,
+    ))
+}
+
+/// Finds the stem (first Conv2d + ReLU on the occupancy grid) and the output head of the subgraph by the
+/// structure [`crate::model::lmscnet`] builds, and packs their weights (BatchNorm folded, as lowered).
+fn native_spec(
+    net: &Net,
+    need: &[bool],
+    out_id: ValueId,
+    tensor: impl Fn(ValueId) -> Option<String>,
+) -> Result<Option<NativeSpec>> {
+    let graph = &net.graph;
+    let find = |name: &str| {
+        graph
+            .nodes
+            .iter()
+            .position(|n| n.name == name)
+            .filter(|&i| need[i])
+    };
+    let consumer_of = |j: ValueId, want: fn(&Op) -> bool| {
+        graph
+            .nodes
+            .iter()
+            .enumerate()
+            .find(|(i, n)| need[*i] && n.inputs == [j] && want(&n.op))
+            .map(|(i, _)| i)
+    };
+    let Some(prefix) = graph.nodes[out_id].name.strip_suffix(".to_file_layout") else {
+        return Ok(None);
+    };
+    let conv3d = |name: &str, bn: Option<&str>| -> Result<Option<Blob>> {
+        let Some(i) = find(name) else {
+            return Ok(None);
+        };
+        let mut w = Conv3dWeights::read(net, &graph.nodes[i])?;
+        if let Some(bn) = bn {
+            let Some(j) = find(bn) else {
+                return Ok(None);
+            };
+            w.fold_batch_norm(net, &graph.nodes[j])?;
+        }
+        if w.k != 3 || w.pad != w.dilation {
+            return Ok(None);
+        }
+        Ok(Some(Blob::encode(
+            &[w.cout, w.cin, 3, 3, 3],
+            &to_f32(&w.weight),
+            &to_f32(&w.bias),
+        )))
+    };
+    let (Some(to_volume), Some(conv0), Some(conv_classes)) = (
+        find(&format!("{prefix}.to_volume")),
+        conv3d(&format!("{prefix}.conv0"), None)?,
+        conv3d(&format!("{prefix}.conv_classes"), None)?,
+    ) else {
+        return Ok(None);
+    };
+    let (mut conv1, mut conv2, mut dilations) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0.. {
+        let name = format!("{prefix}.conv1.{i}");
+        let Some(node) = find(&name) else { break };
+        let Op::Conv3d { dilation, .. } = graph.nodes[node].op else {
+            return Ok(None);
+        };
+        let (Some(a), Some(b)) = (
+            conv3d(&name, Some(&format!("{prefix}.bn1.{i}")))?,
+            conv3d(
+                &format!("{prefix}.conv2.{i}"),
+                Some(&format!("{prefix}.bn2.{i}")),
+            )?,
+        ) else {
+            return Ok(None);
+        };
+        conv1.push(a);
+        conv2.push(b);
+        dilations.push(dilation);
+    }
+    let Some(input) = tensor(graph.nodes[to_volume].inputs[0]) else {
+        return Ok(None);
+    };
+
+    let grid_z = net.config.grid.z;
+    let stem = (|| -> Result<Option<StemSpec>> {
+        let Some(bev) = graph
+            .nodes
+            .iter()
+            .position(|n| matches!(n.op, Op::HeightToChannels))
+        else {
+            return Ok(None);
+        };
+        let Some(conv) = consumer_of(bev, |op| matches!(op, Op::Conv2d { k: 3, pad: 1, .. }))
+        else {
+            return Ok(None);
+        };
+        let Some(relu) = consumer_of(conv, |op| matches!(op, Op::Relu)) else {
+            return Ok(None);
+        };
+        let Op::Conv2d { cin, cout, .. } = graph.nodes[conv].op else {
+            return Ok(None);
+        };
+        if cin != grid_z {
+            return Ok(None);
+        }
+        let name = &graph.nodes[conv].name;
+        let w = param(net, &format!("{name}.weight"), &[cout, cin, 3, 3])?;
+        let b = param(net, &format!("{name}.bias"), &[cout])?;
+        Ok(tensor(relu).map(|output| StemSpec {
+            output,
+            conv: Blob::encode(&[cout, cin, 3, 3], &to_f32(&w), &to_f32(&b)),
+        }))
+    })()?;
+    Ok(Some(NativeSpec {
+        version: SPEC_VERSION,
+        stem,
+        head: HeadSpec {
+            input,
+            dilations,
+            conv0,
+            conv1,
+            conv2,
+            conv_classes,
+        },
+    }))
 }
 
 /// Emits `logits` (file layout) and `labels` from the head's logits `x` (shape `[1, K, Z, X, Y]` in

@@ -1,0 +1,115 @@
+//! Throughput of the native kernels at SemanticKITTI size, per instruction set and thread count.
+//! Run: `cargo bench -p lmsc-runtime --bench kernels`. Prints figures; asserts nothing.
+//!
+//! The 1:1 head is 31.3 GMAC (spec §2.4); GMAC/s here is that count over the measured time, so the
+//! figures compare directly with the machine's FMA peak and with ONNX Runtime's Conv3d (~18 GMAC/s).
+
+use lmsc_runtime::native::head::Head;
+use lmsc_runtime::native::simd::Isa;
+use lmsc_runtime::native::stem::Stem;
+use lmsc_runtime::native::ConvWeights;
+use ndarray::Array3;
+use std::time::Instant;
+
+fn weights(shape: &[usize], seed: &mut u64) -> ConvWeights {
+    let n: usize = shape.iter().product();
+    let mut next = || {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.3
+    };
+    ConvWeights {
+        shape: shape.to_vec(),
+        weight: (0..n).map(|_| next()).collect(),
+        bias: (0..shape[0]).map(|_| next()).collect(),
+    }
+}
+
+fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[runs / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let runs: usize = std::env::var("RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
+    let mut seed = 1;
+    let c0 = weights(&[8, 1, 3, 3, 3], &mut seed);
+    let c1: Vec<_> = (0..3)
+        .map(|_| weights(&[8, 8, 3, 3, 3], &mut seed))
+        .collect();
+    let c2: Vec<_> = (0..3)
+        .map(|_| weights(&[8, 8, 3, 3, 3], &mut seed))
+        .collect();
+    let cc = weights(&[20, 8, 3, 3, 3], &mut seed);
+    let mut isas = vec![Isa::detect()];
+    if isas[0] == Isa::Avx512 {
+        isas.push(Isa::Avx2);
+    }
+    // The portable fallback is ~10x slower; skip it with PORTABLE=0.
+    if isas[0] != Isa::Portable && std::env::var("PORTABLE").map_or(true, |v| v != "0") {
+        isas.push(Isa::Portable);
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    println!("native kernels, median of {runs} (load: {})", load());
+    for (dims, label) in [
+        ([32, 256, 256], "1:1"),
+        ([16, 128, 128], "1:2"),
+        ([4, 32, 32], "1:8"),
+    ] {
+        let n: usize = dims.iter().product();
+        let gmac = n as f64 * (8.0 * 27.0 + 6.0 * 8.0 * 8.0 * 27.0 + 20.0 * 8.0 * 27.0) / 1e9;
+        let map: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919 % 17) as f32 - 8.0) / 8.0)
+            .collect();
+        for &isa in &isas {
+            let head = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)?;
+            let mut scratch = head.scratch();
+            let mut labels = vec![0u8; n];
+            for threads in [1, cores] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()?;
+                let ms = median_ms(runs, || {
+                    pool.install(|| head.run(&map, &mut scratch, &mut labels, None))
+                        .expect("head run");
+                });
+                println!(
+                    "head {label:<4} {:<9} {threads} thread(s): {ms:9.1} ms  {:6.1} GMAC/s",
+                    isa.name(),
+                    gmac / (ms / 1e3)
+                );
+            }
+        }
+    }
+    let stem = Stem::new(&weights(&[32, 32, 3, 3], &mut seed), 32)?;
+    let mut s = 9u64;
+    let occ = Array3::from_shape_fn((256, 256, 32), |_| {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+        u8::from((s >> 33) % 1000 < 6)
+    });
+    let mut out = vec![0.0; 32 * 256 * 256];
+    let mut acc = Vec::new();
+    let ms = median_ms(runs.max(5), || {
+        stem.run(occ.view(), &mut acc, &mut out).expect("stem run")
+    });
+    println!("stem 256x256x32 at 0.6% occupancy: {ms:.2} ms (dense: 0.60 GMAC)");
+    Ok(())
+}
+
+fn load() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "?".into())
+}

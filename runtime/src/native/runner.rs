@@ -1,0 +1,133 @@
+//! Runs one graph as native stem -> ORT trunk -> native head, with per-session scratch buffers.
+
+use super::head::Scratch;
+use super::NativePlan;
+use anyhow::{anyhow, ensure, Context, Result};
+use ndarray::{Array4, Array5, ArrayView4, Axis, Ix4};
+use ort::session::Session;
+use ort::value::TensorRef;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+/// One trunk session and the buffers a call through it reuses (the head's ~330 MB at 1:1 are
+/// allocated once, not per frame).
+pub struct Slot {
+    session: Session,
+    scratch: Option<Scratch>,
+    stem_acc: Vec<f32>,
+}
+
+pub struct NativeRunner {
+    plan: NativePlan,
+    slots: Vec<Mutex<Slot>>,
+    pool: Arc<rayon::ThreadPool>,
+}
+
+impl NativeRunner {
+    pub fn new(
+        plan: NativePlan,
+        sessions: Vec<Session>,
+        pool: Arc<rayon::ThreadPool>,
+    ) -> NativeRunner {
+        let slots = sessions
+            .into_iter()
+            .map(|session| {
+                Mutex::new(Slot {
+                    session,
+                    scratch: None,
+                    stem_acc: Vec::new(),
+                })
+            })
+            .collect();
+        NativeRunner { plan, slots, pool }
+    }
+
+    pub fn plan(&self) -> &NativePlan {
+        &self.plan
+    }
+
+    fn acquire(&self, name: &str) -> Result<MutexGuard<'_, Slot>> {
+        for s in &self.slots {
+            if let Ok(g) = s.try_lock() {
+                return Ok(g);
+            }
+        }
+        self.slots
+            .first()
+            .context("no trunk session")?
+            .lock()
+            .map_err(|_| anyhow!("an earlier call on {name} panicked; reopen the engine"))
+    }
+
+    /// Labels `[N, X, Y, Z]` and, when `logits`, the logits `[N, C, X, Y, Z]` at the graph's scale.
+    pub fn run(
+        &self,
+        name: &str,
+        occupancy: ArrayView4<'_, u8>,
+        classes: usize,
+        logits: bool,
+    ) -> Result<(Array4<u8>, Option<Array5<f32>>)> {
+        let mut slot = self.acquire(name)?;
+        let Slot {
+            session,
+            scratch,
+            stem_acc,
+        } = &mut *slot;
+        let (n, gx, gy, _) = occupancy.dim();
+        let trunk_input = self.plan.trunk_input.as_str();
+        let outputs = match &self.plan.stem {
+            Some(stem) => {
+                let c = stem.channels();
+                let mut x = Array4::<f32>::zeros((n, c, gx, gy));
+                for (occ, mut out) in occupancy.outer_iter().zip(x.outer_iter_mut()) {
+                    let out = out
+                        .as_slice_mut()
+                        .context("stem output buffer is not contiguous")?;
+                    stem.run(occ, stem_acc, out)?;
+                }
+                let t = TensorRef::from_array_view(&x)
+                    .map_err(|e| anyhow!("cannot pass the stem output to ONNX Runtime: {e}"))?;
+                session.run(ort::inputs![trunk_input => t])
+            }
+            None => {
+                let input = occupancy.as_standard_layout();
+                let t = TensorRef::from_array_view(&input)
+                    .map_err(|e| anyhow!("cannot pass the occupancy grid to ONNX Runtime: {e}"))?;
+                session.run(ort::inputs![trunk_input => t])
+            }
+        }
+        .map_err(|e| anyhow!("{name}: the ONNX Runtime part failed on a batch of {n}: {e}"))?;
+        let map = outputs[0]
+            .try_extract_array::<f32>()
+            .map_err(|e| anyhow!("{name}: the head input is not a float tensor: {e}"))?
+            .into_dimensionality::<Ix4>()
+            .map_err(|_| anyhow!("{name}: the head input is not 4-dimensional"))?;
+        let [z, x, y] = self.plan.head.dims();
+        ensure!(
+            map.shape() == [n, z, x, y],
+            "{name}: the head input has shape {:?}, expected [{n}, {z}, {x}, {y}]",
+            map.shape()
+        );
+        let map = map.as_standard_layout();
+
+        let mut labels = Array4::<u8>::zeros((n, x, y, z));
+        let mut all_logits = logits.then(|| Array5::<f32>::zeros((n, classes, x, y, z)));
+        let scratch = scratch.get_or_insert_with(|| self.plan.head.scratch());
+        for i in 0..n {
+            let m = map.index_axis(Axis(0), i);
+            let m = m.as_slice().context("head input is not contiguous")?;
+            let mut l = labels.index_axis_mut(Axis(0), i);
+            let l = l.as_slice_mut().context("label buffer is not contiguous")?;
+            let mut lg = all_logits.as_mut().map(|a| a.index_axis_mut(Axis(0), i));
+            let lg = match lg.as_mut() {
+                Some(v) => Some(
+                    v.as_slice_mut()
+                        .context("logits buffer is not contiguous")?,
+                ),
+                None => None,
+            };
+            let head = &self.plan.head;
+            self.pool.install(|| head.run(m, scratch, l, lg))?;
+        }
+        Ok((labels, all_logits))
+    }
+}

@@ -1,0 +1,226 @@
+//! The few vector operations the hand kernels need, behind one trait so each kernel is written once and
+//! instantiated per instruction set. Implementations are `#[inline(always)]`: they only become real
+//! instructions once inlined into a `#[target_feature]` entry point (see [`Isa`]), which is what lets
+//! a portable binary use AVX-512 when the CPU has it.
+
+/// The instruction set the kernels run with, chosen once at start-up from what the CPU reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    /// Plain Rust; the compiler vectorises what it can for the build target (SSE2, NEON).
+    Portable,
+}
+
+impl Isa {
+    pub fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2+fma",
+            Isa::Portable => "portable",
+        }
+    }
+}
+
+/// A vector of `LANES` f32.
+///
+/// # Safety
+/// Every method is `unsafe`: loads and stores take raw pointers that must be valid for `LANES` floats,
+/// and the x86 implementations may only run on CPUs with their instruction set ([`Isa::detect`]).
+#[allow(clippy::missing_safety_doc)] // one contract for all methods, stated above
+pub trait Simd: Copy {
+    type V: Copy;
+    const LANES: usize;
+    unsafe fn zero() -> Self::V;
+    unsafe fn splat(x: f32) -> Self::V;
+    unsafe fn load(p: *const f32) -> Self::V;
+    unsafe fn store(p: *mut f32, v: Self::V);
+    /// `a * b + c`, fused where the hardware has it.
+    unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn relu(a: Self::V) -> Self::V;
+    /// Where `v > best`: `best = v` and `index = class`. Strictly greater, so the first maximum wins, as
+    /// ONNX ArgMax and torch.argmax do.
+    unsafe fn argmax_step(
+        best: Self::V,
+        index: Self::V,
+        v: Self::V,
+        class: Self::V,
+    ) -> (Self::V, Self::V);
+}
+
+#[cfg(target_arch = "x86_64")]
+pub use x86::{Avx2, Avx512};
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Simd;
+    use std::arch::x86_64::*;
+
+    #[derive(Clone, Copy)]
+    pub struct Avx512;
+
+    impl Simd for Avx512 {
+        type V = __m512;
+        const LANES: usize = 16;
+        #[inline(always)]
+        unsafe fn zero() -> __m512 {
+            _mm512_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m512 {
+            _mm512_set1_ps(x)
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m512 {
+            _mm512_loadu_ps(p)
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m512) {
+            _mm512_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m512, b: __m512) -> __m512 {
+            _mm512_add_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn relu(a: __m512) -> __m512 {
+            _mm512_max_ps(a, _mm512_setzero_ps())
+        }
+        #[inline(always)]
+        unsafe fn argmax_step(
+            best: __m512,
+            index: __m512,
+            v: __m512,
+            class: __m512,
+        ) -> (__m512, __m512) {
+            let gt = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, best);
+            (
+                _mm512_mask_blend_ps(gt, best, v),
+                _mm512_mask_blend_ps(gt, index, class),
+            )
+        }
+    }
+
+    #[derive(Clone, Copy)]
+    pub struct Avx2;
+
+    impl Simd for Avx2 {
+        type V = __m256;
+        const LANES: usize = 8;
+        #[inline(always)]
+        unsafe fn zero() -> __m256 {
+            _mm256_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m256 {
+            _mm256_set1_ps(x)
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m256 {
+            _mm256_loadu_ps(p)
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m256) {
+            _mm256_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn fma(a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m256, b: __m256) -> __m256 {
+            _mm256_add_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn relu(a: __m256) -> __m256 {
+            _mm256_max_ps(a, _mm256_setzero_ps())
+        }
+        #[inline(always)]
+        unsafe fn argmax_step(
+            best: __m256,
+            index: __m256,
+            v: __m256,
+            class: __m256,
+        ) -> (__m256, __m256) {
+            let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
+            (
+                _mm256_blendv_ps(best, v, gt),
+                _mm256_blendv_ps(index, class, gt),
+            )
+        }
+    }
+}
+
+/// Eight lanes of plain f32 arithmetic (mul + add, not fused, so no libm call on targets without FMA).
+#[derive(Clone, Copy)]
+pub struct Portable;
+
+impl Simd for Portable {
+    type V = [f32; 8];
+    const LANES: usize = 8;
+    #[inline(always)]
+    unsafe fn zero() -> [f32; 8] {
+        [0.0; 8]
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> [f32; 8] {
+        [x; 8]
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> [f32; 8] {
+        std::ptr::read_unaligned(p as *const [f32; 8])
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: [f32; 8]) {
+        std::ptr::write_unaligned(p as *mut [f32; 8], v)
+    }
+    #[inline(always)]
+    unsafe fn fma(a: [f32; 8], b: [f32; 8], c: [f32; 8]) -> [f32; 8] {
+        std::array::from_fn(|i| a[i] * b[i] + c[i])
+    }
+    #[inline(always)]
+    unsafe fn add(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
+        std::array::from_fn(|i| a[i] + b[i])
+    }
+    #[inline(always)]
+    unsafe fn relu(a: [f32; 8]) -> [f32; 8] {
+        a.map(|x| x.max(0.0))
+    }
+    #[inline(always)]
+    unsafe fn argmax_step(
+        best: [f32; 8],
+        index: [f32; 8],
+        v: [f32; 8],
+        class: [f32; 8],
+    ) -> ([f32; 8], [f32; 8]) {
+        let mut b = best;
+        let mut i = index;
+        for l in 0..8 {
+            if v[l] > b[l] {
+                b[l] = v[l];
+                i[l] = class[l];
+            }
+        }
+        (b, i)
+    }
+}

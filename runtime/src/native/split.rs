@@ -1,0 +1,120 @@
+//! Cuts the part ONNX Runtime still runs out of an exported graph: the nodes between the native stem's
+//! output and the native head's input. The result is an ordinary ONNX model held in memory.
+
+use anyhow::{bail, ensure, Context, Result};
+use onnx_protobuf::tensor_proto::DataType;
+use onnx_protobuf::tensor_shape_proto::{dimension, Dimension};
+use onnx_protobuf::{type_proto, ModelProto, TensorShapeProto, TypeProto, ValueInfoProto};
+use protobuf::{Message, MessageField};
+use std::collections::{HashMap, HashSet};
+
+/// The subgraph computing tensor `stop` from tensor `start` (a new float input of `start_dims`, where
+/// `None` is the batch axis), or from the original inputs when `start` is `None`. Metadata is dropped.
+pub fn subgraph(
+    model_bytes: &[u8],
+    start: Option<(&str, &[Option<usize>])>,
+    stop: &str,
+) -> Result<Vec<u8>> {
+    let mut model = ModelProto::parse_from_bytes(model_bytes)
+        .context("the graph is not a valid ONNX protobuf")?;
+    let graph = model
+        .graph
+        .as_mut()
+        .context("the ONNX model holds no graph")?;
+    let producer: HashMap<&str, usize> = graph
+        .node
+        .iter()
+        .enumerate()
+        .flat_map(|(i, n)| n.output.iter().map(move |o| (o.as_str(), i)))
+        .collect();
+    let initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: HashSet<&str> = graph.input.iter().map(|v| v.name.as_str()).collect();
+    let start_name = start.map(|(s, _)| s);
+    ensure!(
+        producer.contains_key(stop),
+        "no node produces tensor {stop:?} named by lmsc.native; re-export the models"
+    );
+    if let Some(s) = start_name {
+        ensure!(
+            producer.contains_key(s),
+            "no node produces tensor {s:?} named by lmsc.native; re-export the models"
+        );
+    }
+
+    // Walk back from `stop`, cutting at `start`.
+    let mut keep = vec![false; graph.node.len()];
+    let mut used_inits = HashSet::new();
+    let mut used_inputs = HashSet::new();
+    let mut stack = vec![stop];
+    let mut seen = HashSet::new();
+    while let Some(t) = stack.pop() {
+        if t.is_empty() || !seen.insert(t) || Some(t) == start_name {
+            continue;
+        }
+        if initializers.contains(t) {
+            used_inits.insert(t.to_string());
+        } else if let Some(&i) = producer.get(t) {
+            if !keep[i] {
+                keep[i] = true;
+                stack.extend(graph.node[i].input.iter().map(|s| s.as_str()));
+            }
+        } else if inputs.contains(t) {
+            if start_name.is_some() {
+                bail!(
+                    "tensor {stop:?} depends on graph input {t:?} other than through {:?}: the lmsc.native \
+                     cut does not separate the graph; re-export the models",
+                    start_name.unwrap_or_default()
+                );
+            }
+            used_inputs.insert(t.to_string());
+        } else {
+            bail!("tensor {t:?} has no producer: the graph is malformed");
+        }
+    }
+
+    let nodes = std::mem::take(&mut graph.node);
+    graph.node = nodes
+        .into_iter()
+        .zip(&keep)
+        .filter_map(|(n, &k)| k.then_some(n))
+        .collect();
+    graph.initializer.retain(|t| used_inits.contains(&t.name));
+    graph.value_info.clear();
+    match start {
+        Some((name, dims)) => graph.input = vec![float_tensor(name, Some(dims))],
+        None => graph.input.retain(|v| used_inputs.contains(&v.name)),
+    }
+    graph.output = vec![float_tensor(stop, None)];
+    model.metadata_props.clear();
+    model
+        .write_to_bytes()
+        .context("cannot serialize the ONNX Runtime part of the graph")
+}
+
+fn float_tensor(name: &str, dims: Option<&[Option<usize>]>) -> ValueInfoProto {
+    let shape = dims.map(|dims| TensorShapeProto {
+        dim: dims
+            .iter()
+            .map(|d| Dimension {
+                value: Some(match d {
+                    Some(n) => dimension::Value::DimValue(*n as i64),
+                    None => dimension::Value::DimParam("N".into()),
+                }),
+                ..Default::default()
+            })
+            .collect(),
+        ..Default::default()
+    });
+    ValueInfoProto {
+        name: name.into(),
+        type_: MessageField::some(TypeProto {
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: DataType::FLOAT as i32,
+                shape: shape.into(),
+                ..Default::default()
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
