@@ -160,8 +160,6 @@ pub struct FrameBuilder {
     input_rule: InputRule,
     order: Arc<[u32]>,
     target: Votes,
-    /// One scan's `(voxel, label)` votes, reused.
-    batch: Vec<(u32, u16)>,
 }
 
 impl FrameBuilder {
@@ -180,7 +178,6 @@ impl FrameBuilder {
             input_rule,
             order,
             target: Votes::new(frame.dims.len()),
-            batch: Vec::new(),
         }
     }
 
@@ -213,13 +210,9 @@ impl FrameBuilder {
         }
         let mut target = std::mem::replace(&mut self.target, Votes::new(0));
         target.clear();
-        let mut batch = std::mem::take(&mut self.batch);
         for w in std::iter::once(anchor).chain(future) {
-            batch.clear();
-            self.for_each_vote(w, |v, l| batch.push((v as u32, l)));
-            target.add_all(&batch);
+            self.for_each_vote(w, |v, l| target.add(v, l));
         }
-        self.batch = batch;
         let labels = target.majority();
         let occupied = target.occupied();
         self.target = target;
