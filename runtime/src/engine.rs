@@ -17,7 +17,6 @@ use ort::environment::Environment;
 use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::session::{OutputSelector, RunOptions, Session};
 use ort::value::{TensorElementType, TensorRef, ValueType};
-use serde::Deserialize;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -29,13 +28,10 @@ use std::time::{Duration, Instant};
 pub const INPUT_NAME: &str = "occupancy";
 pub const LOGITS_NAME: &str = "logits";
 pub const LABELS_NAME: &str = "labels";
-/// The manifest the exporter writes next to the graphs.
-pub const MANIFEST_NAME: &str = "manifest.json";
+pub use crate::manifest::{Manifest, ManifestGraph, MANIFEST_NAME};
 /// The only graph-contract version this runtime understands.
 pub const GRAPH_FORMAT: &str = "1";
 
-/// A manifest far larger than this is not ours; refuse it before reading it into memory.
-const MAX_MANIFEST_BYTES: u64 = 1 << 20;
 /// Largest input grid a graph may declare (64 times SemanticKITTI's). Callers allocate grids of the size
 /// the metadata states, and a graph with symbolic axes cannot be checked against its shapes, so the
 /// metadata alone must not be able to ask for gigabytes.
@@ -196,74 +192,6 @@ impl std::ops::BitOr for Want {
     type Output = Want;
     fn bitor(self, rhs: Want) -> Want {
         Want(self.0 | rhs.0)
-    }
-}
-
-/// `manifest.json` as the exporter writes it.
-#[derive(Clone, Debug, Deserialize)]
-pub struct Manifest {
-    pub format: u32,
-    pub model: String,
-    pub grid_dims: [usize; 3],
-    pub num_classes: usize,
-    pub graphs: Vec<ManifestGraph>,
-    /// The trainer checkpoint the graphs were exported from, if recorded.
-    #[serde(default)]
-    pub checkpoint: Option<PathBuf>,
-}
-
-#[derive(Clone, Debug, Deserialize)]
-pub struct ManifestGraph {
-    pub scale: String,
-    pub file: PathBuf,
-    #[serde(default)]
-    pub params: Option<u64>,
-}
-
-impl Manifest {
-    /// Reads and checks `dir/manifest.json`.
-    pub fn read(dir: &Path) -> Result<Manifest> {
-        let path = dir.join(MANIFEST_NAME);
-        let len = std::fs::metadata(&path)
-            .with_context(|| format!("cannot read {}", path.display()))?
-            .len();
-        ensure!(
-            len <= MAX_MANIFEST_BYTES,
-            "{} is {len} bytes; an LMSC manifest is a few hundred bytes: is this the right directory?",
-            path.display()
-        );
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        let m: Manifest = serde_json::from_str(&text).with_context(|| {
-            format!(
-                "{} is not an LMSC manifest (expected {{\"format\": 1, \"grid_dims\": [..], \"graphs\": [..]}})",
-                path.display()
-            )
-        })?;
-        ensure!(
-            m.format == 1,
-            "{}: manifest format {} is not supported (this runtime reads format 1); re-export the models or \
-             update lmsc-runtime",
-            path.display(),
-            m.format
-        );
-        ensure!(
-            !m.graphs.is_empty(),
-            "{}: the manifest lists no graphs",
-            path.display()
-        );
-        Ok(m)
-    }
-
-    /// The checkpoint path, resolved against the models directory when relative.
-    pub fn checkpoint_in(&self, dir: &Path) -> Option<PathBuf> {
-        self.checkpoint.as_ref().map(|c| {
-            if c.is_absolute() {
-                c.clone()
-            } else {
-                dir.join(c)
-            }
-        })
     }
 }
 

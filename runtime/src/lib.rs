@@ -11,6 +11,7 @@ pub mod formats;
 pub mod fsutil;
 pub mod grid;
 pub mod labels;
+pub mod manifest;
 pub mod metrics;
 pub mod native;
 pub mod pooling;

@@ -35,7 +35,7 @@ fn main() -> Result<()> {
     println!(
         "{} graphs ({}) -> {}",
         m.graphs.len(),
-        m.conv3d,
+        m.conv3d.as_deref().unwrap_or("?"),
         out.display()
     );
     Ok(())

@@ -46,7 +46,7 @@ fn main() -> Result<()> {
         let data = logits.as_standard_layout();
         let path = dir.join(format!("expected_logits_{}.npy", g.scale));
         write_npy(&path, data.as_slice().context("logits layout")?, &shape)?;
-        println!("{} -> {} and {}", g.scale, g.file, path.display());
+        println!("{} -> {} and {}", g.scale, g.file.display(), path.display());
     }
     Ok(())
 }

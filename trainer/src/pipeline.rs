@@ -316,7 +316,10 @@ fn write_model_card(
     for g in &manifest.graphs {
         s += &format!(
             "| `{}` | {} | {} | {:.2} |\n",
-            g.file, g.scale, g.params, g.gflops
+            g.file.display(),
+            g.scale,
+            g.params.unwrap_or(0),
+            g.gflops.unwrap_or(0.0)
         );
     }
     s += &format!(

@@ -58,8 +58,8 @@ fn export_writes_graphs_manifest_and_state_dict() {
     assert_eq!(m.model, "LMSCNet");
     assert_eq!(m.grid_dims, [16, 16, 8]);
     for g in &m.graphs {
-        assert!(out.join(&g.file).is_file(), "{}", g.file);
-        assert_eq!(g.sha256.len(), 64);
+        assert!(out.join(&g.file).is_file(), "{}", g.file.display());
+        assert_eq!(g.sha256.as_deref().map(str::len), Some(64));
     }
 
     let sub = dir.path().join("sub");
@@ -78,7 +78,7 @@ fn export_writes_graphs_manifest_and_state_dict() {
     let m: Manifest =
         serde_json::from_slice(&std::fs::read(sub.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m.graphs.len(), 2);
-    assert_eq!(m.conv3d, "native");
+    assert_eq!(m.conv3d.as_deref(), Some("native"));
 
     let sd_dir = dir.path().join("sd");
     let o = trainer(&[

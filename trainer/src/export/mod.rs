@@ -176,10 +176,10 @@ pub fn export_net(
         let gflops = 2.0 * net.graph.macs(scale, grid.shape())? as f64 / 1e9;
         graphs.push(ManifestGraph {
             scale: scale.name().to_string(),
-            file,
-            params,
-            gflops: (gflops * 100.0).round() / 100.0,
-            sha256: manifest::sha256_hex(&bytes),
+            file: file.into(),
+            params: Some(params as u64),
+            gflops: Some((gflops * 100.0).round() / 100.0),
+            sha256: Some(manifest::sha256_hex(&bytes)),
         });
     }
     let manifest = Manifest {
@@ -192,9 +192,9 @@ pub fn export_net(
         // can be moved or committed as a whole.
         checkpoint: source.checkpoint.as_ref().map(|p| {
             let dir = std::fs::canonicalize(out_dir).unwrap_or_else(|_| out_dir.to_path_buf());
-            p.strip_prefix(&dir).unwrap_or(p).display().to_string()
+            p.strip_prefix(&dir).unwrap_or(p).to_path_buf()
         }),
-        conv3d: opts.lower.conv3d.name().to_string(),
+        conv3d: Some(opts.lower.conv3d.name().to_string()),
     };
     manifest.write(out_dir)?;
     Ok(manifest)
@@ -241,17 +241,17 @@ pub fn run(args: &ExportArgs) -> Result<()> {
                 m.grid_dims[0],
                 m.grid_dims[1],
                 m.grid_dims[2],
-                m.conv3d,
+                m.conv3d.as_deref().unwrap_or("?"),
                 args.out.display()
             );
             for g in &m.graphs {
                 println!(
                     "  {:<14} scale {}  {:>7} params  {:>6.2} GFLOPs  sha256 {}",
-                    g.file,
+                    g.file.display().to_string(),
                     g.scale,
-                    g.params,
-                    g.gflops,
-                    &g.sha256[..16]
+                    g.params.unwrap_or(0),
+                    g.gflops.unwrap_or(0.0),
+                    g.sha256.as_deref().map_or("-", |h| &h[..16.min(h.len())])
                 );
             }
             println!("  {}", manifest::MANIFEST_NAME);
