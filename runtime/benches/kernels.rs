@@ -100,11 +100,18 @@ fn main() -> anyhow::Result<()> {
         u8::from((s >> 33) % 1000 < 6)
     });
     let mut out = vec![0.0; 32 * 256 * 256];
-    let mut acc = Vec::new();
-    let ms = median_ms(runs.max(5), || {
-        stem.run(occ.view(), &mut acc, &mut out).expect("stem run")
-    });
-    println!("stem 256x256x32 at 0.6% occupancy: {ms:.2} ms (dense: 0.60 GMAC)");
+    for threads in [1, cores] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        let ms = median_ms(runs.max(5), || {
+            pool.install(|| stem.run(occ.view(), &mut out))
+                .expect("stem run")
+        });
+        println!(
+            "stem 256x256x32 at 0.6% occupancy, {threads} thread(s): {ms:.2} ms (dense: 0.60 GMAC)"
+        );
+    }
     Ok(())
 }
 

@@ -984,13 +984,11 @@ fn load_native(
         Isa::detect(),
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
-    // ORT's idle workers spin by default; here they would steal the cores the head kernels run on
-    // right after every trunk run.
-    let mut trunk_options = options.clone();
-    trunk_options.spinning.get_or_insert(false);
+    // ORT's default worker spinning stays on: measured, turning it off for the trunk made 1:1 and 1:8
+    // no faster (the spin is bounded, so it does not starve the head kernels that follow).
     let sessions = (0..options.sessions_per_graph)
         .map(|_| {
-            configure(path, &trunk_options, options.optimization)?
+            configure(path, options, options.optimization)?
                 .commit_from_memory(&plan.trunk)
                 .map_err(|e| anyhow!("ONNX Runtime cannot load the trunk of {name}: {e}"))
         })

@@ -13,7 +13,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 pub struct Slot {
     session: Session,
     scratch: Option<Scratch>,
-    stem_acc: Vec<f32>,
+    stem_out: Array4<f32>,
 }
 
 pub struct NativeRunner {
@@ -34,7 +34,7 @@ impl NativeRunner {
                 Mutex::new(Slot {
                     session,
                     scratch: None,
-                    stem_acc: Vec::new(),
+                    stem_out: Array4::zeros((0, 0, 0, 0)),
                 })
             })
             .collect();
@@ -70,21 +70,24 @@ impl NativeRunner {
         let Slot {
             session,
             scratch,
-            stem_acc,
+            stem_out,
         } = &mut *slot;
         let (n, gx, gy, _) = occupancy.dim();
         let trunk_input = self.plan.trunk_input.as_str();
         let outputs = match &self.plan.stem {
             Some(stem) => {
                 let c = stem.channels();
-                let mut x = Array4::<f32>::zeros((n, c, gx, gy));
-                for (occ, mut out) in occupancy.outer_iter().zip(x.outer_iter_mut()) {
+                // Every element is overwritten, so a reused buffer needs no clearing.
+                if stem_out.dim() != (n, c, gx, gy) {
+                    *stem_out = Array4::<f32>::zeros((n, c, gx, gy));
+                }
+                for (occ, mut out) in occupancy.outer_iter().zip(stem_out.outer_iter_mut()) {
                     let out = out
                         .as_slice_mut()
                         .context("stem output buffer is not contiguous")?;
-                    stem.run(occ, stem_acc, out)?;
+                    self.pool.install(|| stem.run(occ, out))?;
                 }
-                let t = TensorRef::from_array_view(&x)
+                let t = TensorRef::from_array_view(&*stem_out)
                     .map_err(|e| anyhow!("cannot pass the stem output to ONNX Runtime: {e}"))?;
                 session.run(ort::inputs![trunk_input => t])
             }

@@ -7,6 +7,7 @@
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use ndarray::ArrayView3;
+use rayon::prelude::*;
 
 pub struct Stem {
     /// Output channels.
@@ -46,31 +47,11 @@ impl Stem {
         self.c
     }
 
-    /// Adds voxel (x, y, z)'s contribution to its 3x3 neighbourhood: tap (kx, ky) of output pixel
-    /// (x - kx + 1, y - ky + 1) reads it.
-    #[inline]
-    fn scatter(&self, acc: &mut [f32], x: usize, y: usize, z: usize, nx: usize, ny: usize) {
-        let c = self.c;
-        for kx in 0..3 {
-            let Some(ox) = (x + 1).checked_sub(kx).filter(|&o| o < nx) else {
-                continue;
-            };
-            for ky in 0..3 {
-                let Some(oy) = (y + 1).checked_sub(ky).filter(|&o| o < ny) else {
-                    continue;
-                };
-                let w = &self.packed[(z * 9 + kx * 3 + ky) * c..][..c];
-                let dst = &mut acc[(ox * ny + oy) * c..][..c];
-                for (d, &wv) in dst.iter_mut().zip(w) {
-                    *d += wv;
-                }
-            }
-        }
-    }
-
     /// `relu(conv(occupancy))` for one `[X, Y, Z]` grid (values 0/1), written as `[C][X][Y]` into `out`.
-    /// `acc` is scratch space, resized as needed.
-    pub fn run(&self, occ: ArrayView3<'_, u8>, acc: &mut Vec<f32>, out: &mut [f32]) -> Result<()> {
+    ///
+    /// Works in bands of output rows, in parallel on the current rayon pool: a band's pixel-major
+    /// accumulator (each scatter one contiguous C-wide add) stays in L2 until it is transposed out.
+    pub fn run(&self, occ: ArrayView3<'_, u8>, out: &mut [f32]) -> Result<()> {
         let (nx, ny, nz) = occ.dim();
         let c = self.c;
         ensure!(
@@ -80,43 +61,86 @@ impl Stem {
             self.z,
             c * nx * ny
         );
-        // Pixel-major accumulation [X][Y][C]: each scatter is one contiguous C-wide add.
-        acc.clear();
-        acc.resize(nx * ny * c, 0.0);
-        for p in acc.chunks_exact_mut(c) {
-            p.copy_from_slice(&self.bias);
-        }
         let occ = occ.as_standard_layout();
         let Some(cells) = occ.as_slice() else {
             anyhow::bail!("stem: the occupancy grid is not contiguous after copying");
         };
-        for (col, zs) in cells.chunks_exact(nz).enumerate() {
-            // Most columns are empty: test 8 heights at a time.
-            if zs.chunks(8).all(|w| w.iter().fold(0u8, |a, &v| a | v) == 0) {
-                continue;
-            }
-            let (x, y) = (col / ny, col % ny);
-            for (z, _) in zs.iter().enumerate().filter(|(_, &v)| v != 0) {
-                self.scatter(acc, x, y, z, nx, ny);
+        const BAND: usize = 8;
+        let out = OutPtr(out.as_mut_ptr());
+        (0..nx.div_ceil(BAND)).into_par_iter().for_each(|b| {
+            let x0 = b * BAND;
+            let x1 = (x0 + BAND).min(nx);
+            // SAFETY: each band writes only its own rows x0..x1 of every channel plane.
+            unsafe { self.band(cells, [nx, ny, nz], x0, x1, out) };
+        });
+        Ok(())
+    }
+
+    unsafe fn band(
+        &self,
+        cells: &[u8],
+        [nx, ny, nz]: [usize; 3],
+        x0: usize,
+        x1: usize,
+        out: OutPtr,
+    ) {
+        let c = self.c;
+        let mut acc = vec![0.0f32; (x1 - x0) * ny * c];
+        for p in acc.chunks_exact_mut(c) {
+            p.copy_from_slice(&self.bias);
+        }
+        // Input rows x0-1 ..= x1 reach this band's output rows through the 3-wide kernel.
+        for x in x0.saturating_sub(1)..(x1 + 1).min(nx) {
+            for y in 0..ny {
+                let zs = &cells[(x * ny + y) * nz..][..nz];
+                // Most columns are empty: test 8 heights at a time.
+                if zs.chunks(8).all(|w| w.iter().fold(0u8, |a, &v| a | v) == 0) {
+                    continue;
+                }
+                for (z, _) in zs.iter().enumerate().filter(|(_, &v)| v != 0) {
+                    // Tap (kx, ky) of output pixel (x - kx + 1, y - ky + 1) reads voxel (x, y, z).
+                    for kx in 0..3 {
+                        let Some(ox) = (x + 1).checked_sub(kx).filter(|o| (x0..x1).contains(o))
+                        else {
+                            continue;
+                        };
+                        for ky in 0..3 {
+                            let Some(oy) = (y + 1).checked_sub(ky).filter(|&o| o < ny) else {
+                                continue;
+                            };
+                            let w = &self.packed[(z * 9 + kx * 3 + ky) * c..][..c];
+                            let dst = &mut acc[((ox - x0) * ny + oy) * c..][..c];
+                            for (d, &wv) in dst.iter_mut().zip(w) {
+                                *d += wv;
+                            }
+                        }
+                    }
+                }
             }
         }
         // ReLU and transpose to the channel-major layout ORT takes, in tiles of pixels so that each
         // channel's writes are contiguous.
         const TILE: usize = 64;
         let plane = nx * ny;
+        let first = x0 * ny;
         for (t, tile) in acc.chunks(TILE * c).enumerate() {
-            let p0 = t * TILE;
+            let p0 = first + t * TILE;
             let n = tile.len() / c;
             for o in 0..c {
-                let dst = &mut out[o * plane + p0..][..n];
+                let dst = std::slice::from_raw_parts_mut(out.0.add(o * plane + p0), n);
                 for (p, d) in dst.iter_mut().enumerate() {
                     *d = tile[p * c + o].max(0.0);
                 }
             }
         }
-        Ok(())
     }
 }
+
+/// The output pointer the bands share; they write disjoint rows.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
 
 #[cfg(test)]
 mod tests {
@@ -141,7 +165,7 @@ mod tests {
         });
         let stem = Stem::new(&w, nz).unwrap();
         let mut out = vec![0.0; c * nx * ny];
-        stem.run(occ.view(), &mut Vec::new(), &mut out).unwrap();
+        stem.run(occ.view(), &mut out).unwrap();
         for o in 0..c {
             for x in 0..nx {
                 for y in 0..ny {
