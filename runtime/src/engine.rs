@@ -641,8 +641,13 @@ impl Engine {
             info.grid
         );
         ensure!(n >= 1, "empty batch: the occupancy tensor holds no grid");
-        if let Some(v) = occupancy.iter().find(|&&v| v > 1) {
-            bail!("occupancy values must be 0 or 1, found {v}: pass a binary grid (unpacked, not bit-packed)");
+        // A max-fold vectorizes; a short-circuiting search over 2 M voxels costs milliseconds.
+        let max = match occupancy.as_slice() {
+            Some(s) => s.iter().fold(0u8, |m, &v| m.max(v)),
+            None => occupancy.iter().fold(0u8, |m, &v| m.max(v)),
+        };
+        if max > 1 {
+            bail!("occupancy values must be 0 or 1, found {max}: pass a binary grid (unpacked, not bit-packed)");
         }
         if let Some(native) = &graph.native {
             let (labels, logits) = native.run(
