@@ -36,13 +36,15 @@ impl Volume {
         let row = y.div_ceil(BLOCK) * BLOCK + 2 * PAD;
         let plane = row * (x + 2 * PAD);
         let chan = plane * (z + 2 * PAD);
+        let data = vec![0.0; c * chan];
+        advise_huge_pages(&data);
         Volume {
             c,
             dims: [z, x, y],
             row,
             plane,
             chan,
-            data: vec![0.0; c * chan],
+            data,
         }
     }
 
@@ -63,6 +65,31 @@ impl Volume {
             }
         }
     }
+}
+
+/// Asks for transparent huge pages on a large, still untouched buffer: each output row reads 72 input
+/// rows spread over ~80 MB, which thrashes the TLB with 4 KiB pages. A hint only; errors are ignored.
+fn advise_huge_pages(data: &[f32]) {
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let start = data.as_ptr() as usize;
+        let end = start + std::mem::size_of_val(data);
+        let first = start.div_ceil(HUGE) * HUGE;
+        let last = end / HUGE * HUGE;
+        if last > first {
+            // SAFETY: the range lies inside `data`'s allocation; MADV_HUGEPAGE changes no contents.
+            unsafe {
+                libc::madvise(
+                    first as *mut libc::c_void,
+                    last - first,
+                    libc::MADV_HUGEPAGE,
+                );
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = data;
 }
 
 /// One convolution, its weights repacked `[ic][tap][oc]` so the inner loop reads the output channels of
