@@ -470,6 +470,7 @@ impl Engine {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .thread_name(|i| format!("lmsc-kernel-{i}"))
+                .start_handler(|_| crate::native::simd::flush_denormals())
                 .build()
                 .context("cannot start the native kernels' worker threads")?,
         );

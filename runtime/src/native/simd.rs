@@ -224,3 +224,17 @@ impl Simd for Portable {
         (b, i)
     }
 }
+
+/// Treats denormal floats as zero on the calling thread (x86 FTZ + DAZ in MXCSR). Trained weights make
+/// near-zero activations common, and on x86 every FMA that meets a denormal takes a microcode assist of
+/// ~100 cycles. Called once on each of the engine's kernel threads; the results change by < 1e-37.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: sets only the FTZ (bit 15) and DAZ (bit 6) flags of this thread's MXCSR.
+    #[allow(deprecated)]
+    // the MXCSR intrinsics are deprecated in favour of inline asm, not removed
+    unsafe {
+        use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+        _mm_setcsr(_mm_getcsr() | 0x8040);
+    }
+}
