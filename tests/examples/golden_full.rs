@@ -7,7 +7,7 @@
 //! graphs stay in KEEP_DIR/{random,trained}-{native,as-conv2d}/ (e.g. for scripts/bench_onnx.py).
 
 use anyhow::{Context, Result};
-use lmsc_runtime::engine::{Engine, EngineOptions, Want};
+use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::grid::GridDims;
 use lmsc_tests::{briefly_train, occupancy, random_net, tch_logits, Agreement};
 use lmsc_trainer::export::{export_net, Conv3dLowering, ExportOptions, LowerOptions, Provenance};
@@ -47,9 +47,14 @@ fn main() -> Result<()> {
             .into_iter()
             .map(|s| Ok((s, tch_logits(net, &x, s)?)))
             .collect::<Result<_>>()?;
-        for conv3d in [Conv3dLowering::Native, Conv3dLowering::AsConv2d] {
-            let dir = root.join(format!("{name}-{conv3d}"));
-            all_pass &= compare(net, conv3d, &dir, &occ, &expected, name)?;
+        // The runtime's own kernels (the head lowering is then unused), and ORT alone on both lowerings.
+        for (kernels, conv3d) in [
+            (Kernels::Native, Conv3dLowering::AsConv2d),
+            (Kernels::Onnx, Conv3dLowering::Native),
+            (Kernels::Onnx, Conv3dLowering::AsConv2d),
+        ] {
+            let dir = root.join(format!("{name}-{kernels}-{conv3d}"));
+            all_pass &= compare(net, conv3d, kernels, &dir, &occ, &expected, name)?;
         }
     }
     if !all_pass {
@@ -61,6 +66,7 @@ fn main() -> Result<()> {
 fn compare(
     net: &Net,
     conv3d: Conv3dLowering,
+    kernels: Kernels,
     dir: &std::path::Path,
     occ: &ndarray::Array4<u8>,
     expected: &[(lmsc_runtime::grid::Scale, ndarray::Array5<f32>)],
@@ -78,6 +84,7 @@ fn compare(
         dir,
         &EngineOptions {
             threads: Some(2),
+            kernels,
             ..Default::default()
         },
     )?;
@@ -88,7 +95,7 @@ fn compare(
         let a = Agreement::of(want.view(), got.view())?;
         pass &= a.passes();
         println!(
-            "{name:<8} {conv3d:<10} {scale}: {a} {}",
+            "{name:<8} {kernels:<7} {conv3d:<10} {scale}: {a} {}",
             if a.passes() { "ok" } else { "FAIL" }
         );
     }
