@@ -11,6 +11,7 @@
 use crate::grid::{GridDims, Scale};
 use crate::native::runner::NativeRunner;
 use crate::native::{simd::Isa, NativePlan, NativeSpec};
+use crate::pool::Pool;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4, Ix5, Zip};
 use ort::environment::Environment;
@@ -20,7 +21,6 @@ use ort::value::{TensorElementType, TensorRef, ValueType};
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -246,9 +246,8 @@ impl GraphInfo {
 /// when native kernels run the rest).
 struct Graph {
     info: GraphInfo,
-    sessions: Vec<Mutex<Session>>,
+    sessions: Pool<Session>,
     native: Option<NativeRunner>,
-    next: AtomicUsize,
     start_time: Duration,
 }
 
@@ -682,7 +681,7 @@ impl Engine {
             .map_err(|e| anyhow!("cannot create ONNX Runtime run options: {e}"))?
             .with_outputs(selector);
 
-        let mut session = graph.acquire()?;
+        let mut session = graph.sessions.acquire(&info.file_name())?;
         let outputs = session
             .run_with_options(ort::inputs![INPUT_NAME => tensor], &run_options)
             .map_err(|e| anyhow!("{} failed on a {n}x{got} batch: {e}", info.file_name()))?;
@@ -754,24 +753,6 @@ impl Engine {
             labels,
             logits,
             probabilities,
-        })
-    }
-}
-
-impl Graph {
-    /// A free session if there is one, else waits on one (round robin, so waiters spread out).
-    fn acquire(&self) -> Result<std::sync::MutexGuard<'_, Session>> {
-        for s in &self.sessions {
-            if let Ok(guard) = s.try_lock() {
-                return Ok(guard);
-            }
-        }
-        let i = self.next.fetch_add(1, Ordering::Relaxed) % self.sessions.len();
-        self.sessions[i].lock().map_err(|_| {
-            anyhow!(
-                "an earlier call on {} panicked; reopen the engine",
-                self.info.file_name()
-            )
         })
     }
 }
@@ -947,22 +928,20 @@ fn load_graph(
         info.native_isa = Some(native.plan().isa.name());
         return Ok(Graph {
             info,
-            sessions: Vec::new(),
+            sessions: Pool::new([]),
             native: Some(native),
-            next: AtomicUsize::new(0),
             start_time: started.elapsed(),
         });
     }
     let start_time = started.elapsed();
-    let mut sessions = vec![Mutex::new(first)];
+    let mut sessions = vec![first];
     for _ in 1..options.sessions_per_graph {
-        sessions.push(Mutex::new(create_session(path, options)?));
+        sessions.push(create_session(path, options)?);
     }
     Ok(Graph {
         info,
-        sessions,
+        sessions: Pool::new(sessions),
         native: None,
-        next: AtomicUsize::new(0),
         start_time,
     })
 }

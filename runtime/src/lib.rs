@@ -14,6 +14,7 @@ pub mod labels;
 pub mod manifest;
 pub mod metrics;
 pub mod native;
+pub(crate) mod pool;
 pub mod pooling;
 pub mod render;
 pub mod run;

@@ -2,11 +2,12 @@
 
 use super::head::Scratch;
 use super::NativePlan;
+use crate::pool::Pool;
 use anyhow::{anyhow, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView4, Axis, Ix4};
 use ort::session::Session;
 use ort::value::TensorRef;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 
 /// One trunk session and the buffers a call through it reuses (the head's ~330 MB at 1:1 are
 /// allocated once, not per frame).
@@ -18,7 +19,7 @@ pub struct Slot {
 
 pub struct NativeRunner {
     plan: NativePlan,
-    slots: Vec<Mutex<Slot>>,
+    slots: Pool<Slot>,
     pool: Arc<rayon::ThreadPool>,
 }
 
@@ -28,34 +29,16 @@ impl NativeRunner {
         sessions: Vec<Session>,
         pool: Arc<rayon::ThreadPool>,
     ) -> NativeRunner {
-        let slots = sessions
-            .into_iter()
-            .map(|session| {
-                Mutex::new(Slot {
-                    session,
-                    scratch: None,
-                    stem_out: Array4::zeros((0, 0, 0, 0)),
-                })
-            })
-            .collect();
+        let slots = Pool::new(sessions.into_iter().map(|session| Slot {
+            session,
+            scratch: None,
+            stem_out: Array4::zeros((0, 0, 0, 0)),
+        }));
         NativeRunner { plan, slots, pool }
     }
 
     pub fn plan(&self) -> &NativePlan {
         &self.plan
-    }
-
-    fn acquire(&self, name: &str) -> Result<MutexGuard<'_, Slot>> {
-        for s in &self.slots {
-            if let Ok(g) = s.try_lock() {
-                return Ok(g);
-            }
-        }
-        self.slots
-            .first()
-            .context("no trunk session")?
-            .lock()
-            .map_err(|_| anyhow!("an earlier call on {name} panicked; reopen the engine"))
     }
 
     /// Labels `[N, X, Y, Z]` and, when `logits`, the logits `[N, C, X, Y, Z]` at the graph's scale.
@@ -66,7 +49,7 @@ impl NativeRunner {
         classes: usize,
         logits: bool,
     ) -> Result<(Array4<u8>, Option<Array5<f32>>)> {
-        let mut slot = self.acquire(name)?;
+        let mut slot = self.slots.acquire(name)?;
         let Slot {
             session,
             scratch,
