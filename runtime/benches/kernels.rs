@@ -1,10 +1,14 @@
 //! Throughput of the native kernels at SemanticKITTI size, per instruction set and thread count.
-//! Run: `cargo bench -p lmsc-runtime --bench kernels`. Prints figures; asserts nothing.
+//! Run: `cargo bench -p lmsc-runtime --bench kernels` (`ONLY=head` or `ONLY=2d` for one half, `RUNS=N`,
+//! `PORTABLE=0` to skip the slow portable build). Prints figures; asserts nothing.
 //!
 //! The 1:1 head is 31.3 GMAC (spec §2.4); GMAC/s here is that count over the measured time, so the
 //! figures compare directly with the machine's FMA peak and with ONNX Runtime's Conv3d (~18 GMAC/s).
 
+use lmsc_runtime::formats::voxel::unpack_bits;
+use lmsc_runtime::native::encoder::{Conv3x3, Outputs};
 use lmsc_runtime::native::head::Head;
+use lmsc_runtime::native::plane::Plane;
 use lmsc_runtime::native::simd::Isa;
 use lmsc_runtime::native::stem::Stem;
 use lmsc_runtime::native::ConvWeights;
@@ -63,11 +67,18 @@ fn main() -> anyhow::Result<()> {
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!("native kernels, median of {runs} (load: {})", load());
-    for (dims, label) in [
-        ([32, 256, 256], "1:1"),
-        ([16, 128, 128], "1:2"),
-        ([4, 32, 32], "1:8"),
-    ] {
+    // ONLY=head or ONLY=2d runs one half.
+    let only = std::env::var("ONLY").unwrap_or_default();
+    let heads: &[([usize; 3], &str)] = if only == "2d" {
+        &[]
+    } else {
+        &[
+            ([32, 256, 256], "1:1"),
+            ([16, 128, 128], "1:2"),
+            ([4, 32, 32], "1:8"),
+        ]
+    };
+    for &(dims, label) in heads {
         let n: usize = dims.iter().product();
         let gmac = n as f64 * (8.0 * 27.0 + 6.0 * 8.0 * 8.0 * 27.0 + 20.0 * 8.0 * 27.0) / 1e9;
         let map: Vec<f32> = (0..n)
@@ -93,24 +104,73 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    let stem = Stem::new(&weights(&[32, 32, 3, 3], &mut seed), 32)?;
-    let mut s = 9u64;
-    let occ = Array3::from_shape_fn((256, 256, 32), |_| {
-        s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
-        u8::from((s >> 33) % 1000 < 6)
-    });
-    let mut out = vec![0.0; 32 * 256 * 256];
-    for threads in [1, cores] {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()?;
-        let ms = median_ms(runs.max(5), || {
-            pool.install(|| stem.run(occ.view(), &mut out))
-                .expect("stem run")
-        });
-        println!(
-            "stem 256x256x32 at 0.6% occupancy, {threads} thread(s): {ms:.2} ms (dense: 0.60 GMAC)"
-        );
+    if only == "head" {
+        return Ok(());
+    }
+    // The 2D kernels' work depends on where the voxels are, so they run on a real frame.
+    let frame = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/semantickitti/000000.voxels.bin.gz"
+    );
+    let mut packed = Vec::new();
+    std::io::Read::read_to_end(
+        &mut flate2::read::GzDecoder::new(std::fs::File::open(frame)?),
+        &mut packed,
+    )?;
+    let occ = Array3::from_shape_vec((256, 256, 32), unpack_bits(&packed, 256 * 256 * 32))?;
+    let stem_w = weights(&[32, 32, 3, 3], &mut seed);
+    let conv = weights(&[32, 32, 3, 3], &mut seed);
+    let mut plane = Plane::zeros(32, 256, 256);
+    let mut occupied = vec![0u8; 256 * 256];
+    let mut full = vec![0.0; 32 * 256 * 256];
+    let mut pooled = vec![0.0; 32 * 128 * 128];
+    println!(
+        "2D kernels on SemanticKITTI 00/000000 ({:.2}% occupied; the dense convolutions are 0.60 GMAC each)",
+        occ.iter().filter(|&&v| v != 0).count() as f64 / occ.len() as f64 * 100.0
+    );
+    for &isa in &isas {
+        let stem = Stem::new(&stem_w, 32, isa)?;
+        let next = Conv3x3::new(&conv, &stem.constant(), isa)?;
+        for threads in [1, cores] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()?;
+            let stem_ms = median_ms(runs.max(5), || {
+                pool.install(|| stem.run(occ.view(), &mut plane, &mut occupied))
+                    .expect("stem run")
+            });
+            let pooled_ms = median_ms(runs.max(5), || {
+                pool.install(|| {
+                    next.run(
+                        &plane,
+                        &occupied,
+                        Outputs {
+                            full: None,
+                            pooled: Some(&mut pooled),
+                        },
+                    )
+                })
+                .expect("encoder run")
+            });
+            let both_ms = median_ms(runs.max(5), || {
+                pool.install(|| {
+                    next.run(
+                        &plane,
+                        &occupied,
+                        Outputs {
+                            full: Some(&mut full),
+                            pooled: Some(&mut pooled),
+                        },
+                    )
+                })
+                .expect("encoder run")
+            });
+            println!(
+                "{:<9} {threads} thread(s): stem {stem_ms:6.2} ms | encoder conv pooled only {pooled_ms:6.2} ms, \
+                 full + pooled (1:1) {both_ms:6.2} ms",
+                isa.name()
+            );
+        }
     }
     Ok(())
 }

@@ -43,6 +43,11 @@ pub struct BenchArgs {
     pub density: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// A real frame to time instead of the random grid: a voxel `.bin`, a velodyne `.bin` or a `.npy`
+    /// grid, as `lmsc-runtime --input` takes. The native kernels skip work far from occupied columns,
+    /// and a scan's clustered voxels leave far more to skip than uniform noise of the same density.
+    #[arg(long, value_name = "FILE")]
+    pub input: Option<PathBuf>,
     /// Which execution paths to measure, comma-separated: `native` (the runtime's stem and head kernels
     /// around ORT, the default path) and `onnx` (ORT end to end, the baseline), each in its own process.
     #[arg(long, value_delimiter = ',', default_values_t = [Kernels::Native, Kernels::Onnx])]
@@ -114,6 +119,18 @@ pub fn peak_rss_mib() -> Option<f64> {
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
+}
+
+/// The grid the bench times: `--input`, else the random one.
+fn bench_input(args: &BenchArgs, grid: GridDims) -> Result<Array4<u8>> {
+    match &args.input {
+        Some(path) => {
+            let flat = crate::run::load_input_grid(path, grid)?;
+            Array4::from_shape_vec((1, grid.x, grid.y, grid.z), flat)
+                .context("the input grid does not match the graphs")
+        }
+        None => Ok(random_occupancy(grid, args.density, args.seed)),
+    }
 }
 
 /// Seeded random occupancy with about `density` of the voxels set (splitmix64; no rand dependency).
@@ -192,7 +209,7 @@ fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec
     let threads = resolved_threads(args);
     let (engine, start) = open_timed(args, &options(args, scale, kernels), scale)?;
     let info = engine.info(scale)?.clone();
-    let occ = random_occupancy(engine.grid(), args.density, args.seed);
+    let occ = bench_input(args, engine.grid())?;
     let occupied = occ.iter().filter(|&&v| v != 0).count();
     let labels = time_runs(&engine, &occ, scale, Want::LABELS, args.iters)?;
     let with_logits = time_runs(&engine, &occ, scale, Want::LOGITS, args.iters.min(3))?;
@@ -337,6 +354,9 @@ fn measure_in_child(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<
         .arg(args.density.to_string())
         .arg("--seed")
         .arg(args.seed.to_string());
+    if let Some(input) = &args.input {
+        cmd.arg("--input").arg(input);
+    }
     if let Some(g) = args.grid {
         cmd.arg("--grid").arg(g.to_string());
     }
@@ -504,14 +524,23 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     drop(probe);
     if !args.json {
         println!(
-            "lmsc-runtime bench: {} (grid {grid}), ONNX Runtime {}, {} threads, {} iters, occupancy {:.2}% (seed {}), \
-             {}",
+            "lmsc-runtime bench: {} (grid {grid}), ONNX Runtime {}, {} threads, {} iters, input {}, {}",
             args.models.display(),
             loaded_ort_library().map_or("?".into(), |p| p.display().to_string()),
             resolved_threads(args),
             args.iters,
-            100.0 * args.density,
-            args.seed,
+            match &args.input {
+                Some(p) => {
+                    let occ = bench_input(args, grid)?;
+                    let n = occ.iter().filter(|&&v| v != 0).count();
+                    format!("{} ({:.2}% occupied)", p.display(), 100.0 * n as f64 / occ.len() as f64)
+                }
+                None => format!(
+                    "random {:.2}% occupied, uniform (seed {})",
+                    100.0 * args.density,
+                    args.seed
+                ),
+            },
             if args.in_process {
                 "in one process (peak RSS cumulative)"
             } else {

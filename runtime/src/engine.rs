@@ -220,6 +220,8 @@ pub struct GraphInfo {
     pub file_bytes: u64,
     /// The instruction set of the native kernels running this graph; `None` when ORT runs all of it.
     pub native_isa: Option<&'static str>,
+    /// The native kernels in use (`stem`, `encoder`, `head`), in execution order; empty with ORT alone.
+    pub native_kernels: Vec<&'static str>,
 }
 
 impl GraphInfo {
@@ -926,6 +928,7 @@ fn load_graph(
         drop(first);
         let native = load_native(path, &info, &spec, options, pool)?;
         info.native_isa = Some(native.plan().isa.name());
+        info.native_kernels = native.plan().kernel_names();
         return Ok(Graph {
             info,
             sessions: Pool::new([]),
@@ -969,11 +972,13 @@ fn load_native(
         Isa::detect(),
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
-    // ORT's default worker spinning stays on: measured, turning it off for the trunk made 1:1 and 1:8
-    // no faster (the spin is bounded, so it does not starve the head kernels that follow).
+    // ORT's workers spin inside a run (fast hand-offs between its ops) but stop when it returns: the
+    // native kernels run next on the same cores, and at 1:8 a spinning pool slowed them ~1.5x.
     let sessions = (0..options.sessions_per_graph)
         .map(|_| {
             configure(path, options, options.optimization)?
+                .with_config_entry("session.force_spinning_stop", "1")
+                .map_err(|e| anyhow!("{name}: cannot set ONNX Runtime spinning: {e}"))?
                 .commit_from_memory(&plan.trunk)
                 .map_err(|e| anyhow!("ONNX Runtime cannot load the trunk of {name}: {e}"))
         })
@@ -1109,6 +1114,7 @@ fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
         params: None,
         file_bytes: 0,
         native_isa: None,
+        native_kernels: Vec::new(),
     })
 }
 

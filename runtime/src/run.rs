@@ -622,6 +622,17 @@ fn load_occupancy(
     }
 }
 
+/// One input file (voxel `.bin`, velodyne `.bin` or `.npy`, told apart as for `--input`) as a 0/1 grid
+/// in file layout.
+pub fn load_input_grid(path: &Path, grid: GridDims) -> Result<Vec<u8>> {
+    load_frame_grid(&single_file(path, InputKind::Auto)?, grid)
+}
+
+/// One [`discover`]ed frame as a 0/1 grid in file layout (v1.1).
+pub fn load_frame_grid(frame: &Frame, grid: GridDims) -> Result<Vec<u8>> {
+    Ok(load_occupancy(frame, grid, voxel::Release::default())?.0)
+}
+
 /// Finds the frames of an input path (see [`RunArgs::input`]), sorted by sequence then name.
 pub fn discover(input: &Path, kind: InputKind) -> Result<Vec<Frame>> {
     let meta = std::fs::metadata(input).with_context(|| {

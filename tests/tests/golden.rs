@@ -37,7 +37,17 @@ fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
         ..Default::default()
     };
     let manifest = export_net(net, &Provenance::default(), dir.path(), &opts).unwrap();
-    let (x, occ) = occupancy(2, GRID, 0.01, 11).unwrap();
+    let (x, mut occ) = occupancy(2, GRID, 0.01, 11).unwrap();
+    // The second frame keeps its voxels in one corner, like a scan's clustered returns: the native
+    // encoder kernel then takes its constant path over most of the plane.
+    for ((b, gx, gy, _), v) in occ.indexed_iter_mut() {
+        if b == 1 && (gx >= 10 || gy >= 12) {
+            *v = 0;
+        }
+    }
+    let x = tch::Tensor::from_slice(occ.as_slice().unwrap())
+        .view([2, GRID.x as i64, GRID.y as i64, GRID.z as i64])
+        .to_kind(x.kind());
     for kernels in [Kernels::Native, Kernels::Onnx] {
         let engine = Engine::open_with(
             dir.path(),
@@ -56,9 +66,20 @@ fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
 
         for scale in scales {
             // The native path must really run where the CPU allows it, not fall back silently.
-            let native = engine.info(scale).unwrap().native_isa.is_some();
+            let info = engine.info(scale).unwrap();
             let expect_native = kernels == Kernels::Native && Isa::detect() != Isa::Portable;
-            assert_eq!(native, expect_native, "{what} {scale}: kernels {kernels}");
+            assert_eq!(
+                info.native_isa.is_some(),
+                expect_native,
+                "{what} {scale}: kernels {kernels}"
+            );
+            if expect_native {
+                assert_eq!(
+                    info.native_kernels,
+                    ["stem", "encoder", "head"],
+                    "{what} {scale}: a freshly exported graph runs every native kernel"
+                );
+            }
             let expected = tch_logits(net, &x, scale).unwrap();
             let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
             let got = c.logits.as_ref().unwrap();

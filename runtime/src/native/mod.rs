@@ -3,6 +3,8 @@
 //!
 //! * [`stem`]: the first 2D convolution reads a binary grid that is ~0.6% occupied, so it is a scatter of
 //!   weight columns from the occupied voxels (~100x less work than the dense convolution).
+//! * [`encoder`]: the convolution after it, computed only near occupied columns (its output is one
+//!   constant vector elsewhere), with the next block's 2x2 max-pool fused in.
 //! * [`head`]: the 3D segmentation head, direct 8-channel convolutions with fused epilogues.
 //!
 //! The exporter describes both in the graph's `lmsc.native` metadata ([`NativeSpec`]): the tensor names
@@ -10,7 +12,9 @@
 //! ONNX that any runtime can execute end to end; this is the same math, bit-for-bit modulo float
 //! summation order, and the golden tests check it against libtorch and against the pure-ORT path.
 
+pub mod encoder;
 pub mod head;
+pub mod plane;
 pub mod runner;
 pub mod simd;
 pub mod split;
@@ -32,6 +36,18 @@ pub struct NativeSpec {
     /// The first convolution + ReLU, when it reads the occupancy grid directly.
     pub stem: Option<StemSpec>,
     pub head: HeadSpec,
+    /// Activation ranges of the graph's 2D tensors on calibration frames, for an int8 trunk
+    /// ([`quantize`]); empty when the exporter had no calibration data.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ranges: Vec<Range>,
+}
+
+/// The `[min, max]` one tensor took over the calibration frames.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Range {
+    pub tensor: String,
+    pub min: f32,
+    pub max: f32,
 }
 
 /// `relu(conv2d(occupancy as [Z, X, Y] channels))`, 3x3, padding 1.
@@ -40,6 +56,21 @@ pub struct StemSpec {
     /// The graph tensor holding the stem's output, `[N, C, X, Y]` float: where the ORT part starts.
     pub output: String,
     /// Weight `[C, Z, 3, 3]` and bias `[C]`.
+    pub conv: Blob,
+    /// The rest of `Encoder_block1`. Optional, so graphs exported before it still load; runtimes
+    /// that predate it ignore it and start ORT at `output`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub next: Option<NextSpec>,
+}
+
+/// `relu(conv2d(stem output))`, 3x3, padding 1, and the 2x2 max-pool of it that opens the next block.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct NextSpec {
+    /// The graph tensor holding its output `[N, C, X, Y]` (the 1:1 decoder's skip connection).
+    pub output: String,
+    /// The graph tensor holding the max-pool of `output`, `[N, C, X/2, Y/2]`.
+    pub pooled: String,
+    /// Weight `[C, C_stem, 3, 3]` and bias `[C]`.
     pub conv: Blob,
 }
 
@@ -145,15 +176,53 @@ impl NativeSpec {
 /// ONNX model of the part in between for ORT.
 pub struct NativePlan {
     pub stem: Option<stem::Stem>,
+    pub next: Option<encoder::Conv3x3>,
     pub head: head::Head,
-    /// The ORT part: from the stem's output (or the occupancy input) to the head's input.
+    /// The ORT part: from the native kernels' outputs (or the occupancy input) to the head's input.
     pub trunk: Vec<u8>,
-    /// The name of the trunk's input tensor.
-    pub trunk_input: String,
+    /// The trunk's inputs, in the order it declares them.
+    pub trunk_inputs: Vec<TrunkInput>,
     pub isa: simd::Isa,
 }
 
+/// Which tensor feeds one input of the trunk.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TrunkInput {
+    /// The occupancy grid, as the whole graph takes it.
+    Occupancy(String),
+    /// The stem's output, `[N, C, X, Y]`.
+    Stem(String),
+    /// `Encoder_block1`'s output, `[N, C, X, Y]`.
+    Next(String),
+    /// Its max-pool, `[N, C, X/2, Y/2]`.
+    Pooled(String),
+}
+
+impl TrunkInput {
+    pub fn name(&self) -> &str {
+        match self {
+            TrunkInput::Occupancy(n)
+            | TrunkInput::Stem(n)
+            | TrunkInput::Next(n)
+            | TrunkInput::Pooled(n) => n,
+        }
+    }
+}
+
 impl NativePlan {
+    /// The kernels this plan runs natively, in execution order.
+    pub fn kernel_names(&self) -> Vec<&'static str> {
+        let mut v = Vec::new();
+        if self.stem.is_some() {
+            v.push("stem");
+        }
+        if self.next.is_some() {
+            v.push("encoder");
+        }
+        v.push("head");
+        v
+    }
+
     /// Builds the plan for a graph whose input grid is `grid` ([X, Y, Z]) and whose head produces
     /// `out` ([X, Y, Z] at the graph's scale).
     pub fn new(
@@ -183,23 +252,110 @@ impl NativePlan {
         let stem = spec
             .stem
             .as_ref()
-            .map(|s| stem::Stem::new(&s.conv.decode("stem.conv")?, grid[2]))
+            .map(|s| stem::Stem::new(&s.conv.decode("stem.conv")?, grid[2], isa))
             .transpose()?;
-        let start = spec.stem.as_ref().map(|s| s.output.as_str());
-        let start_dims = stem
-            .as_ref()
-            .map(|s| [None, Some(s.channels()), Some(grid[0]), Some(grid[1])]);
-        let trunk = split::subgraph(
-            model_bytes,
-            start.zip(start_dims.as_ref().map(|d| &d[..])),
-            &h.input,
-        )?;
+        let next_spec = spec.stem.as_ref().and_then(|s| s.next.as_ref());
+        let next = match (&stem, next_spec) {
+            (Some(stem), Some(n)) => Some(encoder::Conv3x3::new(
+                &n.conv.decode("stem.next.conv")?,
+                &stem.constant(),
+                isa,
+            )?),
+            _ => None,
+        };
+
+        // Cut the graph where the native kernels hand over.
+        let plane =
+            |c: usize, div: usize| [None, Some(c), Some(grid[0] / div), Some(grid[1] / div)];
+        let mut starts: Vec<(TrunkInput, [Option<usize>; 4])> = Vec::new();
+        match (spec.stem.as_ref(), &stem, next_spec, &next) {
+            (Some(_), Some(_), Some(n), Some(conv)) => {
+                starts.push((
+                    TrunkInput::Next(n.output.clone()),
+                    plane(conv.channels(), 1),
+                ));
+                starts.push((
+                    TrunkInput::Pooled(n.pooled.clone()),
+                    plane(conv.channels(), 2),
+                ));
+            }
+            (Some(s), Some(st), _, _) => {
+                starts.push((TrunkInput::Stem(s.output.clone()), plane(st.channels(), 1)))
+            }
+            _ => {}
+        }
+        let cut: Vec<(&str, &[Option<usize>])> =
+            starts.iter().map(|(t, d)| (t.name(), &d[..])).collect();
+        let (trunk, used) = split::subgraph(model_bytes, &cut, &h.input)?;
+        let trunk_inputs = if starts.is_empty() {
+            vec![TrunkInput::Occupancy(crate::engine::INPUT_NAME.to_string())]
+        } else {
+            used.iter()
+                .filter_map(|u| {
+                    starts
+                        .iter()
+                        .find(|(t, _)| t.name() == u)
+                        .map(|(t, _)| t.clone())
+                })
+                .collect()
+        };
         Ok(NativePlan {
             stem,
+            next,
             head,
             trunk,
-            trunk_input: start.unwrap_or(crate::engine::INPUT_NAME).to_string(),
+            trunk_inputs,
             isa,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Graphs exported before the encoder kernel have no `stem.next`; they must still parse (and then
+    /// run stem -> ORT -> head).
+    #[test]
+    fn spec_without_the_encoder_parses() {
+        let blob = Blob::encode(&[1, 1, 3, 3], &[0.5; 9], &[0.0]);
+        let mut spec = NativeSpec {
+            version: SPEC_VERSION,
+            stem: Some(StemSpec {
+                output: "s".into(),
+                conv: blob.clone(),
+                next: None,
+            }),
+            head: HeadSpec {
+                input: "h".into(),
+                dilations: vec![1],
+                conv0: blob.clone(),
+                conv1: vec![],
+                conv2: vec![],
+                conv_classes: blob.clone(),
+            },
+            ranges: vec![],
+        };
+        let json = serde_json::to_string(&spec).unwrap();
+        assert!(!json.contains("next"), "{json}");
+        assert!(NativeSpec::parse(&json)
+            .unwrap()
+            .stem
+            .unwrap()
+            .next
+            .is_none());
+        spec.stem.as_mut().unwrap().next = Some(NextSpec {
+            output: "e".into(),
+            pooled: "p".into(),
+            conv: blob,
+        });
+        let json = serde_json::to_string(&spec).unwrap();
+        let back = NativeSpec::parse(&json)
+            .unwrap()
+            .stem
+            .unwrap()
+            .next
+            .unwrap();
+        assert_eq!((back.output.as_str(), back.pooled.as_str()), ("e", "p"));
     }
 }

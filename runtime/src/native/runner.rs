@@ -1,9 +1,12 @@
-//! Runs one graph as native stem -> ORT trunk -> native head, with per-session scratch buffers.
+//! Runs one graph as native stem (-> encoder conv) -> ORT trunk -> native head, with per-session
+//! scratch buffers.
 
+use super::encoder::Outputs;
 use super::head::Scratch;
-use super::NativePlan;
+use super::plane::Plane;
+use super::{NativePlan, TrunkInput};
 use crate::pool::Pool;
-use anyhow::{anyhow, ensure, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView4, Axis, Ix4};
 use ort::session::Session;
 use ort::value::TensorRef;
@@ -14,7 +17,10 @@ use std::sync::Arc;
 pub struct Slot {
     session: Session,
     scratch: Option<Scratch>,
-    stem_out: Array4<f32>,
+    plane: Option<Plane>,
+    occupied: Vec<u8>,
+    /// One buffer per trunk input, `[N, C, X', Y']`, in `plan.trunk_inputs` order.
+    trunk_in: Vec<Array4<f32>>,
 }
 
 pub struct NativeRunner {
@@ -32,7 +38,9 @@ impl NativeRunner {
         let slots = Pool::new(sessions.into_iter().map(|session| Slot {
             session,
             scratch: None,
-            stem_out: Array4::zeros((0, 0, 0, 0)),
+            plane: None,
+            occupied: Vec::new(),
+            trunk_in: Vec::new(),
         }));
         NativeRunner { plan, slots, pool }
     }
@@ -53,32 +61,90 @@ impl NativeRunner {
         let Slot {
             session,
             scratch,
-            stem_out,
+            plane,
+            occupied,
+            trunk_in,
         } = &mut *slot;
         let (n, gx, gy, _) = occupancy.dim();
-        let trunk_input = self.plan.trunk_input.as_str();
-        let outputs = match &self.plan.stem {
+        let plan = &self.plan;
+        let outputs = match &plan.stem {
             Some(stem) => {
                 let c = stem.channels();
-                // Every element is overwritten, so a reused buffer needs no clearing.
-                if stem_out.dim() != (n, c, gx, gy) {
-                    *stem_out = Array4::<f32>::zeros((n, c, gx, gy));
+                let plane = match plane {
+                    Some(p) if p.dims() == [c, gx, gy] => p,
+                    // The margin must stay zero, so a plane is only ever reused at the same size.
+                    _ => plane.insert(Plane::zeros(c, gx, gy)),
+                };
+                occupied.resize(gx * gy, 0);
+                trunk_in.resize_with(plan.trunk_inputs.len(), || Array4::zeros((0, 0, 0, 0)));
+                for (buf, input) in trunk_in.iter_mut().zip(&plan.trunk_inputs) {
+                    let dims = match input {
+                        TrunkInput::Stem(_) => (n, c, gx, gy),
+                        TrunkInput::Next(_) | TrunkInput::Pooled(_) => {
+                            let conv = plan
+                                .next
+                                .as_ref()
+                                .context("trunk input without its kernel")?;
+                            let div = if matches!(input, TrunkInput::Pooled(_)) {
+                                2
+                            } else {
+                                1
+                            };
+                            (n, conv.channels(), gx / div, gy / div)
+                        }
+                        TrunkInput::Occupancy(_) => {
+                            bail!("{name}: the trunk reads the grid after a stem")
+                        }
+                    };
+                    // Every element is overwritten, so a reused buffer needs no clearing.
+                    if buf.dim() != dims {
+                        *buf = Array4::<f32>::zeros(dims);
+                    }
                 }
-                for (occ, mut out) in occupancy.outer_iter().zip(stem_out.outer_iter_mut()) {
-                    let out = out
-                        .as_slice_mut()
-                        .context("stem output buffer is not contiguous")?;
-                    self.pool.install(|| stem.run(occ, out))?;
+                for (i, occ) in occupancy.outer_iter().enumerate() {
+                    self.pool.install(|| stem.run(occ, plane, occupied))?;
+                    let mut outs = Outputs {
+                        full: None,
+                        pooled: None,
+                    };
+                    for (buf, input) in trunk_in.iter_mut().zip(&plan.trunk_inputs) {
+                        let item = buf
+                            .index_axis_mut(Axis(0), i)
+                            .into_slice()
+                            .context("trunk input buffer is not contiguous")?;
+                        match input {
+                            TrunkInput::Stem(_) => plane.to_channel_major(item),
+                            TrunkInput::Next(_) => outs.full = Some(item),
+                            TrunkInput::Pooled(_) => outs.pooled = Some(item),
+                            TrunkInput::Occupancy(_) => {}
+                        }
+                    }
+                    if outs.full.is_some() || outs.pooled.is_some() {
+                        let conv = plan
+                            .next
+                            .as_ref()
+                            .context("trunk input without its kernel")?;
+                        self.pool.install(|| conv.run(plane, occupied, outs))?;
+                    }
                 }
-                let t = TensorRef::from_array_view(&*stem_out)
-                    .map_err(|e| anyhow!("cannot pass the stem output to ONNX Runtime: {e}"))?;
-                session.run(ort::inputs![trunk_input => t])
+                let mut inputs = Vec::with_capacity(trunk_in.len());
+                for (buf, input) in trunk_in.iter().zip(&plan.trunk_inputs) {
+                    let t = TensorRef::from_array_view(buf).map_err(|e| {
+                        anyhow!("cannot pass {} to ONNX Runtime: {e}", input.name())
+                    })?;
+                    inputs.push((input.name().to_string(), t));
+                }
+                session.run(inputs)
             }
             None => {
                 let input = occupancy.as_standard_layout();
                 let t = TensorRef::from_array_view(&input)
                     .map_err(|e| anyhow!("cannot pass the occupancy grid to ONNX Runtime: {e}"))?;
-                session.run(ort::inputs![trunk_input => t])
+                let first = plan
+                    .trunk_inputs
+                    .first()
+                    .context("the trunk has no input")?;
+                session.run(ort::inputs![first.name() => t])
             }
         }
         .map_err(|e| anyhow!("{name}: the ONNX Runtime part failed on a batch of {n}: {e}"))?;

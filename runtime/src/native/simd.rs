@@ -54,6 +54,7 @@ pub trait Simd: Copy {
     unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
     unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
     unsafe fn relu(a: Self::V) -> Self::V;
+    unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
     /// Where `v > best`: `best = v` and `index = class`. Strictly greater, so the first maximum wins, as
     /// ONNX ArgMax and torch.argmax do.
     unsafe fn argmax_step(
@@ -107,6 +108,10 @@ mod x86 {
             _mm512_max_ps(a, _mm512_setzero_ps())
         }
         #[inline(always)]
+        unsafe fn max(a: __m512, b: __m512) -> __m512 {
+            _mm512_max_ps(a, b)
+        }
+        #[inline(always)]
         unsafe fn argmax_step(
             best: __m512,
             index: __m512,
@@ -154,6 +159,10 @@ mod x86 {
         #[inline(always)]
         unsafe fn relu(a: __m256) -> __m256 {
             _mm256_max_ps(a, _mm256_setzero_ps())
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m256, b: __m256) -> __m256 {
+            _mm256_max_ps(a, b)
         }
         #[inline(always)]
         unsafe fn argmax_step(
@@ -205,6 +214,10 @@ impl Simd for Portable {
     #[inline(always)]
     unsafe fn relu(a: [f32; 8]) -> [f32; 8] {
         a.map(|x| x.max(0.0))
+    }
+    #[inline(always)]
+    unsafe fn max(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
+        std::array::from_fn(|i| a[i].max(b[i]))
     }
     #[inline(always)]
     unsafe fn argmax_step(

@@ -8,13 +8,15 @@ use onnx_protobuf::{type_proto, ModelProto, TensorShapeProto, TypeProto, ValueIn
 use protobuf::{Message, MessageField};
 use std::collections::{HashMap, HashSet};
 
-/// The subgraph computing tensor `stop` from tensor `start` (a new float input of `start_dims`, where
-/// `None` is the batch axis), or from the original inputs when `start` is `None`. Metadata is dropped.
+/// The subgraph computing tensor `stop` from the tensors `starts` (each a new float input of the given
+/// dims, where `None` is the batch axis), or from the original inputs when `starts` is empty; and the
+/// starts it reads, in the order given (a start the walk never meets is not an input). Metadata is
+/// dropped.
 pub fn subgraph(
     model_bytes: &[u8],
-    start: Option<(&str, &[Option<usize>])>,
+    starts: &[(&str, &[Option<usize>])],
     stop: &str,
-) -> Result<Vec<u8>> {
+) -> Result<(Vec<u8>, Vec<String>)> {
     let mut model = ModelProto::parse_from_bytes(model_bytes)
         .context("the graph is not a valid ONNX protobuf")?;
     let graph = model
@@ -29,26 +31,31 @@ pub fn subgraph(
         .collect();
     let initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
     let inputs: HashSet<&str> = graph.input.iter().map(|v| v.name.as_str()).collect();
-    let start_name = start.map(|(s, _)| s);
     ensure!(
         producer.contains_key(stop),
         "no node produces tensor {stop:?} named by lmsc.native; re-export the models"
     );
-    if let Some(s) = start_name {
+    for &(s, _) in starts {
         ensure!(
             producer.contains_key(s),
             "no node produces tensor {s:?} named by lmsc.native; re-export the models"
         );
     }
 
-    // Walk back from `stop`, cutting at `start`.
+    // Walk back from `stop`, cutting at the starts.
+    let is_start = |t: &str| starts.iter().any(|&(s, _)| s == t);
+    let mut reached: HashSet<String> = HashSet::new();
     let mut keep = vec![false; graph.node.len()];
     let mut used_inits = HashSet::new();
     let mut used_inputs = HashSet::new();
     let mut stack = vec![stop];
     let mut seen = HashSet::new();
     while let Some(t) = stack.pop() {
-        if t.is_empty() || !seen.insert(t) || Some(t) == start_name {
+        if t.is_empty() || !seen.insert(t) {
+            continue;
+        }
+        if is_start(t) {
+            reached.insert(t.to_string());
             continue;
         }
         if initializers.contains(t) {
@@ -59,11 +66,11 @@ pub fn subgraph(
                 stack.extend(graph.node[i].input.iter().map(|s| s.as_str()));
             }
         } else if inputs.contains(t) {
-            if start_name.is_some() {
+            if !starts.is_empty() {
+                let names: Vec<&str> = starts.iter().map(|&(s, _)| s).collect();
                 bail!(
-                    "tensor {stop:?} depends on graph input {t:?} other than through {:?}: the lmsc.native \
-                     cut does not separate the graph; re-export the models",
-                    start_name.unwrap_or_default()
+                    "tensor {stop:?} depends on graph input {t:?} other than through {names:?}: the \
+                     lmsc.native cut does not separate the graph; re-export the models"
                 );
             }
             used_inputs.insert(t.to_string());
@@ -80,15 +87,26 @@ pub fn subgraph(
         .collect();
     graph.initializer.retain(|t| used_inits.contains(&t.name));
     graph.value_info.clear();
-    match start {
-        Some((name, dims)) => graph.input = vec![float_tensor(name, Some(dims))],
-        None => graph.input.retain(|v| used_inputs.contains(&v.name)),
+    let used: Vec<String> = starts
+        .iter()
+        .filter(|(s, _)| reached.contains(*s))
+        .map(|(s, _)| s.to_string())
+        .collect();
+    if starts.is_empty() {
+        graph.input.retain(|v| used_inputs.contains(&v.name));
+    } else {
+        graph.input = starts
+            .iter()
+            .filter(|(s, _)| reached.contains(*s))
+            .map(|&(name, dims)| float_tensor(name, Some(dims)))
+            .collect();
     }
     graph.output = vec![float_tensor(stop, None)];
     model.metadata_props.clear();
-    model
+    let bytes = model
         .write_to_bytes()
-        .context("cannot serialize the ONNX Runtime part of the graph")
+        .context("cannot serialize the ONNX Runtime part of the graph")?;
+    Ok((bytes, used))
 }
 
 fn float_tensor(name: &str, dims: Option<&[Option<usize>]>) -> ValueInfoProto {

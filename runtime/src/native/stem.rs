@@ -4,6 +4,8 @@
 //! instead of 9 x Z x C multiply-adds per pixel (0.6 GMAC at 256x256x32) each occupied voxel adds its
 //! 3x3 weight columns into the neighbouring pixels: ~3.6 M adds, and no float copy of the input.
 
+use super::plane::Plane;
+use super::simd::Isa;
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use ndarray::ArrayView3;
@@ -17,10 +19,11 @@ pub struct Stem {
     /// Weights as `[z][kx][ky][c]`: one contiguous column of output channels per tap.
     packed: Vec<f32>,
     bias: Vec<f32>,
+    isa: Isa,
 }
 
 impl Stem {
-    pub fn new(w: &ConvWeights, grid_z: usize) -> Result<Stem> {
+    pub fn new(w: &ConvWeights, grid_z: usize, isa: Isa) -> Result<Stem> {
         let c = w.shape.first().copied().unwrap_or(0);
         ensure!(
             w.shape == [c, grid_z, 3, 3] && w.bias.len() == c,
@@ -40,6 +43,7 @@ impl Stem {
             z: grid_z,
             packed,
             bias: w.bias.clone(),
+            isa,
         })
     }
 
@@ -47,56 +51,150 @@ impl Stem {
         self.c
     }
 
-    /// `relu(conv(occupancy))` for one `[X, Y, Z]` grid (values 0/1), written as `[C][X][Y]` into `out`.
+    /// `relu(conv(occupancy))` for one `[X, Y, Z]` grid (values 0/1), written into the interior of
+    /// `out`, and `occupied[x * Y + y] = 1` for every column holding a voxel (0 elsewhere): the later
+    /// kernels skip what lies far from any.
     ///
-    /// Works in bands of output rows, in parallel on the current rayon pool: a band's pixel-major
-    /// accumulator (each scatter one contiguous C-wide add) stays in L2 until it is transposed out.
-    pub fn run(&self, occ: ArrayView3<'_, u8>, out: &mut [f32]) -> Result<()> {
+    /// Works in bands of output rows, in parallel on the current rayon pool; a band's rows (~256 KB)
+    /// stay in L2 while its voxels scatter into them.
+    pub fn run(&self, occ: ArrayView3<'_, u8>, out: &mut Plane, occupied: &mut [u8]) -> Result<()> {
         let (nx, ny, nz) = occ.dim();
-        let c = self.c;
         ensure!(
-            nz == self.z && out.len() == c * nx * ny,
-            "stem: grid {nx}x{ny}x{nz} and an output of {} values, expected height {} and {} values",
-            out.len(),
+            nz == self.z && out.dims() == [self.c, nx, ny] && occupied.len() == nx * ny,
+            "stem: grid {nx}x{ny}x{nz} with an output of {:?} and {} column flags, expected height {} \
+             and [{}, {nx}, {ny}]",
+            out.dims(),
+            occupied.len(),
             self.z,
-            c * nx * ny
+            self.c
         );
         let occ = occ.as_standard_layout();
         let Some(cells) = occ.as_slice() else {
             anyhow::bail!("stem: the occupancy grid is not contiguous after copying");
         };
         const BAND: usize = 8;
-        let out = OutPtr(out.as_mut_ptr());
+        let shared = Shared {
+            plane: out.data.as_mut_ptr(),
+            occupied: occupied.as_mut_ptr(),
+        };
+        let geometry = (out.row_stride(), out.at(0, 0));
         (0..nx.div_ceil(BAND)).into_par_iter().for_each(|b| {
             let x0 = b * BAND;
             let x1 = (x0 + BAND).min(nx);
-            // SAFETY: each band writes only its own rows x0..x1 of every channel plane.
-            unsafe { self.band(cells, [nx, ny, nz], x0, x1, out) };
+            // SAFETY: each band writes only its own rows x0..x1 of the plane and of `occupied`.
+            unsafe { self.band(cells, [nx, ny, nz], x0, x1, geometry, shared) };
         });
         Ok(())
     }
 
+    #[allow(clippy::too_many_arguments)]
     unsafe fn band(
+        &self,
+        cells: &[u8],
+        dims: [usize; 3],
+        x0: usize,
+        x1: usize,
+        geometry: (usize, usize),
+        shared: Shared,
+    ) {
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => self.band_avx512(cells, dims, x0, x1, geometry, shared),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => self.band_avx2(cells, dims, x0, x1, geometry, shared),
+            _ => self.band_body(cells, dims, x0, x1, geometry, shared),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn band_avx512(
+        &self,
+        cells: &[u8],
+        dims: [usize; 3],
+        x0: usize,
+        x1: usize,
+        geometry: (usize, usize),
+        shared: Shared,
+    ) {
+        self.band_body(cells, dims, x0, x1, geometry, shared)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn band_avx2(
+        &self,
+        cells: &[u8],
+        dims: [usize; 3],
+        x0: usize,
+        x1: usize,
+        geometry: (usize, usize),
+        shared: Shared,
+    ) {
+        self.band_body(cells, dims, x0, x1, geometry, shared)
+    }
+
+    /// Plain loops over channels, vectorised by the compiler for the ISA of the caller it is inlined
+    /// into.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn band_body(
         &self,
         cells: &[u8],
         [nx, ny, nz]: [usize; 3],
         x0: usize,
         x1: usize,
-        out: OutPtr,
+        (row_stride, origin): (usize, usize),
+        shared: Shared,
     ) {
         let c = self.c;
-        let mut acc = vec![0.0f32; (x1 - x0) * ny * c];
-        for p in acc.chunks_exact_mut(c) {
-            p.copy_from_slice(&self.bias);
-        }
-        // Input rows x0-1 ..= x1 reach this band's output rows through the 3-wide kernel.
-        for x in x0.saturating_sub(1)..(x1 + 1).min(nx) {
+        let row = |x: usize| {
+            std::slice::from_raw_parts_mut(shared.plane.add(origin + x * row_stride), ny * c)
+        };
+        // Input rows lo..hi reach this band's output rows through the 3-wide kernel.
+        let (lo, hi) = (x0.saturating_sub(1), (x1 + 1).min(nx));
+        let mut flags = vec![0u8; (hi - lo) * ny];
+        for x in lo..hi {
             for y in 0..ny {
-                let zs = &cells[(x * ny + y) * nz..][..nz];
-                // Most columns are empty: test 8 heights at a time.
-                if zs.chunks(8).all(|w| w.iter().fold(0u8, |a, &v| a | v) == 0) {
+                let col = &cells[(x * ny + y) * nz..][..nz];
+                let words = col.chunks_exact(8);
+                let rest = words.remainder().iter().fold(0u8, |a, &v| a | v);
+                let any = words.fold(0u64, |a, w| a | u64::from_ne_bytes(w.try_into().unwrap()));
+                flags[(x - lo) * ny + y] = u8::from(any != 0 || rest != 0);
+            }
+        }
+        for x in x0..x1 {
+            std::ptr::copy_nonoverlapping(
+                flags.as_ptr().add((x - lo) * ny),
+                shared.occupied.add(x * ny),
+                ny,
+            );
+        }
+        // Pixels no voxel reaches hold relu(bias) from the start; the others bias, then the scatter,
+        // then the ReLU.
+        let constant = self.constant();
+        let mut near = vec![0u8; (x1 - x0) * ny];
+        for x in x0..x1 {
+            let n = &mut near[(x - x0) * ny..][..ny];
+            for sx in x.saturating_sub(1).max(lo)..(x + 2).min(hi) {
+                for (y, &f) in flags[(sx - lo) * ny..][..ny].iter().enumerate() {
+                    if f != 0 {
+                        n[y.saturating_sub(1)..(y + 2).min(ny)].fill(1);
+                    }
+                }
+            }
+            for (p, &m) in row(x).chunks_exact_mut(c).zip(n.iter()) {
+                p.copy_from_slice(if m != 0 { &self.bias } else { &constant });
+            }
+        }
+        for x in lo..hi {
+            for y in 0..ny {
+                if flags[(x - lo) * ny + y] == 0 {
                     continue;
                 }
+                let zs = &cells[(x * ny + y) * nz..][..nz];
                 for (z, _) in zs.iter().enumerate().filter(|(_, &v)| v != 0) {
                     // Tap (kx, ky) of output pixel (x - kx + 1, y - ky + 1) reads voxel (x, y, z).
                     for kx in 0..3 {
@@ -104,12 +202,13 @@ impl Stem {
                         else {
                             continue;
                         };
+                        let dst_row = row(ox);
                         for ky in 0..3 {
                             let Some(oy) = (y + 1).checked_sub(ky).filter(|&o| o < ny) else {
                                 continue;
                             };
                             let w = &self.packed[(z * 9 + kx * 3 + ky) * c..][..c];
-                            let dst = &mut acc[((ox - x0) * ny + oy) * c..][..c];
+                            let dst = &mut dst_row[oy * c..][..c];
                             for (d, &wv) in dst.iter_mut().zip(w) {
                                 *d += wv;
                             }
@@ -118,30 +217,32 @@ impl Stem {
                 }
             }
         }
-        // ReLU and transpose to the channel-major layout ORT takes, in tiles of pixels so that each
-        // channel's writes are contiguous.
-        const TILE: usize = 64;
-        let plane = nx * ny;
-        let first = x0 * ny;
-        for (t, tile) in acc.chunks(TILE * c).enumerate() {
-            let p0 = first + t * TILE;
-            let n = tile.len() / c;
-            for o in 0..c {
-                let dst = std::slice::from_raw_parts_mut(out.0.add(o * plane + p0), n);
-                for (p, d) in dst.iter_mut().enumerate() {
-                    *d = tile[p * c + o].max(0.0);
+        for x in x0..x1 {
+            for (p, &m) in row(x).chunks_exact_mut(c).zip(&near[(x - x0) * ny..][..ny]) {
+                if m != 0 {
+                    for v in p {
+                        // Not f32::max: its NaN handling costs a compare and blend per lane.
+                        *v = if *v > 0.0 { *v } else { 0.0 };
+                    }
                 }
             }
         }
     }
+
+    /// The stem's output where no voxel is within reach: `relu(bias)`.
+    pub fn constant(&self) -> Vec<f32> {
+        self.bias.iter().map(|b| b.max(0.0)).collect()
+    }
 }
 
-/// The output pointer the bands share; they write disjoint rows.
+/// The output pointers the bands share; they write disjoint rows.
 #[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
+struct Shared {
+    plane: *mut f32,
+    occupied: *mut u8,
+}
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,35 +261,64 @@ mod tests {
             weight: (0..c * nz * 9).map(|_| rnd()).collect(),
             bias: (0..c).map(|_| rnd() * 0.1).collect(),
         };
+        // Dense in the lower rows, empty above, so both pixel kinds occur.
         let occ = Array3::from_shape_fn((nx, ny, nz), |(x, y, z)| {
-            ((x * 3 + y * 5 + z * 7) % 4 == 0) as u8
+            (x < 3 && (x * 3 + y * 5 + z * 7) % 4 == 0) as u8
         });
-        let stem = Stem::new(&w, nz).unwrap();
-        let mut out = vec![0.0; c * nx * ny];
-        stem.run(occ.view(), &mut out).unwrap();
-        for o in 0..c {
+        for isa in [Isa::Portable, Isa::detect()] {
+            let stem = Stem::new(&w, nz, isa).unwrap();
+            let mut plane = Plane::zeros(c, nx, ny);
+            let mut occupied = vec![9; nx * ny];
+            // A full grid first: the second run must leave nothing of it behind.
+            let full = Array3::from_elem((nx, ny, nz), 1u8);
+            stem.run(full.view(), &mut plane, &mut occupied).unwrap();
+            stem.run(occ.view(), &mut plane, &mut occupied).unwrap();
+            let mut out = vec![0.0; c * nx * ny];
+            plane.to_channel_major(&mut out);
             for x in 0..nx {
                 for y in 0..ny {
-                    let mut s = w.bias[o];
-                    for z in 0..nz {
-                        for kx in 0..3 {
-                            for ky in 0..3 {
-                                let (ix, iy) =
-                                    (x as isize + kx as isize - 1, y as isize + ky as isize - 1);
-                                if ix < 0 || iy < 0 || ix >= nx as isize || iy >= ny as isize {
-                                    continue;
+                    let any = (0..nz).any(|z| occ[[x, y, z]] != 0);
+                    assert_eq!(occupied[x * ny + y], u8::from(any), "column ({x},{y})");
+                }
+            }
+            for o in 0..c {
+                for x in 0..nx {
+                    for y in 0..ny {
+                        let mut s = w.bias[o];
+                        for z in 0..nz {
+                            for kx in 0..3 {
+                                for ky in 0..3 {
+                                    let (ix, iy) = (
+                                        x as isize + kx as isize - 1,
+                                        y as isize + ky as isize - 1,
+                                    );
+                                    if ix < 0 || iy < 0 || ix >= nx as isize || iy >= ny as isize {
+                                        continue;
+                                    }
+                                    let v = occ[[ix as usize, iy as usize, z]] as f32;
+                                    s += v * w.weight[((o * nz + z) * 3 + kx) * 3 + ky];
                                 }
-                                let v = occ[[ix as usize, iy as usize, z]] as f32;
-                                s += v * w.weight[((o * nz + z) * 3 + kx) * 3 + ky];
                             }
                         }
+                        let got = out[(o * nx + x) * ny + y];
+                        assert!(
+                            (got - s.max(0.0)).abs() < 1e-5,
+                            "{isa:?} ({o},{x},{y}): {got} vs {}",
+                            s.max(0.0)
+                        );
                     }
-                    let got = out[(o * nx + x) * ny + y];
-                    assert!(
-                        (got - s.max(0.0)).abs() < 1e-5,
-                        "({o},{x},{y}): {got} vs {}",
-                        s.max(0.0)
-                    );
+                }
+            }
+            // The zero margin survives, so the next convolution reads zero padding.
+            for x in 0..nx + 2 {
+                for y in 0..ny + 2 {
+                    if x == 0 || y == 0 || x == nx + 1 || y == ny + 1 {
+                        let p = (x * (ny + 2) + y) * c;
+                        assert!(
+                            plane.data[p..p + c].iter().all(|&v| v == 0.0),
+                            "{isa:?} margin ({x},{y})"
+                        );
+                    }
                 }
             }
         }

@@ -13,7 +13,7 @@ pub mod state_dict;
 pub mod zfold;
 
 pub use manifest::{Manifest, ManifestGraph};
-pub use onnx::{Conv3dLowering, LowerOptions};
+pub use onnx::{Calibration, Conv3dLowering, LowerOptions};
 
 use crate::model::Net;
 use crate::train::checkpoint::{self, CheckpointMeta};
@@ -40,6 +40,8 @@ pub struct ExportOptions {
     pub lower: LowerOptions,
     /// Scales to write; `None` writes every scale the model has.
     pub scales: Option<Vec<Scale>>,
+    /// Activation ranges written into the graphs for an int8 runtime trunk.
+    pub calibration: Option<Calibration>,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -62,6 +64,14 @@ pub struct ExportArgs {
     /// As-conv2d only: z slices per 2D convolution (a divisor of every head height); default per layer.
     #[arg(long, hide = true)]
     pub z_group: Option<usize>,
+    /// Frames to measure activation ranges on (any input `lmsc-runtime --input` takes: a dataset root,
+    /// a sequence, a folder of voxel .bin files). The ranges go into the graphs so the runtime can run
+    /// its ONNX part in int8 (`--precision int8`); without them only float runs.
+    #[arg(long, value_name = "PATH")]
+    pub calibrate: Option<PathBuf>,
+    /// At most this many calibration frames, spread evenly over what `--calibrate` holds.
+    #[arg(long, default_value_t = 8)]
+    pub calibrate_frames: usize,
 }
 
 /// Where exported weights came from; recorded in the graphs' `lmsc.training_run` and the manifest.
@@ -116,9 +126,10 @@ pub fn onnx_bytes(
     net: &Net,
     scale: Scale,
     lower: &LowerOptions,
+    calibration: Option<&Calibration>,
     training_run: &serde_json::Value,
 ) -> Result<Vec<u8>> {
-    let (graph, native) = onnx::lower_with_native(net, scale, lower)
+    let (graph, native) = onnx::lower_with_native(net, scale, lower, calibration)
         .with_context(|| format!("lowering the {scale} graph"))?;
     let mut meta = metadata::metadata(&net.config, scale, training_run)?;
     if let Some(native) = native {
@@ -169,7 +180,13 @@ pub fn export_net(
     let grid = net.config.grid;
     let mut graphs = Vec::new();
     for &scale in &scales {
-        let bytes = onnx_bytes(net, scale, &opts.lower, &source.training_run)?;
+        let bytes = onnx_bytes(
+            net,
+            scale,
+            &opts.lower,
+            opts.calibration.as_ref(),
+            &source.training_run,
+        )?;
         let file = graph_file_name(scale);
         write_atomic(&out_dir.join(&file), &bytes)?;
         let params = net.trainable_params(&[scale])?;
@@ -200,6 +217,26 @@ pub fn export_net(
     Ok(manifest)
 }
 
+/// Measures activation ranges of `net` on up to `max_frames` frames found under `path`, spread evenly.
+pub fn calibrate(net: &Net, path: &Path, max_frames: usize) -> Result<Calibration> {
+    let frames = lmsc_runtime::run::discover(path, lmsc_runtime::run::InputKind::Auto)
+        .with_context(|| format!("finding calibration frames in {}", path.display()))?;
+    let n = frames.len().min(max_frames.max(1));
+    let grid = net.config.grid;
+    let mut flat = Vec::with_capacity(n * grid.len());
+    for k in 0..n {
+        let frame = &frames[k * frames.len() / n];
+        flat.extend(
+            lmsc_runtime::run::load_frame_grid(frame, grid)
+                .with_context(|| format!("calibration frame {}", frame.input.display()))?,
+        );
+    }
+    let grids = tch::Tensor::from_slice(&flat)
+        .view([n as i64, grid.x as i64, grid.y as i64, grid.z as i64])
+        .to_device(net.device());
+    Calibration::measure(net, &grids, 2)
+}
+
 /// Writes a checkpoint's weights as `<out_dir>/<checkpoint stem>.state_dict.safetensors` with reference
 /// key names; returns the path.
 pub fn export_state_dict(ckpt: &Path, out_dir: &Path) -> Result<PathBuf> {
@@ -226,6 +263,13 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             println!("wrote {}", path.display());
         }
         ExportFormat::Onnx => {
+            let (net, meta) = checkpoint::load(&args.checkpoint, Device::Cpu)
+                .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
+            let calibration = args
+                .calibrate
+                .as_deref()
+                .map(|p| calibrate(&net, p, args.calibrate_frames))
+                .transpose()?;
             let opts = ExportOptions {
                 format: ExportFormat::Onnx,
                 lower: LowerOptions {
@@ -233,8 +277,13 @@ pub fn run(args: &ExportArgs) -> Result<()> {
                     z_group: args.z_group,
                 },
                 scales: args.scales.clone(),
+                calibration,
             };
-            let m = export_checkpoint(&args.checkpoint, &args.out, &opts)?;
+            let source = Provenance::of_checkpoint(&args.checkpoint, &meta);
+            let m = export_net(&net, &source, &args.out, &opts)?;
+            if let Some(c) = &opts.calibration {
+                println!("activation ranges from {} calibration frames", c.frames);
+            }
             println!(
                 "{} {}x{}x{} ({} Conv3d) -> {}",
                 m.model,

@@ -17,7 +17,7 @@ use crate::model::graph::{Graph, Node, Op, ValueId, BN_EPS};
 use crate::model::Net;
 use anyhow::{bail, ensure, Context, Result};
 use lmsc_runtime::grid::Scale;
-use lmsc_runtime::native::{Blob, HeadSpec, NativeSpec, StemSpec, SPEC_VERSION};
+use lmsc_runtime::native::{Blob, HeadSpec, NativeSpec, NextSpec, Range, StemSpec, SPEC_VERSION};
 use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::GraphProto;
 use std::fmt;
@@ -207,7 +207,7 @@ impl Conv3dWeights {
 
 /// Lowers `scale`'s subgraph of `net` to an ONNX graph (no metadata).
 pub fn lower(net: &Net, scale: Scale, opts: &LowerOptions) -> Result<GraphProto> {
-    Ok(lower_with_native(net, scale, opts)?.0)
+    Ok(lower_with_native(net, scale, opts, None)?.0)
 }
 
 /// [`lower`], plus the description of the graph's stem and head for the runtime's native kernels
@@ -216,6 +216,7 @@ pub fn lower_with_native(
     net: &Net,
     scale: Scale,
     opts: &LowerOptions,
+    calibration: Option<&Calibration>,
 ) -> Result<(GraphProto, Option<NativeSpec>)> {
     let graph: &Graph = &net.graph;
     let grid = net.config.grid;
@@ -560,9 +561,11 @@ pub fn lower_with_native(
             &[batch, f(out[2]), f(out[3]), f(out[4])],
         ),
     ];
-    let native = native_spec(net, &need, out_id, |id| {
-        values[id].as_ref().map(|v| v.name.clone())
-    })?;
+    let tensor = |id: ValueId| values[id].as_ref().map(|v| v.name.clone());
+    let mut native = native_spec(net, &need, out_id, tensor)?;
+    if let (Some(spec), Some(cal)) = (native.as_mut(), calibration) {
+        spec.ranges = cal.ranges_of(net, &need, tensor);
+    }
     Ok((
         b.finish(&format!("lmsc_{}", scale.name()), inputs, outputs),
         native,
@@ -672,9 +675,41 @@ fn native_spec(
         let name = &graph.nodes[conv].name;
         let w = param(net, &format!("{name}.weight"), &[cout, cin, 3, 3])?;
         let b = param(net, &format!("{name}.bias"), &[cout])?;
+        // The block's second conv + ReLU, and the max-pool that reads it.
+        let next = (|| -> Result<Option<NextSpec>> {
+            let Some(conv2) = consumer_of(relu, |op| matches!(op, Op::Conv2d { k: 3, pad: 1, .. }))
+            else {
+                return Ok(None);
+            };
+            let Some(relu2) = consumer_of(conv2, |op| matches!(op, Op::Relu)) else {
+                return Ok(None);
+            };
+            let Some(pool) = consumer_of(relu2, |op| matches!(op, Op::MaxPool2d { k: 2 })) else {
+                return Ok(None);
+            };
+            let Op::Conv2d {
+                cin: c2in,
+                cout: c2out,
+                ..
+            } = graph.nodes[conv2].op
+            else {
+                return Ok(None);
+            };
+            let name = &graph.nodes[conv2].name;
+            let w = param(net, &format!("{name}.weight"), &[c2out, c2in, 3, 3])?;
+            let b = param(net, &format!("{name}.bias"), &[c2out])?;
+            Ok(tensor(relu2)
+                .zip(tensor(pool))
+                .map(|(output, pooled)| NextSpec {
+                    output,
+                    pooled,
+                    conv: Blob::encode(&[c2out, c2in, 3, 3], &to_f32(&w), &to_f32(&b)),
+                }))
+        })()?;
         Ok(tensor(relu).map(|output| StemSpec {
             output,
             conv: Blob::encode(&[cout, cin, 3, 3], &to_f32(&w), &to_f32(&b)),
+            next,
         }))
     })()?;
     Ok(Some(NativeSpec {
@@ -688,7 +723,77 @@ fn native_spec(
             conv2,
             conv_classes,
         },
+        ranges: Vec::new(),
     }))
+}
+
+/// Activation ranges of every network value, measured by the tch forward on calibration grids.
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    /// `(min, max)` per IR value; `None` where no calibration batch computed it.
+    pub ranges: Vec<Option<(f32, f32)>>,
+    /// How many grids the ranges cover.
+    pub frames: usize,
+}
+
+impl Calibration {
+    /// Runs every scale of `net` over `grids` (`[B, X, Y, Z]`, 0/1) in batches of `batch`.
+    pub fn measure(net: &Net, grids: &tch::Tensor, batch: i64) -> Result<Calibration> {
+        let n = grids.size().first().copied().unwrap_or(0);
+        ensure!(n > 0, "no calibration grids");
+        let scales = net.graph.scales();
+        let mut ranges: Vec<Option<(f32, f32)>> = vec![None; net.graph.nodes.len()];
+        let mut start = 0;
+        while start < n {
+            let len = batch.max(1).min(n - start);
+            let r = net.value_ranges(&grids.narrow(0, start, len), &scales)?;
+            for (acc, new) in ranges.iter_mut().zip(r) {
+                *acc = match (*acc, new) {
+                    (Some((a, b)), Some((c, d))) => Some((a.min(c), b.max(d))),
+                    (a, b) => a.or(b),
+                };
+            }
+            start += len;
+        }
+        Ok(Calibration {
+            ranges,
+            frames: n as usize,
+        })
+    }
+
+    /// The ranges of the 2D values of a lowered graph (the part an int8 ORT trunk can take), by
+    /// ONNX tensor name.
+    fn ranges_of(
+        &self,
+        net: &Net,
+        need: &[bool],
+        tensor: impl Fn(ValueId) -> Option<String>,
+    ) -> Vec<Range> {
+        net.graph
+            .nodes
+            .iter()
+            .enumerate()
+            .filter(|&(i, node)| {
+                need[i]
+                    && matches!(
+                        node.op,
+                        Op::Conv2d { .. }
+                            | Op::Relu
+                            | Op::MaxPool2d { .. }
+                            | Op::Concat
+                            | Op::ConvTranspose2d { .. }
+                    )
+            })
+            .filter_map(|(i, _)| {
+                let (min, max) = self.ranges.get(i).copied().flatten()?;
+                Some(Range {
+                    tensor: tensor(i)?,
+                    min,
+                    max,
+                })
+            })
+            .collect()
+    }
 }
 
 /// Emits `logits` (file layout) and `labels` from the head's logits `x` (shape `[1, K, Z, X, Y]` in

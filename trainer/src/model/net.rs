@@ -77,6 +77,36 @@ impl Net {
         scales: &[Scale],
         train: bool,
     ) -> Result<Vec<Tensor>> {
+        self.evaluate(occupancy, scales, train, |_, _| Ok(()))
+    }
+
+    /// Eval-mode `(min, max)` of every value the given scales compute, over a batch of grids: the
+    /// activation ranges an int8 runtime quantizes with. `None` for values not computed.
+    pub fn value_ranges(
+        &self,
+        occupancy: &Tensor,
+        scales: &[Scale],
+    ) -> Result<Vec<Option<(f32, f32)>>> {
+        let mut ranges = vec![None; self.graph.nodes.len()];
+        tch::no_grad(|| {
+            self.evaluate(occupancy, scales, false, |id, t| {
+                let lo = t.f_min()?.f_double_value(&[])? as f32;
+                let hi = t.f_max()?.f_double_value(&[])? as f32;
+                ranges[id] = Some((lo, hi));
+                Ok(())
+            })
+        })?;
+        Ok(ranges)
+    }
+
+    /// [`Net::forward`], calling `observe` with each value as it is computed.
+    fn evaluate(
+        &self,
+        occupancy: &Tensor,
+        scales: &[Scale],
+        train: bool,
+        mut observe: impl FnMut(ValueId, &Tensor) -> Result<()>,
+    ) -> Result<Vec<Tensor>> {
         let g = &self.config.grid;
         let size = occupancy.size();
         ensure!(
@@ -169,6 +199,7 @@ impl Net {
                 Op::VolumeToFileLayout => ins[0].permute([0, 1, 3, 4, 2]),
             };
             drop(ins);
+            observe(i, &y)?;
             for &j in &node.inputs {
                 if last_use[j] == i && !outputs.contains(&j) {
                     values[j] = None;

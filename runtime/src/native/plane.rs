@@ -1,0 +1,51 @@
+//! The pixel-major bird's-eye map the native 2D kernels pass between them.
+
+/// `[X + 2][Y + 2][C]` floats: channels contiguous per pixel, with a one-pixel zero margin so a 3x3
+/// convolution reads its padding like any other pixel. The margin is written once, at allocation.
+pub struct Plane {
+    pub c: usize,
+    pub nx: usize,
+    pub ny: usize,
+    pub data: Vec<f32>,
+}
+
+impl Plane {
+    pub fn zeros(c: usize, nx: usize, ny: usize) -> Plane {
+        Plane {
+            c,
+            nx,
+            ny,
+            data: vec![0.0; (nx + 2) * (ny + 2) * c],
+        }
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        [self.c, self.nx, self.ny]
+    }
+
+    /// Index of channel 0 of pixel `(x, y)` (unpadded coordinates; -1 and `nx`/`ny` are the margin).
+    #[inline(always)]
+    pub fn at(&self, x: usize, y: usize) -> usize {
+        ((x + 1) * (self.ny + 2) + y + 1) * self.c
+    }
+
+    /// Floats between vertically adjacent pixels.
+    pub fn row_stride(&self) -> usize {
+        (self.ny + 2) * self.c
+    }
+
+    /// Copies the interior out channel-major, `[C][X][Y]`, as ONNX Runtime takes it.
+    pub fn to_channel_major(&self, out: &mut [f32]) {
+        let (nx, ny, c) = (self.nx, self.ny, self.c);
+        debug_assert_eq!(out.len(), c * nx * ny);
+        for x in 0..nx {
+            let row = &self.data[self.at(x, 0)..][..ny * c];
+            for o in 0..c {
+                let dst = &mut out[(o * nx + x) * ny..][..ny];
+                for (y, d) in dst.iter_mut().enumerate() {
+                    *d = row[y * c + o];
+                }
+            }
+        }
+    }
+}
