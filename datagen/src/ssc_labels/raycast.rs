@@ -13,7 +13,6 @@
 
 use super::GridFrame;
 use lmsc_runtime::grid::GridDims;
-use std::hint::select_unpredictable;
 
 const OCC: u8 = 0x80;
 const BLOCKED: u8 = 0x40;
@@ -290,42 +289,14 @@ impl Tracer {
                 dstep[a] = self.stride[a];
             }
         }
-        let [mut tx, mut ty, mut tz] = t_next;
-        let [dx, dy, dz] = t_delta;
-        let [sx, sy, sz] = dstep;
         let mask = stop | OCC;
-        let path = &mut self.path;
-        let mut len = 0usize;
-        let mut idx = v as isize;
-        // The start voxel is free (occupied voxels are never traced) and is not tested for a stop: the
-        // reference tests stops only after a step. Most walks end hidden, so the walked voxels get HIDDEN
-        // as they are passed and only a walk that ends seen goes over its path again.
-        let mut c = cells[v];
-        let end = loop {
-            cells[idx as usize] = (c & !CACHE) | HIDDEN;
-            path[len] = idx as u32;
-            len += 1;
-            // Smallest tNext; ties go to the higher axis (z, then y, then x). Branch-free, since the
-            // winner changes unpredictably from step to step: the losers add +0.0, which leaves a
-            // positive tNext bit-identical.
-            let bx = (tx < ty) & (tx < tz);
-            let by = !bx & (ty < tz);
-            let bz = !(bx | by);
-            tx += f32::from_bits(dx.to_bits() & 0u32.wrapping_sub(bx as u32));
-            ty += f32::from_bits(dy.to_bits() & 0u32.wrapping_sub(by as u32));
-            tz += f32::from_bits(dz.to_bits() & 0u32.wrapping_sub(bz as u32));
-            idx += select_unpredictable(bx, sx, select_unpredictable(by, sy, sz));
-            c = cells[idx as usize];
-            if c & mask != 0 {
-                break c;
-            }
-        };
+        let (len, end) = walk(cells, &mut self.path, v, t_next, t_delta, dstep, mask);
         // Leaving the grid or reaching the sensor voxel comes before that voxel's occupancy test.
         let state = if end & stop != 0 { SEEN } else { HIDDEN };
         self.stats.traces += 1;
         self.stats.steps += len as u64;
         if state == SEEN {
-            for &u in &path[..len] {
+            for &u in &self.path[..len] {
                 let c = &mut cells[u as usize];
                 *c = (*c & !CACHE) | SEEN;
             }
@@ -333,6 +304,103 @@ impl Tracer {
         state
     }
 }
+
+/// The DDA loop of [`Tracer::trace`]: from free voxel `v`, marks every voxel it passes HIDDEN and
+/// records it in `path`, and stops on entering a voxel with a bit of `mask`. Returns the path length and
+/// that voxel's cell byte.
+///
+/// The next axis is the smallest tNext, ties to the higher axis (z, then y, then x). Positive floats and
+/// +inf order like their bit patterns as integers, so the pick is three integer compares on one SSE
+/// register: lane a wins when it is below its two rivals, or equal to a lower-axis one. The step is a
+/// table look-up on the winning lane, and the loser lanes add +0.0, which leaves them bit-identical.
+/// Nothing in the loop branches except the stop test, which is taken once per walk.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn walk(
+    cells: &mut [u8],
+    path: &mut [u32],
+    v: usize,
+    t_next: [f32; 3],
+    t_delta: [f32; 3],
+    dstep: [isize; 3],
+    mask: u8,
+) -> (usize, u8) {
+    use std::arch::x86_64::*;
+    // SAFETY: SSE2 is part of the x86_64 baseline; no pointer is dereferenced by the intrinsics.
+    unsafe {
+        let mut t = _mm_setr_ps(t_next[0], t_next[1], t_next[2], 0.0);
+        let d = _mm_setr_ps(t_delta[0], t_delta[1], t_delta[2], 0.0);
+        // "Equal counts as below" for y against x, and for z against x and y.
+        let tie_a = _mm_setr_epi32(0, 0, 1, 0);
+        let tie_b = _mm_setr_epi32(0, 1, 1, 0);
+        let steps: [isize; 8] = [0, dstep[0], dstep[1], 0, dstep[2], 0, 0, 0];
+        let mut len = 0usize;
+        let mut idx = v;
+        let mut c = cells[v];
+        loop {
+            cells[idx] = (c & !CACHE) | HIDDEN;
+            path[len] = idx as u32;
+            len += 1;
+            let ti = _mm_castps_si128(t);
+            // Lanes (y, z, x) and (z, x, y); lane 3 holds 0 and never wins.
+            let a = _mm_add_epi32(_mm_shuffle_epi32::<0b11_00_10_01>(ti), tie_a);
+            let b = _mm_add_epi32(_mm_shuffle_epi32::<0b11_01_00_10>(ti), tie_b);
+            let win = _mm_castsi128_ps(_mm_and_si128(
+                _mm_cmplt_epi32(ti, a),
+                _mm_cmplt_epi32(ti, b),
+            ));
+            t = _mm_add_ps(t, _mm_and_ps(win, d));
+            idx = idx.wrapping_add_signed(steps[(_mm_movemask_ps(win) & 7) as usize]);
+            c = cells[idx];
+            if c & mask != 0 {
+                return (len, c);
+            }
+        }
+    }
+}
+
+/// Portable form of the SSE loop above, same contract and same voxel sequence.
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn walk_portable(
+    cells: &mut [u8],
+    path: &mut [u32],
+    v: usize,
+    t_next: [f32; 3],
+    t_delta: [f32; 3],
+    dstep: [isize; 3],
+    mask: u8,
+) -> (usize, u8) {
+    let [mut tx, mut ty, mut tz] = t_next;
+    let [dx, dy, dz] = t_delta;
+    let mut len = 0usize;
+    let mut idx = v;
+    let mut c = cells[v];
+    loop {
+        cells[idx] = (c & !CACHE) | HIDDEN;
+        path[len] = idx as u32;
+        len += 1;
+        let a = if tx < ty && tx < tz {
+            0
+        } else if ty < tz {
+            1
+        } else {
+            2
+        };
+        match a {
+            0 => tx += dx,
+            1 => ty += dy,
+            _ => tz += dz,
+        }
+        idx = idx.wrapping_add_signed(dstep[a]);
+        c = cells[idx];
+        if c & mask != 0 {
+            return (len, c);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+use walk_portable as walk;
 
 #[cfg(test)]
 mod tests {
@@ -497,6 +565,62 @@ mod tests {
             assert_eq!(m.invalid, invalid, "density {density}");
             assert!(m.invalid.contains(&1) && m.occluded.contains(&0));
         }
+    }
+
+    /// The SSE walk and the portable one visit the same voxels and stop at the same cell, ties and
+    /// axis-parallel (+inf) rays included.
+    #[test]
+    fn sse_walk_matches_portable_walk() {
+        let dims = GridDims::new(20, 18, 12);
+        let f = frame(dims);
+        let mut base = vec![EXIT; work_len(dims)];
+        let mut x = 7u64;
+        let mut rnd = |m: u64| {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 33) % m
+        };
+        for_each_voxel(dims, |_, w| base[w] = if rnd(100) < 4 { OCC } else { 0 });
+        let tracer = Tracer::new(&f);
+        // Few distinct direction components, so equal tNext values are common.
+        let comps = [0.0f32, 0.2, 0.4, 0.6, 1.0, 1.3];
+        let mut walks = 0;
+        for _ in 0..4000 {
+            let v = work_index(
+                dims,
+                rnd(dims.x as u64) as usize,
+                rnd(dims.y as u64) as usize,
+                rnd(dims.z as u64) as usize,
+            );
+            if base[v] & OCC != 0 {
+                continue;
+            }
+            let mut t_next = [0f32; 3];
+            let mut t_delta = [0f32; 3];
+            let mut dstep = [0isize; 3];
+            for a in 0..3 {
+                let dir = comps[rnd(comps.len() as u64) as usize];
+                t_next[a] = 0.1 / dir;
+                t_delta[a] = 0.2 / dir;
+                dstep[a] = if rnd(2) == 0 {
+                    tracer.stride[a]
+                } else {
+                    -tracer.stride[a]
+                };
+            }
+            let mut c1 = base.clone();
+            let mut c2 = base.clone();
+            let mut p1 = vec![0u32; tracer.path.len()];
+            let mut p2 = p1.clone();
+            let r1 = walk(&mut c1, &mut p1, v, t_next, t_delta, dstep, EXIT | OCC);
+            let r2 = walk_portable(&mut c2, &mut p2, v, t_next, t_delta, dstep, EXIT | OCC);
+            assert_eq!(r1, r2);
+            assert_eq!(p1[..r1.0], p2[..r2.0]);
+            assert!(c1 == c2);
+            walks += 1;
+        }
+        assert!(walks > 3000);
     }
 
     /// A wall across the grid at x index 10: behind it is hidden from the anchor (occluded and, with no
