@@ -71,6 +71,29 @@ impl GridFrame {
         }
     }
 
+    /// [`GridFrame::voxel_of`] without branches, for the ~10^7 points of a target window, many of them
+    /// outside the grid: the same f32 arithmetic and bounds, returning the voxel (meaningless when
+    /// outside) and whether the point is inside.
+    #[inline]
+    pub fn voxel_of_unchecked(&self, q: [f32; 3]) -> (usize, bool) {
+        let shift = self.origin[1] - GRID_ORIGIN[1];
+        let q1 = if shift == 0.0 { q[1] } else { q[1] - shift };
+        let n = [self.dims.x, self.dims.y, self.dims.z];
+        let mut inside = true;
+        let mut idx = [0usize; 3];
+        for (a, v) in [q[0], q1, q[2]].into_iter().enumerate() {
+            let t = (v - GRID_ORIGIN[a]) / VOXEL_SIZE;
+            inside &= (t >= 0.0) & (t < n[a] as f32);
+            idx[a] = t as u32 as usize;
+        }
+        let v = idx[0]
+            .wrapping_mul(n[1])
+            .wrapping_add(idx[1])
+            .wrapping_mul(n[2])
+            .wrapping_add(idx[2]);
+        (v, inside)
+    }
+
     /// The reference's "sensor voxel": truncation toward zero, not floor (voxelizer.md §9.1).
     pub(crate) fn sensor_voxel(&self, s: [f32; 3]) -> [i32; 3] {
         std::array::from_fn(|a| ((s[a] - self.origin[a]) / self.voxel) as i32)
@@ -160,6 +183,8 @@ pub struct FrameBuilder {
     input_rule: InputRule,
     order: Arc<[u32]>,
     target: Votes,
+    /// Scratch for [`FrameBuilder::vote_keys`].
+    keys: Vec<u64>,
 }
 
 impl FrameBuilder {
@@ -178,6 +203,7 @@ impl FrameBuilder {
             input_rule,
             order,
             target: Votes::new(frame.dims.len()),
+            keys: Vec::new(),
         }
     }
 
@@ -192,6 +218,20 @@ impl FrameBuilder {
                 f(v, l);
             }
         }
+    }
+
+    /// Fills `keys` with the votes of the points of `w` inside the grid, as `(voxel << 16) | label`;
+    /// branch-free, since whether a point is inside is unpredictable.
+    fn vote_keys(&mut self, w: &WindowScan) {
+        let n = w.scan.xyz.len();
+        self.keys.resize(n, 0);
+        let mut kept = 0;
+        for (p, &l) in w.scan.xyz.iter().zip(&w.scan.labels) {
+            let (v, inside) = self.frame.voxel_of_unchecked(pose::apply(&w.to_anchor, *p));
+            self.keys[kept] = ((v as u64) << 16) | l as u64;
+            kept += inside as usize;
+        }
+        self.keys.truncate(kept);
     }
 
     /// Builds one frame. `future` are the later scans of the window in time order; their sensor positions
@@ -211,7 +251,8 @@ impl FrameBuilder {
         let mut target = std::mem::replace(&mut self.target, Votes::new(0));
         target.clear();
         for w in std::iter::once(anchor).chain(future) {
-            self.for_each_vote(w, |v, l| target.add(v, l));
+            self.vote_keys(w);
+            target.push_keys(&self.keys);
         }
         let labels = target.majority();
         let occupied = target.occupied();
@@ -531,6 +572,46 @@ mod tests {
             Some(full.dims.index(0, 128, 10))
         );
         assert_eq!(full.sensor_voxel([0.0; 3]), [0, 128, 10]);
+    }
+
+    /// The branch-free voxel lookup agrees with the checked one everywhere, grid edges included.
+    #[test]
+    fn unchecked_voxel_lookup_matches_voxel_of() {
+        let mut x = 5u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for dims in [GridDims::SEMANTIC_KITTI, GridDims::new(64, 64, 16)] {
+            let f = GridFrame::for_dims(dims);
+            let hi = [
+                f.origin[0] + dims.x as f32 * f.voxel,
+                f.origin[1] + dims.y as f32 * f.voxel,
+                f.origin[2] + dims.z as f32 * f.voxel,
+            ];
+            let mut inside = 0;
+            for n in 0..20_000 {
+                let q: [f32; 3] = std::array::from_fn(|a| match n % 4 {
+                    // Exactly on the faces, and one ulp either side of them.
+                    0 => [f.origin[a], hi[a]][(rnd() * 2.0) as usize],
+                    1 => f32::from_bits([f.origin[a], hi[a]][(rnd() * 2.0) as usize].to_bits() ^ 1),
+                    _ => f.origin[a] - 5.0 + rnd() * (hi[a] - f.origin[a] + 10.0),
+                });
+                let (v, ok) = f.voxel_of_unchecked(q);
+                assert_eq!(f.voxel_of(q), ok.then_some(v), "{q:?} in {dims}");
+                inside += ok as usize;
+            }
+            for q in [
+                [f32::NAN, 1.0, 0.0],
+                [f32::INFINITY, 0.0, 0.0],
+                [1.0, f32::NEG_INFINITY, 0.0],
+            ] {
+                assert_eq!(f.voxel_of_unchecked(q).1, f.voxel_of(q).is_some());
+            }
+            assert!(inside > 1000, "{dims}: {inside}");
+        }
     }
 
     #[test]

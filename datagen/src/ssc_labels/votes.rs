@@ -4,7 +4,16 @@
 //! The runtime's `LabelVotes` sorts one key per point, which suits a single scan (~10^5 votes); a target
 //! gets ~10^7 votes, where that means ~100 MB of keys and several radix passes per frame. Here the
 //! histogram is dense and reused across frames: "first label + its count" per voxel plus a side list of
-//! the rare votes for a different label, so each point costs one random access.
+//! the rare votes for a different label.
+//!
+//! The histogram (12 MB for the official grid) is far larger than a core's L2, and a scan's points land
+//! all over it, so votes are first appended to one bucket per slab of [`SLAB`] voxels and counted slab by
+//! slab, where each slab's part of the histogram stays in cache. The result does not depend on the order
+//! of the votes.
+
+/// Voxels per bucket: 8192 voxels are 48 KB of histogram.
+const SLAB_SHIFT: u32 = 13;
+pub const SLAB: usize = 1 << SLAB_SHIFT;
 
 /// Histograms over every voxel of one grid; reused across frames (see [`Votes::clear`]).
 pub struct Votes {
@@ -12,6 +21,8 @@ pub struct Votes {
     first_n: Vec<u32>,
     /// `(voxel << 16) | label` for votes that differ from the voxel's first label.
     extra: Vec<u64>,
+    /// Votes not counted yet, `(voxel << 16) | label`, by voxel slab.
+    pending: Vec<Vec<u64>>,
 }
 
 impl Votes {
@@ -20,6 +31,7 @@ impl Votes {
             first: vec![0; len],
             first_n: vec![0; len],
             extra: Vec::new(),
+            pending: vec![Vec::new(); len.div_ceil(SLAB)],
         }
     }
 
@@ -27,10 +39,39 @@ impl Votes {
         self.first.fill(0);
         self.first_n.fill(0);
         self.extra.clear();
+        for b in &mut self.pending {
+            b.clear();
+        }
+    }
+
+    /// Records one vote; it is counted by [`Votes::flush`] (which [`Votes::occupied`] and
+    /// [`Votes::majority`] call).
+    #[inline]
+    pub fn push(&mut self, voxel: usize, label: u16) {
+        self.pending[voxel >> SLAB_SHIFT].push(((voxel as u64) << 16) | label as u64);
+    }
+
+    /// [`Votes::push`] for votes already packed as `(voxel << 16) | label`.
+    pub fn push_keys(&mut self, keys: &[u64]) {
+        for &key in keys {
+            self.pending[(key >> (16 + SLAB_SHIFT)) as usize].push(key);
+        }
+    }
+
+    /// Counts the pending votes, slab by slab.
+    pub fn flush(&mut self) {
+        let mut pending = std::mem::take(&mut self.pending);
+        for b in &mut pending {
+            for &key in b.iter() {
+                self.add((key >> 16) as usize, key as u16);
+            }
+            b.clear();
+        }
+        self.pending = pending;
     }
 
     #[inline]
-    pub fn add(&mut self, voxel: usize, label: u16) {
+    fn add(&mut self, voxel: usize, label: u16) {
         let n = &mut self.first_n[voxel];
         if *n == 0 {
             self.first[voxel] = label;
@@ -43,12 +84,14 @@ impl Votes {
     }
 
     /// 1 where the voxel holds at least one point of any label (what the visibility pass calls occupied).
-    pub fn occupied(&self) -> Vec<u8> {
+    pub fn occupied(&mut self) -> Vec<u8> {
+        self.flush();
         self.first_n.iter().map(|&n| (n > 0) as u8).collect()
     }
 
     /// The majority label of every voxel.
     pub fn majority(&mut self) -> Vec<u16> {
+        self.flush();
         let mut out: Vec<u16> = self
             .first
             .iter()
@@ -87,19 +130,19 @@ mod tests {
         let mut v = Votes::new(6);
         // voxel 0: 40 x2, 48 x1 -> 40
         for l in [48, 40, 40] {
-            v.add(0, l);
+            v.push(0, l);
         }
         // voxel 1: tie 0 vs 10 -> 0 (empty in the input grid)
-        v.add(1, 10);
-        v.add(1, 0);
+        v.push(1, 10);
+        v.push(1, 0);
         // voxel 2: tie 72 vs 70 with first = 72 -> 70
         for l in [72, 70, 72, 70] {
-            v.add(2, l);
+            v.push(2, l);
         }
-        v.add(3, 99);
+        v.push(3, 99);
         // voxel 5: 3-way, 81 wins
         for l in [51, 81, 80, 81] {
-            v.add(5, l);
+            v.push(5, l);
         }
         assert_eq!(v.occupied(), vec![1, 1, 1, 1, 0, 1]);
         assert_eq!(v.majority(), vec![40, 0, 70, 99, 0, 81]);
@@ -108,24 +151,30 @@ mod tests {
         assert_eq!(v.occupied(), vec![0; 6]);
     }
 
-    /// Same answers as the runtime's single-scan voter on pseudo-random votes.
+    /// Same answers as the runtime's single-scan voter on pseudo-random votes spread over several slabs.
     #[test]
     fn agrees_with_runtime_label_votes() {
-        let mut dense = Votes::new(500);
+        let mut dense = Votes::new(3 * SLAB + 77);
         let mut sorted = LabelVotes::new();
         let mut x = 12345u64;
         for _ in 0..20_000 {
             x = x
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
-            let voxel = ((x >> 33) % 500) as usize;
+            let voxel = ((x >> 33) % 500) as usize * 49 + 3;
             let label = [0u16, 40, 44, 48, 70, 252][((x >> 20) % 6) as usize];
-            dense.add(voxel, label);
+            dense.push(voxel, label);
             sorted.push(voxel, label);
         }
         let maj = dense.majority();
+        let occupied = dense.occupied();
+        let mut n = 0;
         for v in sorted.majority() {
             assert_eq!(maj[v.voxel], v.label, "voxel {}", v.voxel);
+            assert_eq!(occupied[v.voxel], 1);
+            n += 1;
         }
+        assert_eq!(occupied.iter().map(|&o| o as usize).sum::<usize>(), n);
+        assert!(n > 400);
     }
 }
