@@ -221,6 +221,9 @@ fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
         kernels: match info.native_isa {
+            Some(isa) if info.native_kernels.contains(&"int8-trunk") => {
+                format!("native-int8 ({isa})")
+            }
             Some(isa) => format!("native ({isa})"),
             None => Kernels::Onnx.name().to_string(),
         },
@@ -623,14 +626,14 @@ fn print_tables(records: &[Record]) {
         }
     }
     // The same scale on both paths, measured in this run: the ratio is what survives a noisy machine.
-    let p50 = |scale: &str, native: bool| {
+    let p50 = |scale: &str, native: &str| {
         records.iter().find_map(|r| match r {
             Record::Scale {
                 scale: s,
                 kernels,
                 p50_ms,
                 ..
-            } if s == scale && kernels.starts_with("native") == native => Some(*p50_ms),
+            } if s == scale && kernels.starts_with(native) => Some(*p50_ms),
             _ => None,
         })
     };
@@ -641,10 +644,16 @@ fn print_tables(records: &[Record]) {
                 continue;
             }
             seen.push(scale.clone());
-            if let (Some(n), Some(o)) = (p50(scale, true), p50(scale, false)) {
+            if let (Some(n), Some(o)) = (p50(scale, "native ("), p50(scale, "onnx")) {
                 println!(
                     "{scale}: native kernels {n:.1} ms vs ONNX Runtime end to end {o:.1} ms: {:.2}x",
                     o / n
+                );
+            }
+            if let (Some(q), Some(n)) = (p50(scale, "native-int8"), p50(scale, "native (")) {
+                println!(
+                    "{scale}: native with int8 trunk {q:.1} ms vs native float {n:.1} ms: {:.2}x",
+                    n / q
                 );
             }
         }

@@ -103,6 +103,10 @@ pub enum Kernels {
     /// (`lmsc.native`) and the CPU has AVX2+FMA or AVX-512; ORT end to end otherwise.
     #[default]
     Native,
+    /// [`Kernels::Native`] with the ORT trunk rewritten to int8 (QDQ, see [`crate::native::quantize`]),
+    /// from the activation ranges the exporter measured (`trainer export --calibrate`). Faster on CPUs
+    /// with VNNI / AMX; the labels can differ from the float path's where two classes are close.
+    NativeInt8,
     /// ONNX Runtime end to end, the graph as exported.
     Onnx,
 }
@@ -111,6 +115,7 @@ impl Kernels {
     pub const fn name(self) -> &'static str {
         match self {
             Kernels::Native => "native",
+            Kernels::NativeInt8 => "native-int8",
             Kernels::Onnx => "onnx",
         }
     }
@@ -127,8 +132,9 @@ impl FromStr for Kernels {
     fn from_str(s: &str) -> Result<Self> {
         match s.trim().to_ascii_lowercase().as_str() {
             "native" => Ok(Kernels::Native),
+            "native-int8" | "int8" => Ok(Kernels::NativeInt8),
             "onnx" | "ort" => Ok(Kernels::Onnx),
-            _ => bail!("kernels {s:?}: expected native or onnx"),
+            _ => bail!("kernels {s:?}: expected native, native-int8 or onnx"),
         }
     }
 }
@@ -917,13 +923,19 @@ fn load_graph(
     info.file_bytes = file_bytes;
     // Without AVX2+FMA the portable kernels are slower than ORT's own, so ORT runs everything.
     let spec = match options.kernels {
-        Kernels::Native if Isa::detect() == Isa::Portable => None,
-        Kernels::Native => first
+        Kernels::Native | Kernels::NativeInt8 if Isa::detect() == Isa::Portable => None,
+        Kernels::Native | Kernels::NativeInt8 => first
             .metadata()
             .ok()
             .and_then(|m| m.custom(crate::native::METADATA_KEY)),
         Kernels::Onnx => None,
     };
+    ensure!(
+        spec.is_some() || options.kernels != Kernels::NativeInt8 || Isa::detect() == Isa::Portable,
+        "{}: the graph carries no lmsc.native description, which the int8 trunk needs; re-export it \
+         with `trainer export --calibrate DATA`, or use --kernels native",
+        display_name(path)
+    );
     if let Some(spec) = spec {
         drop(first);
         let native = load_native(path, &info, &spec, options, pool)?;
@@ -964,7 +976,7 @@ fn load_native(
     })?;
     let g = info.grid;
     let o = info.output;
-    let plan = NativePlan::new(
+    let mut plan = NativePlan::new(
         &bytes,
         &spec,
         [g.x, g.y, g.z],
@@ -972,6 +984,17 @@ fn load_native(
         Isa::detect(),
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
+    if options.kernels == Kernels::NativeInt8 {
+        ensure!(
+            !spec.ranges.is_empty(),
+            "{name} was exported without calibration ranges, which the int8 trunk needs: re-export it \
+             with `trainer export --calibrate DATA`, or use --kernels native"
+        );
+        let (trunk, _) = crate::native::quantize::int8_trunk(&plan.trunk, &spec.ranges)
+            .with_context(|| format!("{name}: cannot build the int8 trunk"))?;
+        plan.trunk = trunk;
+        plan.int8 = true;
+    }
     // ORT's workers spin inside a run (fast hand-offs between its ops) but stop when it returns: the
     // native kernels run next on the same cores, and at 1:8 a spinning pool slowed them ~1.5x.
     let sessions = (0..options.sessions_per_graph)

@@ -140,3 +140,81 @@ fn single_scale_model_exports_only_1_1() {
     assert_eq!(m.graphs[0].scale, Scale::S1_1.name());
     assert_golden(&net, LowerOptions::default(), "single scale");
 }
+
+/// The int8 trunk (`Kernels::NativeInt8`) from calibrated ranges: close to tch, not equal (the tiny
+/// random net has many near-ties, hence the loose arg-max bound). Its error is
+/// bounded by the uint8 step of each activation range; a wrong scale or zero point gives errors of the
+/// order of the logits themselves.
+#[test]
+fn int8_trunk_stays_close_to_tch() {
+    if Isa::detect() == Isa::Portable {
+        eprintln!("no AVX2+FMA: the native path (and so the int8 trunk) does not run on this CPU");
+        return;
+    }
+    let net = random_net(GRID, Variant::Multiscale, 3).unwrap();
+    briefly_train(&net, 3, 2, 21).unwrap();
+    let (x, occ) = occupancy(2, GRID, 0.01, 12).unwrap();
+    let (calib, _) = occupancy(4, GRID, 0.01, 13).unwrap();
+    let calibration = lmsc_trainer::export::Calibration::measure(&net, &calib, 2).unwrap();
+
+    let plain = tempfile::tempdir().unwrap();
+    export_net(
+        &net,
+        &Provenance::default(),
+        plain.path(),
+        &ExportOptions::default(),
+    )
+    .unwrap();
+    let err = Engine::open_with(
+        plain.path(),
+        &EngineOptions {
+            kernels: Kernels::NativeInt8,
+            ..Default::default()
+        },
+    )
+    .err()
+    .expect("an uncalibrated graph cannot run an int8 trunk");
+    assert!(format!("{err:#}").contains("--calibrate"), "{err:#}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let opts = ExportOptions {
+        calibration: Some(calibration),
+        ..Default::default()
+    };
+    export_net(&net, &Provenance::default(), dir.path(), &opts).unwrap();
+    let engine = Engine::open_with(
+        dir.path(),
+        &EngineOptions {
+            threads: Some(1),
+            kernels: Kernels::NativeInt8,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for scale in engine.scales() {
+        let info = engine.info(scale).unwrap();
+        assert!(
+            info.native_kernels.contains(&"int8-trunk"),
+            "{scale}: {:?}",
+            info.native_kernels
+        );
+        let expected = tch_logits(&net, &x, scale).unwrap();
+        let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
+        let got = c.logits.as_ref().unwrap();
+        let a = Agreement::of(expected.view(), got.view()).unwrap();
+        let mean_abs: f64 = expected
+            .iter()
+            .zip(got.iter())
+            .map(|(e, g)| (*e as f64 - *g as f64).abs())
+            .sum::<f64>()
+            / expected.len() as f64;
+        assert!(
+            mean_abs <= 0.02 * a.max_abs_logit && a.argmax >= 0.9,
+            "{scale}: mean |diff| {mean_abs:.3e}, {a}"
+        );
+        assert!(
+            a.max_abs_diff > 0.0,
+            "{scale}: bit-identical to float, so nothing was quantized"
+        );
+    }
+}

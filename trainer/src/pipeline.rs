@@ -2,7 +2,7 @@
 //! export -> run the runtime on a validation frame. Each stage is skipped when its output is complete,
 //! so an interrupted job picks up where it stopped.
 
-use crate::export::{export_checkpoint, ExportOptions};
+use crate::export::{calibrate, export_net, ExportOptions, Provenance};
 use crate::model::Variant;
 use crate::train::checkpoint;
 use crate::train::fit::{self, RunPaths, TrainOptions};
@@ -156,7 +156,21 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         let bytes = std::fs::read(&from).with_context(|| format!("reading {}", from.display()))?;
         write_atomic(&to, &bytes)?;
     }
-    let manifest = export_checkpoint(&ck, &a.models, &ExportOptions::default())?;
+    // Activation ranges for the runtime's int8 trunk, measured on training frames.
+    let (net, meta) = checkpoint::load(&ck, tch::Device::Cpu)
+        .with_context(|| format!("loading {}", ck.display()))?;
+    let calib_dir = a.data.join("sequences").join(&train_seqs[0]);
+    let calibration = calibrate(&net, &calib_dir, 8)?;
+    let opts = ExportOptions {
+        calibration: Some(calibration),
+        ..ExportOptions::default()
+    };
+    let manifest = export_net(
+        &net,
+        &Provenance::of_checkpoint(&ck, &meta),
+        &a.models,
+        &opts,
+    )?;
     eprintln!("wrote {} graphs", manifest.graphs.len());
 
     stage(4, "lmsc-runtime on a validation frame");

@@ -7,6 +7,8 @@
 //!   constant vector elsewhere), with the next block's 2x2 max-pool fused in.
 //! * [`head`]: the 3D segmentation head, direct 8-channel convolutions with fused epilogues.
 //!
+//! [`quantize`] can rewrite the ORT part to int8 from activation ranges the exporter measured.
+//!
 //! The exporter describes both in the graph's `lmsc.native` metadata ([`NativeSpec`]): the tensor names
 //! where the ORT part starts and stops, and the (BatchNorm-folded) weights. The graph itself stays plain
 //! ONNX that any runtime can execute end to end; this is the same math, bit-for-bit modulo float
@@ -15,6 +17,7 @@
 pub mod encoder;
 pub mod head;
 pub mod plane;
+pub mod quantize;
 pub mod runner;
 pub mod simd;
 pub mod split;
@@ -183,6 +186,8 @@ pub struct NativePlan {
     /// The trunk's inputs, in the order it declares them.
     pub trunk_inputs: Vec<TrunkInput>,
     pub isa: simd::Isa,
+    /// Whether `trunk` has been rewritten to int8 ([`quantize::int8_trunk`]).
+    pub int8: bool,
 }
 
 /// Which tensor feeds one input of the trunk.
@@ -218,6 +223,9 @@ impl NativePlan {
         }
         if self.next.is_some() {
             v.push("encoder");
+        }
+        if self.int8 {
+            v.push("int8-trunk");
         }
         v.push("head");
         v
@@ -306,6 +314,7 @@ impl NativePlan {
             trunk,
             trunk_inputs,
             isa,
+            int8: false,
         })
     }
 }

@@ -1,0 +1,366 @@
+//! Rewrites the ORT trunk into QDQ form (int8 weights, uint8 activations) so that ONNX Runtime fuses its
+//! convolutions into QLinearConv, which MLAS runs with VNNI / AMX int8 instructions.
+//!
+//! The exporter measured each 2D tensor's range on calibration frames ([`super::Range`]); here every
+//! tensor with a range gets a QuantizeLinear -> DequantizeLinear pair, and every Conv a per-channel
+//! symmetric int8 weight and an int32 bias behind DequantizeLinear nodes. A Conv output read only by a
+//! Relu is left alone: ORT folds the Relu into the quantization of its output. The graph stays valid
+//! float ONNX at every edge, so unfused ops just run in float between the pairs.
+
+use super::Range;
+use anyhow::{bail, ensure, Context, Result};
+use onnx_protobuf::attribute_proto::AttributeType;
+use onnx_protobuf::tensor_proto::DataType;
+use onnx_protobuf::{AttributeProto, ModelProto, NodeProto, TensorProto};
+use protobuf::{EnumOrUnknown, Message};
+use std::collections::{HashMap, HashSet};
+
+/// What [`int8_trunk`] changed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct QuantStats {
+    /// Tensors given a Q/DQ pair.
+    pub tensors: usize,
+    /// Convolutions given int8 weights.
+    pub convs: usize,
+}
+
+/// The QDQ form of the `trunk` model (as [`super::split::subgraph`] writes it).
+pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats)> {
+    let mut model = ModelProto::parse_from_bytes(trunk)
+        .context("the ORT trunk is not a valid ONNX protobuf")?;
+    for op in &mut model.opset_import {
+        if op.domain.is_empty() && op.version < 13 {
+            // Per-axis DequantizeLinear needs opset 13; the trunk's ops read the same there.
+            op.version = 13;
+        }
+    }
+    let graph = model
+        .graph
+        .as_mut()
+        .context("the ONNX trunk holds no graph")?;
+    let range: HashMap<&str, &Range> = ranges.iter().map(|r| (r.tensor.as_str(), r)).collect();
+    let mut consumers: HashMap<String, Vec<String>> = HashMap::new();
+    for n in &graph.node {
+        for i in &n.input {
+            consumers
+                .entry(i.clone())
+                .or_default()
+                .push(n.op_type.clone());
+        }
+    }
+    let inputs: HashSet<String> = graph.input.iter().map(|v| v.name.clone()).collect();
+    let outputs: HashSet<String> = graph.output.iter().map(|v| v.name.clone()).collect();
+    let mut inits: HashMap<String, TensorProto> = std::mem::take(&mut graph.initializer)
+        .into_iter()
+        .map(|t| (t.name.clone(), t))
+        .collect();
+
+    // Which tensors get a Q/DQ pair, with (scale, zero point).
+    let wanted = |name: &str, producer: Option<&str>| -> Option<(f32, u8)> {
+        let r = range.get(name)?;
+        let read = consumers.get(name).map_or(&[][..], |v| &v[..]);
+        if read.is_empty() && !outputs.contains(name) {
+            return None;
+        }
+        if producer == Some("Conv") && !read.is_empty() && read.iter().all(|op| op == "Relu") {
+            return None;
+        }
+        Some(uint8_params(r.min, r.max))
+    };
+
+    let mut stats = QuantStats::default();
+    let mut new_inits: Vec<TensorProto> = Vec::new();
+    let mut nodes: Vec<NodeProto> = Vec::new();
+    // Graph inputs: pairs up front, consumers read the dequantized copy.
+    let mut rename: HashMap<String, String> = HashMap::new();
+    for name in graph.input.iter().map(|v| v.name.clone()) {
+        if let Some((scale, zp)) = wanted(&name, None) {
+            let dq = format!("{name}.dq");
+            push_pair(&mut nodes, &mut new_inits, &name, &dq, scale, zp);
+            rename.insert(name, dq);
+            stats.tensors += 1;
+        }
+    }
+    let act_scale: HashMap<&str, f32> = ranges
+        .iter()
+        .map(|r| (r.tensor.as_str(), uint8_params(r.min, r.max).0))
+        .collect();
+    for mut node in std::mem::take(&mut graph.node) {
+        for i in node.input.iter_mut() {
+            if let Some(r) = rename.get(i.as_str()) {
+                *i = r.clone();
+            }
+        }
+        if node.op_type == "Conv" {
+            // The input's scale: its own range (a graph input or a produced tensor with a pair).
+            let x = node.input.first().cloned().unwrap_or_default();
+            let x_orig = x.strip_suffix(".dq").unwrap_or(&x).to_string();
+            if let Some(&sx) = act_scale.get(x_orig.as_str()) {
+                quantize_conv(&mut node, &mut inits, &mut new_inits, &mut nodes, sx)?;
+                stats.convs += 1;
+            }
+        }
+        let produced: Vec<(usize, String)> = node
+            .output
+            .iter()
+            .enumerate()
+            .filter(|(_, o)| !inputs.contains(*o))
+            .map(|(k, o)| (k, o.clone()))
+            .collect();
+        let op = node.op_type.clone();
+        let mut pairs = Vec::new();
+        for (k, out) in produced {
+            if let Some((scale, zp)) = wanted(&out, Some(&op)) {
+                let raw = format!("{out}.f32");
+                node.output[k] = raw.clone();
+                pairs.push((raw, out, scale, zp));
+            }
+        }
+        nodes.push(node);
+        for (raw, out, scale, zp) in pairs {
+            push_pair(&mut nodes, &mut new_inits, &raw, &out, scale, zp);
+            stats.tensors += 1;
+        }
+    }
+    ensure!(
+        stats.convs > 0,
+        "no convolution of the ORT trunk has a calibrated input range: the graph's lmsc.native ranges \
+         do not match it; re-export with --calibrate"
+    );
+    graph.node = nodes;
+    graph.initializer = inits.into_values().chain(new_inits).collect();
+    let bytes = model
+        .write_to_bytes()
+        .context("cannot serialize the int8 ORT trunk")?;
+    Ok((bytes, stats))
+}
+
+/// Asymmetric uint8 parameters covering `[min(lo, 0), max(hi, 0)]`, as ONNX QuantizeLinear expects zero
+/// to be exactly representable.
+fn uint8_params(lo: f32, hi: f32) -> (f32, u8) {
+    let (lo, hi) = (lo.min(0.0), hi.max(0.0));
+    let scale = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
+    let zp = (-lo / scale).round().clamp(0.0, 255.0) as u8;
+    (scale, zp)
+}
+
+/// `input -> QuantizeLinear -> DequantizeLinear -> output`.
+fn push_pair(
+    nodes: &mut Vec<NodeProto>,
+    inits: &mut Vec<TensorProto>,
+    input: &str,
+    output: &str,
+    scale: f32,
+    zp: u8,
+) {
+    let (s, z, q) = (
+        format!("{output}.scale"),
+        format!("{output}.zp"),
+        format!("{output}.q"),
+    );
+    inits.push(tensor_f32(&s, &[], &[scale]));
+    inits.push(TensorProto {
+        name: z.clone(),
+        data_type: DataType::UINT8 as i32,
+        raw_data: vec![zp],
+        ..Default::default()
+    });
+    nodes.push(node("QuantizeLinear", &[input, &s, &z], &q, None));
+    nodes.push(node("DequantizeLinear", &[&q, &s, &z], output, None));
+}
+
+/// Replaces a Conv's float weight and bias by int8 / int32 initializers behind DequantizeLinear.
+fn quantize_conv(
+    conv: &mut NodeProto,
+    inits: &mut HashMap<String, TensorProto>,
+    new_inits: &mut Vec<TensorProto>,
+    nodes: &mut Vec<NodeProto>,
+    x_scale: f32,
+) -> Result<()> {
+    let w_name = conv
+        .input
+        .get(1)
+        .cloned()
+        .context("a Conv without a weight")?;
+    let w = inits
+        .get(&w_name)
+        .with_context(|| format!("Conv weight {w_name:?} is not an initializer"))?;
+    let dims = w.dims.clone();
+    let wv = floats(w)?;
+    let m = *dims.first().context("a Conv weight without dimensions")? as usize;
+    ensure!(
+        m > 0 && wv.len() % m == 0,
+        "Conv weight {w_name:?} has a bad shape {dims:?}"
+    );
+    let per = wv.len() / m;
+    let mut w_scale = vec![0f32; m];
+    let mut wq = vec![0u8; wv.len()];
+    for c in 0..m {
+        let row = &wv[c * per..(c + 1) * per];
+        let amax = row.iter().fold(0f32, |a, v| a.max(v.abs()));
+        let s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
+        w_scale[c] = s;
+        for (q, v) in wq[c * per..(c + 1) * per].iter_mut().zip(row) {
+            *q = ((v / s).round().clamp(-127.0, 127.0) as i8) as u8;
+        }
+    }
+    let qw = format!("{w_name}.int8");
+    new_inits.push(TensorProto {
+        name: qw.clone(),
+        dims: dims.clone(),
+        data_type: DataType::INT8 as i32,
+        raw_data: wq,
+        ..Default::default()
+    });
+    new_inits.push(tensor_f32(&format!("{qw}.scale"), &[m as i64], &w_scale));
+    new_inits.push(TensorProto {
+        name: format!("{qw}.zp"),
+        dims: vec![m as i64],
+        data_type: DataType::INT8 as i32,
+        raw_data: vec![0; m],
+        ..Default::default()
+    });
+    let w_dq = format!("{w_name}.dq");
+    nodes.push(node(
+        "DequantizeLinear",
+        &[&qw, &format!("{qw}.scale"), &format!("{qw}.zp")],
+        &w_dq,
+        Some(0),
+    ));
+    conv.input[1] = w_dq;
+
+    if let Some(b_name) = conv.input.get(2).cloned().filter(|b| !b.is_empty()) {
+        let b = inits
+            .get(&b_name)
+            .with_context(|| format!("Conv bias {b_name:?} is not an initializer"))?;
+        let bv = floats(b)?;
+        ensure!(
+            bv.len() == m,
+            "Conv bias {b_name:?} has {} values for {m} channels",
+            bv.len()
+        );
+        let b_scale: Vec<f32> = w_scale.iter().map(|s| s * x_scale).collect();
+        let bq: Vec<u8> = bv
+            .iter()
+            .zip(&b_scale)
+            .flat_map(|(v, s)| ((v / s).round() as i32).to_le_bytes())
+            .collect();
+        let qb = format!("{b_name}.int32");
+        new_inits.push(TensorProto {
+            name: qb.clone(),
+            dims: vec![m as i64],
+            data_type: DataType::INT32 as i32,
+            raw_data: bq,
+            ..Default::default()
+        });
+        new_inits.push(tensor_f32(&format!("{qb}.scale"), &[m as i64], &b_scale));
+        new_inits.push(TensorProto {
+            name: format!("{qb}.zp"),
+            dims: vec![m as i64],
+            data_type: DataType::INT32 as i32,
+            raw_data: vec![0; 4 * m],
+            ..Default::default()
+        });
+        let b_dq = format!("{b_name}.dq");
+        nodes.push(node(
+            "DequantizeLinear",
+            &[&qb, &format!("{qb}.scale"), &format!("{qb}.zp")],
+            &b_dq,
+            Some(0),
+        ));
+        conv.input[2] = b_dq;
+    }
+    Ok(())
+}
+
+fn floats(t: &TensorProto) -> Result<Vec<f32>> {
+    if t.data_type != DataType::FLOAT as i32 {
+        bail!("initializer {:?} is not float", t.name);
+    }
+    if !t.float_data.is_empty() {
+        return Ok(t.float_data.clone());
+    }
+    ensure!(
+        t.raw_data.len() % 4 == 0,
+        "initializer {:?} holds {} bytes, not whole floats",
+        t.name,
+        t.raw_data.len()
+    );
+    Ok(t.raw_data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect())
+}
+
+fn tensor_f32(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
+    TensorProto {
+        name: name.into(),
+        dims: dims.to_vec(),
+        data_type: DataType::FLOAT as i32,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
+fn node(op: &str, inputs: &[&str], output: &str, axis: Option<i64>) -> NodeProto {
+    NodeProto {
+        op_type: op.into(),
+        name: format!("{output}.{op}"),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        attribute: axis
+            .map(|a| AttributeProto {
+                name: "axis".into(),
+                type_: EnumOrUnknown::new(AttributeType::INT),
+                i: a,
+                ..Default::default()
+            })
+            .into_iter()
+            .collect(),
+        ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zero_is_exact_and_relu_ranges_have_zero_point_zero() {
+        for (lo, hi) in [
+            (0.0, 6.0),
+            (-1.5, 3.0),
+            (0.2, 4.0),
+            (-2.0, -0.5),
+            (0.0, 0.0),
+        ] {
+            let (s, zp) = uint8_params(lo, hi);
+            assert!(s > 0.0);
+            // 0.0 quantizes to exactly the zero point, and the range ends stay within 0..=255.
+            let q = |v: f32| (v / s).round() + zp as f32;
+            assert_eq!(q(0.0), zp as f32);
+            assert!(
+                (0.0..=255.5).contains(&q(lo.min(0.0))) && (0.0..=255.5).contains(&q(hi.max(0.0)))
+            );
+        }
+        // ReLU outputs: ORT folds the ReLU into the quantization only with zero point 0.
+        assert_eq!(uint8_params(0.0, 6.0).1, 0);
+        assert_eq!(uint8_params(0.3, 6.0).1, 0);
+    }
+
+    #[test]
+    fn ranges_that_match_no_convolution_are_an_error() {
+        let model = ModelProto::default();
+        let bytes = model.write_to_bytes().unwrap();
+        assert!(int8_trunk(&bytes, &[]).is_err());
+        let r = [Range {
+            tensor: "nowhere".into(),
+            min: 0.0,
+            max: 1.0,
+        }];
+        let mut m = ModelProto::default();
+        m.graph = protobuf::MessageField::some(Default::default());
+        let err = int8_trunk(&m.write_to_bytes().unwrap(), &r).unwrap_err();
+        assert!(err.to_string().contains("--calibrate"), "{err}");
+    }
+}
