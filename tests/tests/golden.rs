@@ -172,8 +172,7 @@ fn int8_trunk_stays_close_to_tch() {
             ..Default::default()
         },
     )
-    .err()
-    .expect("an uncalibrated graph cannot run an int8 trunk");
+    .expect_err("an uncalibrated graph cannot run an int8 trunk");
     assert!(format!("{err:#}").contains("--calibrate"), "{err:#}");
 
     let dir = tempfile::tempdir().unwrap();

@@ -281,7 +281,7 @@ fn floats(t: &TensorProto) -> Result<Vec<f32>> {
         return Ok(t.float_data.clone());
     }
     ensure!(
-        t.raw_data.len() % 4 == 0,
+        t.raw_data.len().is_multiple_of(4),
         "initializer {:?} holds {} bytes, not whole floats",
         t.name,
         t.raw_data.len()
@@ -358,8 +358,10 @@ mod tests {
             min: 0.0,
             max: 1.0,
         }];
-        let mut m = ModelProto::default();
-        m.graph = protobuf::MessageField::some(Default::default());
+        let m = ModelProto {
+            graph: protobuf::MessageField::some(Default::default()),
+            ..Default::default()
+        };
         let err = int8_trunk(&m.write_to_bytes().unwrap(), &r).unwrap_err();
         assert!(err.to_string().contains("--calibrate"), "{err}");
     }
