@@ -49,7 +49,8 @@ pub struct BenchArgs {
     #[arg(long, value_name = "FILE")]
     pub input: Option<PathBuf>,
     /// Which execution paths to measure, comma-separated: `native` (the runtime's stem and head kernels
-    /// around ORT, the default path) and `onnx` (ORT end to end, the baseline), each in its own process.
+    /// around ORT, the default path), `onnx` (ORT end to end, the baseline) and `native-int8` (int8 ORT
+    /// part; graphs exported with `--calibrate`), each in its own process.
     #[arg(long, value_delimiter = ',', default_values_t = [Kernels::Native, Kernels::Onnx])]
     pub kernels: Vec<Kernels>,
     /// Also compare ORT options: optimization levels, 1 vs 2 threads, saved optimized model.

@@ -94,8 +94,9 @@ pub struct RunArgs {
     /// Graph optimization level: disable, basic, extended, all.
     #[arg(long, default_value = "all")]
     pub optimization: Optimization,
-    /// `native`: the runtime's stem and 3D-head kernels around ONNX Runtime (AVX2/AVX-512 CPUs);
-    /// `onnx`: ONNX Runtime end to end.
+    /// `native`: the runtime's own 2D-stem and 3D-head kernels around ONNX Runtime (AVX2/AVX-512 CPUs);
+    /// `native-int8`: the same with the ONNX Runtime part in int8 (graphs exported with `--calibrate`;
+    /// labels may differ from float where classes are nearly tied); `onnx`: ONNX Runtime end to end.
     #[arg(long, default_value = "native")]
     pub kernels: Kernels,
     /// Keep optimized graphs here so later runs start faster.
