@@ -9,21 +9,10 @@ use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_runtime::pooling::pool_labels;
 use lmsc_runtime::voxelize::voxelize;
 use std::hint::black_box;
-use std::time::Instant;
 
-/// Times `f` `runs` times after a warm-up; returns the median in ms and a "median (min)" text. On a shared,
-/// loaded machine the minimum is the closer estimate of the unloaded time.
-fn timed(runs: usize, mut f: impl FnMut()) -> (f64, String) {
-    f();
-    let mut wall: Vec<f64> = (0..runs)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    wall.sort_by(f64::total_cmp);
-    let (med, min) = (wall[runs / 2], wall[0]);
+/// The median in ms and a "median (min)" text.
+fn timed(runs: usize, f: impl FnMut()) -> (f64, String) {
+    let (med, min) = common::time_ms(runs, f);
     (med, format!("median {med:.3} ms (min {min:.3})"))
 }
 

@@ -5,6 +5,9 @@
 //! The 1:1 head is 31.3 GMAC (spec §2.4); GMAC/s here is that count over the measured time, so the
 //! figures compare directly with the machine's FMA peak and with ONNX Runtime's Conv3d (~18 GMAC/s).
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use lmsc_runtime::formats::voxel::unpack_bits;
 use lmsc_runtime::native::encoder::{Conv3x3, Outputs};
 use lmsc_runtime::native::head::Head;
@@ -13,7 +16,6 @@ use lmsc_runtime::native::simd::Isa;
 use lmsc_runtime::native::stem::Stem;
 use lmsc_runtime::native::ConvWeights;
 use ndarray::Array3;
-use std::time::Instant;
 
 fn weights(shape: &[usize], seed: &mut u64) -> ConvWeights {
     let n: usize = shape.iter().product();
@@ -30,17 +32,8 @@ fn weights(shape: &[usize], seed: &mut u64) -> ConvWeights {
     }
 }
 
-fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[runs / 2]
+fn median_ms(runs: usize, f: impl FnMut()) -> f64 {
+    common::time_ms(runs, f).0
 }
 
 fn main() -> anyhow::Result<()> {
@@ -108,15 +101,7 @@ fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     // The 2D kernels' work depends on where the voxels are, so they run on a real frame.
-    let frame = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/semantickitti/000000.voxels.bin.gz"
-    );
-    let mut packed = Vec::new();
-    std::io::Read::read_to_end(
-        &mut flate2::read::GzDecoder::new(std::fs::File::open(frame)?),
-        &mut packed,
-    )?;
+    let packed = common::fixture_bytes("000000.voxels.bin");
     let occ = Array3::from_shape_vec((256, 256, 32), unpack_bits(&packed, 256 * 256 * 32))?;
     let stem_w = weights(&[32, 32, 3, 3], &mut seed);
     let conv = weights(&[32, 32, 3, 3], &mut seed);

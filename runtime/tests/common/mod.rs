@@ -20,6 +20,21 @@ pub fn fixture_bytes(name: &str) -> Vec<u8> {
     out
 }
 
+/// Times `f` `runs` times after a warm-up: `(median, min)` in ms. On a shared, loaded machine the
+/// minimum is the closer estimate of the unloaded time. For the benches.
+pub fn time_ms(runs: usize, mut f: impl FnMut()) -> (f64, f64) {
+    f();
+    let mut wall: Vec<f64> = (0..runs.max(1))
+        .map(|_| {
+            let start = std::time::Instant::now();
+            f();
+            start.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    wall.sort_by(f64::total_cmp);
+    (wall[wall.len() / 2], wall[0])
+}
+
 /// Decompresses a fixture into `dir` under its plain name and returns the path.
 pub fn fixture_file(dir: &Path, name: &str) -> PathBuf {
     let path = dir.join(name);
