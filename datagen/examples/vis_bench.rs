@@ -32,20 +32,20 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let _ = InputRule::default();
-    let order = raycast::shell_order(dims);
     let mut best = f64::INFINITY;
     let mut stats = None;
     for _ in 0..runs {
         let t0 = Instant::now();
-        let m = raycast::visibility(&frame, &occupied, &sensors, &order);
+        let m = raycast::visibility(&frame, &occupied, &sensors);
         best = best.min(t0.elapsed().as_secs_f64());
         stats = Some(m.stats);
     }
     if let Some(s) = stats {
         println!(
-            "{} future passes: best {:.3} s, {} traces, {} steps, {:.2} ns/step",
+            "{} future passes: best {:.3} s, {} visits, {} traces, {} steps, {:.2} ns/step",
             sensors.len(),
             best,
+            s.visits,
             s.traces,
             s.steps,
             best * 1e9 / s.steps as f64

@@ -176,12 +176,10 @@ pub struct FrameStats {
     pub steps: u64,
 }
 
-/// Per-thread state for building frames: the grid placement, the shared visiting order and the reusable
-/// target histogram.
+/// Per-thread state for building frames: the grid placement and the reusable target histogram.
 pub struct FrameBuilder {
     frame: GridFrame,
     input_rule: InputRule,
-    order: Arc<[u32]>,
     target: Votes,
     /// Scratch for [`FrameBuilder::vote_keys`].
     keys: Vec<u64>,
@@ -190,18 +188,13 @@ pub struct FrameBuilder {
 impl FrameBuilder {
     pub fn new(grid: GridDims, input_rule: InputRule) -> Result<Self> {
         raycast::check_dims(grid)?;
-        Ok(Self::with_order(
-            GridFrame::for_dims(grid),
-            input_rule,
-            raycast::shell_order(grid).into(),
-        ))
+        Ok(Self::with_frame(GridFrame::for_dims(grid), input_rule))
     }
 
-    fn with_order(frame: GridFrame, input_rule: InputRule, order: Arc<[u32]>) -> Self {
+    fn with_frame(frame: GridFrame, input_rule: InputRule) -> Self {
         FrameBuilder {
             frame,
             input_rule,
-            order,
             target: Votes::new(frame.dims.len()),
             keys: Vec::new(),
         }
@@ -262,7 +255,7 @@ impl FrameBuilder {
             .map(|w| pose::translation(&w.to_anchor))
             .collect();
         let t1 = Instant::now();
-        let masks = raycast::visibility(&self.frame, &occupied, &sensors, &self.order);
+        let masks = raycast::visibility(&self.frame, &occupied, &sensors);
         let stats = FrameStats {
             aggregate_s: (t1 - t0).as_secs_f64(),
             visibility_s: t1.elapsed().as_secs_f64(),
@@ -400,7 +393,6 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
     .min(anchors.len())
     .max(1);
     let frame = GridFrame::for_dims(opts.grid);
-    let order: Arc<[u32]> = raycast::shell_order(opts.grid).into();
     let cache = ScanCache {
         seq: &seq,
         slots: (0..n).map(|_| Mutex::new(None)).collect(),
@@ -426,7 +418,7 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
     std::thread::scope(|s| {
         for _ in 0..threads {
             s.spawn(|| {
-                let mut builder = FrameBuilder::with_order(frame, opts.input_rule, order.clone());
+                let mut builder = FrameBuilder::with_frame(frame, opts.input_rule);
                 loop {
                     if failed.load(Ordering::Relaxed) {
                         break;

@@ -50,29 +50,34 @@ fn work_len(d: GridDims) -> usize {
     (d.x + 2) * (d.y + 2) * (d.z + 2)
 }
 
-/// The order in which the reference visits voxels, as working-layout indices: shells from the far
-/// x-plane and the two side rows inwards (voxelizer.md §9.2). Some voxels appear twice; the second visit
-/// re-reads the shared cache.
+/// The reference's visiting order (voxelizer.md §9.2) as columns `(i, j)`: shells from the far x-plane
+/// and the two side rows inwards; within each column the reference goes up in k. Some columns come twice;
+/// the second visit re-reads the shared cache.
 ///
 /// Needs `x >= ceil(y / 2)` to cover every voxel; [`check_dims`] enforces that.
-pub fn shell_order(dims: GridDims) -> Vec<u32> {
-    let (nx, ny, nz) = (dims.x, dims.y, dims.z);
-    let shells = nx.min(ny.div_ceil(2));
-    let mut order = Vec::with_capacity(dims.len() + dims.len() / 2);
-    for o in 0..shells {
+fn for_each_shell_column(dims: GridDims, mut f: impl FnMut(usize, usize)) {
+    let (nx, ny) = (dims.x, dims.y);
+    for o in 0..nx.min(ny.div_ceil(2)) {
         for j in 0..ny {
-            for k in 0..nz {
-                order.push(work_index(dims, nx - 1 - o, j, k) as u32);
-            }
+            f(nx - 1 - o, j);
         }
         for j in [o, ny - 1 - o] {
             for i in 0..nx - o - 1 {
-                for k in 0..nz {
-                    order.push(work_index(dims, i, j, k) as u32);
-                }
+                f(i, j);
             }
         }
     }
+}
+
+/// The visiting order voxel by voxel, as working-layout indices (for tests and tools; the passes walk
+/// the columns directly).
+pub fn shell_order(dims: GridDims) -> Vec<u32> {
+    let mut order = Vec::with_capacity(dims.len() + dims.len() / 2);
+    for_each_shell_column(dims, |i, j| {
+        for k in 0..dims.z {
+            order.push(work_index(dims, i, j, k) as u32);
+        }
+    });
     order
 }
 
@@ -95,6 +100,8 @@ pub struct TraceStats {
     pub steps: u64,
     /// Future passes run (a pass is skipped once nothing is left unobserved).
     pub passes: u32,
+    /// Voxels visited by the future passes (the candidate lists' lengths, summed).
+    pub visits: u64,
 }
 
 /// Per-voxel 0/1 masks in file layout.
@@ -120,9 +127,9 @@ fn for_each_voxel(d: GridDims, mut f: impl FnMut(usize, usize)) {
 /// Computes `.occluded` and `.invalid` from the target-grid occupancy (one 0/1 byte per voxel, file
 /// layout).
 ///
-/// `order` is [`shell_order`] for `frame.dims` (passed in so worker threads share one copy); `future` are
-/// the future sensor positions in the anchor frame, in time order. The anchor sensor is the origin.
-pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order: &[u32]) -> Masks {
+/// `future` are the future sensor positions in the anchor frame, in time order. The anchor sensor is the
+/// origin.
+pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Masks {
     let d = frame.dims;
     let mut cells = vec![EXIT; work_len(d)];
     for_each_voxel(d, |f, w| cells[w] = if occupied[f] != 0 { OCC } else { 0 });
@@ -135,27 +142,31 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order
         }
     });
     let mut tracer = Tracer::new(frame);
+    let dz = d.x + 2;
 
     // Anchor pass: every visit re-reads the cache, so a duplicate visit sees later rewrites.
     tracer.set_sensor(&mut cells, [0.0; 3]);
-    for &v in order {
-        let v = v as usize;
-        let c = cells[v];
-        if c & OCC != 0 {
-            continue;
+    for_each_shell_column(d, |i, j| {
+        let base = work_index(d, i, j, 0);
+        for k in 0..d.z {
+            let v = base + k * dz;
+            let c = cells[v];
+            if c & OCC != 0 {
+                continue;
+            }
+            let state = if c & CACHE == UNSET {
+                tracer.trace(&mut cells, v, [i, j, k])
+            } else {
+                c & CACHE
+            };
+            let c = cells[v];
+            cells[v] = if state == HIDDEN {
+                c | BLOCKED
+            } else {
+                c & !BLOCKED
+            };
         }
-        let state = if c & CACHE == UNSET {
-            tracer.trace(&mut cells, v)
-        } else {
-            c & CACHE
-        };
-        let c = cells[v];
-        cells[v] = if state == HIDDEN {
-            c | BLOCKED
-        } else {
-            c & !BLOCKED
-        };
-    }
+    });
     tracer.clear_sensor(&mut cells);
     let mut occluded = vec![0u8; d.len()];
     for_each_voxel(d, |f, w| {
@@ -163,14 +174,23 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order
     });
 
     // Future passes only visit voxels still unobserved, in shell order; everything else is skipped by
-    // the reference too (no trace, no cache seeding), so dropping them from the list changes nothing.
-    let mut candidates: Vec<u32> = order
-        .iter()
-        .copied()
-        .filter(|&v| cells[v as usize] & BLOCKED != 0)
-        .collect();
+    // the reference too (no trace, no cache seeding). They are kept as one bit per voxel, `words` u64
+    // per column (column `i * y + j`, bit k), so a pass reads 8 bytes per column instead of a list.
+    let words = d.z.div_ceil(64);
+    let mut blocked = vec![0u64; d.x * d.y * words];
+    let mut left = 0usize;
+    for i in 0..d.x {
+        for j in 0..d.y {
+            for k in 0..d.z {
+                if cells[work_index(d, i, j, k)] & BLOCKED != 0 {
+                    blocked[(i * d.y + j) * words + k / 64] |= 1 << (k % 64);
+                    left += 1;
+                }
+            }
+        }
+    }
     for &s in future {
-        if candidates.is_empty() {
+        if left == 0 {
             break;
         }
         tracer.stats.passes += 1;
@@ -178,37 +198,58 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]], order
             *c &= !CACHE;
         }
         tracer.set_sensor(&mut cells, s);
-        // The list is compacted as it is walked. A voxel listed twice that the second visit unblocks
-        // keeps its first entry one pass longer; that entry is then skipped like any observed voxel.
-        let mut kept = 0;
-        for n in 0..candidates.len() {
-            let v = candidates[n] as usize;
-            let c = cells[v];
-            if c & BLOCKED == 0 {
-                continue;
+        for_each_shell_column(d, |i, j| {
+            let col = (i * d.y + j) * words;
+            let base = work_index(d, i, j, 0);
+            for (w, bits) in blocked[col..col + words].iter_mut().enumerate() {
+                let mut todo = *bits;
+                while todo != 0 {
+                    let b = todo.trailing_zeros();
+                    todo &= todo - 1;
+                    let k = w * 64 + b as usize;
+                    let v = base + k * dz;
+                    tracer.stats.visits += 1;
+                    let c = cells[v];
+                    let state = if c & CACHE == UNSET {
+                        tracer.trace(&mut cells, v, [i, j, k])
+                    } else {
+                        c & CACHE
+                    };
+                    if state == SEEN {
+                        *bits &= !(1 << b);
+                        left -= 1;
+                    }
+                }
             }
-            let state = if c & CACHE == UNSET {
-                tracer.trace(&mut cells, v)
-            } else {
-                c & CACHE
-            };
-            if state == SEEN {
-                cells[v] &= !BLOCKED;
-            } else {
-                candidates[kept] = v as u32;
-                kept += 1;
-            }
-        }
-        candidates.truncate(kept);
+        });
         tracer.clear_sensor(&mut cells);
     }
     let mut invalid = vec![0u8; d.len()];
-    for_each_voxel(d, |f, w| invalid[f] = (cells[w] & BLOCKED != 0) as u8);
+    for (f, &bits) in blocked.iter().enumerate() {
+        let (col, w) = (f / words, f % words);
+        let mut todo = bits;
+        while todo != 0 {
+            let k = w * 64 + todo.trailing_zeros() as usize;
+            todo &= todo - 1;
+            invalid[col * d.z + k] = 1;
+        }
+    }
     Masks {
         occluded,
         invalid,
         stats: tracer.stats,
     }
+}
+
+/// Per-pass set-up of one axis at one index: what [`Tracer::trace`] needs from the start voxel's
+/// coordinate on that axis, computed once per pass instead of once per trace.
+#[derive(Clone, Copy, Default)]
+struct AxisStart {
+    t_next: f32,
+    t_delta: f32,
+    step: isize,
+    /// LOW of this axis if the walk goes down from above index 0, else 0.
+    stop: u8,
 }
 
 /// One DDA walker; holds the sensor-dependent set-up and a reusable path buffer.
@@ -217,12 +258,13 @@ struct Tracer {
     n: [i32; 3],
     /// Working-layout strides of x, y, z.
     stride: [isize; 3],
-    sensor: [f32; 3],
     /// Working index of the sensor voxel while it carries EXIT; `None` when it lies outside the grid
     /// (then it is never reached).
     sensor_idx: Option<usize>,
     /// Voxels of the current walk; a walk is monotone per axis, so it never exceeds x + y + z + 1.
     path: Vec<u32>,
+    /// Per axis, per index: the walk set-up toward the current sensor.
+    starts: [Vec<AxisStart>; 3],
     stats: TraceStats,
 }
 
@@ -233,23 +275,51 @@ impl Tracer {
             frame: *frame,
             n: frame.n(),
             stride: [1, ((d.z + 2) * (d.x + 2)) as isize, (d.x + 2) as isize],
-            sensor: [0.0; 3],
             sensor_idx: None,
             path: vec![0; d.x + d.y + d.z + 4],
+            starts: [
+                vec![AxisStart::default(); d.x],
+                vec![AxisStart::default(); d.y],
+                vec![AxisStart::default(); d.z],
+            ],
             stats: TraceStats::default(),
         }
     }
 
-    /// Sets up a pass toward `s`: marks its sensor voxel (voxelizer.md §9.1: truncation) as a stop.
+    /// Sets up a pass toward `s`: marks its sensor voxel (voxelizer.md §9.1: truncation) as a stop and
+    /// fills the per-axis start table.
     fn set_sensor(&mut self, cells: &mut [u8], s: [f32; 3]) {
         self.clear_sensor(cells);
-        self.sensor = s;
         let e = self.frame.sensor_voxel(s);
         let inside = (0..3).all(|a| e[a] >= 0 && e[a] < self.n[a]);
         if inside {
             let w = work_index(self.frame.dims, e[0] as usize, e[1] as usize, e[2] as usize);
             cells[w] |= EXIT;
             self.sensor_idx = Some(w);
+        }
+        let h = self.frame.voxel;
+        let half = 0.5 * h;
+        for a in 0..3 {
+            for (p, st) in self.starts[a].iter_mut().enumerate() {
+                let c = self.frame.origin[a] + (p as f32 + 0.5) * h;
+                let dir = s[a] - c;
+                *st = if dir < 0.0 {
+                    AxisStart {
+                        t_next: half / -dir,
+                        t_delta: h / -dir,
+                        step: -self.stride[a],
+                        // The quirk; a start at 0 leaves into the border.
+                        stop: if p > 0 { LOW[a] } else { 0 },
+                    }
+                } else {
+                    AxisStart {
+                        t_next: half / dir,
+                        t_delta: h / dir,
+                        step: self.stride[a],
+                        stop: 0,
+                    }
+                };
+            }
         }
     }
 
@@ -260,35 +330,21 @@ impl Tracer {
         }
     }
 
-    /// Walks from the centre of free voxel `v` (working index) toward the sensor and stores the outcome
-    /// in the cache of every voxel walked (overwriting earlier entries, as the reference does). Returns
-    /// SEEN or HIDDEN.
-    fn trace(&mut self, cells: &mut [u8], v: usize) -> u8 {
-        let p0 = work_coords(self.frame.dims, v);
-        let h = self.frame.voxel;
-        let half = 0.5 * h;
-        let mut t_next = [0f32; 3];
-        let mut t_delta = [0f32; 3];
-        let mut dstep = [0isize; 3];
+    /// Walks from the centre of free voxel `v` (working index; `p` its coordinates) toward the sensor
+    /// and stores the outcome in the cache of every voxel walked (overwriting earlier entries, as the
+    /// reference does). Returns SEEN or HIDDEN.
+    fn trace(&mut self, cells: &mut [u8], v: usize, p: [usize; 3]) -> u8 {
+        let [sx, sy, sz] = [
+            self.starts[0][p[0]],
+            self.starts[1][p[1]],
+            self.starts[2][p[2]],
+        ];
+        let t_next = [sx.t_next, sy.t_next, sz.t_next];
+        let t_delta = [sx.t_delta, sy.t_delta, sz.t_delta];
+        let dstep = [sx.step, sy.step, sz.step];
         // What ends the walk besides an occupied voxel: the border and the sensor (EXIT), and index 0
-        // of an axis walked downward from above it (the quirk; a start at 0 leaves into the border).
-        let mut stop = EXIT;
-        for a in 0..3 {
-            let c = self.frame.origin[a] + (p0[a] as f32 + 0.5) * h;
-            let dir = self.sensor[a] - c;
-            if dir < 0.0 {
-                t_next[a] = half / -dir;
-                t_delta[a] = h / -dir;
-                if p0[a] > 0 {
-                    stop |= LOW[a];
-                }
-                dstep[a] = -self.stride[a];
-            } else {
-                t_next[a] = half / dir;
-                t_delta[a] = h / dir;
-                dstep[a] = self.stride[a];
-            }
-        }
+        // of an axis walked downward from above it.
+        let stop = EXIT | sx.stop | sy.stop | sz.stop;
         let mask = stop | OCC;
         let (len, end) = walk(cells, &mut self.path, v, t_next, t_delta, dstep, mask);
         // Leaving the grid or reaching the sensor voxel comes before that voxel's occupancy test.
@@ -539,7 +595,6 @@ mod tests {
     fn matches_the_reference_pseudocode() {
         let dims = GridDims::new(24, 24, 16);
         let f = frame(dims);
-        let order = shell_order(dims);
         let future = [
             [1.0, 0.0, 0.0],
             [2.3, 0.5, -0.3],
@@ -559,7 +614,7 @@ mod tests {
                     ((x >> 33) % 100 < density) as u8
                 })
                 .collect();
-            let m = visibility(&f, &occ, &future, &order);
+            let m = visibility(&f, &occ, &future);
             let (occluded, invalid) = reference_masks(&f, &occ, &future);
             assert_eq!(m.occluded, occluded, "density {density}");
             assert_eq!(m.invalid, invalid, "density {density}");
@@ -635,8 +690,7 @@ mod tests {
                 occ[dims.index(10, j, k)] = 1;
             }
         }
-        let order = shell_order(dims);
-        let m = visibility(&f, &occ, &[], &order);
+        let m = visibility(&f, &occ, &[]);
         let sensor_row = (16, 10); // j, k next to the sensor
         assert_eq!(m.occluded[dims.index(20, sensor_row.0, sensor_row.1)], 1);
         assert_eq!(m.invalid[dims.index(20, sensor_row.0, sensor_row.1)], 1);
@@ -659,7 +713,7 @@ mod tests {
         // A sensor behind the wall sees the far side: nothing stays invalid there. (It sits inside a
         // voxel, not on a corner: rays aimed at a corner can miss the sensor voxel and, without a t <= 1
         // limit, walk on into the wall, as in the reference.)
-        let m2 = visibility(&f, &occ, &[[5.1, 0.1, 0.1]], &order);
+        let m2 = visibility(&f, &occ, &[[5.1, 0.1, 0.1]]);
         assert_eq!(
             m2.occluded[dims.index(20, 16, 10)],
             1,
@@ -680,8 +734,7 @@ mod tests {
             occ[dims.index(i, j, k)] = 1;
             occ[dims.index(i + 1, j, k)] = 1;
         }
-        let order = shell_order(dims);
-        let m = visibility(&f, &occ, &[], &order);
+        let m = visibility(&f, &occ, &[]);
         let hidden: Vec<usize> = (0..dims.len()).filter(|&v| m.invalid[v] == 1).collect();
         assert!(!hidden.is_empty());
         for v in hidden {
