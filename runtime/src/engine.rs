@@ -917,7 +917,16 @@ fn load_graph(
         .with_context(|| format!("cannot open {}", path.display()))?
         .len();
     let started = Instant::now();
-    let first = create_session(path, options)?;
+    // When the native kernels are wanted, the first session only reads the metadata and signature (the
+    // runner builds its own trunk session), so it skips graph optimization: 30-80 ms less start-up.
+    let probe_only = options.kernels != Kernels::Onnx && Isa::detect() != Isa::Portable;
+    let first = if probe_only {
+        configure(path, options, Optimization::Disable)?
+            .commit_from_file(path)
+            .map_err(|e| anyhow!("ONNX Runtime cannot load {}: {e}", path.display()))?
+    } else {
+        create_session(path, options)?
+    };
     let mut info = read_info(&first, path)?;
     info.params = params;
     info.file_bytes = file_bytes;
@@ -948,9 +957,15 @@ fn load_graph(
             start_time: started.elapsed(),
         });
     }
+    // No lmsc.native: ORT runs the whole graph, in properly optimized sessions.
+    let mut sessions = vec![if probe_only {
+        drop(first);
+        create_session(path, options)?
+    } else {
+        first
+    }];
     let start_time = started.elapsed();
-    let mut sessions = vec![first];
-    for _ in 1..options.sessions_per_graph {
+    while sessions.len() < options.sessions_per_graph {
         sessions.push(create_session(path, options)?);
     }
     Ok(Graph {
