@@ -127,8 +127,18 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
         "no convolution of the ORT trunk has a calibrated input range: the graph's lmsc.native ranges \
          do not match it; re-export with --calibrate"
     );
+    // The float weights the int8 ones replaced would only make ORT warn about unused initializers.
+    let read: HashSet<&str> = nodes
+        .iter()
+        .flat_map(|n| n.input.iter().map(|s| s.as_str()))
+        .collect();
+    let kept: Vec<TensorProto> = inits
+        .into_values()
+        .chain(new_inits)
+        .filter(|t| read.contains(t.name.as_str()))
+        .collect();
     graph.node = nodes;
-    graph.initializer = inits.into_values().chain(new_inits).collect();
+    graph.initializer = kept;
     let bytes = model
         .write_to_bytes()
         .context("cannot serialize the int8 ORT trunk")?;
