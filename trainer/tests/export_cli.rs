@@ -119,3 +119,75 @@ fn export_refuses_a_scale_the_model_lacks() {
     );
     assert!(!out.exists(), "nothing is created for a refused export");
 }
+
+/// `--calibrate` writes activation ranges for the runtime's int8 trunk into every graph's lmsc.native;
+/// a path without frames is refused before anything is written.
+#[test]
+fn export_calibrates_from_frames() {
+    use lmsc_runtime::formats::voxel::write_packed;
+    use protobuf::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), Variant::Multiscale);
+    let frames = dir.path().join("seq").join("voxels");
+    std::fs::create_dir_all(&frames).unwrap();
+    let d = GridDims::new(16, 16, 8);
+    for f in 0..3usize {
+        let occ: Vec<u8> = (0..d.len())
+            .map(|i| u8::from((i * 7 + f) % 23 == 0))
+            .collect();
+        write_packed(&frames.join(format!("{:06}.bin", f)), &occ, d).unwrap();
+    }
+    let out = dir.path().join("models");
+    let o = trainer(&[
+        "export",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--calibrate",
+        dir.path().join("seq").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("from 3 calibration frames"));
+    for scale in ["1_8", "1_1"] {
+        let bytes = std::fs::read(out.join(format!("lmsc_{scale}.onnx"))).unwrap();
+        let model = onnx_protobuf::ModelProto::parse_from_bytes(&bytes).unwrap();
+        let native = model
+            .metadata_props
+            .iter()
+            .find(|p| p.key == lmsc_runtime::native::METADATA_KEY)
+            .expect("lmsc.native");
+        let spec = lmsc_runtime::native::NativeSpec::parse(&native.value).unwrap();
+        assert!(
+            spec.ranges.len() >= 10,
+            "{scale}: {} ranges",
+            spec.ranges.len()
+        );
+        assert!(spec
+            .ranges
+            .iter()
+            .all(|r| r.min <= r.max && r.max.is_finite()));
+        // ReLU outputs never go below zero.
+        assert!(spec
+            .ranges
+            .iter()
+            .filter(|r| r.tensor.contains("relu"))
+            .all(|r| r.min >= 0.0));
+    }
+
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out2 = dir.path().join("models2");
+    let o = trainer(&[
+        "export",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--out",
+        out2.to_str().unwrap(),
+        "--calibrate",
+        empty.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("calibration"), "{err}");
+    assert!(!out2.exists(), "nothing is written for a refused export");
+}
