@@ -82,3 +82,66 @@ fn bench_emits_one_record_per_scale_and_explains_a_skipped_comparison() {
         "{err}"
     );
 }
+
+/// `--input FILE` times that frame: the records count its voxels, and a file of the wrong size is one
+/// clear error.
+#[test]
+fn bench_times_a_given_frame() {
+    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract");
+    let dir = tempfile::tempdir().unwrap();
+    let d = lmsc_runtime::grid::GridDims::new(16, 16, 8);
+    let occ: Vec<u8> = (0..d.len()).map(|i| u8::from(i % 64 == 3)).collect();
+    let frame = dir.path().join("frame.npy");
+    lmsc_runtime::formats::npy::write_npy(&frame, &occ, &[16, 16, 8]).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .args([
+            "bench",
+            "--models",
+            models.to_str().unwrap(),
+            "--scales",
+            "1_8",
+        ])
+        .args([
+            "--iters",
+            "1",
+            "--threads",
+            "1",
+            "--json",
+            "--kernels",
+            "native",
+        ])
+        .arg("--input")
+        .arg(&frame)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let records: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let scale: Vec<&serde_json::Value> = records.iter().filter(|r| r["kind"] == "scale").collect();
+    assert_eq!(scale.len(), 1);
+    assert_eq!(scale[0]["occupied"], 2048 / 64);
+
+    let bad = dir.path().join("short.bin");
+    std::fs::write(&bad, [0u8; 100]).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .args([
+            "bench",
+            "--models",
+            models.to_str().unwrap(),
+            "--scales",
+            "1_8",
+        ])
+        .args(["--iters", "1", "--input"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("short.bin"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
