@@ -1,4 +1,5 @@
-//! Times the visibility pass alone (min of N runs, robust to a busy machine) on frame 0 of a sequence:
+//! Times the visibility pass alone (min of N runs of this thread's CPU time, from Linux's
+//! /proc/thread-self/schedstat, so other processes' load counts less) on frame 0 of a sequence:
 //! `cargo run --release -p lmsc-datagen --example vis_bench -- SEQ_DIR [RUNS]`.
 
 use lmsc_datagen::ssc_labels::sequence::Sequence;
@@ -36,8 +37,10 @@ fn main() -> anyhow::Result<()> {
     let mut stats = None;
     for _ in 0..runs {
         let t0 = Instant::now();
+        let c0 = thread_cpu_s();
         let m = raycast::visibility(&frame, &occupied, &sensors);
-        best = best.min(t0.elapsed().as_secs_f64());
+        let cpu = thread_cpu_s().zip(c0).map(|(b, a)| b - a);
+        best = best.min(cpu.unwrap_or_else(|| t0.elapsed().as_secs_f64()));
         stats = Some(m.stats);
     }
     if let Some(s) = stats {
@@ -52,4 +55,11 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// CPU time of this thread in seconds, where Linux reports it.
+fn thread_cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
 }

@@ -213,18 +213,15 @@ impl FrameBuilder {
         }
     }
 
-    /// Fills `keys` with the votes of the points of `w` inside the grid, as `(voxel << 16) | label`;
-    /// branch-free, since whether a point is inside is unpredictable.
+    /// Fills `keys` with the votes of the points of `w` inside the grid, as `(voxel << 16) | label`.
     fn vote_keys(&mut self, w: &WindowScan) {
-        let n = w.scan.xyz.len();
-        self.keys.resize(n, 0);
-        let mut kept = 0;
-        for (p, &l) in w.scan.xyz.iter().zip(&w.scan.labels) {
-            let (v, inside) = self.frame.voxel_of_unchecked(pose::apply(&w.to_anchor, *p));
-            self.keys[kept] = ((v as u64) << 16) | l as u64;
-            kept += inside as usize;
-        }
-        self.keys.truncate(kept);
+        scan_keys(
+            &self.frame,
+            &w.to_anchor,
+            &w.scan.xyz,
+            &w.scan.labels,
+            &mut self.keys,
+        );
     }
 
     /// Builds one frame. `future` are the later scans of the window in time order; their sensor positions
@@ -270,6 +267,78 @@ impl FrameBuilder {
             stats,
         }
     }
+}
+
+/// The votes `(voxel << 16) | label` of the points `xyz` moved by `m` that land in the grid, in point
+/// order: [`pose::apply`] then [`GridFrame::voxel_of_unchecked`], with the same f32 operations in the
+/// same order, on one SSE register per point (lanes x, y, z), and no branch on whether a point is
+/// inside, which is unpredictable. ~10^7 points per frame go through here.
+#[cfg(target_arch = "x86_64")]
+fn scan_keys(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys: &mut Vec<u64>) {
+    use std::arch::x86_64::*;
+    keys.resize(xyz.len(), 0);
+    let (ny, nz) = (f.dims.y, f.dims.z);
+    let mut kept = 0;
+    // SAFETY: SSE2 is part of the x86_64 baseline; no pointer is dereferenced by the intrinsics.
+    unsafe {
+        let col = |c: usize| _mm_setr_ps(m[0][c], m[1][c], m[2][c], 0.0);
+        let (c0, c1, c2, c3) = (col(0), col(1), col(2), col(3));
+        // x - 0.0 is x for every x, -0.0 and NaN included, so the unshifted lanes are unchanged.
+        let shift = _mm_setr_ps(0.0, f.origin[1] - GRID_ORIGIN[1], 0.0, 0.0);
+        let origin = _mm_setr_ps(GRID_ORIGIN[0], GRID_ORIGIN[1], GRID_ORIGIN[2], 0.0);
+        let h = _mm_set1_ps(VOXEL_SIZE);
+        // Lane 3 computes t = 0, inside 0..1.
+        let hi = _mm_setr_ps(f.dims.x as f32, ny as f32, nz as f32, 1.0);
+        let zero = _mm_setzero_ps();
+        for (p, &l) in xyz.iter().zip(labels) {
+            let q = _mm_add_ps(
+                _mm_add_ps(
+                    _mm_add_ps(
+                        _mm_mul_ps(c0, _mm_set1_ps(p[0])),
+                        _mm_mul_ps(c1, _mm_set1_ps(p[1])),
+                    ),
+                    _mm_mul_ps(c2, _mm_set1_ps(p[2])),
+                ),
+                c3,
+            );
+            let t = _mm_div_ps(_mm_sub_ps(_mm_sub_ps(q, shift), origin), h);
+            let ok = _mm_and_ps(_mm_cmpge_ps(t, zero), _mm_cmplt_ps(t, hi));
+            let ti = _mm_cvttps_epi32(t);
+            let i = _mm_cvtsi128_si32(ti) as u32 as usize;
+            let j = _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(ti)) as u32 as usize;
+            let k = _mm_cvtsi128_si32(_mm_shuffle_epi32::<2>(ti)) as u32 as usize;
+            let v = i
+                .wrapping_mul(ny)
+                .wrapping_add(j)
+                .wrapping_mul(nz)
+                .wrapping_add(k);
+            keys[kept] = ((v as u64) << 16) | l as u64;
+            kept += (_mm_movemask_ps(ok) == 0b1111) as usize;
+        }
+    }
+    keys.truncate(kept);
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+use scan_keys_portable as scan_keys;
+
+/// Portable form of the SSE `scan_keys`, same contract and same keys.
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn scan_keys_portable(
+    f: &GridFrame,
+    m: &M4,
+    xyz: &[[f32; 3]],
+    labels: &[u16],
+    keys: &mut Vec<u64>,
+) {
+    keys.resize(xyz.len(), 0);
+    let mut kept = 0;
+    for (p, &l) in xyz.iter().zip(labels) {
+        let (v, inside) = f.voxel_of_unchecked(pose::apply(m, *p));
+        keys[kept] = ((v as u64) << 16) | l as u64;
+        kept += inside as usize;
+    }
+    keys.truncate(kept);
 }
 
 /// Writes a frame's four files (`<stem>.bin/.label/.invalid/.occluded`), each atomically.
@@ -603,6 +672,38 @@ mod tests {
                 assert_eq!(f.voxel_of_unchecked(q).1, f.voxel_of(q).is_some());
             }
             assert!(inside > 1000, "{dims}: {inside}");
+        }
+    }
+
+    /// The SSE vote keys equal the portable ones (apply then the branch-free lookup) for a rotated,
+    /// shifted scan, on the official grid and on a smaller, off-centre one.
+    #[test]
+    fn sse_scan_keys_match_portable() {
+        let mut x = 11u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let (c, s) = (0.8f32, 0.6f32);
+        let m: M4 = [
+            [c, -s, 0.01, 3.7],
+            [s, c, -0.02, -1.3],
+            [-0.01, 0.02, 1.0, 0.05],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let xyz: Vec<[f32; 3]> = (0..20_000)
+            .map(|_| [rnd() * 80.0 - 20.0, rnd() * 80.0 - 40.0, rnd() * 8.0 - 3.0])
+            .collect();
+        let labels: Vec<u16> = (0..xyz.len()).map(|n| (n * 7 % 300) as u16).collect();
+        for dims in [GridDims::SEMANTIC_KITTI, GridDims::new(64, 64, 16)] {
+            let f = GridFrame::for_dims(dims);
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            scan_keys(&f, &m, &xyz, &labels, &mut a);
+            scan_keys_portable(&f, &m, &xyz, &labels, &mut b);
+            assert_eq!(a, b, "{dims}");
+            assert!(a.len() > 100 && a.len() < xyz.len(), "{dims}: {}", a.len());
         }
     }
 
