@@ -15,7 +15,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use lmsc_runtime::engine::{Engine, EngineOptions, Want};
+use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::formats::velodyne::read_scan;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::run::percentile_ms;
@@ -51,6 +51,9 @@ struct Args {
     /// Weight of the newest scan in the load-factor moving average.
     #[arg(long, default_value_t = 0.3)]
     ema: f64,
+    /// native, native-int8 (faster coarse scales; graphs exported with --calibrate) or onnx.
+    #[arg(long, default_value = "native")]
+    kernels: Kernels,
 }
 
 /// Expected latency per scale: calibrated time x a shared load factor learned online.
@@ -158,6 +161,7 @@ fn main() -> Result<()> {
         &args.models,
         &EngineOptions {
             threads: args.threads,
+            kernels: args.kernels,
             ..Default::default()
         },
     )?;
