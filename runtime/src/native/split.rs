@@ -136,3 +136,75 @@ fn float_tensor(name: &str, dims: Option<&[Option<usize>]>) -> ValueInfoProto {
         ..Default::default()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::native::NativeSpec;
+
+    fn fixture(scale: &str) -> (Vec<u8>, NativeSpec) {
+        let path = format!(
+            "{}/../tests/fixtures/golden/lmsc_{scale}.onnx",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let bytes = std::fs::read(&path).unwrap();
+        let model = ModelProto::parse_from_bytes(&bytes).unwrap();
+        let spec = model
+            .metadata_props
+            .iter()
+            .find(|p| p.key == crate::native::METADATA_KEY)
+            .map(|p| NativeSpec::parse(&p.value).unwrap())
+            .unwrap();
+        (bytes, spec)
+    }
+
+    /// Cut at Encoder_block1's output and its max-pool: the 1:8 trunk reads only the pooled map, the
+    /// 1:1 trunk both (its decoder's skip connection reads the full-resolution map).
+    #[test]
+    fn trunks_read_only_the_cut_tensors_they_need() {
+        for (scale, want_full) in [("1_8", false), ("1_1", true)] {
+            let (bytes, spec) = fixture(scale);
+            let next = spec.stem.as_ref().and_then(|s| s.next.as_ref()).unwrap();
+            let dims = [None, Some(8), Some(16), Some(16)];
+            let pooled = [None, Some(8), Some(8), Some(8)];
+            let starts = [
+                (next.output.as_str(), &dims[..]),
+                (next.pooled.as_str(), &pooled[..]),
+            ];
+            let (trunk, used) = subgraph(&bytes, &starts, &spec.head.input).unwrap();
+            let mut want = vec![];
+            if want_full {
+                want.push(next.output.clone());
+            }
+            want.push(next.pooled.clone());
+            assert_eq!(used, want, "{scale}");
+            let m = ModelProto::parse_from_bytes(&trunk).unwrap();
+            let inputs: Vec<&str> = m.graph.input.iter().map(|v| v.name.as_str()).collect();
+            assert_eq!(
+                inputs,
+                want.iter().map(|s| s.as_str()).collect::<Vec<_>>(),
+                "{scale}"
+            );
+            assert!(m.metadata_props.is_empty());
+        }
+    }
+
+    #[test]
+    fn a_cut_that_does_not_separate_the_graph_is_an_error() {
+        // At 1:1 the decoder also reads the full-resolution map, so the pool alone does not cut the
+        // head off the input.
+        let (bytes, spec) = fixture("1_1");
+        let next = spec.stem.as_ref().and_then(|s| s.next.as_ref()).unwrap();
+        let pooled = [None, Some(8), Some(8), Some(8)];
+        let err = subgraph(
+            &bytes,
+            &[(next.pooled.as_str(), &pooled[..])],
+            &spec.head.input,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("does not separate"), "{err}");
+        let err =
+            subgraph(&bytes, &[("no such tensor", &pooled[..])], &spec.head.input).unwrap_err();
+        assert!(err.to_string().contains("re-export"), "{err}");
+    }
+}
