@@ -5,7 +5,7 @@
 //! 3x3 weight columns into the neighbouring pixels: ~3.6 M adds, and no float copy of the input.
 
 use super::plane::Plane;
-use super::simd::Isa;
+use super::simd::{Isa, Portable, Simd};
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use ndarray::ArrayView3;
@@ -102,7 +102,7 @@ impl Stem {
             Isa::Avx512 => self.band_avx512(cells, dims, x0, x1, geometry, shared),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => self.band_avx2(cells, dims, x0, x1, geometry, shared),
-            _ => self.band_body(cells, dims, x0, x1, geometry, shared),
+            _ => self.band_body::<Portable>(cells, dims, x0, x1, geometry, shared),
         }
     }
 
@@ -118,7 +118,7 @@ impl Stem {
         geometry: (usize, usize),
         shared: Shared,
     ) {
-        self.band_body(cells, dims, x0, x1, geometry, shared)
+        self.band_body::<super::simd::Avx512>(cells, dims, x0, x1, geometry, shared)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -133,14 +133,13 @@ impl Stem {
         geometry: (usize, usize),
         shared: Shared,
     ) {
-        self.band_body(cells, dims, x0, x1, geometry, shared)
+        self.band_body::<super::simd::Avx2>(cells, dims, x0, x1, geometry, shared)
     }
 
-    /// Plain loops over channels, vectorised by the compiler for the ISA of the caller it is inlined
-    /// into.
+    /// One band, with per-pixel channel vectors of `S` (scalar when `C` is not a multiple of its lanes).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn band_body(
+    unsafe fn band_body<S: Simd>(
         &self,
         cells: &[u8],
         [nx, ny, nz]: [usize; 3],
@@ -186,7 +185,7 @@ impl Stem {
                 }
             }
             for (p, &m) in row(x).chunks_exact_mut(c).zip(n.iter()) {
-                p.copy_from_slice(if m != 0 { &self.bias } else { &constant });
+                copy::<S>(p, if m != 0 { &self.bias } else { &constant });
             }
         }
         for x in lo..hi {
@@ -208,10 +207,7 @@ impl Stem {
                                 continue;
                             };
                             let w = &self.packed[(z * 9 + kx * 3 + ky) * c..][..c];
-                            let dst = &mut dst_row[oy * c..][..c];
-                            for (d, &wv) in dst.iter_mut().zip(w) {
-                                *d += wv;
-                            }
+                            add::<S>(&mut dst_row[oy * c..][..c], w);
                         }
                     }
                 }
@@ -220,10 +216,7 @@ impl Stem {
         for x in x0..x1 {
             for (p, &m) in row(x).chunks_exact_mut(c).zip(&near[(x - x0) * ny..][..ny]) {
                 if m != 0 {
-                    for v in p {
-                        // Not f32::max: its NaN handling costs a compare and blend per lane.
-                        *v = if *v > 0.0 { *v } else { 0.0 };
-                    }
+                    relu::<S>(p);
                 }
             }
         }
@@ -232,6 +225,38 @@ impl Stem {
     /// The stem's output where no voxel is within reach: `relu(bias)`.
     pub fn constant(&self) -> Vec<f32> {
         self.bias.iter().map(|b| b.max(0.0)).collect()
+    }
+}
+
+#[inline(always)]
+unsafe fn copy<S: Simd>(dst: &mut [f32], src: &[f32]) {
+    if dst.len() % S::LANES != 0 {
+        return dst.copy_from_slice(src);
+    }
+    for k in (0..dst.len()).step_by(S::LANES) {
+        S::store(dst.as_mut_ptr().add(k), S::load(src.as_ptr().add(k)));
+    }
+}
+
+#[inline(always)]
+unsafe fn add<S: Simd>(dst: &mut [f32], src: &[f32]) {
+    if dst.len() % S::LANES != 0 {
+        return dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+    }
+    for k in (0..dst.len()).step_by(S::LANES) {
+        let p = dst.as_mut_ptr().add(k);
+        S::store(p, S::add(S::load(p), S::load(src.as_ptr().add(k))));
+    }
+}
+
+#[inline(always)]
+unsafe fn relu<S: Simd>(v: &mut [f32]) {
+    if v.len() % S::LANES != 0 {
+        return v.iter_mut().for_each(|x| *x = x.max(0.0));
+    }
+    for k in (0..v.len()).step_by(S::LANES) {
+        let p = v.as_mut_ptr().add(k);
+        S::store(p, S::relu(S::load(p)));
     }
 }
 
