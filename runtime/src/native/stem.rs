@@ -230,7 +230,7 @@ impl Stem {
 
 #[inline(always)]
 unsafe fn copy<S: Simd>(dst: &mut [f32], src: &[f32]) {
-    if dst.len() % S::LANES != 0 {
+    if !dst.len().is_multiple_of(S::LANES) {
         return dst.copy_from_slice(src);
     }
     for k in (0..dst.len()).step_by(S::LANES) {
@@ -240,7 +240,7 @@ unsafe fn copy<S: Simd>(dst: &mut [f32], src: &[f32]) {
 
 #[inline(always)]
 unsafe fn add<S: Simd>(dst: &mut [f32], src: &[f32]) {
-    if dst.len() % S::LANES != 0 {
+    if !dst.len().is_multiple_of(S::LANES) {
         return dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
     }
     for k in (0..dst.len()).step_by(S::LANES) {
@@ -251,7 +251,7 @@ unsafe fn add<S: Simd>(dst: &mut [f32], src: &[f32]) {
 
 #[inline(always)]
 unsafe fn relu<S: Simd>(v: &mut [f32]) {
-    if v.len() % S::LANES != 0 {
+    if !v.len().is_multiple_of(S::LANES) {
         return v.iter_mut().for_each(|x| *x = x.max(0.0));
     }
     for k in (0..v.len()).step_by(S::LANES) {
