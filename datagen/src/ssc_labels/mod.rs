@@ -183,6 +183,7 @@ pub struct FrameBuilder {
     target: Votes,
     /// Scratch for [`FrameBuilder::vote_keys`].
     keys: Vec<u64>,
+    vis: raycast::Visibility,
 }
 
 impl FrameBuilder {
@@ -197,6 +198,7 @@ impl FrameBuilder {
             input_rule,
             target: Votes::new(frame.dims.len()),
             keys: Vec::new(),
+            vis: raycast::Visibility::new(&frame),
         }
     }
 
@@ -252,7 +254,7 @@ impl FrameBuilder {
             .map(|w| pose::translation(&w.to_anchor))
             .collect();
         let t1 = Instant::now();
-        let masks = raycast::visibility(&self.frame, &occupied, &sensors);
+        let masks = self.vis.run(&occupied, &sensors);
         let stats = FrameStats {
             aggregate_s: (t1 - t0).as_secs_f64(),
             visibility_s: t1.elapsed().as_secs_f64(),

@@ -33,7 +33,7 @@ fn work_index(d: GridDims, i: usize, j: usize, k: usize) -> usize {
 }
 
 /// `[i, j, k]` of a working index (-1 and the axis length are the border).
-#[inline]
+#[cfg(test)]
 fn work_coords(d: GridDims, w: usize) -> [i32; 3] {
     // u32 division is the cheaper instruction; check_dims keeps indices below 2^31.
     let (w, wx, wz) = (w as u32, (d.x + 2) as u32, (d.z + 2) as u32);
@@ -130,22 +130,76 @@ fn for_each_voxel(d: GridDims, mut f: impl FnMut(usize, usize)) {
 /// `future` are the future sensor positions in the anchor frame, in time order. The anchor sensor is the
 /// origin.
 pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Masks {
-    let d = frame.dims;
-    let mut cells = vec![EXIT; work_len(d)];
-    for_each_voxel(d, |f, w| cells[w] = if occupied[f] != 0 { OCC } else { 0 });
-    for_each_voxel(d, |_, w| {
-        let [i, j, k] = work_coords(d, w);
-        for (a, c) in [i, j, k].into_iter().enumerate() {
-            if c == 0 {
-                cells[w] |= LOW[a];
+    Visibility::new(frame).run(occupied, future)
+}
+
+/// [`visibility`] with its working grids kept from frame to frame (a builder thread makes one): no
+/// page faults on fresh buffers, and the frame-independent bits (border, index-0 planes) are copied
+/// from a template instead of recomputed.
+pub struct Visibility {
+    frame: GridFrame,
+    /// EXIT on the border, LOW on index 0 of each axis.
+    template: Vec<u8>,
+    cells: Vec<u8>,
+    blocked: Vec<u64>,
+    tracer: Tracer,
+}
+
+impl Visibility {
+    pub fn new(frame: &GridFrame) -> Self {
+        let d = frame.dims;
+        let mut template = vec![EXIT; work_len(d)];
+        for i in 0..d.x {
+            for j in 0..d.y {
+                for k in 0..d.z {
+                    let low = [i, j, k]
+                        .into_iter()
+                        .zip(LOW)
+                        .filter(|&(c, _)| c == 0)
+                        .fold(0, |m, (_, bit)| m | bit);
+                    template[work_index(d, i, j, k)] = low;
+                }
             }
         }
-    });
-    let mut tracer = Tracer::new(frame);
+        Visibility {
+            frame: *frame,
+            cells: vec![0; template.len()],
+            template,
+            blocked: vec![0; d.x * d.y * d.z.div_ceil(64)],
+            tracer: Tracer::new(frame),
+        }
+    }
+
+    /// See [`visibility`].
+    pub fn run(&mut self, occupied: &[u8], future: &[[f32; 3]]) -> Masks {
+        let Visibility {
+            frame,
+            template,
+            cells,
+            blocked,
+            tracer,
+        } = self;
+        tracer.stats = TraceStats::default();
+        visibility_in(frame, template, cells, blocked, tracer, occupied, future)
+    }
+}
+
+fn visibility_in(
+    frame: &GridFrame,
+    template: &[u8],
+    cells: &mut [u8],
+    blocked: &mut [u64],
+    tracer: &mut Tracer,
+    occupied: &[u8],
+    future: &[[f32; 3]],
+) -> Masks {
+    let d = frame.dims;
+    cells.copy_from_slice(template);
+    for_each_voxel(d, |f, w| cells[w] |= if occupied[f] != 0 { OCC } else { 0 });
     let dz = d.x + 2;
 
     // Anchor pass: every visit re-reads the cache, so a duplicate visit sees later rewrites.
-    tracer.set_sensor(&mut cells, [0.0; 3]);
+    tracer.set_sensor(cells, [0.0; 3]);
     for_each_shell_column(d, |i, j| {
         let base = work_index(d, i, j, 0);
         for k in 0..d.z {
@@ -155,7 +209,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Ma
                 continue;
             }
             let state = if c & CACHE == UNSET {
-                tracer.trace(&mut cells, v, [i, j, k])
+                tracer.trace(cells, v, [i, j, k])
             } else {
                 c & CACHE
             };
@@ -167,7 +221,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Ma
             };
         }
     });
-    tracer.clear_sensor(&mut cells);
+    tracer.clear_sensor(cells);
     let mut occluded = vec![0u8; d.len()];
     for_each_voxel(d, |f, w| {
         occluded[f] = (cells[w] & (OCC | BLOCKED) != 0) as u8
@@ -177,7 +231,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Ma
     // the reference too (no trace, no cache seeding). They are kept as one bit per voxel, `words` u64
     // per column (column `i * y + j`, bit k), so a pass reads 8 bytes per column instead of a list.
     let words = d.z.div_ceil(64);
-    let mut blocked = vec![0u64; d.x * d.y * words];
+    blocked.fill(0);
     let mut left = 0usize;
     for i in 0..d.x {
         for j in 0..d.y {
@@ -197,7 +251,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Ma
         for c in cells.iter_mut() {
             *c &= !CACHE;
         }
-        tracer.set_sensor(&mut cells, s);
+        tracer.set_sensor(cells, s);
         for_each_shell_column(d, |i, j| {
             let col = (i * d.y + j) * words;
             let base = work_index(d, i, j, 0);
@@ -211,7 +265,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Ma
                     tracer.stats.visits += 1;
                     let c = cells[v];
                     let state = if c & CACHE == UNSET {
-                        tracer.trace(&mut cells, v, [i, j, k])
+                        tracer.trace(cells, v, [i, j, k])
                     } else {
                         c & CACHE
                     };
@@ -222,7 +276,7 @@ pub fn visibility(frame: &GridFrame, occupied: &[u8], future: &[[f32; 3]]) -> Ma
                 }
             }
         });
-        tracer.clear_sensor(&mut cells);
+        tracer.clear_sensor(cells);
     }
     let mut invalid = vec![0u8; d.len()];
     for (f, &bits) in blocked.iter().enumerate() {
