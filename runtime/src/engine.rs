@@ -105,7 +105,9 @@ pub enum Kernels {
     Native,
     /// [`Kernels::Native`] with the ORT trunk rewritten to int8 (QDQ, see [`crate::native::quantize`]),
     /// from the activation ranges the exporter measured (`trainer export --calibrate`). Faster on CPUs
-    /// with VNNI / AMX; the labels can differ from the float path's where two classes are close.
+    /// with VNNI / AMX; the labels can differ from the float path's where two classes are close. An
+    /// uncalibrated graph is an error; on CPUs without AVX2+FMA, ORT runs the float graph end to end as
+    /// for [`Kernels::Native`].
     NativeInt8,
     /// ONNX Runtime end to end, the graph as exported.
     Onnx,
