@@ -389,6 +389,7 @@ unsafe impl Sync for SendPtr {}
 
 #[cfg(test)]
 mod tests {
+    use super::super::reference::conv2d_relu;
     use super::super::stem::Stem;
     use super::*;
     use ndarray::Array3;
@@ -404,34 +405,6 @@ mod tests {
             weight: (0..shape.iter().product()).map(|_| rnd(seed)).collect(),
             bias: (0..shape[0]).map(|_| rnd(seed) * 0.3).collect(),
         }
-    }
-
-    /// Dense reference: zero-padded 3x3 convolution of a channel-major map, then ReLU.
-    fn dense(input: &[f32], w: &ConvWeights, [cin, nx, ny]: [usize; 3]) -> Vec<f32> {
-        let cout = w.shape[0];
-        let mut out = vec![0.0; cout * nx * ny];
-        for o in 0..cout {
-            for x in 0..nx {
-                for y in 0..ny {
-                    let mut s = w.bias[o] as f64;
-                    for i in 0..cin {
-                        for kx in 0..3 {
-                            for ky in 0..3 {
-                                let (ix, iy) =
-                                    (x as isize + kx as isize - 1, y as isize + ky as isize - 1);
-                                if ix < 0 || iy < 0 || ix >= nx as isize || iy >= ny as isize {
-                                    continue;
-                                }
-                                let v = input[(i * nx + ix as usize) * ny + iy as usize] as f64;
-                                s += v * w.weight[((o * cin + i) * 3 + kx) * 3 + ky] as f64;
-                            }
-                        }
-                    }
-                    out[(o * nx + x) * ny + y] = s.max(0.0) as f32;
-                }
-            }
-        }
-        out
     }
 
     fn isas() -> Vec<Isa> {
@@ -468,7 +441,7 @@ mod tests {
             stem.run(occ.view(), &mut plane, &mut occupied).unwrap();
             let mut stem_out = vec![0.0; c1 * nx * ny];
             plane.to_channel_major(&mut stem_out);
-            let want = dense(&stem_out, &conv_w, [c1, nx, ny]);
+            let want = conv2d_relu(&stem_out, &conv_w, [c1, nx, ny]);
             let (px, py) = (nx / 2, ny / 2);
             let want_pooled: Vec<f32> = (0..c1 * px * py)
                 .map(|k| {

@@ -319,6 +319,39 @@ impl NativePlan {
     }
 }
 
+/// Dense references the kernels' tests compare against.
+#[cfg(test)]
+pub(crate) mod reference {
+    use super::ConvWeights;
+
+    /// `relu(conv2d(input))`, 3x3, zero padding 1, on a channel-major `[cin][nx][ny]` map, in f64.
+    pub fn conv2d_relu(input: &[f32], w: &ConvWeights, [cin, nx, ny]: [usize; 3]) -> Vec<f32> {
+        let cout = w.shape[0];
+        let mut out = vec![0.0; cout * nx * ny];
+        for o in 0..cout {
+            for x in 0..nx {
+                for y in 0..ny {
+                    let mut s = w.bias[o] as f64;
+                    for i in 0..cin {
+                        for kx in 0..3 {
+                            for ky in 0..3 {
+                                let (ix, iy) = (x + kx, y + ky);
+                                if ix < 1 || iy < 1 || ix > nx || iy > ny {
+                                    continue;
+                                }
+                                let v = input[(i * nx + ix - 1) * ny + iy - 1] as f64;
+                                s += v * w.weight[((o * cin + i) * 3 + kx) * 3 + ky] as f64;
+                            }
+                        }
+                    }
+                    out[(o * nx + x) * ny + y] = s.max(0.0) as f32;
+                }
+            }
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -270,6 +270,7 @@ unsafe impl Send for Shared {}
 unsafe impl Sync for Shared {}
 #[cfg(test)]
 mod tests {
+    use super::super::reference::conv2d_relu;
     use super::*;
     use ndarray::Array3;
 
@@ -306,33 +307,13 @@ mod tests {
                     assert_eq!(occupied[x * ny + y], u8::from(any), "column ({x},{y})");
                 }
             }
-            for o in 0..c {
-                for x in 0..nx {
-                    for y in 0..ny {
-                        let mut s = w.bias[o];
-                        for z in 0..nz {
-                            for kx in 0..3 {
-                                for ky in 0..3 {
-                                    let (ix, iy) = (
-                                        x as isize + kx as isize - 1,
-                                        y as isize + ky as isize - 1,
-                                    );
-                                    if ix < 0 || iy < 0 || ix >= nx as isize || iy >= ny as isize {
-                                        continue;
-                                    }
-                                    let v = occ[[ix as usize, iy as usize, z]] as f32;
-                                    s += v * w.weight[((o * nz + z) * 3 + kx) * 3 + ky];
-                                }
-                            }
-                        }
-                        let got = out[(o * nx + x) * ny + y];
-                        assert!(
-                            (got - s.max(0.0)).abs() < 1e-5,
-                            "{isa:?} ({o},{x},{y}): {got} vs {}",
-                            s.max(0.0)
-                        );
-                    }
-                }
+            // The occupancy as a channel-major map, heights as channels.
+            let occ_cm: Vec<f32> = (0..nz * nx * ny)
+                .map(|k| occ[[k / ny % nx, k % ny, k / (nx * ny)]] as f32)
+                .collect();
+            let want = conv2d_relu(&occ_cm, &w, [nz, nx, ny]);
+            for (k, (g, e)) in out.iter().zip(&want).enumerate() {
+                assert!((g - e).abs() < 1e-5, "{isa:?} [{k}]: {g} vs {e}");
             }
             // The zero margin survives, so the next convolution reads zero padding.
             for x in 0..nx + 2 {
