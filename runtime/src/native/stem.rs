@@ -158,10 +158,11 @@ impl Stem {
         for x in lo..hi {
             for y in 0..ny {
                 let col = &cells[(x * ny + y) * nz..][..nz];
-                let words = col.chunks_exact(8);
-                let rest = words.remainder().iter().fold(0u8, |a, &v| a | v);
-                let any = words.fold(0u64, |a, w| a | u64::from_ne_bytes(w.try_into().unwrap()));
-                flags[(x - lo) * ny + y] = u8::from(any != 0 || rest != 0);
+                // Eight heights per test: `as_chunks` gives whole [u8; 8] words and the rest.
+                let (words, rest) = col.as_chunks::<8>();
+                let any = words.iter().fold(0u64, |a, w| a | u64::from_ne_bytes(*w))
+                    | rest.iter().fold(0u64, |a, &v| a | u64::from(v));
+                flags[(x - lo) * ny + y] = u8::from(any != 0);
             }
         }
         for x in x0..x1 {
