@@ -169,12 +169,7 @@ fn push_pair(
         format!("{output}.q"),
     );
     inits.push(tensor_f32(&s, &[], &[scale]));
-    inits.push(TensorProto {
-        name: z.clone(),
-        data_type: DataType::UINT8 as i32,
-        raw_data: vec![zp],
-        ..Default::default()
-    });
+    inits.push(raw_tensor(&z, &[], DataType::UINT8, vec![zp]));
     nodes.push(node("QuantizeLinear", &[input, &s, &z], &q, None));
     nodes.push(node("DequantizeLinear", &[&q, &s, &z], output, None));
 }
@@ -214,30 +209,14 @@ fn quantize_conv(
             *q = ((v / s).round().clamp(-127.0, 127.0) as i8) as u8;
         }
     }
-    let qw = format!("{w_name}.int8");
-    new_inits.push(TensorProto {
-        name: qw.clone(),
-        dims: dims.clone(),
-        data_type: DataType::INT8 as i32,
-        raw_data: wq,
-        ..Default::default()
-    });
-    new_inits.push(tensor_f32(&format!("{qw}.scale"), &[m as i64], &w_scale));
-    new_inits.push(TensorProto {
-        name: format!("{qw}.zp"),
-        dims: vec![m as i64],
-        data_type: DataType::INT8 as i32,
-        raw_data: vec![0; m],
-        ..Default::default()
-    });
-    let w_dq = format!("{w_name}.dq");
-    nodes.push(node(
-        "DequantizeLinear",
-        &[&qw, &format!("{qw}.scale"), &format!("{qw}.zp")],
-        &w_dq,
-        Some(0),
-    ));
-    conv.input[1] = w_dq;
+    conv.input[1] = dequantized_const(
+        nodes,
+        new_inits,
+        &format!("{w_name}.int8"),
+        (&dims, DataType::INT8, wq),
+        &w_scale,
+        vec![0; m],
+    );
 
     if let Some(b_name) = conv.input.get(2).cloned().filter(|b| !b.is_empty()) {
         let b = inits
@@ -255,32 +234,46 @@ fn quantize_conv(
             .zip(&b_scale)
             .flat_map(|(v, s)| ((v / s).round() as i32).to_le_bytes())
             .collect();
-        let qb = format!("{b_name}.int32");
-        new_inits.push(TensorProto {
-            name: qb.clone(),
-            dims: vec![m as i64],
-            data_type: DataType::INT32 as i32,
-            raw_data: bq,
-            ..Default::default()
-        });
-        new_inits.push(tensor_f32(&format!("{qb}.scale"), &[m as i64], &b_scale));
-        new_inits.push(TensorProto {
-            name: format!("{qb}.zp"),
-            dims: vec![m as i64],
-            data_type: DataType::INT32 as i32,
-            raw_data: vec![0; 4 * m],
-            ..Default::default()
-        });
-        let b_dq = format!("{b_name}.dq");
-        nodes.push(node(
-            "DequantizeLinear",
-            &[&qb, &format!("{qb}.scale"), &format!("{qb}.zp")],
-            &b_dq,
-            Some(0),
-        ));
-        conv.input[2] = b_dq;
+        conv.input[2] = dequantized_const(
+            nodes,
+            new_inits,
+            &format!("{b_name}.int32"),
+            (&[m as i64], DataType::INT32, bq),
+            &b_scale,
+            vec![0; 4 * m],
+        );
     }
     Ok(())
+}
+
+/// A quantized constant `name` (`dims`, element type, little-endian bytes) behind a per-axis-0
+/// DequantizeLinear with `scale` and zero points `zp` (bytes of the same type); returns the float name.
+fn dequantized_const(
+    nodes: &mut Vec<NodeProto>,
+    inits: &mut Vec<TensorProto>,
+    name: &str,
+    (dims, elem, raw): (&[i64], DataType, Vec<u8>),
+    scale: &[f32],
+    zp: Vec<u8>,
+) -> String {
+    let (s, z) = (format!("{name}.scale"), format!("{name}.zp"));
+    let channels = [scale.len() as i64];
+    inits.push(raw_tensor(name, dims, elem, raw));
+    inits.push(tensor_f32(&s, &channels, scale));
+    inits.push(raw_tensor(&z, &channels, elem, zp));
+    let out = format!("{name}.dq");
+    nodes.push(node("DequantizeLinear", &[name, &s, &z], &out, Some(0)));
+    out
+}
+
+fn raw_tensor(name: &str, dims: &[i64], elem: DataType, raw: Vec<u8>) -> TensorProto {
+    TensorProto {
+        name: name.into(),
+        dims: dims.to_vec(),
+        data_type: elem as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
 }
 
 fn floats(t: &TensorProto) -> Result<Vec<f32>> {
@@ -303,13 +296,12 @@ fn floats(t: &TensorProto) -> Result<Vec<f32>> {
 }
 
 fn tensor_f32(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
-    TensorProto {
-        name: name.into(),
-        dims: dims.to_vec(),
-        data_type: DataType::FLOAT as i32,
-        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        ..Default::default()
-    }
+    raw_tensor(
+        name,
+        dims,
+        DataType::FLOAT,
+        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    )
 }
 
 fn node(op: &str, inputs: &[&str], output: &str, axis: Option<i64>) -> NodeProto {
