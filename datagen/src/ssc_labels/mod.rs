@@ -277,6 +277,135 @@ impl FrameBuilder {
 /// inside, which is unpredictable. ~10^7 points per frame go through here.
 #[cfg(target_arch = "x86_64")]
 fn scan_keys(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys: &mut Vec<u64>) {
+    if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx2")
+    {
+        // SAFETY: the feature was detected at run time.
+        unsafe { scan_keys_avx512(f, m, xyz, labels, keys) }
+    } else {
+        scan_keys_sse(f, m, xyz, labels, keys)
+    }
+}
+
+/// Lane l of axis a reads element 3l + a of 16 interleaved points (48 floats in three registers): the
+/// first permute picks it from the first two registers (index below 32), the second from the third.
+#[cfg(target_arch = "x86_64")]
+fn deinterleave_indices(a: usize) -> ([i32; 16], [i32; 16]) {
+    let e = |l: usize| 3 * l + a;
+    (
+        std::array::from_fn(|l| if e(l) < 32 { e(l) as i32 } else { 0 }),
+        std::array::from_fn(|l| {
+            if e(l) < 32 {
+                l as i32
+            } else {
+                (e(l) - 16) as i32
+            }
+        }),
+    )
+}
+
+/// [`scan_keys`] sixteen points at a time: the same f32 operations per point (no FMA), with the kept
+/// keys compressed into place. The tail goes through the SSE form.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2")]
+fn scan_keys_avx512(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys: &mut Vec<u64>) {
+    use std::arch::x86_64::*;
+    const L: usize = 16;
+    keys.resize(xyz.len(), 0);
+    let (ny, nz) = (f.dims.y as i32, f.dims.z as i32);
+    let bulk = xyz.len() / L * L;
+    let mut perm = [[_mm512_setzero_si512(); 2]; 3];
+    for (a, p) in perm.iter_mut().enumerate() {
+        let (first, second) = deinterleave_indices(a);
+        // SAFETY: unaligned loads of two local arrays of 16 i32.
+        unsafe {
+            p[0] = _mm512_loadu_si512(first.as_ptr().cast());
+            p[1] = _mm512_loadu_si512(second.as_ptr().cast());
+        }
+    }
+    let shift = [0.0, f.origin[1] - GRID_ORIGIN[1], 0.0];
+    let hi = [f.dims.x as f32, ny as f32, nz as f32];
+    let h = _mm512_set1_ps(VOXEL_SIZE);
+    let zero = _mm512_setzero_ps();
+    let mut kept = 0usize;
+    let flat = xyz.as_flattened();
+    for p0 in (0..bulk).step_by(L) {
+        // SAFETY: p0 + 16 <= xyz.len(), so the 48 floats and 16 labels read lie inside the slices, and
+        // `kept <= p0` keeps the compressed stores (at most 16 keys) inside `keys`.
+        unsafe {
+            let src = flat.as_ptr().add(3 * p0);
+            let r = [
+                _mm512_loadu_ps(src),
+                _mm512_loadu_ps(src.add(16)),
+                _mm512_loadu_ps(src.add(32)),
+            ];
+            let mut c = [zero; 3];
+            for a in 0..3 {
+                c[a] = _mm512_permutex2var_ps(
+                    _mm512_permutex2var_ps(r[0], perm[a][0], r[1]),
+                    perm[a][1],
+                    r[2],
+                );
+            }
+            let mut inside: __mmask16 = 0xFFFF;
+            let mut t = [_mm512_setzero_si512(); 3];
+            for a in 0..3 {
+                let q = _mm512_add_ps(
+                    _mm512_add_ps(
+                        _mm512_add_ps(
+                            _mm512_mul_ps(_mm512_set1_ps(m[a][0]), c[0]),
+                            _mm512_mul_ps(_mm512_set1_ps(m[a][1]), c[1]),
+                        ),
+                        _mm512_mul_ps(_mm512_set1_ps(m[a][2]), c[2]),
+                    ),
+                    _mm512_set1_ps(m[a][3]),
+                );
+                let ta = _mm512_div_ps(
+                    _mm512_sub_ps(
+                        _mm512_sub_ps(q, _mm512_set1_ps(shift[a])),
+                        _mm512_set1_ps(GRID_ORIGIN[a]),
+                    ),
+                    h,
+                );
+                inside &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(ta, zero)
+                    & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(ta, _mm512_set1_ps(hi[a]));
+                t[a] = _mm512_cvttps_epi32(ta);
+            }
+            // Exact for kept points (every index in range); the others are dropped by the compress.
+            let v = _mm512_add_epi32(
+                _mm512_mullo_epi32(
+                    _mm512_add_epi32(_mm512_mullo_epi32(t[0], _mm512_set1_epi32(ny)), t[1]),
+                    _mm512_set1_epi32(nz),
+                ),
+                t[2],
+            );
+            let lab = _mm256_loadu_si256(labels.as_ptr().add(p0).cast());
+            let lo_key = _mm512_or_si512(
+                _mm512_slli_epi64::<16>(_mm512_cvtepu32_epi64(_mm512_castsi512_si256(v))),
+                _mm512_cvtepu16_epi64(_mm256_castsi256_si128(lab)),
+            );
+            let hi_key = _mm512_or_si512(
+                _mm512_slli_epi64::<16>(_mm512_cvtepu32_epi64(_mm512_extracti64x4_epi64::<1>(v))),
+                _mm512_cvtepu16_epi64(_mm256_extracti128_si256::<1>(lab)),
+            );
+            let out = keys.as_mut_ptr().add(kept);
+            let lo_mask = inside as __mmask8;
+            _mm512_mask_compressstoreu_epi64(out.cast(), lo_mask, lo_key);
+            _mm512_mask_compressstoreu_epi64(
+                out.add(lo_mask.count_ones() as usize).cast(),
+                (inside >> 8) as __mmask8,
+                hi_key,
+            );
+            kept += inside.count_ones() as usize;
+        }
+    }
+    let mut tail = Vec::new();
+    scan_keys_sse(f, m, &xyz[bulk..], &labels[bulk..], &mut tail);
+    keys.truncate(kept);
+    keys.extend_from_slice(&tail);
+}
+
+#[cfg(target_arch = "x86_64")]
+fn scan_keys_sse(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys: &mut Vec<u64>) {
     use std::arch::x86_64::*;
     keys.resize(xyz.len(), 0);
     let (ny, nz) = (f.dims.y, f.dims.z);
@@ -677,10 +806,11 @@ mod tests {
         }
     }
 
-    /// The SSE vote keys equal the portable ones (apply then the branch-free lookup) for a rotated,
-    /// shifted scan, on the official grid and on a smaller, off-centre one.
+    /// Every vote-key path (AVX-512, SSE, portable) gives the same keys for a rotated, shifted scan, on
+    /// the official grid and on a smaller, off-centre one; the point count leaves an AVX-512 tail, and a
+    /// few points are NaN, infinite or on the grid's faces.
     #[test]
-    fn sse_scan_keys_match_portable() {
+    fn scan_keys_paths_agree() {
         let mut x = 11u64;
         let mut rnd = || {
             x = x
@@ -695,17 +825,49 @@ mod tests {
             [-0.01, 0.02, 1.0, 0.05],
             [0.0, 0.0, 0.0, 1.0],
         ];
-        let xyz: Vec<[f32; 3]> = (0..20_000)
+        let mut xyz: Vec<[f32; 3]> = (0..20_003)
             .map(|_| [rnd() * 80.0 - 20.0, rnd() * 80.0 - 40.0, rnd() * 8.0 - 3.0])
             .collect();
+        for (n, q) in [
+            [f32::NAN, 1.0, 0.0],
+            [f32::INFINITY, 0.0, 0.0],
+            [1.0, f32::NEG_INFINITY, 0.0],
+            [-3.7, 1.3, -2.05],
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            xyz[n * 37] = q;
+        }
         let labels: Vec<u16> = (0..xyz.len()).map(|n| (n * 7 % 300) as u16).collect();
         for dims in [GridDims::SEMANTIC_KITTI, GridDims::new(64, 64, 16)] {
             let f = GridFrame::for_dims(dims);
-            let (mut a, mut b) = (Vec::new(), Vec::new());
+            let mut portable = Vec::new();
+            scan_keys_portable(&f, &m, &xyz, &labels, &mut portable);
+            assert!(
+                portable.len() > 100 && portable.len() < xyz.len(),
+                "{dims}: {}",
+                portable.len()
+            );
+            let mut a = Vec::new();
             scan_keys(&f, &m, &xyz, &labels, &mut a);
-            scan_keys_portable(&f, &m, &xyz, &labels, &mut b);
-            assert_eq!(a, b, "{dims}");
-            assert!(a.len() > 100 && a.len() < xyz.len(), "{dims}: {}", a.len());
+            assert_eq!(a, portable, "dispatched, {dims}");
+            #[cfg(target_arch = "x86_64")]
+            {
+                scan_keys_sse(&f, &m, &xyz, &labels, &mut a);
+                assert_eq!(a, portable, "sse, {dims}");
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx2")
+                {
+                    // Reusing a longer buffer must not leave stale keys.
+                    a.resize(xyz.len() + 5, 7);
+                    // SAFETY: the features were detected above.
+                    unsafe { scan_keys_avx512(&f, &m, &xyz, &labels, &mut a) };
+                    assert_eq!(a, portable, "avx512, {dims}");
+                } else {
+                    eprintln!("no AVX-512 here: its vote-key path is not tested on this CPU");
+                }
+            }
         }
     }
 
