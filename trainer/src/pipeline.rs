@@ -32,7 +32,9 @@ pub struct PipelineArgs {
     /// LiDAR scans per simulated sequence (every 5th gets SSC labels, as in SemanticKITTI).
     #[arg(long, default_value_t = 100)]
     pub scans: usize,
-    #[arg(long, default_value_t = 5)]
+    /// Sized so the whole job takes about 30 minutes on 2 cores (~65 s per epoch of 60 crops plus a
+    /// 4-frame validation).
+    #[arg(long, default_value_t = 20)]
     pub epochs: usize,
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
