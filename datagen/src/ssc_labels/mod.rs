@@ -22,6 +22,7 @@ use lmsc_runtime::voxelize::{point_to_voxel, LabelVotes};
 use pose::M4;
 use sequence::{LabelledScan, Sequence};
 use serde::Serialize;
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -155,6 +156,7 @@ pub struct WindowScan<'a> {
 }
 
 /// The four grids of one frame, v1.1 layout, one value per voxel.
+#[derive(Default)]
 pub struct FrameVoxels {
     /// 0/1 input occupancy.
     pub input: Vec<u8>,
@@ -184,6 +186,10 @@ pub struct FrameBuilder {
     /// Scratch for [`FrameBuilder::vote_keys`].
     keys: Vec<u64>,
     vis: raycast::Visibility,
+    /// The target occupancy the visibility pass reads.
+    occupied: Vec<u8>,
+    /// The last frame built; its ~10 MB of grids are reused by the next one.
+    out: FrameVoxels,
 }
 
 impl FrameBuilder {
@@ -199,6 +205,8 @@ impl FrameBuilder {
             target: Votes::new(frame.dims.len()),
             keys: Vec::new(),
             vis: raycast::Visibility::new(&frame),
+            occupied: Vec::new(),
+            out: FrameVoxels::default(),
         }
     }
 
@@ -228,14 +236,16 @@ impl FrameBuilder {
 
     /// Builds one frame. `future` are the later scans of the window in time order; their sensor positions
     /// (the translations of `to_anchor`) are the extra view points of `.invalid`.
-    pub fn build(&mut self, anchor: &WindowScan, future: &[WindowScan]) -> FrameVoxels {
+    pub fn build(&mut self, anchor: &WindowScan, future: &[WindowScan]) -> &FrameVoxels {
         let t0 = Instant::now();
         let n = self.frame.dims.len();
         let mut votes = LabelVotes::with_capacity(anchor.scan.xyz.len());
         self.for_each_vote(anchor, |v, l| votes.push(v, l));
-        let mut input = vec![0u8; n];
+        let out = &mut self.out;
+        out.input.clear();
+        out.input.resize(n, 0);
         for v in votes.majority() {
-            input[v.voxel] = match self.input_rule {
+            out.input[v.voxel] = match self.input_rule {
                 InputRule::MajorityLabelled => (v.label != 0) as u8,
                 InputRule::AnyPoint => 1,
             };
@@ -246,28 +256,30 @@ impl FrameBuilder {
             self.vote_keys(w);
             target.push_keys(&self.keys);
         }
-        let labels = target.majority();
-        let occupied = target.occupied();
+        let out = &mut self.out;
+        target.majority_into(&mut out.labels);
+        target.occupied_into(&mut self.occupied);
         self.target = target;
         let sensors: Vec<[f32; 3]> = future
             .iter()
             .map(|w| pose::translation(&w.to_anchor))
             .collect();
         let t1 = Instant::now();
-        let masks = self.vis.run(&occupied, &sensors);
-        let stats = FrameStats {
+        let mut masks = raycast::Masks {
+            occluded: std::mem::take(&mut out.occluded),
+            invalid: std::mem::take(&mut out.invalid),
+            stats: Default::default(),
+        };
+        self.vis.run_into(&self.occupied, &sensors, &mut masks);
+        out.occluded = masks.occluded;
+        out.invalid = masks.invalid;
+        out.stats = FrameStats {
             aggregate_s: (t1 - t0).as_secs_f64(),
             visibility_s: t1.elapsed().as_secs_f64(),
             traces: masks.stats.traces,
             steps: masks.stats.steps,
         };
-        FrameVoxels {
-            input,
-            labels,
-            occluded: masks.occluded,
-            invalid: masks.invalid,
-            stats,
-        }
+        &self.out
     }
 }
 
@@ -480,13 +492,18 @@ pub fn write_frame(
     dims: GridDims,
     release: Release,
 ) -> Result<()> {
-    let shifted = |g: &[u8]| {
-        let mut g = g.to_vec();
-        release.from_v11(&mut g);
-        g
-    };
-    let mut labels = v.labels.clone();
-    release.from_v11(&mut labels);
+    // v1.1 files hold the grids as built; only v1.0 needs shifted copies.
+    fn in_release<T: Copy + Default>(g: &[T], release: Release) -> Cow<'_, [T]> {
+        if release == Release::V1_1 {
+            Cow::Borrowed(g)
+        } else {
+            let mut g = g.to_vec();
+            release.from_v11(&mut g);
+            Cow::Owned(g)
+        }
+    }
+    let shifted = |g| in_release(g, release);
+    let labels = in_release(&v.labels, release);
     write_packed(&dir.join(format!("{stem}.bin")), &shifted(&v.input), dims)?;
     write_labels_raw(&dir.join(format!("{stem}.label")), &labels, dims)?;
     write_packed(

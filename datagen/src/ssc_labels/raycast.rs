@@ -172,6 +172,17 @@ impl Visibility {
 
     /// See [`visibility`].
     pub fn run(&mut self, occupied: &[u8], future: &[[f32; 3]]) -> Masks {
+        let mut masks = Masks {
+            occluded: Vec::new(),
+            invalid: Vec::new(),
+            stats: TraceStats::default(),
+        };
+        self.run_into(occupied, future, &mut masks);
+        masks
+    }
+
+    /// [`Visibility::run`] into the buffers of `masks` (a frame's 4 MB of masks, reused).
+    pub fn run_into(&mut self, occupied: &[u8], future: &[[f32; 3]], masks: &mut Masks) {
         let Visibility {
             frame,
             template,
@@ -180,7 +191,9 @@ impl Visibility {
             tracer,
         } = self;
         tracer.stats = TraceStats::default();
-        visibility_in(frame, template, cells, blocked, tracer, occupied, future)
+        visibility_in(
+            frame, template, cells, blocked, tracer, occupied, future, masks,
+        )
     }
 }
 
@@ -192,7 +205,8 @@ fn visibility_in(
     tracer: &mut Tracer,
     occupied: &[u8],
     future: &[[f32; 3]],
-) -> Masks {
+    masks: &mut Masks,
+) {
     let d = frame.dims;
     cells.copy_from_slice(template);
     for_each_voxel(d, |f, w| cells[w] |= if occupied[f] != 0 { OCC } else { 0 });
@@ -222,7 +236,9 @@ fn visibility_in(
         }
     });
     tracer.clear_sensor(cells);
-    let mut occluded = vec![0u8; d.len()];
+    let occluded = &mut masks.occluded;
+    occluded.clear();
+    occluded.resize(d.len(), 0);
     for_each_voxel(d, |f, w| {
         occluded[f] = (cells[w] & (OCC | BLOCKED) != 0) as u8
     });
@@ -278,7 +294,9 @@ fn visibility_in(
         });
         tracer.clear_sensor(cells);
     }
-    let mut invalid = vec![0u8; d.len()];
+    let invalid = &mut masks.invalid;
+    invalid.clear();
+    invalid.resize(d.len(), 0);
     for (f, &bits) in blocked.iter().enumerate() {
         let (col, w) = (f / words, f % words);
         let mut todo = bits;
@@ -288,11 +306,7 @@ fn visibility_in(
             invalid[col * d.z + k] = 1;
         }
     }
-    Masks {
-        occluded,
-        invalid,
-        stats: tracer.stats,
-    }
+    masks.stats = tracer.stats;
 }
 
 /// Per-pass set-up of one axis at one index: what [`Tracer::trace`] needs from the start voxel's

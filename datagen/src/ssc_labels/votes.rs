@@ -85,19 +85,35 @@ impl Votes {
 
     /// 1 where the voxel holds at least one point of any label (what the visibility pass calls occupied).
     pub fn occupied(&mut self) -> Vec<u8> {
+        let mut out = Vec::new();
+        self.occupied_into(&mut out);
+        out
+    }
+
+    /// [`Votes::occupied`] into a reused buffer.
+    pub fn occupied_into(&mut self, out: &mut Vec<u8>) {
         self.flush();
-        self.first_n.iter().map(|&n| (n > 0) as u8).collect()
+        out.clear();
+        out.extend(self.first_n.iter().map(|&n| (n > 0) as u8));
     }
 
     /// The majority label of every voxel.
     pub fn majority(&mut self) -> Vec<u16> {
+        let mut out = Vec::new();
+        self.majority_into(&mut out);
+        out
+    }
+
+    /// [`Votes::majority`] into a reused buffer.
+    pub fn majority_into(&mut self, out: &mut Vec<u16>) {
         self.flush();
-        let mut out: Vec<u16> = self
-            .first
-            .iter()
-            .zip(&self.first_n)
-            .map(|(&l, &n)| if n > 0 { l } else { 0 })
-            .collect();
+        out.clear();
+        out.extend(
+            self.first
+                .iter()
+                .zip(&self.first_n)
+                .map(|(&l, &n)| if n > 0 { l } else { 0 }),
+        );
         self.extra.sort_unstable();
         let mut hist: Vec<(u16, u64)> = Vec::new();
         for group in self.extra.chunk_by(|a, b| a >> 16 == b >> 16) {
@@ -116,7 +132,6 @@ impl Votes {
             }
             out[voxel] = best.0;
         }
-        out
     }
 }
 
