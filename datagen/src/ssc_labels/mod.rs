@@ -752,13 +752,7 @@ fn run_frame(
         })
         .collect();
     let voxels = builder.build(&anchor, &future);
-    write_frame(
-        out_dir,
-        &format!("{a:06}"),
-        &voxels,
-        opts.grid,
-        opts.release,
-    )?;
+    write_frame(out_dir, &format!("{a:06}"), voxels, opts.grid, opts.release)?;
     Ok(Some(voxels.stats))
 }
 

@@ -183,30 +183,19 @@ impl Visibility {
 
     /// [`Visibility::run`] into the buffers of `masks` (a frame's 4 MB of masks, reused).
     pub fn run_into(&mut self, occupied: &[u8], future: &[[f32; 3]], masks: &mut Masks) {
-        let Visibility {
-            frame,
-            template,
-            cells,
-            blocked,
-            tracer,
-        } = self;
-        tracer.stats = TraceStats::default();
-        visibility_in(
-            frame, template, cells, blocked, tracer, occupied, future, masks,
-        )
+        self.tracer.stats = TraceStats::default();
+        visibility_in(self, occupied, future, masks)
     }
 }
 
-fn visibility_in(
-    frame: &GridFrame,
-    template: &[u8],
-    cells: &mut [u8],
-    blocked: &mut [u64],
-    tracer: &mut Tracer,
-    occupied: &[u8],
-    future: &[[f32; 3]],
-    masks: &mut Masks,
-) {
+fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], masks: &mut Masks) {
+    let Visibility {
+        frame,
+        template,
+        cells,
+        blocked,
+        tracer,
+    } = vis;
     let d = frame.dims;
     cells.copy_from_slice(template);
     for_each_voxel(d, |f, w| cells[w] |= if occupied[f] != 0 { OCC } else { 0 });
