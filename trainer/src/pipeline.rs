@@ -268,6 +268,12 @@ fn default_real() -> Option<PathBuf> {
     let shared = std::env::var_os("LMSC_SHARED")
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from("../shared"));
+    // `.cargo/config.toml` makes the variable absolute; shown (and written into the model card) relative
+    // to the project, as the docs name it.
+    let shared = std::env::current_dir()
+        .ok()
+        .and_then(|d| shared.strip_prefix(d).ok().map(PathBuf::from))
+        .unwrap_or(shared);
     let seq = shared.join("data/semantickitti-mini/sequences/00");
     seq.join("poses.txt").is_file().then_some(seq)
 }
