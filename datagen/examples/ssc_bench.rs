@@ -1,6 +1,9 @@
 //! Times the SSC label builder on a sequence: `cargo run --release -p lmsc-datagen --example ssc_bench --
 //! SEQ_DIR [THREADS] [MAX_FRAMES]`. Writes into a temporary directory, never into SEQ_DIR, or into
 //! `$SSC_BENCH_OUT` when set (to compare outputs across builder versions).
+//!
+//! Besides wall time it prints the process's CPU time: on a VM whose cores are shared (steal time), wall
+//! time per frame can be far above CPU time, and CPU time is the figure that compares builds.
 
 use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use std::path::PathBuf;
@@ -21,7 +24,9 @@ fn main() -> anyhow::Result<()> {
         max_frames,
         ..Default::default()
     };
+    let cpu0 = process_cpu_s();
     let s = build_sequence(&PathBuf::from(seq), &opts, true)?;
+    let cpu = process_cpu_s().zip(cpu0).map(|(b, a)| b - a);
     println!(
         "{} frames ({} skipped) of {} scans in {:.2} s on {} threads: {:.3} s per frame per thread, {:.2} frames/s",
         s.frames.len(),
@@ -41,5 +46,26 @@ fn main() -> anyhow::Result<()> {
         m.steps,
         m.visibility_s * 1e9 / m.steps.max(1) as f64
     );
+    if let Some(cpu) = cpu {
+        let n = s.frames.len().max(1) as f64;
+        println!(
+            "CPU {:.2} s ({:.3} s per frame): {:.2} frames/s on {} fully available cores",
+            cpu,
+            cpu / n,
+            n * s.threads as f64 / cpu,
+            s.threads
+        );
+    }
     Ok(())
+}
+
+/// User + system CPU time of this process (all threads) in seconds, from Linux's /proc/self/stat
+/// (fields 14 and 15, in USER_HZ = 100 ticks per second).
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name (field 2) may hold spaces; the fields after it start past its ')'.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }
