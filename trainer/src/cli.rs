@@ -109,7 +109,7 @@ pub struct TrainArgs {
     /// At most this many validation frames.
     #[arg(long)]
     pub max_val: Option<usize>,
-    /// libtorch intra-op threads.
+    /// libtorch intra-op threads (a --resume may change them; the other options stay the run's).
     #[arg(long)]
     pub threads: Option<usize>,
 }

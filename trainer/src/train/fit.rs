@@ -314,6 +314,18 @@ impl RunPaths {
 }
 
 /// Trains a fresh run in `opts.out`, or continues the run there when `resume` is set.
+/// The options a resumed run goes on with: the saved ones, except that the schedule may be extended
+/// and libtorch's thread count fit to the machine it resumes on.
+fn resumed_options(mut prev: TrainOptions, given: &TrainOptions) -> TrainOptions {
+    prev.epochs = given.epochs.max(prev.epochs);
+    if given.threads.is_some() {
+        prev.threads = given.threads;
+    }
+    prev.progress = given.progress;
+    prev.out = given.out.clone();
+    prev
+}
+
 pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     let paths = RunPaths::new(&opts.out);
     if resume {
@@ -323,13 +335,9 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
                 opts.out.display()
             )
         })?;
-        let mut prev: TrainOptions = serde_json::from_slice(&saved)
+        let prev: TrainOptions = serde_json::from_slice(&saved)
             .with_context(|| format!("parsing {}", paths.options.display()))?;
-        // The schedule may be extended on resume; everything else must stay as it was.
-        prev.epochs = opts.epochs.max(prev.epochs);
-        prev.progress = opts.progress;
-        prev.out = opts.out.clone();
-        opts = prev;
+        opts = resumed_options(prev, &opts);
     } else if paths.last.exists() {
         bail!(
             "{} already holds a run; pass --resume {0} to continue it or choose another --out",
@@ -525,4 +533,50 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
         "val_sequences": opts.val_sequences,
         "val": records.last().map(|r| &r.val),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A resume keeps the saved schedule and data but takes a longer schedule, a new thread count and
+    /// the progress setting from the command line; without `--threads` the saved count stays.
+    #[test]
+    fn resume_takes_epochs_and_threads_only() {
+        let saved = TrainOptions {
+            data: "data/a".into(),
+            out: "runs/a".into(),
+            epochs: 10,
+            batch: 4,
+            crop: Some(64),
+            lr: 1e-3,
+            lr_decay: 0.98,
+            seed: 0,
+            variant: Variant::Multiscale,
+            grid: GridDims::SEMANTIC_KITTI,
+            release: "v1.1".into(),
+            train_sequences: vec!["00".into()],
+            val_sequences: vec!["08".into()],
+            flips: true,
+            workers: 1,
+            max_train: None,
+            max_val: Some(6),
+            threads: Some(1),
+            device: "cpu".into(),
+            progress: false,
+        };
+        let mut given = saved.clone();
+        (given.data, given.batch, given.lr, given.crop) = (PathBuf::new(), 2, 0.5, None);
+        (given.epochs, given.threads, given.progress) = (40, Some(2), true);
+        let r = resumed_options(saved.clone(), &given);
+        assert_eq!((r.epochs, r.threads, r.progress), (40, Some(2), true));
+        assert_eq!(
+            (r.data, r.batch, r.lr, r.crop),
+            (saved.data.clone(), 4, 1e-3, Some(64))
+        );
+        given.threads = None;
+        given.epochs = 5;
+        let r = resumed_options(saved, &given);
+        assert_eq!((r.epochs, r.threads), (10, Some(1)));
+    }
 }
