@@ -777,16 +777,21 @@ mod tests {
         assert_eq!(full.sensor_voxel([0.0; 3]), [0, 128, 10]);
     }
 
-    /// The branch-free voxel lookup agrees with the checked one everywhere, grid edges included.
-    #[test]
-    fn unchecked_voxel_lookup_matches_voxel_of() {
-        let mut x = 5u64;
-        let mut rnd = || {
+    /// A seeded generator of floats in [0, 1) (an LCG's top 24 bits).
+    fn uniform(seed: u64) -> impl FnMut() -> f32 {
+        let mut x = seed;
+        move || {
             x = x
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             (x >> 40) as f32 / (1u64 << 24) as f32
-        };
+        }
+    }
+
+    /// The branch-free voxel lookup agrees with the checked one everywhere, grid edges included.
+    #[test]
+    fn unchecked_voxel_lookup_matches_voxel_of() {
+        let mut rnd = uniform(5);
         for dims in [GridDims::SEMANTIC_KITTI, GridDims::new(64, 64, 16)] {
             let f = GridFrame::for_dims(dims);
             let hi = [
@@ -822,13 +827,7 @@ mod tests {
     /// few points are NaN, infinite or on the grid's faces.
     #[test]
     fn scan_keys_paths_agree() {
-        let mut x = 11u64;
-        let mut rnd = || {
-            x = x
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (x >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rnd = uniform(11);
         let (c, s) = (0.8f32, 0.6f32);
         let m: M4 = [
             [c, -s, 0.01, 3.7],
