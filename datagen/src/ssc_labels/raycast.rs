@@ -3,13 +3,14 @@
 //! skip rule for voxels already seen, and the traversal quirks (low-side stop at index 0, sensor voxel by
 //! truncation, no `t <= 1` limit). Reproducing these is what makes the masks match the released files.
 //!
-//! Speed comes from a short inner loop, since a frame walks ~10^8 ray steps: all state lives in one byte
-//! per voxel (bit 7 = occupied, bit 6 = not yet observed, bits 0-1 = the per-pass ray cache, the rest
-//! marks where a walk stops), stored x-fastest then z then y with a one-voxel border. Every way a walk
-//! ends (an occupied voxel, leaving the grid, the low-side quirk, the sensor voxel) is a bit of the voxel
-//! it steps into, so one load and one test per step decide it. Occupied voxels are never traced: their trace returns
-//! themselves and touches nothing else, and they can be neither free-and-visible nor invalid, so skipping
-//! them leaves every other result unchanged.
+//! Speed comes from a short inner loop, since a frame walks ~10^8 ray steps. The grids are stored
+//! x-fastest then z then y with a one-voxel border: one byte of flags per voxel (bit 7 = occupied, bit 6 =
+//! not yet observed, the rest marks where a walk stops) and one byte of per-pass ray cache, apart so a
+//! walk's cache writes are plain stores. Every way a walk ends (an occupied voxel, leaving the grid, the
+//! low-side quirk, the sensor voxel) is a flag of the voxel it steps into, so one test per step decides
+//! it. Occupied voxels are never traced: their trace returns themselves and touches nothing else, and
+//! they can be neither free-and-visible nor invalid, so skipping them leaves every other result
+//! unchanged.
 
 use super::GridFrame;
 use lmsc_runtime::grid::GridDims;
@@ -20,7 +21,6 @@ const BLOCKED: u8 = 0x40;
 const EXIT: u8 = 0x20;
 /// Index 0 on x, y, z: a walk that steps in going down ends seen (the reference's low-side quirk).
 const LOW: [u8; 3] = [0x10, 0x08, 0x04];
-const CACHE: u8 = 0x03;
 const UNSET: u8 = 0;
 const SEEN: u8 = 1;
 const HIDDEN: u8 = 2;
@@ -140,9 +140,17 @@ pub struct Visibility {
     frame: GridFrame,
     /// EXIT on the border, LOW on index 0 of each axis.
     template: Vec<u8>,
-    cells: Vec<u8>,
+    grids: Grids,
     blocked: Vec<u64>,
     tracer: Tracer,
+}
+
+/// One frame's working grids, both in the working layout.
+struct Grids {
+    /// OCC, BLOCKED, EXIT and LOW flags.
+    cells: Vec<u8>,
+    /// The per-pass ray cache: UNSET, SEEN or HIDDEN.
+    cache: Vec<u8>,
 }
 
 impl Visibility {
@@ -161,9 +169,13 @@ impl Visibility {
                 }
             }
         }
+        let n = template.len();
         Visibility {
             frame: *frame,
-            cells: vec![0; template.len()],
+            grids: Grids {
+                cells: vec![0; n],
+                cache: vec![UNSET; n],
+            },
             template,
             blocked: vec![0; d.x * d.y * d.z.div_ceil(64)],
             tracer: Tracer::new(frame),
@@ -192,44 +204,45 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
     let Visibility {
         frame,
         template,
-        cells,
+        grids: g,
         blocked,
         tracer,
     } = vis;
     let d = frame.dims;
-    cells.copy_from_slice(template);
-    for_each_voxel(d, |f, w| cells[w] |= if occupied[f] != 0 { OCC } else { 0 });
+    g.cells.copy_from_slice(template);
+    for_each_voxel(d, |f, w| {
+        g.cells[w] |= if occupied[f] != 0 { OCC } else { 0 }
+    });
     let dz = d.x + 2;
 
     // Anchor pass: every visit re-reads the cache, so a duplicate visit sees later rewrites.
-    tracer.set_sensor(cells, [0.0; 3]);
+    g.cache.fill(UNSET);
+    tracer.set_sensor(g, [0.0; 3]);
     for_each_shell_column(d, |i, j| {
         let base = work_index(d, i, j, 0);
         for k in 0..d.z {
             let v = base + k * dz;
-            let c = cells[v];
-            if c & OCC != 0 {
+            if g.cells[v] & OCC != 0 {
                 continue;
             }
-            let state = if c & CACHE == UNSET {
-                tracer.trace(cells, v, [i, j, k])
-            } else {
-                c & CACHE
+            let state = match g.cache[v] {
+                UNSET => tracer.trace(g, v, [i, j, k]),
+                cached => cached,
             };
-            let c = cells[v];
-            cells[v] = if state == HIDDEN {
-                c | BLOCKED
+            let c = &mut g.cells[v];
+            *c = if state == HIDDEN {
+                *c | BLOCKED
             } else {
-                c & !BLOCKED
+                *c & !BLOCKED
             };
         }
     });
-    tracer.clear_sensor(cells);
+    tracer.clear_sensor(g);
     let occluded = &mut masks.occluded;
     occluded.clear();
     occluded.resize(d.len(), 0);
     for_each_voxel(d, |f, w| {
-        occluded[f] = (cells[w] & (OCC | BLOCKED) != 0) as u8
+        occluded[f] = (g.cells[w] & (OCC | BLOCKED) != 0) as u8
     });
 
     // Future passes only visit voxels still unobserved, in shell order; everything else is skipped by
@@ -241,7 +254,7 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
     for i in 0..d.x {
         for j in 0..d.y {
             for k in 0..d.z {
-                if cells[work_index(d, i, j, k)] & BLOCKED != 0 {
+                if g.cells[work_index(d, i, j, k)] & BLOCKED != 0 {
                     blocked[(i * d.y + j) * words + k / 64] |= 1 << (k % 64);
                     left += 1;
                 }
@@ -253,10 +266,8 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
             break;
         }
         tracer.stats.passes += 1;
-        for c in cells.iter_mut() {
-            *c &= !CACHE;
-        }
-        tracer.set_sensor(cells, s);
+        g.cache.fill(UNSET);
+        tracer.set_sensor(g, s);
         for_each_shell_column(d, |i, j| {
             let col = (i * d.y + j) * words;
             let base = work_index(d, i, j, 0);
@@ -268,11 +279,9 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
                     let k = w * 64 + b as usize;
                     let v = base + k * dz;
                     tracer.stats.visits += 1;
-                    let c = cells[v];
-                    let state = if c & CACHE == UNSET {
-                        tracer.trace(cells, v, [i, j, k])
-                    } else {
-                        c & CACHE
+                    let state = match g.cache[v] {
+                        UNSET => tracer.trace(g, v, [i, j, k]),
+                        cached => cached,
                     };
                     if state == SEEN {
                         *bits &= !(1 << b);
@@ -281,7 +290,7 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
                 }
             }
         });
-        tracer.clear_sensor(cells);
+        tracer.clear_sensor(g);
     }
     let invalid = &mut masks.invalid;
     invalid.clear();
@@ -309,7 +318,7 @@ struct AxisStart {
     stop: u8,
 }
 
-/// One DDA walker; holds the sensor-dependent set-up and a reusable path buffer.
+/// One DDA walker; holds the sensor-dependent set-up.
 struct Tracer {
     frame: GridFrame,
     n: [i32; 3],
@@ -318,8 +327,6 @@ struct Tracer {
     /// Working index of the sensor voxel while it carries EXIT; `None` when it lies outside the grid
     /// (then it is never reached).
     sensor_idx: Option<usize>,
-    /// Voxels of the current walk; a walk is monotone per axis, so it never exceeds x + y + z + 1.
-    path: Vec<u32>,
     /// Per axis, per index: the walk set-up toward the current sensor.
     starts: [Vec<AxisStart>; 3],
     stats: TraceStats,
@@ -333,7 +340,6 @@ impl Tracer {
             n: frame.n(),
             stride: [1, ((d.z + 2) * (d.x + 2)) as isize, (d.x + 2) as isize],
             sensor_idx: None,
-            path: vec![0; d.x + d.y + d.z + 4],
             starts: [
                 vec![AxisStart::default(); d.x],
                 vec![AxisStart::default(); d.y],
@@ -345,13 +351,13 @@ impl Tracer {
 
     /// Sets up a pass toward `s`: marks its sensor voxel (voxelizer.md §9.1: truncation) as a stop and
     /// fills the per-axis start table.
-    fn set_sensor(&mut self, cells: &mut [u8], s: [f32; 3]) {
-        self.clear_sensor(cells);
+    fn set_sensor(&mut self, g: &mut Grids, s: [f32; 3]) {
+        self.clear_sensor(g);
         let e = self.frame.sensor_voxel(s);
         let inside = (0..3).all(|a| e[a] >= 0 && e[a] < self.n[a]);
         if inside {
             let w = work_index(self.frame.dims, e[0] as usize, e[1] as usize, e[2] as usize);
-            cells[w] |= EXIT;
+            g.cells[w] |= EXIT;
             self.sensor_idx = Some(w);
         }
         let h = self.frame.voxel;
@@ -381,139 +387,101 @@ impl Tracer {
     }
 
     /// Removes the sensor mark of the last pass (real voxels never carry EXIT otherwise).
-    fn clear_sensor(&mut self, cells: &mut [u8]) {
+    fn clear_sensor(&mut self, g: &mut Grids) {
         if let Some(w) = self.sensor_idx.take() {
-            cells[w] &= !EXIT;
+            g.cells[w] &= !EXIT;
         }
     }
 
     /// Walks from the centre of free voxel `v` (working index; `p` its coordinates) toward the sensor
     /// and stores the outcome in the cache of every voxel walked (overwriting earlier entries, as the
     /// reference does). Returns SEEN or HIDDEN.
-    fn trace(&mut self, cells: &mut [u8], v: usize, p: [usize; 3]) -> u8 {
+    ///
+    /// The walk marks HIDDEN as it goes; the few walks that end seen walk again marking SEEN, which is
+    /// cheaper than recording every path.
+    fn trace(&mut self, g: &mut Grids, v: usize, p: [usize; 3]) -> u8 {
         let [sx, sy, sz] = [
             self.starts[0][p[0]],
             self.starts[1][p[1]],
             self.starts[2][p[2]],
         ];
-        let t_next = [sx.t_next, sy.t_next, sz.t_next];
-        let t_delta = [sx.t_delta, sy.t_delta, sz.t_delta];
-        let dstep = [sx.step, sy.step, sz.step];
         // What ends the walk besides an occupied voxel: the border and the sensor (EXIT), and index 0
         // of an axis walked downward from above it.
         let stop = EXIT | sx.stop | sy.stop | sz.stop;
+        let ray = Ray {
+            t_next: [sx.t_next, sy.t_next, sz.t_next],
+            t_delta: [sx.t_delta, sy.t_delta, sz.t_delta],
+            step: [sx.step, sy.step, sz.step],
+        };
         let mask = stop | OCC;
-        let (len, end) = walk(cells, &mut self.path, v, t_next, t_delta, dstep, mask);
-        // Leaving the grid or reaching the sensor voxel comes before that voxel's occupancy test.
-        let state = if end & stop != 0 { SEEN } else { HIDDEN };
+        let (len, end) = walk(&mut g.cache, &g.cells, v, &ray, mask, HIDDEN);
+        // Stepping into a stop voxel ends the walk seen; reaching the sensor voxel comes before that
+        // voxel's occupancy test.
+        let state = if g.cells[end] & stop != 0 {
+            SEEN
+        } else {
+            HIDDEN
+        };
         self.stats.traces += 1;
         self.stats.steps += len as u64;
         if state == SEEN {
-            for &u in &self.path[..len] {
-                let c = &mut cells[u as usize];
-                *c = (*c & !CACHE) | SEEN;
-            }
+            walk(&mut g.cache, &g.cells, v, &ray, mask, SEEN);
         }
         state
     }
 }
 
-/// The DDA loop of [`Tracer::trace`]: from free voxel `v`, marks every voxel it passes HIDDEN and
-/// records it in `path`, and stops on entering a voxel with a bit of `mask`. Returns the path length and
-/// that voxel's cell byte.
-///
-/// The next axis is the smallest tNext, ties to the higher axis (z, then y, then x). Positive floats and
-/// +inf order like their bit patterns as integers, so the pick is three integer compares on one SSE
-/// register: lane a wins when it is below its two rivals, or equal to a lower-axis one. The step is a
-/// table look-up on the winning lane, and the loser lanes add +0.0, which leaves them bit-identical.
-/// Nothing in the loop branches except the stop test, which is taken once per walk.
-#[cfg(target_arch = "x86_64")]
-#[inline]
-fn walk(
-    cells: &mut [u8],
-    path: &mut [u32],
-    v: usize,
+/// One walk's set-up.
+#[derive(Clone, Copy, Debug)]
+struct Ray {
     t_next: [f32; 3],
     t_delta: [f32; 3],
-    dstep: [isize; 3],
-    mask: u8,
-) -> (usize, u8) {
-    use std::arch::x86_64::*;
-    // SAFETY: SSE2 is part of the x86_64 baseline; no pointer is dereferenced by the intrinsics.
+    /// Working-layout index step per axis (signed).
+    step: [isize; 3],
+}
+
+/// The DDA loop of [`Tracer::trace`]: from free voxel `v`, sets the cache of every voxel it passes to
+/// `mark`, and stops on entering a voxel whose flags meet `mask`. Returns the number of voxels marked
+/// and the working index of the voxel it stopped at.
+///
+/// The next axis is the smallest tNext, ties to the higher axis (z, then y, then x). The pick is left to
+/// branches: predicted, they keep the compares off the loop-carried chain, which is then one float add
+/// per axis. On the AMD Zen 3 host this was measured on, a branch-free SSE pick (shuffles, integer
+/// compares, a blend) ran 9.5 cycles per step on its dependency chain alone and the whole pass ~17%
+/// slower than this loop, mispredicted minor-axis steps included.
+#[inline]
+fn walk(cache: &mut [u8], cells: &[u8], v: usize, ray: &Ray, mask: u8, mark: u8) -> (usize, usize) {
+    assert!(v < cache.len() && cache.len() == cells.len() && mask & EXIT != 0);
+    let [mut tx, mut ty, mut tz] = ray.t_next;
+    let [dx, dy, dz] = ray.t_delta;
+    let [sx, sy, sz] = ray.step;
+    let (marks, flags) = (cache.as_mut_ptr(), cells.as_ptr());
+    let mut len = 0usize;
+    let mut idx = v;
+    // SAFETY: every voxel read or written is `v` or reached from it by unit steps; the working grid's
+    // outer layer carries EXIT, which is in the mask, so a walk stops on entering it and never steps
+    // beyond it (checked in debug builds).
     unsafe {
-        let mut t = _mm_setr_ps(t_next[0], t_next[1], t_next[2], 0.0);
-        let d = _mm_setr_ps(t_delta[0], t_delta[1], t_delta[2], 0.0);
-        // "Equal counts as below" for y against x, and for z against x and y.
-        let tie_a = _mm_setr_epi32(0, 0, 1, 0);
-        let tie_b = _mm_setr_epi32(0, 1, 1, 0);
-        let steps: [isize; 8] = [0, dstep[0], dstep[1], 0, dstep[2], 0, 0, 0];
-        let mut len = 0usize;
-        let mut idx = v;
-        let mut c = cells[v];
         loop {
-            cells[idx] = (c & !CACHE) | HIDDEN;
-            path[len] = idx as u32;
+            *marks.add(idx) = mark;
             len += 1;
-            let ti = _mm_castps_si128(t);
-            // Lanes (y, z, x) and (z, x, y); lane 3 holds 0 and never wins.
-            let a = _mm_add_epi32(_mm_shuffle_epi32::<0b11_00_10_01>(ti), tie_a);
-            let b = _mm_add_epi32(_mm_shuffle_epi32::<0b11_01_00_10>(ti), tie_b);
-            let win = _mm_castsi128_ps(_mm_and_si128(
-                _mm_cmplt_epi32(ti, a),
-                _mm_cmplt_epi32(ti, b),
-            ));
-            t = _mm_add_ps(t, _mm_and_ps(win, d));
-            idx = idx.wrapping_add_signed(steps[(_mm_movemask_ps(win) & 7) as usize]);
-            c = cells[idx];
-            if c & mask != 0 {
-                return (len, c);
+            if tx < ty && tx < tz {
+                tx += dx;
+                idx = idx.wrapping_add_signed(sx);
+            } else if ty < tz {
+                ty += dy;
+                idx = idx.wrapping_add_signed(sy);
+            } else {
+                tz += dz;
+                idx = idx.wrapping_add_signed(sz);
+            }
+            debug_assert!(idx < cells.len());
+            if *flags.add(idx) & mask != 0 {
+                return (len, idx);
             }
         }
     }
 }
-
-/// Portable form of the SSE loop above, same contract and same voxel sequence.
-#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
-fn walk_portable(
-    cells: &mut [u8],
-    path: &mut [u32],
-    v: usize,
-    t_next: [f32; 3],
-    t_delta: [f32; 3],
-    dstep: [isize; 3],
-    mask: u8,
-) -> (usize, u8) {
-    let [mut tx, mut ty, mut tz] = t_next;
-    let [dx, dy, dz] = t_delta;
-    let mut len = 0usize;
-    let mut idx = v;
-    let mut c = cells[v];
-    loop {
-        cells[idx] = (c & !CACHE) | HIDDEN;
-        path[len] = idx as u32;
-        len += 1;
-        let a = if tx < ty && tx < tz {
-            0
-        } else if ty < tz {
-            1
-        } else {
-            2
-        };
-        match a {
-            0 => tx += dx,
-            1 => ty += dy,
-            _ => tz += dz,
-        }
-        idx = idx.wrapping_add_signed(dstep[a]);
-        c = cells[idx];
-        if c & mask != 0 {
-            return (len, c);
-        }
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-use walk_portable as walk;
 
 #[cfg(test)]
 mod tests {
@@ -679,13 +647,41 @@ mod tests {
         }
     }
 
-    /// The SSE walk and the portable one visit the same voxels and stop at the same cell, ties and
-    /// axis-parallel (+inf) rays included.
+    /// The plain DDA the unchecked loop must equal: coordinates per axis, the pick by index.
+    fn walk_plain(
+        cache: &mut [u8],
+        cells: &[u8],
+        v: usize,
+        ray: &Ray,
+        mask: u8,
+        mark: u8,
+    ) -> (usize, usize) {
+        let (mut t, mut idx, mut len) = (ray.t_next, v, 0);
+        loop {
+            cache[idx] = mark;
+            len += 1;
+            let a = if t[0] < t[1] && t[0] < t[2] {
+                0
+            } else if t[1] < t[2] {
+                1
+            } else {
+                2
+            };
+            t[a] += ray.t_delta[a];
+            idx = idx.checked_add_signed(ray.step[a]).unwrap();
+            if cells[idx] & mask != 0 {
+                return (len, idx);
+            }
+        }
+    }
+
+    /// The unchecked walk and the plain one mark the same voxels and stop at the same cell, ties and
+    /// axis-parallel (+inf) rays included; a second walk re-marks exactly the first one's voxels.
     #[test]
-    fn sse_walk_matches_portable_walk() {
+    fn walk_matches_plain_walk() {
         let dims = GridDims::new(20, 18, 12);
         let f = frame(dims);
-        let mut base = vec![EXIT; work_len(dims)];
+        let mut cells = vec![EXIT; work_len(dims)];
         let mut x = 7u64;
         let mut rnd = |m: u64| {
             x = x
@@ -693,7 +689,7 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             (x >> 33) % m
         };
-        for_each_voxel(dims, |_, w| base[w] = if rnd(100) < 4 { OCC } else { 0 });
+        for_each_voxel(dims, |_, w| cells[w] = if rnd(100) < 4 { OCC } else { 0 });
         let tracer = Tracer::new(&f);
         // Few distinct direction components, so equal tNext values are common.
         let comps = [0.0f32, 0.2, 0.4, 0.6, 1.0, 1.3];
@@ -705,31 +701,34 @@ mod tests {
                 rnd(dims.y as u64) as usize,
                 rnd(dims.z as u64) as usize,
             );
-            if base[v] & OCC != 0 {
+            if cells[v] & OCC != 0 {
                 continue;
             }
-            let mut t_next = [0f32; 3];
-            let mut t_delta = [0f32; 3];
-            let mut dstep = [0isize; 3];
+            let mut ray = Ray {
+                t_next: [0.0; 3],
+                t_delta: [0.0; 3],
+                step: [0; 3],
+            };
             for a in 0..3 {
                 let dir = comps[rnd(comps.len() as u64) as usize];
-                t_next[a] = 0.1 / dir;
-                t_delta[a] = 0.2 / dir;
-                dstep[a] = if rnd(2) == 0 {
+                ray.t_next[a] = 0.1 / dir;
+                ray.t_delta[a] = 0.2 / dir;
+                ray.step[a] = if rnd(2) == 0 {
                     tracer.stride[a]
                 } else {
                     -tracer.stride[a]
                 };
             }
-            let mut c1 = base.clone();
-            let mut c2 = base.clone();
-            let mut p1 = vec![0u32; tracer.path.len()];
-            let mut p2 = p1.clone();
-            let r1 = walk(&mut c1, &mut p1, v, t_next, t_delta, dstep, EXIT | OCC);
-            let r2 = walk_portable(&mut c2, &mut p2, v, t_next, t_delta, dstep, EXIT | OCC);
+            let mask = EXIT | OCC;
+            let mut c1 = vec![UNSET; cells.len()];
+            let mut c2 = c1.clone();
+            let r1 = walk(&mut c1, &cells, v, &ray, mask, HIDDEN);
+            let r2 = walk_plain(&mut c2, &cells, v, &ray, mask, HIDDEN);
             assert_eq!(r1, r2);
-            assert_eq!(p1[..r1.0], p2[..r2.0]);
             assert!(c1 == c2);
+            assert_eq!(walk(&mut c1, &cells, v, &ray, mask, SEEN), r1);
+            let marked = |c: &[u8], m: u8| c.iter().filter(|&&b| b == m).count();
+            assert_eq!((marked(&c1, SEEN), marked(&c1, HIDDEN)), (r1.0, 0));
             walks += 1;
         }
         assert!(walks > 3000);
