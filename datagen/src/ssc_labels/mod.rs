@@ -293,9 +293,149 @@ fn scan_keys(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys: &mut
     {
         // SAFETY: the feature was detected at run time.
         unsafe { scan_keys_avx512(f, m, xyz, labels, keys) }
+    } else if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the feature was detected at run time.
+        unsafe { scan_keys_avx2(f, m, xyz, labels, keys) }
     } else {
         scan_keys_sse(f, m, xyz, labels, keys)
     }
+}
+
+/// [`scan_keys`] eight points at a time, for CPUs with AVX2 but not AVX-512 (AMD Zen 2/3, older
+/// Intel): the same f32 operations per point (no FMA). Three loads hold eight interleaved points; each
+/// axis takes its lanes from all three with two blends and puts them in order with one permute. The
+/// kept keys are packed four at a time through a permute table. The tail goes through the SSE form.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn scan_keys_avx2(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys: &mut Vec<u64>) {
+    use std::arch::x86_64::*;
+    const L: usize = 8;
+    keys.resize(xyz.len(), 0);
+    let (ny, nz) = (f.dims.y as i32, f.dims.z as i32);
+    let bulk = xyz.len() / L * L;
+    // Element 3l + a of the 24 floats lies in register (3l + a) / 8, lane (3l + a) % 8; the lanes of
+    // one axis cover 0..8 once across the three registers, so two blends gather them and a permute
+    // orders them.
+    let order = |a: usize| -> [i32; 8] {
+        let mut idx = [0i32; 8];
+        for l in 0..L {
+            idx[l] = ((3 * l + a) % 8) as i32;
+        }
+        idx
+    };
+    let blend_from = |a: usize, reg: usize| -> [i32; 8] {
+        let mut sel = [0i32; 8];
+        for l in 0..L {
+            if (3 * l + a) / 8 == reg {
+                sel[(3 * l + a) % 8] = -1;
+            }
+        }
+        sel
+    };
+    // For every 4-bit keep mask, the 32-bit lanes that move the kept u64 keys to the front.
+    let mut pack = [[0i32; 8]; 16];
+    for (mask, p) in pack.iter_mut().enumerate() {
+        let kept: Vec<i32> = (0..4).filter(|b| mask >> b & 1 == 1).collect();
+        for (n, &b) in kept.iter().enumerate() {
+            (p[2 * n], p[2 * n + 1]) = (2 * b, 2 * b + 1);
+        }
+    }
+    let shift = [0.0, f.origin[1] - GRID_ORIGIN[1], 0.0];
+    let hi = [f.dims.x as f32, ny as f32, nz as f32];
+    let mut kept = 0usize;
+    let flat = xyz.as_flattened();
+    // SAFETY: the tables are local arrays of 8 i32. In the loop p0 + 8 <= xyz.len(), so the 24 floats
+    // and 8 labels read lie inside the slices, and `kept <= p0` keeps the two 4-key stores inside
+    // `keys` (the second starts at most 4 keys after `kept`).
+    unsafe {
+        let load = |t: &[i32; 8]| _mm256_loadu_si256(t.as_ptr().cast());
+        let orders = [load(&order(0)), load(&order(1)), load(&order(2))];
+        let sel = |a: usize| {
+            [
+                _mm256_castsi256_ps(load(&blend_from(a, 1))),
+                _mm256_castsi256_ps(load(&blend_from(a, 2))),
+            ]
+        };
+        let sels = [sel(0), sel(1), sel(2)];
+        let h = _mm256_set1_ps(VOXEL_SIZE);
+        let zero = _mm256_setzero_ps();
+        for p0 in (0..bulk).step_by(L) {
+            let src = flat.as_ptr().add(3 * p0);
+            let r = [
+                _mm256_loadu_ps(src),
+                _mm256_loadu_ps(src.add(8)),
+                _mm256_loadu_ps(src.add(16)),
+            ];
+            let c: [__m256; 3] = std::array::from_fn(|a| {
+                let mixed =
+                    _mm256_blendv_ps(_mm256_blendv_ps(r[0], r[1], sels[a][0]), r[2], sels[a][1]);
+                _mm256_permutevar8x32_ps(mixed, orders[a])
+            });
+            let mut inside = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+            let mut t = [_mm256_setzero_si256(); 3];
+            for a in 0..3 {
+                let q = _mm256_add_ps(
+                    _mm256_add_ps(
+                        _mm256_add_ps(
+                            _mm256_mul_ps(_mm256_set1_ps(m[a][0]), c[0]),
+                            _mm256_mul_ps(_mm256_set1_ps(m[a][1]), c[1]),
+                        ),
+                        _mm256_mul_ps(_mm256_set1_ps(m[a][2]), c[2]),
+                    ),
+                    _mm256_set1_ps(m[a][3]),
+                );
+                let ta = _mm256_div_ps(
+                    _mm256_sub_ps(
+                        _mm256_sub_ps(q, _mm256_set1_ps(shift[a])),
+                        _mm256_set1_ps(GRID_ORIGIN[a]),
+                    ),
+                    h,
+                );
+                inside = _mm256_and_ps(
+                    inside,
+                    _mm256_and_ps(
+                        _mm256_cmp_ps::<_CMP_GE_OQ>(ta, zero),
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(ta, _mm256_set1_ps(hi[a])),
+                    ),
+                );
+                t[a] = _mm256_cvttps_epi32(ta);
+            }
+            // Exact for kept points (every index in range); the others are packed away.
+            let v = _mm256_add_epi32(
+                _mm256_mullo_epi32(
+                    _mm256_add_epi32(_mm256_mullo_epi32(t[0], _mm256_set1_epi32(ny)), t[1]),
+                    _mm256_set1_epi32(nz),
+                ),
+                t[2],
+            );
+            let lab = _mm_loadu_si128(labels.as_ptr().add(p0).cast());
+            let key = |v: __m128i, lab: __m128i| {
+                _mm256_or_si256(
+                    _mm256_slli_epi64::<16>(_mm256_cvtepu32_epi64(v)),
+                    _mm256_cvtepu16_epi64(lab),
+                )
+            };
+            let lo_key = key(_mm256_castsi256_si128(v), lab);
+            let hi_key = key(_mm256_extracti128_si256::<1>(v), _mm_srli_si128::<8>(lab));
+            let bits = _mm256_movemask_ps(inside) as usize;
+            let (lo, hi) = (bits & 15, bits >> 4);
+            let out = keys.as_mut_ptr().add(kept);
+            _mm256_storeu_si256(
+                out.cast(),
+                _mm256_permutevar8x32_epi32(lo_key, load(&pack[lo])),
+            );
+            let out = out.add(lo.count_ones() as usize);
+            _mm256_storeu_si256(
+                out.cast(),
+                _mm256_permutevar8x32_epi32(hi_key, load(&pack[hi])),
+            );
+            kept += bits.count_ones() as usize;
+        }
+    }
+    let mut tail = Vec::new();
+    scan_keys_sse(f, m, &xyz[bulk..], &labels[bulk..], &mut tail);
+    keys.truncate(kept);
+    keys.extend_from_slice(&tail);
 }
 
 /// Lane l of axis a reads element 3l + a of 16 interleaved points (48 floats in three registers): the
@@ -822,7 +962,7 @@ mod tests {
         }
     }
 
-    /// Every vote-key path (AVX-512, SSE, portable) gives the same keys for a rotated, shifted scan, on
+    /// Every vote-key path (AVX-512, AVX2, SSE, portable) gives the same keys for a rotated, shifted scan, on
     /// the official grid and on a smaller, off-centre one; the point count leaves an AVX-512 tail, and a
     /// few points are NaN, infinite or on the grid's faces.
     #[test]
@@ -876,6 +1016,14 @@ mod tests {
                     assert_eq!(a, portable, "avx512, {dims}");
                 } else {
                     eprintln!("no AVX-512 here: its vote-key path is not tested on this CPU");
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    a.resize(xyz.len() + 3, 9);
+                    // SAFETY: the feature was detected above.
+                    unsafe { scan_keys_avx2(&f, &m, &xyz, &labels, &mut a) };
+                    assert_eq!(a, portable, "avx2, {dims}");
+                } else {
+                    eprintln!("no AVX2 here: its vote-key path is not tested on this CPU");
                 }
             }
         }
