@@ -316,13 +316,7 @@ fn scan_keys_avx2(f: &GridFrame, m: &M4, xyz: &[[f32; 3]], labels: &[u16], keys:
     // Element 3l + a of the 24 floats lies in register (3l + a) / 8, lane (3l + a) % 8; the lanes of
     // one axis cover 0..8 once across the three registers, so two blends gather them and a permute
     // orders them.
-    let order = |a: usize| -> [i32; 8] {
-        let mut idx = [0i32; 8];
-        for l in 0..L {
-            idx[l] = ((3 * l + a) % 8) as i32;
-        }
-        idx
-    };
+    let order = |a: usize| -> [i32; 8] { std::array::from_fn(|l| ((3 * l + a) % 8) as i32) };
     let blend_from = |a: usize, reg: usize| -> [i32; 8] {
         let mut sel = [0i32; 8];
         for l in 0..L {
