@@ -268,6 +268,9 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
         tracer.stats.passes += 1;
         g.cache.fill(UNSET);
         tracer.set_sensor(g, s);
+        // Counted here rather than in the tracer's stats, which `trace` may change, so the count
+        // stays in a register instead of a memory increment per visit.
+        let mut visits = 0u64;
         for_each_shell_column(d, |i, j| {
             let col = (i * d.y + j) * words;
             let base = work_index(d, i, j, 0);
@@ -278,7 +281,7 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
                     todo &= todo - 1;
                     let k = w * 64 + b as usize;
                     let v = base + k * dz;
-                    tracer.stats.visits += 1;
+                    visits += 1;
                     let state = match g.cache[v] {
                         UNSET => tracer.trace(g, v, [i, j, k]),
                         cached => cached,
@@ -290,6 +293,7 @@ fn visibility_in(vis: &mut Visibility, occupied: &[u8], future: &[[f32; 3]], mas
                 }
             }
         });
+        tracer.stats.visits += visits;
         tracer.clear_sensor(g);
     }
     let invalid = &mut masks.invalid;
