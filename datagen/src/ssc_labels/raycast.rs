@@ -333,6 +333,9 @@ struct Tracer {
     sensor_idx: Option<usize>,
     /// Per axis, per index: the walk set-up toward the current sensor.
     starts: [Vec<AxisStart>; 3],
+    /// The last trace's outcome: the next walk marks it as it goes, since neighbouring rays mostly
+    /// agree, and walks again only if it ends otherwise.
+    last: u8,
     stats: TraceStats,
 }
 
@@ -349,6 +352,7 @@ impl Tracer {
                 vec![AxisStart::default(); d.y],
                 vec![AxisStart::default(); d.z],
             ],
+            last: HIDDEN,
             stats: TraceStats::default(),
         }
     }
@@ -401,8 +405,8 @@ impl Tracer {
     /// and stores the outcome in the cache of every voxel walked (overwriting earlier entries, as the
     /// reference does). Returns SEEN or HIDDEN.
     ///
-    /// The walk marks HIDDEN as it goes; the few walks that end seen walk again marking SEEN, which is
-    /// cheaper than recording every path.
+    /// The walk marks the last trace's outcome as it goes and walks again to mark the other one when
+    /// it ends otherwise, which is cheaper than recording every path: ~3% of steps are walked twice.
     fn trace(&mut self, g: &mut Grids, v: usize, p: [usize; 3]) -> u8 {
         let [sx, sy, sz] = [
             self.starts[0][p[0]],
@@ -418,7 +422,7 @@ impl Tracer {
             step: [sx.step, sy.step, sz.step],
         };
         let mask = stop | OCC;
-        let (len, end) = walk(&mut g.cache, &g.cells, v, &ray, mask, HIDDEN);
+        let (len, end) = walk(&mut g.cache, &g.cells, v, &ray, mask, self.last);
         // Stepping into a stop voxel ends the walk seen; reaching the sensor voxel comes before that
         // voxel's occupancy test.
         let state = if g.cells[end] & stop != 0 {
@@ -428,8 +432,9 @@ impl Tracer {
         };
         self.stats.traces += 1;
         self.stats.steps += len as u64;
-        if state == SEEN {
-            walk(&mut g.cache, &g.cells, v, &ray, mask, SEEN);
+        if state != self.last {
+            walk(&mut g.cache, &g.cells, v, &ray, mask, state);
+            self.last = state;
         }
         state
     }
