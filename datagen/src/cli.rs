@@ -26,6 +26,10 @@ pub struct SscLabelsArgs {
     /// Later scans aggregated into each target.
     #[arg(long, default_value_t = 70)]
     pub future_scans: usize,
+    /// Earlier scans aggregated too (0 = SemanticKITTI's future-only window; more gives denser
+    /// training targets, and with --stride 1 every scan becomes a training frame).
+    #[arg(long, default_value_t = 0)]
+    pub past_scans: usize,
     /// Scans between labelled frames.
     #[arg(long, default_value_t = 5)]
     pub stride: usize,
@@ -43,6 +47,7 @@ pub fn run_ssc_labels(a: &SscLabelsArgs) -> Result<()> {
     let opts = SscOptions {
         grid: a.grid,
         future_scans: a.future_scans,
+        past_scans: a.past_scans,
         stride: a.stride,
         input_rule: if a.any_point {
             InputRule::AnyPoint

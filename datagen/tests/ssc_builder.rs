@@ -174,3 +174,45 @@ fn label_count_mismatch_names_the_file_and_writes_nothing() {
     assert!(e.contains("8 poses") && e.contains("7 scans"), "{e}");
     assert!(!seq.join("voxels").exists());
 }
+
+/// A post (pole, 80) 3 m ahead that only the first of three scans sees (it was removed, or the later
+/// scans lost it to occlusion): with `past_scans` the last frame's target holds it, without it does not.
+#[test]
+fn a_voxel_seen_only_in_a_past_scan_is_labelled() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = tmp.path().join("00");
+    wall_sequence(&seq, 3);
+    let post = [3.05f32, 3.05, 0.05];
+    let first = seq.join("velodyne/000000.bin");
+    let mut pts = lmsc_runtime::formats::velodyne::read_scan(&first).unwrap();
+    let mut labels = std::fs::read(seq.join("labels/000000.label")).unwrap();
+    for k in 0..5 {
+        pts.push([post[0], post[1], post[2] + 0.01 * k as f32, 0.3]);
+        labels.extend_from_slice(&80u32.to_le_bytes());
+    }
+    write_scan(&first, &pts).unwrap();
+    std::fs::write(seq.join("labels/000000.label"), labels).unwrap();
+    let v = DIMS.index(
+        (post[0] / 0.2) as usize,
+        ((post[1] + 6.4) / 0.2) as usize,
+        ((post[2] + 2.0) / 0.2) as usize,
+    );
+    let label_of = |past: usize, out: &str| {
+        let o = SscOptions {
+            stride: 1,
+            past_scans: past,
+            out_dir: Some(tmp.path().join(out)),
+            ..opts()
+        };
+        let s = build_sequence(&seq, &o, false).unwrap();
+        assert_eq!(s.frames, vec![0, 1, 2]);
+        let dir = tmp.path().join(out);
+        let l = |f: &str| read_labels_raw(&dir.join(format!("{f}.label")), DIMS).unwrap()[v];
+        let bin = read_packed(&dir.join("000002.bin"), DIMS).unwrap()[v];
+        (l("000000"), l("000002"), bin)
+    };
+    // Future only (SemanticKITTI): frame 0 sees its own post, frame 2 (anchor-only window) does not.
+    assert_eq!(label_of(0, "future"), (80, 0, 0));
+    // Past and future: frame 2 takes the post from scan 0; its input (scan 2 alone) stays empty there.
+    assert_eq!(label_of(2, "both"), (80, 80, 0));
+}

@@ -3,7 +3,8 @@
 //! `gen_data` did (spec: /work/shared/reference/voxelizer.md).
 //!
 //! Per anchor `a` (every `stride`-th scan): the input grid holds the anchor scan alone; the target grid
-//! holds the anchor plus the next `future_scans` scans, moved into the anchor's LiDAR frame; labels are the
+//! holds the anchor plus the next `future_scans` scans (and, off the reference, `past_scans` earlier ones),
+//! moved into the anchor's LiDAR frame; labels are the
 //! per-voxel majority of raw ids; `.occluded` / `.invalid` come from ray traversal on the target grid
 //! ([`raycast`]). Frames run in parallel (one per worker thread); within a frame the passes are
 //! sequential because each future pass depends on the previous ones.
@@ -117,6 +118,9 @@ pub struct SscOptions {
     pub grid: GridDims,
     /// Later scans aggregated into each target (`past scans` in the reference config).
     pub future_scans: usize,
+    /// Earlier scans aggregated too (0 = SemanticKITTI's future-only window). Denser targets for
+    /// training: with few scans per sequence, a frame near the end sees little of its scene otherwise.
+    pub past_scans: usize,
     /// Scans between anchor frames.
     pub stride: usize,
     pub input_rule: InputRule,
@@ -137,6 +141,7 @@ impl Default for SscOptions {
         SscOptions {
             grid: GridDims::SEMANTIC_KITTI,
             future_scans: 70,
+            past_scans: 0,
             stride: 5,
             input_rule: InputRule::MajorityLabelled,
             release: Release::V1_1,
@@ -667,6 +672,25 @@ pub fn future_window(
     }
 }
 
+/// Scan indices of a frame's window besides the anchor: the future ones in time order
+/// ([`future_window`], minus the degenerate anchor-only window when past scans exist), then up to
+/// `past_scans` earlier ones, nearest first. Each one's sensor position is a view point of `.invalid`.
+pub fn scan_window(
+    anchor: usize,
+    past_scans: usize,
+    future_scans: usize,
+    n_scans: usize,
+) -> Vec<usize> {
+    let past = (anchor.saturating_sub(past_scans)..anchor).rev();
+    let mut w: Vec<usize> = if anchor + 1 >= n_scans && past_scans > 0 && anchor > 0 {
+        Vec::new()
+    } else {
+        future_window(anchor, future_scans, n_scans).collect()
+    };
+    w.extend(past);
+    w
+}
+
 /// What a run produced.
 #[derive(Clone, Debug, Serialize)]
 pub struct Summary {
@@ -791,7 +815,8 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
                                 .copied()
                                 .unwrap_or(n)
                         });
-                        cache.evict_below(low);
+                        // Later anchors still read up to `past_scans` scans before themselves.
+                        cache.evict_below(low.saturating_sub(opts.past_scans));
                     }
                     match res {
                         Ok(written) => {
@@ -863,13 +888,14 @@ fn run_frame(
     opts: &SscOptions,
     out_dir: &Path,
 ) -> Result<Option<FrameStats>> {
-    let window = future_window(a, opts.future_scans, seq.len());
+    let window = scan_window(a, opts.past_scans, opts.future_scans, seq.len());
     let anchor_scan = cache.get(a)?;
-    let future_scans: Vec<(usize, Arc<LabelledScan>)> = window
+    let others: Vec<(usize, Arc<LabelledScan>)> = window
+        .into_iter()
         .map(|t| cache.get(t).map(|s| (t, s)))
         .collect::<Result<_>>()?;
-    // The reference's frame test: some labelled point in the future window (outliers count).
-    let labelled: usize = future_scans.iter().map(|(_, s)| s.n_labelled).sum();
+    // The reference's frame test: some labelled point in the (future) window (outliers count).
+    let labelled: usize = others.iter().map(|(_, s)| s.n_labelled).sum();
     if labelled == 0 {
         return Ok(None);
     }
@@ -878,7 +904,7 @@ fn run_frame(
         scan: &anchor_scan,
         to_anchor: pose::relative(&va_inv, &seq.poses[a]),
     };
-    let future: Vec<WindowScan> = future_scans
+    let future: Vec<WindowScan> = others
         .iter()
         .map(|(t, s)| WindowScan {
             scan: s,
@@ -1029,5 +1055,16 @@ mod tests {
         assert_eq!(future_window(5, 3, 100), 6..=8);
         // The last scan's window is the anchor itself.
         assert_eq!(future_window(9, 70, 10), 9..=9);
+    }
+
+    #[test]
+    fn past_and_future_window() {
+        assert_eq!(scan_window(0, 0, 70, 10), (1..=9).collect::<Vec<_>>());
+        assert_eq!(scan_window(4, 2, 3, 10), vec![5, 6, 7, 3, 2]);
+        assert_eq!(scan_window(1, 5, 1, 10), vec![2, 0]);
+        // The last scan: past scans replace the degenerate anchor-only window, unless there are none.
+        assert_eq!(scan_window(9, 3, 70, 10), vec![8, 7, 6]);
+        assert_eq!(scan_window(9, 0, 70, 10), vec![9]);
+        assert_eq!(scan_window(0, 3, 70, 1), vec![0]);
     }
 }
