@@ -1,6 +1,20 @@
 #!/usr/bin/env bash
 # The whole test suite from a fresh clone: set-up (reuses the cached venv), then every crate's tests.
+#
+# Tests on the real SemanticKITTI frames of ../shared form the shared-data group: they are
+# `#[ignore = "shared-data group: ..."]`, so a plain `cargo test` leaves them out, and this script runs
+# them (`-- --ignored`) when ../shared/data/semantickitti-mini is there, saying which way it went. In
+# that group a missing or wrong file fails; nothing is skipped silently.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
 cargo test --workspace --no-fail-fast "$@"
+
+shared="${LMSC_SHARED:-../shared}/data/semantickitti-mini"
+group=$(grep -rl 'shared-data group' --include='*.rs' datagen runtime trainer tests | sort | tr '\n' ' ')
+if [ -f "$shared/README.md" ]; then
+  echo "shared-data group: $shared is here; running the ignored tests of: $group"
+  cargo test --workspace --no-fail-fast "$@" -- --ignored
+else
+  echo "shared-data group: NOT RUN: $shared is absent (a clone without ../shared); it holds the tests of: $group"
+fi

@@ -1,5 +1,6 @@
 //! The label builder on real SemanticKITTI data (sequence 00, scans 0-9 of the shared fixture) against the
-//! official v1.0 voxel files.
+//! official v1.0 voxel files. Part of the shared-data group: ignored by a plain `cargo test`, run by
+//! `scripts/test.sh` (`-- --ignored`) when `../shared` is there, where a missing file fails.
 //!
 //! Only 10 scans exist here, so frame 0 aggregates 9 future scans (not 70) and frame 5 only 4: the input
 //! `.bin` depends on the anchor scan alone and must match; `.invalid` / `.occluded` are compared and
@@ -59,6 +60,7 @@ fn compare(ours: &[u8], official: &[u8]) -> Cmp {
 }
 
 #[test]
+#[ignore = "shared-data group: needs ../shared/data/semantickitti-mini (scripts/test.sh runs it when present)"]
 fn seq00_matches_official_files() {
     let src = shared().join("data/semantickitti-mini/sequences/00");
     assert!(
@@ -134,6 +136,7 @@ fn seq00_matches_official_files() {
 /// The shell pass on the anchor scan alone: ~477 voxels occluded here but not in the official file
 /// (voxelizer.md §12.6), where exact per-voxel tracing gives 1,832.
 #[test]
+#[ignore = "shared-data group: needs ../shared/data/semantickitti-mini (scripts/test.sh runs it when present)"]
 fn seq00_single_scan_shell_pass() {
     use lmsc_datagen::ssc_labels::sequence::LabelledScan;
     use lmsc_datagen::ssc_labels::{pose, FrameBuilder, InputRule, WindowScan};
