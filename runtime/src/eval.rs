@@ -4,7 +4,7 @@
 //! `.invalid_1_X` when present and pool the 1:1 truth otherwise.
 
 use crate::formats::voxel::{
-    read_labels_raw, read_labels_remapped, read_packed, scaled_name, Release,
+    read_labels_raw, read_labels_remapped, read_packed, scaled_name, Release, ReleaseSignature,
 };
 use crate::grid::{GridDims, Scale, IGNORE_LABEL};
 use crate::labels::remap_slice;
@@ -35,6 +35,8 @@ pub struct EvalResult {
     pub report: Report,
     pub confusion: Confusion,
     pub frames: usize,
+    /// E.g. that the ground truth looks like v1.0 files read as v1.1 ([`ReleaseSignature`]).
+    pub notice: Option<String>,
 }
 
 /// Accepts "8" or "08" and returns the folder name "08".
@@ -114,13 +116,19 @@ pub fn load_ground_truth(
     Ok((pooled, inv))
 }
 
-/// Path of a frame's prediction: `<stem>.label`, or at a lower scale `<stem>.label_1_X` when present.
+/// Path of a frame's prediction at `scale`: `<stem>.label` at 1:1; below it `<stem>_1_X.label`, the name
+/// `lmsc-runtime --scale` writes (so one directory can hold every scale), or else LMSCNet's
+/// `<stem>.label_1_X` when only that exists.
 pub fn prediction_path(pred_dir: &Path, stem: &str, scale: Scale) -> PathBuf {
-    let scaled = pred_dir.join(scaled_name(stem, "label", scale));
-    if scale != Scale::S1_1 && scaled.is_file() {
-        return scaled;
+    if scale == Scale::S1_1 {
+        return pred_dir.join(format!("{stem}.label"));
     }
-    pred_dir.join(format!("{stem}.label"))
+    let ours = pred_dir.join(format!("{stem}_{}.label", scale.name()));
+    let lmscnet = pred_dir.join(scaled_name(stem, "label", scale));
+    if !ours.is_file() && lmscnet.is_file() {
+        return lmscnet;
+    }
+    ours
 }
 
 /// Runs the evaluation over all frames of the chosen sequences.
@@ -131,6 +139,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
     }
     let mut conf = Confusion::new();
     let mut frames = 0;
+    let mut sig = ReleaseSignature::default();
     for seq in &opts.sequences {
         let seq = sequence_name(seq)?;
         let voxels_dir = opts.dataset.join("sequences").join(&seq).join("voxels");
@@ -150,12 +159,23 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
         for stem in &stems {
             let pred_path = prediction_path(&pred_dir, stem, opts.scale);
             if !pred_path.is_file() {
+                let also = if opts.scale == Scale::S1_1 {
+                    String::new()
+                } else {
+                    format!(
+                        " (nor {}); `lmsc-runtime --scale {}` writes these names",
+                        scaled_name(stem, "label", opts.scale),
+                        opts.scale.name()
+                    )
+                };
                 bail!(
-                    "missing prediction {} for ground truth {}; every frame needs one",
+                    "missing prediction {}{also} for ground truth {}; every frame needs one",
                     pred_path.display(),
                     voxels_dir.join(format!("{stem}.label")).display()
                 );
             }
+            let witness = ["bin", "invalid"].map(|e| voxels_dir.join(format!("{stem}.{e}")));
+            sig.observe_files(&witness, opts.dims);
             let (gt, invalid) =
                 load_ground_truth(&voxels_dir, stem, opts.scale, opts.release, opts.dims)
                     .with_context(|| format!("sequence {seq} frame {stem}"))?;
@@ -174,12 +194,37 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
         report: conf.report(),
         confusion: conf,
         frames,
+        notice: sig.notice(opts.release, "ground-truth frames"),
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn prediction_names_follow_what_the_run_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        assert_eq!(
+            prediction_path(d, "000005", Scale::S1_1),
+            d.join("000005.label")
+        );
+        assert_eq!(
+            prediction_path(d, "000005", Scale::S1_4),
+            d.join("000005_1_4.label")
+        );
+        std::fs::write(d.join("000005.label_1_4"), b"").unwrap();
+        assert_eq!(
+            prediction_path(d, "000005", Scale::S1_4),
+            d.join("000005.label_1_4")
+        );
+        std::fs::write(d.join("000005_1_4.label"), b"").unwrap();
+        assert_eq!(
+            prediction_path(d, "000005", Scale::S1_4),
+            d.join("000005_1_4.label")
+        );
+    }
 
     #[test]
     fn sequence_names() {

@@ -139,6 +139,8 @@ pub struct RunSummary {
     pub evaluated: usize,
     pub eval_missing: usize,
     pub report: Option<Report>,
+    /// Said once per run: e.g. that the inputs look like v1.0 files read as v1.1.
+    pub notice: Option<String>,
 }
 
 /// Nearest-rank percentile of durations, in milliseconds.
@@ -291,6 +293,7 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
     }
     bar.finish_and_clear();
     summary.wall = started.elapsed();
+    summary.notice = release_notice(&frames, ctx.info.grid, args.release);
     if let Some(c) = confusion {
         if summary.evaluated == 0 && summary.processed > 0 {
             bail!(
@@ -305,9 +308,28 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
     Ok(summary)
 }
 
+/// Checks up to 16 voxel inputs (with the `.invalid` beside each, in a SemanticKITTI tree) for the
+/// v1.0 signature.
+fn release_notice(frames: &[Frame], grid: GridDims, release: voxel::Release) -> Option<String> {
+    if release != voxel::Release::V1_1 {
+        return None;
+    }
+    let mut sig = voxel::ReleaseSignature::default();
+    let voxel_inputs = frames
+        .iter()
+        .filter(|f| matches!(f.kind, InputKind::Voxels | InputKind::Auto));
+    for f in voxel_inputs.take(16) {
+        sig.observe_files(&[f.input.clone(), f.input.with_extension("invalid")], grid);
+    }
+    sig.notice(release, "voxel inputs")
+}
+
 /// [`run`], then prints the summary; a run with failed frames (`--keep-going`) still ends in an error.
 pub fn run_command(args: &RunArgs) -> Result<()> {
     let summary = run(args)?;
+    if let Some(n) = &summary.notice {
+        eprintln!("{n}");
+    }
     println!("{summary}");
     ensure!(
         summary.failed == 0,

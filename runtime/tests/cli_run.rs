@@ -416,6 +416,96 @@ fn eval_scores_against_ground_truth_beside_the_inputs() {
     assert_clean_failure(&o, "no ground truth found");
 }
 
+/// `--scale S` writes `FRAME_1_X.label` beside the other scales' files; `eval --scale S` reads exactly those
+/// and scores them as the run's own `--eval` did, at every scale, from one directory holding all four.
+#[test]
+fn eval_reads_what_every_scale_writes_into_one_directory() {
+    let t = tempfile::tempdir().unwrap();
+    let files = dataset(&t.path().join("ds"));
+    for (k, f) in files.iter().enumerate() {
+        // Ground truth with two classes and some invalid voxels, so every scale has something to score.
+        let gt: Vec<u8> = (0..GRID_LEN)
+            .flat_map(|v| {
+                (if (v + k) % 7 == 0 {
+                    40u16
+                } else if v % 11 == 0 {
+                    50
+                } else {
+                    0
+                })
+                .to_le_bytes()
+            })
+            .collect();
+        fs::write(f.with_extension("label"), gt).unwrap();
+        let invalid: Vec<u8> = (0..GRID_LEN / 8)
+            .map(|b| if b % 5 == 0 { 0xF0 } else { 0 })
+            .collect();
+        fs::write(f.with_extension("invalid"), invalid).unwrap();
+    }
+    let out = t.path().join("all");
+    for scale in ["1_1", "1_2", "1_4", "1_8"] {
+        let o = lmsc(&[
+            "--models",
+            s(&contract()),
+            "--scale",
+            scale,
+            "--eval",
+            "--input",
+            s(&t.path().join("ds")),
+            "--output",
+            s(&out),
+        ]);
+        assert!(o.status.success(), "{scale}: {}", stderr(&o));
+        let in_run = stdout(&o);
+        let table = &in_run[in_run.find("---").unwrap()..];
+        let o = lmsc(&[
+            "eval",
+            "--dataset",
+            s(&t.path().join("ds")),
+            "--predictions",
+            s(&out),
+            "--sequences",
+            "00,01",
+            "--grid",
+            "16x16x8",
+            "--scale",
+            scale,
+        ]);
+        assert!(o.status.success(), "eval --scale {scale}: {}", stderr(&o));
+        assert!(
+            stdout(&o).contains(table.trim_end()),
+            "scale {scale}: run:\n{in_run}\neval:\n{}",
+            stdout(&o)
+        );
+    }
+    let pred = out.join("sequences/00/predictions");
+    for name in [
+        "000000.label",
+        "000000_1_2.label",
+        "000000_1_4.label",
+        "000000_1_8.label",
+    ] {
+        assert!(pred.join(name).is_file(), "missing {name}");
+    }
+    // A scale that was not written is one clear error naming both accepted file names.
+    fs::remove_file(pred.join("000000_1_4.label")).unwrap();
+    let o = lmsc(&[
+        "eval",
+        "--dataset",
+        s(&t.path().join("ds")),
+        "--predictions",
+        s(&out),
+        "--sequences",
+        "00",
+        "--grid",
+        "16x16x8",
+        "--scale",
+        "1_4",
+    ]);
+    assert_clean_failure(&o, "000000_1_4.label");
+    assert!(stderr(&o).contains("000000.label_1_4"), "{}", stderr(&o));
+}
+
 #[test]
 fn bad_inputs_fail_cleanly_without_partial_files() {
     let t = tempfile::tempdir().unwrap();

@@ -134,6 +134,9 @@ fn run_eval(a: &EvalArgs) -> Result<()> {
         dims: a.grid,
     };
     let result = evaluate(&opts)?;
+    if let Some(n) = &result.notice {
+        eprintln!("{n}");
+    }
     if a.json {
         println!("{}", serde_json::to_string(&result.report)?);
     } else {

@@ -10,7 +10,7 @@ use crate::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
 use anyhow::{bail, Result};
 use std::fmt;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 /// Byte `b` -> its 8 voxels as 0/1 bytes, in memory order (MSB first).
@@ -132,6 +132,56 @@ impl Release {
     }
 }
 
+/// Whether files read as v1.1 look like the old v1.0 release. Every v1.0 `.bin` and `.invalid` has an
+/// empty z-layer 0 (the one-voxel shift). A real v1.1 `.invalid` marks most of layer 0 (the unobserved
+/// space under the road) and a real v1.1 scan usually touches it, while a simulated scan on flat ground
+/// never does: so a frame counts as v1.0-like only when all of its files at hand have layer 0 empty.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReleaseSignature {
+    pub frames: usize,
+    /// Of those, frames whose grids have nothing in z-layer 0.
+    pub layer0_empty: usize,
+}
+
+fn layer0_empty(stored: &[u8], dims: GridDims) -> bool {
+    dims.z > 0 && stored.chunks_exact(dims.z).all(|col| col[0] == 0)
+}
+
+impl ReleaseSignature {
+    /// Counts one frame from its grids exactly as stored in their files (no release conversion).
+    pub fn observe(&mut self, stored: &[&[u8]], dims: GridDims) {
+        if stored.is_empty() {
+            return;
+        }
+        self.frames += 1;
+        self.layer0_empty += stored.iter().all(|g| layer0_empty(g, dims)) as usize;
+    }
+
+    /// [`Self::observe`] on the packed files of one frame (`.bin`, `.invalid`); files that are missing or
+    /// unreadable are left out (the caller's own read reports them).
+    pub fn observe_files(&mut self, paths: &[PathBuf], dims: GridDims) {
+        let grids: Vec<Vec<u8>> = paths
+            .iter()
+            .filter_map(|p| read_packed(p, dims).ok())
+            .collect();
+        let refs: Vec<&[u8]> = grids.iter().map(|g| g.as_slice()).collect();
+        self.observe(&refs, dims);
+    }
+
+    /// A notice when the files were read as v1.1 and every frame carries the v1.0 signature; `what`
+    /// names them ("voxel inputs", "ground-truth frames").
+    pub fn notice(&self, release: Release, what: &str) -> Option<String> {
+        (release == Release::V1_1 && self.frames > 0 && self.layer0_empty == self.frames).then(|| {
+            format!(
+                "notice: all {} {what} read have an empty z-layer 0, the signature of SemanticKITTI's \
+                 original v1.0 voxel files (one voxel too high). They were read as v1.1; if they come from \
+                 the release before August 2020, pass --release v1.0.",
+                self.frames
+            )
+        })
+    }
+}
+
 fn grid_desc(dims: GridDims) -> String {
     format!("a {dims} grid")
 }
@@ -227,6 +277,26 @@ pub fn scaled_name(stem: &str, ext: &str, scale: Scale) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn release_signature_needs_every_frame() {
+        let dims = GridDims::new(4, 4, 8);
+        let mut sig = ReleaseSignature::default();
+        let mut g = vec![0u8; dims.len()];
+        g[dims.index(1, 2, 3)] = 1;
+        sig.observe(&[&g, &g], dims);
+        assert!(sig.notice(Release::V1_1, "files").is_some());
+        assert_eq!(sig.notice(Release::V1_0, "files"), None);
+        // One file of a frame with something in layer 0 (a simulated .bin is empty there, its .invalid not).
+        let mut low = vec![0u8; dims.len()];
+        low[dims.index(0, 0, 0)] = 1;
+        let mut one = ReleaseSignature::default();
+        one.observe(&[&g, &low], dims);
+        assert_eq!(one.notice(Release::V1_1, "files"), None);
+        // One frame in many without the signature is enough to stay quiet.
+        sig.observe(&[&low], dims);
+        assert_eq!(sig.notice(Release::V1_1, "files"), None, "{sig:?}");
+    }
 
     #[test]
     fn pack_is_msb_first() {
