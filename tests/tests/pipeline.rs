@@ -1,5 +1,5 @@
 //! The default job end to end on a tiny grid: simulated data -> train -> export -> runtime prediction,
-//! then a rerun that reuses every completed stage.
+//! then a rerun that reuses every completed stage and installs the graphs.
 
 use lmsc_trainer::pipeline::{run_pipeline, PipelineArgs};
 
@@ -16,7 +16,22 @@ fn the_default_pipeline_runs_end_to_end_and_resumes() {
     a.epochs = 1;
     a.crop = 32;
     a.val_frames = 1;
+    // Without --install the graphs stay in the run directory and `models` is not touched.
     run_pipeline(&a).unwrap();
+    assert!(a.run.join("models/lmsc_1_1.onnx").is_file());
+    assert!(
+        !a.models.exists(),
+        "a run without --install wrote {}",
+        a.models.display()
+    );
+    a.install = true;
+    // Rerun: data and training are reused (the log keeps one epoch), export and prediction redone.
+    let log = std::fs::read_to_string(a.run.join("metrics.jsonl")).unwrap();
+    run_pipeline(&a).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(a.run.join("metrics.jsonl")).unwrap(),
+        log
+    );
     for f in [
         "lmsc_1_1.onnx",
         "lmsc_1_2.onnx",
@@ -35,11 +50,8 @@ fn the_default_pipeline_runs_end_to_end_and_resumes() {
     assert_eq!(manifest["checkpoint"], "checkpoint.safetensors");
     let card = std::fs::read_to_string(a.models.join("MODEL_CARD.md")).unwrap();
     assert!(card.contains("not trained on real SemanticKITTI"));
-    // Rerun: data and training are reused (the log keeps one epoch), export and prediction redone.
-    let log = std::fs::read_to_string(a.run.join("metrics.jsonl")).unwrap();
-    run_pipeline(&a).unwrap();
-    assert_eq!(
-        std::fs::read_to_string(a.run.join("metrics.jsonl")).unwrap(),
-        log
+    assert!(
+        card.contains("| all |"),
+        "the card has no stage times:\n{card}"
     );
 }

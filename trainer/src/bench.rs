@@ -123,14 +123,17 @@ pub fn bench_train(batch: usize, iters: usize, grid: GridDims) -> Result<TrainSt
         })
         .collect();
     let mut times = Vec::new();
-    for _ in 0..iters.max(1) {
+    // One untimed warm-up step (allocator, thread pool, Adam's first moments), as the PyTorch side does.
+    for k in 0..=iters.max(1) {
         let t = Instant::now();
         let outs = net.forward(&x, &scales, true)?;
         let (loss, _) = total_loss(&outs, &targets, &w)?;
         adam.zero_grad();
         loss.backward();
         adam.step();
-        times.push(t.elapsed().as_secs_f64());
+        if k > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
     }
     Ok(TrainStepTiming {
         batch,

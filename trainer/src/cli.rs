@@ -72,6 +72,12 @@ pub struct TrainArgs {
     /// Train on random x-y crops of this many voxels (multiple of 8); validation stays full size.
     #[arg(long)]
     pub crop: Option<usize>,
+    /// Random crops drawn per sample; the one with the most labelled voxels is kept (1 = plain random).
+    #[arg(long, default_value_t = 1)]
+    pub crop_candidates: usize,
+    /// Per-class loss weights: the reference's nearly flat ones, or ENet's from the training frames.
+    #[arg(long, value_enum, default_value_t = crate::train::loss::ClassWeighting::Reference)]
+    pub class_weights: crate::train::loss::ClassWeighting,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     #[arg(long, default_value_t = 0.98)]
@@ -112,6 +118,24 @@ pub struct TrainArgs {
     /// libtorch intra-op threads (a --resume may change them; the other options stay the run's).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Fine-tune: start from this checkpoint's weights (fresh optimizer) instead of a random init.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub init: Option<PathBuf>,
+    /// Validation dataset root, when it is not --data.
+    #[arg(long, value_name = "ROOT")]
+    pub val_data: Option<PathBuf>,
+    /// Each training frame of --data appears this many times per epoch (own crop and flip each time).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
+    /// A second training dataset mixed into every epoch (e.g. simulated frames beside real ones).
+    #[arg(long, value_name = "ROOT")]
+    pub mix_data: Option<PathBuf>,
+    /// Sequences of --mix-data.
+    #[arg(long, value_delimiter = ',', default_value = "00")]
+    pub mix_sequences: Vec<String>,
+    /// Frames of --mix-data per epoch (a new random subset each epoch).
+    #[arg(long, default_value_t = 40)]
+    pub mix_per_epoch: usize,
 }
 
 #[derive(Args, Debug)]

@@ -58,6 +58,8 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             epochs: a.epochs,
             batch: a.batch,
             crop: a.crop,
+            crop_candidates: a.crop_candidates,
+            class_weights: a.class_weights,
             lr: a.lr,
             lr_decay: a.lr_decay,
             seed: a.seed,
@@ -72,6 +74,14 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             max_val: a.max_val,
             threads: a.threads,
             device: a.device.clone(),
+            init: a.init.clone(),
+            val_data: a.val_data.clone(),
+            repeat: a.repeat,
+            mix: a.mix_data.clone().map(|data| fit::MixData {
+                data,
+                sequences: a.mix_sequences.clone(),
+                per_epoch: a.mix_per_epoch,
+            }),
             progress: true,
         },
         resume,
@@ -95,6 +105,9 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
     let (net, _meta) = checkpoint::load(&a.checkpoint, device)?;
     let ds = Dataset::open(&a.data, &a.sequences, net.config.grid, a.release.parse()?)?;
+    if let Some(n) = &ds.notice {
+        eprintln!("{n}");
+    }
     let r = fit::evaluate(&net, &ds, a.max_frames, 1, !a.json)?;
     if a.json {
         println!("{}", serde_json::to_string(&r.metrics())?);
@@ -139,7 +152,7 @@ pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
             .map(|m| format!("{m:.0} MiB"))
             .unwrap_or_else(|| "n/a".into());
         println!(
-            "training step, batch {b}, grid {}: median {:.2} s, peak RSS so far {rss}",
+            "training step, batch {b}, grid {}: median {:.3} s, peak RSS so far {rss}",
             a.grid, t.median_s
         );
     }

@@ -20,6 +20,8 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         epochs,
         batch: 2,
         crop: None,
+        crop_candidates: 1,
+        class_weights: Default::default(),
         lr: 5e-3,
         lr_decay: 0.98,
         seed: 0,
@@ -34,6 +36,10 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         max_val: None,
         threads: Some(2),
         device: "cpu".into(),
+        init: None,
+        val_data: None,
+        repeat: 1,
+        mix: None,
         progress: false,
     }
 }

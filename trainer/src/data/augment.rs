@@ -64,6 +64,18 @@ pub fn crop_grid<T: Copy>(
 
 /// A random x-y crop of `side` voxels: the offset is a multiple of 8 so the 1:8 labels crop exactly.
 pub fn random_crop(sample: &Sample, side: usize, rng: &mut impl Rng) -> Result<Sample> {
+    informed_crop(sample, side, 1, rng)
+}
+
+/// The crop with the most labelled (non-empty, valid) 1:1 voxels among `candidates` random ones. A real
+/// scan's labels crowd near the sensor and a random crop is often nearly all empty or invalid space, so
+/// choosing among a few gives each costly training step more to learn from; 1 is a plain random crop.
+pub fn informed_crop(
+    sample: &Sample,
+    side: usize,
+    candidates: usize,
+    rng: &mut impl Rng,
+) -> Result<Sample> {
     let d = sample.dims;
     ensure!(
         side % 8 == 0 && side > 0,
@@ -73,8 +85,32 @@ pub fn random_crop(sample: &Sample, side: usize, rng: &mut impl Rng) -> Result<S
         return Ok(sample.clone());
     }
     let (sx, sy) = (side.min(d.x), side.min(d.y));
-    let x0 = 8 * rng.random_range(0..=(d.x - sx) / 8);
-    let y0 = 8 * rng.random_range(0..=(d.y - sy) / 8);
+    let labelled = |x0: usize, y0: usize| {
+        let fine = &sample.labels[0];
+        (x0..x0 + sx)
+            .map(|x| {
+                let start = d.index(x, y0, 0);
+                fine[start..start + sy * d.z]
+                    .iter()
+                    .filter(|&&l| l != 0 && l != lmsc_runtime::grid::IGNORE_LABEL)
+                    .count()
+            })
+            .sum::<usize>()
+    };
+    let mut best = (0, 0, 0);
+    for k in 0..candidates.max(1) {
+        let x0 = 8 * rng.random_range(0..=(d.x - sx) / 8);
+        let y0 = 8 * rng.random_range(0..=(d.y - sy) / 8);
+        if candidates <= 1 {
+            best = (x0, y0, 0);
+            break;
+        }
+        let n = labelled(x0, y0);
+        if k == 0 || n > best.2 {
+            best = (x0, y0, n);
+        }
+    }
+    let (x0, y0, _) = best;
     let dims = GridDims::new(sx, sy, d.z);
     let occupancy = crop_grid(&sample.occupancy, d, x0, y0, sx, sy);
     let mut labels = Vec::new();
@@ -162,10 +198,57 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..5 {
             let c = random_crop(&s, 16, &mut rng).unwrap();
+            let b = informed_crop(&s, 16, 4, &mut rng).unwrap();
+            assert_aligned(&b);
             assert_eq!(c.dims, GridDims::new(16, 16, 8));
             assert_eq!(c.labels[3].len(), 2 * 2);
             assert_aligned(&c);
         }
         assert!(random_crop(&s, 12, &mut rng).is_err());
+        assert!(informed_crop(&s, 12, 4, &mut rng).is_err());
+    }
+
+    #[test]
+    fn informed_crops_find_the_labelled_corner() {
+        let d = GridDims::new(64, 64, 8);
+        let mut fine = vec![0u8; d.len()];
+        for x in 48..64 {
+            for y in 48..64 {
+                fine[d.index(x, y, 0)] = 3;
+            }
+        }
+        let mut labels = vec![fine.clone()];
+        for sc in &Scale::ALL[1..] {
+            labels.push(pool_labels(&fine, d, *sc).unwrap());
+        }
+        let s = Sample {
+            dims: d,
+            occupancy: vec![0; d.len()],
+            labels,
+        };
+        let hits = |c: &Sample| c.labels[0].iter().filter(|&&l| l == 3).count();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let (mut plain, mut informed) = (0, 0);
+        for _ in 0..20 {
+            plain += (hits(&random_crop(&s, 16, &mut rng).unwrap()) > 0) as usize;
+            let c = informed_crop(&s, 16, 64, &mut rng).unwrap();
+            assert_aligned_labels(&c);
+            informed += (hits(&c) > 0) as usize;
+        }
+        assert_eq!(
+            informed, 20,
+            "64 candidates always find the labelled corner"
+        );
+        assert!(
+            plain < 10,
+            "plain random crops found it {plain} times in 20"
+        );
+    }
+
+    /// Coarse labels are the pooled fine ones after the crop.
+    fn assert_aligned_labels(s: &Sample) {
+        for (i, sc) in Scale::ALL.iter().enumerate().skip(1) {
+            assert_eq!(s.labels[i], pool_labels(&s.labels[0], s.dims, *sc).unwrap());
+        }
     }
 }

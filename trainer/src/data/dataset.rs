@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::formats::voxel::{self, Release};
-use lmsc_runtime::grid::{GridDims, Scale, IGNORE_LABEL};
+use lmsc_runtime::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
 use lmsc_runtime::{labels, pooling};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -46,6 +46,10 @@ pub struct Dataset {
     pub dims: GridDims,
     pub release: Release,
     pub frames: Vec<Frame>,
+    /// Where frames of a mixed-in second dataset begin (training sets only).
+    pub mix_start: Option<usize>,
+    /// For the caller to print: e.g. that the files look like v1.0 ones read as v1.1.
+    pub notice: Option<String>,
 }
 
 /// Set once a cache write failed, so the warning is printed once per process.
@@ -118,11 +122,21 @@ impl Dataset {
                 seq_root.display()
             );
         }
+        // The release signature on the first frames of every sequence (`.bin` and `.invalid`).
+        let mut sig = voxel::ReleaseSignature::default();
+        for seq in sequences {
+            for f in frames.iter().filter(|f| &f.sequence == seq).take(4) {
+                sig.observe_files(&[f.path("bin"), f.path("invalid")], dims);
+            }
+        }
+        let notice = sig.notice(release, &format!("frames of {}", root.display()));
         Ok(Dataset {
             root: root.to_path_buf(),
             dims,
             release,
             frames,
+            mix_start: None,
+            notice,
         })
     }
 
@@ -132,6 +146,25 @@ impl Dataset {
 
     pub fn is_empty(&self) -> bool {
         self.frames.is_empty()
+    }
+
+    /// Voxel count per class (0..19) of the valid 1:1 voxels of `frames` (each counted once).
+    pub fn class_counts(&self, frames: &[Frame]) -> Result<[u64; NUM_CLASSES]> {
+        let mut counts = [0u64; NUM_CLASSES];
+        let mut seen = std::collections::HashSet::new();
+        for f in frames.iter().filter(|f| seen.insert(f.path("label"))) {
+            let mut raw = voxel::read_labels_raw(&f.path("label"), self.dims)?;
+            self.release.to_v11(&mut raw);
+            let mut invalid = voxel::read_packed(&f.path("invalid"), self.dims)?;
+            self.release.to_v11(&mut invalid);
+            for (&r, &i) in raw.iter().zip(&invalid) {
+                let c = labels::remap(r);
+                if i == 0 && (c as usize) < NUM_CLASSES {
+                    counts[c as usize] += 1;
+                }
+            }
+        }
+        Ok(counts)
     }
 
     /// Reads one frame. Coarse labels come from `.label_1_X` / `.invalid_1_X` when present; otherwise

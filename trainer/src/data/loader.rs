@@ -3,7 +3,7 @@
 //! Every sample's augmentation is seeded from (seed, epoch, position), so a run is repeatable no matter
 //! how the worker threads are scheduled.
 
-use super::augment::{flip_sample, random_crop, Flip};
+use super::augment::{flip_sample, informed_crop, Flip};
 use super::dataset::{Dataset, Sample};
 use anyhow::{Context, Result};
 use rand::seq::SliceRandom;
@@ -21,6 +21,8 @@ pub struct LoaderOptions {
     pub flips: bool,
     /// Random x-y crop side in voxels (None = full grid).
     pub crop: Option<usize>,
+    /// Random crops drawn per sample; the one with the most labelled voxels is kept (1 = plain random).
+    pub crop_candidates: usize,
     pub seed: u64,
     pub workers: usize,
     /// Use at most this many samples per epoch (None = all).
@@ -46,7 +48,7 @@ fn prepare(ds: &Dataset, index: usize, opts: &LoaderOptions, seed: u64) -> Resul
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut s = ds.load(index)?;
     if let Some(side) = opts.crop {
-        s = random_crop(&s, side, &mut rng)?;
+        s = informed_crop(&s, side, opts.crop_candidates, &mut rng)?;
     }
     if opts.flips {
         flip_sample(&mut s, Flip::random(&mut rng))?;

@@ -7,7 +7,7 @@
 
 use super::checkpoint::{self, CheckpointMeta};
 use super::curve;
-use super::loss::{class_weight_tensor, total_loss};
+use super::loss::{class_weight_tensor, total_loss, weights_from_counts, ClassWeighting};
 use super::optim::Adam;
 use crate::data::dataset::{Dataset, Sample};
 use crate::data::loader::{EpochLoader, LoaderOptions};
@@ -32,6 +32,12 @@ pub struct TrainOptions {
     pub batch: usize,
     /// Random x-y crop side for training samples (the network is fully convolutional in x and y).
     pub crop: Option<usize>,
+    /// Crops drawn per sample, the most labelled one kept ([`crate::data::augment::informed_crop`]).
+    #[serde(default = "one")]
+    pub crop_candidates: usize,
+    /// Loss weights per class: the reference's, or from the class shares of `data`'s training frames.
+    #[serde(default)]
+    pub class_weights: ClassWeighting,
     pub lr: f64,
     /// Learning-rate factor per epoch (the reference's 0.98).
     pub lr_decay: f64,
@@ -49,8 +55,35 @@ pub struct TrainOptions {
     pub threads: Option<usize>,
     /// cpu, cuda or auto (cuda when libtorch sees a GPU).
     pub device: String,
+    /// Start from these weights (fine-tuning) instead of the reference initialization; the optimizer
+    /// starts fresh.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
+    /// Validation root when it is not `data` (the real protocol scores on frames built another way).
+    #[serde(default)]
+    pub val_data: Option<PathBuf>,
+    /// Each frame of `data` appears this many times per epoch (with its own crop and flip), so a small
+    /// real set is not drowned by `mix`.
+    #[serde(default = "one")]
+    pub repeat: usize,
+    /// Extra training frames from another root (e.g. simulated ones beside real fine-tuning frames).
+    #[serde(default)]
+    pub mix: Option<MixData>,
     #[serde(skip)]
     pub progress: bool,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// Training frames of a second dataset, mixed into every epoch.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MixData {
+    pub data: PathBuf,
+    pub sequences: Vec<String>,
+    /// At most this many of its frames per epoch (a different random subset each epoch).
+    pub per_epoch: usize,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -150,6 +183,8 @@ pub fn trained_scales(variant: Variant) -> Vec<Scale> {
 
 pub struct EvalResult {
     pub per_scale: Vec<(Scale, f64, Report)>,
+    /// The confusion matrix behind each report, same order (merged across folds by the protocol).
+    pub confusions: Vec<Confusion>,
 }
 
 impl EvalResult {
@@ -188,6 +223,19 @@ pub fn evaluate(
     batch: usize,
     progress: bool,
 ) -> Result<EvalResult> {
+    evaluate_into(net, ds, limit, batch, progress, None)
+}
+
+/// [`evaluate`], also writing each frame's 1:1 prediction as `PRED/sequences/NN/predictions/FRAME.label`
+/// (raw ids, the layout `lmsc-runtime eval` and `evaluate_completion.py` read) when `predictions` is set.
+pub fn evaluate_into(
+    net: &Net,
+    ds: &Dataset,
+    limit: Option<usize>,
+    batch: usize,
+    progress: bool,
+    predictions: Option<&Path>,
+) -> Result<EvalResult> {
     let scales = trained_scales(net.config.variant);
     let weights = class_weight_tensor(net.config.num_classes, net.device())?;
     let opts = LoaderOptions {
@@ -195,6 +243,7 @@ pub fn evaluate(
         shuffle: false,
         flips: false,
         crop: None,
+        crop_candidates: 1,
         seed: 0,
         workers: 2,
         limit,
@@ -225,6 +274,21 @@ pub fn evaluate(
                     .to_device(Device::Cpu),
             )?;
             confs[i].add(&pred, &gt, None)?;
+            if let (Some(root), Scale::S1_1) = (predictions, scales[i]) {
+                let per = pred.len() / b.len();
+                for (k, p) in pred.chunks(per).enumerate() {
+                    let f = &ds.frames[n + k];
+                    let dir = root.join("sequences").join(&f.sequence).join("predictions");
+                    std::fs::create_dir_all(&dir)
+                        .with_context(|| format!("creating {}", dir.display()))?;
+                    let raw = lmsc_runtime::labels::to_raw(p)?;
+                    lmsc_runtime::formats::voxel::write_labels_raw(
+                        &dir.join(format!("{}.label", f.id)),
+                        &raw,
+                        ds.dims,
+                    )?;
+                }
+            }
         }
         n += b.len();
         bar.inc(b.len() as u64);
@@ -234,10 +298,11 @@ pub fn evaluate(
     Ok(EvalResult {
         per_scale: scales
             .iter()
-            .zip(confs)
+            .zip(&confs)
             .zip(losses)
             .map(|((s, c), l)| (*s, l / n as f64, c.report()))
             .collect(),
+        confusions: confs,
     })
 }
 
@@ -265,7 +330,8 @@ fn bar(len: u64, what: &str, visible: bool) -> ProgressBar {
     pb
 }
 
-fn read_log(path: &Path) -> Result<Vec<EpochRecord>> {
+/// The epoch records of a run's `metrics.jsonl` (none when it does not exist yet).
+pub fn read_log(path: &Path) -> Result<Vec<EpochRecord>> {
     if !path.exists() {
         return Ok(vec![]);
     }
@@ -350,11 +416,9 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     let device = parse_device(&opts.device)?;
     let release: Release = opts.release.parse()?;
     // Open the data before creating anything, so a bad root leaves no run directory behind.
-    let train_ds = Arc::new(
-        Dataset::open(&opts.data, &opts.train_sequences, opts.grid, release)
-            .context("training set")?,
-    );
-    let val_ds = Dataset::open(&opts.data, &opts.val_sequences, opts.grid, release)
+    let train_ds = Arc::new(training_set(&opts, release)?);
+    let val_root = opts.val_data.as_ref().unwrap_or(&opts.data);
+    let val_ds = Dataset::open(val_root, &opts.val_sequences, opts.grid, release)
         .context("validation set")?;
     if let Some(c) = opts.crop {
         ensure!(
@@ -365,6 +429,9 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     train_ds
         .load(0)
         .context("reading the first training frame")?;
+    for n in [&train_ds.notice, &val_ds.notice].into_iter().flatten() {
+        eprintln!("{n}");
+    }
 
     tch::manual_seed(opts.seed as i64);
     let cfg = ModelConfig {
@@ -373,6 +440,23 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         variant: opts.variant,
     };
     let mut net = Net::new(cfg, device)?;
+    if let (Some(init), false) = (&opts.init, resume) {
+        let meta = checkpoint::read_meta(init).with_context(|| {
+            format!(
+                "--init {}: not a checkpoint of this project",
+                init.display()
+            )
+        })?;
+        ensure!(
+            meta.model == cfg,
+            "--init {}: its model ({:?}) differs from this run's ({cfg:?})",
+            init.display(),
+            meta.model
+        );
+        net.vs
+            .load(init)
+            .with_context(|| format!("loading the initial weights {}", init.display()))?;
+    }
     let trainable: Vec<(String, Tensor)> = net.trainable_named();
     let mut adam = Adam::new(trainable, opts.lr);
     let mut records = Vec::new();
@@ -403,12 +487,28 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     }
 
     let scales = trained_scales(opts.variant);
-    let weights = class_weight_tensor(cfg.num_classes, device)?;
+    let weights = match opts.class_weights {
+        ClassWeighting::Reference => class_weight_tensor(cfg.num_classes, device)?,
+        w => {
+            let own = train_ds.mix_start.unwrap_or(train_ds.frames.len());
+            let counts = train_ds.class_counts(&train_ds.frames[..own])?;
+            let values = weights_from_counts(&counts, w);
+            if opts.progress {
+                eprintln!(
+                    "class weights ({w:?}, from the training frames, empty = 1): {values:.1?}"
+                );
+            }
+            Tensor::from_slice(&values)
+                .to_kind(Kind::Float)
+                .to_device(device)
+        }
+    };
     let loader_opts = LoaderOptions {
         batch: opts.batch,
         shuffle: true,
         flips: opts.flips,
         crop: opts.crop,
+        crop_candidates: opts.crop_candidates,
         seed: opts.seed,
         workers: opts.workers,
         limit: opts.max_train,
@@ -422,7 +522,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let lr = opts.lr * opts.lr_decay.powi(epoch as i32 - 1);
         adam.lr = lr;
         tch::manual_seed(opts.seed as i64 + epoch as i64);
-        let loader = EpochLoader::new(train_ds.clone(), loader_opts, epoch);
+        let loader = EpochLoader::new(epoch_set(&train_ds, &opts, epoch), loader_opts, epoch);
         let total = loader.len_samples();
         let pb = bar(total as u64, &format!("epoch {epoch}"), opts.progress);
         let t0 = Instant::now();
@@ -455,13 +555,21 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         pb.finish_and_clear();
         let train_seconds = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let eval = evaluate(
-            &net,
-            &val_ds,
-            opts.max_val,
-            opts.batch.min(2),
-            opts.progress,
-        )?;
+        // `max_val: Some(0)` trains without validation (the protocol scores its folds once, at the end).
+        let eval = if opts.max_val == Some(0) {
+            EvalResult {
+                per_scale: vec![],
+                confusions: vec![],
+            }
+        } else {
+            evaluate(
+                &net,
+                &val_ds,
+                opts.max_val,
+                opts.batch.min(2),
+                opts.progress,
+            )?
+        };
         let rec = EpochRecord {
             epoch,
             lr,
@@ -473,7 +581,12 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             val: eval.metrics(),
             val_seconds: t1.elapsed().as_secs_f64(),
         };
-        if opts.progress {
+        if opts.progress && eval.per_scale.is_empty() {
+            eprintln!(
+                "epoch {epoch}/{}: train loss {:.4} ({seen} samples, {:.0} s)",
+                opts.epochs, rec.train_loss, train_seconds
+            );
+        } else if opts.progress {
             eprintln!(
                 "epoch {epoch}/{}: train loss {:.4} ({seen} samples, {:.0} s), validation ({:.0} s):\n{}",
                 opts.epochs,
@@ -490,14 +603,19 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             model: cfg,
             epoch,
             lr: opts.lr * opts.lr_decay.powi(epoch as i32),
-            best_miou,
+            // No validation yet (or at all): 0, which JSON can hold (-inf it cannot).
+            best_miou: if best_miou.is_finite() {
+                best_miou
+            } else {
+                0.0
+            },
             best_epoch,
             run: run_description(&opts, &records),
         };
         write_log(&paths.log, &records)?;
         let mut extra = adam.state();
         extra.push(("train.epoch".into(), Tensor::from_slice(&[epoch as i64])));
-        if best_epoch == epoch {
+        if best_epoch == epoch || (best_epoch == 0 && epoch == opts.epochs) {
             checkpoint::save(&net, &paths.best, &meta, &[])?;
         }
         checkpoint::save(&net, &paths.last, &meta, &extra)?;
@@ -519,6 +637,44 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     })
 }
 
+/// The training frames: `data`'s sequences, each frame `repeat` times, then `mix`'s frames.
+fn training_set(opts: &TrainOptions, release: Release) -> Result<Dataset> {
+    ensure!(opts.repeat >= 1, "repeat must be at least 1");
+    let mut ds = Dataset::open(&opts.data, &opts.train_sequences, opts.grid, release)
+        .context("training set")?;
+    let own = ds.frames.clone();
+    for _ in 1..opts.repeat {
+        ds.frames.extend(own.iter().cloned());
+    }
+    if let Some(m) = &opts.mix {
+        let extra = Dataset::open(&m.data, &m.sequences, opts.grid, release)
+            .with_context(|| format!("mixed-in training set {}", m.data.display()))?;
+        if ds.notice.is_none() {
+            ds.notice = extra.notice;
+        }
+        ds.mix_start = Some(ds.frames.len());
+        ds.frames.extend(extra.frames);
+    }
+    Ok(ds)
+}
+
+/// One epoch's frames: all of `data`'s (repeated), plus a fresh random `per_epoch` of the mixed-in ones.
+fn epoch_set(ds: &Arc<Dataset>, opts: &TrainOptions, epoch: usize) -> Arc<Dataset> {
+    let (Some(m), Some(start)) = (&opts.mix, ds.mix_start) else {
+        return ds.clone();
+    };
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x6d69_78 ^ epoch as u64);
+    let mut extra = ds.frames[start..].to_vec();
+    extra.shuffle(&mut rng);
+    extra.truncate(m.per_epoch);
+    let mut e = (**ds).clone();
+    e.frames.truncate(start);
+    e.frames.extend(extra);
+    Arc::new(e)
+}
+
 /// What exported graphs record about the run that produced them.
 fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::Value {
     serde_json::json!({
@@ -527,10 +683,15 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
         "epochs": records.last().map(|r| r.epoch),
         "batch": opts.batch,
         "crop": opts.crop,
+        "crop_candidates": opts.crop_candidates,
+        "class_weights": opts.class_weights,
         "lr": opts.lr,
         "seed": opts.seed,
         "train_sequences": opts.train_sequences,
         "val_sequences": opts.val_sequences,
+        "init": opts.init,
+        "repeat": opts.repeat,
+        "mix": opts.mix,
         "val": records.last().map(|r| &r.val),
     })
 }
@@ -538,6 +699,25 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `--device cuda` without a CUDA libtorch (or GPU) is one clear line, never a crash later on.
+    #[test]
+    fn cuda_device_is_refused_clearly_without_cuda() {
+        match parse_device("cuda") {
+            Ok(d) => assert!(tch::Cuda::is_available() && d == Device::Cuda(0)),
+            Err(e) => {
+                assert!(!tch::Cuda::is_available());
+                let msg = format!("{e:#}");
+                assert!(
+                    msg.contains("no CUDA") && msg.contains("--device cpu"),
+                    "{msg}"
+                );
+                assert_eq!(msg.lines().count(), 1, "{msg}");
+            }
+        }
+        assert!(parse_device("gpu").is_err());
+        assert_eq!(parse_device("cpu").unwrap(), Device::Cpu);
+    }
 
     /// A resume keeps the saved schedule and data but takes a longer schedule, a new thread count and
     /// the progress setting from the command line; without `--threads` the saved count stays.
@@ -549,6 +729,8 @@ mod tests {
             epochs: 10,
             batch: 4,
             crop: Some(64),
+            crop_candidates: 1,
+            class_weights: ClassWeighting::Reference,
             lr: 1e-3,
             lr_decay: 0.98,
             seed: 0,
@@ -563,6 +745,10 @@ mod tests {
             max_val: Some(6),
             threads: Some(1),
             device: "cpu".into(),
+            init: None,
+            val_data: None,
+            repeat: 1,
+            mix: None,
             progress: false,
         };
         let mut given = saved.clone();

@@ -22,6 +22,43 @@ pub fn class_weight_tensor(num_classes: usize, device: Device) -> Result<Tensor>
         .to_device(device))
 }
 
+/// How the per-class loss weights are chosen.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClassWeighting {
+    /// The reference: `1 / ln(count)` of SemanticKITTI's voxel counts (0.045 to 0.086, nearly flat).
+    #[default]
+    Reference,
+    /// ENet's `1 / ln(1.02 + p_c)` of the training frames' own class shares `p_c` (empty ~1.4, rare
+    /// classes up to ~50): ground truth built from few scans is ~97% empty, and flat weights then
+    /// teach the network to predict little.
+    Enet,
+    /// The square root of [`ClassWeighting::Enet`]: halfway, in log terms.
+    EnetSqrt,
+}
+
+/// Weights from class voxel counts (valid voxels only), scaled so empty weighs 1.
+pub fn weights_from_counts(counts: &[u64; 20], w: ClassWeighting) -> [f64; 20] {
+    let total = counts.iter().sum::<u64>().max(1) as f64;
+    let enet = counts.map(|c| 1.0 / (1.02 + c as f64 / total).ln());
+    let raw = match w {
+        ClassWeighting::Reference => class_weights(),
+        ClassWeighting::Enet => enet,
+        ClassWeighting::EnetSqrt => enet.map(f64::sqrt),
+    };
+    raw.map(|x| x / raw[0])
+}
+
 /// Weighted cross-entropy of logits `[B, K, ...]` against int64 targets `[B, ...]`.
 pub fn scale_loss(logits: &Tensor, target: &Tensor, weights: &Tensor) -> Tensor {
     logits.cross_entropy_loss(
@@ -56,6 +93,23 @@ pub fn total_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn enet_weights_lift_rare_classes() {
+        let mut counts = [0u64; 20];
+        counts[0] = 975_000;
+        counts[9] = 20_000;
+        counts[1] = 5_000;
+        let w = weights_from_counts(&counts, ClassWeighting::Enet);
+        assert_eq!(w[0], 1.0);
+        assert!(w[1] > w[9] && w[9] > 10.0, "{w:?}");
+        // An absent class gets the largest weight, 1 / ln(1.02), relative to empty.
+        assert!((w[5] - (1.02f64 + 0.975).ln() / 1.02f64.ln()).abs() < 1e-9);
+        let s = weights_from_counts(&counts, ClassWeighting::EnetSqrt);
+        assert!((s[1] - w[1].sqrt()).abs() < 1e-9);
+        let r = weights_from_counts(&counts, ClassWeighting::Reference);
+        assert!((r[2] / r[0] - 0.085200 / 0.044617).abs() < 1e-4);
+    }
 
     #[test]
     fn weights_match_the_reference_table() {

@@ -1,0 +1,193 @@
+//! `MODEL_CARD.md`, written by the job that trained the model: data (with the real data's licence),
+//! schedule, the real-data protocol table, simulated validation, stage times.
+
+use super::{Outcome, PipelineArgs};
+use crate::train::fit::ScaleMetrics;
+use anyhow::Result;
+use lmsc_runtime::fsutil::write_atomic;
+use std::path::Path;
+
+fn val_table(val: &[ScaleMetrics]) -> String {
+    let mut s = String::from("| scale | IoU % | mIoU % |\n|---|---|---|\n");
+    for m in val {
+        s += &format!(
+            "| {} | {:.2} | {:.2} |\n",
+            m.scale,
+            100.0 * m.iou,
+            100.0 * m.miou
+        );
+    }
+    s
+}
+
+pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
+    let mut s = String::from("# Model card: the default LMSC model\n\n");
+    s += match &o.real {
+        Some(_) => "LMSCNet (multiscale, 4 heads), pre-trained on the project's **simulated** data and fine-tuned on\n\
+                    **real SemanticKITTI** scans (with simulated frames mixed in), by `cargo run -p trainer`.\n",
+        None => "LMSCNet (multiscale, 4 heads) trained by `cargo run -p trainer` on the project's **simulated** data\n\
+                 only: it is **not trained on real SemanticKITTI** and is nearly blind on real scans. Run the job\n\
+                 where real labelled scans are (`--real ROOT`) for a model that works on them.\n",
+    };
+    s += "\n## Graphs\n\n| file | scale | params | GFLOPs |\n|---|---|---|---|\n";
+    for g in &o.manifest.graphs {
+        s += &format!(
+            "| `{}` | {} | {} | {:.2} |\n",
+            g.file.display(),
+            g.scale,
+            g.params.unwrap_or(0),
+            g.gflops.unwrap_or(0.0)
+        );
+    }
+    s += &format!(
+        "\nInput `occupancy` uint8 [N, {}]; outputs `logits` float32 and `labels` uint8 at each scale (see README).\n\
+         The graphs carry the native-kernel description and activation ranges measured on 8 training frames\n\
+         (`trainer export --calibrate`), so `--kernels native-int8` works on them.\n",
+        o.manifest.grid_dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+    );
+
+    s += "\n## int8 (`lmsc-runtime --kernels native-int8`)\n\n";
+    match &o.int8 {
+        Ok(rows) => {
+            s += &format!(
+                "The runtime's int8 ONNX Runtime part against the float one, same weights, on `{}` (measured by the\n\
+                 job; `scripts/compare_kernels.py` does the same from the command line; \"occupied\" = voxels either\n\
+                 path calls non-empty).{}\n\n",
+                o.int8_input.display(),
+                if o.real.is_some() {
+                    " The shipped model trained on these sequences, so its IoU / mIoU here are not held-out\n\
+                     figures (the protocol below has those); they show what int8 changes."
+                } else {
+                    ""
+                }
+            );
+            s += &super::int8::table(rows);
+        }
+        Err(e) => s += &format!("Not measured: {e}\n"),
+    }
+    s += "\n## Data\n\n";
+    s += &format!(
+        "- **Simulated**: `trainer synth` with seed {}: {} sequences of {} simulated HDL-64E scans (every 5th\n  labelled, as SemanticKITTI); sequences 00..{:02} train, {:02} validates ({} frames per validation pass).\n",
+        a.seed,
+        a.sequences,
+        a.scans,
+        a.sequences.saturating_sub(2),
+        a.sequences - 1,
+        a.val_frames
+    );
+    if let Some(r) = &o.real {
+        s += &format!(
+            "- **Real**: SemanticKITTI training sequences {} from `{}` (10 labelled scans each).\n\
+             \x20 Training frames: every scan an anchor, its target aggregating all other scans of the sequence,\n\
+             \x20 past and future (`trainer ssc-labels --stride 1 --past-scans 70`). Evaluation frames: scans 0 and 5,\n\
+             \x20 future scans only, as SemanticKITTI built its files. Sequence 08 (validation) is never read.\n\
+             \x20 **Licence**: KITTI is CC BY-NC-SA 3.0 and the SemanticKITTI labels CC BY-NC-SA 4.0; this model is a\n\
+             \x20 derived work of them: non-commercial use only, share-alike.\n\n",
+            r.data.sequences.join(", "),
+            r.source_shown.display()
+        );
+        s += "Ground-truth density (share of the grid not `.invalid`; the official files aggregate 70 future scans,\n\
+              ours only the few scans the set has):\n\n";
+        s += &crate::data::real::density_table(&r.data.density);
+        s += "\nSimulated against real training frames (`trainer synth-stats` of both):\n\n";
+        s += &r.sim_vs_real;
+    }
+
+    s += "\n## Schedule\n\n";
+    match &o.pretrained {
+        Some(p) => {
+            s += &format!(
+                "- Simulated pre-training: not run by this job; it started from `{}` (best epoch {}).\n",
+                p.display(),
+                o.sim_best_epoch
+            )
+        }
+        None => {
+            let min: f64 = o.sim_records.iter().map(|r| (r.train_seconds + r.val_seconds) / 60.0).sum();
+            s += &format!(
+                "- Simulated pre-training: {} epochs, batch {}, random {2}x{2} x-y crops with flips, Adam lr 1e-3 x 0.98\n  per epoch, seed {3}; {4:.0} min. Best epoch by simulated validation 1:1 mIoU: {5}.\n",
+                o.sim_records.last().map_or(0, |r| r.epoch),
+                a.batch,
+                a.crop,
+                a.seed,
+                min,
+                o.sim_best_epoch
+            );
+        }
+    }
+    if let Some(r) = &o.real {
+        let f = &r.schedule;
+        s += &format!(
+            "- Real fine-tuning (each protocol fold and the shipped model alike): from the pre-trained weights,\n  {} epochs, batch {}, {2}x{2} crops (the most labelled of {8} random ones) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
+            f.epochs,
+            f.batch,
+            f.crop,
+            f.repeat,
+            f.mix
+                .as_ref()
+                .map(|m| format!(" plus {} random simulated frames", m.per_epoch))
+                .unwrap_or_default(),
+            f.lr,
+            f.lr_decay,
+            f.seed,
+            f.crop_candidates,
+            f.class_weights
+        );
+    }
+
+    if let Some(r) = &o.real {
+        s += "\n## Real data (by-sequence protocol)\n\n";
+        match (&r.protocol, &r.baseline) {
+            (Some(p), base) => {
+                s += &format!(
+                    "Scored like `evaluate_completion.py` (the runtime's metrics) on held-out sequences. Each fold fine-tunes\n\
+                     from the same pre-trained weights on the other sequences only; the shipped model saw all ten.\n\
+                     Reproduce: `cargo run --release -p trainer -- pipeline --real ROOT{}` (the tables are\n\
+                     `RUN/real/report.md` and `RUN/real/baseline/report.md`).\n\n### Fine-tuned\n\n",
+                    o.pretrained
+                        .as_ref()
+                        .filter(|p| p.as_path() != std::path::Path::new(super::COMMITTED_PRETRAINED))
+                        .map(|p| format!(" --pretrained {}", p.display()))
+                        .unwrap_or_default()
+                );
+                s += &p.markdown();
+                if let Some(b) = base {
+                    s += "\n### Before: the simulation-only pre-trained weights on the same frames\n\n";
+                    s += &b.markdown();
+                }
+            }
+            (None, _) => s += "The protocol was not run (`--folds 0`).\n",
+        }
+    }
+
+    s += "\n## Simulated validation\n\n";
+    let last_final = o.real.as_ref().and_then(|r| r.final_records.last());
+    if let Some(val) = &o.sim_val {
+        s += &format!(
+            "Pre-trained weights (epoch {}), simulated sequence {:02}, {} full 256x256x32 frames:\n\n{}",
+            o.sim_best_epoch,
+            a.sequences - 1,
+            a.val_frames,
+            val_table(val)
+        );
+    }
+    if let Some(f) = last_final {
+        s += &format!(
+            "\nShipped (real fine-tuned) weights, same frames:\n\n{}",
+            val_table(&f.val)
+        );
+    }
+
+    s += &format!("\n## Time (this run, 2 cores unless said)\n\n{}", o.stages);
+    s += "\n## What it is not\n\n";
+    s += match &o.real {
+        Some(_) => "Trained on 100 real scans from ten places, not on SemanticKITTI's ~19k training frames: expect\n\
+                    worse results than the paper's model (54.2 / 16.8 IoU / mIoU on the official validation split)\n\
+                    and little skill on rare classes. Its real-data figures come from partial ground truth (few\n\
+                    scans per frame) and 20 frames; see the protocol table for the spread.\n",
+        None => "Not a SemanticKITTI model: the simulated world has simple shapes, no clutter and its own class\n\
+                 statistics. For real use, train on SemanticKITTI (`trainer train --data ROOT`) or convert the published\n\
+                 reference weights with `scripts/convert_reference_checkpoint.py`, then `trainer export`.\n",
+    };
+    write_atomic(path, s.as_bytes())
+}

@@ -1,0 +1,587 @@
+//! The default job (`cargo run -p trainer` with no arguments): simulated data -> pre-train -> (when real
+//! labelled scans are at hand) real training frames -> the by-sequence real-data protocol -> real
+//! fine-tuning -> export -> run the runtime on a frame -> model card. Each stage is skipped when its
+//! output is complete, so an interrupted job picks up where it stopped.
+//!
+//! The graphs go to `RUN/models`; the committed `models/` is replaced only with `--install`, so a
+//! sim-only rerun on a machine without the real data never overwrites a better model.
+
+mod card;
+mod int8;
+
+use crate::data::real::{self, RealData, RealOptions};
+use crate::export::{calibrate, export_net, ExportOptions, Provenance};
+use crate::model::Variant;
+use crate::train::checkpoint;
+use crate::train::fit::{self, MixData, RunPaths, TrainOptions};
+use crate::train::protocol::{self, FineTune, ProtocolReport};
+use anyhow::{Context, Result};
+use clap::Args;
+use lmsc_datagen::synth::{generate, SynthOptions};
+use lmsc_runtime::fsutil::write_atomic;
+use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::run::{run, RunArgs};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args, Debug, Clone)]
+pub struct PipelineArgs {
+    /// Simulated dataset root (generated when absent).
+    #[arg(long, default_value = "data/synth")]
+    pub data: PathBuf,
+    /// Run directory: the simulated pre-training, `real/` (folds and the final fine-tuning) and
+    /// `models/` (the exported graphs).
+    #[arg(long, default_value = "runs/default")]
+    pub run: PathBuf,
+    /// Where `--install` puts the graphs.
+    #[arg(long, default_value = "models")]
+    pub models: PathBuf,
+    /// Replace `--models` with this run's graphs and card at the end.
+    #[arg(long)]
+    pub install: bool,
+    /// Simulated sequences: all but the last train, the last validates.
+    #[arg(long, default_value_t = 4)]
+    pub sequences: usize,
+    /// LiDAR scans per simulated sequence (every 5th gets SSC labels, as in SemanticKITTI).
+    #[arg(long, default_value_t = 100)]
+    pub scans: usize,
+    /// Simulated pre-training epochs (~65 s each on 2 cores: 60 crops plus a 4-frame validation).
+    #[arg(long, default_value_t = 20)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 2)]
+    pub batch: usize,
+    /// Training crop side (voxels); validation is full size.
+    #[arg(long, default_value_t = 64)]
+    pub crop: usize,
+    /// Validation frames per epoch.
+    #[arg(long, default_value_t = 4)]
+    pub val_frames: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Skip the simulated pre-training and start the real stages from these weights. Default, when real
+    /// scans are used: the committed `models/pretrained/sim.safetensors` (this job's own 20-epoch
+    /// simulated run), so the job stays well under an hour; `--pretrain-sim` runs it again instead.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub pretrained: Option<PathBuf>,
+    /// Run the simulated pre-training even when real scans are used.
+    #[arg(long, conflicts_with = "pretrained")]
+    pub pretrain_sim: bool,
+    /// Real labelled scans: a SemanticKITTI root with sequences/NN/{velodyne,labels,poses.txt,calib.txt}
+    /// (only 00-07, 09, 10 are read). Default: the project's shared mini set, when it is there.
+    #[arg(long, value_name = "ROOT")]
+    pub real: Option<PathBuf>,
+    /// Simulation only, even when real scans are there.
+    #[arg(long)]
+    pub no_real: bool,
+    /// Folds of the real-data protocol (by sequence); 0 skips the protocol.
+    #[arg(long, default_value_t = 5)]
+    pub folds: usize,
+    /// Fine-tuning epochs on the real frames (each fold and the final model; ~45 s each on 2 cores).
+    #[arg(long, default_value_t = 8)]
+    pub real_epochs: usize,
+    /// Fine-tuning crop side.
+    #[arg(long, default_value_t = 64)]
+    pub real_crop: usize,
+    /// Fine-tuning crops drawn per sample, the most labelled one kept.
+    #[arg(long, default_value_t = 4)]
+    pub real_crop_candidates: usize,
+    /// Each real training frame this many times per fine-tuning epoch (own crop and flip each time).
+    #[arg(long, default_value_t = 1)]
+    pub real_repeat: usize,
+    /// Simulated frames mixed into every fine-tuning epoch (keeps the simulated skills).
+    #[arg(long, default_value_t = 20)]
+    pub mix_sim: usize,
+    /// Fine-tuning learning rate (x 0.9 per epoch).
+    #[arg(long, default_value_t = 1e-3)]
+    pub real_lr: f64,
+    /// Fine-tuning loss weights per class.
+    #[arg(long, value_enum, default_value_t = crate::train::loss::ClassWeighting::Reference)]
+    pub real_class_weights: crate::train::loss::ClassWeighting,
+    /// Grid (tests use a small one; the default is SemanticKITTI's).
+    #[arg(long, default_value = "256x256x32", hide = true)]
+    pub grid: GridDims,
+}
+
+impl Default for PipelineArgs {
+    fn default() -> Self {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct P {
+            #[command(flatten)]
+            a: PipelineArgs,
+        }
+        P::parse_from(["pipeline"]).a
+    }
+}
+
+/// Wall time per stage, printed at the end and written into the card. `RUN/stages.json` keeps each
+/// stage's first complete run, so a resumed job (whose finished stages take no time) still reports what
+/// the work cost.
+#[derive(Default)]
+pub struct Stages {
+    done: Vec<(String, f64)>,
+    current: Option<(String, Instant)>,
+    first: std::collections::BTreeMap<String, f64>,
+    path: Option<PathBuf>,
+}
+
+impl Stages {
+    fn new(run: &Path) -> Self {
+        let path = run.join("stages.json");
+        let first = std::fs::read(&path)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default();
+        Stages {
+            first,
+            path: Some(path),
+            ..Default::default()
+        }
+    }
+
+    fn start(&mut self, what: &str) {
+        self.finish();
+        eprintln!("\n== {what}");
+        self.current = Some((what.to_string(), Instant::now()));
+    }
+
+    fn finish(&mut self) {
+        if let Some((w, t)) = self.current.take() {
+            let secs = t.elapsed().as_secs_f64();
+            self.first.entry(w.clone()).or_insert(secs);
+            self.done.push((w, secs));
+            if let (Some(p), Ok(json)) = (&self.path, serde_json::to_vec_pretty(&self.first)) {
+                if p.parent().is_some_and(|d| d.is_dir()) {
+                    // Best effort: losing the record only loses the "first run" column.
+                    let _ = write_atomic(p, &json);
+                }
+            }
+        }
+    }
+
+    pub fn table(&self) -> String {
+        let mut s = String::from("| stage | this run | first run |\n|---|---|---|\n");
+        let (mut now, mut first) = (0.0, 0.0);
+        for (w, t) in &self.done {
+            let f = self.first.get(w).copied().unwrap_or(*t);
+            (now, first) = (now + t, first + f);
+            s += &format!("| {w} | {:.1} min | {:.1} min |\n", t / 60.0, f / 60.0);
+        }
+        s += &format!(
+            "| all | {:.1} min | {:.1} min |\n",
+            now / 60.0,
+            first / 60.0
+        );
+        s
+    }
+}
+
+/// The simulated pre-training the default job fine-tunes from when real scans are there (relative to the
+/// project root, where `cargo run` starts).
+pub const COMMITTED_PRETRAINED: &str = "models/pretrained/sim.safetensors";
+
+/// The shared mini set beside the project, shown relative to it (as the docs name it).
+fn default_real() -> Option<PathBuf> {
+    let shared = std::env::var_os("LMSC_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared"));
+    let shared = std::env::current_dir()
+        .ok()
+        .and_then(|d| shared.strip_prefix(d).ok().map(PathBuf::from))
+        .unwrap_or(shared);
+    let root = shared.join("data/semantickitti-mini");
+    root.join("sequences").is_dir().then_some(root)
+}
+
+/// What the card needs to know about the run.
+pub struct Outcome {
+    pub sim_records: Vec<fit::EpochRecord>,
+    pub sim_best_epoch: usize,
+    pub sim_val: Option<Vec<fit::ScaleMetrics>>,
+    pub pretrained: Option<PathBuf>,
+    pub real: Option<RealOutcome>,
+    pub manifest: crate::export::manifest::Manifest,
+    pub stages: String,
+    /// The int8 agreement table's rows and the frames it ran on, or why it could not be measured.
+    pub int8: std::result::Result<Vec<int8::Agreement>, String>,
+    pub int8_input: PathBuf,
+}
+
+pub struct RealOutcome {
+    pub data: RealData,
+    pub source_shown: PathBuf,
+    /// The pre-trained (simulated-only) weights scored on the same held-out frames.
+    pub baseline: Option<ProtocolReport>,
+    pub protocol: Option<ProtocolReport>,
+    pub schedule: FineTune,
+    /// The final fine-tuning's log (validation on the simulated validation sequence).
+    pub final_records: Vec<fit::EpochRecord>,
+    /// Class mix and densities of the simulated and the real training frames.
+    pub sim_vs_real: String,
+}
+
+pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
+    let t0 = Instant::now();
+    anyhow::ensure!(
+        a.sequences >= 2,
+        "--sequences {}: need at least one training and one validation sequence",
+        a.sequences
+    );
+    let seqs: Vec<String> = (0..a.sequences).map(|i| format!("{i:02}")).collect();
+    let (train_seqs, val_seqs) = (
+        seqs[..seqs.len() - 1].to_vec(),
+        seqs[seqs.len() - 1..].to_vec(),
+    );
+    let real_source = if a.no_real {
+        None
+    } else if a.grid != GridDims::SEMANTIC_KITTI {
+        eprintln!("real scans need the 256x256x32 grid; simulation only");
+        None
+    } else {
+        a.real.clone().or_else(default_real)
+    };
+    let mut st = Stages::new(&a.run);
+
+    st.start(&format!("simulated dataset in {}", a.data.display()));
+    let marker = a.data.join(".complete");
+    if marker.is_file() {
+        eprintln!("reusing it ({} exists)", marker.display());
+    } else {
+        let opts = SynthOptions {
+            sequences: a.sequences,
+            frames_per_sequence: a.scans,
+            seed: a.seed,
+            grid: a.grid,
+            ..SynthOptions::default()
+        };
+        let s = generate(&a.data, &opts, true).context("generating the simulated dataset")?;
+        eprintln!(
+            "{} sequences in {:.0} s ({:.1} scans/s)",
+            s.sequences.len(),
+            s.seconds,
+            s.scans_per_second
+        );
+        write_atomic(&marker, b"complete\n")?;
+    }
+
+    let paths = RunPaths::new(&a.run);
+    let committed = PathBuf::from(COMMITTED_PRETRAINED);
+    let pretrained = a.pretrained.clone().or_else(|| {
+        (real_source.is_some() && !a.pretrain_sim && committed.is_file()).then_some(committed)
+    });
+    let sim_ckpt = match &pretrained {
+        Some(p) => {
+            st.start(&format!("pre-trained weights {}", p.display()));
+            checkpoint::read_meta(p).with_context(|| format!("--pretrained {}", p.display()))?;
+            p.clone()
+        }
+        None => {
+            st.start(&format!(
+                "pre-training LMSCNet on simulation in {}",
+                a.run.display()
+            ));
+            let opts = TrainOptions {
+                data: a.data.clone(),
+                out: a.run.clone(),
+                epochs: a.epochs,
+                batch: a.batch,
+                crop: Some(a.crop),
+                crop_candidates: 1,
+                class_weights: Default::default(),
+                lr: 1e-3,
+                lr_decay: 0.98,
+                seed: a.seed,
+                variant: Variant::Multiscale,
+                grid: a.grid,
+                release: "v1.1".into(),
+                train_sequences: train_seqs.clone(),
+                val_sequences: val_seqs.clone(),
+                flips: true,
+                workers: 2,
+                max_train: None,
+                max_val: Some(a.val_frames),
+                threads: None,
+                device: "auto".into(),
+                init: None,
+                val_data: None,
+                repeat: 1,
+                mix: None,
+                progress: true,
+            };
+            protocol::train_or_reuse(opts)?;
+            paths.best.clone()
+        }
+    };
+    let sim_records = fit::read_log(&paths.log).unwrap_or_default();
+    let sim_meta = checkpoint::read_meta(&sim_ckpt)?;
+    let sim_best_epoch = sim_meta.best_epoch;
+    // Simulated validation of the pre-trained weights: this run's log, or what the checkpoint recorded.
+    let sim_val = sim_records
+        .iter()
+        .find(|r| r.epoch == sim_best_epoch)
+        .map(|r| r.val.clone())
+        .or_else(|| serde_json::from_value(sim_meta.run.get("val")?.clone()).ok());
+
+    let real = match &real_source {
+        Some(src) => Some(real_stages(a, src, &sim_ckpt, &val_seqs, &mut st)?),
+        None => {
+            eprintln!("\nno real labelled scans (pass --real ROOT, or put ../shared beside the project); simulation only");
+            None
+        }
+    };
+    let ship = match &real {
+        Some(_) => RunPaths::new(&a.run.join("real/final")).last,
+        None => sim_ckpt.clone(),
+    };
+
+    let models = a.run.join("models");
+    st.start(&format!("exporting ONNX graphs to {}", models.display()));
+    let manifest = export_models(
+        &ship,
+        &models,
+        &calibration_dir(a, real.as_ref(), &train_seqs),
+    )?;
+
+    st.start("lmsc-runtime on a held-out frame");
+    let frame = match &real {
+        Some(r) => first_frame(&r.data.eval_root, &r.data.sequences[0])?,
+        None => first_frame(&a.data, &val_seqs[0])?,
+    };
+    let out = a.run.join("prediction");
+    let args = RunArgs {
+        models: Some(models.clone()),
+        scale: Some(Scale::S1_1),
+        input: Some(frame.clone()),
+        output: Some(out.clone()),
+        png: true,
+        overwrite: true,
+        quiet: true,
+        ..RunArgs::default()
+    };
+    run(&args).context("running the exported 1:1 graph")?;
+
+    st.start("int8 agreement (--kernels native-int8 against native)");
+    let int8_input = match &real {
+        Some(r) => r.data.eval_root.clone(),
+        None => a.data.join("sequences").join(&val_seqs[0]),
+    };
+    let int8 =
+        int8::measure(&models, &int8_input, &a.run.join("int8")).map_err(|e| format!("{e:#}"));
+    match &int8 {
+        Ok(rows) => eprint!("{}", int8::table(rows)),
+        Err(e) => eprintln!("warning: int8 agreement not measured: {e}"),
+    }
+    st.finish();
+
+    let outcome = Outcome {
+        sim_records,
+        sim_best_epoch,
+        sim_val,
+        pretrained: pretrained.clone(),
+        real,
+        manifest,
+        stages: st.table(),
+        int8,
+        int8_input,
+    };
+    card::write(a, &outcome, &models.join("MODEL_CARD.md"))?;
+    if a.install {
+        install(&models, &a.models)?;
+    }
+    println!("{}", summary(a, &outcome, &models, &out, t0));
+    Ok(())
+}
+
+/// Real training and evaluation frames, the protocol (with the pre-trained baseline on the same
+/// frames) and the final fine-tuning on every real sequence.
+fn real_stages(
+    a: &PipelineArgs,
+    src: &Path,
+    sim_ckpt: &Path,
+    sim_val: &[String],
+    st: &mut Stages,
+) -> Result<RealOutcome> {
+    let work = a.data.with_file_name("real");
+    st.start(&format!(
+        "real training and evaluation frames from {}",
+        src.display()
+    ));
+    let data = real::prepare(src, &work, &RealOptions::default(), true)?;
+    eprint!("{}", real::density_table(&data.density));
+    let sim_vs_real = real::sim_real_table(&a.data, &data.train_root, a.grid)?;
+    eprint!("{sim_vs_real}");
+    let schedule = FineTune {
+        init: sim_ckpt.to_path_buf(),
+        epochs: a.real_epochs,
+        batch: a.batch,
+        crop: a.real_crop,
+        crop_candidates: a.real_crop_candidates,
+        class_weights: a.real_class_weights,
+        lr: a.real_lr,
+        lr_decay: 0.9,
+        repeat: a.real_repeat,
+        mix: (a.mix_sim > 0).then(|| MixData {
+            data: a.data.clone(),
+            sequences: (0..a.sequences - 1).map(|i| format!("{i:02}")).collect(),
+            per_epoch: a.mix_sim,
+        }),
+        seed: a.seed,
+        threads: None,
+        progress: true,
+    };
+    let dir = a.run.join("real");
+    let (mut baseline, mut proto) = (None, None);
+    if a.folds > 0 {
+        st.start("the pre-trained weights on the held-out real frames (baseline)");
+        let base = ProtocolReport {
+            folds: protocol::folds(&data.sequences, a.folds)?
+                .into_iter()
+                .map(|f| {
+                    let d = dir.join("baseline").join(format!("fold_{}", f.index));
+                    protocol::score_fold(&data, f, sim_ckpt, &d)
+                })
+                .collect::<Result<_>>()?,
+            schedule: schedule.clone(),
+        };
+        base.write(&dir.join("baseline"))?;
+        eprint!("{}", base.markdown());
+        baseline = Some(base);
+        st.start(&format!(
+            "real-data protocol: {} folds by sequence",
+            a.folds
+        ));
+        let p = protocol::run_protocol(&data, a.folds, &schedule, &dir)?;
+        p.write(&dir)?;
+        eprint!("{}", p.markdown());
+        proto = Some(p);
+    }
+    st.start("fine-tuning on every real sequence (validation: simulated)");
+    let opts = schedule.options(
+        &data,
+        &dir.join("final"),
+        &data.sequences,
+        &a.data,
+        sim_val,
+        Some(a.val_frames),
+    );
+    protocol::train_or_reuse(opts)?;
+    let final_records = fit::read_log(&RunPaths::new(&dir.join("final")).log)?;
+    Ok(RealOutcome {
+        data,
+        source_shown: src.to_path_buf(),
+        baseline,
+        protocol: proto,
+        schedule,
+        final_records,
+        sim_vs_real,
+    })
+}
+
+fn calibration_dir(a: &PipelineArgs, real: Option<&RealOutcome>, sim_train: &[String]) -> PathBuf {
+    match real {
+        Some(r) => r
+            .data
+            .train_root
+            .join("sequences")
+            .join(&r.data.sequences[0]),
+        None => a.data.join("sequences").join(&sim_train[0]),
+    }
+}
+
+/// Graphs, calibration ranges (measured on 8 training frames) and the weights beside them, so
+/// `lmsc-runtime bench` can time libtorch on the same weights.
+fn export_models(
+    ckpt: &Path,
+    models: &Path,
+    calib_dir: &Path,
+) -> Result<crate::export::manifest::Manifest> {
+    std::fs::create_dir_all(models).with_context(|| format!("creating {}", models.display()))?;
+    let ck = models.join("checkpoint.safetensors");
+    for (from, to) in [
+        (ckpt.to_path_buf(), ck.clone()),
+        (checkpoint::meta_path(ckpt), checkpoint::meta_path(&ck)),
+    ] {
+        let bytes = std::fs::read(&from).with_context(|| format!("reading {}", from.display()))?;
+        write_atomic(&to, &bytes)?;
+    }
+    let (net, meta) = checkpoint::load(&ck, tch::Device::Cpu)
+        .with_context(|| format!("loading {}", ck.display()))?;
+    let calibration = calibrate(&net, calib_dir, 8)?;
+    let opts = ExportOptions {
+        calibration: Some(calibration),
+        ..ExportOptions::default()
+    };
+    let manifest = export_net(&net, &Provenance::of_checkpoint(&ck, &meta), models, &opts)?;
+    eprintln!("wrote {} graphs", manifest.graphs.len());
+    Ok(manifest)
+}
+
+/// Copies the run's graphs, manifest, checkpoint and card over `dest` (each file atomically).
+fn install(models: &Path, dest: &Path) -> Result<()> {
+    std::fs::create_dir_all(dest).with_context(|| format!("creating {}", dest.display()))?;
+    for e in std::fs::read_dir(models).with_context(|| format!("listing {}", models.display()))? {
+        let p = e?.path();
+        if p.is_file() {
+            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+            write_atomic(&dest.join(p.file_name().context("file name")?), &bytes)?;
+        }
+    }
+    Ok(())
+}
+
+/// The first input frame of a sequence's `voxels/` folder.
+fn first_frame(root: &Path, seq: &str) -> Result<PathBuf> {
+    let dir = root.join("sequences").join(seq).join("voxels");
+    let mut bins: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "bin"))
+        .collect();
+    bins.sort();
+    bins.into_iter()
+        .next()
+        .with_context(|| format!("no .bin frames in {}", dir.display()))
+}
+
+fn summary(a: &PipelineArgs, o: &Outcome, models: &Path, pred: &Path, t0: Instant) -> String {
+    let mut s = format!(
+        "\nDone in {:.1} min.\n\n",
+        t0.elapsed().as_secs_f64() / 60.0
+    );
+    s += &o.stages;
+    if let Some(p) = o.real.as_ref().and_then(|r| r.protocol.as_ref()) {
+        let (iou, miou) = p.mean_1_1();
+        s += &format!(
+            "\nreal-data protocol ({} folds by sequence), 1:1 mean over folds: IoU {:.1}, mIoU {:.1}\n",
+            p.folds.len(),
+            100.0 * iou,
+            100.0 * miou
+        );
+        if let Some(b) = o.real.as_ref().and_then(|r| r.baseline.as_ref()) {
+            let (iou, miou) = b.mean_1_1();
+            s += &format!(
+                "simulation-only weights on the same frames:             IoU {:.1}, mIoU {:.1}\n",
+                100.0 * iou,
+                100.0 * miou
+            );
+        }
+    }
+    s += &format!(
+        "\nmodel card  {0}/MODEL_CARD.md\ngraphs      {0}/lmsc_1_{{1,2,4,8}}.onnx\nrun         {1}\nprediction  {2}\n",
+        models.display(),
+        a.run.display(),
+        pred.display()
+    );
+    s += &if a.install {
+        format!(
+            "installed   {} now holds these graphs and card\n",
+            a.models.display()
+        )
+    } else {
+        format!(
+            "{} is untouched; rerun with --install to replace it with these graphs\n",
+            a.models.display()
+        )
+    };
+    s
+}
