@@ -181,10 +181,10 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     s += &format!("\n## Time (this run, 2 cores unless said)\n\n{}", o.stages);
     s += "\n## What it is not\n\n";
     s += match &o.real {
-        Some(_) => "Trained on 100 real scans from ten places, not on SemanticKITTI's ~19k training frames: expect\n\
-                    worse results than the paper's model (54.2 / 16.8 IoU / mIoU on the official validation split)\n\
-                    and little skill on rare classes. Its real-data figures come from partial ground truth (few\n\
-                    scans per frame) and 20 frames; see the protocol table for the spread.\n",
+        Some(_) => "Trained on 100 real scans from ten places, not on SemanticKITTI's ~3,800 labelled training\n\
+                    frames: expect worse results than the paper's model (54.2 / 16.8 IoU / mIoU on the official\n\
+                    validation split) and little skill on rare classes. Its real-data figures come from partial\n\
+                    ground truth (few scans per frame) and 20 frames; see the protocol table for the spread.\n",
         None => "Not a SemanticKITTI model: the simulated world has simple shapes, no clutter and its own class\n\
                  statistics. For real use, train on SemanticKITTI (`trainer train --data ROOT`) or convert the published\n\
                  reference weights with `scripts/convert_reference_checkpoint.py`, then `trainer export`.\n",

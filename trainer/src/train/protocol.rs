@@ -278,7 +278,7 @@ impl ProtocolReport {
         let mut s = String::from(
             "Folds (by sequence; the held-out sequences' frames 0 and 5, future scans only):\n\n",
         );
-        s += "| fold | fine-tuned on | scored on | frames |\n|---|---|---|---|\n";
+        s += "| fold | trains on | scored on | frames |\n|---|---|---|---|\n";
         for f in &self.folds {
             s += &format!(
                 "| {} | {} | {} | {} |\n",
