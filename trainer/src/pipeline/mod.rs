@@ -496,16 +496,12 @@ fn export_models(
     calib_dir: &Path,
 ) -> Result<crate::export::manifest::Manifest> {
     std::fs::create_dir_all(models).with_context(|| format!("creating {}", models.display()))?;
+    // Weights only: a run's `last` checkpoint also carries the Adam moments (3x the size), which
+    // nobody loading the shipped model needs.
     let ck = models.join("checkpoint.safetensors");
-    for (from, to) in [
-        (ckpt.to_path_buf(), ck.clone()),
-        (checkpoint::meta_path(ckpt), checkpoint::meta_path(&ck)),
-    ] {
-        let bytes = std::fs::read(&from).with_context(|| format!("reading {}", from.display()))?;
-        write_atomic(&to, &bytes)?;
-    }
-    let (net, meta) = checkpoint::load(&ck, tch::Device::Cpu)
-        .with_context(|| format!("loading {}", ck.display()))?;
+    let (net, meta) = checkpoint::load(ckpt, tch::Device::Cpu)
+        .with_context(|| format!("loading {}", ckpt.display()))?;
+    checkpoint::save(&net, &ck, &meta, &[])?;
     let calibration = calibrate(&net, calib_dir, 8)?;
     let opts = ExportOptions {
         calibration: Some(calibration),
