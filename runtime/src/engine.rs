@@ -921,7 +921,7 @@ fn load_graph(
     let started = Instant::now();
     // When the native kernels are wanted, the first session only reads the metadata and signature (the
     // runner builds its own trunk session), so it skips graph optimization: 30-80 ms less start-up.
-    let probe_only = options.kernels != Kernels::Onnx && Isa::detect() != Isa::Portable;
+    let probe_only = options.kernels != Kernels::Onnx && !Isa::detect().is_portable();
     let first = if probe_only {
         configure(path, options, Optimization::Disable)?
             .commit_from_file(path)
@@ -934,7 +934,7 @@ fn load_graph(
     info.file_bytes = file_bytes;
     // Without AVX2+FMA the portable kernels are slower than ORT's own, so ORT runs everything.
     let spec = match options.kernels {
-        Kernels::Native | Kernels::NativeInt8 if Isa::detect() == Isa::Portable => None,
+        Kernels::Native | Kernels::NativeInt8 if Isa::detect().is_portable() => None,
         Kernels::Native | Kernels::NativeInt8 => first
             .metadata()
             .ok()
@@ -942,7 +942,7 @@ fn load_graph(
         Kernels::Onnx => None,
     };
     ensure!(
-        spec.is_some() || options.kernels != Kernels::NativeInt8 || Isa::detect() == Isa::Portable,
+        spec.is_some() || options.kernels != Kernels::NativeInt8 || Isa::detect().is_portable(),
         "{}: the graph carries no lmsc.native description, which the int8 trunk needs; re-export it \
          with `trainer export --calibrate DATA`, or use --kernels native",
         display_name(path)

@@ -4,6 +4,10 @@
 //! an occupancy grid, [`engine`] completes it through ONNX Runtime at a chosen [`grid::Scale`], and
 //! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
 
+// Every unsafe operation sits in its own `unsafe` block with a `// SAFETY:` line, even inside an
+// `unsafe fn`: the fn states a contract for callers, the block says why each use keeps it.
+#![deny(unsafe_op_in_unsafe_fn)]
+
 pub mod bench;
 pub mod engine;
 pub mod eval;

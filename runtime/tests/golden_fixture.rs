@@ -35,7 +35,7 @@ fn check_fixture(dir: &std::path::Path, kernels: Kernels) {
         let native = engine.info(scale).unwrap().native_isa.is_some();
         assert_eq!(
             native,
-            kernels == Kernels::Native && Isa::detect() != Isa::Portable,
+            kernels == Kernels::Native && !Isa::detect().is_portable(),
             "scale {scale}, kernels {kernels}: the fixture must carry lmsc.native (regenerate it)"
         );
         let expected = read_npy::<f32>(&dir.join(format!("expected_logits_{scale}.npy")))

@@ -67,7 +67,7 @@ fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
         for scale in scales {
             // The native path must really run where the CPU allows it, not fall back silently.
             let info = engine.info(scale).unwrap();
-            let expect_native = kernels == Kernels::Native && Isa::detect() != Isa::Portable;
+            let expect_native = kernels == Kernels::Native && !Isa::detect().is_portable();
             assert_eq!(
                 info.native_isa.is_some(),
                 expect_native,
@@ -147,7 +147,7 @@ fn single_scale_model_exports_only_1_1() {
 /// order of the logits themselves.
 #[test]
 fn int8_trunk_stays_close_to_tch() {
-    if Isa::detect() == Isa::Portable {
+    if Isa::detect().is_portable() {
         eprintln!("no AVX2+FMA: the native path (and so the int8 trunk) does not run on this CPU");
         return;
     }

@@ -7,7 +7,7 @@
 //! 0.6 GMAC dense at 256x256, the largest 2D convolution of the network.
 
 use super::plane::Plane;
-use super::simd::{Isa, Portable, Simd};
+use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
@@ -129,77 +129,93 @@ struct PairJob<'a> {
     pooled: Option<SendPtr>,
 }
 
+// SAFETY: workers share the job read-only except through `full` / `pooled`, where each pair writes
+// its own rows.
 unsafe impl Sync for PairJob<'_> {}
 
 impl PairJob<'_> {
     /// Output rows `2 * pair` and `2 * pair + 1`, and their pooled row; `buf` holds three
     /// `[Y][coutp]` pixel-major rows.
     unsafe fn pair(&self, pair: usize, buf: &mut [f32]) {
-        match self.conv.isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => self.pair_avx512(pair, buf),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.pair_avx2(pair, buf),
-            _ => self.pair_generic::<Portable>(pair, buf),
+        // SAFETY: `isa` was made by CPU detection (an `Isa` cannot be made otherwise), so the CPU runs the
+        // kernel this dispatches to; the rest of the caller's contract carries over.
+        unsafe {
+            match self.conv.isa.kind() {
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx512 => self.pair_avx512(pair, buf),
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx2 => self.pair_avx2(pair, buf),
+                _ => self.pair_generic::<Portable>(pair, buf),
+            }
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn pair_avx512(&self, pair: usize, buf: &mut [f32]) {
-        self.pair_generic::<super::simd::Avx512>(pair, buf)
+        // SAFETY: this function enables exactly the features `S` is written for; the caller's contract
+        // carries over.
+        unsafe { self.pair_generic::<super::simd::Avx512>(pair, buf) }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn pair_avx2(&self, pair: usize, buf: &mut [f32]) {
-        self.pair_generic::<super::simd::Avx2>(pair, buf)
+        // SAFETY: this function enables exactly the features `S` is written for; the caller's contract
+        // carries over.
+        unsafe { self.pair_generic::<super::simd::Avx2>(pair, buf) }
     }
 
     #[inline(always)]
     unsafe fn pair_generic<S: Simd>(&self, pair: usize, buf: &mut [f32]) {
-        let [_, nx, ny] = self.input.dims();
-        let conv = self.conv;
-        let cp = conv.coutp;
-        let x0 = 2 * pair;
-        let n = (nx - x0).min(2);
-        let (rows, pooled_row) = buf.split_at_mut(2 * ny * cp);
-        for r in 0..n {
-            let row = &mut rows[r * ny * cp..][..ny * cp];
-            let active = &self.active[(x0 + r) * ny..][..ny];
-            // 16 accumulators (+ 2 weights) fit 32 zmm registers; 8-lane ISAs have 16 registers.
-            if S::LANES >= 16 {
-                conv.row_tiles::<S, 8, 4>(self.input, active, x0 + r, row)
-            } else {
-                conv.row_tiles::<S, 4, 2>(self.input, active, x0 + r, row)
-            }
-        }
-        if let Some(f) = self.full {
+        // SAFETY: the caller gives `pair < ceil(nx / 2)` and `buf` of `3 * ny * coutp` floats (`run`
+        // makes it so); `full` and `pooled` were checked in `run` to hold `cout * nx * ny` and
+        // `cout * px * py` floats, and this pair alone writes rows `2 * pair`, `2 * pair + 1` of one and
+        // row `pair` of the other; the pooled reads stay within the two `ny * coutp` rows of `buf`.
+        unsafe {
+            let [_, nx, ny] = self.input.dims();
+            let conv = self.conv;
+            let cp = conv.coutp;
+            let x0 = 2 * pair;
+            let n = (nx - x0).min(2);
+            let (rows, pooled_row) = buf.split_at_mut(2 * ny * cp);
             for r in 0..n {
-                let plane = f.0.add((x0 + r) * ny);
-                transpose_out(
-                    &rows[r * ny * cp..][..ny * cp],
-                    cp,
-                    conv.cout,
-                    plane,
-                    nx * ny,
-                );
-            }
-        }
-        let (px, py) = (nx / 2, ny / 2);
-        if let (Some(p), true) = (self.pooled, n == 2 && pair < px) {
-            let (r0, r1) = rows.split_at(ny * cp);
-            for j in 0..py {
-                let (a, b) = (r0.as_ptr().add(2 * j * cp), r1.as_ptr().add(2 * j * cp));
-                let dst = pooled_row.as_mut_ptr().add(j * cp);
-                for o in (0..cp).step_by(S::LANES) {
-                    let top = S::max(S::load(a.add(o)), S::load(a.add(cp + o)));
-                    let bottom = S::max(S::load(b.add(o)), S::load(b.add(cp + o)));
-                    S::store(dst.add(o), S::max(top, bottom));
+                let row = &mut rows[r * ny * cp..][..ny * cp];
+                let active = &self.active[(x0 + r) * ny..][..ny];
+                // 16 accumulators (+ 2 weights) fit 32 zmm registers; 8-lane ISAs have 16 registers.
+                if S::LANES >= 16 {
+                    conv.row_tiles::<S, 8, 4>(self.input, active, x0 + r, row)
+                } else {
+                    conv.row_tiles::<S, 4, 2>(self.input, active, x0 + r, row)
                 }
             }
-            let plane = p.0.add(pair * py);
-            transpose_out(&pooled_row[..py * cp], cp, conv.cout, plane, px * py);
+            if let Some(f) = self.full {
+                for r in 0..n {
+                    let plane = f.0.add((x0 + r) * ny);
+                    transpose_out(
+                        &rows[r * ny * cp..][..ny * cp],
+                        cp,
+                        conv.cout,
+                        plane,
+                        nx * ny,
+                    );
+                }
+            }
+            let (px, py) = (nx / 2, ny / 2);
+            if let (Some(p), true) = (self.pooled, n == 2 && pair < px) {
+                let (r0, r1) = rows.split_at(ny * cp);
+                for j in 0..py {
+                    let (a, b) = (r0.as_ptr().add(2 * j * cp), r1.as_ptr().add(2 * j * cp));
+                    let dst = pooled_row.as_mut_ptr().add(j * cp);
+                    for o in (0..cp).step_by(S::LANES) {
+                        let top = S::max(S::load(a.add(o)), S::load(a.add(cp + o)));
+                        let bottom = S::max(S::load(b.add(o)), S::load(b.add(cp + o)));
+                        S::store(dst.add(o), S::max(top, bottom));
+                    }
+                }
+                let plane = p.0.add(pair * py);
+                transpose_out(&pooled_row[..py * cp], cp, conv.cout, plane, px * py);
+            }
         }
     }
 }
@@ -207,18 +223,22 @@ impl PairJob<'_> {
 /// Pixel-major `[n][cp]` to `cout` channel rows of `n`, `stride` apart from `dst`.
 #[inline(always)]
 unsafe fn transpose_out(src: &[f32], cp: usize, cout: usize, dst: *mut f32, stride: usize) {
-    let n = src.len() / cp;
-    const B: usize = 16;
-    let mut y0 = 0;
-    while y0 < n {
-        let m = (n - y0).min(B);
-        for o in 0..cout {
-            let d = dst.add(o * stride + y0);
-            for k in 0..m {
-                *d.add(k) = *src.get_unchecked((y0 + k) * cp + o);
+    // SAFETY: the caller gives a `dst` valid for `cout` rows of `src.len() / cp` floats, `stride`
+    // apart; `(y0 + k) * cp + o < src.len()` because `o < cout <= cp`.
+    unsafe {
+        let n = src.len() / cp;
+        const B: usize = 16;
+        let mut y0 = 0;
+        while y0 < n {
+            let m = (n - y0).min(B);
+            for o in 0..cout {
+                let d = dst.add(o * stride + y0);
+                for k in 0..m {
+                    *d.add(k) = *src.get_unchecked((y0 + k) * cp + o);
+                }
             }
+            y0 += m;
         }
-        y0 += m;
     }
 }
 
@@ -231,42 +251,46 @@ impl Conv3x3 {
         x: usize,
         row: &mut [f32],
     ) {
-        let ny = input.ny;
-        let cp = self.coutp;
-        let fill = |row: &mut [f32], from: usize, to: usize| {
-            for p in row[from * cp..to * cp].chunks_exact_mut(cp) {
-                p.copy_from_slice(&self.constant);
+        // SAFETY: `x < nx` and `row` holds `ny * coutp` floats (caller); every tile starts at
+        // `y0 <= ny - P` (or is one pixel when `ny < P`), so it writes inside `row`.
+        unsafe {
+            let ny = input.dims()[2];
+            let cp = self.coutp;
+            let fill = |row: &mut [f32], from: usize, to: usize| {
+                for p in row[from * cp..to * cp].chunks_exact_mut(cp) {
+                    p.copy_from_slice(&self.constant);
+                }
+            };
+            // Tiles start at the next active pixel; one that would run past the row end is moved back
+            // over pixels already done (recomputing them gives the same values). A run of active pixels
+            // that ends within half a tile takes a half tile.
+            let (mut y, mut done) = (0, 0);
+            while y < ny {
+                if active[y] == 0 {
+                    y += 1;
+                    continue;
+                }
+                fill(row, done, y);
+                if ny >= P
+                    && active[(y + H).min(ny)..(y + P).min(ny)]
+                        .iter()
+                        .all(|&a| a == 0)
+                {
+                    let y0 = y.min(ny - H);
+                    self.tile::<S, H>(input, x, y0, row.as_mut_ptr().add(y0 * cp));
+                    y = y0 + H;
+                } else if ny >= P {
+                    let y0 = y.min(ny - P);
+                    self.tile::<S, P>(input, x, y0, row.as_mut_ptr().add(y0 * cp));
+                    y = y0 + P;
+                } else {
+                    self.tile::<S, 1>(input, x, y, row.as_mut_ptr().add(y * cp));
+                    y += 1;
+                }
+                done = done.max(y);
             }
-        };
-        // Tiles start at the next active pixel; one that would run past the row end is moved back
-        // over pixels already done (recomputing them gives the same values). A run of active pixels
-        // that ends within half a tile takes a half tile.
-        let (mut y, mut done) = (0, 0);
-        while y < ny {
-            if active[y] == 0 {
-                y += 1;
-                continue;
-            }
-            fill(row, done, y);
-            if ny >= P
-                && active[(y + H).min(ny)..(y + P).min(ny)]
-                    .iter()
-                    .all(|&a| a == 0)
-            {
-                let y0 = y.min(ny - H);
-                self.tile::<S, H>(input, x, y0, row.as_mut_ptr().add(y0 * cp));
-                y = y0 + H;
-            } else if ny >= P {
-                let y0 = y.min(ny - P);
-                self.tile::<S, P>(input, x, y0, row.as_mut_ptr().add(y0 * cp));
-                y = y0 + P;
-            } else {
-                self.tile::<S, 1>(input, x, y, row.as_mut_ptr().add(y * cp));
-                y += 1;
-            }
-            done = done.max(y);
+            fill(row, done, ny);
         }
-        fill(row, done, ny);
     }
 
     /// `P` output pixels from `(x, y0)` on, all channels, into `out` (`[P][coutp]`).
@@ -278,25 +302,29 @@ impl Conv3x3 {
         y0: usize,
         out: *mut f32,
     ) {
-        let nv = CHUNK / S::LANES;
-        let cin = self.cin;
-        let rs = input.row_stride();
-        // The window's top-left, pixel (x - 1, y0 - 1), in the padded layout.
-        let base = input.data.as_ptr().add(input.at(x, y0) - rs - cin);
-        for chunk in 0..self.coutp / CHUNK {
-            // Two passes of CHUNK/2 channels on 8-lane ISAs keep the accumulators in registers.
-            let halves = if nv > 2 { 2 } else { 1 };
-            let per = nv / halves;
-            for h in 0..halves {
-                let lane0 = h * per * S::LANES;
-                self.tile_vectors::<S, P>(
-                    base,
-                    rs,
-                    chunk,
-                    lane0,
-                    per,
-                    out.add(chunk * CHUNK + lane0),
-                );
+        // SAFETY: `(x, y0..y0 + P)` are interior pixels (caller), so the window from `(x - 1, y0 - 1)` to
+        // `(x + 1, y0 + P)` lies within `input`'s one-pixel margin; `out` holds `P * coutp` floats.
+        unsafe {
+            let nv = CHUNK / S::LANES;
+            let cin = self.cin;
+            let rs = input.row_stride();
+            // The window's top-left, pixel (x - 1, y0 - 1), in the padded layout.
+            let base = input.data().as_ptr().add(input.at(x, y0) - rs - cin);
+            for chunk in 0..self.coutp / CHUNK {
+                // Two passes of CHUNK/2 channels on 8-lane ISAs keep the accumulators in registers.
+                let halves = if nv > 2 { 2 } else { 1 };
+                let per = nv / halves;
+                for h in 0..halves {
+                    let lane0 = h * per * S::LANES;
+                    self.tile_vectors::<S, P>(
+                        base,
+                        rs,
+                        chunk,
+                        lane0,
+                        per,
+                        out.add(chunk * CHUNK + lane0),
+                    );
+                }
             }
         }
     }
@@ -311,43 +339,48 @@ impl Conv3x3 {
         nv: usize,
         out: *mut f32,
     ) {
-        debug_assert!(nv <= 2);
-        let cin = self.cin;
-        let cp = self.coutp;
-        let b0 = S::load(self.bias.as_ptr().add(chunk * CHUNK + lane0));
-        let b1 = if nv > 1 {
-            S::load(self.bias.as_ptr().add(chunk * CHUNK + lane0 + S::LANES))
-        } else {
-            S::zero()
-        };
-        let mut a0 = [b0; P];
-        let mut a1 = [b1; P];
-        let w0 = self.packed.as_ptr().add(chunk * 9 * cin * CHUNK + lane0);
-        for kx in 0..3 {
-            for ky in 0..3 {
-                let q = base.add(kx * rs + ky * cin);
-                let w = w0.add((kx * 3 + ky) * cin * CHUNK);
-                for i in 0..cin {
-                    let wa = S::load(w.add(i * CHUNK));
-                    if nv > 1 {
-                        let wb = S::load(w.add(i * CHUNK + S::LANES));
-                        for p in 0..P {
-                            let v = S::splat(*q.add(p * cin + i));
-                            a0[p] = S::fma(v, wa, a0[p]);
-                            a1[p] = S::fma(v, wb, a1[p]);
-                        }
-                    } else {
-                        for (p, a) in a0.iter_mut().enumerate() {
-                            *a = S::fma(S::splat(*q.add(p * cin + i)), wa, *a);
+        // SAFETY: `base` starts a 3 x (P + 2) pixel window inside `input` (caller: `tile`); `bias` and
+        // `packed` hold `coutp` and `9 * cin * coutp` floats and `chunk * CHUNK + lane0 + nv * LANES <=
+        // coutp`; `out` holds `P * coutp` floats.
+        unsafe {
+            debug_assert!(nv <= 2);
+            let cin = self.cin;
+            let cp = self.coutp;
+            let b0 = S::load(self.bias.as_ptr().add(chunk * CHUNK + lane0));
+            let b1 = if nv > 1 {
+                S::load(self.bias.as_ptr().add(chunk * CHUNK + lane0 + S::LANES))
+            } else {
+                S::zero()
+            };
+            let mut a0 = [b0; P];
+            let mut a1 = [b1; P];
+            let w0 = self.packed.as_ptr().add(chunk * 9 * cin * CHUNK + lane0);
+            for kx in 0..3 {
+                for ky in 0..3 {
+                    let q = base.add(kx * rs + ky * cin);
+                    let w = w0.add((kx * 3 + ky) * cin * CHUNK);
+                    for i in 0..cin {
+                        let wa = S::load(w.add(i * CHUNK));
+                        if nv > 1 {
+                            let wb = S::load(w.add(i * CHUNK + S::LANES));
+                            for p in 0..P {
+                                let v = S::splat(*q.add(p * cin + i));
+                                a0[p] = S::fma(v, wa, a0[p]);
+                                a1[p] = S::fma(v, wb, a1[p]);
+                            }
+                        } else {
+                            for (p, a) in a0.iter_mut().enumerate() {
+                                *a = S::fma(S::splat(*q.add(p * cin + i)), wa, *a);
+                            }
                         }
                     }
                 }
             }
-        }
-        for p in 0..P {
-            S::store(out.add(p * cp), S::relu(a0[p]));
-            if nv > 1 {
-                S::store(out.add(p * cp + S::LANES), S::relu(a1[p]));
+            for p in 0..P {
+                S::store(out.add(p * cp), S::relu(a0[p]));
+                if nv > 1 {
+                    S::store(out.add(p * cp + S::LANES), S::relu(a1[p]));
+                }
             }
         }
     }
@@ -384,7 +417,9 @@ fn active_pixels(occupied: &[u8], nx: usize, ny: usize) -> Vec<u8> {
 
 #[derive(Clone, Copy)]
 struct SendPtr(*mut f32);
+// SAFETY: a write-only output pointer; `PairJob` gives each worker disjoint rows of it.
 unsafe impl Send for SendPtr {}
+// SAFETY: as for `Send`.
 unsafe impl Sync for SendPtr {}
 
 #[cfg(test)]
@@ -408,13 +443,8 @@ mod tests {
     }
 
     fn isas() -> Vec<Isa> {
-        let mut v = vec![Isa::Portable];
-        match Isa::detect() {
-            Isa::Avx512 => v.extend([Isa::Avx2, Isa::Avx512]),
-            Isa::Avx2 => v.push(Isa::Avx2),
-            Isa::Portable => {}
-        }
-        v
+        eprintln!("{}", crate::native::simd::coverage_line());
+        Isa::available()
     }
 
     /// Stem then this convolution on a sparse grid equals dense convolutions, on every ISA, for
@@ -496,7 +526,7 @@ mod tests {
     fn mismatched_buffers_are_an_error() {
         let mut seed = 1;
         let conv =
-            Conv3x3::new(&weights([4, 3, 3, 3], &mut seed), &[0.0; 3], Isa::Portable).unwrap();
+            Conv3x3::new(&weights([4, 3, 3, 3], &mut seed), &[0.0; 3], Isa::PORTABLE).unwrap();
         let plane = Plane::zeros(3, 4, 4);
         let mut small = vec![0.0; 5];
         let err = conv
@@ -510,6 +540,6 @@ mod tests {
             )
             .unwrap_err();
         assert!(err.to_string().contains("does not match"), "{err}");
-        assert!(Conv3x3::new(&weights([4, 2, 3, 3], &mut seed), &[0.0; 3], Isa::Portable).is_err());
+        assert!(Conv3x3::new(&weights([4, 2, 3, 3], &mut seed), &[0.0; 3], Isa::PORTABLE).is_err());
     }
 }

@@ -8,7 +8,7 @@
 //! folded into the weights by the exporter; ReLU, the residual sum and the final arg-max are fused into
 //! the convolutions' stores, so the 20-class logits never exist unless asked for.
 
-use super::simd::{Isa, Portable, Simd};
+use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
@@ -166,7 +166,9 @@ enum Store {
 /// A raw pointer the worker threads share; every thread writes a disjoint set of x rows.
 #[derive(Clone, Copy)]
 struct Ptr<T>(*mut T);
+// SAFETY: only the head's kernels dereference it, each worker within its own x row.
 unsafe impl<T> Send for Ptr<T> {}
+// SAFETY: as for `Send`.
 unsafe impl<T> Sync for Ptr<T> {}
 
 /// The whole head with its weights, for one output grid `[Z][X][Y]`.
@@ -340,7 +342,8 @@ impl Head {
             store,
         };
         (0..nx).into_par_iter().for_each(|x| {
-            // SAFETY: see `run`; x rows are disjoint between workers.
+            // SAFETY: the caller (`run`) gives volumes and store buffers of this head's geometry;
+            // `x < nx`, and x rows are disjoint between workers.
             unsafe { job.rows(x) }
         });
     }
@@ -354,53 +357,67 @@ struct RowJob<'a> {
     store: Store,
 }
 
+// SAFETY: shared read-only but for the store pointers, which each worker uses for its own x row.
 unsafe impl Sync for RowJob<'_> {}
 
 impl RowJob<'_> {
     /// All (z, y) outputs of one x row, with the kernel instantiated for the detected ISA.
     unsafe fn rows(&self, x: usize) {
-        match self.head.isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => self.rows_avx512(x),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.rows_avx2(x),
-            _ => self.rows_generic::<Portable, 1>(x),
+        // SAFETY: `isa` was made by CPU detection (an `Isa` cannot be made otherwise), so the CPU runs the
+        // kernel this dispatches to; the rest of the caller's contract carries over.
+        unsafe {
+            match self.head.isa.kind() {
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx512 => self.rows_avx512(x),
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx2 => self.rows_avx2(x),
+                _ => self.rows_generic::<Portable, 1>(x),
+            }
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn rows_avx512(&self, x: usize) {
-        self.rows_generic::<super::simd::Avx512, 2>(x)
+        // SAFETY: this function enables exactly the features `S` is written for; the caller's contract
+        // carries over.
+        unsafe { self.rows_generic::<super::simd::Avx512, 2>(x) }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn rows_avx2(&self, x: usize) {
-        self.rows_generic::<super::simd::Avx2, 1>(x)
+        // SAFETY: this function enables exactly the features `S` is written for; the caller's contract
+        // carries over.
+        unsafe { self.rows_generic::<super::simd::Avx2, 1>(x) }
     }
 
     #[inline(always)]
     unsafe fn rows_generic<S: Simd, const NV: usize>(&self, x: usize) {
-        let [nz, _, ny] = self.head.dims;
-        let step = NV * S::LANES;
-        for z in 0..nz {
-            let mut y0 = 0;
-            while y0 < ny {
-                let valid = (ny - y0).min(step);
-                match self.store {
-                    Store::Volume { .. } => self.block8::<S, NV>(z, x, y0, valid),
-                    // 20 accumulators per vector: one vector per block keeps them all in registers.
-                    Store::Classes { .. } => {
-                        let mut y1 = y0;
-                        while y1 < y0 + valid {
-                            let v = (y0 + valid - y1).min(S::LANES);
-                            self.block_classes::<S>(z, x, y1, v);
-                            y1 += S::LANES;
+        // SAFETY: `x < nx` (caller) and every block starts at an interior voxel `(z, x, y0)` with
+        // `y0 < ny`; a block's `step <= BLOCK` lanes may run past `ny` only into the row's padding,
+        // which the kernels read but never store to (they store `valid` lanes).
+        unsafe {
+            let [nz, _, ny] = self.head.dims;
+            let step = NV * S::LANES;
+            for z in 0..nz {
+                let mut y0 = 0;
+                while y0 < ny {
+                    let valid = (ny - y0).min(step);
+                    match self.store {
+                        Store::Volume { .. } => self.block8::<S, NV>(z, x, y0, valid),
+                        // 20 accumulators per vector: one vector per block keeps them all in registers.
+                        Store::Classes { .. } => {
+                            let mut y1 = y0;
+                            while y1 < y0 + valid {
+                                let v = (y0 + valid - y1).min(S::LANES);
+                                self.block_classes::<S>(z, x, y1, v);
+                                y1 += S::LANES;
+                            }
                         }
                     }
+                    y0 += step;
                 }
-                y0 += step;
             }
         }
     }
@@ -411,64 +428,74 @@ impl RowJob<'_> {
         &self,
         base: usize,
     ) -> [[S::V; NV]; OC] {
-        let conv = self.conv;
-        let mut acc = [[S::zero(); NV]; OC];
-        for (o, a) in acc.iter_mut().enumerate() {
-            let b = S::splat(*conv.bias.get_unchecked(o));
-            *a = [b; NV];
-        }
-        let src = self.input.data.as_ptr();
-        let mut w = conv.packed.as_ptr();
-        for ic in 0..conv.ic {
-            let p = src.add(ic * self.input.chan + base);
-            for &off in self.taps {
-                let q = p.offset(off);
-                let mut v = [S::zero(); NV];
-                for (j, vj) in v.iter_mut().enumerate() {
-                    *vj = S::load(q.add(j * S::LANES));
-                }
-                for a in acc.iter_mut() {
-                    let wv = S::splat(*w);
-                    w = w.add(1);
-                    for j in 0..NV {
-                        a[j] = S::fma(v[j], wv, a[j]);
+        // SAFETY: `base` indexes an interior voxel of channel 0 (caller); tap offsets reach at most
+        // `dilation <= PAD` voxels along each axis (`Conv::new` checks it) and `NV * LANES <= BLOCK`, so
+        // every load stays inside the channel's margin; `packed` holds `ic * 27 * OC` weights and `bias`
+        // `OC`, as `Conv::new` built them for this `OC`.
+        unsafe {
+            let conv = self.conv;
+            let mut acc = [[S::zero(); NV]; OC];
+            for (o, a) in acc.iter_mut().enumerate() {
+                let b = S::splat(*conv.bias.get_unchecked(o));
+                *a = [b; NV];
+            }
+            let src = self.input.data.as_ptr();
+            let mut w = conv.packed.as_ptr();
+            for ic in 0..conv.ic {
+                let p = src.add(ic * self.input.chan + base);
+                for &off in self.taps {
+                    let q = p.offset(off);
+                    let mut v = [S::zero(); NV];
+                    for (j, vj) in v.iter_mut().enumerate() {
+                        *vj = S::load(q.add(j * S::LANES));
+                    }
+                    for a in acc.iter_mut() {
+                        let wv = S::splat(*w);
+                        w = w.add(1);
+                        for j in 0..NV {
+                            a[j] = S::fma(v[j], wv, a[j]);
+                        }
                     }
                 }
             }
+            acc
         }
-        acc
     }
 
     #[inline(always)]
     unsafe fn block8<S: Simd, const NV: usize>(&self, z: usize, x: usize, y0: usize, valid: usize) {
-        let base = self.input.at(0, z, x, y0);
-        let acc = self.accumulate::<S, PLANES, NV>(base);
-        let Store::Volume { out, addend, relu } = self.store else {
-            return;
-        };
-        let chan = self.input.chan;
-        for (o, a) in acc.iter().enumerate() {
-            for (j, &aj) in a.iter().enumerate() {
-                let lane0 = j * S::LANES;
-                if lane0 >= valid {
-                    break;
-                }
-                let at = o * chan + base + lane0;
-                let mut v = aj;
-                if let Some(add) = addend {
-                    v = S::add(v, S::load(add.0.add(at)));
-                }
-                if relu {
-                    v = S::relu(v);
-                }
-                let n = (valid - lane0).min(S::LANES);
-                if n == S::LANES {
-                    S::store(out.0.add(at), v);
-                } else {
-                    // The row tail: the lanes past `valid` belong to the zero margin.
-                    let mut tmp = [0.0f32; 16];
-                    S::store(tmp.as_mut_ptr(), v);
-                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), out.0.add(at), n);
+        // SAFETY: `accumulate`'s contract, and the output volume has the input's geometry (`run`):
+        // `o * chan + base + lane0` with `lane0 < valid` addresses an interior voxel of this worker's x row.
+        unsafe {
+            let base = self.input.at(0, z, x, y0);
+            let acc = self.accumulate::<S, PLANES, NV>(base);
+            let Store::Volume { out, addend, relu } = self.store else {
+                return;
+            };
+            let chan = self.input.chan;
+            for (o, a) in acc.iter().enumerate() {
+                for (j, &aj) in a.iter().enumerate() {
+                    let lane0 = j * S::LANES;
+                    if lane0 >= valid {
+                        break;
+                    }
+                    let at = o * chan + base + lane0;
+                    let mut v = aj;
+                    if let Some(add) = addend {
+                        v = S::add(v, S::load(add.0.add(at)));
+                    }
+                    if relu {
+                        v = S::relu(v);
+                    }
+                    let n = (valid - lane0).min(S::LANES);
+                    if n == S::LANES {
+                        S::store(out.0.add(at), v);
+                    } else {
+                        // The row tail: the lanes past `valid` belong to the zero margin.
+                        let mut tmp = [0.0f32; 16];
+                        S::store(tmp.as_mut_ptr(), v);
+                        std::ptr::copy_nonoverlapping(tmp.as_ptr(), out.0.add(at), n);
+                    }
                 }
             }
         }
@@ -476,31 +503,36 @@ impl RowJob<'_> {
 
     #[inline(always)]
     unsafe fn block_classes<S: Simd>(&self, z: usize, x: usize, y0: usize, valid: usize) {
-        let base = self.input.at(0, z, x, y0);
-        let acc = self.accumulate::<S, { crate::grid::NUM_CLASSES }, 1>(base);
-        let Store::Classes { labels, logits } = self.store else {
-            return;
-        };
-        let [nz, nx, ny] = self.head.dims;
-        let mut best = acc[0][0];
-        let mut index = S::zero();
-        for (c, a) in acc.iter().enumerate().skip(1) {
-            (best, index) = S::argmax_step(best, index, a[0], S::splat(c as f32));
-        }
-        let mut idx = [0.0f32; 16];
-        S::store(idx.as_mut_ptr(), index);
-        // Output layout [X][Y][Z]: consecutive y are Z apart.
-        let first = (x * ny + y0) * nz + z;
-        for (l, &i) in idx.iter().take(valid).enumerate() {
-            *labels.0.add(first + l * nz) = i as u8;
-        }
-        if let Some(lg) = logits {
-            let per_class = nx * ny * nz;
-            let mut vals = [0.0f32; 16];
-            for (c, a) in acc.iter().enumerate() {
-                S::store(vals.as_mut_ptr(), a[0]);
-                for (l, &v) in vals.iter().take(valid).enumerate() {
-                    *lg.0.add(c * per_class + first + l * nz) = v;
+        // SAFETY: `accumulate`'s contract; `labels` holds `nx * ny * nz` bytes and `logits` `C` times as
+        // many floats (`run` checks both), and `first + l * nz` with `l < valid` is voxel `(x, y0 + l, z)`
+        // of this worker's x row.
+        unsafe {
+            let base = self.input.at(0, z, x, y0);
+            let acc = self.accumulate::<S, { crate::grid::NUM_CLASSES }, 1>(base);
+            let Store::Classes { labels, logits } = self.store else {
+                return;
+            };
+            let [nz, nx, ny] = self.head.dims;
+            let mut best = acc[0][0];
+            let mut index = S::zero();
+            for (c, a) in acc.iter().enumerate().skip(1) {
+                (best, index) = S::argmax_step(best, index, a[0], S::splat(c as f32));
+            }
+            let mut idx = [0.0f32; 16];
+            S::store(idx.as_mut_ptr(), index);
+            // Output layout [X][Y][Z]: consecutive y are Z apart.
+            let first = (x * ny + y0) * nz + z;
+            for (l, &i) in idx.iter().take(valid).enumerate() {
+                *labels.0.add(first + l * nz) = i as u8;
+            }
+            if let Some(lg) = logits {
+                let per_class = nx * ny * nz;
+                let mut vals = [0.0f32; 16];
+                for (c, a) in acc.iter().enumerate() {
+                    S::store(vals.as_mut_ptr(), a[0]);
+                    for (l, &v) in vals.iter().take(valid).enumerate() {
+                        *lg.0.add(c * per_class + first + l * nz) = v;
+                    }
                 }
             }
         }
@@ -648,19 +680,8 @@ mod tests {
 
     #[test]
     fn matches_reference_convolution_on_every_isa() {
-        let detected = Isa::detect();
-        let mut isas = vec![Isa::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                isas.push(Isa::Avx2);
-            }
-        }
-        if detected == Isa::Avx512 {
-            isas.push(Isa::Avx512);
-        }
+        eprintln!("{}", crate::native::simd::coverage_line());
+        let isas = Isa::available();
         // Row lengths below, at and above a block, with a ragged tail.
         for dims in [[4, 5, 3], [8, 6, 37], [5, 3, 64]] {
             for &isa in &isas {

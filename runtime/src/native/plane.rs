@@ -19,6 +19,15 @@ impl Plane {
         }
     }
 
+    /// The floats, margin included, `[X + 2][Y + 2][C]`.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    pub fn data_mut(&mut self) -> &mut [f32] {
+        &mut self.data
+    }
+
     pub fn dims(&self) -> [usize; 3] {
         [self.c, self.nx, self.ny]
     }
@@ -37,7 +46,11 @@ impl Plane {
     /// Copies the interior out channel-major, `[C][X][Y]`, as ONNX Runtime takes it.
     pub fn to_channel_major(&self, out: &mut [f32]) {
         let (nx, ny, c) = (self.nx, self.ny, self.c);
-        debug_assert_eq!(out.len(), c * nx * ny);
+        assert_eq!(
+            out.len(),
+            c * nx * ny,
+            "channel-major buffer of the wrong size"
+        );
         for x in 0..nx {
             let row = &self.data[self.at(x, 0)..][..ny * c];
             for o in 0..c {

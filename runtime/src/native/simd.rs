@@ -3,37 +3,97 @@
 //! instructions once inlined into a `#[target_feature]` entry point (see [`Isa`]), which is what lets
 //! a portable binary use AVX-512 when the CPU has it.
 
-/// The instruction set the kernels run with, chosen once at start-up from what the CPU reports.
+/// The instruction sets the kernels are written for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
+pub enum IsaKind {
     Avx512,
     Avx2,
     /// Plain Rust; the compiler vectorises what it can for the build target (SSE2, NEON).
     Portable,
 }
 
+/// Proof that this CPU runs one [`IsaKind`]: the kernels dispatch on it to `#[target_feature]` code,
+/// so the field is private and only CPU detection makes one. A safe caller cannot ask for AVX-512 on a
+/// CPU that lacks it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Isa(IsaKind);
+
 impl Isa {
+    /// Plain Rust, on every CPU.
+    pub const PORTABLE: Isa = Isa(IsaKind::Portable);
+
+    /// The widest instruction set this CPU has.
     pub fn detect() -> Isa {
+        Isa::available().pop().unwrap_or(Isa::PORTABLE)
+    }
+
+    /// Every instruction set this CPU runs, narrowest first (always starting with portable): what
+    /// tests and benchmarks walk.
+    pub fn available() -> Vec<Isa> {
+        let mut v = vec![Isa::PORTABLE];
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512;
-            }
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
-                return Isa::Avx2;
+                v.push(Isa(IsaKind::Avx2));
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                v.push(Isa(IsaKind::Avx512));
             }
         }
-        Isa::Portable
+        v
+    }
+
+    /// `kind`, if this CPU runs it.
+    pub fn new(kind: IsaKind) -> Option<Isa> {
+        Isa::available().into_iter().find(|i| i.0 == kind)
+    }
+
+    pub fn kind(self) -> IsaKind {
+        self.0
+    }
+
+    pub fn is_portable(self) -> bool {
+        self.0 == IsaKind::Portable
     }
 
     pub fn name(self) -> &'static str {
+        self.0.name()
+    }
+}
+
+impl IsaKind {
+    pub const ALL: [IsaKind; 3] = [IsaKind::Portable, IsaKind::Avx2, IsaKind::Avx512];
+
+    pub fn name(self) -> &'static str {
         match self {
-            Isa::Avx512 => "avx512",
-            Isa::Avx2 => "avx2+fma",
-            Isa::Portable => "portable",
+            IsaKind::Avx512 => "avx512",
+            IsaKind::Avx2 => "avx2+fma",
+            IsaKind::Portable => "portable",
         }
+    }
+}
+
+/// Which kernel paths a test on this CPU runs, and which it cannot: printed by every test that walks
+/// [`Isa::available`], so a pass on an AVX2-only CPU does not read as AVX-512 coverage.
+pub fn coverage_line() -> String {
+    let have = Isa::available();
+    let ran: Vec<&str> = have.iter().map(|i| i.name()).collect();
+    let missing: Vec<&str> = IsaKind::ALL
+        .iter()
+        .filter(|k| !have.iter().any(|i| i.kind() == **k))
+        .filter(|k| cfg!(target_arch = "x86_64") || **k == IsaKind::Portable)
+        .map(|k| k.name())
+        .collect();
+    if missing.is_empty() {
+        format!("kernel paths exercised: {}", ran.join(", "))
+    } else {
+        format!(
+            "kernel paths exercised: {}; NOT exercised (this CPU lacks them): {}",
+            ran.join(", "),
+            missing.join(", ")
+        )
     }
 }
 
@@ -41,7 +101,8 @@ impl Isa {
 ///
 /// # Safety
 /// Every method is `unsafe`: loads and stores take raw pointers that must be valid for `LANES` floats,
-/// and the x86 implementations may only run on CPUs with their instruction set ([`Isa::detect`]).
+/// and the x86 implementations may only run on CPUs with their instruction set (an [`Isa`] of that kind
+/// proves it).
 #[allow(clippy::missing_safety_doc)] // one contract for all methods, stated above
 pub trait Simd: Copy {
     type V: Copy;
@@ -81,35 +142,43 @@ mod x86 {
         const LANES: usize = 16;
         #[inline(always)]
         unsafe fn zero() -> __m512 {
-            _mm512_setzero_ps()
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_setzero_ps() }
         }
         #[inline(always)]
         unsafe fn splat(x: f32) -> __m512 {
-            _mm512_set1_ps(x)
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_set1_ps(x) }
         }
         #[inline(always)]
         unsafe fn load(p: *const f32) -> __m512 {
-            _mm512_loadu_ps(p)
+            // SAFETY: the trait's contract: `p` is valid for 16 floats and the CPU has AVX-512F.
+            unsafe { _mm512_loadu_ps(p) }
         }
         #[inline(always)]
         unsafe fn store(p: *mut f32, v: __m512) {
-            _mm512_storeu_ps(p, v)
+            // SAFETY: the trait's contract: `p` is valid for 16 floats and the CPU has AVX-512F.
+            unsafe { _mm512_storeu_ps(p, v) }
         }
         #[inline(always)]
         unsafe fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
-            _mm512_fmadd_ps(a, b, c)
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_fmadd_ps(a, b, c) }
         }
         #[inline(always)]
         unsafe fn add(a: __m512, b: __m512) -> __m512 {
-            _mm512_add_ps(a, b)
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_add_ps(a, b) }
         }
         #[inline(always)]
         unsafe fn relu(a: __m512) -> __m512 {
-            _mm512_max_ps(a, _mm512_setzero_ps())
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_max_ps(a, _mm512_setzero_ps()) }
         }
         #[inline(always)]
         unsafe fn max(a: __m512, b: __m512) -> __m512 {
-            _mm512_max_ps(a, b)
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_max_ps(a, b) }
         }
         #[inline(always)]
         unsafe fn argmax_step(
@@ -118,11 +187,14 @@ mod x86 {
             v: __m512,
             class: __m512,
         ) -> (__m512, __m512) {
-            let gt = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, best);
-            (
-                _mm512_mask_blend_ps(gt, best, v),
-                _mm512_mask_blend_ps(gt, index, class),
-            )
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe {
+                let gt = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(v, best);
+                (
+                    _mm512_mask_blend_ps(gt, best, v),
+                    _mm512_mask_blend_ps(gt, index, class),
+                )
+            }
         }
     }
 
@@ -134,35 +206,43 @@ mod x86 {
         const LANES: usize = 8;
         #[inline(always)]
         unsafe fn zero() -> __m256 {
-            _mm256_setzero_ps()
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_setzero_ps() }
         }
         #[inline(always)]
         unsafe fn splat(x: f32) -> __m256 {
-            _mm256_set1_ps(x)
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_set1_ps(x) }
         }
         #[inline(always)]
         unsafe fn load(p: *const f32) -> __m256 {
-            _mm256_loadu_ps(p)
+            // SAFETY: the trait's contract: `p` is valid for 8 floats and the CPU has AVX2 and FMA.
+            unsafe { _mm256_loadu_ps(p) }
         }
         #[inline(always)]
         unsafe fn store(p: *mut f32, v: __m256) {
-            _mm256_storeu_ps(p, v)
+            // SAFETY: the trait's contract: `p` is valid for 8 floats and the CPU has AVX2 and FMA.
+            unsafe { _mm256_storeu_ps(p, v) }
         }
         #[inline(always)]
         unsafe fn fma(a: __m256, b: __m256, c: __m256) -> __m256 {
-            _mm256_fmadd_ps(a, b, c)
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_fmadd_ps(a, b, c) }
         }
         #[inline(always)]
         unsafe fn add(a: __m256, b: __m256) -> __m256 {
-            _mm256_add_ps(a, b)
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_add_ps(a, b) }
         }
         #[inline(always)]
         unsafe fn relu(a: __m256) -> __m256 {
-            _mm256_max_ps(a, _mm256_setzero_ps())
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_max_ps(a, _mm256_setzero_ps()) }
         }
         #[inline(always)]
         unsafe fn max(a: __m256, b: __m256) -> __m256 {
-            _mm256_max_ps(a, b)
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_max_ps(a, b) }
         }
         #[inline(always)]
         unsafe fn argmax_step(
@@ -171,11 +251,14 @@ mod x86 {
             v: __m256,
             class: __m256,
         ) -> (__m256, __m256) {
-            let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
-            (
-                _mm256_blendv_ps(best, v, gt),
-                _mm256_blendv_ps(index, class, gt),
-            )
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe {
+                let gt = _mm256_cmp_ps::<_CMP_GT_OQ>(v, best);
+                (
+                    _mm256_blendv_ps(best, v, gt),
+                    _mm256_blendv_ps(index, class, gt),
+                )
+            }
         }
     }
 }
@@ -197,11 +280,13 @@ impl Simd for Portable {
     }
     #[inline(always)]
     unsafe fn load(p: *const f32) -> [f32; 8] {
-        std::ptr::read_unaligned(p as *const [f32; 8])
+        // SAFETY: the trait's contract: `p` is valid for 8 floats (unaligned is fine).
+        unsafe { std::ptr::read_unaligned(p as *const [f32; 8]) }
     }
     #[inline(always)]
     unsafe fn store(p: *mut f32, v: [f32; 8]) {
-        std::ptr::write_unaligned(p as *mut [f32; 8], v)
+        // SAFETY: the trait's contract: `p` is valid for 8 floats (unaligned is fine).
+        unsafe { std::ptr::write_unaligned(p as *mut [f32; 8], v) }
     }
     #[inline(always)]
     unsafe fn fma(a: [f32; 8], b: [f32; 8], c: [f32; 8]) -> [f32; 8] {

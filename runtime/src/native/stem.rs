@@ -5,7 +5,7 @@
 //! 3x3 weight columns into the neighbouring pixels: ~3.6 M adds, and no float copy of the input.
 
 use super::plane::Plane;
-use super::simd::{Isa, Portable, Simd};
+use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use ndarray::ArrayView3;
@@ -74,7 +74,7 @@ impl Stem {
         };
         const BAND: usize = 8;
         let shared = Shared {
-            plane: out.data.as_mut_ptr(),
+            plane: out.data_mut().as_mut_ptr(),
             occupied: occupied.as_mut_ptr(),
         };
         let geometry = (out.row_stride(), out.at(0, 0));
@@ -97,12 +97,16 @@ impl Stem {
         geometry: (usize, usize),
         shared: Shared,
     ) {
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => self.band_avx512(cells, dims, x0, x1, geometry, shared),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => self.band_avx2(cells, dims, x0, x1, geometry, shared),
-            _ => self.band_body::<Portable>(cells, dims, x0, x1, geometry, shared),
+        // SAFETY: `isa` was made by CPU detection (an `Isa` cannot be made otherwise), so the CPU runs the
+        // kernel this dispatches to; the rest of the caller's contract carries over.
+        unsafe {
+            match self.isa.kind() {
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx512 => self.band_avx512(cells, dims, x0, x1, geometry, shared),
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx2 => self.band_avx2(cells, dims, x0, x1, geometry, shared),
+                _ => self.band_body::<Portable>(cells, dims, x0, x1, geometry, shared),
+            }
         }
     }
 
@@ -118,7 +122,9 @@ impl Stem {
         geometry: (usize, usize),
         shared: Shared,
     ) {
-        self.band_body::<super::simd::Avx512>(cells, dims, x0, x1, geometry, shared)
+        // SAFETY: this function enables exactly the features `S` is written for; the caller's contract
+        // carries over.
+        unsafe { self.band_body::<super::simd::Avx512>(cells, dims, x0, x1, geometry, shared) }
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -133,7 +139,9 @@ impl Stem {
         geometry: (usize, usize),
         shared: Shared,
     ) {
-        self.band_body::<super::simd::Avx2>(cells, dims, x0, x1, geometry, shared)
+        // SAFETY: this function enables exactly the features `S` is written for; the caller's contract
+        // carries over.
+        unsafe { self.band_body::<super::simd::Avx2>(cells, dims, x0, x1, geometry, shared) }
     }
 
     /// One band, with per-pixel channel vectors of `S` (scalar when `C` is not a multiple of its lanes).
@@ -148,76 +156,81 @@ impl Stem {
         (row_stride, origin): (usize, usize),
         shared: Shared,
     ) {
-        let c = self.c;
-        let row = |x: usize| {
-            std::slice::from_raw_parts_mut(shared.plane.add(origin + x * row_stride), ny * c)
-        };
-        // Input rows lo..hi reach this band's output rows through the 3-wide kernel.
-        let (lo, hi) = (x0.saturating_sub(1), (x1 + 1).min(nx));
-        let mut flags = vec![0u8; (hi - lo) * ny];
-        for x in lo..hi {
-            for y in 0..ny {
-                let col = &cells[(x * ny + y) * nz..][..nz];
-                // Eight heights per test: `as_chunks` gives whole [u8; 8] words and the rest.
-                let (words, rest) = col.as_chunks::<8>();
-                let any = words.iter().fold(0u64, |a, w| a | u64::from_ne_bytes(*w))
-                    | rest.iter().fold(0u64, |a, &v| a | u64::from(v));
-                flags[(x - lo) * ny + y] = u8::from(any != 0);
+        // SAFETY: `run` checked the plane's dims against the grid, so rows `x0..x1` (`x1 <= nx`), each
+        // `ny * c` floats from `origin + x * row_stride`, lie inside the plane, and `occupied` holds `nx * ny`
+        // flags; this band alone writes those rows of both.
+        unsafe {
+            let c = self.c;
+            let row = |x: usize| {
+                std::slice::from_raw_parts_mut(shared.plane.add(origin + x * row_stride), ny * c)
+            };
+            // Input rows lo..hi reach this band's output rows through the 3-wide kernel.
+            let (lo, hi) = (x0.saturating_sub(1), (x1 + 1).min(nx));
+            let mut flags = vec![0u8; (hi - lo) * ny];
+            for x in lo..hi {
+                for y in 0..ny {
+                    let col = &cells[(x * ny + y) * nz..][..nz];
+                    // Eight heights per test: `as_chunks` gives whole [u8; 8] words and the rest.
+                    let (words, rest) = col.as_chunks::<8>();
+                    let any = words.iter().fold(0u64, |a, w| a | u64::from_ne_bytes(*w))
+                        | rest.iter().fold(0u64, |a, &v| a | u64::from(v));
+                    flags[(x - lo) * ny + y] = u8::from(any != 0);
+                }
             }
-        }
-        for x in x0..x1 {
-            std::ptr::copy_nonoverlapping(
-                flags.as_ptr().add((x - lo) * ny),
-                shared.occupied.add(x * ny),
-                ny,
-            );
-        }
-        // Pixels no voxel reaches hold relu(bias) from the start; the others bias, then the scatter,
-        // then the ReLU.
-        let constant = self.constant();
-        let mut near = vec![0u8; (x1 - x0) * ny];
-        for x in x0..x1 {
-            let n = &mut near[(x - x0) * ny..][..ny];
-            for sx in x.saturating_sub(1).max(lo)..(x + 2).min(hi) {
-                for (y, &f) in flags[(sx - lo) * ny..][..ny].iter().enumerate() {
-                    if f != 0 {
-                        n[y.saturating_sub(1)..(y + 2).min(ny)].fill(1);
+            for x in x0..x1 {
+                std::ptr::copy_nonoverlapping(
+                    flags.as_ptr().add((x - lo) * ny),
+                    shared.occupied.add(x * ny),
+                    ny,
+                );
+            }
+            // Pixels no voxel reaches hold relu(bias) from the start; the others bias, then the scatter,
+            // then the ReLU.
+            let constant = self.constant();
+            let mut near = vec![0u8; (x1 - x0) * ny];
+            for x in x0..x1 {
+                let n = &mut near[(x - x0) * ny..][..ny];
+                for sx in x.saturating_sub(1).max(lo)..(x + 2).min(hi) {
+                    for (y, &f) in flags[(sx - lo) * ny..][..ny].iter().enumerate() {
+                        if f != 0 {
+                            n[y.saturating_sub(1)..(y + 2).min(ny)].fill(1);
+                        }
                     }
                 }
-            }
-            for (p, &m) in row(x).chunks_exact_mut(c).zip(n.iter()) {
-                copy::<S>(p, if m != 0 { &self.bias } else { &constant });
-            }
-        }
-        for x in lo..hi {
-            for y in 0..ny {
-                if flags[(x - lo) * ny + y] == 0 {
-                    continue;
+                for (p, &m) in row(x).chunks_exact_mut(c).zip(n.iter()) {
+                    copy::<S>(p, if m != 0 { &self.bias } else { &constant });
                 }
-                let zs = &cells[(x * ny + y) * nz..][..nz];
-                for (z, _) in zs.iter().enumerate().filter(|(_, &v)| v != 0) {
-                    // Tap (kx, ky) of output pixel (x - kx + 1, y - ky + 1) reads voxel (x, y, z).
-                    for kx in 0..3 {
-                        let Some(ox) = (x + 1).checked_sub(kx).filter(|o| (x0..x1).contains(o))
-                        else {
-                            continue;
-                        };
-                        let dst_row = row(ox);
-                        for ky in 0..3 {
-                            let Some(oy) = (y + 1).checked_sub(ky).filter(|&o| o < ny) else {
+            }
+            for x in lo..hi {
+                for y in 0..ny {
+                    if flags[(x - lo) * ny + y] == 0 {
+                        continue;
+                    }
+                    let zs = &cells[(x * ny + y) * nz..][..nz];
+                    for (z, _) in zs.iter().enumerate().filter(|(_, &v)| v != 0) {
+                        // Tap (kx, ky) of output pixel (x - kx + 1, y - ky + 1) reads voxel (x, y, z).
+                        for kx in 0..3 {
+                            let Some(ox) = (x + 1).checked_sub(kx).filter(|o| (x0..x1).contains(o))
+                            else {
                                 continue;
                             };
-                            let w = &self.packed[(z * 9 + kx * 3 + ky) * c..][..c];
-                            add::<S>(&mut dst_row[oy * c..][..c], w);
+                            let dst_row = row(ox);
+                            for ky in 0..3 {
+                                let Some(oy) = (y + 1).checked_sub(ky).filter(|&o| o < ny) else {
+                                    continue;
+                                };
+                                let w = &self.packed[(z * 9 + kx * 3 + ky) * c..][..c];
+                                add::<S>(&mut dst_row[oy * c..][..c], w);
+                            }
                         }
                     }
                 }
             }
-        }
-        for x in x0..x1 {
-            for (p, &m) in row(x).chunks_exact_mut(c).zip(&near[(x - x0) * ny..][..ny]) {
-                if m != 0 {
-                    relu::<S>(p);
+            for x in x0..x1 {
+                for (p, &m) in row(x).chunks_exact_mut(c).zip(&near[(x - x0) * ny..][..ny]) {
+                    if m != 0 {
+                        relu::<S>(p);
+                    }
                 }
             }
         }
@@ -231,33 +244,44 @@ impl Stem {
 
 #[inline(always)]
 unsafe fn copy<S: Simd>(dst: &mut [f32], src: &[f32]) {
-    if !dst.len().is_multiple_of(S::LANES) {
-        return dst.copy_from_slice(src);
-    }
-    for k in (0..dst.len()).step_by(S::LANES) {
-        S::store(dst.as_mut_ptr().add(k), S::load(src.as_ptr().add(k)));
+    // SAFETY: `src` holds at least `dst.len()` floats (caller), and `k + LANES <= dst.len()` because the
+    // length is a multiple of `LANES`.
+    unsafe {
+        if !dst.len().is_multiple_of(S::LANES) {
+            return dst.copy_from_slice(src);
+        }
+        for k in (0..dst.len()).step_by(S::LANES) {
+            S::store(dst.as_mut_ptr().add(k), S::load(src.as_ptr().add(k)));
+        }
     }
 }
 
 #[inline(always)]
 unsafe fn add<S: Simd>(dst: &mut [f32], src: &[f32]) {
-    if !dst.len().is_multiple_of(S::LANES) {
-        return dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-    }
-    for k in (0..dst.len()).step_by(S::LANES) {
-        let p = dst.as_mut_ptr().add(k);
-        S::store(p, S::add(S::load(p), S::load(src.as_ptr().add(k))));
+    // SAFETY: `src` holds at least `dst.len()` floats (caller), and `k + LANES <= dst.len()` because the
+    // length is a multiple of `LANES`.
+    unsafe {
+        if !dst.len().is_multiple_of(S::LANES) {
+            return dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+        }
+        for k in (0..dst.len()).step_by(S::LANES) {
+            let p = dst.as_mut_ptr().add(k);
+            S::store(p, S::add(S::load(p), S::load(src.as_ptr().add(k))));
+        }
     }
 }
 
 #[inline(always)]
 unsafe fn relu<S: Simd>(v: &mut [f32]) {
-    if !v.len().is_multiple_of(S::LANES) {
-        return v.iter_mut().for_each(|x| *x = x.max(0.0));
-    }
-    for k in (0..v.len()).step_by(S::LANES) {
-        let p = v.as_mut_ptr().add(k);
-        S::store(p, S::relu(S::load(p)));
+    // SAFETY: `k + LANES <= v.len()` because the length is a multiple of `LANES`.
+    unsafe {
+        if !v.len().is_multiple_of(S::LANES) {
+            return v.iter_mut().for_each(|x| *x = x.max(0.0));
+        }
+        for k in (0..v.len()).step_by(S::LANES) {
+            let p = v.as_mut_ptr().add(k);
+            S::store(p, S::relu(S::load(p)));
+        }
     }
 }
 
@@ -267,7 +291,9 @@ struct Shared {
     plane: *mut f32,
     occupied: *mut u8,
 }
+// SAFETY: the pointers are only dereferenced by `band_body`, where each band writes its own rows.
 unsafe impl Send for Shared {}
+// SAFETY: as for `Send`; no band reads what another writes.
 unsafe impl Sync for Shared {}
 #[cfg(test)]
 mod tests {
@@ -292,7 +318,8 @@ mod tests {
         let occ = Array3::from_shape_fn((nx, ny, nz), |(x, y, z)| {
             (x < 3 && (x * 3 + y * 5 + z * 7) % 4 == 0) as u8
         });
-        for isa in [Isa::Portable, Isa::detect()] {
+        eprintln!("{}", crate::native::simd::coverage_line());
+        for isa in Isa::available() {
             let stem = Stem::new(&w, nz, isa).unwrap();
             let mut plane = Plane::zeros(c, nx, ny);
             let mut occupied = vec![9; nx * ny];
@@ -322,7 +349,7 @@ mod tests {
                     if x == 0 || y == 0 || x == nx + 1 || y == ny + 1 {
                         let p = (x * (ny + 2) + y) * c;
                         assert!(
-                            plane.data[p..p + c].iter().all(|&v| v == 0.0),
+                            plane.data()[p..p + c].iter().all(|&v| v == 0.0),
                             "{isa:?} margin ({x},{y})"
                         );
                     }
