@@ -160,6 +160,9 @@ pub struct EngineOptions {
     /// Load only the graphs for these scales (start-up time and memory); `None` loads all.
     pub scales: Option<Vec<Scale>>,
     pub kernels: Kernels,
+    /// Check each graph against the sha256 its `manifest.json` records (a copy cut short or a flipped
+    /// byte is refused at open). Off only for a graph edited on purpose.
+    pub verify_checksums: bool,
 }
 
 impl Default for EngineOptions {
@@ -173,6 +176,7 @@ impl Default for EngineOptions {
             sessions_per_graph: 1,
             scales: None,
             kernels: Kernels::default(),
+            verify_checksums: true,
         }
     }
 }
@@ -230,6 +234,9 @@ pub struct GraphInfo {
     pub native_isa: Option<&'static str>,
     /// The native kernels in use (`stem`, `encoder`, `head`), in execution order; empty with ORT alone.
     pub native_kernels: Vec<&'static str>,
+    /// Something the user should hear about how this graph runs (native kernels asked for but not
+    /// usable on it, say); the CLI prints it once.
+    pub notice: Option<String>,
 }
 
 impl GraphInfo {
@@ -468,7 +475,7 @@ impl Engine {
         let (manifest, listed) = if meta.is_dir() {
             list_directory(path)?
         } else {
-            (None, vec![(None, path.to_path_buf(), None)])
+            (None, vec![(None, path.to_path_buf(), None, None)])
         };
         // Load ONNX Runtime first: a missing library is the likeliest failure and has its own fix.
         environment(options.ort_library.as_deref())?;
@@ -486,12 +493,15 @@ impl Engine {
 
         let mut graphs = Vec::new();
         let mut offered = Vec::new();
-        for (claimed, file, params) in listed {
+        for (claimed, file, params, sha256) in listed {
             if let (Some(filter), Some(s)) = (&options.scales, claimed) {
                 if !filter.contains(&s) {
                     offered.push(s);
                     continue;
                 }
+            }
+            if let (Some(want), true) = (&sha256, options.verify_checksums) {
+                verify_checksum(&file, want)?;
             }
             let graph = load_graph(&file, params, options, &pool)?;
             if let Some(s) = claimed {
@@ -784,7 +794,24 @@ fn softmax_classes(logits: &ndarray::ArrayView5<'_, f32>) -> Array5<f32> {
     probs
 }
 
-type Listed = (Option<Scale>, PathBuf, Option<u64>);
+/// A graph to load: its scale and parameter count per the manifest, its file, the sha256 it records.
+type Listed = (Option<Scale>, PathBuf, Option<u64>, Option<String>);
+
+/// Refuses a graph whose bytes are not the ones the exporter recorded.
+fn verify_checksum(file: &Path, want: &str) -> Result<()> {
+    let bytes = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
+    let got = crate::manifest::sha256_hex(&bytes);
+    ensure!(
+        got.eq_ignore_ascii_case(want),
+        "{} does not match the sha256 in {MANIFEST_NAME} (recorded {}..., file {}...): the file changed \
+         after export (a partial copy, or an edit); restore or re-export it, or pass --no-verify to open \
+         a graph you edited on purpose",
+        file.display(),
+        &want[..want.len().min(12)],
+        &got[..12]
+    );
+    Ok(())
+}
 
 /// The graphs of a models directory: the manifest's list, else every `*.onnx` file.
 fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed>)> {
@@ -806,7 +833,7 @@ fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed>)> {
                 dir.display(),
                 g.file.display()
             );
-            listed.push((Some(scale), file, g.params));
+            listed.push((Some(scale), file, g.params, g.sha256.clone()));
         }
         return Ok((Some(m), listed));
     }
@@ -822,7 +849,10 @@ fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed>)> {
         "{} holds neither {MANIFEST_NAME} nor any .onnx graph; pass the directory the exporter wrote",
         dir.display()
     );
-    Ok((None, files.into_iter().map(|f| (None, f, None)).collect()))
+    Ok((
+        None,
+        files.into_iter().map(|f| (None, f, None, None)).collect(),
+    ))
 }
 
 fn configure(path: &Path, options: &EngineOptions, level: Optimization) -> Result<SessionBuilder> {
@@ -947,6 +977,19 @@ fn load_graph(
          with `trainer export --calibrate DATA`, or use --kernels native",
         display_name(path)
     );
+    // A description the kernels cannot serve (another class count, say) is not an error: ORT runs
+    // the whole graph, and the notice says why.
+    let spec = match spec.map(|s| (NativeSpec::parse(&s).map(|p| p.unsupported()), s)) {
+        Some((Ok(Some(reason)), _)) => {
+            info.notice = Some(format!(
+                "{}: {reason}; ONNX Runtime runs the whole graph, in float",
+                display_name(path)
+            ));
+            None
+        }
+        Some((_, s)) => Some(s),
+        None => None,
+    };
     if let Some(spec) = spec {
         drop(first);
         let native = load_native(path, &info, &spec, options, pool)?;
@@ -1155,6 +1198,7 @@ fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
         file_bytes: 0,
         native_isa: None,
         native_kernels: Vec::new(),
+        notice: None,
     })
 }
 

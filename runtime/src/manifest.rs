@@ -45,6 +45,15 @@ pub struct ManifestGraph {
     pub sha256: Option<String>,
 }
 
+/// The digest `manifest.json` records per graph, lower-case hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
 impl Manifest {
     /// Reads and checks `dir/manifest.json`.
     pub fn read(dir: &Path) -> Result<Manifest> {

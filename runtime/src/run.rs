@@ -102,6 +102,9 @@ pub struct RunArgs {
     /// Keep optimized graphs here so later runs start faster.
     #[arg(long, value_name = "DIR")]
     pub optimized_cache: Option<PathBuf>,
+    /// Skip checking each graph against the sha256 in manifest.json (for a graph edited on purpose).
+    #[arg(long)]
+    pub no_verify: bool,
     /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
     #[arg(long, value_name = "FILE")]
     pub ort_library: Option<PathBuf>,
@@ -141,6 +144,8 @@ pub struct RunSummary {
     pub report: Option<Report>,
     /// Said once per run: e.g. that the inputs look like v1.0 files read as v1.1.
     pub notice: Option<String>,
+    /// How the graph runs, when it is not as asked ([`GraphInfo::notice`](crate::engine::GraphInfo)).
+    pub graph_notices: Vec<String>,
 }
 
 /// Nearest-rank percentile of durations, in milliseconds.
@@ -261,6 +266,7 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
     let mut summary = RunSummary {
         scale: Some(scale),
         frames: frames.len(),
+        graph_notices: info.notice.iter().cloned().collect(),
         ..Default::default()
     };
     let mut confusion = args.eval.then(Confusion::new);
@@ -327,7 +333,7 @@ fn release_notice(frames: &[Frame], grid: GridDims, release: voxel::Release) -> 
 /// [`run`], then prints the summary; a run with failed frames (`--keep-going`) still ends in an error.
 pub fn run_command(args: &RunArgs) -> Result<()> {
     let summary = run(args)?;
-    if let Some(n) = &summary.notice {
+    for n in summary.graph_notices.iter().chain(&summary.notice) {
         eprintln!("{n}");
     }
     println!("{summary}");
@@ -397,6 +403,7 @@ fn open_engine(args: &RunArgs) -> Result<(Engine, Scale)> {
         optimization: args.optimization,
         optimized_cache_dir: args.optimized_cache.clone(),
         kernels: args.kernels,
+        verify_checksums: !args.no_verify,
         ..Default::default()
     };
     let (source, scale) = match (&args.model, &args.models) {

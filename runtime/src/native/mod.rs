@@ -22,9 +22,11 @@ pub mod runner;
 pub mod simd;
 pub mod split;
 pub mod stem;
+pub mod verify;
 
 use anyhow::{ensure, Context, Result};
 use base64::Engine as _;
+use protobuf::Message as _;
 use serde::{Deserialize, Serialize};
 
 /// The metadata key holding a JSON [`NativeSpec`].
@@ -163,6 +165,26 @@ impl Blob {
 }
 
 impl NativeSpec {
+    /// Why the kernels cannot run this graph although it parses, e.g. a head trained for another
+    /// class count: the engine then lets ONNX Runtime run all of it, with a notice.
+    pub fn unsupported(&self) -> Option<String> {
+        let classes = self.head.conv_classes.shape.first().copied().unwrap_or(0);
+        if classes != crate::grid::NUM_CLASSES {
+            return Some(format!(
+                "the head predicts {classes} classes and the native head kernel is built for {}",
+                crate::grid::NUM_CLASSES
+            ));
+        }
+        let planes = self.head.conv0.shape.first().copied().unwrap_or(0);
+        if planes != head::PLANES {
+            return Some(format!(
+                "the head has {planes} feature planes and the native head kernel is built for {}",
+                head::PLANES
+            ));
+        }
+        None
+    }
+
     pub fn parse(json: &str) -> Result<NativeSpec> {
         let spec: NativeSpec = serde_json::from_str(json)
             .context("the lmsc.native metadata is not a valid kernel description")?;
@@ -240,6 +262,13 @@ impl NativePlan {
         out: [usize; 3],
         isa: simd::Isa,
     ) -> Result<NativePlan> {
+        let model = onnx_protobuf::ModelProto::parse_from_bytes(model_bytes)
+            .context("the graph is not a valid ONNX protobuf")?;
+        let graph = model
+            .graph
+            .as_ref()
+            .context("the ONNX model holds no graph")?;
+        verify::against_graph(graph, spec)?;
         let h = &spec.head;
         let decode_all = |blobs: &[Blob], what: &str| -> Result<Vec<ConvWeights>> {
             blobs

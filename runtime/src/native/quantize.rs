@@ -276,7 +276,7 @@ fn raw_tensor(name: &str, dims: &[i64], elem: DataType, raw: Vec<u8>) -> TensorP
     }
 }
 
-fn floats(t: &TensorProto) -> Result<Vec<f32>> {
+pub(crate) fn floats(t: &TensorProto) -> Result<Vec<f32>> {
     if t.data_type != DataType::FLOAT as i32 {
         bail!("initializer {:?} is not float", t.name);
     }

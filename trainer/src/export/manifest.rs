@@ -1,16 +1,9 @@
 //! The exporter's side of `manifest.json`; the type itself lives in `lmsc_runtime::manifest`, which
 //! both writes and reads it.
 
-use sha2::{Digest, Sha256};
-
-pub use lmsc_runtime::manifest::{Manifest, ManifestGraph, MANIFEST_FORMAT, MANIFEST_NAME};
-
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
+pub use lmsc_runtime::manifest::{
+    sha256_hex, Manifest, ManifestGraph, MANIFEST_FORMAT, MANIFEST_NAME,
+};
 
 #[cfg(test)]
 mod tests {
