@@ -110,8 +110,38 @@ pub enum Record {
         /// libtorch median / ORT p50: above 1 means ORT is faster.
         speedup: f64,
     },
+    /// The machine every figure came from: speed on these shared VMs differs between CPUs (AVX-512 on
+    /// some, AVX2 on others), so no figure travels without it.
+    Host {
+        cpu: String,
+        /// The instruction set the native kernels dispatch to.
+        isa: String,
+        logical_cores: usize,
+    },
     /// Something not measured, and why.
     Note { text: String },
+}
+
+/// The CPU's model name (`/proc/cpuinfo`), else the architecture.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// This machine, as [`Record::Host`].
+pub fn host() -> Record {
+    Record::Host {
+        cpu: cpu_model(),
+        isa: crate::native::simd::Isa::detect().name().to_string(),
+        logical_cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+    }
 }
 
 /// Peak resident memory of this process so far (VmHWM), in MiB; `None` where /proc is unavailable.
@@ -526,6 +556,18 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     let manifest = probe.manifest().cloned();
     let grid = probe.grid();
     drop(probe);
+    let host = host();
+    if let (
+        false,
+        Record::Host {
+            cpu,
+            isa,
+            logical_cores,
+        },
+    ) = (args.json, &host)
+    {
+        println!("CPU: {cpu} (native kernels: {isa}; {logical_cores} logical cores)");
+    }
     if !args.json {
         println!(
             "lmsc-runtime bench: {} (grid {grid}), ONNX Runtime {}, {} threads, {} iters, input {}, {}",
@@ -552,7 +594,7 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
             }
         );
     }
-    let mut all = Vec::new();
+    let mut all = vec![host];
     ensure!(
         !args.kernels.is_empty(),
         "--kernels lists nothing to measure"

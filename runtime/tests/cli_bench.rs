@@ -57,6 +57,18 @@ fn bench_emits_one_record_per_scale_and_explains_a_skipped_comparison() {
             assert!(r["peak_rss_mib"].as_f64().unwrap() > 1.0);
         }
     }
+    // Every figure names the machine it came from.
+    let host = records
+        .iter()
+        .find(|r| r["kind"] == "host")
+        .expect("a host record");
+    assert!(
+        !host["cpu"].as_str().unwrap().is_empty() && host["logical_cores"].as_u64().unwrap() >= 1
+    );
+    assert_eq!(
+        host["isa"].as_str().unwrap(),
+        lmsc_runtime::native::simd::Isa::detect().name()
+    );
     // The fixture manifest names no checkpoint, so the libtorch comparison must say why it was skipped.
     assert!(records.iter().any(|r| r["kind"] == "note"
         && r["text"]

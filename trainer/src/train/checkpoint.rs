@@ -3,7 +3,7 @@
 //! weights first, so a reader that finds the JSON always finds complete weights.
 
 use crate::model::{ModelConfig, Net};
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use lmsc_runtime::fsutil::write_atomic;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -72,12 +72,34 @@ pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {
     Ok(meta)
 }
 
+/// Refuses, in one line, a file that is not safetensors: libtorch would otherwise answer with a
+/// C++ backtrace.
+fn ensure_safetensors(weights: &Path) -> Result<()> {
+    let bytes = std::fs::read(weights)
+        .with_context(|| format!("cannot read checkpoint {}", weights.display()))?;
+    safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| {
+        anyhow!(
+            "{} is not a safetensors checkpoint ({e}); pass the NAME.safetensors file the trainer \
+             wrote (NAME.json sits beside it)",
+            weights.display()
+        )
+    })?;
+    Ok(())
+}
+
+/// libtorch's messages carry a C++ backtrace after the first line; a user needs the first.
+fn short(e: tch::TchError) -> anyhow::Error {
+    let text = e.to_string();
+    anyhow!("{}", text.lines().next().unwrap_or("libtorch error").trim())
+}
+
 /// Loads a checkpoint written by [`save`] (or converted from a reference `.pth` by
 /// `scripts/convert_reference_checkpoint.py`).
 pub fn load(weights: &Path, device: Device) -> Result<(Net, CheckpointMeta)> {
+    ensure_safetensors(weights)?;
     let meta = read_meta(weights)?;
     let mut net = Net::new(meta.model, device)?;
-    net.vs.load(weights).with_context(|| {
+    net.vs.load(weights).map_err(short).with_context(|| {
         format!(
             "loading {} into a {} network: the weights do not match",
             weights.display(),
@@ -89,8 +111,34 @@ pub fn load(weights: &Path, device: Device) -> Result<(Net, CheckpointMeta)> {
 
 /// Every tensor in a checkpoint file by name (weights and any extra state).
 pub fn read_tensors(weights: &Path) -> Result<HashMap<String, Tensor>> {
+    ensure_safetensors(weights)?;
     Ok(Tensor::read_safetensors(weights)
+        .map_err(short)
         .with_context(|| format!("reading {}", weights.display()))?
         .into_iter()
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_file_that_is_not_safetensors_is_refused_in_one_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let weights = dir.path().join("x.safetensors");
+        std::fs::write(&weights, br#"{"not": "weights"}"#).unwrap();
+        std::fs::write(meta_path(&weights), b"{}").unwrap();
+        let json = dir.path().join("run.json");
+        std::fs::write(&json, br#"{"format": 1}"#).unwrap();
+        for err in [
+            load(&weights, Device::Cpu).err().unwrap(),
+            read_tensors(&weights).err().unwrap(),
+            load(&json, Device::Cpu).err().unwrap(),
+        ] {
+            let text = format!("{err:#}");
+            assert!(text.contains("is not a safetensors checkpoint"), "{text}");
+            assert_eq!(text.lines().count(), 1, "{text}");
+        }
+    }
 }

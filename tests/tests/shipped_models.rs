@@ -1,0 +1,124 @@
+//! The committed `models/` at full size (256x256x32), every scale, on the two real fixture scans and one
+//! simulated scan: the native kernels against ONNX Runtime end to end (labels >= 99.99% equal, logits
+//! within the golden tolerance), and the int8 trunk against float (labels >= 99.8% equal). The golden
+//! tests check the same paths on a tiny network; this is what a user runs.
+
+use lmsc_runtime::engine::{Completion, Engine, EngineOptions, Kernels, Want};
+use lmsc_runtime::formats::velodyne::read_scan;
+use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::native::simd::Isa;
+use lmsc_runtime::voxelize::voxelize;
+use ndarray::Array3;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn open(kernels: Kernels) -> Engine {
+    Engine::open_with(
+        root().join("models"),
+        &EngineOptions {
+            kernels,
+            ..Default::default()
+        },
+    )
+    .unwrap_or_else(|e| panic!("models/ with --kernels {kernels}: {e:#}"))
+}
+
+fn grid_of(points: &[[f32; 4]]) -> Array3<u8> {
+    let v = voxelize(points, None, GridDims::SEMANTIC_KITTI).unwrap();
+    Array3::from_shape_vec((v.dims.x, v.dims.y, v.dims.z), v.grid).unwrap()
+}
+
+fn real_scan(name: &str) -> Vec<[f32; 4]> {
+    let gz = root().join(format!(
+        "runtime/tests/fixtures/semantickitti/{name}.bin.gz"
+    ));
+    let mut bytes = Vec::new();
+    flate2::read::GzDecoder::new(std::fs::File::open(&gz).unwrap())
+        .read_to_end(&mut bytes)
+        .unwrap();
+    let tmp = tempfile::NamedTempFile::new().unwrap();
+    std::fs::write(tmp.path(), &bytes).unwrap();
+    read_scan(tmp.path()).unwrap()
+}
+
+fn simulated_scan(dir: &Path) -> Vec<[f32; 4]> {
+    let opts = lmsc_datagen::synth::SynthOptions {
+        sequences: 1,
+        frames_per_sequence: 1,
+        seed: 7,
+        ssc_labels: false,
+        ..Default::default()
+    };
+    lmsc_datagen::synth::generate(dir, &opts, false).unwrap();
+    read_scan(&dir.join("sequences/00/velodyne/000000.bin")).unwrap()
+}
+
+fn share_equal(a: &Completion, b: &Completion) -> f64 {
+    let same = a
+        .labels
+        .iter()
+        .zip(b.labels.iter())
+        .filter(|(x, y)| x == y)
+        .count();
+    same as f64 / a.labels.len() as f64
+}
+
+#[test]
+fn shipped_models_agree_across_kernels_at_full_size() {
+    if Isa::detect().is_portable() {
+        eprintln!(
+            "NOT exercised: this CPU has no AVX2+FMA, so --kernels native runs ONNX Runtime alone"
+        );
+        return;
+    }
+    eprintln!("{}", lmsc_runtime::native::simd::coverage_line());
+    let sim = tempfile::tempdir().unwrap();
+    let frames = [
+        ("real 00/000000", grid_of(&real_scan("000000"))),
+        ("real 00/000005", grid_of(&real_scan("000005"))),
+        ("simulated", grid_of(&simulated_scan(sim.path()))),
+    ];
+    let (native, onnx, int8) = (
+        open(Kernels::Native),
+        open(Kernels::Onnx),
+        open(Kernels::NativeInt8),
+    );
+    let mut failures = Vec::new();
+    for (name, grid) in &frames {
+        for scale in Scale::ALL {
+            let a = native
+                .complete_one(grid.view(), scale, Want::LOGITS)
+                .unwrap();
+            let b = onnx.complete_one(grid.view(), scale, Want::LOGITS).unwrap();
+            let (la, lb) = (a.logits.as_ref().unwrap(), b.logits.as_ref().unwrap());
+            let max_logit = lb.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let max_diff = la
+                .iter()
+                .zip(lb.iter())
+                .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            let equal = share_equal(&a, &b);
+            let q = int8.complete_one(grid.view(), scale, Want::LABELS).unwrap();
+            let int8_equal = share_equal(&q, &a);
+            eprintln!(
+                "{name} {scale}: native vs onnx labels {:.4}% equal, max |logit diff| {max_diff:.2e} \
+                 (max |logit| {max_logit:.1}); int8 vs float {:.3}%",
+                100.0 * equal,
+                100.0 * int8_equal
+            );
+            if equal < 0.9999 {
+                failures.push(format!("{name} {scale}: native vs onnx labels {equal}"));
+            }
+            if max_diff > 1e-4 * (1.0 + max_logit) {
+                failures.push(format!("{name} {scale}: logits differ by {max_diff}"));
+            }
+            if int8_equal < 0.998 {
+                failures.push(format!("{name} {scale}: int8 vs float labels {int8_equal}"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
