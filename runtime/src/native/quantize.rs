@@ -2,7 +2,8 @@
 //! convolutions into QLinearConv, which MLAS runs with VNNI / AMX int8 instructions.
 //!
 //! The exporter measured each 2D tensor's range on calibration frames ([`super::Range`]); here every
-//! tensor with a range gets a QuantizeLinear -> DequantizeLinear pair, and every Conv a per-channel
+//! tensor with a range (but those of [`FLOAT_PREFIXES`] and the trunk's outputs, which the float head
+//! reads) gets a QuantizeLinear -> DequantizeLinear pair, and every Conv a per-channel
 //! symmetric int8 weight and an int32 bias behind DequantizeLinear nodes. A Conv output read only by a
 //! Relu is left alone: ORT folds the Relu into the quantization of its output. The graph stays valid
 //! float ONNX at every edge, so unfused ops just run in float between the pairs.
@@ -14,6 +15,12 @@ use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::{AttributeProto, ModelProto, NodeProto, TensorProto};
 use protobuf::{EnumOrUnknown, Message};
 use std::collections::{HashMap, HashSet};
+
+/// Tensors (by their reference state-dict names) kept in float: the encoder at 1:4 and 1:8 of the grid.
+/// Rounding them moved 0.2-0.6% of the labels at 1:4 and 1:8 on real scans (the shipped models,
+/// `tests/tests/shipped_models.rs`); in float every scale stays >= 99.85% equal to the float path.
+/// They hold a fifth of the trunk's multiply-adds at 1:8 and less above, so int8 keeps most of its gain.
+pub const FLOAT_PREFIXES: [&str; 3] = ["Encoder_block3", "Encoder_block4", "conv_out_scale_1_8"];
 
 /// What [`int8_trunk`] changed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -58,8 +65,13 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
     // Which tensors get a Q/DQ pair, with (scale, zero point).
     let wanted = |name: &str, producer: Option<&str>| -> Option<(f32, u8)> {
         let r = range.get(name)?;
+        if FLOAT_PREFIXES.iter().any(|p| name.starts_with(p)) {
+            return None;
+        }
         let read = consumers.get(name).map_or(&[][..], |v| &v[..]);
-        if read.is_empty() && !outputs.contains(name) {
+        // The trunk's outputs feed the native float head: a uint8 step there moved 0.4-0.6% of the
+        // labels at 1:4 and 1:8 (real scans); kept in float, only the trunk's inner tensors round.
+        if read.is_empty() || outputs.contains(name) {
             return None;
         }
         if producer == Some("Conv") && !read.is_empty() && read.iter().all(|op| op == "Relu") {

@@ -2,8 +2,9 @@
 //! initializers at load. The two copies must be one model: an edit to either one would otherwise make
 //! `--kernels native` and `--kernels onnx` silently compute different things.
 //!
-//! The stem and encoder convolutions are plain `Conv` nodes, compared element for element. The head's
-//! 3D convolutions appear in the graph z-folded (see the exporter's `zfold`): a 2D weight
+//! The stem and encoder convolutions are plain `Conv` nodes, compared element for element, as are head
+//! convolutions exported as plain Conv3d. By default the head's 3D convolutions appear in the graph
+//! z-folded (see the exporter's `zfold`): a 2D weight
 //! `[|rel| * Cout, |S| * Cin, 3, 3]` holding the 3D weight at `(r, s)` where `s = r + kz * d - d`, zero
 //! elsewhere. The fold's `rel` and `S` are not written down, so each is recovered by trying the few
 //! layouts the fold can produce and accepting the one that reproduces the graph's weight exactly.
@@ -178,6 +179,11 @@ impl<'a> Index<'a> {
                 b.shape
             );
         };
+        if w.dims == b.shape {
+            // Exported as a plain Conv3d (no z-folding).
+            compare(&b.weight, &w.values, what, &w.name)?;
+            return compare(&b.bias, &bias.values, &format!("{what} bias"), &bias.name);
+        }
         let &[rows, cols, 3, 3] = &w.dims[..] else {
             bail!(
                 "the graph's {} is {:?}, not the 2D form of {what}",
