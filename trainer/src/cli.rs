@@ -75,6 +75,12 @@ pub struct TrainArgs {
     /// Random crops drawn per sample; the one with the most labelled voxels is kept (1 = plain random).
     #[arg(long, default_value_t = 1)]
     pub crop_candidates: usize,
+    /// Rotate each training sample by a yaw drawn from +-DEG about the sensor (0 = off).
+    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    pub yaw: f32,
+    /// Chance per training sample of dropping every other beam, as a 32-beam sensor sees (0 = off).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub beam_drop: f32,
     /// Per-class loss weights: the reference's nearly flat ones, or ENet's from the training frames.
     #[arg(long, value_enum, default_value_t = crate::train::loss::ClassWeighting::Reference)]
     pub class_weights: crate::train::loss::ClassWeighting,

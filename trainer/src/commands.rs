@@ -59,6 +59,10 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             batch: a.batch,
             crop: a.crop,
             crop_candidates: a.crop_candidates,
+            sensor: crate::data::sensor::SensorAugment {
+                yaw_deg: a.yaw,
+                beam_drop: a.beam_drop,
+            },
             class_weights: a.class_weights,
             lr: a.lr,
             lr_decay: a.lr_decay,

@@ -23,6 +23,8 @@ pub struct LoaderOptions {
     pub crop: Option<usize>,
     /// Random crops drawn per sample; the one with the most labelled voxels is kept (1 = plain random).
     pub crop_candidates: usize,
+    /// Yaw and dropped beams, applied before the crop.
+    pub sensor: super::sensor::SensorAugment,
     pub seed: u64,
     pub workers: usize,
     /// Use at most this many samples per epoch (None = all).
@@ -47,6 +49,7 @@ pub fn epoch_order(len: usize, opts: &LoaderOptions, epoch: usize) -> Vec<usize>
 fn prepare(ds: &Dataset, index: usize, opts: &LoaderOptions, seed: u64) -> Result<Sample> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut s = ds.load(index)?;
+    opts.sensor.apply(&mut s, &mut rng)?;
     if let Some(side) = opts.crop {
         s = informed_crop(&s, side, opts.crop_candidates, &mut rng)?;
     }

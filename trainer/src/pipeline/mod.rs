@@ -85,6 +85,12 @@ pub struct PipelineArgs {
     /// Fine-tuning crops drawn per sample, the most labelled one kept.
     #[arg(long, default_value_t = 4)]
     pub real_crop_candidates: usize,
+    /// Fine-tuning yaw about the sensor, +-DEG per sample (0 = off).
+    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    pub real_yaw: f32,
+    /// Fine-tuning chance per sample of dropping every other beam (0 = off).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub real_beam_drop: f32,
     /// Each real training frame this many times per fine-tuning epoch (own crop and flip each time).
     #[arg(long, default_value_t = 1)]
     pub real_repeat: usize,
@@ -287,6 +293,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
                 batch: a.batch,
                 crop: Some(a.crop),
                 crop_candidates: 1,
+                sensor: Default::default(),
                 class_weights: Default::default(),
                 lr: 1e-3,
                 lr_decay: 0.98,
@@ -416,6 +423,10 @@ fn real_stages(
         batch: a.batch,
         crop: a.real_crop,
         crop_candidates: a.real_crop_candidates,
+        sensor: crate::data::sensor::SensorAugment {
+            yaw_deg: a.real_yaw,
+            beam_drop: a.real_beam_drop,
+        },
         class_weights: a.real_class_weights,
         lr: a.real_lr,
         lr_decay: 0.9,

@@ -11,6 +11,7 @@ use super::loss::{class_weight_tensor, total_loss, weights_from_counts, ClassWei
 use super::optim::Adam;
 use crate::data::dataset::{Dataset, Sample};
 use crate::data::loader::{EpochLoader, LoaderOptions};
+use crate::data::sensor::SensorAugment;
 use crate::model::{ModelConfig, Net, Variant};
 use anyhow::{bail, ensure, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -35,6 +36,9 @@ pub struct TrainOptions {
     /// Crops drawn per sample, the most labelled one kept ([`crate::data::augment::informed_crop`]).
     #[serde(default = "one")]
     pub crop_candidates: usize,
+    /// Yaw about the sensor and dropped beams ([`crate::data::sensor`]).
+    #[serde(default)]
+    pub sensor: SensorAugment,
     /// Loss weights per class: the reference's, or from the class shares of `data`'s training frames.
     #[serde(default)]
     pub class_weights: ClassWeighting,
@@ -244,6 +248,7 @@ pub fn evaluate_into(
         flips: false,
         crop: None,
         crop_candidates: 1,
+        sensor: SensorAugment::default(),
         seed: 0,
         workers: 2,
         limit,
@@ -509,6 +514,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         flips: opts.flips,
         crop: opts.crop,
         crop_candidates: opts.crop_candidates,
+        sensor: opts.sensor,
         seed: opts.seed,
         workers: opts.workers,
         limit: opts.max_train,
@@ -684,6 +690,7 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
         "batch": opts.batch,
         "crop": opts.crop,
         "crop_candidates": opts.crop_candidates,
+        "sensor_augment": opts.sensor,
         "class_weights": opts.class_weights,
         "lr": opts.lr,
         "seed": opts.seed,
@@ -730,6 +737,7 @@ mod tests {
             batch: 4,
             crop: Some(64),
             crop_candidates: 1,
+            sensor: SensorAugment::default(),
             class_weights: ClassWeighting::Reference,
             lr: 1e-3,
             lr_decay: 0.98,

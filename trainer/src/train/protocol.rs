@@ -60,6 +60,8 @@ pub struct FineTune {
     pub crop: usize,
     /// Random crops drawn per sample, the most labelled kept.
     pub crop_candidates: usize,
+    /// Yaw and dropped beams per sample.
+    pub sensor: crate::data::sensor::SensorAugment,
     pub class_weights: super::loss::ClassWeighting,
     pub lr: f64,
     pub lr_decay: f64,
@@ -91,6 +93,7 @@ impl FineTune {
             batch: self.batch,
             crop: Some(self.crop),
             crop_candidates: self.crop_candidates,
+            sensor: self.sensor,
             class_weights: self.class_weights,
             lr: self.lr,
             lr_decay: self.lr_decay,
@@ -417,6 +420,7 @@ mod tests {
                 batch: 1,
                 crop: 8,
                 crop_candidates: 1,
+                sensor: Default::default(),
                 class_weights: Default::default(),
                 lr: 1e-3,
                 lr_decay: 1.0,

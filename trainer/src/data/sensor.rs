@@ -1,0 +1,189 @@
+//! Augmentations that model the LiDAR rather than the scene: a small yaw about the sensor (a vehicle
+//! is never exactly aligned with the street, and flips alone give four headings), and dropped beams
+//! (real scans lose rings to the sensor model, rain and dark surfaces; a 32-beam sensor sees half).
+//!
+//! Both work on voxel grids in voxel units, with the sensor at x = 0, laterally centred, and at the
+//! SemanticKITTI height (z index 10 of 32, i.e. 2 m above the grid's floor), so they apply to any grid
+//! the trainer sees, tests' tiny ones included.
+
+use super::dataset::Sample;
+use anyhow::Result;
+use lmsc_runtime::grid::{GridDims, Scale, IGNORE_LABEL};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// How much of each a training run applies; the default applies neither.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SensorAugment {
+    /// Yaw drawn uniformly from +-this many degrees per sample.
+    #[serde(default)]
+    pub yaw_deg: f32,
+    /// Chance per sample of keeping only every other beam.
+    #[serde(default)]
+    pub beam_drop: f32,
+}
+
+impl SensorAugment {
+    /// Applies what is switched on; draws from `rng` only then, so runs without it stay as they were.
+    pub fn apply(&self, sample: &mut Sample, rng: &mut impl Rng) -> Result<()> {
+        if self.yaw_deg > 0.0 {
+            let a = rng.random_range(-self.yaw_deg..=self.yaw_deg);
+            rotate_sample(sample, a)?;
+        }
+        if self.beam_drop > 0.0 && rng.random::<f32>() < self.beam_drop {
+            drop_beams(sample, rng);
+        }
+        Ok(())
+    }
+}
+
+/// HDL-64E elevation fan: the top beam and the spacing between beams, in degrees.
+const TOP_BEAM_DEG: f32 = 2.0;
+const BEAM_STEP_DEG: f32 = 26.8 / 63.0;
+const BEAMS: i32 = 64;
+
+/// The sensor's position in a grid's voxel units: (x, y, z) of its centre.
+fn sensor(d: GridDims) -> [f32; 3] {
+    [0.0, d.y as f32 / 2.0, d.z as f32 * 10.0 / 32.0]
+}
+
+/// Rotates the sample by `degrees` of yaw about the sensor, nearest voxel, every scale alike. Voxels
+/// rotated in from outside the grid are empty in the input and ignored (255) in the labels: nothing
+/// was observed there.
+pub fn rotate_sample(sample: &mut Sample, degrees: f32) -> Result<()> {
+    if degrees == 0.0 {
+        return Ok(());
+    }
+    let d = sample.dims;
+    sample.occupancy = rotate_grid(&sample.occupancy, d, degrees, 0);
+    for (scale, l) in Scale::ALL.iter().zip(sample.labels.iter_mut()) {
+        *l = rotate_grid(l, d.at(*scale)?, degrees, IGNORE_LABEL);
+    }
+    Ok(())
+}
+
+/// A file-layout grid rotated by `degrees` about the sensor; `outside` fills what comes from beyond it.
+pub fn rotate_grid(grid: &[u8], d: GridDims, degrees: f32, outside: u8) -> Vec<u8> {
+    let (sin, cos) = degrees.to_radians().sin_cos();
+    let [_, sy, _] = sensor(d);
+    let mut out = vec![outside; grid.len()];
+    for x in 0..d.x {
+        for y in 0..d.y {
+            // The source of this voxel's centre: the inverse rotation.
+            let (u, v) = (x as f32 + 0.5, y as f32 + 0.5 - sy);
+            let (su, sv) = (cos * u + sin * v, -sin * u + cos * v + sy);
+            if su < 0.0 || sv < 0.0 {
+                continue;
+            }
+            let (sx, syi) = (su as usize, sv as usize);
+            if sx >= d.x || syi >= d.y {
+                continue;
+            }
+            let (dst, src) = (d.index(x, y, 0), d.index(sx, syi, 0));
+            out[dst..dst + d.z].copy_from_slice(&grid[src..src + d.z]);
+        }
+    }
+    out
+}
+
+/// Which of the 64 beams a voxel centre lies on, by its elevation seen from the sensor; `None` outside
+/// the fan.
+fn beam_of(d: GridDims, x: usize, y: usize, z: usize) -> Option<i32> {
+    let [_, sy, sz] = sensor(d);
+    let (u, v, w) = (x as f32 + 0.5, y as f32 + 0.5 - sy, z as f32 + 0.5 - sz);
+    let elevation = w.atan2((u * u + v * v).sqrt()).to_degrees();
+    let b = ((TOP_BEAM_DEG - elevation) / BEAM_STEP_DEG).round() as i32;
+    (0..BEAMS).contains(&b).then_some(b)
+}
+
+/// Removes the input voxels lying on every other beam (odd or even, at random): the scan a 32-beam
+/// sensor would give. Labels stay: the scene did not change, only what was seen of it.
+pub fn drop_beams(sample: &mut Sample, rng: &mut impl Rng) {
+    let parity = rng.random_range(0..2);
+    let d = sample.dims;
+    for x in 0..d.x {
+        for y in 0..d.y {
+            let at = d.index(x, y, 0);
+            for z in 0..d.z {
+                if sample.occupancy[at + z] != 0
+                    && beam_of(d, x, y, z).is_some_and(|b| b % 2 == parity)
+                {
+                    sample.occupancy[at + z] = 0;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn grid(d: GridDims, f: impl Fn(usize, usize, usize) -> u8) -> Vec<u8> {
+        let mut g = vec![0; d.len()];
+        for x in 0..d.x {
+            for y in 0..d.y {
+                for z in 0..d.z {
+                    g[d.index(x, y, z)] = f(x, y, z);
+                }
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn a_yaw_turns_a_voxel_about_the_sensor_counter_clockwise() {
+        let d = GridDims::new(32, 64, 4);
+        // A voxel 20 ahead of the sensor, on its axis.
+        let g = grid(d, |x, y, z| (x == 20 && y == 32 && z == 1) as u8);
+        let r = rotate_grid(&g, d, 30.0, 7);
+        // +30 degrees, seen from above, moves it to the left (+y): (20.5, 0.5) -> (17.5, 10.7).
+        assert_eq!(r[d.index(17, 42, 1)], 1);
+        assert!((1..=2).contains(&r.iter().filter(|&&v| v == 1).count()));
+        // What turns in from beyond the grid was never observed.
+        assert_eq!(r[d.index(0, 0, 0)], 7);
+        assert_eq!(r[d.index(20, 32, 1)], 0);
+    }
+
+    #[test]
+    fn a_small_yaw_keeps_what_lies_near_the_sensor_axis_and_zero_yaw_changes_nothing() {
+        let d = GridDims::new(64, 64, 8);
+        let g = grid(d, |x, y, z| ((x * 7 + y * 3 + z) % 5 == 0) as u8);
+        assert_eq!(rotate_grid(&g, d, 0.0, 9), g);
+        let r = rotate_grid(&g, d, 3.0, 9);
+        // Near the sensor a 3 degree yaw moves a voxel by less than half a voxel.
+        for x in 0..4 {
+            for z in 0..8 {
+                assert_eq!(r[d.index(x, 32, z)], g[d.index(x, 32, z)], "x {x} z {z}");
+            }
+        }
+        assert_ne!(r, g);
+    }
+
+    #[test]
+    fn dropping_beams_removes_about_half_of_a_dense_column_and_keeps_the_labels() {
+        let d = GridDims::new(256, 256, 32);
+        // Everything below the sensor in a far band is occupied: many beams cross it.
+        let occupancy = grid(d, |x, _, z| (x >= 200 && z < 10) as u8);
+        let labels = Scale::ALL
+            .iter()
+            .map(|s| vec![3u8; d.at(*s).unwrap().len()])
+            .collect::<Vec<_>>();
+        let mut s = Sample {
+            dims: d,
+            occupancy: occupancy.clone(),
+            labels: labels.clone(),
+        };
+        drop_beams(&mut s, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
+        let (before, after) = (
+            occupancy.iter().filter(|&&v| v != 0).count() as f64,
+            s.occupancy.iter().filter(|&&v| v != 0).count() as f64,
+        );
+        assert!(
+            (0.35..0.65).contains(&(after / before)),
+            "{after} of {before} kept"
+        );
+        assert_eq!(s.labels, labels);
+    }
+}
