@@ -17,6 +17,8 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+mod peer;
+
 /// Options of `lmsc-runtime bench`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct BenchArgs {
@@ -59,6 +61,15 @@ pub struct BenchArgs {
     /// Timed runs per setting in the options study.
     #[arg(long, default_value_t = 3)]
     pub study_iters: usize,
+    /// Also time the peer a PyTorch user runs: these models' checkpoint in a plain PyTorch LMSCNet,
+    /// exported with torch.onnx and run by onnxruntime-python (needs LMSC_PYTHON with torch and
+    /// onnxruntime, as scripts/setup.sh makes), in every round beside the project's paths.
+    #[arg(long)]
+    pub peer: bool,
+    /// Measure every path this many times, alternating, so drift on a shared machine moves them
+    /// all and the ratios stay honest.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
     /// Measure in this process instead of one child per scale (peak RSS is then cumulative).
     #[arg(long)]
     pub in_process: bool,
@@ -92,6 +103,9 @@ pub enum Record {
         /// Labels plus the float logits tensor copied out.
         p50_with_logits_ms: f64,
         peak_rss_mib: Option<f64>,
+        /// Which alternation round (1-based) measured it; 0 outside rounds.
+        #[serde(default)]
+        round: usize,
     },
     /// One ORT setting from the options study.
     Setting {
@@ -268,6 +282,7 @@ fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec
         fps: 1e3 / labels.p50_ms,
         p50_with_logits_ms: with_logits.p50_ms,
         peak_rss_mib: peak_rss_mib(),
+        round: 0,
     }];
     drop(engine);
     if args.study && kernels == Kernels::Onnx {
@@ -599,14 +614,44 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         !args.kernels.is_empty(),
         "--kernels lists nothing to measure"
     );
-    for &s in &scales {
-        for &k in &args.kernels {
-            let records = if args.in_process {
-                measure_scale(args, s, k)?
-            } else {
-                measure_in_child(args, s, k)?
-            };
-            all.extend(records);
+    ensure!(args.rounds >= 1, "--rounds must be at least 1");
+    let peer = if args.peer {
+        let prepared = manifest
+            .as_ref()
+            .and_then(|m| m.checkpoint_in(&args.models))
+            .filter(|c| c.exists())
+            .context("the models directory's manifest names no checkpoint to export")
+            .and_then(|c| peer::Peer::prepare(&c, &scales, &bench_input(args, grid)?));
+        match prepared {
+            Ok(p) => Some(p),
+            Err(e) => {
+                all.push(Record::Note {
+                    text: format!("peer not measured: {e:#}"),
+                });
+                None
+            }
+        }
+    } else {
+        None
+    };
+    for round in 1..=args.rounds {
+        for &s in &scales {
+            for &k in &args.kernels {
+                let records = if args.in_process {
+                    measure_scale(args, s, k)?
+                } else {
+                    measure_in_child(args, s, k)?
+                };
+                all.extend(records.into_iter().map(|r| in_round(r, round)));
+            }
+            if let Some(p) = &peer {
+                match p.measure(s, resolved_threads(args), args.iters) {
+                    Ok(r) => all.push(in_round(r, round)),
+                    Err(e) => all.push(Record::Note {
+                        text: format!("peer at {s}, round {round}: {e:#}"),
+                    }),
+                }
+            }
         }
     }
     // libtorch is compared with the first path measured (the default path unless --kernels says otherwise).
@@ -631,10 +676,18 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
+fn in_round(mut r: Record, n: usize) -> Record {
+    if let Record::Scale { round, .. } = &mut r {
+        *round = n;
+    }
+    r
+}
+
 fn print_tables(records: &[Record]) {
     println!(
-        "{:<6}{:<16}{:<17}{:>9}{:>10}{:>9}{:>9}{:>8}{:>13}{:>10}",
+        "{:<6}{:>6}{:<16}{:<31}{:>9}{:>10}{:>9}{:>9}{:>8}{:>13}{:>10}",
         "scale",
+        "round ",
         "graph",
         "kernels",
         "params",
@@ -657,28 +710,63 @@ fn print_tables(records: &[Record]) {
             fps,
             p50_with_logits_ms,
             peak_rss_mib,
+            round,
             ..
         } = r
         {
             println!(
-                "{scale:<6}{graph:<16}{kernels:<17}{:>9}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}\
+                "{scale:<6}{round:>5} {graph:<16}{kernels:<31}{:>9}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}\
                  {fps:>8.1}{p50_with_logits_ms:>13.1}{:>10}",
                 params.map_or("-".to_string(), |p| p.to_string()),
                 peak_rss_mib.map_or("-".to_string(), |m| format!("{m:.0}"))
             );
         }
     }
-    // The same scale on both paths, measured in this run: the ratio is what survives a noisy machine.
-    let p50 = |scale: &str, native: &str| {
+    // The same scale on two paths, measured in the same rounds: the ratio is what survives a noisy
+    // machine, so it is given per round (as a range), beside each path's best p50.
+    let p50 = |scale: &str, path: &str, round: usize| {
         records.iter().find_map(|r| match r {
             Record::Scale {
                 scale: s,
                 kernels,
                 p50_ms,
+                round: n,
                 ..
-            } if s == scale && kernels.starts_with(native) => Some(*p50_ms),
+            } if s == scale && kernels.starts_with(path) && *n == round => Some(*p50_ms),
             _ => None,
         })
+    };
+    let rounds: Vec<usize> = {
+        let mut v: Vec<usize> = records
+            .iter()
+            .filter_map(|r| match r {
+                Record::Scale { round, .. } => Some(*round),
+                _ => None,
+            })
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    };
+    let compare = |scale: &str, a: &str, b: &str, what: &str| {
+        let pairs: Vec<(f64, f64)> = rounds
+            .iter()
+            .filter_map(|&n| Some((p50(scale, a, n)?, p50(scale, b, n)?)))
+            .collect();
+        if pairs.is_empty() {
+            return;
+        }
+        let best = |f: fn(&(f64, f64)) -> f64| pairs.iter().map(f).fold(f64::INFINITY, f64::min);
+        let ratios: Vec<f64> = pairs.iter().map(|(x, y)| x / y).collect();
+        let (lo, hi) = ratios
+            .iter()
+            .fold((f64::INFINITY, 0f64), |(l, h), &r| (l.min(r), h.max(r)));
+        println!(
+            "{scale}: {what}: best p50 {:.1} vs {:.1} ms; time ratio {lo:.2}-{hi:.2} over {} round(s)",
+            best(|p| p.0),
+            best(|p| p.1),
+            pairs.len()
+        );
     };
     let mut seen = Vec::new();
     for r in records {
@@ -687,18 +775,24 @@ fn print_tables(records: &[Record]) {
                 continue;
             }
             seen.push(scale.clone());
-            if let (Some(n), Some(o)) = (p50(scale, "native ("), p50(scale, "onnx")) {
-                println!(
-                    "{scale}: native kernels {n:.1} ms vs ONNX Runtime end to end {o:.1} ms: {:.2}x",
-                    o / n
-                );
-            }
-            if let (Some(q), Some(n)) = (p50(scale, "native-int8"), p50(scale, "native (")) {
-                println!(
-                    "{scale}: native with int8 trunk {q:.1} ms vs native float {n:.1} ms: {:.2}x",
-                    n / q
-                );
-            }
+            compare(
+                scale,
+                "native (",
+                "onnx",
+                "native kernels / ONNX Runtime end to end",
+            );
+            compare(
+                scale,
+                "native-int8",
+                "native (",
+                "native int8 trunk / native float",
+            );
+            compare(
+                scale,
+                "native (",
+                "peer",
+                "native kernels / the PyTorch user's torch.onnx + ORT",
+            );
         }
     }
     let settings: Vec<&Record> = records

@@ -157,3 +157,63 @@ fn bench_times_a_given_frame() {
     assert!(!o.status.success() && err.contains("short.bin"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// `--peer --rounds 2` on the committed models at 1:8: each round times the native path and the peer
+/// (the same checkpoint through PyTorch's torch.onnx, in onnxruntime-python), and the table gives the
+/// ratio over the rounds. Needs the project venv (scripts/setup.sh, as the test command runs it).
+#[test]
+fn bench_times_the_pytorch_peer_in_every_round() {
+    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let out = Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .args([
+            "bench",
+            "--models",
+            models.to_str().unwrap(),
+            "--scales",
+            "1_8",
+        ])
+        .args([
+            "--kernels",
+            "native",
+            "--iters",
+            "1",
+            "--threads",
+            "2",
+            "--peer",
+            "--rounds",
+            "2",
+        ])
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Rows: scale, round, graph, kernels, ...; alternating native and peer within each round.
+    let rows: Vec<(String, String)> = table
+        .lines()
+        .filter(|l| l.starts_with("1_8 "))
+        .map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            (f[1].to_string(), f[3].to_string())
+        })
+        .collect();
+    let want: Vec<(String, String)> = [
+        ("1", "native"),
+        ("1", "peer:"),
+        ("2", "native"),
+        ("2", "peer:"),
+    ]
+    .iter()
+    .map(|(r, k)| (r.to_string(), k.to_string()))
+    .collect();
+    assert_eq!(rows, want, "{table}");
+    assert!(
+        table.contains("1_8: native kernels / the PyTorch user's torch.onnx + ORT")
+            && table.contains("over 2 round(s)")
+            && table.starts_with("CPU: "),
+        "{table}"
+    );
+}
