@@ -10,7 +10,9 @@ use crate::grid::{GridDims, Scale, IGNORE_LABEL};
 use crate::labels::remap_slice;
 use crate::metrics::{Confusion, Report};
 use crate::pooling::{pool_invalid, pool_labels};
-use anyhow::{bail, Context, Result};
+use crate::shard::Shard;
+use anyhow::{bail, ensure, Context, Result};
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// What to evaluate.
@@ -27,6 +29,9 @@ pub struct EvalOptions {
     pub release: Release,
     /// Full-resolution grid.
     pub dims: GridDims,
+    /// Score only this shard's frames ([`Shard::owns`]); [`Partial`] files of all shards merge into
+    /// exactly the unsharded result.
+    pub shard: Shard,
 }
 
 /// Scores plus what they were computed over.
@@ -156,7 +161,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
             );
         }
         let coarse = opts.dims.at(opts.scale)?;
-        for stem in &stems {
+        for stem in stems.iter().filter(|s| opts.shard.owns(&seq, s)) {
             let pred_path = prediction_path(&pred_dir, stem, opts.scale);
             if !pred_path.is_file() {
                 let also = if opts.scale == Scale::S1_1 {
@@ -196,6 +201,139 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
         frames,
         notice: sig.notice(opts.release, "ground-truth frames"),
     })
+}
+
+/// One shard's evaluation as a file: the confusion matrix and what it covers, so shards scored on
+/// different machines merge into exactly the unsharded result ([`merge`]).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Partial {
+    pub format: u32,
+    pub scale: String,
+    pub sequences: Vec<String>,
+    /// `I/N`.
+    pub shard: String,
+    pub frames: usize,
+    /// `confusion[pred][gt]`, 20 x 20.
+    pub confusion: Vec<Vec<u64>>,
+}
+
+const PARTIAL_FORMAT: u32 = 1;
+
+impl Partial {
+    pub fn new(opts: &EvalOptions, result: &EvalResult) -> Partial {
+        Partial {
+            format: PARTIAL_FORMAT,
+            scale: opts.scale.name().to_string(),
+            sequences: opts.sequences.clone(),
+            shard: opts.shard.to_string(),
+            frames: result.frames,
+            confusion: result.confusion.conf.iter().map(|r| r.to_vec()).collect(),
+        }
+    }
+
+    /// Written atomically: a killed shard leaves no half file for the merge to read.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let json = serde_json::to_vec_pretty(self)?;
+        crate::fsutil::write_atomic(path, &json)
+            .with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    pub fn read(path: &Path) -> Result<Partial> {
+        let text =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let p: Partial = serde_json::from_slice(&text).with_context(|| {
+            format!(
+                "{} is not an `lmsc-runtime eval --confusion` file",
+                path.display()
+            )
+        })?;
+        ensure!(
+            p.format == PARTIAL_FORMAT,
+            "{}: format {} (this runtime reads {PARTIAL_FORMAT})",
+            path.display(),
+            p.format
+        );
+        Ok(p)
+    }
+}
+
+/// Sums the shards' matrices. Refuses files of different scales or sequences, and a set of shards
+/// that is not exactly 0..N once each: a missing shard would otherwise give a quietly partial score.
+pub fn merge(files: &[PathBuf]) -> Result<(EvalResult, Partial)> {
+    ensure!(
+        !files.is_empty(),
+        "--merge needs the shards' confusion files"
+    );
+    let parts = files
+        .iter()
+        .map(|f| Partial::read(f))
+        .collect::<Result<Vec<_>>>()?;
+    let first = &parts[0];
+    let mut seen: Vec<Shard> = Vec::new();
+    let mut conf = Confusion::new();
+    let mut frames = 0;
+    for (p, f) in parts.iter().zip(files) {
+        ensure!(
+            p.scale == first.scale && p.sequences == first.sequences,
+            "{} scores scale {} of sequences {:?}, but {} scores scale {} of {:?}",
+            f.display(),
+            p.scale,
+            p.sequences,
+            files[0].display(),
+            first.scale,
+            first.sequences
+        );
+        let shard: Shard = p.shard.parse().with_context(|| f.display().to_string())?;
+        ensure!(
+            !seen.contains(&shard),
+            "shard {shard} appears twice ({})",
+            f.display()
+        );
+        seen.push(shard);
+        ensure!(
+            p.confusion.len() == crate::grid::NUM_CLASSES
+                && p.confusion
+                    .iter()
+                    .all(|r| r.len() == crate::grid::NUM_CLASSES),
+            "{}: the confusion matrix is not {n}x{n}",
+            f.display(),
+            n = crate::grid::NUM_CLASSES
+        );
+        let mut c = Confusion::new();
+        for (row, src) in c.conf.iter_mut().zip(&p.confusion) {
+            row.copy_from_slice(src);
+        }
+        conf.merge(&c);
+        frames += p.frames;
+    }
+    let count = seen[0].count();
+    let mut missing: Vec<String> = (0..count)
+        .filter(|&i| !seen.iter().any(|s| s.index() == i && s.count() == count))
+        .map(|i| format!("{i}/{count}"))
+        .collect();
+    if seen.iter().any(|s| s.count() != count) {
+        missing.push("(shards of different counts)".into());
+    }
+    ensure!(
+        missing.is_empty(),
+        "the shards do not cover the dataset: missing {}",
+        missing.join(", ")
+    );
+    let merged = Partial {
+        shard: Shard::ALL.to_string(),
+        frames,
+        confusion: conf.conf.iter().map(|r| r.to_vec()).collect(),
+        ..first.clone()
+    };
+    Ok((
+        EvalResult {
+            report: conf.report(),
+            confusion: conf,
+            frames,
+            notice: None,
+        },
+        merged,
+    ))
 }
 
 #[cfg(test)]

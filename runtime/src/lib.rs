@@ -22,4 +22,5 @@ pub(crate) mod pool;
 pub mod pooling;
 pub mod render;
 pub mod run;
+pub mod shard;
 pub mod voxelize;

@@ -111,6 +111,11 @@ pub struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Process only shard I of N (0-based) of the input frames, so N machines share a dataset and
+    /// write one output tree [default: from JOB_COMPLETION_INDEX + LMSC_SHARDS or
+    /// SLURM_ARRAY_TASK_ID/COUNT when set, else all]. The rule is in `lmsc_runtime::shard`.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<crate::shard::Shard>,
 }
 
 /// One input frame and where its outputs and ground truth live.
@@ -224,7 +229,9 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
              write them in a separate run"
         );
     }
-    let frames = discover(input, args.input_kind)?;
+    let shard = crate::shard::Shard::resolve(args.shard)?;
+    let mut frames = discover(input, args.input_kind)?;
+    frames.retain(|f| shard.owns(f.sequence.as_deref().unwrap_or(""), &f.name));
     if args.submission {
         if let Some(f) = frames.iter().find(|f| f.sequence.is_none()) {
             bail!(

@@ -38,6 +38,7 @@ fn written_predictions_score_the_same_in_lmsc_runtime_eval() {
         scale: Scale::S1_1,
         release: Release::V1_1,
         dims: DIMS,
+        shard: Default::default(),
     })
     .unwrap();
     assert_eq!(theirs.frames, 4);

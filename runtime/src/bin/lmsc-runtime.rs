@@ -3,10 +3,11 @@
 
 use anyhow::{Context, Result};
 use clap::{CommandFactory, Parser, Subcommand};
-use lmsc_runtime::eval::{evaluate, EvalOptions};
+use lmsc_runtime::eval::{evaluate, merge, EvalOptions, Partial};
 use lmsc_runtime::formats::velodyne::{read_point_labels, read_scan};
 use lmsc_runtime::formats::voxel::{write_packed, Release};
 use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::shard::Shard;
 use lmsc_runtime::voxelize::voxelize;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -61,8 +62,8 @@ struct VoxelizeArgs {
 #[derive(clap::Args, Debug)]
 struct EvalArgs {
     /// SemanticKITTI root with sequences/NN/voxels/*.label and *.invalid.
-    #[arg(long)]
-    dataset: PathBuf,
+    #[arg(long, required_unless_present = "merge")]
+    dataset: Option<PathBuf>,
     /// Root with sequences/NN/predictions/*.label (raw label ids); defaults to --dataset.
     #[arg(long)]
     predictions: Option<PathBuf>,
@@ -81,6 +82,16 @@ struct EvalArgs {
     /// Full-resolution grid size in voxels.
     #[arg(long, default_value = "256x256x32", hide = true)]
     grid: GridDims,
+    /// Score only shard I of N (0-based) of the frames [default: from JOB_COMPLETION_INDEX +
+    /// LMSC_SHARDS or SLURM_ARRAY_TASK_ID/COUNT when set, else all].
+    #[arg(long, value_name = "I/N")]
+    shard: Option<Shard>,
+    /// Also write the confusion matrix to FILE (JSON), for `--merge` to combine the shards.
+    #[arg(long, value_name = "FILE")]
+    confusion: Option<PathBuf>,
+    /// Combine the shards' --confusion files into the whole dataset's scores (no scoring).
+    #[arg(long, value_name = "FILES", num_args = 1.., conflicts_with_all = ["dataset", "predictions", "shard"])]
+    merge: Vec<PathBuf>,
 }
 
 fn run_voxelize(a: &VoxelizeArgs) -> Result<()> {
@@ -125,17 +136,41 @@ fn run_voxelize(a: &VoxelizeArgs) -> Result<()> {
 }
 
 fn run_eval(a: &EvalArgs) -> Result<()> {
+    if !a.merge.is_empty() {
+        let (result, merged) = merge(&a.merge)?;
+        if let Some(path) = &a.confusion {
+            merged.write(path)?;
+        }
+        if a.json {
+            println!("{}", serde_json::to_string(&result.report)?);
+        } else {
+            println!(
+                "{} frames from {} shards, sequences {}, scale {}",
+                result.frames,
+                a.merge.len(),
+                merged.sequences.join(","),
+                merged.scale
+            );
+            println!("{}", result.report);
+        }
+        return Ok(());
+    }
+    let dataset = a.dataset.clone().context("--dataset is required")?;
     let opts = EvalOptions {
-        dataset: a.dataset.clone(),
-        predictions: a.predictions.clone().unwrap_or_else(|| a.dataset.clone()),
+        predictions: a.predictions.clone().unwrap_or_else(|| dataset.clone()),
+        dataset,
         sequences: a.sequences.clone(),
         scale: a.scale,
         release: a.release,
         dims: a.grid,
+        shard: Shard::resolve(a.shard)?,
     };
     let result = evaluate(&opts)?;
     if let Some(n) = &result.notice {
         eprintln!("{n}");
+    }
+    if let Some(path) = &a.confusion {
+        Partial::new(&opts, &result).write(path)?;
     }
     if a.json {
         println!("{}", serde_json::to_string(&result.report)?);
