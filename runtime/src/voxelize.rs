@@ -252,30 +252,169 @@ pub struct Voxelized {
     pub stats: VoxelizeStats,
 }
 
+/// Points as a voxelizer input: anything that can hand out (x, y, z) in the sensor frame, in order.
+/// Both the `.bin` scans and [`crate::formats::pointcloud2`] messages go through the same per-point code
+/// ([`voxel_of`]) this way, so their grids agree by construction and neither copies points first.
+pub trait PointSource {
+    /// Number of points `for_each_xyz` visits (including ones the filters drop).
+    fn num_points(&self) -> usize;
+    /// Calls `f` with every point's (x, y, z), sensor frame, metres.
+    fn for_each_xyz(&self, f: impl FnMut([f32; 3]));
+}
+
+impl PointSource for [[f32; 4]] {
+    fn num_points(&self) -> usize {
+        self.len()
+    }
+
+    #[inline]
+    fn for_each_xyz(&self, mut f: impl FnMut([f32; 3])) {
+        for p in self {
+            f([p[0], p[1], p[2]]);
+        }
+    }
+}
+
+/// A rigid sensor-to-grid transform. The grid is SemanticKITTI's, defined in the HDL-64E frame of the
+/// KITTI car (x forward, z up, the sensor 1.73 m above the road); a LiDAR mounted at another height or
+/// orientation passes its pose in that frame so the network sees the geometry it was trained on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorPose {
+    /// Row-major rotation.
+    r: [[f64; 3]; 3],
+    t: [f64; 3],
+}
+
+impl SensorPose {
+    /// From a row-major 4x4 homogeneous matrix; errors unless it is finite, its last row is (0, 0, 0, 1)
+    /// and its rotation is orthonormal with determinant +1 (within 1e-4), so it can be inverted exactly
+    /// enough to map voxel centres back to the sensor frame.
+    pub fn from_matrix(m: [[f64; 4]; 4]) -> Result<SensorPose> {
+        if m.iter().flatten().any(|v| !v.is_finite()) {
+            bail!("sensor pose: the 4x4 matrix has a non-finite entry");
+        }
+        if m[3] != [0.0, 0.0, 0.0, 1.0] {
+            bail!(
+                "sensor pose: the last row of the 4x4 matrix must be 0 0 0 1, got {:?}",
+                m[3]
+            );
+        }
+        let r = [
+            [m[0][0], m[0][1], m[0][2]],
+            [m[1][0], m[1][1], m[1][2]],
+            [m[2][0], m[2][1], m[2][2]],
+        ];
+        for i in 0..3 {
+            for j in 0..3 {
+                let dot: f64 = (0..3).map(|k| r[i][k] * r[j][k]).sum();
+                let want = if i == j { 1.0 } else { 0.0 };
+                if (dot - want).abs() > 1e-4 {
+                    bail!("sensor pose: the rotation part is not orthonormal (rows {i} and {j} give {dot:.6}); pass a rigid transform");
+                }
+            }
+        }
+        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+        if det < 0.0 {
+            bail!("sensor pose: the rotation is a reflection (determinant {det:.4}); pass a proper rotation");
+        }
+        Ok(SensorPose {
+            r,
+            t: [m[0][3], m[1][3], m[2][3]],
+        })
+    }
+
+    /// The identity (a sensor mounted like KITTI's).
+    pub const IDENTITY: SensorPose = SensorPose {
+        r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        t: [0.0; 3],
+    };
+
+    pub fn is_identity(&self) -> bool {
+        *self == Self::IDENTITY
+    }
+
+    /// Sensor frame -> grid frame (f64 arithmetic, rounded once to f32).
+    #[inline]
+    pub fn apply(&self, p: [f32; 3]) -> [f32; 3] {
+        let p = [p[0] as f64, p[1] as f64, p[2] as f64];
+        let row = |i: usize| {
+            (self.r[i][0] * p[0] + self.r[i][1] * p[1] + self.r[i][2] * p[2] + self.t[i]) as f32
+        };
+        [row(0), row(1), row(2)]
+    }
+
+    /// Grid frame -> sensor frame.
+    #[inline]
+    pub fn apply_inverse(&self, g: [f32; 3]) -> [f32; 3] {
+        let d = [
+            g[0] as f64 - self.t[0],
+            g[1] as f64 - self.t[1],
+            g[2] as f64 - self.t[2],
+        ];
+        let col =
+            |j: usize| (self.r[0][j] * d[0] + self.r[1][j] * d[1] + self.r[2][j] * d[2]) as f32;
+        [col(0), col(1), col(2)]
+    }
+}
+
+/// Where one sensor-frame point goes: the official filters in the sensor frame (as the reference applies
+/// them before any transform), then the pose, then the grid cell. The one per-point rule of every input.
+#[inline(always)]
+pub fn voxel_of(
+    p: [f32; 3],
+    pose: Option<&SensorPose>,
+    dims: GridDims,
+) -> Result<usize, DropReason> {
+    if let Some(r) = filter_reason(p) {
+        return Err(r);
+    }
+    let g = match pose {
+        Some(t) => t.apply(p),
+        None => p,
+    };
+    point_to_voxel(g, dims).ok_or(DropReason::OutsideGrid)
+}
+
 /// Voxelizes one scan in its own sensor frame. `labels`, if given, are the scan's per-point u32 labels.
 pub fn voxelize(points: &[[f32; 4]], labels: Option<&[u32]>, dims: GridDims) -> Result<Voxelized> {
+    voxelize_source(points, labels, None, dims)
+}
+
+/// [`voxelize`] for any [`PointSource`], with an optional sensor-to-grid pose (`None` or the identity:
+/// the sensor frame is the grid frame).
+pub fn voxelize_source<S: PointSource + ?Sized>(
+    points: &S,
+    labels: Option<&[u32]>,
+    pose: Option<&SensorPose>,
+    dims: GridDims,
+) -> Result<Voxelized> {
+    let n_points = points.num_points();
     if let Some(l) = labels {
-        if l.len() != points.len() {
+        if l.len() != n_points {
             bail!(
                 "{} point labels for {} points: the label file must match the scan",
                 l.len(),
-                points.len()
+                n_points
             );
         }
     }
+    let pose = pose.filter(|p| !p.is_identity());
     let mut stats = VoxelizeStats {
-        points: points.len(),
+        points: n_points,
         ..Default::default()
     };
     let mut grid = vec![0u8; dims.len()];
-    match labels {
+    let visited = match labels {
         None => {
             let mut occupied = 0;
-            for_each_kept(points, dims, &mut stats, |_, v| {
+            let visited = for_each_kept(points, pose, dims, &mut stats, |_, v| {
                 occupied += (grid[v] == 0) as usize;
                 grid[v] = 1;
             });
             stats.occupied = occupied;
+            visited
         }
         Some(labels) => {
             // Most voxels hold points of a single label, so the grid bytes first track "one label so
@@ -283,12 +422,13 @@ pub fn voxelize(points: &[[f32; 4]], labels: Option<&[u32]>, dims: GridDims) -> 
             if u32::try_from(dims.len()).is_err() {
                 bail!("grid {dims} has more than 2^32 voxels; labelled voxelization needs fewer");
             }
-            let mut kept: Vec<(u32, u16)> = Vec::with_capacity(points.len());
-            let mut touched: Vec<u32> = Vec::with_capacity(points.len() / 4);
+            let mut kept: Vec<(u32, u16)> = Vec::with_capacity(n_points);
+            let mut touched: Vec<u32> = Vec::with_capacity(n_points / 4);
             let mut codes = LabelCodes::new();
             let mut out_of_codes = false;
-            for_each_kept(points, dims, &mut stats, |n, v| {
-                let l = semantic(labels[n]);
+            let visited = for_each_kept(points, pose, dims, &mut stats, |n, v| {
+                // `get`: a source that visits more points than it declared is caught below, not here.
+                let l = semantic(labels.get(n).copied().unwrap_or(0));
                 kept.push((v as u32, l));
                 match codes.code(l) {
                     Some(c) => {
@@ -306,36 +446,40 @@ pub fn voxelize(points: &[[f32; 4]], labels: Option<&[u32]>, dims: GridDims) -> 
                 touched: &touched,
             };
             resolve_labelled(lists, &codes, out_of_codes, &mut grid, &mut stats);
+            visited
         }
+    };
+    if visited != n_points {
+        bail!("the point source declared {n_points} points but visited {visited}");
     }
     Ok(Voxelized { dims, grid, stats })
 }
 
-/// Applies the input filters and the grid bounds, counting drops, and calls `f(point index, voxel)` for
-/// every point that lands in the grid.
+/// Applies the input filters, the pose and the grid bounds, counting drops, and calls
+/// `f(point index, voxel)` for every point that lands in the grid.
 #[inline(always)]
-fn for_each_kept(
-    points: &[[f32; 4]],
+fn for_each_kept<S: PointSource + ?Sized>(
+    points: &S,
+    pose: Option<&SensorPose>,
     dims: GridDims,
     stats: &mut VoxelizeStats,
     mut f: impl FnMut(usize, usize),
-) {
-    for (n, p) in points.iter().enumerate() {
-        let xyz = [p[0], p[1], p[2]];
-        match filter_reason(xyz) {
-            None => match point_to_voxel(xyz, dims) {
-                Some(v) => {
-                    stats.kept += 1;
-                    f(n, v);
-                }
-                None => stats.dropped_outside_grid += 1,
-            },
-            Some(DropReason::NonFinite) => stats.dropped_non_finite += 1,
-            Some(DropReason::Range) => stats.dropped_range += 1,
-            Some(DropReason::EgoCar) => stats.dropped_ego_car += 1,
-            Some(DropReason::OutsideGrid) => stats.dropped_outside_grid += 1,
+) -> usize {
+    let mut n = 0usize;
+    points.for_each_xyz(|xyz| {
+        match voxel_of(xyz, pose, dims) {
+            Ok(v) => {
+                stats.kept += 1;
+                f(n, v);
+            }
+            Err(DropReason::NonFinite) => stats.dropped_non_finite += 1,
+            Err(DropReason::Range) => stats.dropped_range += 1,
+            Err(DropReason::EgoCar) => stats.dropped_ego_car += 1,
+            Err(DropReason::OutsideGrid) => stats.dropped_outside_grid += 1,
         }
-    }
+        n += 1;
+    });
+    n
 }
 
 /// Grid byte states while resolving labelled votes: 0 untouched, `FIRST_CODE..MIXED` "every point so far
