@@ -5,6 +5,7 @@
 //! [`labels`], [`pooling`] and [`metrics`] map, downscale and score label grids.
 
 pub mod bench;
+pub mod embed;
 pub mod engine;
 pub mod eval;
 pub mod formats;
