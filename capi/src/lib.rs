@@ -345,9 +345,11 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
         LMSC_KERNELS_NATIVE => Kernels::Native,
         LMSC_KERNELS_ONNX => Kernels::Onnx,
         LMSC_KERNELS_NATIVE_INT8 => Kernels::NativeInt8,
-        k => return Err(bad(anyhow!(
+        k => {
+            return Err(bad(anyhow!(
             "options.kernels {k}: expected LMSC_KERNELS_NATIVE (0), _ONNX (1) or _NATIVE_INT8 (2)"
-        ))),
+        )))
+        }
     };
     if o.scales_mask & !0xF != 0 {
         return Err(bad(anyhow!(
