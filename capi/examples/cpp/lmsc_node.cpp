@@ -1,0 +1,218 @@
+// A ROS-node-shaped consumer of the LMSC C API, without ROS: a PointCloud2 callback that completes the
+// scene at the finest scale that fits a deadline and "publishes" the occupied voxel centres.
+//
+// In a real ROS 2 node, `sensor_msgs::PointCloud2` below is the generated message type, `on_cloud` is
+// the subscription callback and `publish` fills a PointCloud2 or MarkerArray; the LMSC calls stay the
+// same. Build: g++ -std=c++17 -I capi/include lmsc_node.cpp -L target/release -llmsc
+//
+// Usage: lmsc_node MODELS_DIR SCAN.bin DEADLINE_MS FRAMES [LABELS_OUT]
+//   SCAN.bin is a KITTI velodyne scan (float32 x, y, z, intensity), laid out here as a Velodyne-driver
+//   PointCloud2 with padding; the last frame's label grid is written raw to LABELS_OUT.
+
+#include "lmsc.h"
+
+#include <chrono>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <map>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace sensor_msgs {
+// The fields of sensor_msgs/msg/PointField and PointCloud2 that matter here.
+struct PointField {
+  static constexpr uint8_t FLOAT32 = 7;
+  static constexpr uint8_t UINT16 = 4;
+  std::string name;
+  uint32_t offset;
+  uint8_t datatype;
+  uint32_t count;
+};
+struct PointCloud2 {
+  uint32_t height = 1, width = 0;
+  std::vector<PointField> fields;
+  bool is_bigendian = false;
+  uint32_t point_step = 0, row_step = 0;
+  std::vector<uint8_t> data;
+  bool is_dense = false;
+};
+}  // namespace sensor_msgs
+
+namespace {
+
+// Throws with lmsc's own message when a call fails.
+void check(int32_t code, const char* what) {
+  if (code != LMSC_OK) {
+    throw std::runtime_error(std::string(what) + " failed (" + std::to_string(code) +
+                             "): " + lmsc_last_error());
+  }
+}
+
+class SceneCompletionNode {
+ public:
+  SceneCompletionNode(const std::string& models_dir, double deadline_ms) : deadline_ms_(deadline_ms) {
+    if (lmsc_abi_version() != LMSC_ABI_VERSION) {
+      throw std::runtime_error("liblmsc does not match lmsc.h");
+    }
+    LmscEngineOptions options = lmsc_engine_options_default();
+    options.threads = 2;
+    check(lmsc_engine_open(models_dir.c_str(), &options, &engine_), "lmsc_engine_open");
+    check(lmsc_engine_scales(engine_, &scales_mask_), "lmsc_engine_scales");
+    uint32_t n = 0;
+    check(lmsc_engine_num_classes(engine_, &n), "lmsc_engine_num_classes");
+    classes_.resize(n);
+    for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_, c, &classes_[c]), "lmsc_engine_class");
+    // Start coarse: 1:8 is the cheapest graph (an early exit of the network).
+    scale_ = coarsest();
+  }
+  ~SceneCompletionNode() { lmsc_engine_free(engine_); }
+  SceneCompletionNode(const SceneCompletionNode&) = delete;
+  SceneCompletionNode& operator=(const SceneCompletionNode&) = delete;
+
+  // The subscription callback.
+  void on_cloud(const sensor_msgs::PointCloud2& msg) {
+    std::vector<LmscPointField> fields;
+    for (const auto& f : msg.fields) fields.push_back({f.name.c_str(), f.offset, f.datatype, f.count});
+    LmscPointCloud2 cloud{};
+    cloud.fields = fields.data();
+    cloud.num_fields = fields.size();
+    cloud.point_step = msg.point_step;
+    cloud.row_step = msg.row_step;
+    cloud.width = msg.width;
+    cloud.height = msg.height;
+    cloud.is_bigendian = msg.is_bigendian;
+    cloud.is_dense = msg.is_dense;
+    cloud.data = msg.data.data();  // borrowed, not copied
+    cloud.data_len = msg.data.size();
+
+    const uint32_t scale = scale_;
+    auto t0 = std::chrono::steady_clock::now();
+    LmscCompletion* out = nullptr;
+    // NULL pose: the LiDAR sits like KITTI's HDL-64E; pass 16 doubles (sensor -> grid) otherwise.
+    check(lmsc_complete_points(engine_, &cloud, nullptr, scale, &out), "lmsc_complete_points");
+    double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    latency_ms_[scale] = ms;
+    publish(*out, ms);
+    lmsc_completion_free(out);
+    adapt(scale, ms);
+  }
+
+  const std::vector<uint8_t>& last_labels() const { return last_labels_; }
+
+ private:
+  bool has(uint32_t s) const { return s >= 1 && s <= 8 && (scales_mask_ >> __builtin_ctz(s) & 1u); }
+  uint32_t coarsest() const {
+    for (uint32_t s = 8; s >= 1; s /= 2)
+      if (has(s)) return s;
+    throw std::runtime_error("the engine offers no scale");
+  }
+
+  // Next frame: coarser if this one missed the deadline, finer if a finer graph (a few times slower)
+  // should still fit.
+  void adapt(uint32_t scale, double ms) {
+    if (ms > deadline_ms_) {
+      for (uint32_t s = scale * 2; s <= 8; s *= 2)
+        if (has(s)) { scale_ = s; return; }
+      return;
+    }
+    uint32_t finer = scale / 2;
+    while (finer >= 1 && !has(finer)) finer /= 2;
+    if (finer == 0) return;
+    auto known = latency_ms_.find(finer);
+    double estimate = known != latency_ms_.end() ? known->second : 3.0 * ms;
+    if (estimate <= deadline_ms_) scale_ = finer;
+  }
+
+  // Where a node would publish: here the centres are summarised per class and the labels kept.
+  void publish(const LmscCompletion& c, double ms) {
+    std::map<uint8_t, size_t> per_class;
+    for (size_t i = 0; i < c.num_centres; ++i) per_class[c.centres[i].class_id]++;
+    std::printf("frame %zu: scale 1:%u grid %ux%ux%u voxel %.1f m, %zu of %zu points kept, %zu voxel centres, %.1f ms\n",
+                frame_++, c.scale, c.dims[0], c.dims[1], c.dims[2], c.voxel_size, c.points_kept, c.points_in,
+                c.num_centres, ms);
+    for (const auto& [cls, n] : per_class) {
+      const LmscClass& k = classes_.at(cls);
+      std::printf("  %-14s (SemanticKITTI %3u, rgb %3u %3u %3u): %zu\n", k.name, k.semantic_kitti_id, k.color[0],
+                  k.color[1], k.color[2], n);
+    }
+    if (c.num_centres > 0) {
+      const LmscVoxelCentre& v = c.centres[0];
+      std::printf("  first centre %.3f %.3f %.3f class %u\n", v.x, v.y, v.z, v.class_id);
+    }
+    last_labels_.assign(c.labels, c.labels + c.num_labels);
+  }
+
+  LmscEngine* engine_ = nullptr;
+  uint32_t scales_mask_ = 0;
+  uint32_t scale_ = 8;
+  double deadline_ms_;
+  std::map<uint32_t, double> latency_ms_;
+  std::vector<LmscClass> classes_;
+  std::vector<uint8_t> last_labels_;
+  size_t frame_ = 0;
+};
+
+// A KITTI .bin scan as a Velodyne-driver PointCloud2: x y z float32, 4 bytes padding, intensity
+// float32, ring uint16, 32-byte points.
+sensor_msgs::PointCloud2 read_scan(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw std::runtime_error("cannot open " + path);
+  std::vector<char> raw((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  if (raw.size() % 16 != 0) throw std::runtime_error(path + " is not a KITTI scan (size % 16 != 0)");
+  const size_t n = raw.size() / 16;
+  sensor_msgs::PointCloud2 msg;
+  using F = sensor_msgs::PointField;
+  msg.fields = {{"x", 0, F::FLOAT32, 1}, {"y", 4, F::FLOAT32, 1}, {"z", 8, F::FLOAT32, 1},
+                {"intensity", 16, F::FLOAT32, 1}, {"ring", 20, F::UINT16, 1}};
+  msg.point_step = 32;
+  msg.width = static_cast<uint32_t>(n);
+  msg.row_step = msg.width * msg.point_step;
+  msg.data.assign(static_cast<size_t>(msg.row_step), 0);
+  for (size_t i = 0; i < n; ++i) {
+    uint8_t* p = msg.data.data() + i * msg.point_step;
+    std::memcpy(p, raw.data() + i * 16, 12);           // x, y, z
+    std::memcpy(p + 16, raw.data() + i * 16 + 12, 4);  // intensity
+    const uint16_t ring = static_cast<uint16_t>(i % 64);
+    std::memcpy(p + 20, &ring, 2);
+  }
+  return msg;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  if (argc < 5) {
+    std::fprintf(stderr, "usage: %s MODELS_DIR SCAN.bin DEADLINE_MS FRAMES [LABELS_OUT]\n", argv[0]);
+    return 2;
+  }
+  try {
+    std::printf("lmsc %s (ABI %u)\n", lmsc_version(), lmsc_abi_version());
+    SceneCompletionNode node(argv[1], std::stod(argv[3]));
+    const sensor_msgs::PointCloud2 msg = read_scan(argv[2]);
+    const int frames = std::stoi(argv[4]);
+    for (int i = 0; i < frames; ++i) node.on_cloud(msg);
+    if (argc > 5) {
+      std::ofstream out(argv[5], std::ios::binary);
+      out.write(reinterpret_cast<const char*>(node.last_labels().data()),
+                static_cast<std::streamsize>(node.last_labels().size()));
+      if (!out) throw std::runtime_error(std::string("cannot write ") + argv[5]);
+    }
+    // A hostile message is an error code and a message, not a crash.
+    sensor_msgs::PointCloud2 bad = msg;
+    bad.row_step -= 1;
+    try {
+      node.on_cloud(bad);
+      std::printf("hostile message: accepted?!\n");
+      return 1;
+    } catch (const std::exception& e) {
+      std::printf("hostile message rejected: %s\n", e.what());
+    }
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "error: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
