@@ -218,6 +218,25 @@ impl<const BE: bool> ReadXyz for AllF32<BE> {
     }
 }
 
+/// x, y, z float32 at offsets `o`, `o + 4`, `o + 8` (the usual PCL/driver layout): one 12-byte read.
+struct PackedF32<const BE: bool>(usize);
+
+impl<const BE: bool> ReadXyz for PackedF32<BE> {
+    #[inline(always)]
+    fn read(&self, p: &[u8]) -> [f32; 3] {
+        let b = bytes::<12>(p, self.0);
+        let f = |i: usize| {
+            let w = [b[i], b[i + 1], b[i + 2], b[i + 3]];
+            if BE {
+                f32::from_be_bytes(w)
+            } else {
+                f32::from_le_bytes(w)
+            }
+        };
+        [f(0), f(4), f(8)]
+    }
+}
+
 /// Any mix of float32 and float64 coordinates; float64 is rounded to f32, the grid's precision.
 struct Mixed(CloudLayout);
 
@@ -250,20 +269,23 @@ impl<R: ReadXyz> PointSource for CloudPoints<'_, R> {
         self.layout.num_points()
     }
 
-    #[inline]
+    #[inline(always)]
     fn for_each_xyz(&self, mut f: impl FnMut([f32; 3])) {
         let l = &self.layout;
-        if l.point_step == 0 || l.width == 0 {
-            // Zero-sized points (only possible without bytes to read): every point reads as invalid.
-            for _ in 0..l.num_points() {
-                f([f32::NAN; 3]);
-            }
-            return;
+        if l.point_step == 0 {
+            return; // impossible after `layout` (x alone needs 4 bytes); voxelize_source reports it.
         }
+        // Unpadded rows (nearly every message) are one long row. One call site of `f`, so the
+        // voxelizer's per-point code inlines into this loop.
         let row_bytes = l.width * l.point_step;
-        for r in 0..l.height {
-            let start = r * l.row_step;
-            let Some(row) = self.data.get(start..start + row_bytes) else {
+        let (rows, stride, len) = if l.row_step == row_bytes {
+            (1, 0, row_bytes * l.height)
+        } else {
+            (l.height, l.row_step, row_bytes)
+        };
+        for r in 0..rows {
+            let start = r * stride;
+            let Some(row) = self.data.get(start..start + len) else {
                 return; // unreachable after `layout`; voxelize_source reports the short count.
             };
             for p in row.chunks_exact(l.point_step) {
@@ -284,6 +306,35 @@ pub fn voxelize_cloud(
     let layout = cloud.layout()?;
     let data = cloud.data;
     let all_f32 = layout.types == [Coord::F32; 3];
+    let [ox, oy, oz] = layout.offsets;
+    let packed = all_f32 && oy == ox + 4 && oz == ox + 8;
+    match (packed, layout.big_endian) {
+        (true, false) => {
+            return voxelize_source(
+                &CloudPoints {
+                    layout,
+                    data,
+                    reader: PackedF32::<false>(ox),
+                },
+                None,
+                pose,
+                dims,
+            )
+        }
+        (true, true) => {
+            return voxelize_source(
+                &CloudPoints {
+                    layout,
+                    data,
+                    reader: PackedF32::<true>(ox),
+                },
+                None,
+                pose,
+                dims,
+            )
+        }
+        _ => {}
+    }
     match (all_f32, layout.big_endian) {
         (true, false) => voxelize_source(
             &CloudPoints {
