@@ -25,6 +25,13 @@ fn lib_dir() -> PathBuf {
     found.unwrap_or_else(|| panic!("no liblmsc.so in {} or its parent", deps.display()))
 }
 
+/// `liblmsc.a` of this build (same places as the cdylib).
+fn static_lib() -> PathBuf {
+    let a = lib_dir().join("liblmsc.a");
+    assert!(a.is_file(), "no {}", a.display());
+    a
+}
+
 fn run(cmd: &mut Command) -> String {
     let out = cmd
         .output()
@@ -168,4 +175,47 @@ fn cpp_node_example_matches_the_rust_engine_on_a_real_scan() {
         )),
         "{last:?}"
     );
+}
+
+/// The same program linked against the static library: one frame at a deadline only 1:8 meets, whose
+/// labels must again equal the Rust engine's.
+#[test]
+fn cpp_node_example_links_the_static_library() {
+    let dir = tempfile::tempdir().unwrap();
+    let exe = dir.path().join("lmsc_node_static");
+    let cxx = std::env::var("CXX").unwrap_or_else(|_| "g++".into());
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/cpp/lmsc_node.cpp");
+    run(Command::new(&cxx)
+        .args(["-std=c++17", "-O1"])
+        .arg("-I")
+        .arg(include())
+        .arg(&src)
+        .arg(static_lib())
+        .args(["-lpthread", "-ldl", "-lm", "-o"])
+        .arg(&exe));
+    let scan_path = dir.path().join("000005.bin");
+    std::fs::write(&scan_path, common::scan_bytes("000005")).unwrap();
+    let labels_path = dir.path().join("labels.raw");
+    let out = run(Command::new(&exe)
+        .arg(common::models())
+        .arg(&scan_path)
+        .args(["1", "1"])
+        .arg(&labels_path));
+    assert!(out.contains("frame 0: scale 1:8 "), "{out}");
+    let input = voxelize(&common::scan("000005"), None, GridDims::SEMANTIC_KITTI).unwrap();
+    let opts = EngineOptions {
+        threads: Some(2),
+        scales: Some(vec![Scale::S1_8]),
+        ..EngineOptions::default()
+    };
+    let engine = Engine::open_with(common::models(), &opts).unwrap();
+    let want = engine
+        .complete_one(
+            ArrayView3::from_shape(engine.grid().shape(), &input.grid).unwrap(),
+            Scale::S1_8,
+            Want::LABELS,
+        )
+        .unwrap();
+    let want: Vec<u8> = want.labels.iter().copied().collect();
+    assert_eq!(std::fs::read(&labels_path).unwrap(), want);
 }
