@@ -3,6 +3,7 @@
 //! instead of garbage or an out-of-memory abort; every writer goes through [`crate::fsutil`].
 
 pub mod npy;
+pub mod pcd;
 pub mod pointcloud2;
 pub mod poses;
 pub mod velodyne;
