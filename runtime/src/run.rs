@@ -8,7 +8,7 @@
 //! them for missing returns. The count is printed in the summary.
 
 use crate::engine::{Engine, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, Want};
-use crate::formats::{npy, velodyne, voxel};
+use crate::formats::{npy, pcd, velodyne, voxel};
 use crate::fsutil::write_atomic;
 use crate::grid::{GridDims, Scale, GRID_ORIGIN, IGNORE_LABEL, VOXEL_SIZE};
 use crate::metrics::{Confusion, Report};
@@ -37,6 +37,8 @@ pub enum InputKind {
     Velodyne,
     /// `.npy` uint8 grid [X, Y, Z] or [1, X, Y, Z] of 0/1.
     Npy,
+    /// PCL `.pcd` point cloud (ASCII, binary or binary_compressed; x, y, z), voxelized like a scan.
+    Pcd,
 }
 
 /// Options of the run mode (the default mode of `lmsc-runtime`).
@@ -51,7 +53,7 @@ pub struct RunArgs {
     /// Output scale: 1_1, 1_2, 1_4 or 1_8 [default: the model's only scale, or the finest in --models].
     #[arg(long)]
     pub scale: Option<Scale>,
-    /// A voxel .bin, a velodyne .bin, a .npy grid, or a SemanticKITTI-layout directory
+    /// A voxel .bin, a velodyne .bin, a .pcd point cloud, a .npy grid, or a SemanticKITTI-layout directory
     /// (ROOT/sequences/NN/{voxels,velodyne}/*.bin, a single sequence folder, or a folder of files).
     #[arg(long, value_name = "PATH")]
     pub input: Option<PathBuf>,
@@ -206,7 +208,7 @@ impl fmt::Display for RunSummary {
 /// Errors are one-line `anyhow` chains; with `--keep-going` a bad frame is reported and counted instead.
 pub fn run(args: &RunArgs) -> Result<RunSummary> {
     let input = args.input.as_deref().context(
-        "no --input given: pass a voxel/velodyne .bin, a .npy grid or a SemanticKITTI directory",
+        "no --input given: pass a voxel/velodyne .bin, a .pcd cloud, a .npy grid or a SemanticKITTI directory",
     )?;
     let output = args
         .output
@@ -239,7 +241,10 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
         );
     }
     let info = engine.info(scale)?.clone();
-    if frames.iter().any(|f| f.kind == InputKind::Velodyne) {
+    if frames
+        .iter()
+        .any(|f| matches!(f.kind, InputKind::Velodyne | InputKind::Pcd))
+    {
         ensure!(
             info.voxel_size == VOXEL_SIZE && info.grid_origin == GRID_ORIGIN,
             "{} was trained on voxels of {} m from origin {:?}, but the voxelizer uses the SemanticKITTI \
@@ -621,6 +626,12 @@ fn load_occupancy(
                 .with_context(|| format!("voxelizing {}", frame.input.display()))?;
             Ok((v.grid, v.stats.dropped_non_finite))
         }
+        InputKind::Pcd => {
+            let points = pcd::read_pcd(&frame.input)?;
+            let v = voxelize::voxelize(&points, None, grid)
+                .with_context(|| format!("voxelizing {}", frame.input.display()))?;
+            Ok((v.grid, v.stats.dropped_non_finite))
+        }
         InputKind::Npy => {
             let a = npy::read_npy::<u8>(&frame.input)?;
             let shape = a.shape().to_vec();
@@ -715,7 +726,7 @@ fn sequence_frames(seq_dir: &Path, kind: InputKind) -> Result<Vec<Frame>> {
     };
     let folder = match kind {
         InputKind::Velodyne => velodyne,
-        InputKind::Voxels | InputKind::Npy => voxels,
+        InputKind::Voxels | InputKind::Npy | InputKind::Pcd => voxels,
         InputKind::Auto if has_bins(&voxels) => voxels,
         InputKind::Auto => velodyne,
     };
@@ -751,8 +762,9 @@ fn folder_frames(
         };
         let wanted = match folder_kind {
             InputKind::Npy => ext == "npy",
+            InputKind::Pcd => ext == "pcd",
             InputKind::Voxels | InputKind::Velodyne => ext == "bin",
-            InputKind::Auto => ext == "bin" || ext == "npy",
+            InputKind::Auto => ext == "bin" || ext == "npy" || ext == "pcd",
         };
         if !wanted || !p.is_file() {
             continue;
@@ -785,6 +797,7 @@ fn single_file(path: &Path, kind: InputKind) -> Result<Frame> {
     };
     let kind = match kind {
         InputKind::Auto if path.extension().is_some_and(|e| e == "npy") => InputKind::Npy,
+        InputKind::Auto if path.extension().is_some_and(|e| e == "pcd") => InputKind::Pcd,
         InputKind::Auto => match folder_kind {
             Some(k) => k,
             None => auto_kind(path)?,
@@ -809,6 +822,9 @@ fn single_file(path: &Path, kind: InputKind) -> Result<Frame> {
 fn auto_kind(path: &Path) -> Result<InputKind> {
     if path.extension().is_some_and(|e| e == "npy") {
         return Ok(InputKind::Npy);
+    }
+    if path.extension().is_some_and(|e| e == "pcd") {
+        return Ok(InputKind::Pcd);
     }
     let len = std::fs::metadata(path)
         .with_context(|| format!("cannot open {}", path.display()))?

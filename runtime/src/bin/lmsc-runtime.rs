@@ -85,7 +85,11 @@ struct EvalArgs {
 
 fn run_voxelize(a: &VoxelizeArgs) -> Result<()> {
     a.grid.validate()?;
-    let points = read_scan(&a.input)?;
+    let points = if a.input.extension().is_some_and(|e| e == "pcd") {
+        lmsc_runtime::formats::pcd::read_pcd(&a.input)?
+    } else {
+        read_scan(&a.input)?
+    };
     let labels = match &a.labels {
         Some(p) => Some(read_point_labels(p, points.len())?),
         None => None,
