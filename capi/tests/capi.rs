@@ -121,13 +121,13 @@ impl Drop for Completion {
 }
 
 fn points(e: &Engine_, cloud: &LmscPointCloud2, pose: *const f64, scale: u32) -> (i32, Completion) {
-    let mut out = 1 as *mut LmscCompletion; // must be overwritten, with NULL on failure
+    let mut out = std::ptr::dangling_mut::<LmscCompletion>(); // must be overwritten, with NULL on failure
     let code = unsafe { lmsc_complete_points(e.0, cloud, pose, scale, &mut out) };
     (code, Completion(out))
 }
 
 fn grid(e: &Engine_, g: &[u8], scale: u32) -> (i32, Completion) {
-    let mut out = 1 as *mut LmscCompletion;
+    let mut out = std::ptr::dangling_mut::<LmscCompletion>();
     let code = unsafe { lmsc_complete_grid(e.0, g.as_ptr(), g.len(), scale, &mut out) };
     (code, Completion(out))
 }
@@ -403,7 +403,7 @@ fn hostile_calls_give_a_code_and_a_message() {
     let mut two = g.clone();
     two[5] = 2;
     check(grid(&e, &two, 1), LMSC_ERROR_INVALID_ARGUMENT, "0 or 1");
-    let mut out_c = 1 as *mut LmscCompletion;
+    let mut out_c = std::ptr::dangling_mut::<LmscCompletion>();
     fails(
         unsafe { lmsc_complete_grid(e.0, null(), 2048, 1, &mut out_c) },
         LMSC_ERROR_NULL_ARGUMENT,
@@ -499,7 +499,7 @@ fn hostile_calls_give_a_code_and_a_message() {
         LMSC_ERROR_INVALID_ARGUMENT,
         "non-finite",
     );
-    let mut out_c = 1 as *mut LmscCompletion;
+    let mut out_c = std::ptr::dangling_mut::<LmscCompletion>();
     fails(
         unsafe { lmsc_complete_points(e.0, null(), null(), 2, &mut out_c) },
         LMSC_ERROR_NULL_ARGUMENT,

@@ -127,8 +127,7 @@ fn cpp_node_example_matches_the_rust_engine_on_a_real_scan() {
     );
     let last = out
         .lines()
-        .filter(|l| l.starts_with("frame "))
-        .last()
+        .rfind(|l| l.starts_with("frame "))
         .unwrap_or_else(|| panic!("no frame line in:\n{out}"));
     let factor: usize = last
         .split("scale 1:")

@@ -116,7 +116,7 @@ fn naive(cloud: &PointCloud2<'_>, dims: GridDims) -> Vec<u8> {
             let base = r * cloud.row_step as usize + col * cloud.point_step as usize;
             let read = |f: &PointField<'_>| {
                 let at = &cloud.data[base + f.offset as usize..];
-                let v = if f.datatype == datatype::FLOAT32 {
+                if f.datatype == datatype::FLOAT32 {
                     let b = [at[0], at[1], at[2], at[3]];
                     if cloud.is_bigendian {
                         f32::from_be_bytes(b)
@@ -130,8 +130,7 @@ fn naive(cloud: &PointCloud2<'_>, dims: GridDims) -> Vec<u8> {
                     } else {
                         f64::from_le_bytes(b)
                     }) as f32
-                };
-                v
+                }
             };
             let p = [read(fx), read(fy), read(fz)];
             if filter_reason(p).is_none() {

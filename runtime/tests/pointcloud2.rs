@@ -372,8 +372,8 @@ fn sensor_pose_on_a_real_scan() {
     assert!(moved > 1000, "the pose moved only {moved} voxels");
     // Not rigid, or not a transform: refused with a reason.
     let mut scaled = [[0.0; 4]; 4];
-    for i in 0..4 {
-        scaled[i][i] = if i < 3 { 2.0 } else { 1.0 };
+    for (i, row) in scaled.iter_mut().enumerate() {
+        row[i] = if i < 3 { 2.0 } else { 1.0 };
     }
     assert!(format!("{:#}", SensorPose::from_matrix(scaled).unwrap_err()).contains("orthonormal"));
     let mut proj = scaled;
