@@ -1,5 +1,5 @@
 //! PointCloud2 voxelization against the `.bin` voxelizer on the real fixture scan (~124k points), the
-//! two alternated round by round in one run so machine drift hits both alike. Prints medians and the
+//! two alternated call by call in one run so machine drift hits both alike. Prints medians and the
 //! ratio; the PointCloud2 path reads straight from the message bytes, the `.bin` path from the parsed
 //! `Vec<[f32; 4]>` (its best case: file parsing not counted) and with parsing.
 //! Run: `cargo bench -p lmsc-runtime --bench pointcloud2`.
@@ -88,17 +88,15 @@ fn main() {
         f();
         s.elapsed().as_secs_f64() * 1e3
     };
-    // Each round runs the four in a rotated order: whichever runs right after the allocating parse
-    // step pays for the pages it gave back, so no variant may always sit in that seat.
+    // The three in-place paths alternate in a rotated order, so drift and position hit all alike. The
+    // path through a point vector allocates 2 MB per call, which disturbs whatever runs after it, so it
+    // is timed in its own loop afterwards.
     for r in 0..rounds {
-        for k in 0..4 {
-            let v = (r + k) % 4;
+        for k in 0..3 {
+            let v = [0, 2, 3][(r + k) % 3];
             let ms = match v {
                 0 => time(&mut || {
                     black_box(voxelize(black_box(&scan), None, dims).unwrap());
-                }),
-                1 => time(&mut || {
-                    black_box(voxelize(&parse(black_box(&bytes)), None, dims).unwrap());
                 }),
                 2 => time(&mut || {
                     black_box(voxelize_cloud(black_box(&kitti_cloud), None, dims).unwrap());
@@ -109,6 +107,11 @@ fn main() {
             };
             t[v].push(ms);
         }
+    }
+    for _ in 0..rounds {
+        t[1].push(time(&mut || {
+            black_box(voxelize(&parse(black_box(&bytes)), None, dims).unwrap());
+        }));
     }
     let [bin, bin_parse, pc_kitti, pc_velodyne] = t.map(median);
     println!("{n} points, {rounds} rounds, median (min) ms:");
