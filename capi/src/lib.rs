@@ -13,7 +13,7 @@
 //! The work itself is [`lmsc_runtime::embed`]: a C++ caller gets the same bytes as a Rust one.
 
 use anyhow::{anyhow, Context, Result};
-use lmsc_runtime::embed::{complete_grid, SceneCompletion};
+use lmsc_runtime::embed::{check_point_input, complete_grid, SceneCompletion};
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels};
 use lmsc_runtime::formats::pointcloud2::{voxelize_cloud, PointCloud2, PointField};
 use lmsc_runtime::grid::Scale;
@@ -399,7 +399,7 @@ pub unsafe extern "C" fn lmsc_engine_open(
         if out.is_null() {
             return Err(null("out"));
         }
-        unsafe { out.write(std::ptr::null_mut()) };
+        unsafe { out.write_unaligned(std::ptr::null_mut()) };
         let dir = unsafe { text(models_dir, "models_dir") }?;
         let opts = if options.is_null() {
             EngineOptions::default()
@@ -411,7 +411,7 @@ pub unsafe extern "C" fn lmsc_engine_open(
             .code(LMSC_ERROR_OPEN)?;
         let classes = class_table(&engine).code(LMSC_ERROR_OPEN)?;
         let handle = Box::new(LmscEngine { engine, classes });
-        unsafe { out.write(Box::into_raw(handle)) };
+        unsafe { out.write_unaligned(Box::into_raw(handle)) };
         Ok(())
     })
 }
@@ -460,7 +460,7 @@ pub unsafe extern "C" fn lmsc_engine_scales(engine: *const LmscEngine, out_mask:
             .iter()
             .map(|s| 1u32 << s.factor().trailing_zeros())
             .fold(0, |a, b| a | b);
-        unsafe { out_mask.write(mask) };
+        unsafe { out_mask.write_unaligned(mask) };
         Ok(())
     })
 }
@@ -502,7 +502,7 @@ pub unsafe extern "C" fn lmsc_engine_num_classes(
         if out_count.is_null() {
             return Err(null("out_count"));
         }
-        unsafe { out_count.write(e.classes.len() as u32) };
+        unsafe { out_count.write_unaligned(e.classes.len() as u32) };
         Ok(())
     })
 }
@@ -622,7 +622,7 @@ fn publish(s: SceneCompletion, pose: Option<&SensorPose>, out: *mut *mut LmscCom
         centres,
     });
     // Moving the Vecs into the box kept their heap buffers, so the pointers above stay valid.
-    unsafe { out.write(Box::into_raw(owned).cast::<LmscCompletion>()) };
+    unsafe { out.write_unaligned(Box::into_raw(owned).cast::<LmscCompletion>()) };
 }
 
 /// Checks that the engine has `scale` loaded: asking for another one is the caller's mistake.
@@ -654,7 +654,7 @@ pub unsafe extern "C" fn lmsc_complete_points(
         if out.is_null() {
             return Err(null("out"));
         }
-        unsafe { out.write(std::ptr::null_mut()) };
+        unsafe { out.write_unaligned(std::ptr::null_mut()) };
         let e = unsafe { deref(engine, "engine") }?;
         let c = unsafe { deref(cloud, "cloud") }?;
         let scale = scale_of(scale)?;
@@ -668,6 +668,7 @@ pub unsafe extern "C" fn lmsc_complete_points(
             Some(SensorPose::from_matrix(m).code(LMSC_ERROR_INVALID_ARGUMENT)?)
         };
         loaded(e, scale)?;
+        check_point_input(&e.engine, scale).code(LMSC_ERROR_INVALID_ARGUMENT)?;
         let grid = e.engine.grid();
         let v = unsafe {
             with_cloud(c, |cloud| {
@@ -700,7 +701,7 @@ pub unsafe extern "C" fn lmsc_complete_grid(
         if out.is_null() {
             return Err(null("out"));
         }
-        unsafe { out.write(std::ptr::null_mut()) };
+        unsafe { out.write_unaligned(std::ptr::null_mut()) };
         let e = unsafe { deref(engine, "engine") }?;
         if occupancy.is_null() {
             return Err(null("occupancy"));

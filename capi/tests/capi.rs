@@ -529,3 +529,25 @@ fn hostile_calls_give_a_code_and_a_message() {
         lmsc_completion_free(null_mut());
     }
 }
+
+#[path = "../../runtime/tests/common/graph_meta.rs"]
+mod graph_meta;
+
+/// Points for a graph trained on another voxel geometry: an invalid-argument error saying so.
+#[test]
+fn points_for_a_graph_of_another_geometry_are_refused() {
+    let model = std::fs::read(common::contract().join("lmsc_1_8.onnx")).unwrap();
+    let model = graph_meta::with_key(&model, "lmsc.grid_origin", Some("[0.0, -12.8, -2.0]"));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("lmsc_1_8.onnx");
+    std::fs::write(&path, model).unwrap();
+    let e = open(&path, 0);
+    let scan = common::scan("000000");
+    let data = common::padded_cloud(&scan[..100]);
+    let cloud = Cloud::padded();
+    let (code, c) = points(&e, &cloud.msg(&data), null(), 8);
+    fails(code, LMSC_ERROR_INVALID_ARGUMENT, "-12.8");
+    assert!(c.0.is_null());
+    let (code, _) = grid(&e, &[0u8; 2048], 8);
+    assert_eq!(code, LMSC_OK, "{}", last_error());
+}

@@ -4,7 +4,7 @@
 
 use crate::engine::{Engine, Want};
 use crate::formats::pointcloud2::{voxelize_cloud, PointCloud2};
-use crate::grid::{GridDims, Scale};
+use crate::grid::{GridDims, Scale, GRID_ORIGIN, VOXEL_SIZE};
 use crate::voxelize::{SensorPose, VoxelizeStats};
 use anyhow::{ensure, Context, Result};
 use ndarray::ArrayView3;
@@ -73,6 +73,21 @@ impl SceneCompletion {
     }
 }
 
+/// Checks that `scale`'s graph was trained on the voxelizer's geometry (SemanticKITTI's 0.2 m voxels
+/// from [`GRID_ORIGIN`]); a graph of another geometry can only take grids made for it.
+pub fn check_point_input(engine: &Engine, scale: Scale) -> Result<()> {
+    let info = engine.info(scale)?;
+    ensure!(
+        info.voxel_size == VOXEL_SIZE && info.grid_origin == GRID_ORIGIN,
+        "{} was trained on voxels of {} m from origin {:?}, but points are voxelized with the \
+         SemanticKITTI geometry ({VOXEL_SIZE} m from {GRID_ORIGIN:?}); pass it grids instead",
+        info.path.display(),
+        info.voxel_size,
+        info.grid_origin
+    );
+    Ok(())
+}
+
 /// Voxelizes `cloud` (sensor frame, `pose` into the grid frame) and completes it at `scale`.
 pub fn complete_cloud(
     engine: &Engine,
@@ -80,6 +95,7 @@ pub fn complete_cloud(
     pose: Option<&SensorPose>,
     scale: Scale,
 ) -> Result<SceneCompletion> {
+    check_point_input(engine, scale)?;
     let v = voxelize_cloud(cloud, pose, engine.grid())?;
     let mut out = complete_grid(engine, &v.grid, scale)?;
     out.input = Some(v.stats);

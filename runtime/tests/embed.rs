@@ -2,6 +2,8 @@
 //! the grid, the geometry of the scale, and one centre per non-empty voxel.
 
 mod common;
+#[path = "common/graph_meta.rs"]
+mod graph_meta;
 
 use lmsc_runtime::embed::{complete_cloud, complete_grid};
 use lmsc_runtime::engine::{Engine, EngineOptions};
@@ -74,4 +76,41 @@ fn a_cloud_completes_like_its_bin_scan() {
     }
     assert!(complete_grid(&engine, &input.grid[1..], Scale::S1_8).is_err());
     assert!(complete_cloud(&engine, &cloud, None, Scale::S1_1).is_err());
+}
+
+/// A graph trained on another voxel geometry takes grids, but points would be voxelized wrongly for it:
+/// `complete_cloud` refuses with the reason.
+#[test]
+fn points_for_a_graph_of_another_geometry_are_refused() {
+    let model = std::fs::read(common::contract().join("lmsc_1_8.onnx")).unwrap();
+    let model = graph_meta::with_key(&model, "lmsc.voxel_size", Some("0.4"));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("lmsc_1_8.onnx");
+    std::fs::write(&path, model).unwrap();
+    let engine = Engine::open(&path).unwrap();
+    let grid = vec![0u8; engine.grid().len()];
+    assert!(complete_grid(&engine, &grid, Scale::S1_8).is_ok());
+    let f = |name, offset| PointField {
+        name,
+        offset,
+        datatype: datatype::FLOAT32,
+        count: 1,
+    };
+    let fields = [f("x", 0), f("y", 4), f("z", 8)];
+    let data = [0u8; 12];
+    let cloud = PointCloud2 {
+        fields: &fields,
+        point_step: 12,
+        row_step: 12,
+        width: 1,
+        height: 1,
+        is_bigendian: false,
+        is_dense: true,
+        data: &data,
+    };
+    let e = format!(
+        "{:#}",
+        complete_cloud(&engine, &cloud, None, Scale::S1_8).unwrap_err()
+    );
+    assert!(e.contains("voxels of 0.4 m"), "{e}");
 }
