@@ -9,6 +9,7 @@ use clap::Args;
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::shard::Shard;
 use std::path::PathBuf;
 
 /// `ssc-labels`: SemanticKITTI SSC voxel files for a labelled KITTI-odometry sequence.
@@ -41,6 +42,10 @@ pub struct SscLabelsArgs {
     pub threads: usize,
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
+    /// Build only shard I of N (0-based) of the frames [default: from JOB_COMPLETION_INDEX +
+    /// LMSC_SHARDS or SLURM_ARRAY_TASK_ID/COUNT when set, else all].
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<Shard>,
 }
 
 pub fn run_ssc_labels(a: &SscLabelsArgs) -> Result<()> {
@@ -57,6 +62,7 @@ pub fn run_ssc_labels(a: &SscLabelsArgs) -> Result<()> {
         release: a.release,
         threads: a.threads,
         out_dir: a.out.clone(),
+        shard: Shard::resolve(a.shard)?,
         tr: None,
         max_frames: None,
     };
@@ -99,6 +105,10 @@ pub struct SynthArgs {
     pub threads: usize,
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
+    /// Simulate only shard I of N (0-based) of the scans (needs --no-labels; build labels after with
+    /// `ssc-labels --shard`) [default: from the scheduler's variables when set, else all].
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<Shard>,
 }
 
 pub fn run_synth(a: &SynthArgs) -> Result<()> {
@@ -110,6 +120,7 @@ pub fn run_synth(a: &SynthArgs) -> Result<()> {
         grid: a.grid,
         ssc_labels: !a.no_labels,
         threads: a.threads,
+        shard: Shard::resolve(a.shard)?,
         ..Default::default()
     };
     let s = generate(&a.out, &opts, true)?;

@@ -1,9 +1,11 @@
 //! The generator on tiny settings: determinism, beam subsampling, every class reaching the SSC labels.
 
+use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use lmsc_datagen::stats::dataset_stats;
 use lmsc_datagen::synth::lidar::LidarConfig;
 use lmsc_datagen::synth::{generate, SynthOptions};
 use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::shard::Shard;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -21,6 +23,7 @@ fn tiny(frames: usize, beams: usize, seed: u64, threads: usize) -> SynthOptions 
         },
         ssc_labels: true,
         threads,
+        shard: Shard::ALL,
     }
 }
 
@@ -98,5 +101,59 @@ fn small_set_has_every_class_and_plausible_density() {
     );
     assert!(
         s.input_occupancy.min > 0.0 && s.known_fraction.mean > 0.3 && s.known_fraction.mean < 1.0
+    );
+}
+
+/// Sharded runs as a job array gives them: three shards of synth (scans only) and then three of the
+/// label builder, one after another into one tree, equal the unsharded run byte for byte, and each
+/// shard did part of the work.
+#[test]
+fn three_shards_write_exactly_the_unsharded_tree() {
+    let (whole, parts) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut opts = tiny(11, 16, 3, 2);
+    generate(whole.path(), &opts, false).unwrap();
+    let expected = tree(whole.path());
+    assert!(expected.contains_key("sequences/00/voxels/000010.label"));
+
+    opts.ssc_labels = false;
+    let err = generate(
+        parts.path(),
+        &SynthOptions {
+            ssc_labels: true,
+            shard: Shard::new(0, 3).unwrap(),
+            ..opts.clone()
+        },
+        false,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("ssc-labels --shard"), "{err}");
+    let mut scans_per_shard = Vec::new();
+    for i in 0..3 {
+        let before = tree(parts.path()).len();
+        let shard = Shard::new(i, 3).unwrap();
+        generate(
+            parts.path(),
+            &SynthOptions {
+                shard,
+                ..opts.clone()
+            },
+            false,
+        )
+        .unwrap();
+        scans_per_shard.push(tree(parts.path()).len() - before);
+    }
+    let seq = parts.path().join("sequences/00");
+    for i in 0..3 {
+        let o = SscOptions {
+            grid: opts.grid,
+            shard: Shard::new(i, 3).unwrap(),
+            ..Default::default()
+        };
+        build_sequence(&seq, &o, false).unwrap();
+    }
+    assert_eq!(tree(parts.path()), expected);
+    assert!(
+        scans_per_shard.iter().all(|&n| n > 0),
+        "{scans_per_shard:?}"
     );
 }

@@ -50,14 +50,12 @@ fn main() -> anyhow::Result<()> {
         .map(|_| weights(&[8, 8, 3, 3, 3], &mut seed))
         .collect();
     let cc = weights(&[20, 8, 3, 3, 3], &mut seed);
-    let mut isas = vec![Isa::detect()];
-    if isas[0] == Isa::Avx512 {
-        isas.push(Isa::Avx2);
+    // Widest first; the portable fallback is ~10x slower: skip it with PORTABLE=0.
+    let mut isas: Vec<Isa> = Isa::available().into_iter().rev().collect();
+    if isas.len() > 1 && std::env::var("PORTABLE").is_ok_and(|v| v == "0") {
+        isas.retain(|i| !i.is_portable());
     }
-    // The portable fallback is ~10x slower; skip it with PORTABLE=0.
-    if isas[0] != Isa::Portable && std::env::var("PORTABLE").map_or(true, |v| v != "0") {
-        isas.push(Isa::Portable);
-    }
+    println!("{}", lmsc_runtime::native::simd::coverage_line());
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!("native kernels, median of {runs} (load: {})", load());
     // ONLY=head or ONLY=2d runs one half.

@@ -134,6 +134,9 @@ pub struct SscOptions {
     pub tr: Option<Mat4>,
     /// Build only the first `n` anchor frames (quick checks and benchmarks).
     pub max_frames: Option<usize>,
+    /// Build only the anchors this shard owns ([`lmsc_runtime::shard`]): machines share a dataset
+    /// and write one tree.
+    pub shard: lmsc_runtime::shard::Shard,
 }
 
 impl Default for SscOptions {
@@ -149,6 +152,7 @@ impl Default for SscOptions {
             out_dir: None,
             tr: None,
             max_frames: None,
+            shard: Default::default(),
         }
     }
 }
@@ -750,9 +754,14 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
     raycast::check_dims(opts.grid)?;
     let seq = Sequence::open(seq_dir, opts.tr.as_ref())?;
     let n = seq.len();
+    let seq_name = seq_dir
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let anchors: Vec<usize> = (0..n)
         .step_by(opts.stride)
         .take(opts.max_frames.unwrap_or(usize::MAX))
+        .filter(|a| opts.shard.owns(&seq_name, &format!("{a:06}")))
         .collect();
     let out_dir = opts
         .out_dir

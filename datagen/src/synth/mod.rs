@@ -68,6 +68,9 @@ pub struct SynthOptions {
     pub ssc_labels: bool,
     /// Worker threads; 0 = one per available core.
     pub threads: usize,
+    /// Simulate only the scans this shard owns ([`lmsc_runtime::shard`]); each scan depends on its
+    /// own seed only, so shards together write exactly the unsharded tree.
+    pub shard: lmsc_runtime::shard::Shard,
 }
 
 impl Default for SynthOptions {
@@ -81,6 +84,7 @@ impl Default for SynthOptions {
             lidar: LidarConfig::default(),
             ssc_labels: true,
             threads: 0,
+            shard: Default::default(),
         }
     }
 }
@@ -188,6 +192,13 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
         );
     }
     ssc_labels::raycast::check_dims(opts.grid)?;
+    if opts.ssc_labels && opts.shard.count() > 1 {
+        bail!(
+            "a sharded synth cannot build SSC labels: each frame's labels read 70 later scans that \
+             other shards simulate; run synth --shard without labels on every shard, then \
+             `trainer ssc-labels --shard` once all scans exist"
+        );
+    }
     let threads = match opts.threads {
         0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
         t => t,
@@ -223,6 +234,10 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
                     let f = next.fetch_add(1, Ordering::Relaxed);
                     if f >= n || failed.load(Ordering::Relaxed) {
                         break;
+                    }
+                    if !opts.shard.owns(&format!("{seq:02}"), &format!("{f:06}")) {
+                        bar.inc(1);
+                        continue;
                     }
                     let t = f as f64 * SCAN_PERIOD;
                     let sc = lidar::scan(
@@ -291,7 +306,11 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
         sequences.push(SequenceSummary {
             dir,
             frames: n,
-            mean_points: total_points as f64 / n as f64,
+            mean_points: total_points as f64
+                / (0..n)
+                    .filter(|f| opts.shard.owns(&format!("{seq:02}"), &format!("{f:06}")))
+                    .count()
+                    .max(1) as f64,
             scan_seconds,
             ssc,
         });
