@@ -223,3 +223,102 @@ fn merged_shard_scores_equal_the_unsharded_scores() {
         "{err}"
     );
 }
+
+fn repo() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The Slurm array script's body, run once per array index with the variables Slurm would set.
+#[test]
+fn the_slurm_array_script_covers_the_dataset_once() {
+    let t = tempfile::tempdir().unwrap();
+    let ds = t.path().join("ds");
+    dataset(&ds);
+    let whole = t.path().join("whole");
+    run_into(&ds, &whole, None, &[]);
+    let out = t.path().join("slurm");
+    let bin = Path::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
+        .parent()
+        .unwrap();
+    for id in 10..13 {
+        let id = id.to_string();
+        let status = Command::new("bash")
+            .arg(repo().join("deploy/slurm/lmsc-infer.sbatch"))
+            .envs([
+                ("LMSC_BIN", bin.to_str().unwrap()),
+                ("MODELS", contract().to_str().unwrap()),
+                ("DATA", ds.to_str().unwrap()),
+                ("OUT", out.to_str().unwrap()),
+                ("SCALE", "1_4"),
+                ("SLURM_ARRAY_TASK_ID", id.as_str()),
+                ("SLURM_ARRAY_TASK_MIN", "10"),
+                ("SLURM_ARRAY_TASK_COUNT", "3"),
+                ("SLURM_CPUS_PER_TASK", "1"),
+            ])
+            .env(
+                "ORT_DYLIB_PATH",
+                std::env::var_os("ORT_DYLIB_PATH").unwrap_or_default(),
+            )
+            .status()
+            .unwrap();
+        assert!(status.success(), "array task {id}");
+    }
+    assert_eq!(tree(&out), tree(&whole));
+}
+
+/// Each Kubernetes manifest's LMSC_SHARDS equals its `completions`, and the inference Job's command,
+/// pointed at a local tree, run once per completion index, writes exactly the unsharded tree.
+#[test]
+fn the_kubernetes_indexed_job_covers_the_dataset_once() {
+    let field = |text: &str, key: &str| -> String {
+        let at = text.find(key).unwrap_or_else(|| panic!("no {key}"));
+        text[at + key.len()..]
+            .lines()
+            .next()
+            .unwrap()
+            .trim()
+            .trim_matches('"')
+            .to_string()
+    };
+    for name in ["infer-job.yaml", "labels-job.yaml"] {
+        let text = fs::read_to_string(repo().join("deploy/k8s").join(name)).unwrap();
+        let shards = text[text.find("name: LMSC_SHARDS").unwrap()..].to_string();
+        assert_eq!(
+            field(&text, "completions:"),
+            field(&shards, "value:"),
+            "{name}"
+        );
+        assert_eq!(field(&text, "completionMode:"), "Indexed", "{name}");
+    }
+    let text = fs::read_to_string(repo().join("deploy/k8s/infer-job.yaml")).unwrap();
+    let n: usize = field(&text, "completions:").parse().unwrap();
+    let command: Vec<String> = text[text.find("command:").unwrap()..text.find("env:").unwrap()]
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("- ").map(str::to_string))
+        .collect();
+    assert!(command[0].ends_with("/lmsc-runtime"), "{command:?}");
+
+    let t = tempfile::tempdir().unwrap();
+    let ds = t.path().join("ds");
+    dataset(&ds);
+    let whole = t.path().join("whole");
+    run_into(&ds, &whole, None, &[]);
+    let out = t.path().join("k8s");
+    let local = |a: &str| {
+        a.replace("/shared/lmsc/models", contract().to_str().unwrap())
+            .replace("/shared/semantickitti", ds.to_str().unwrap())
+            .replace("/shared/lmsc/predictions", out.to_str().unwrap())
+            .replace("--scale=1_1", "--scale=1_4")
+    };
+    let args: Vec<String> = command[1..].iter().map(|a| local(a)).collect();
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    for i in 0..n {
+        let shards = n.to_string();
+        let index = i.to_string();
+        lmsc(
+            &args,
+            &[("JOB_COMPLETION_INDEX", &index), ("LMSC_SHARDS", &shards)],
+        );
+    }
+    assert_eq!(tree(&out), tree(&whole));
+}
