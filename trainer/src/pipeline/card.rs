@@ -133,6 +133,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             f.crop_candidates,
             f.class_weights
         );
+        if f.sensor != Default::default() {
+            s += &format!(
+                "  Sensor augmentation: yaw drawn from +-{} degrees, every other beam dropped with probability {}.\n",
+                f.sensor.yaw_deg, f.sensor.beam_drop
+            );
+        }
     }
 
     if let Some(r) = &o.real {
