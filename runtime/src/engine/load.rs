@@ -1,0 +1,217 @@
+//! From files to ready graphs: the list a models directory offers (manifest or `*.onnx`), the checksum
+//! check, and one [`Graph`] per file with its sessions, or its native kernels around an ORT trunk.
+
+use super::metadata::read_info;
+use super::session::{configure, create_session};
+use super::{
+    display_name, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, MANIFEST_NAME,
+};
+use crate::grid::Scale;
+use crate::native::runner::NativeRunner;
+use crate::native::{simd::Isa, NativePlan, NativeSpec};
+use crate::pool::Pool;
+use anyhow::{anyhow, ensure, Context, Result};
+use ort::session::Session;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// One loaded graph: its description and a pool of sessions (of the whole graph, or of the ORT trunk
+/// when native kernels run the rest).
+pub(super) struct Graph {
+    pub(super) info: GraphInfo,
+    pub(super) sessions: Pool<Session>,
+    pub(super) native: Option<NativeRunner>,
+    pub(super) start_time: Duration,
+}
+
+/// A graph to load: its scale and parameter count per the manifest, its file, the sha256 it records.
+pub(super) type Listed = (Option<Scale>, PathBuf, Option<u64>, Option<String>);
+
+/// Refuses a graph whose bytes are not the ones the exporter recorded.
+pub(super) fn verify_checksum(file: &Path, want: &str) -> Result<()> {
+    let bytes = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
+    let got = crate::manifest::sha256_hex(&bytes);
+    ensure!(
+        got.eq_ignore_ascii_case(want),
+        "{} does not match the sha256 in {MANIFEST_NAME} (recorded {}..., file {}...): the file changed \
+         after export (a partial copy, or an edit); restore or re-export it, or pass --no-verify to open \
+         a graph you edited on purpose",
+        file.display(),
+        &want[..want.len().min(12)],
+        &got[..12]
+    );
+    Ok(())
+}
+
+/// The graphs of a models directory: the manifest's list, else every `*.onnx` file.
+pub(super) fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed>)> {
+    if dir.join(MANIFEST_NAME).is_file() {
+        let m = Manifest::read(dir)?;
+        let mut listed = Vec::new();
+        for g in &m.graphs {
+            let scale: Scale = g.scale.parse().with_context(|| {
+                format!(
+                    "{}/{MANIFEST_NAME}: graph {}",
+                    dir.display(),
+                    g.file.display()
+                )
+            })?;
+            let file = dir.join(&g.file);
+            ensure!(
+                file.is_file(),
+                "{}/{MANIFEST_NAME} lists {} but that file is missing; re-export the models",
+                dir.display(),
+                g.file.display()
+            );
+            listed.push((Some(scale), file, g.params, g.sha256.clone()));
+        }
+        return Ok((Some(m), listed));
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot list models directory {}", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "onnx"))
+        .collect();
+    files.sort();
+    ensure!(
+        !files.is_empty(),
+        "{} holds neither {MANIFEST_NAME} nor any .onnx graph; pass the directory the exporter wrote",
+        dir.display()
+    );
+    Ok((
+        None,
+        files.into_iter().map(|f| (None, f, None, None)).collect(),
+    ))
+}
+
+pub(super) fn load_graph(
+    path: &Path,
+    params: Option<u64>,
+    options: &EngineOptions,
+    pool: &Arc<rayon::ThreadPool>,
+) -> Result<Graph> {
+    let file_bytes = std::fs::metadata(path)
+        .with_context(|| format!("cannot open {}", path.display()))?
+        .len();
+    let started = Instant::now();
+    // When the native kernels are wanted, the first session only reads the metadata and signature (the
+    // runner builds its own trunk session), so it skips graph optimization: 30-80 ms less start-up.
+    let probe_only = options.kernels != Kernels::Onnx && !Isa::detect().is_portable();
+    let first = if probe_only {
+        configure(path, options, Optimization::Disable)?
+            .commit_from_file(path)
+            .map_err(|e| anyhow!("ONNX Runtime cannot load {}: {e}", path.display()))?
+    } else {
+        create_session(path, options)?
+    };
+    let mut info = read_info(&first, path)?;
+    info.params = params;
+    info.file_bytes = file_bytes;
+    // Without AVX2+FMA the portable kernels are slower than ORT's own, so ORT runs everything.
+    let spec = match options.kernels {
+        Kernels::Native | Kernels::NativeInt8 if Isa::detect().is_portable() => None,
+        Kernels::Native | Kernels::NativeInt8 => first
+            .metadata()
+            .ok()
+            .and_then(|m| m.custom(crate::native::METADATA_KEY)),
+        Kernels::Onnx => None,
+    };
+    ensure!(
+        spec.is_some() || options.kernels != Kernels::NativeInt8 || Isa::detect().is_portable(),
+        "{}: the graph carries no lmsc.native description, which the int8 trunk needs; re-export it \
+         with `trainer export --calibrate DATA`, or use --kernels native",
+        display_name(path)
+    );
+    // A description the kernels cannot serve (another class count, say) is not an error: ORT runs
+    // the whole graph, and the notice says why.
+    let spec = match spec.map(|s| (NativeSpec::parse(&s).map(|p| p.unsupported()), s)) {
+        Some((Ok(Some(reason)), _)) => {
+            info.notice = Some(format!(
+                "{}: {reason}; ONNX Runtime runs the whole graph, in float",
+                display_name(path)
+            ));
+            None
+        }
+        Some((_, s)) => Some(s),
+        None => None,
+    };
+    if let Some(spec) = spec {
+        drop(first);
+        let native = load_native(path, &info, &spec, options, pool)?;
+        info.native_isa = Some(native.plan().isa.name());
+        info.native_kernels = native.plan().kernel_names();
+        return Ok(Graph {
+            info,
+            sessions: Pool::new([]),
+            native: Some(native),
+            start_time: started.elapsed(),
+        });
+    }
+    // No lmsc.native: ORT runs the whole graph, in properly optimized sessions.
+    let mut sessions = vec![if probe_only {
+        drop(first);
+        create_session(path, options)?
+    } else {
+        first
+    }];
+    let start_time = started.elapsed();
+    while sessions.len() < options.sessions_per_graph {
+        sessions.push(create_session(path, options)?);
+    }
+    Ok(Graph {
+        info,
+        sessions: Pool::new(sessions),
+        native: None,
+        start_time,
+    })
+}
+
+/// The native plan and trunk sessions of a graph that carries `lmsc.native`.
+fn load_native(
+    path: &Path,
+    info: &GraphInfo,
+    spec: &str,
+    options: &EngineOptions,
+    pool: &Arc<rayon::ThreadPool>,
+) -> Result<NativeRunner> {
+    let name = display_name(path);
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let spec = NativeSpec::parse(spec).with_context(|| {
+        format!("{name}: bad native kernel description (open it with Kernels::Onnx to bypass)")
+    })?;
+    let g = info.grid;
+    let o = info.output;
+    let mut plan = NativePlan::new(
+        &bytes,
+        &spec,
+        [g.x, g.y, g.z],
+        [o.x, o.y, o.z],
+        Isa::detect(),
+    )
+    .with_context(|| format!("{name}: cannot set up the native kernels"))?;
+    if options.kernels == Kernels::NativeInt8 {
+        ensure!(
+            !spec.ranges.is_empty(),
+            "{name} was exported without calibration ranges, which the int8 trunk needs: re-export it \
+             with `trainer export --calibrate DATA`, or use --kernels native"
+        );
+        let (trunk, _) = crate::native::quantize::int8_trunk(&plan.trunk, &spec.ranges)
+            .with_context(|| format!("{name}: cannot build the int8 trunk"))?;
+        plan.trunk = trunk;
+        plan.int8 = true;
+    }
+    // ORT's workers spin inside a run (fast hand-offs between its ops) but stop when it returns: the
+    // native kernels run next on the same cores, and at 1:8 a spinning pool slowed them ~1.5x.
+    let sessions = (0..options.sessions_per_graph)
+        .map(|_| {
+            configure(path, options, options.optimization)?
+                .with_config_entry("session.force_spinning_stop", "1")
+                .map_err(|e| anyhow!("{name}: cannot set ONNX Runtime spinning: {e}"))?
+                .commit_from_memory(&plan.trunk)
+                .map_err(|e| anyhow!("ONNX Runtime cannot load the trunk of {name}: {e}"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(NativeRunner::new(plan, sessions, Arc::clone(pool)))
+}

@@ -1,0 +1,179 @@
+//! What a caller chooses: how sessions are made ([`EngineOptions`], [`Optimization`], [`Kernels`]) and which
+//! outputs one call returns ([`Want`]).
+
+use crate::grid::Scale;
+use anyhow::{anyhow, bail, Result};
+use ort::session::builder::GraphOptimizationLevel;
+use std::fmt;
+use std::path::PathBuf;
+use std::str::FromStr;
+
+/// ONNX Runtime graph optimization level (ORT's own names in parentheses).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Optimization {
+    /// No graph rewrites (`ORT_DISABLE_ALL`).
+    Disable,
+    /// Constant folding, redundant-node removal, simple fusions (`ORT_ENABLE_BASIC`).
+    Basic,
+    /// Plus complex fusions such as Conv+activation (`ORT_ENABLE_EXTENDED`).
+    Extended,
+    /// Plus layout rewrites (NCHWc for 2D convolutions); hardware-specific (`ORT_ENABLE_ALL`).
+    #[default]
+    All,
+}
+
+impl Optimization {
+    pub const ALL_LEVELS: [Optimization; 4] = [
+        Optimization::Disable,
+        Optimization::Basic,
+        Optimization::Extended,
+        Optimization::All,
+    ];
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            Optimization::Disable => "disable",
+            Optimization::Basic => "basic",
+            Optimization::Extended => "extended",
+            Optimization::All => "all",
+        }
+    }
+
+    pub(super) fn to_ort(self) -> GraphOptimizationLevel {
+        match self {
+            Optimization::Disable => GraphOptimizationLevel::Disable,
+            Optimization::Basic => GraphOptimizationLevel::Level1,
+            Optimization::Extended => GraphOptimizationLevel::Level2,
+            Optimization::All => GraphOptimizationLevel::Level3,
+        }
+    }
+}
+
+impl fmt::Display for Optimization {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Optimization {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Optimization::ALL_LEVELS
+            .into_iter()
+            .find(|o| o.name().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| {
+                anyhow!("optimization level {s:?}: expected disable, basic, extended or all")
+            })
+    }
+}
+
+/// Which code runs a graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Kernels {
+    /// The native stem and head kernels around an ORT trunk, when the graph describes them
+    /// (`lmsc.native`) and the CPU has AVX2+FMA or AVX-512; ORT end to end otherwise.
+    #[default]
+    Native,
+    /// [`Kernels::Native`] with the ORT trunk rewritten to int8 (QDQ, see [`crate::native::quantize`]),
+    /// from the activation ranges the exporter measured (`trainer export --calibrate`). Faster on CPUs
+    /// with VNNI / AMX; the labels can differ from the float path's where two classes are close. An
+    /// uncalibrated graph is an error; on CPUs without AVX2+FMA, ORT runs the float graph end to end as
+    /// for [`Kernels::Native`].
+    NativeInt8,
+    /// ONNX Runtime end to end, the graph as exported.
+    Onnx,
+}
+
+impl Kernels {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Kernels::Native => "native",
+            Kernels::NativeInt8 => "native-int8",
+            Kernels::Onnx => "onnx",
+        }
+    }
+}
+
+impl fmt::Display for Kernels {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Kernels {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "native" => Ok(Kernels::Native),
+            "native-int8" | "int8" => Ok(Kernels::NativeInt8),
+            "onnx" | "ort" => Ok(Kernels::Onnx),
+            _ => bail!("kernels {s:?}: expected native, native-int8 or onnx"),
+        }
+    }
+}
+
+/// How to create sessions. `Default` gives ORT's defaults (one intra-op thread per physical core, all
+/// optimizations), one session per graph, every graph loaded.
+#[derive(Clone, Debug)]
+pub struct EngineOptions {
+    /// Path to `libonnxruntime.so`; `None` searches (see [`find_ort_library`](super::find_ort_library)).
+    pub ort_library: Option<PathBuf>,
+    /// Intra-op threads per session; `None` lets ONNX Runtime choose.
+    pub threads: Option<usize>,
+    /// Whether idle ORT worker threads spin; `None` keeps ORT's default (spin). Turning it off frees the
+    /// CPU between frames at a small wake-up cost.
+    pub spinning: Option<bool>,
+    pub optimization: Optimization,
+    /// Where to keep optimized copies of the graphs so later runs skip graph optimization at start-up.
+    pub optimized_cache_dir: Option<PathBuf>,
+    /// Sessions per graph: how many calls on the same scale can run at once.
+    pub sessions_per_graph: usize,
+    /// Load only the graphs for these scales (start-up time and memory); `None` loads all.
+    pub scales: Option<Vec<Scale>>,
+    pub kernels: Kernels,
+    /// Check each graph against the sha256 its `manifest.json` records (a copy cut short or a flipped
+    /// byte is refused at open). Off only for a graph edited on purpose.
+    pub verify_checksums: bool,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        EngineOptions {
+            ort_library: None,
+            threads: None,
+            spinning: None,
+            optimization: Optimization::default(),
+            optimized_cache_dir: None,
+            sessions_per_graph: 1,
+            scales: None,
+            kernels: Kernels::default(),
+            verify_checksums: true,
+        }
+    }
+}
+
+/// Which outputs to return besides the labels (always returned). Combine with `|`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct Want(u8);
+
+impl Want {
+    pub const LABELS: Want = Want(0);
+    pub const LOGITS: Want = Want(1);
+    pub const PROBABILITIES: Want = Want(2);
+
+    pub const fn contains(self, other: Want) -> bool {
+        self.0 & other.0 == other.0
+    }
+
+    /// Whether ORT has to hand over the float logits tensor at all.
+    pub(super) const fn needs_logits(self) -> bool {
+        self.0 & (Want::LOGITS.0 | Want::PROBABILITIES.0) != 0
+    }
+}
+
+impl std::ops::BitOr for Want {
+    type Output = Want;
+    fn bitor(self, rhs: Want) -> Want {
+        Want(self.0 | rhs.0)
+    }
+}
