@@ -1,6 +1,6 @@
 """Compares two `lmsc-runtime --kernels` paths voxel by voxel on the same frames (e.g. native-int8 vs native).
 
-Runs `lmsc-runtime --models MODELS --scale S --input INPUT --output TMP/K_S --kernels K [--eval]` for both
+Runs `lmsc-runtime --models MODELS --scale S --input INPUT --out TMP/K_S --kernels K [--eval]` for both
 kernels at every scale asked, then reads the written `.label` files and prints the share of voxels with the
 same label (all voxels, and those either path calls occupied), plus the IoU / mIoU lines of `--eval` when
 ground truth is present.
@@ -20,7 +20,7 @@ import numpy as np
 
 
 def run(runtime, models, scale, inp, out, kernels):
-    cmd = [runtime, "--models", models, "--scale", scale, "--input", inp, "--output", out,
+    cmd = [runtime, "--models", models, "--scale", scale, "--input", inp, "--out", out,
            "--kernels", kernels, "--eval", "--quiet"]
     p = subprocess.run(cmd, capture_output=True, text=True)
     if p.returncode != 0:

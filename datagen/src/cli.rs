@@ -39,6 +39,7 @@ pub struct SscLabelsArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Grid size in voxels (x, y, z).
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
 }
@@ -81,14 +82,16 @@ pub struct SynthArgs {
     /// Dataset root; sequences go to ROOT/sequences/NN.
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 1)]
-    pub sequences: usize,
+    /// How many sequences to simulate (00, 01, ...).
+    #[arg(long, alias = "sequences", default_value_t = 1)]
+    pub num_sequences: usize,
     /// Scans per sequence (every 5th gets SSC labels).
-    #[arg(long, default_value_t = 100)]
-    pub frames: usize,
+    #[arg(long, alias = "frames", default_value_t = 100)]
+    pub scans: usize,
     /// LiDAR beams: 64 (HDL-64E), or 32, 16, 8 (every k-th beam kept).
     #[arg(long, default_value_t = 64)]
     pub beams: usize,
+    /// Seed of the simulated world and sensor noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Skip the SSC label builder (scans, labels and poses only).
@@ -97,14 +100,15 @@ pub struct SynthArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Grid size in voxels (x, y, z).
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
 }
 
 pub fn run_synth(a: &SynthArgs) -> Result<()> {
     let opts = SynthOptions {
-        sequences: a.sequences,
-        frames_per_sequence: a.frames,
+        sequences: a.num_sequences,
+        frames_per_sequence: a.scans,
         beams: a.beams,
         seed: a.seed,
         grid: a.grid,
@@ -137,6 +141,7 @@ pub fn run_synth(a: &SynthArgs) -> Result<()> {
 pub struct SynthStatsArgs {
     /// Dataset root holding sequences/NN/voxels/.
     pub root: PathBuf,
+    /// Grid size in voxels (x, y, z).
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
     /// Also write the statistics as JSON here.
@@ -182,9 +187,24 @@ mod tests {
             }
             _ => unreachable!(),
         }
-        let c = Cli::parse_from(["t", "synth", "--out", "d", "--beams", "16", "--frames", "7"]);
+        let c = Cli::parse_from(["t", "synth", "--out", "d", "--beams", "16", "--scans", "7"]);
         match c.cmd {
-            Cmd::Synth(a) => assert_eq!((a.beams, a.frames, a.sequences), (16, 7, 1)),
+            Cmd::Synth(a) => assert_eq!((a.beams, a.scans, a.num_sequences), (16, 7, 1)),
+            _ => unreachable!(),
+        }
+        // The old spellings stay as hidden aliases for one release.
+        let c = Cli::parse_from([
+            "t",
+            "synth",
+            "--out",
+            "d",
+            "--sequences",
+            "3",
+            "--frames",
+            "9",
+        ]);
+        match c.cmd {
+            Cmd::Synth(a) => assert_eq!((a.scans, a.num_sequences), (9, 3)),
             _ => unreachable!(),
         }
         let c = Cli::parse_from(["t", "synth-stats", "root", "--grid", "64x64x16"]);

@@ -26,7 +26,7 @@ pub struct BenchArgs {
     /// Scales to measure, comma-separated [default: all the models offer].
     #[arg(long, value_delimiter = ',')]
     pub scales: Vec<Scale>,
-    /// Intra-op threads for ONNX Runtime and libtorch [default: all available cores].
+    /// Intra-op threads for ONNX Runtime and libtorch; 0 = all available cores [default: 0].
     #[arg(long)]
     pub threads: Option<usize>,
     /// Timed runs per measurement (after one untimed warm-up run).
@@ -41,6 +41,7 @@ pub struct BenchArgs {
     /// Fraction of occupied voxels in the random input (real single scans: ~0.006).
     #[arg(long, default_value_t = 0.006)]
     pub density: f64,
+    /// Seed of the random input grid.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// A real frame to time instead of the random grid: a voxel `.bin`, a velodyne `.bin` or a `.npy`
@@ -208,6 +209,7 @@ fn time_runs(
 
 fn resolved_threads(args: &BenchArgs) -> usize {
     args.threads
+        .filter(|&t| t > 0)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
@@ -440,7 +442,7 @@ fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)])
     else {
         return note(
             "libtorch comparison skipped: no `trainer` binary next to lmsc-runtime (build it with \
-             `cargo build --release -p lmsc-trainer` into the same target directory)"
+             `cargo build --release -p trainer` into the same target directory)"
                 .to_string(),
         );
     };
@@ -465,7 +467,7 @@ fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)])
             .arg("bench-forward")
             .arg("--checkpoint")
             .arg(&checkpoint)
-            .arg("--scale")
+            .arg("--scales")
             .arg(scale.name())
             .arg("--iters")
             .arg(args.iters.to_string())

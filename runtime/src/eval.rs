@@ -198,6 +198,60 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
     })
 }
 
+/// Options of `lmsc-runtime eval`.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// SemanticKITTI root with sequences/NN/voxels/*.label and *.invalid.
+    #[arg(long = "data", alias = "dataset", value_name = "ROOT")]
+    pub dataset: PathBuf,
+    /// Root with sequences/NN/predictions/*.label (raw label ids); defaults to --data.
+    #[arg(long)]
+    pub predictions: Option<PathBuf>,
+    /// Sequences to score, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "08")]
+    pub sequences: Vec<String>,
+    /// Output scale to score.
+    #[arg(long, default_value = "1_1")]
+    pub scale: Scale,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Release of the dataset's voxel files (v1.0 files are shifted back to v1.1 on reading).
+    #[arg(long, default_value = "v1.1")]
+    pub release: Release,
+    /// Full-resolution grid size in voxels.
+    #[arg(long, default_value = "256x256x32", hide = true)]
+    pub grid: GridDims,
+}
+
+/// `lmsc-runtime eval`: scores a predictions tree and prints a table or one JSON object.
+pub fn eval_command(a: &EvalArgs) -> Result<()> {
+    let opts = EvalOptions {
+        dataset: a.dataset.clone(),
+        predictions: a.predictions.clone().unwrap_or_else(|| a.dataset.clone()),
+        sequences: a.sequences.clone(),
+        scale: a.scale,
+        release: a.release,
+        dims: a.grid,
+    };
+    let result = evaluate(&opts)?;
+    if let Some(n) = &result.notice {
+        eprintln!("{n}");
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&result.report)?);
+    } else {
+        println!(
+            "{} frames, sequences {}, scale {}",
+            result.frames,
+            a.sequences.join(","),
+            a.scale
+        );
+        println!("{}", result.report);
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -9,6 +9,7 @@
 #![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod bench;
+pub mod cli;
 pub mod engine;
 pub mod eval;
 pub mod formats;

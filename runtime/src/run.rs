@@ -48,7 +48,7 @@ pub struct RunArgs {
     /// A models directory (manifest.json + lmsc_*.onnx); choose the scale with --scale.
     #[arg(long, value_name = "DIR")]
     pub models: Option<PathBuf>,
-    /// Output scale: 1_1, 1_2, 1_4 or 1_8 [default: the model's only scale, or the finest in --models].
+    /// Output scale [default: the model's only scale, or the finest in --models].
     #[arg(long)]
     pub scale: Option<Scale>,
     /// A voxel .bin, a velodyne .bin, a .npy grid, or a SemanticKITTI-layout directory
@@ -56,8 +56,9 @@ pub struct RunArgs {
     #[arg(long, value_name = "PATH")]
     pub input: Option<PathBuf>,
     /// Where predictions go: DIR/sequences/NN/predictions/ for SemanticKITTI inputs, else DIR/.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long = "out", alias = "output", value_name = "DIR")]
     pub output: Option<PathBuf>,
+    /// What the input files hold.
     #[arg(long, value_enum, default_value_t)]
     pub input_kind: InputKind,
     /// SemanticKITTI voxel release of voxel inputs and ground truth (v1.0 files sit one voxel high).
@@ -88,15 +89,14 @@ pub struct RunArgs {
     /// Report a bad frame and go on with the others (exit status is still non-zero).
     #[arg(long)]
     pub keep_going: bool,
-    /// ONNX Runtime intra-op threads [default: one per physical core].
+    /// ONNX Runtime intra-op threads; 0 = ONNX Runtime's choice, one per physical core [default: 0].
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Graph optimization level: disable, basic, extended, all.
+    /// ONNX Runtime graph optimization level.
     #[arg(long, default_value = "all")]
     pub optimization: Optimization,
-    /// `native`: the runtime's own 2D-stem and 3D-head kernels around ONNX Runtime (AVX2/AVX-512 CPUs);
-    /// `native-int8`: the same with the ONNX Runtime part in int8 (graphs exported with `--calibrate`;
-    /// labels may differ from float where classes are nearly tied); `onnx`: ONNX Runtime end to end.
+    /// Which code runs the graph (`native-int8` labels may differ from float where classes are nearly
+    /// tied).
     #[arg(long, default_value = "native")]
     pub kernels: Kernels,
     /// Keep optimized graphs here so later runs start faster.
@@ -216,7 +216,7 @@ pub fn run(args: &RunArgs) -> Result<RunSummary> {
     let output = args
         .output
         .as_deref()
-        .context("no --output given: pass the directory the predictions should go to")?;
+        .context("no --out given: pass the directory the predictions should go to")?;
     if args.submission {
         ensure!(
             !(args.npy || args.png || args.ply),
@@ -399,7 +399,7 @@ fn prepare_output(output: &Path) -> Result<()> {
 fn open_engine(args: &RunArgs) -> Result<(Engine, Scale)> {
     let mut options = EngineOptions {
         ort_library: args.ort_library.clone(),
-        threads: args.threads,
+        threads: args.threads.filter(|&t| t > 0),
         optimization: args.optimization,
         optimized_cache_dir: args.optimized_cache.clone(),
         kernels: args.kernels,

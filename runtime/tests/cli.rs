@@ -50,7 +50,7 @@ fn voxelize_tiny_scan_with_and_without_labels() {
         "voxelize",
         "--input",
         s(&scan),
-        "--output",
+        "--out",
         s(&g1),
         "--labels",
         s(&labels),
@@ -62,7 +62,7 @@ fn voxelize_tiny_scan_with_and_without_labels() {
         "voxelize",
         "--input",
         s(&scan),
-        "--output",
+        "--out",
         s(&g2),
         "--grid",
         "16x16x8",
@@ -80,7 +80,7 @@ fn voxelize_tiny_scan_with_and_without_labels() {
         "voxelize",
         "--input",
         s(&scan),
-        "--output",
+        "--out",
         s(&g1),
         "--labels",
         s(&labels),
@@ -108,7 +108,7 @@ fn voxelize_real_scan_reproduces_the_v10_file_bytes() {
         s(&scan),
         "--labels",
         s(&labels),
-        "--output",
+        "--out",
         s(&out),
         "--release",
         "v1.0",
@@ -143,7 +143,7 @@ fn eval_json(root: &Path, extra: &[&str]) -> serde_json::Value {
     let pred = root.join("pred");
     let mut args = vec![
         "eval",
-        "--dataset",
+        "--data",
         s(&data),
         "--predictions",
         s(&pred),
@@ -214,7 +214,7 @@ fn eval_json_matches_hand_computed_scores() {
     let pred_root = dir.path().join("pred");
     let table = ok(&[
         "eval",
-        "--dataset",
+        "--data",
         s(&data),
         "--predictions",
         s(&pred_root),
@@ -277,7 +277,7 @@ fn eval_lower_scale_pools_or_uses_precomputed_files() {
     let pred_root = dir.path().join("pred");
     let out = run(&[
         "eval",
-        "--dataset",
+        "--data",
         s(&data),
         "--predictions",
         s(&pred_root),
@@ -300,7 +300,7 @@ fn eval_bad_inputs_fail_clearly() {
     let pred = dir.path().join("pred");
     let args = [
         "eval",
-        "--dataset",
+        "--data",
         s(&data),
         "--predictions",
         s(&pred),

@@ -43,7 +43,7 @@ fn command(ds: &Path, out: &Path) -> Command {
         ])
         .arg("--input")
         .arg(ds)
-        .arg("--output")
+        .arg("--out")
         .arg(out)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());

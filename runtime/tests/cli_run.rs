@@ -84,7 +84,7 @@ fn directory_run_writes_whole_outputs_with_valid_raw_ids() {
         "1_2",
         "--input",
         s(&t.path().join("ds")),
-        "--output",
+        "--out",
         s(&out),
         "--png",
         "--ply",
@@ -145,7 +145,7 @@ fn submission_layout_is_what_the_benchmark_expects() {
         "--submission",
         "--input",
         s(&t.path().join("ds")),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -178,7 +178,7 @@ fn submission_layout_is_what_the_benchmark_expects() {
         "--submission",
         "--input",
         s(&t.path().join("ds")),
-        "--output",
+        "--out",
         s(&t.path().join("sub2")),
     ]);
     assert_clean_failure(&o, "use --scale 1_1");
@@ -189,7 +189,7 @@ fn submission_layout_is_what_the_benchmark_expects() {
         "--png",
         "--input",
         s(&t.path().join("ds")),
-        "--output",
+        "--out",
         s(&t.path().join("sub3")),
     ]);
     assert_clean_failure(&o, "--submission writes only the .label files");
@@ -208,7 +208,7 @@ fn rerun_after_a_killed_run_redoes_only_missing_frames() {
         "1_4",
         "--input",
         s(&ds),
-        "--output",
+        "--out",
         s(&out),
         "--png",
     ];
@@ -258,7 +258,7 @@ fn single_files_of_each_kind() {
         s(&contract().join("lmsc_1_8.onnx")),
         "--input",
         s(&vox.join("a.bin")),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -284,7 +284,7 @@ fn single_files_of_each_kind() {
         s(&contract().join("lmsc_1_1.onnx")),
         "--input",
         s(&npy),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -314,7 +314,7 @@ fn single_files_of_each_kind() {
         s(&contract().join("lmsc_1_1.onnx")),
         "--input",
         s(&velo.join("s.bin")),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -356,7 +356,7 @@ fn eval_scores_against_ground_truth_beside_the_inputs() {
         "--eval",
         "--input",
         s(&t.path().join("ds")),
-        "--output",
+        "--out",
         s(&t.path().join("out")),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -377,7 +377,7 @@ fn eval_scores_against_ground_truth_beside_the_inputs() {
         "--eval",
         "--input",
         s(&t.path().join("ds")),
-        "--output",
+        "--out",
         s(&out11),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -385,7 +385,7 @@ fn eval_scores_against_ground_truth_beside_the_inputs() {
     let table = &in_run[in_run.find("---").unwrap()..];
     let o = lmsc(&[
         "eval",
-        "--dataset",
+        "--data",
         s(&t.path().join("ds")),
         "--predictions",
         s(&out11),
@@ -410,7 +410,7 @@ fn eval_scores_against_ground_truth_beside_the_inputs() {
         "--eval",
         "--input",
         s(&bare),
-        "--output",
+        "--out",
         s(&t.path().join("o2")),
     ]);
     assert_clean_failure(&o, "no ground truth found");
@@ -452,7 +452,7 @@ fn eval_reads_what_every_scale_writes_into_one_directory() {
             "--eval",
             "--input",
             s(&t.path().join("ds")),
-            "--output",
+            "--out",
             s(&out),
         ]);
         assert!(o.status.success(), "{scale}: {}", stderr(&o));
@@ -460,7 +460,7 @@ fn eval_reads_what_every_scale_writes_into_one_directory() {
         let table = &in_run[in_run.find("---").unwrap()..];
         let o = lmsc(&[
             "eval",
-            "--dataset",
+            "--data",
             s(&t.path().join("ds")),
             "--predictions",
             s(&out),
@@ -491,7 +491,7 @@ fn eval_reads_what_every_scale_writes_into_one_directory() {
     fs::remove_file(pred.join("000000_1_4.label")).unwrap();
     let o = lmsc(&[
         "eval",
-        "--dataset",
+        "--data",
         s(&t.path().join("ds")),
         "--predictions",
         s(&out),
@@ -520,7 +520,7 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
         s(&contract()),
         "--input",
         s(&ds),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert_clean_failure(&o, "expected 256 bytes");
@@ -538,7 +538,7 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
         s(&contract()),
         "--input",
         s(&ds),
-        "--output",
+        "--out",
         s(&out),
         "--keep-going",
     ]);
@@ -553,14 +553,7 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
 
     // A graph that is not ours.
     let foreign = contract().parent().unwrap().join("not_lmsc.onnx");
-    let o = lmsc(&[
-        "--model",
-        s(&foreign),
-        "--input",
-        s(&ds),
-        "--output",
-        s(&out),
-    ]);
+    let o = lmsc(&["--model", s(&foreign), "--input", s(&ds), "--out", s(&out)]);
     assert_clean_failure(&o, "not_lmsc.onnx is not an LMSC graph: metadata key lmsc.");
     // A scale the model lacks.
     let o = lmsc(&[
@@ -570,7 +563,7 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
         "1_1",
         "--input",
         s(&ds),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert_clean_failure(&o, "no graph for scale 1_1; available scales: 1_4");
@@ -582,7 +575,7 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
         s(&contract()),
         "--input",
         s(&ds),
-        "--output",
+        "--out",
         s(&file.join("out")),
     ]);
     assert_clean_failure(&o, "cannot create output directory");
@@ -594,7 +587,7 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
         s(&contract()),
         "--input",
         s(&odd),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert_clean_failure(&o, "pass --input-kind");
@@ -604,10 +597,10 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
         s(&contract()),
         "--input",
         s(&t.path().join("nope")),
-        "--output",
+        "--out",
         s(&out),
     ]);
     assert_clean_failure(&o, "no such file or directory");
-    let o = lmsc(&["--input", s(&ds), "--output", s(&out)]);
+    let o = lmsc(&["--input", s(&ds), "--out", s(&out)]);
     assert_clean_failure(&o, "no model given");
 }

@@ -103,7 +103,7 @@ fn v1_0_files_read_as_v1_1_are_named_once() {
     };
     let eval = |root: &std::path::Path, release: &str| {
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
-            .args(["eval", "--dataset"])
+            .args(["eval", "--data"])
             .arg(root)
             .args(["--sequences", "00", "--release", release])
             .output()

@@ -1,9 +1,27 @@
 //! Command-line arguments of the `trainer` binary (parsed in main.rs, run by the library modules).
 
 use crate::model::Variant;
+use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand};
-use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::formats::voxel::Release;
+use lmsc_runtime::grid::{GridDims, Scale};
 use std::path::PathBuf;
+
+/// `--device` keeps a string (the run's options.json stores it); this lists the choices in `--help`.
+fn device_parser() -> PossibleValuesParser {
+    PossibleValuesParser::new(["auto", "cpu", "cuda"])
+}
+
+/// `--release` as a string for the same reason, parsed (and listed) as a [`Release`].
+fn release_parser() -> impl TypedValueParser<Value = String> {
+    clap::builder::EnumValueParser::<Release>::new().map(|r| r.to_string())
+}
+
+/// `--threads 0` means "automatic" in every command (`ssc-labels` and `synth`: all cores; libtorch and
+/// ONNX Runtime: their own default, one thread per physical core), the same as leaving it out.
+pub fn threads(t: Option<usize>) -> Option<usize> {
+    t.filter(|&t| t > 0)
+}
 
 #[derive(Parser, Debug)]
 #[command(
@@ -41,15 +59,23 @@ pub enum Command {
     SynthStats(lmsc_datagen::cli::SynthStatsArgs),
     /// The default job with its knobs: simulated data -> train -> export -> run.
     Pipeline(crate::pipeline::PipelineArgs),
+    /// Print a shell completion script (e.g. `trainer completions zsh > _trainer`).
+    #[command(hide = true)]
+    Completions(lmsc_runtime::cli::CompletionsArgs),
+    /// Print the man page (roff), e.g. `trainer man > trainer.1`.
+    #[command(hide = true)]
+    Man,
 }
 
 #[derive(Args, Debug)]
 pub struct InfoArgs {
+    /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
     /// Input grid (x, y, z); z is the network's channel count.
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
+    /// Count LMSCNet-SS (the 1:1 head only) instead of the multiscale network.
     #[arg(long)]
     pub single_scale: bool,
 }
@@ -65,8 +91,10 @@ pub struct TrainArgs {
     /// Continue the run in this directory from its last completed epoch.
     #[arg(long, value_name = "RUN_DIR")]
     pub resume: Option<PathBuf>,
+    /// Epochs to train (with --resume: the new total).
     #[arg(long, default_value_t = 80)]
     pub epochs: usize,
+    /// Samples per optimizer step.
     #[arg(long, default_value_t = 4)]
     pub batch: usize,
     /// Train on random x-y crops of this many voxels (multiple of 8); validation stays full size.
@@ -78,22 +106,26 @@ pub struct TrainArgs {
     /// Per-class loss weights: the reference's nearly flat ones, or ENet's from the training frames.
     #[arg(long, value_enum, default_value_t = crate::train::loss::ClassWeighting::Reference)]
     pub class_weights: crate::train::loss::ClassWeighting,
+    /// Adam learning rate.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
+    /// Learning-rate factor per epoch.
     #[arg(long, default_value_t = 0.98)]
     pub lr_decay: f64,
+    /// Seed of the initialization, crops, flips and loader order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Train LMSCNet-SS (the 1:1 head only).
     #[arg(long)]
     pub single_scale: bool,
-    /// cpu, cuda or auto.
-    #[arg(long, default_value = "auto")]
+    /// libtorch device (auto: CUDA when libtorch sees a GPU).
+    #[arg(long, default_value = "auto", value_parser = device_parser())]
     pub device: String,
+    /// Input grid (x, y, z); z is the network's channel count.
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
     /// SemanticKITTI release of the voxel files (v1.0 files sit one voxel higher).
-    #[arg(long, default_value = "v1.1")]
+    #[arg(long, default_value = "v1.1", value_parser = release_parser())]
     pub release: String,
     /// Comma-separated training sequences.
     #[arg(
@@ -102,8 +134,10 @@ pub struct TrainArgs {
         default_value = "00,01,02,03,04,05,06,07,09,10"
     )]
     pub train_sequences: Vec<String>,
+    /// Comma-separated validation sequences.
     #[arg(long, value_delimiter = ',', default_value = "08")]
     pub val_sequences: Vec<String>,
+    /// No random x/y flips of the training samples.
     #[arg(long)]
     pub no_flips: bool,
     /// Data loader threads.
@@ -115,7 +149,8 @@ pub struct TrainArgs {
     /// At most this many validation frames.
     #[arg(long)]
     pub max_val: Option<usize>,
-    /// libtorch intra-op threads (a --resume may change them; the other options stay the run's).
+    /// libtorch intra-op threads, 0 = automatic (a --resume may change them; the other options stay
+    /// the run's) [default: automatic, one per physical core].
     #[arg(long)]
     pub threads: Option<usize>,
     /// Fine-tune: start from this checkpoint's weights (fresh optimizer) instead of a random init.
@@ -140,18 +175,25 @@ pub struct TrainArgs {
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
+    /// Trainer checkpoint (`.safetensors` with its `.json` beside it).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    #[arg(long)]
+    /// Dataset root holding sequences/NN/voxels/.
+    #[arg(long, value_name = "ROOT")]
     pub data: PathBuf,
+    /// Comma-separated sequences to score.
     #[arg(long, value_delimiter = ',', default_value = "08")]
     pub sequences: Vec<String>,
-    #[arg(long, default_value = "v1.1")]
+    /// SemanticKITTI release of the voxel files (v1.0 files sit one voxel higher).
+    #[arg(long, default_value = "v1.1", value_parser = release_parser())]
     pub release: String,
+    /// At most this many frames.
     #[arg(long)]
     pub max_frames: Option<usize>,
-    #[arg(long, default_value = "auto")]
+    /// libtorch device (auto: CUDA when libtorch sees a GPU).
+    #[arg(long, default_value = "auto", value_parser = device_parser())]
     pub device: String,
+    /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
 }
@@ -161,13 +203,16 @@ pub struct BenchForwardArgs {
     /// Checkpoint to time (default: a freshly initialized LMSCNet).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Scales to time (default: all the model has).
-    #[arg(long, value_delimiter = ',')]
-    pub scale: Vec<String>,
+    /// Scales to time, comma-separated [default: all the model has].
+    #[arg(long, alias = "scale", value_delimiter = ',')]
+    pub scales: Vec<Scale>,
+    /// Timed forwards per scale (after one warm-up).
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
+    /// libtorch intra-op threads, 0 = automatic [default: automatic, one per physical core].
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Input grid (x, y, z).
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
     /// One JSON line per scale.
@@ -177,12 +222,16 @@ pub struct BenchForwardArgs {
 
 #[derive(Args, Debug)]
 pub struct BenchTrainArgs {
+    /// Batch sizes to time, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,4")]
     pub batch: Vec<usize>,
+    /// Timed steps per batch size (after one warm-up).
     #[arg(long, default_value_t = 2)]
     pub iters: usize,
+    /// Input grid (x, y, z).
     #[arg(long, default_value = "256x256x32")]
     pub grid: GridDims,
+    /// libtorch intra-op threads, 0 = automatic [default: automatic, one per physical core].
     #[arg(long)]
     pub threads: Option<usize>,
 }
@@ -194,5 +243,77 @@ impl TrainArgs {
         } else {
             Variant::Multiscale
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every flag of every `trainer` subcommand says what it does, and every `--help` renders.
+    #[test]
+    fn every_flag_has_help() {
+        Cli::command().debug_assert();
+        let mut cmd = Cli::command();
+        cmd.build();
+        assert_eq!(
+            lmsc_runtime::cli::undocumented_args(&cmd),
+            Vec::<String>::new()
+        );
+        for sub in cmd.get_subcommands_mut() {
+            assert!(!sub.render_long_help().to_string().is_empty());
+        }
+    }
+
+    /// One name per concept, with the old spellings kept as hidden aliases for one release.
+    #[test]
+    fn one_vocabulary_old_spellings_still_parse() {
+        let parse = |args: &[&str]| Cli::try_parse_from(args).map(|c| c.command);
+        match parse(&["trainer", "pipeline", "--out", "r", "--num-sequences", "3"]).unwrap() {
+            Some(Command::Pipeline(p)) => assert_eq!(
+                (p.run.as_path(), p.sequences),
+                (std::path::Path::new("r"), 3)
+            ),
+            _ => panic!("pipeline did not parse"),
+        }
+        match parse(&["trainer", "pipeline", "--run", "r", "--sequences", "2"]).unwrap() {
+            Some(Command::Pipeline(p)) => assert_eq!(p.sequences, 2),
+            _ => panic!("pipeline did not parse"),
+        }
+        match parse(&["trainer", "bench-forward", "--scale", "1_2,1:8"]).unwrap() {
+            Some(Command::BenchForward(b)) => assert_eq!(b.scales, [Scale::S1_2, Scale::S1_8]),
+            _ => panic!("bench-forward did not parse"),
+        }
+        match parse(&[
+            "trainer",
+            "eval",
+            "--checkpoint",
+            "c",
+            "--data",
+            "d",
+            "--release",
+            "1.0",
+        ])
+        .unwrap()
+        {
+            Some(Command::Eval(e)) => {
+                assert_eq!((e.release.as_str(), e.device.as_str()), ("v1.0", "auto"))
+            }
+            _ => panic!("eval did not parse"),
+        }
+        assert!(parse(&[
+            "trainer",
+            "eval",
+            "--checkpoint",
+            "c",
+            "--data",
+            "d",
+            "--device",
+            "tpu"
+        ])
+        .is_err());
+        assert_eq!(threads(Some(0)), None);
+        assert_eq!(threads(Some(3)), Some(3));
     }
 }

@@ -8,7 +8,7 @@ use crate::model::{ModelConfig, Variant};
 use crate::train::checkpoint;
 use crate::train::fit::{self, parse_device, TrainOptions};
 use anyhow::{bail, Context, Result};
-use lmsc_runtime::grid::{Scale, NUM_CLASSES};
+use lmsc_runtime::grid::NUM_CLASSES;
 
 pub fn info(a: &InfoArgs) -> Result<()> {
     let variant = if a.single_scale {
@@ -72,7 +72,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             workers: a.workers,
             max_train: a.max_train,
             max_val: a.max_val,
-            threads: a.threads,
+            threads: crate::cli::threads(a.threads),
             device: a.device.clone(),
             init: a.init.clone(),
             val_data: a.val_data.clone(),
@@ -123,11 +123,10 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
 }
 
 pub fn bench_forward(a: &BenchForwardArgs) -> Result<()> {
-    if let Some(t) = a.threads {
+    if let Some(t) = crate::cli::threads(a.threads) {
         tch::set_num_threads(t as i32);
     }
-    let scales: Vec<Scale> = a.scale.iter().map(|s| s.parse()).collect::<Result<_>>()?;
-    let timings = bench::bench_forward(a.checkpoint.as_deref(), &scales, a.iters, a.grid)?;
+    let timings = bench::bench_forward(a.checkpoint.as_deref(), &a.scales, a.iters, a.grid)?;
     for t in timings {
         if a.json {
             println!("{}", serde_json::to_string(&t)?);
@@ -142,7 +141,7 @@ pub fn bench_forward(a: &BenchForwardArgs) -> Result<()> {
 }
 
 pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
-    if let Some(t) = a.threads {
+    if let Some(t) = crate::cli::threads(a.threads) {
         tch::set_num_threads(t as i32);
     }
     for &b in &a.batch {

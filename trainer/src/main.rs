@@ -1,7 +1,7 @@
 //! `trainer`: the libtorch side of LMSC. See `trainer --help`.
 
 use anyhow::{Context, Result};
-use clap::Parser;
+use clap::{CommandFactory, Parser};
 use lmsc_trainer::cli::{Cli, Command};
 use lmsc_trainer::commands;
 
@@ -19,6 +19,13 @@ fn main() {
         Some(Command::Synth(a)) => lmsc_datagen::cli::run_synth(&a),
         Some(Command::SynthStats(a)) => lmsc_datagen::cli::run_synth_stats(&a),
         Some(Command::Pipeline(a)) => lmsc_trainer::pipeline::run_pipeline(&a),
+        Some(Command::Completions(a)) => {
+            lmsc_runtime::cli::write_completions(Cli::command(), a.shell, &mut std::io::stdout());
+            Ok(())
+        }
+        Some(Command::Man) => {
+            lmsc_runtime::cli::write_man(Cli::command(), &mut std::io::stdout().lock())
+        }
     };
     if let Err(e) = result.context("trainer failed") {
         eprintln!("error: {e:#}");

@@ -52,6 +52,7 @@ pub struct ExportArgs {
     /// Output directory (created if missing).
     #[arg(long, default_value = "models")]
     pub out: PathBuf,
+    /// What to write.
     #[arg(long, value_enum, default_value_t = ExportFormat::Onnx)]
     pub format: ExportFormat,
     /// How the heads' Conv3d layers are written: 2D convolutions over z-folded volumes (faster in ONNX
@@ -66,7 +67,7 @@ pub struct ExportArgs {
     pub z_group: Option<usize>,
     /// Frames to measure activation ranges on (any input `lmsc-runtime --input` takes: a dataset root,
     /// a sequence, a folder of voxel .bin files). The ranges go into the graphs so the runtime can run
-    /// its ONNX part in int8 (`--precision int8`); without them only float runs.
+    /// its ONNX part in int8 (`lmsc-runtime --kernels native-int8`); without them only float runs.
     #[arg(long, value_name = "PATH")]
     pub calibrate: Option<PathBuf>,
     /// At most this many calibration frames, spread evenly over what `--calibrate` holds.

@@ -31,7 +31,12 @@ pub struct PipelineArgs {
     pub data: PathBuf,
     /// Run directory: the simulated pre-training, `real/` (folds and the final fine-tuning) and
     /// `models/` (the exported graphs).
-    #[arg(long, default_value = "runs/default")]
+    #[arg(
+        long = "out",
+        alias = "run",
+        value_name = "RUN",
+        default_value = "runs/default"
+    )]
     pub run: PathBuf,
     /// Where `--install` puts the graphs.
     #[arg(long, default_value = "models")]
@@ -39,8 +44,8 @@ pub struct PipelineArgs {
     /// Replace `--models` with this run's graphs and card at the end.
     #[arg(long)]
     pub install: bool,
-    /// Simulated sequences: all but the last train, the last validates.
-    #[arg(long, default_value_t = 4)]
+    /// How many simulated sequences: all but the last train, the last validates.
+    #[arg(long = "num-sequences", alias = "sequences", default_value_t = 4)]
     pub sequences: usize,
     /// LiDAR scans per simulated sequence (every 5th gets SSC labels, as in SemanticKITTI).
     #[arg(long, default_value_t = 100)]
@@ -48,6 +53,7 @@ pub struct PipelineArgs {
     /// Simulated pre-training epochs (~65 s each on 2 cores: 60 crops plus a 4-frame validation).
     #[arg(long, default_value_t = 20)]
     pub epochs: usize,
+    /// Samples per optimizer step.
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
     /// Training crop side (voxels); validation is full size.
@@ -56,6 +62,7 @@ pub struct PipelineArgs {
     /// Validation frames per epoch.
     #[arg(long, default_value_t = 4)]
     pub val_frames: usize,
+    /// Seed of the simulation and of every training stage.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Skip the simulated pre-training and start the real stages from these weights. Default, when real
@@ -224,7 +231,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
     let t0 = Instant::now();
     anyhow::ensure!(
         a.sequences >= 2,
-        "--sequences {}: need at least one training and one validation sequence",
+        "--num-sequences {}: need at least one training and one validation sequence",
         a.sequences
     );
     let seqs: Vec<String> = (0..a.sequences).map(|i| format!("{i:02}")).collect();
