@@ -8,7 +8,12 @@
 use crate::fsutil::write_atomic_with;
 use crate::grid::IGNORE_LABEL;
 use anyhow::{ensure, Context, Result};
+use embedded_graphics::mono_font::{ascii::FONT_6X10, MonoTextStyle};
+use embedded_graphics::pixelcolor::Rgb888;
+use embedded_graphics::prelude::*;
+use embedded_graphics::text::{Baseline, Text};
 use ndarray::ArrayView3;
+use std::convert::Infallible;
 use std::io::Write;
 use std::path::Path;
 
@@ -144,14 +149,126 @@ pub fn bev_image(
     Ok(img)
 }
 
-/// Writes [`bev_image`] as a PNG.
+/// So embedded-graphics can draw text on an image; pixels outside it are dropped.
+impl OriginDimensions for RgbImage {
+    fn size(&self) -> Size {
+        Size::new(self.width as u32, self.height as u32)
+    }
+}
+
+impl DrawTarget for RgbImage {
+    type Color = Rgb888;
+    type Error = Infallible;
+    fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(
+        &mut self,
+        pixels: I,
+    ) -> Result<(), Infallible> {
+        for Pixel(p, c) in pixels {
+            if p.x >= 0 && p.y >= 0 && (p.x as usize) < self.width && (p.y as usize) < self.height {
+                let i = 3 * (p.y as usize * self.width + p.x as usize);
+                self.data[i..i + 3].copy_from_slice(&[c.r(), c.g(), c.b()]);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What the legend under a bird's-eye view names: the class of each colour, and the input voxel size
+/// for the metre scale.
+#[derive(Clone, Copy, Debug)]
+pub struct Legend<'a> {
+    pub class_names: &'a [String],
+    /// Edge of one input voxel, metres.
+    pub voxel_size: f32,
+}
+
+/// Legend geometry: swatch side, row height and margins, in pixels.
+const SWATCH: usize = 10;
+const ROW: usize = 16;
+const MARGIN: usize = 8;
+const TEXT: [u8; 3] = [235, 235, 235];
+
+/// [`bev_image`] with a strip below it, so a reader can tell the classes apart without the source: a
+/// 10 m scale bar, then a colour swatch and name for each class the prediction holds (only those).
+pub fn bev_image_with_legend(
+    occupancy: ArrayView3<'_, u8>,
+    labels: ArrayView3<'_, u8>,
+    colors: &[[u8; 3]],
+    legend: &Legend<'_>,
+) -> Result<RgbImage> {
+    let bev = bev_image(occupancy, labels, colors)?;
+    let mut present = [false; 256];
+    for &c in labels.iter() {
+        present[c as usize] = true;
+    }
+    let classes: Vec<usize> = (1..256)
+        .filter(|&c| present[c] && c != IGNORE_LABEL as usize)
+        .collect();
+    let char_w = FONT_6X10.character_size.width as usize;
+    let name = |c: usize| {
+        legend
+            .class_names
+            .get(c)
+            .cloned()
+            .unwrap_or_else(|| format!("class {c}"))
+    };
+    // Lay the entries out in rows that fit the image width; the scale bar takes the first slot.
+    let bar_metres = 10.0f32;
+    let ki = zoom(occupancy.dim().0, occupancy.dim().1);
+    let bar_px = ((bar_metres / legend.voxel_size.max(1e-6)) * ki as f32).round() as usize;
+    let bar_px = bar_px.clamp(1, bev.width.saturating_sub(2 * MARGIN).max(1));
+    let bar_label = format!("{bar_metres:.0} m");
+    let mut slots = vec![(bar_px + 6 + bar_label.len() * char_w, None)];
+    slots.extend(
+        classes
+            .iter()
+            .map(|&c| (SWATCH + 4 + name(c).len() * char_w, Some(c))),
+    );
+    let mut placed = Vec::with_capacity(slots.len());
+    let (mut col, mut row) = (MARGIN, 0usize);
+    for (w, what) in slots {
+        if col > MARGIN && col + w > bev.width.saturating_sub(MARGIN) {
+            col = MARGIN;
+            row += 1;
+        }
+        placed.push((col, row, what));
+        col += w + 3 * MARGIN;
+    }
+    let strip = MARGIN + (row + 1) * ROW;
+    let mut img = RgbImage::new(bev.width, bev.height + strip, BACKGROUND);
+    img.data[..bev.data.len()].copy_from_slice(&bev.data);
+    let text = MonoTextStyle::new(&FONT_6X10, Rgb888::new(TEXT[0], TEXT[1], TEXT[2]));
+    for (col, row, what) in placed {
+        let top = bev.height + MARGIN + row * ROW;
+        let (label, label_col) = match what {
+            None => {
+                img.fill_rect(col, top + SWATCH / 2 - 1, bar_px, 2, TEXT);
+                img.fill_rect(col, top, 1, SWATCH, TEXT);
+                img.fill_rect(col + bar_px - 1, top, 1, SWATCH, TEXT);
+                (bar_label.clone(), col + bar_px + 6)
+            }
+            Some(c) => {
+                let color = colors.get(c).copied().unwrap_or([255, 255, 255]);
+                img.fill_rect(col, top, SWATCH, SWATCH, color);
+                (name(c), col + SWATCH + 4)
+            }
+        };
+        let at = Point::new(label_col as i32, top as i32);
+        // Drawing on an RgbImage cannot fail (Infallible).
+        let _ = Text::with_baseline(&label, at, text, Baseline::Top).draw(&mut img);
+    }
+    Ok(img)
+}
+
+/// Writes [`bev_image_with_legend`] as a PNG.
 pub fn write_bev_png(
     path: &Path,
     occupancy: ArrayView3<'_, u8>,
     labels: ArrayView3<'_, u8>,
     colors: &[[u8; 3]],
+    legend: &Legend<'_>,
 ) -> Result<()> {
-    bev_image(occupancy, labels, colors)?.write_png(path)
+    bev_image_with_legend(occupancy, labels, colors, legend)?.write_png(path)
 }
 
 /// Where voxel (0, 0, 0) sits and how big a voxel is at the labels' scale.
@@ -257,6 +374,35 @@ mod tests {
         assert_eq!(img.pixel(img.width - 1, img.height - 1), Some(BACKGROUND));
         assert_eq!(img.pixel(16 * k, 0), Some(GAP_COLOR));
         assert_eq!(img.pixel(img.width, 0), None);
+    }
+
+    /// The legend sits below the two panels, which it leaves as they were, and shows a swatch for each
+    /// class present (only those) and the scale bar.
+    #[test]
+    fn legend_names_only_the_classes_present() {
+        let occ = Array3::<u8>::ones((16, 16, 8));
+        let mut lab = Array3::<u8>::zeros((16, 16, 8));
+        lab[[0, 0, 0]] = 9;
+        lab[[5, 5, 5]] = 4;
+        lab[[6, 6, 6]] = IGNORE_LABEL;
+        let names: Vec<String> = (0..20).map(|c| format!("c{c}")).collect();
+        let legend = Legend {
+            class_names: &names,
+            voxel_size: 0.2,
+        };
+        let bev = bev_image(occ.view(), lab.view(), &colors()).unwrap();
+        let img = bev_image_with_legend(occ.view(), lab.view(), &colors(), &legend).unwrap();
+        assert_eq!(img.width, bev.width);
+        assert!(img.height > bev.height);
+        assert_eq!(&img.data[..bev.data.len()], &bev.data[..]);
+        let strip: Vec<[u8; 3]> = (bev.height..img.height)
+            .flat_map(|r| (0..img.width).map(move |c| (c, r)))
+            .filter_map(|(c, r)| img.pixel(c, r))
+            .collect();
+        let shows = |c: usize| strip.contains(&colors()[c]);
+        assert!(shows(9) && shows(4), "a present class has no swatch");
+        assert!(!shows(7) && !shows(1), "an absent class has a swatch");
+        assert!(strip.contains(&TEXT), "no scale bar or names");
     }
 
     #[test]

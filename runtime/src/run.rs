@@ -542,6 +542,10 @@ fn write_outputs(
             occ,
             pred,
             &info.class_colors,
+            &render::Legend {
+                class_names: &info.class_names,
+                voxel_size: info.voxel_size,
+            },
         )?;
     }
     if ctx.args.ply {
