@@ -59,13 +59,7 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// User + system CPU time of this process (all threads) in seconds, from Linux's /proc/self/stat
-/// (fields 14 and 15, in USER_HZ = 100 ticks per second).
+/// User + system CPU time of this process (all threads) in seconds, from `getrusage`.
 fn process_cpu_s() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // The command name (field 2) may hold spaces; the fields after it start past its ')'.
-    let rest = &stat[stat.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    Some(ticks / 100.0)
+    lmsc_runtime::bench::process_cpu_s()
 }
