@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# The whole test suite from a fresh clone: set-up (reuses the cached venv), then every crate's tests.
+# The whole test suite from a fresh clone: set-up (reuses the cached venv), the lints (scripts/lint.sh:
+# cargo fmt --check, clippy -D warnings, rustdoc -D warnings; LMSC_SKIP_LINT=1 skips them), then every
+# crate's tests.
 #
 # Tests on the real SemanticKITTI frames of ../shared form the shared-data group: they are
 # `#[ignore = "shared-data group: ..."]`, so a plain `cargo test` leaves them out, and this script runs
@@ -8,6 +10,9 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
+if [ "${LMSC_SKIP_LINT:-0}" != 1 ]; then
+  bash scripts/lint.sh
+fi
 cargo test --workspace --no-fail-fast "$@"
 
 shared="${LMSC_SHARED:-../shared}/data/semantickitti-mini"

@@ -12,7 +12,7 @@ use lmsc_runtime::formats::voxel::unpack_bits;
 use lmsc_runtime::native::encoder::{Conv3x3, Outputs};
 use lmsc_runtime::native::head::Head;
 use lmsc_runtime::native::plane::Plane;
-use lmsc_runtime::native::simd::Isa;
+use lmsc_runtime::native::simd::{Isa, IsaKind};
 use lmsc_runtime::native::stem::Stem;
 use lmsc_runtime::native::ConvWeights;
 use ndarray::Array3;
@@ -51,12 +51,12 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let cc = weights(&[20, 8, 3, 3, 3], &mut seed);
     let mut isas = vec![Isa::detect()];
-    if isas[0] == Isa::Avx512 {
-        isas.push(Isa::Avx2);
+    if isas[0].kind() == IsaKind::Avx512 {
+        isas.extend(Isa::new(IsaKind::Avx2));
     }
     // The portable fallback is ~10x slower; skip it with PORTABLE=0.
-    if isas[0] != Isa::Portable && std::env::var("PORTABLE").map_or(true, |v| v != "0") {
-        isas.push(Isa::Portable);
+    if !isas[0].is_portable() && std::env::var("PORTABLE").map_or(true, |v| v != "0") {
+        isas.push(Isa::PORTABLE);
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!("native kernels, median of {runs} (load: {})", load());

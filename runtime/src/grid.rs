@@ -57,7 +57,7 @@ impl GridDims {
     /// Dimensions at a coarser scale; errors unless every axis divides evenly.
     pub fn at(&self, scale: Scale) -> Result<GridDims> {
         let f = scale.factor();
-        if self.x % f != 0 || self.y % f != 0 || self.z % f != 0 {
+        if !self.x.is_multiple_of(f) || !self.y.is_multiple_of(f) || !self.z.is_multiple_of(f) {
             bail!("grid {self} is not divisible by {f} (scale {scale})");
         }
         Ok(GridDims::new(self.x / f, self.y / f, self.z / f))
@@ -82,7 +82,7 @@ impl FromStr for GridDims {
     type Err = anyhow::Error;
     /// Parses "256x256x32" or "256,256,32".
     fn from_str(s: &str) -> Result<Self> {
-        let parts: Vec<&str> = s.split(|c| c == 'x' || c == ',').map(str::trim).collect();
+        let parts: Vec<&str> = s.split(['x', ',']).map(str::trim).collect();
         let dims: Vec<usize> = parts
             .iter()
             .map(|p| p.parse::<usize>())

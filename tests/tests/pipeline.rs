@@ -6,16 +6,18 @@ use lmsc_trainer::pipeline::{run_pipeline, PipelineArgs};
 #[test]
 fn the_default_pipeline_runs_end_to_end_and_resumes() {
     let tmp = tempfile::tempdir().unwrap();
-    let mut a = PipelineArgs::default();
-    a.data = tmp.path().join("data/synth");
-    a.run = tmp.path().join("runs/default");
-    a.models = tmp.path().join("models");
-    a.grid = "64x64x16".parse().unwrap();
-    a.sequences = 2;
-    a.scans = 10;
-    a.epochs = 1;
-    a.crop = 32;
-    a.val_frames = 1;
+    let mut a = PipelineArgs {
+        data: tmp.path().join("data/synth"),
+        run: tmp.path().join("runs/default"),
+        models: tmp.path().join("models"),
+        grid: "64x64x16".parse().unwrap(),
+        sequences: 2,
+        scans: 10,
+        epochs: 1,
+        crop: 32,
+        val_frames: 1,
+        ..PipelineArgs::default()
+    };
     // Without --install the graphs stay in the run directory and `models` is not touched.
     run_pipeline(&a).unwrap();
     assert!(a.run.join("models/lmsc_1_1.onnx").is_file());

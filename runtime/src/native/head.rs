@@ -19,7 +19,7 @@ const PAD: usize = 3;
 const BLOCK: usize = 32;
 const TAPS: usize = 27;
 
-/// A channel-major volume `[C][Z][X][Y]` with a zero margin of [`PAD`] voxels around z, x and y.
+/// A channel-major volume `[C][Z][X][Y]` with a zero margin of `PAD` voxels around z, x and y.
 /// Kernels read neighbours without bounds checks; only the interior is ever written, so the margin
 /// (and the row tail past `y`) stays zero across calls and the buffer can be reused.
 pub struct Volume {

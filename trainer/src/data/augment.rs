@@ -78,7 +78,7 @@ pub fn informed_crop(
 ) -> Result<Sample> {
     let d = sample.dims;
     ensure!(
-        side % 8 == 0 && side > 0,
+        side.is_multiple_of(8) && side > 0,
         "crop size {side} must be a positive multiple of 8"
     );
     if side >= d.x && side >= d.y {

@@ -144,7 +144,7 @@ pub fn tap_offsets(k: usize, pad: usize, dilation: usize) -> Vec<i64> {
         .collect()
 }
 
-/// The cheapest grouping by [`Grouping::cost`], or `forced` consecutive heights per group.
+/// The cheapest grouping by `Grouping::cost`, or `forced` consecutive heights per group.
 /// `natural` restricts the choice to groupings whose output is in natural z order.
 #[allow(clippy::too_many_arguments)]
 pub fn choose_grouping(

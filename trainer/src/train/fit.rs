@@ -665,7 +665,7 @@ fn epoch_set(ds: &Arc<Dataset>, opts: &TrainOptions, epoch: usize) -> Arc<Datase
     };
     use rand::seq::SliceRandom;
     use rand::SeedableRng;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x6d69_78 ^ epoch as u64);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0x006d_6978 ^ epoch as u64);
     let mut extra = ds.frames[start..].to_vec();
     extra.shuffle(&mut rng);
     extra.truncate(m.per_epoch);

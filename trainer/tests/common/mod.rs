@@ -13,7 +13,7 @@ pub const DIMS: GridDims = GridDims::new(32, 32, 16);
 pub fn frame_labels(f: usize) -> Vec<u16> {
     let d = DIMS;
     let mut raw = vec![0u16; d.len()];
-    for class in 1..20usize {
+    for (class, &raw_id) in INVERSE_LEARNING_MAP.iter().enumerate().take(20).skip(1) {
         let (bx, by) = ((class - 1) % 5, (class - 1) / 5);
         let (x0, y0) = (1 + bx * 6 + f % 2, 1 + by * 8 + f % 3);
         let h = 1 + (class - 1) % 10;
@@ -21,7 +21,7 @@ pub fn frame_labels(f: usize) -> Vec<u16> {
         for x in x0..x0 + side {
             for y in y0..y0 + side {
                 for z in 0..h {
-                    raw[d.index(x, y, z)] = INVERSE_LEARNING_MAP[class];
+                    raw[d.index(x, y, z)] = raw_id;
                 }
             }
         }
