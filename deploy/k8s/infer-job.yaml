@@ -22,7 +22,7 @@ spec:
             - --models=/shared/lmsc/models
             - --scale=1_1
             - --input=/shared/semantickitti
-            - --output=/shared/lmsc/predictions
+            - --out=/shared/lmsc/predictions
             - --threads=2
             - --quiet
           env:

@@ -20,5 +20,5 @@ set -euo pipefail
 : "${OUT:=/shared/lmsc/predictions}"           # ROOT/sequences/NN/predictions/
 : "${SCALE:=1_1}"
 export ORT_DYLIB_PATH
-exec "$LMSC_BIN/lmsc-runtime" --models "$MODELS" --scale "$SCALE" --input "$DATA" --output "$OUT" \
+exec "$LMSC_BIN/lmsc-runtime" --models "$MODELS" --scale "$SCALE" --input "$DATA" --out "$OUT" \
   --threads "${SLURM_CPUS_PER_TASK:-2}" --quiet

@@ -28,7 +28,7 @@ pub struct BenchArgs {
     /// Scales to measure, comma-separated [default: all the models offer].
     #[arg(long, value_delimiter = ',')]
     pub scales: Vec<Scale>,
-    /// Intra-op threads for ONNX Runtime and libtorch [default: all available cores].
+    /// Intra-op threads for ONNX Runtime and libtorch; 0 = all available cores [default: 0].
     #[arg(long)]
     pub threads: Option<usize>,
     /// Timed runs per measurement (after one untimed warm-up run).
@@ -43,6 +43,7 @@ pub struct BenchArgs {
     /// Fraction of occupied voxels in the random input (real single scans: ~0.006).
     #[arg(long, default_value_t = 0.006)]
     pub density: f64,
+    /// Seed of the random input grid.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// A real frame to time instead of the random grid: a voxel `.bin`, a velodyne `.bin` or a `.npy`
@@ -158,12 +159,31 @@ pub fn host() -> Record {
     }
 }
 
+/// This process's resource usage so far (all threads), from `getrusage`; `None` if the call fails.
+fn own_usage() -> Option<libc::rusage> {
+    let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: `usage` is a valid, writable rusage; getrusage fills it or fails without writing.
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr()) };
+    // SAFETY: zero-initialised and, on success, written by the kernel: a valid rusage either way.
+    (rc == 0).then(|| unsafe { usage.assume_init() })
+}
+
 /// Peak resident memory of this process so far (VmHWM), in MiB; `None` where /proc is unavailable.
+///
+/// Not `getrusage`'s `ru_maxrss`: Linux carries that over `execve` from the process image being
+/// replaced (for a spawned child, the parent's memory), so a per-scale child would report its parent's
+/// peak; VmHWM belongs to the new address space alone.
 pub fn peak_rss_mib() -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
+}
+
+/// User + system CPU time of this process so far (all threads), in seconds.
+pub fn process_cpu_s() -> Option<f64> {
+    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    own_usage().map(|u| seconds(u.ru_utime) + seconds(u.ru_stime))
 }
 
 /// The grid the bench times: `--input`, else the random one.
@@ -222,6 +242,7 @@ fn time_runs(
 
 fn resolved_threads(args: &BenchArgs) -> usize {
     args.threads
+        .filter(|&t| t > 0)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
@@ -455,7 +476,7 @@ fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)])
     else {
         return note(
             "libtorch comparison skipped: no `trainer` binary next to lmsc-runtime (build it with \
-             `cargo build --release -p lmsc-trainer` into the same target directory)"
+             `cargo build --release -p trainer` into the same target directory)"
                 .to_string(),
         );
     };
@@ -480,7 +501,7 @@ fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)])
             .arg("bench-forward")
             .arg("--checkpoint")
             .arg(&checkpoint)
-            .arg("--scale")
+            .arg("--scales")
             .arg(scale.name())
             .arg("--iters")
             .arg(args.iters.to_string())

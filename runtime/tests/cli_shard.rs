@@ -90,7 +90,7 @@ fn run_into(ds: &Path, out: &Path, shard: Option<&str>, env: &[(&str, &str)]) {
         "1_4",
         "--input",
         ds.to_str().unwrap(),
-        "--output",
+        "--out",
         out.to_str().unwrap(),
         "--quiet",
     ];
@@ -179,7 +179,7 @@ fn merged_shard_scores_equal_the_unsharded_scores() {
     let eval = |extra: &[&str]| {
         let mut args = vec![
             "eval",
-            "--dataset",
+            "--data",
             ds.to_str().unwrap(),
             "--predictions",
             pred.to_str().unwrap(),
