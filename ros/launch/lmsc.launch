@@ -1,0 +1,25 @@
+<!-- lmsc_node next to a LiDAR driver (or `rosbag play`): completes each scan on `points`.
+     ROS_PACKAGE_PATH=$PWD/ros roslaunch ros/launch/lmsc.launch models_dir:=$PWD/models
+     Deadline mode: deadline_ms:=100 (the finest scale that fits); else the fixed `scale`. -->
+<launch>
+  <arg name="models_dir"/>
+  <arg name="points" default="/velodyne_points"/>
+  <arg name="scale" default="4"/>
+  <arg name="deadline_ms" default="0"/>
+  <arg name="threads" default="2"/>
+  <arg name="ort_library" default=""/>
+  <arg name="rviz" default="false"/>
+
+  <node name="lmsc_node" pkg="lmsc_node" type="lmsc_node" output="screen" required="true">
+    <remap from="input" to="$(arg points)"/>
+    <param name="models_dir" value="$(arg models_dir)"/>
+    <param name="scale" value="$(arg scale)"/>
+    <param name="deadline_ms" value="$(arg deadline_ms)" type="double"/>
+    <param name="threads" value="$(arg threads)"/>
+    <param name="ort_library" value="$(arg ort_library)"/>
+    <!-- sensor_to_grid: 16 numbers, row-major 4x4 sensor -> grid; absent: mounted like KITTI's HDL-64E
+    <rosparam param="sensor_to_grid">[1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]</rosparam> -->
+  </node>
+
+  <node if="$(arg rviz)" name="rviz" pkg="rviz" type="rviz" args="-d $(dirname)/../rviz/lmsc.rviz"/>
+</launch>

@@ -1,0 +1,41 @@
+# lmsc_node: plain CMake against Debian's ROS 1 packages (pkg-config) and the LMSC C API.
+#   cmake -S ros/lmsc_node -B ros/lmsc_node/build && cmake --build ros/lmsc_node/build   (after cargo build --release -p lmsc-capi)
+cmake_minimum_required(VERSION 3.13)
+project(lmsc_node CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+get_filename_component(LMSC_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/../.." ABSOLUTE)
+set(LMSC_INCLUDE_DIR "${LMSC_ROOT}/capi/include" CACHE PATH "where lmsc.h is")
+set(LMSC_LIB_DIR "${LMSC_ROOT}/target/release" CACHE PATH "where liblmsc.so is (cargo build --release -p lmsc-capi)")
+find_library(LMSC_LIBRARY NAMES lmsc PATHS "${LMSC_LIB_DIR}" NO_DEFAULT_PATH REQUIRED)
+
+# The ROS-free core: also what a ROS 2 wrapper would link.
+add_library(lmsc_core STATIC src/lmsc_core.cpp)
+target_include_directories(lmsc_core PUBLIC src "${LMSC_INCLUDE_DIR}")
+target_link_libraries(lmsc_core PUBLIC "${LMSC_LIBRARY}")
+target_compile_options(lmsc_core PRIVATE -Wall -Wextra -Werror)
+set_target_properties(lmsc_core PROPERTIES POSITION_INDEPENDENT_CODE ON)
+
+# Offline reference: the core on a KITTI scan, without ROS (what the end-to-end test compares against).
+add_executable(lmsc_reference src/reference.cpp)
+target_link_libraries(lmsc_reference PRIVATE lmsc_core)
+target_compile_options(lmsc_reference PRIVATE -Wall -Wextra -Werror)
+
+find_package(PkgConfig)
+if(PkgConfig_FOUND)
+  pkg_check_modules(ROS1 IMPORTED_TARGET roscpp)
+endif()
+if(ROS1_FOUND AND EXISTS /usr/include/sensor_msgs/PointCloud2.h AND EXISTS /usr/include/visualization_msgs/MarkerArray.h)
+  add_executable(lmsc_node src/ros1_node.cpp)
+  target_link_libraries(lmsc_node PRIVATE lmsc_core PkgConfig::ROS1 pthread)
+  target_compile_options(lmsc_node PRIVATE -Wall -Wextra)
+  set_target_properties(lmsc_node PROPERTIES BUILD_RPATH "${LMSC_LIB_DIR}" INSTALL_RPATH "${LMSC_LIB_DIR}")
+else()
+  message(WARNING "roscpp, sensor_msgs or visualization_msgs not found: building lmsc_reference only")
+endif()
+set_target_properties(lmsc_reference PROPERTIES BUILD_RPATH "${LMSC_LIB_DIR}")

@@ -1,0 +1,79 @@
+// ROS-free core of lmsc_node: owns an LMSC engine, completes a PointCloud2 (borrowed as LmscPointCloud2)
+// at a fixed scale or at the finest scale that fits a per-scan deadline, and turns the result into the
+// bytes the node publishes. A ROS 1 or ROS 2 wrapper only copies message fields in and out.
+#pragma once
+
+#include "lmsc.h"
+
+#include <array>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace lmsc {
+
+struct CoreOptions {
+  std::string models_dir;
+  std::string ort_library;         // empty: search (ORT_DYLIB_PATH, then the usual places)
+  uint32_t threads = 2;            // intra-op threads; 0 lets ONNX Runtime choose
+  uint32_t scale = 4;              // fixed scale (1, 2, 4, 8); ignored when deadline_ms > 0
+  double deadline_ms = 0;          // > 0: anytime mode, the finest scale whose latency fits
+  bool has_pose = false;           // false: the sensor sits like KITTI's HDL-64E
+  std::array<double, 16> sensor_to_grid{};  // row-major rigid 4x4, sensor frame -> grid frame
+};
+
+// One PointField of the output cloud, as ROS spells it.
+struct OutField {
+  const char* name;
+  uint32_t offset;
+  uint8_t datatype;
+};
+
+// The completed scene, ready to publish.
+struct Result {
+  uint32_t scale = 0;
+  double latency_ms = 0;
+  float voxel_size = 0;
+  size_t points_in = 0, points_kept = 0;
+  // One record per non-empty voxel: x, y, z float32, class uint8 (+3 pad), rgb float32 (packed).
+  std::vector<uint8_t> cloud;
+  size_t num_points = 0;
+  // Centres per class (x, y, z triples), for a CUBE_LIST each.
+  std::map<uint8_t, std::vector<std::array<float, 3>>> per_class;
+};
+
+// The output cloud's point_step (x, y, z, class, 3 pad bytes, rgb).
+constexpr uint32_t kOutPointStep = 20;
+const std::vector<OutField>& out_fields();
+
+class Core {
+ public:
+  explicit Core(const CoreOptions& opts);
+  ~Core();
+  Core(const Core&) = delete;
+  Core& operator=(const Core&) = delete;
+
+  // Completes one cloud. Throws std::invalid_argument for a message the library rejects (bad layout)
+  // and std::runtime_error for other failures; on a throw nothing is half-filled in `out`.
+  Result complete(const LmscPointCloud2& cloud);
+
+  const LmscClass& cls(uint8_t id) const { return classes_.at(id); }
+  size_t num_classes() const { return classes_.size(); }
+  uint32_t next_scale() const { return scale_; }
+
+ private:
+  bool has(uint32_t s) const;
+  void adapt(uint32_t scale, double ms);
+
+  CoreOptions opts_;
+  LmscEngine* engine_ = nullptr;
+  uint32_t scales_mask_ = 0;
+  uint32_t scale_ = 8;
+  std::map<uint32_t, double> latency_ms_;
+  std::vector<LmscClass> classes_;
+};
+
+}  // namespace lmsc

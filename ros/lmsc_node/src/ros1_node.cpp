@@ -1,0 +1,228 @@
+// lmsc_node for ROS 1 (roscpp): a thin wrapper around lmsc::Core.
+//
+// Subscribes:  ~input (sensor_msgs/PointCloud2; remap it to the LiDAR topic)
+// Publishes, stamped with the input header:
+//   ~voxels  (sensor_msgs/PointCloud2: x, y, z float32 voxel centres, class uint8, rgb packed float32)
+//   ~markers (visualization_msgs/MarkerArray: one CUBE_LIST per class)
+//   ~status  (std_msgs/String: "seq=.. stamp=.. scale=.. latency_ms=.. points_in=.. points_kept=.. voxels=.. dropped=..")
+// Parameters: ~models_dir, ~ort_library, ~threads (2), ~scale (4), ~deadline_ms (0: fixed scale),
+//   ~sensor_to_grid (16 doubles, row-major; absent: mounted like KITTI's HDL-64E).
+//
+// Scans are completed on a worker thread from a one-slot mailbox: a scan arriving while the previous one
+// is still being completed replaces the waiting one, and the replaced scan counts as dropped.
+
+#include "lmsc_core.h"
+
+#include <ros/ros.h>
+#include <sensor_msgs/PointCloud2.h>
+#include <std_msgs/String.h>
+#include <visualization_msgs/MarkerArray.h>
+
+#include <condition_variable>
+#include <cstdio>
+#include <mutex>
+#include <thread>
+
+namespace {
+
+class Ros1Node {
+ public:
+  Ros1Node(ros::NodeHandle& nh, ros::NodeHandle& pnh, const lmsc::CoreOptions& opts) : core_(opts) {
+    voxels_ = pnh.advertise<sensor_msgs::PointCloud2>("voxels", 2);
+    markers_ = pnh.advertise<visualization_msgs::MarkerArray>("markers", 2);
+    status_ = pnh.advertise<std_msgs::String>("status", 10);
+    sub_ = nh.subscribe("input", 1, &Ros1Node::on_cloud, this, ros::TransportHints().tcpNoDelay());
+    worker_ = std::thread([this] { run(); });
+  }
+  ~Ros1Node() { stop(); }
+
+  void stop() {
+    sub_.shutdown();
+    {
+      std::lock_guard<std::mutex> l(m_);
+      stop_ = true;
+    }
+    cv_.notify_all();
+    if (worker_.joinable()) worker_.join();
+  }
+
+ private:
+  void on_cloud(const sensor_msgs::PointCloud2ConstPtr& msg) {
+    {
+      std::lock_guard<std::mutex> l(m_);
+      if (pending_) {
+        ++dropped_;
+        ROS_WARN_THROTTLE(5.0, "lmsc_node: dropped a stale scan (%zu so far)", dropped_);
+      }
+      pending_ = msg;
+    }
+    cv_.notify_one();
+  }
+
+  void run() {
+    for (;;) {
+      sensor_msgs::PointCloud2ConstPtr msg;
+      {
+        std::unique_lock<std::mutex> l(m_);
+        cv_.wait(l, [this] { return stop_ || pending_; });
+        if (stop_) return;
+        msg.swap(pending_);
+      }
+      process(*msg);
+    }
+  }
+
+  void process(const sensor_msgs::PointCloud2& msg) {
+    std::vector<LmscPointField> fields;
+    fields.reserve(msg.fields.size());
+    for (const auto& f : msg.fields) fields.push_back({f.name.c_str(), f.offset, f.datatype, f.count});
+    LmscPointCloud2 cloud{};
+    cloud.fields = fields.data();
+    cloud.num_fields = fields.size();
+    cloud.point_step = msg.point_step;
+    cloud.row_step = msg.row_step;
+    cloud.width = msg.width;
+    cloud.height = msg.height;
+    cloud.is_bigendian = msg.is_bigendian;
+    cloud.is_dense = msg.is_dense;
+    cloud.data = msg.data.data();
+    cloud.data_len = msg.data.size();
+
+    lmsc::Result r;
+    try {
+      r = core_.complete(cloud);
+    } catch (const std::invalid_argument& e) {
+      ++rejected_;
+      ROS_WARN_THROTTLE(5.0, "lmsc_node: rejected a PointCloud2 (frame %s, %zu rejected so far): %s",
+                        msg.header.frame_id.c_str(), rejected_, e.what());
+      return;
+    } catch (const std::exception& e) {
+      ++rejected_;
+      ROS_ERROR_THROTTLE(5.0, "lmsc_node: completion failed: %s", e.what());
+      return;
+    }
+    // Everything is built before anything is published.
+    sensor_msgs::PointCloud2 out;
+    out.header = msg.header;
+    out.height = 1;
+    out.width = static_cast<uint32_t>(r.num_points);
+    for (const auto& f : lmsc::out_fields()) {
+      sensor_msgs::PointField pf;
+      pf.name = f.name;
+      pf.offset = f.offset;
+      pf.datatype = f.datatype;
+      pf.count = 1;
+      out.fields.push_back(pf);
+    }
+    out.is_bigendian = false;
+    out.point_step = lmsc::kOutPointStep;
+    out.row_step = out.point_step * out.width;
+    out.is_dense = true;
+    out.data.swap(r.cloud);
+
+    visualization_msgs::MarkerArray ma;
+    visualization_msgs::Marker clear;
+    clear.header = msg.header;
+    clear.action = visualization_msgs::Marker::DELETEALL;
+    ma.markers.push_back(clear);
+    for (const auto& kv : r.per_class) {
+      const LmscClass& k = core_.cls(kv.first);
+      visualization_msgs::Marker m;
+      m.header = msg.header;
+      m.ns = k.name;
+      m.id = kv.first;
+      m.type = visualization_msgs::Marker::CUBE_LIST;
+      m.action = visualization_msgs::Marker::ADD;
+      m.pose.orientation.w = 1.0;
+      m.scale.x = m.scale.y = m.scale.z = r.voxel_size;
+      m.color.r = k.color[0] / 255.0f;
+      m.color.g = k.color[1] / 255.0f;
+      m.color.b = k.color[2] / 255.0f;
+      m.color.a = 1.0f;
+      m.points.reserve(kv.second.size());
+      for (const auto& c : kv.second) {
+        geometry_msgs::Point p;
+        p.x = c[0];
+        p.y = c[1];
+        p.z = c[2];
+        m.points.push_back(p);
+      }
+      ma.markers.push_back(std::move(m));
+    }
+
+    std_msgs::String st;
+    char buf[320];
+    size_t dropped;
+    {
+      std::lock_guard<std::mutex> l(m_);
+      dropped = dropped_;
+    }
+    std::snprintf(buf, sizeof buf,
+                  "seq=%u stamp=%u.%09u scale=%u latency_ms=%.2f points_in=%zu points_kept=%zu voxels=%zu "
+                  "dropped=%zu rejected=%zu",
+                  msg.header.seq, msg.header.stamp.sec, msg.header.stamp.nsec, r.scale, r.latency_ms, r.points_in,
+                  r.points_kept, r.num_points, dropped, rejected_);
+    st.data = buf;
+
+    voxels_.publish(out);
+    markers_.publish(ma);
+    status_.publish(st);
+  }
+
+  lmsc::Core core_;
+  ros::Publisher voxels_, markers_, status_;
+  ros::Subscriber sub_;
+  std::mutex m_;
+  std::condition_variable cv_;
+  sensor_msgs::PointCloud2ConstPtr pending_;
+  bool stop_ = false;
+  size_t dropped_ = 0;
+  size_t rejected_ = 0;  // worker thread only
+  std::thread worker_;
+};
+
+lmsc::CoreOptions read_params(ros::NodeHandle& pnh) {
+  lmsc::CoreOptions o;
+  if (!pnh.getParam("models_dir", o.models_dir)) throw std::invalid_argument("~models_dir is not set");
+  pnh.param<std::string>("ort_library", o.ort_library, "");
+  int threads = 2, scale = 4;
+  pnh.param("threads", threads, 2);
+  pnh.param("scale", scale, 4);
+  pnh.param("deadline_ms", o.deadline_ms, 0.0);
+  if (threads < 0 || scale < 1) throw std::invalid_argument("~threads must be >= 0 and ~scale one of 1, 2, 4, 8");
+  o.threads = static_cast<uint32_t>(threads);
+  o.scale = static_cast<uint32_t>(scale);
+  std::vector<double> pose;
+  if (pnh.getParam("sensor_to_grid", pose)) {
+    if (pose.size() != 16) throw std::invalid_argument("~sensor_to_grid must hold 16 numbers (row-major 4x4)");
+    std::copy(pose.begin(), pose.end(), o.sensor_to_grid.begin());
+    o.has_pose = true;
+  }
+  return o;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  ros::init(argc, argv, "lmsc_node");  // installs a SIGINT handler that calls ros::shutdown()
+  ros::NodeHandle nh, pnh("~");
+  try {
+    const lmsc::CoreOptions opts = read_params(pnh);
+    {
+      Ros1Node node(nh, pnh, opts);
+      ROS_INFO("lmsc_node: lmsc %s, models %s, %s", lmsc_version(), opts.models_dir.c_str(),
+               opts.deadline_ms > 0 ? ("deadline " + std::to_string(opts.deadline_ms) + " ms").c_str()
+                                    : ("scale 1:" + std::to_string(opts.scale)).c_str());
+      ros::AsyncSpinner spinner(1);
+      spinner.start();
+      ros::waitForShutdown();
+      spinner.stop();
+      node.stop();  // joins the worker; the engine is freed as `node` goes out of scope
+    }
+    std::fprintf(stderr, "lmsc_node: shut down (engine freed)\n");  // rosconsole is down by now
+  } catch (const std::exception& e) {
+    ROS_FATAL("lmsc_node: %s", e.what());
+    return 1;
+  }
+  return 0;
+}
