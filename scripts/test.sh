@@ -18,3 +18,7 @@ if [ -f "$shared/README.md" ]; then
 else
   echo "shared-data group: NOT RUN: $shared is absent (a clone without ../shared); it holds the tests of: $group"
 fi
+
+# The ros group: lmsc_node in a live ROS 1 graph (ros/test/e2e.sh). It runs where ROS 1 is installed
+# and prints "ros group: NOT RUN: ..." (exit 0) where it is not; once it runs, any failure fails.
+bash ros/test/e2e.sh

@@ -1,0 +1,250 @@
+#!/usr/bin/python3
+"""The end-to-end checker of ros/test/e2e.sh: a rospy node beside lmsc_node.
+
+  check.py replay   BAG REF_DIR SCALE   rosbag play BAG; one voxels cloud per scan (or a reported drop), each
+                                        byte for byte the reference's (lmsc_reference) at SCALE, markers too
+  check.py hostile  BAG REF_DIR SCALE   malformed clouds are rejected without output, then a good one passes
+  check.py deadline BAG REF_DIR MODE    the same scan 5 times to a deadline-mode node; MODE "fast": scales
+                                        8, 4, 2, 1, 1; "slow": always 8; each result equals the reference
+Exit status 0 on success; every failure says what differed.
+"""
+import os
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import rosbag
+import rospy
+from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
+
+INPUT = "/velodyne_points"
+NODE = "/lmsc_node"
+OUT_FIELDS = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("class", 12, 2), ("rgb", 16, 7)]
+
+
+def fail(msg):
+    print(f"check: FAIL: {msg}", flush=True)
+    sys.exit(1)
+
+
+class Outputs:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.voxels, self.status, self.markers = [], [], []
+        rospy.Subscriber(NODE + "/voxels", PointCloud2, self._add(self.voxels), queue_size=100)
+        rospy.Subscriber(NODE + "/status", String, self._add(self.status), queue_size=100)
+        rospy.Subscriber(NODE + "/markers", MarkerArray, self._add(self.markers), queue_size=100)
+
+    def _add(self, into):
+        def cb(msg):
+            with self.lock:
+                into.append(msg)
+        return cb
+
+    def wait(self, n, timeout):
+        """Waits until n status messages (and their clouds and markers) have arrived."""
+        end = time.time() + timeout
+        while time.time() < end and not rospy.is_shutdown():
+            with self.lock:
+                if len(self.status) >= n and len(self.voxels) >= n and len(self.markers) >= n:
+                    return
+            time.sleep(0.05)
+
+    def count(self):
+        with self.lock:
+            return len(self.status)
+
+
+def status_fields(msg):
+    return dict(kv.split("=", 1) for kv in msg.data.split())
+
+
+def wait_for_subscriber(topic, timeout=60):
+    end = time.time() + timeout
+    master = rospy.get_master()
+    while time.time() < end:
+        _, _, state = master.getSystemState()
+        subs = dict((t, n) for t, n in state[1])
+        if NODE in subs.get(topic, []):
+            return
+        time.sleep(0.1)
+    fail(f"{NODE} never subscribed to {topic}")
+
+
+def wait_for_publishers(pubs, timeout=20):
+    end = time.time() + timeout
+    while time.time() < end:
+        if all(p.get_num_connections() > 0 for p in pubs):
+            return
+        time.sleep(0.05)
+    fail("lmsc_node never connected to the checker's publisher")
+
+
+def scans(bag_path):
+    with rosbag.Bag(bag_path) as bag:
+        return [m for _, m, _ in bag.read_messages(topics=[INPUT])]
+
+
+def reference(ref_dir, scale, frame):
+    path = os.path.join(ref_dir, f"s{scale}", f"{frame:06d}.voxels")
+    return open(path, "rb").read()
+
+
+def frame_of(stamp, first_stamp):
+    # kitti_to_bag without times.txt: frame N at t0 + N / 10 s
+    return round((stamp - first_stamp).to_sec() * 10)
+
+
+def check_cloud(v, want, what):
+    fields = [(f.name, f.offset, f.datatype) for f in v.fields]
+    if fields != OUT_FIELDS or v.point_step != 20 or v.height != 1:
+        fail(f"{what}: layout {fields} point_step {v.point_step} height {v.height}")
+    if v.row_step != 20 * v.width or len(v.data) != v.row_step:
+        fail(f"{what}: row_step {v.row_step}, {len(v.data)} bytes for width {v.width}")
+    if bytes(v.data) != want:
+        n = min(len(want), len(v.data)) // 20
+        diff = sum(1 for i in range(n) if v.data[i * 20:i * 20 + 20] != want[i * 20:i * 20 + 20])
+        fail(f"{what}: {v.width} voxels published, {len(want) // 20} in the reference, {diff} records differ")
+    labels = [v.data[i * 20 + 12] for i in range(v.width)]
+    if v.width == 0 or 0 in labels:
+        fail(f"{what}: {v.width} voxels, empty class published")
+    return labels
+
+
+def check_markers(m, labels, what):
+    cubes = [k for k in m.markers if k.type == k.CUBE_LIST]
+    per_class = {}
+    for c in labels:
+        per_class[c] = per_class.get(c, 0) + 1
+    got = {k.id: len(k.points) for k in cubes}
+    if got != per_class:
+        fail(f"{what}: markers per class {got} != voxels per class {per_class}")
+
+
+def replay(bag_path, ref_dir, scale, out):
+    msgs = scans(bag_path)
+    wait_for_subscriber(INPUT)
+    play = subprocess.run(["rosbag", "play", "--quiet", "--wait-for-subscribers", bag_path],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=120)
+    if play.returncode != 0:
+        fail(f"rosbag play failed: {play.stdout}")
+    out.wait(len(msgs), 60)
+    with out.lock:
+        status, voxels, markers = list(out.status), list(out.voxels), list(out.markers)
+    dropped = int(status_fields(status[-1])["dropped"]) if status else 0
+    print(f"check: replay: {len(msgs)} scans played, {len(voxels)} clouds, {len(markers)} marker arrays, "
+          f"{len(status)} status, {dropped} dropped", flush=True)
+    if len(voxels) + dropped != len(msgs) or len(status) != len(voxels) or len(markers) != len(voxels):
+        fail("not one output per scan (outputs + dropped != scans)")
+    first = msgs[0].header.stamp
+    stamps = {m.header.stamp for m in msgs}
+    for v, m, s in zip(voxels, markers, status):
+        if v.header.stamp not in stamps or v.header.frame_id != msgs[0].header.frame_id:
+            fail(f"output stamped {v.header.stamp} / {v.header.frame_id!r}, not an input's header")
+        if m.markers[-1].header.stamp != v.header.stamp or status_fields(s)["stamp"] != \
+                f"{v.header.stamp.secs}.{v.header.stamp.nsecs:09d}":
+            fail("markers / status not stamped like the cloud")
+        frame = frame_of(v.header.stamp, first)
+        what = f"frame {frame:06d} at 1:{scale}"
+        labels = check_cloud(v, reference(ref_dir, scale, frame), what)
+        check_markers(m, labels, what)
+        fields = status_fields(s)
+        if fields["scale"] != str(scale):
+            fail(f"{what}: status says {s.data}")
+        print(f"check: {what}: {v.width} voxels == reference byte for byte; {s.data}", flush=True)
+
+
+def cloud(fields, point_step, width, height, data, stamp, row_step=None):
+    m = PointCloud2()
+    m.header.stamp = stamp
+    m.header.frame_id = "velodyne"
+    m.fields = [PointField(n, o, t, 1) for n, o, t in fields]
+    m.point_step, m.width, m.height = point_step, width, height
+    m.row_step = point_step * width if row_step is None else row_step
+    m.is_bigendian, m.is_dense = False, False
+    m.data = data
+    return m
+
+
+def hostile(bag_path, ref_dir, scale, out):
+    good = scans(bag_path)[0]
+    xyz = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)]
+    t = rospy.Time(100, 0)
+    nan = struct.pack("<3f", *[float("nan")] * 3) + b"\0" * 4
+    bad = {
+        "no x field": cloud([("y", 4, 7), ("z", 8, 7)], 16, 100, 1, b"\0" * 1600, t),
+        "point_step shorter than its fields": cloud(xyz, 8, 100, 1, b"\0" * 800, t),
+        "data shorter than declared": cloud(xyz, 16, 100, 1, b"\0" * 1599, t),
+        "NaN-filled organized cloud": cloud(xyz, 16, 64, 32, nan * (64 * 32), t),
+        "empty cloud": cloud(xyz, 16, 0, 1, b"", t),
+    }
+    pub = rospy.Publisher(INPUT, PointCloud2, queue_size=10)
+    wait_for_publishers([pub])
+    before = out.count()
+    for name, m in bad.items():
+        pub.publish(m)
+        time.sleep(0.3)  # one at a time, so none is dropped as stale
+    time.sleep(1.0)
+    if out.count() != before:
+        fail(f"a hostile message produced {out.count() - before} outputs")
+    print(f"check: hostile: {len(bad)} malformed clouds, no output", flush=True)
+    pub.publish(good)
+    out.wait(before + 1, 30)
+    with out.lock:
+        if len(out.voxels) != before + 1:
+            fail(f"the good cloud after the hostile ones gave {len(out.voxels) - before} outputs")
+        v, s = out.voxels[-1], out.status[-1]
+    check_cloud(v, reference(ref_dir, scale, 0), "frame 000000 after the hostile clouds")
+    rejected = status_fields(s)["rejected"]
+    if rejected != str(len(bad)):
+        fail(f"status says rejected={rejected}, {len(bad)} were sent: {s.data}")
+    print(f"check: hostile: then a good cloud == reference; {s.data}", flush=True)
+
+
+def deadline(bag_path, ref_dir, mode, out):
+    good = scans(bag_path)[0]
+    want = [8, 4, 2, 1, 1] if mode == "fast" else [8] * 5
+    pub = rospy.Publisher(INPUT, PointCloud2, queue_size=1)
+    wait_for_subscriber(INPUT)
+    wait_for_publishers([pub])
+    got = []
+    for i in range(len(want)):
+        pub.publish(good)
+        out.wait(i + 1, 60)
+        with out.lock:
+            if len(out.voxels) != i + 1:
+                fail(f"deadline {mode}: no output for scan {i}")
+            v, s = out.voxels[-1], out.status[-1]
+        f = status_fields(s)
+        scale = int(f["scale"])
+        got.append(scale)
+        check_cloud(v, reference(ref_dir, scale, 0), f"deadline {mode}, scan {i} at 1:{scale}")
+        print(f"check: deadline {mode}: scan {i}: {s.data}", flush=True)
+    if got != want:
+        fail(f"deadline {mode}: scales {got}, expected {want}")
+    print(f"check: deadline {mode}: scales {got} as expected, each == reference", flush=True)
+
+
+def main():
+    mode, bag_path, ref_dir, arg = sys.argv[1:5]
+    rospy.init_node("lmsc_check", anonymous=True, disable_signals=True)
+    out = Outputs()
+    time.sleep(0.5)
+    if mode == "replay":
+        replay(bag_path, ref_dir, int(arg), out)
+    elif mode == "hostile":
+        hostile(bag_path, ref_dir, int(arg), out)
+    elif mode == "deadline":
+        deadline(bag_path, ref_dir, arg, out)
+    else:
+        fail(f"unknown mode {mode}")
+    print(f"check: {mode}: OK", flush=True)
+    rospy.signal_shutdown("done")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# The ros group: lmsc_node inside a running ROS 1 graph, fed a bag of the real fixture scans.
+#
+# roscore on a free loopback port; lmsc_node (built here with CMake against liblmsc); the fixture scans
+# as a bag (ros/scripts/kitti_to_bag.py) played by `rosbag play`; ros/test/check.py checks one output per
+# scan, each byte for byte equal to lmsc_reference's (the C API without ROS), hostile clouds rejected
+# without output, the deadline mode's scale choice; then SIGINT must stop the node within a second.
+# Without ROS 1 (roscore, roscpp headers) it prints "ros group: NOT RUN: ..." and exits 0.
+#
+# LMSC_LIB_DIR: a directory holding liblmsc.so (default: cargo build --release -p lmsc-capi, target/release).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+root=$PWD
+
+missing=()
+command -v roscore >/dev/null || missing+=(roscore)
+command -v rosbag >/dev/null || missing+=(rosbag)
+[ -f /usr/include/ros/ros.h ] || missing+=(/usr/include/ros/ros.h)
+[ -f /usr/include/sensor_msgs/PointCloud2.h ] || missing+=(sensor_msgs headers)
+[ -f /usr/include/visualization_msgs/MarkerArray.h ] || missing+=(visualization_msgs headers)
+command -v cmake >/dev/null || missing+=(cmake)
+/usr/bin/python3 -c 'import rosbag, rospy, numpy, sensor_msgs.msg, visualization_msgs.msg' 2>/dev/null ||
+  missing+=(python3 rosbag/rospy/numpy/sensor_msgs/visualization_msgs)
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "ros group: NOT RUN: ROS 1 is not installed here (missing: ${missing[*]}); apt-get install ros-core libroscpp-dev libsensor-msgs-dev libvisualization-msgs-dev librosbag-dev python3-rosbag python3-sensor-msgs python3-visualization-msgs python3-numpy cmake"
+  exit 0
+fi
+echo "ros group: running (roscpp $(pkg-config --modversion roscpp 2>/dev/null || echo '?'))"
+
+if [ -z "${LMSC_LIB_DIR:-}" ]; then
+  cargo build --release -p lmsc-capi
+  LMSC_LIB_DIR=$root/target/release
+fi
+build=$root/ros/lmsc_node/build
+cmake -S ros/lmsc_node -B "$build" -DLMSC_LIB_DIR="$LMSC_LIB_DIR" >/dev/null
+cmake --build "$build" -j2
+export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$root/.lmsc/libonnxruntime.so}
+export LD_LIBRARY_PATH=$LMSC_LIB_DIR${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
+
+tmp=$(mktemp -d)
+pids=()
+# Every process started here leads its own process group (setsid), so cleanup ends roscore's children too.
+cleanup() {
+  for p in "${pids[@]}"; do kill -INT -- "-$p" 2>/dev/null || true; done
+  for _ in $(seq 30); do
+    alive=0
+    for p in "${pids[@]}"; do kill -0 -- "-$p" 2>/dev/null && alive=1; done
+    [ $alive = 0 ] && break
+    sleep 0.1
+  done
+  for p in "${pids[@]}"; do kill -KILL -- "-$p" 2>/dev/null || true; done
+  rm -rf "$tmp"
+}
+trap cleanup EXIT
+fail() { echo "ros group: FAIL: $*"; for f in "$tmp"/*.log; do echo "--- $f"; tail -30 "$f"; done; exit 1; }
+
+fx=runtime/tests/fixtures/semantickitti
+for f in 000000 000005; do gunzip -c $fx/$f.bin.gz >"$tmp/$f.bin"; done
+/usr/bin/python3 ros/scripts/kitti_to_bag.py --out "$tmp/scans.bag" "$tmp/000000.bin" "$tmp/000005.bin"
+for s in 1 2 4 8; do
+  mkdir -p "$tmp/ref/s$s"
+  "$build/lmsc_reference" models $s "$tmp/ref/s$s" "$tmp/000000.bin" "$tmp/000005.bin"
+done
+
+port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log
+setsid roscore -p "$port" >"$tmp/roscore.log" 2>&1 &
+pids+=($!)
+for _ in $(seq 100); do rosparam get /rosdistro >/dev/null 2>&1 && break; sleep 0.2; done
+rosparam get /rosdistro >/dev/null 2>&1 || fail "roscore did not come up on port $port"
+
+# start_node NAME_LOG ARGS...: lmsc_node on /velodyne_points; sets $node
+start_node() {
+  local log=$1; shift
+  setsid "$build/lmsc_node" input:=/velodyne_points _models_dir:="$root/models" _threads:=2 "$@" >"$tmp/$log" 2>&1 &
+  node=$!
+  pids+=($node)
+}
+# stop_node: SIGINT, then it must exit 0 within a second
+stop_node() {
+  local t0=$(date +%s%N)
+  kill -INT "$node"
+  for _ in $(seq 20); do kill -0 "$node" 2>/dev/null || break; sleep 0.05; done
+  kill -0 "$node" 2>/dev/null && fail "lmsc_node still running 1 s after SIGINT"
+  wait "$node" || fail "lmsc_node exited $? after SIGINT"
+  echo "ros group: lmsc_node stopped $(( ($(date +%s%N) - t0) / 1000000 )) ms after SIGINT"
+}
+
+start_node node_fixed.log _scale:=4
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 4 || fail "replay"
+/usr/bin/python3 ros/test/check.py hostile "$tmp/scans.bag" "$tmp/ref" 4 || fail "hostile"
+n=$(grep -c 'rejected a PointCloud2' "$tmp/node_fixed.log" || true)
+[ "$n" = 1 ] || fail "expected one throttled 'rejected' log line for 5 hostile clouds, got $n"
+grep 'rejected a PointCloud2' "$tmp/node_fixed.log"
+stop_node
+grep -q "lmsc_node: shut down (engine freed)" "$tmp/node_fixed.log" || fail "no clean shutdown line"
+
+start_node node_fast.log _deadline_ms:=1000000
+/usr/bin/python3 ros/test/check.py deadline "$tmp/scans.bag" "$tmp/ref" fast || fail "deadline fast"
+stop_node
+start_node node_slow.log _deadline_ms:=0.001
+/usr/bin/python3 ros/test/check.py deadline "$tmp/scans.bag" "$tmp/ref" slow || fail "deadline slow"
+stop_node
+echo "ros group: OK"
