@@ -10,6 +10,7 @@ Exit status 0 on success; every failure says what differed.
 """
 import os
 import struct
+import zlib
 import subprocess
 import sys
 import threading
@@ -125,6 +126,31 @@ def check_markers(m, labels, what):
         fail(f"{what}: markers per class {got} != voxels per class {per_class}")
 
 
+def birdseye_png(v, path, px=0.1):
+    """A bird's-eye PNG of a published voxels cloud: the grid's 51.2 m x 51.2 m, x up, each voxel a square
+    of its class colour (the highest voxel of a column on top), 0.1 m per pixel."""
+    n = int(51.2 / px)
+    recs = sorted((struct.unpack_from("<3fB3xI", v.data, i * 20) for i in range(v.width)), key=lambda r: r[2])
+    xs = sorted({r[0] for r in recs})
+    size = min((b - a for a, b in zip(xs, xs[1:])), default=0.2)
+    img = bytearray(b"\x1e" * (n * n * 3))
+    for x, y, _, _, rgb in recs:
+        # pixel (row, col) covers x in [(n-1-row) px, (n-row) px), y in [25.6 - (col+1) px, 25.6 - col px)
+        r0, r1 = n - round((x + size / 2) / px), n - round((x - size / 2) / px)
+        c0, c1 = round((25.6 - y - size / 2) / px), round((25.6 - y + size / 2) / px)
+        colour = bytes(((rgb >> 16) & 255, (rgb >> 8) & 255, rgb & 255))
+        for r in range(max(0, r0), min(n, r1)):
+            img[(r * n + max(0, c0)) * 3:(r * n + min(n, c1)) * 3] = colour * max(0, min(n, c1) - max(0, c0))
+    raw = b"".join(b"\0" + bytes(img[r * n * 3:(r + 1) * n * 3]) for r in range(n))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", n, n, 8, 2, 0, 0, 0)) +
+                chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+    print(f"check: wrote {path} ({n}x{n}, bird's-eye of the published cloud)", flush=True)
+
+
 def replay(bag_path, ref_dir, scale, out):
     msgs = scans(bag_path)
     wait_for_subscriber(INPUT)
@@ -156,6 +182,8 @@ def replay(bag_path, ref_dir, scale, out):
         if fields["scale"] != str(scale):
             fail(f"{what}: status says {s.data}")
         print(f"check: {what}: {v.width} voxels == reference byte for byte; {s.data}", flush=True)
+        if os.environ.get("LMSC_ROS_PNG_DIR"):
+            birdseye_png(v, os.path.join(os.environ["LMSC_ROS_PNG_DIR"], f"lmsc_node_{frame:06d}_1_{scale}.png"))
 
 
 def cloud(fields, point_step, width, height, data, stamp, row_step=None):

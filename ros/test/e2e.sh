@@ -87,7 +87,9 @@ stop_node() {
 }
 
 start_node node_fixed.log _scale:=4
-/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 4 || fail "replay"
+png_dir=${LMSC_ROS_PNG_DIR:-$root/target/ros}
+mkdir -p "$png_dir"
+LMSC_ROS_PNG_DIR=$png_dir /usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 4 || fail "replay"
 /usr/bin/python3 ros/test/check.py hostile "$tmp/scans.bag" "$tmp/ref" 4 || fail "hostile"
 n=$(grep -c 'rejected a PointCloud2' "$tmp/node_fixed.log" || true)
 [ "$n" = 1 ] || fail "expected one throttled 'rejected' log line for 5 hostile clouds, got $n"
@@ -101,4 +103,14 @@ stop_node
 start_node node_slow.log _deadline_ms:=0.001
 /usr/bin/python3 ros/test/check.py deadline "$tmp/scans.bag" "$tmp/ref" slow || fail "deadline slow"
 stop_node
+# The launch file, as the README runs it (rospack finds lmsc_node in ros/lmsc_node/build).
+ROS_PACKAGE_PATH=$root/ros${ROS_PACKAGE_PATH:+:$ROS_PACKAGE_PATH} \
+  setsid roslaunch ros/launch/lmsc.launch models_dir:="$root/models" scale:=2 >"$tmp/launch.log" 2>&1 &
+launch=$!
+pids+=($launch)
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 2 || fail "replay through ros/launch/lmsc.launch"
+kill -INT "$launch"
+for _ in $(seq 100); do kill -0 "$launch" 2>/dev/null || break; sleep 0.1; done
+kill -0 "$launch" 2>/dev/null && fail "roslaunch still running 10 s after SIGINT"
+grep -q "lmsc_node: shut down (engine freed)" "$tmp/launch.log" || fail "no clean shutdown under roslaunch"
 echo "ros group: OK"
