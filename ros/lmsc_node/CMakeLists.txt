@@ -12,6 +12,7 @@ endif()
 get_filename_component(LMSC_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/../.." ABSOLUTE)
 set(LMSC_INCLUDE_DIR "${LMSC_ROOT}/capi/include" CACHE PATH "where lmsc.h is")
 set(LMSC_LIB_DIR "${LMSC_ROOT}/target/release" CACHE PATH "where liblmsc.so is (cargo build --release -p lmsc-capi)")
+unset(LMSC_LIBRARY CACHE)  # follow LMSC_LIB_DIR when it changes
 find_library(LMSC_LIBRARY NAMES lmsc PATHS "${LMSC_LIB_DIR}" NO_DEFAULT_PATH REQUIRED)
 
 # The ROS-free core: also what a ROS 2 wrapper would link.

@@ -4,10 +4,12 @@
 # roscore on a free loopback port; lmsc_node (built here with CMake against liblmsc); the fixture scans
 # as a bag (ros/scripts/kitti_to_bag.py) played by `rosbag play`; ros/test/check.py checks one output per
 # scan, each byte for byte equal to lmsc_reference's (the C API without ROS), hostile clouds rejected
-# without output, the deadline mode's scale choice; then SIGINT must stop the node within a second.
+# without output, the deadline mode's scale choice, SIGINT stopping the node within a second, the launch
+# file, and a master killed and restarted under a running node.
 # Without ROS 1 (roscore, roscpp headers) it prints "ros group: NOT RUN: ..." and exits 0.
 #
-# LMSC_LIB_DIR: a directory holding liblmsc.so (default: cargo build --release -p lmsc-capi, target/release).
+# LMSC_LIB_DIR: a directory holding liblmsc.so (default: `cargo build -p lmsc-capi`, target/debug, which
+# scripts/test.sh's `cargo test` has already built; the dev profile is optimized, see Cargo.toml).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 root=$PWD
@@ -28,8 +30,8 @@ fi
 echo "ros group: running (roscpp $(pkg-config --modversion roscpp 2>/dev/null || echo '?'))"
 
 if [ -z "${LMSC_LIB_DIR:-}" ]; then
-  cargo build --release -p lmsc-capi
-  LMSC_LIB_DIR=$root/target/release
+  cargo build -p lmsc-capi
+  LMSC_LIB_DIR=$root/target/debug
 fi
 build=$root/ros/lmsc_node/build
 cmake -S ros/lmsc_node -B "$build" -DLMSC_LIB_DIR="$LMSC_LIB_DIR" >/dev/null
@@ -64,10 +66,14 @@ done
 
 port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log
-setsid roscore -p "$port" >"$tmp/roscore.log" 2>&1 &
-pids+=($!)
-for _ in $(seq 100); do rosparam get /rosdistro >/dev/null 2>&1 && break; sleep 0.2; done
-rosparam get /rosdistro >/dev/null 2>&1 || fail "roscore did not come up on port $port"
+start_master() {
+  setsid roscore -p "$port" >>"$tmp/roscore.log" 2>&1 &
+  master=$!
+  pids+=($master)
+  for _ in $(seq 100); do rosparam get /rosdistro >/dev/null 2>&1 && break; sleep 0.2; done
+  rosparam get /rosdistro >/dev/null 2>&1 || fail "roscore did not come up on port $port"
+}
+start_master
 
 # start_node NAME_LOG ARGS...: lmsc_node on /velodyne_points; sets $node
 start_node() {
@@ -113,4 +119,14 @@ kill -INT "$launch"
 for _ in $(seq 100); do kill -0 "$launch" 2>/dev/null || break; sleep 0.1; done
 kill -0 "$launch" 2>/dev/null && fail "roslaunch still running 10 s after SIGINT"
 grep -q "lmsc_node: shut down (engine freed)" "$tmp/launch.log" || fail "no clean shutdown under roslaunch"
+# The master killed and restarted: the node registers again (its /run_id watch) and completes a replay.
+start_node node_restart.log _scale:=8
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay before the master restart"
+kill -INT -- "-$master"
+for _ in $(seq 100); do kill -0 -- "-$master" 2>/dev/null || break; sleep 0.1; done
+kill -0 "$node" 2>/dev/null || fail "lmsc_node died with the master"
+start_master
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay after the master restart"
+grep -q "the master restarted" "$tmp/node_restart.log" || fail "no re-registration line"
+stop_node
 echo "ros group: OK"

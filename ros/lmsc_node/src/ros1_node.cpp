@@ -10,6 +10,8 @@
 //
 // Scans are completed on a worker thread from a one-slot mailbox: a scan arriving while the previous one
 // is still being completed replaces the waiting one, and the replaced scan counts as dropped.
+// roscpp does not register again with a restarted master, so a 1 Hz timer watches the master's /run_id
+// (new at every roscore start) and re-creates the subscription and publishers when it changes.
 
 #include "lmsc_core.h"
 
@@ -27,17 +29,21 @@ namespace {
 
 class Ros1Node {
  public:
-  Ros1Node(ros::NodeHandle& nh, ros::NodeHandle& pnh, const lmsc::CoreOptions& opts) : core_(opts) {
-    voxels_ = pnh.advertise<sensor_msgs::PointCloud2>("voxels", 2);
-    markers_ = pnh.advertise<visualization_msgs::MarkerArray>("markers", 2);
-    status_ = pnh.advertise<std_msgs::String>("status", 10);
-    sub_ = nh.subscribe("input", 1, &Ros1Node::on_cloud, this, ros::TransportHints().tcpNoDelay());
+  Ros1Node(ros::NodeHandle& nh, ros::NodeHandle& pnh, const lmsc::CoreOptions& opts)
+      : core_(opts), nh_(nh), pnh_(pnh) {
+    ros::param::get("/run_id", run_id_);
+    connect();
     worker_ = std::thread([this] { run(); });
+    watch_ = nh_.createWallTimer(ros::WallDuration(1.0), &Ros1Node::watch_master, this);
   }
   ~Ros1Node() { stop(); }
 
   void stop() {
-    sub_.shutdown();
+    watch_.stop();
+    {
+      std::lock_guard<std::mutex> l(pub_m_);
+      sub_.shutdown();
+    }
     {
       std::lock_guard<std::mutex> l(m_);
       stop_ = true;
@@ -47,6 +53,26 @@ class Ros1Node {
   }
 
  private:
+  void connect() {
+    std::lock_guard<std::mutex> l(pub_m_);
+    sub_.shutdown();
+    voxels_.shutdown();
+    markers_.shutdown();
+    status_.shutdown();
+    voxels_ = pnh_.advertise<sensor_msgs::PointCloud2>("voxels", 2);
+    markers_ = pnh_.advertise<visualization_msgs::MarkerArray>("markers", 2);
+    status_ = pnh_.advertise<std_msgs::String>("status", 10);
+    sub_ = nh_.subscribe("input", 1, &Ros1Node::on_cloud, this, ros::TransportHints().tcpNoDelay());
+  }
+
+  void watch_master(const ros::WallTimerEvent&) {
+    std::string id;
+    if (!ros::master::check() || !ros::param::get("/run_id", id) || id == run_id_) return;
+    ROS_WARN("lmsc_node: the master restarted (run_id %s); registering again", id.c_str());
+    run_id_ = id;
+    connect();
+  }
+
   void on_cloud(const sensor_msgs::PointCloud2ConstPtr& msg) {
     {
       std::lock_guard<std::mutex> l(m_);
@@ -164,14 +190,19 @@ class Ros1Node {
                   r.points_kept, r.num_points, dropped, rejected_);
     st.data = buf;
 
+    std::lock_guard<std::mutex> l(pub_m_);
     voxels_.publish(out);
     markers_.publish(ma);
     status_.publish(st);
   }
 
   lmsc::Core core_;
+  ros::NodeHandle nh_, pnh_;
+  std::mutex pub_m_;  // guards the publishers and the subscriber (re-created by watch_master)
   ros::Publisher voxels_, markers_, status_;
   ros::Subscriber sub_;
+  ros::WallTimer watch_;
+  std::string run_id_;
   std::mutex m_;
   std::condition_variable cv_;
   sensor_msgs::PointCloud2ConstPtr pending_;
