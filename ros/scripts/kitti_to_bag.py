@@ -77,6 +77,8 @@ def main():
     ap.add_argument("--times", help="times.txt (seconds per scan of the whole sequence, indexed by frame number)")
     ap.add_argument("--hz", type=float, default=10.0, help="scan rate when there is no times.txt (default 10)")
     ap.add_argument("--t0", type=float, default=DEFAULT_T0, help="epoch seconds of times.txt's 0")
+    ap.add_argument("--loop", type=int, default=1,
+                    help="write the scans N times over, stamped 1/hz apart (benchmarks; ignores --times)")
     ap.add_argument("--topic", default="/velodyne_points")
     ap.add_argument("--frame-id", default="velodyne")
     a = ap.parse_args()
@@ -92,9 +94,11 @@ def main():
     times = None
     if a.times:
         times = [float(l) for l in open(a.times) if l.strip()]
+    if a.loop > 1:
+        scans, times = scans * a.loop, None
     with rosbag.Bag(a.out, "w") as bag:
         for i, path in enumerate(scans):
-            frame = int(os.path.basename(path).split(".")[0])
+            frame = int(os.path.basename(path).split(".")[0]) if a.loop == 1 else i
             if times is not None:
                 if frame >= len(times):
                     sys.exit(f"kitti_to_bag: {a.times} has no time for frame {frame}")

@@ -4,6 +4,7 @@
   check.py replay   BAG REF_DIR SCALE   rosbag play BAG; one voxels cloud per scan (or a reported drop), each
                                         byte for byte the reference's (lmsc_reference) at SCALE, markers too
   check.py hostile  BAG REF_DIR SCALE   malformed clouds are rejected without output, then a good one passes
+  check.py bench    BAG - -             rosbag play BAG at its stamps; prints outputs, drops, p50/p95 latency
   check.py deadline BAG REF_DIR MODE    the same scan 5 times to a deadline-mode node; MODE "fast": scales
                                         8, 4, 2, 1, 1; "slow": always 8; each result equals the reference
 Exit status 0 on success; every failure says what differed.
@@ -257,6 +258,28 @@ def deadline(bag_path, ref_dir, mode, out):
     print(f"check: deadline {mode}: scales {got} as expected, each == reference", flush=True)
 
 
+def bench(bag_path, out):
+    n = len(scans(bag_path))
+    wait_for_subscriber(INPUT)
+    time.sleep(1.0)
+    subprocess.run(["rosbag", "play", "--quiet", "--wait-for-subscribers", bag_path], check=True, timeout=600)
+    end = time.time() + 10
+    while time.time() < end:
+        with out.lock:
+            last = status_fields(out.status[-1]) if out.status else None
+        if last and len(out.status) + int(last["dropped"]) >= n:
+            break
+        time.sleep(0.1)
+    with out.lock:
+        status = [status_fields(s) for s in out.status]
+    if not status:
+        fail("bench: no output")
+    lat = sorted(float(s["latency_ms"]) for s in status)
+    pct = lambda q: lat[min(len(lat) - 1, int(q * len(lat)))]
+    print(f"bench: scale 1:{status[-1]['scale']}: {n} scans, {len(status)} completed, "
+          f"{status[-1]['dropped']} dropped, latency p50 {pct(0.5):.1f} ms p95 {pct(0.95):.1f} ms", flush=True)
+
+
 def main():
     mode, bag_path, ref_dir, arg = sys.argv[1:5]
     rospy.init_node("lmsc_check", anonymous=True, disable_signals=True)
@@ -266,6 +289,8 @@ def main():
         replay(bag_path, ref_dir, int(arg), out)
     elif mode == "hostile":
         hostile(bag_path, ref_dir, int(arg), out)
+    elif mode == "bench":
+        bench(bag_path, out)
     elif mode == "deadline":
         deadline(bag_path, ref_dir, arg, out)
     else:
