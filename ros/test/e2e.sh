@@ -20,11 +20,12 @@ command -v rosbag >/dev/null || missing+=(rosbag)
 [ -f /usr/include/ros/ros.h ] || missing+=(/usr/include/ros/ros.h)
 [ -f /usr/include/sensor_msgs/PointCloud2.h ] || missing+=(sensor_msgs headers)
 [ -f /usr/include/visualization_msgs/MarkerArray.h ] || missing+=(visualization_msgs headers)
+[ -f /usr/include/tf2_ros/transform_listener.h ] || missing+=(tf2_ros headers)
 command -v cmake >/dev/null || missing+=(cmake)
-/usr/bin/python3 -c 'import rosbag, rospy, numpy, sensor_msgs.msg, visualization_msgs.msg' 2>/dev/null ||
-  missing+=(python3 rosbag/rospy/numpy/sensor_msgs/visualization_msgs)
+/usr/bin/python3 -c 'import rosbag, rospy, numpy, sensor_msgs.msg, visualization_msgs.msg, tf2_msgs.msg' 2>/dev/null ||
+  missing+=(python3 rosbag/rospy/numpy/sensor_msgs/visualization_msgs/tf2_msgs)
 if [ ${#missing[@]} -gt 0 ]; then
-  echo "ros group: NOT RUN: ROS 1 is not installed here (missing: ${missing[*]}); apt-get install ros-core libroscpp-dev libsensor-msgs-dev libvisualization-msgs-dev librosbag-dev python3-rosbag python3-sensor-msgs python3-visualization-msgs python3-numpy cmake"
+  echo "ros group: NOT RUN: ROS 1 is not installed here (missing: ${missing[*]}); apt-get install ros-core libroscpp-dev libsensor-msgs-dev libvisualization-msgs-dev librosbag-dev python3-rosbag python3-sensor-msgs python3-visualization-msgs python3-numpy cmake libtf2-ros-dev python3-tf2-msgs"
   exit 0
 fi
 echo "ros group: running (roscpp $(pkg-config --modversion roscpp 2>/dev/null || echo '?'))"
@@ -63,6 +64,12 @@ for s in 1 2 4 8; do
   mkdir -p "$tmp/ref/s$s"
   "$build/lmsc_reference" models $s "$tmp/ref/s$s" "$tmp/000000.bin" "$tmp/000005.bin"
 done
+
+# The pose tf2 gives in the tf phase (lmsc_grid <- velodyne: x + 2 m), for the reference.
+mkdir -p "$tmp/ref_tf/s4"
+LMSC_POSE="1 0 0 2  0 1 0 0  0 0 1 0  0 0 0 1" \
+  "$build/lmsc_reference" models 4 "$tmp/ref_tf/s4" "$tmp/000000.bin" "$tmp/000005.bin"
+cmp -s "$tmp/ref/s4/000000.voxels" "$tmp/ref_tf/s4/000000.voxels" && fail "the tf pose does not change the reference"
 
 port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log
@@ -119,6 +126,12 @@ kill -INT "$launch"
 for _ in $(seq 100); do kill -0 "$launch" 2>/dev/null || break; sleep 0.1; done
 kill -0 "$launch" 2>/dev/null && fail "roslaunch still running 10 s after SIGINT"
 grep -q "lmsc_node: shut down (engine freed)" "$tmp/launch.log" || fail "no clean shutdown under roslaunch"
+# ~grid_frame: the pose from tf2 (a static transform on /tf_static), not the default mount.
+start_node node_tf.log _scale:=4 _grid_frame:=lmsc_grid
+/usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf" 4 || fail "replay with the pose from tf2"
+grep -q "no tf" "$tmp/node_tf.log" && fail "lmsc_node did not find the static transform"
+stop_node
+
 # The master killed and restarted: the node registers again (its /run_id watch) and completes a replay.
 start_node node_restart.log _scale:=8
 /usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay before the master restart"

@@ -73,12 +73,12 @@ Core::~Core() { lmsc_engine_free(engine_); }
 
 bool Core::has(uint32_t s) const { return bit(s) && (scales_mask_ & bit(s)); }
 
-Result Core::complete(const LmscPointCloud2& cloud) {
+Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid) {
   const uint32_t scale = scale_;
   const auto t0 = std::chrono::steady_clock::now();
   CompletionGuard g;
-  check(lmsc_complete_points(engine_, &cloud, opts_.has_pose ? opts_.sensor_to_grid.data() : nullptr, scale, &g.p),
-        "lmsc_complete_points");
+  const double* pose = sensor_to_grid ? sensor_to_grid : opts_.has_pose ? opts_.sensor_to_grid.data() : nullptr;
+  check(lmsc_complete_points(engine_, &cloud, pose, scale, &g.p), "lmsc_complete_points");
   const LmscCompletion& c = *g.p;
   if (c.points_kept == 0) {
     throw std::invalid_argument("no finite point in range (" + std::to_string(c.points_in) +

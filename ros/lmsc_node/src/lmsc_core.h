@@ -56,9 +56,10 @@ class Core {
   Core(const Core&) = delete;
   Core& operator=(const Core&) = delete;
 
-  // Completes one cloud. Throws std::invalid_argument for a message the library rejects (bad layout)
-  // and std::runtime_error for other failures; on a throw nothing is half-filled in `out`.
-  Result complete(const LmscPointCloud2& cloud);
+  // Completes one cloud; `sensor_to_grid` (16 row-major doubles, e.g. from tf2) overrides the options'
+  // pose for this scan. Throws std::invalid_argument for a message the library rejects (bad layout, no
+  // finite point in range) and std::runtime_error for other failures.
+  Result complete(const LmscPointCloud2& cloud, const double* sensor_to_grid = nullptr);
 
   const LmscClass& cls(uint8_t id) const { return classes_.at(id); }
   size_t num_classes() const { return classes_.size(); }

@@ -2,10 +2,13 @@
 // OUT_DIR/SCAN.voxels, the bytes lmsc_node publishes as its voxels cloud's data for that scan at SCALE.
 //
 // Usage: lmsc_reference MODELS_DIR SCALE OUT_DIR SCAN.bin...
+// LMSC_POSE="16 numbers" (row-major sensor-to-grid 4x4) sets the pose, as lmsc_node's ~sensor_to_grid.
 
 #include "lmsc_core.h"
 
 #include <cstdio>
+#include <cstdlib>
+#include <sstream>
 #include <cstring>
 #include <fstream>
 #include <iterator>
@@ -29,6 +32,12 @@ int main(int argc, char** argv) {
     lmsc::CoreOptions o;
     o.models_dir = argv[1];
     o.scale = static_cast<uint32_t>(std::stoul(argv[2]));
+    if (const char* pose = std::getenv("LMSC_POSE")) {
+      std::istringstream in(pose);
+      for (double& v : o.sensor_to_grid)
+        if (!(in >> v)) throw std::invalid_argument("LMSC_POSE must hold 16 numbers");
+      o.has_pose = true;
+    }
     lmsc::Core core(o);
     const LmscPointField fields[] = {{"x", 0, LMSC_FLOAT32, 1}, {"y", 4, LMSC_FLOAT32, 1},
                                      {"z", 8, LMSC_FLOAT32, 1}, {"intensity", 12, LMSC_FLOAT32, 1}};

@@ -6,7 +6,8 @@
 //   ~markers (visualization_msgs/MarkerArray: one CUBE_LIST per class)
 //   ~status  (std_msgs/String: "seq=.. stamp=.. scale=.. latency_ms=.. points_in=.. points_kept=.. voxels=.. dropped=..")
 // Parameters: ~models_dir, ~ort_library, ~threads (2), ~scale (4), ~deadline_ms (0: fixed scale),
-//   ~sensor_to_grid (16 doubles, row-major; absent: mounted like KITTI's HDL-64E).
+//   ~sensor_to_grid (16 doubles, row-major; absent: mounted like KITTI's HDL-64E), ~grid_frame (when set
+//   and tf2 has grid_frame <- the scan's frame at its stamp, that transform is the pose; else the above).
 //
 // Scans are completed on a worker thread from a one-slot mailbox: a scan arriving while the previous one
 // is still being completed replaces the waiting one, and the replaced scan counts as dropped.
@@ -16,11 +17,15 @@
 #include "lmsc_core.h"
 
 #include <ros/ros.h>
+#include <tf2_ros/buffer.h>
+#include <tf2_ros/transform_listener.h>
 #include <sensor_msgs/PointCloud2.h>
 #include <std_msgs/String.h>
 #include <visualization_msgs/MarkerArray.h>
 
+#include <array>
 #include <condition_variable>
+#include <memory>
 #include <cstdio>
 #include <mutex>
 #include <thread>
@@ -31,6 +36,8 @@ class Ros1Node {
  public:
   Ros1Node(ros::NodeHandle& nh, ros::NodeHandle& pnh, const lmsc::CoreOptions& opts)
       : core_(opts), nh_(nh), pnh_(pnh) {
+    pnh_.param<std::string>("grid_frame", grid_frame_, "");
+    if (!grid_frame_.empty()) tf_listener_ = std::make_unique<tf2_ros::TransformListener>(tf_);
     ros::param::get("/run_id", run_id_);
     connect();
     worker_ = std::thread([this] { run(); });
@@ -71,6 +78,27 @@ class Ros1Node {
     ROS_WARN("lmsc_node: the master restarted (run_id %s); registering again", id.c_str());
     run_id_ = id;
     connect();
+  }
+
+  // grid_frame <- the scan's frame at its stamp as a row-major 4x4; false (and a throttled warning) if tf2
+  // has none within 50 ms, and the parameter pose is used.
+  bool lookup_pose(const std_msgs::Header& h, std::array<double, 16>& m) {
+    geometry_msgs::TransformStamped t;
+    try {
+      t = tf_.lookupTransform(grid_frame_, h.frame_id, h.stamp, ros::Duration(0.05));
+    } catch (const tf2::TransformException& e) {
+      ROS_WARN_THROTTLE(5.0, "lmsc_node: no tf %s <- %s (%s); using ~sensor_to_grid", grid_frame_.c_str(),
+                        h.frame_id.c_str(), e.what());
+      return false;
+    }
+    const auto& q = t.transform.rotation;
+    const auto& p = t.transform.translation;
+    const double x = q.x, y = q.y, z = q.z, w = q.w;
+    m = {1 - 2 * (y * y + z * z), 2 * (x * y - z * w),     2 * (x * z + y * w),     p.x,
+         2 * (x * y + z * w),     1 - 2 * (x * x + z * z), 2 * (y * z - x * w),     p.y,
+         2 * (x * z - y * w),     2 * (y * z + x * w),     1 - 2 * (x * x + y * y), p.z,
+         0,                       0,                       0,                       1};
+    return true;
   }
 
   void on_cloud(const sensor_msgs::PointCloud2ConstPtr& msg) {
@@ -114,9 +142,11 @@ class Ros1Node {
     cloud.data = msg.data.data();
     cloud.data_len = msg.data.size();
 
+    std::array<double, 16> pose;
+    const bool from_tf = !grid_frame_.empty() && lookup_pose(msg.header, pose);
     lmsc::Result r;
     try {
-      r = core_.complete(cloud);
+      r = core_.complete(cloud, from_tf ? pose.data() : nullptr);
     } catch (const std::invalid_argument& e) {
       ++rejected_;
       ROS_WARN_THROTTLE(5.0, "lmsc_node: rejected a PointCloud2 (frame %s, %zu rejected so far): %s",
@@ -203,6 +233,9 @@ class Ros1Node {
   ros::Subscriber sub_;
   ros::WallTimer watch_;
   std::string run_id_;
+  std::string grid_frame_;
+  tf2_ros::Buffer tf_;
+  std::unique_ptr<tf2_ros::TransformListener> tf_listener_;
   std::mutex m_;
   std::condition_variable cv_;
   sensor_msgs::PointCloud2ConstPtr pending_;
