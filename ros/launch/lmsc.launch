@@ -8,6 +8,7 @@
   <arg name="deadline_ms" default="0"/>
   <arg name="threads" default="2"/>
   <arg name="ort_library" default=""/>
+  <arg name="grid_frame" default="" doc="set: the sensor pose comes from tf2 (the transform from the scan frame into grid_frame)"/>
   <arg name="rviz" default="false"/>
 
   <node name="lmsc_node" pkg="lmsc_node" type="lmsc_node" output="screen" required="true">
@@ -17,6 +18,7 @@
     <param name="deadline_ms" value="$(arg deadline_ms)" type="double"/>
     <param name="threads" value="$(arg threads)"/>
     <param name="ort_library" value="$(arg ort_library)"/>
+    <param name="grid_frame" value="$(arg grid_frame)"/>
     <!-- sensor_to_grid: 16 numbers, row-major 4x4 sensor -> grid; absent: mounted like KITTI's HDL-64E
     <rosparam param="sensor_to_grid">[1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]</rosparam> -->
   </node>
