@@ -1,0 +1,145 @@
+#!/usr/bin/env bash
+# The ros group: lmsc_node inside a running ROS 1 graph, fed a bag of the real fixture scans.
+#
+# roscore on a free loopback port; lmsc_node (built here with CMake against liblmsc); the fixture scans
+# as a bag (ros/scripts/kitti_to_bag.py) played by `rosbag play`; ros/test/check.py checks one output per
+# scan, each byte for byte equal to lmsc_reference's (the C API without ROS), hostile clouds rejected
+# without output, the deadline mode's scale choice, SIGINT stopping the node within a second, the launch
+# file, and a master killed and restarted under a running node.
+# Without ROS 1 (roscore, roscpp headers) it prints "ros group: NOT RUN: ..." and exits 0.
+#
+# LMSC_LIB_DIR: a directory holding liblmsc.so (default: `cargo build -p lmsc-capi`, target/debug, which
+# scripts/test.sh's `cargo test` has already built; the dev profile is optimized, see Cargo.toml).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+root=$PWD
+
+missing=()
+command -v roscore >/dev/null || missing+=(roscore)
+command -v rosbag >/dev/null || missing+=(rosbag)
+[ -f /usr/include/ros/ros.h ] || missing+=(/usr/include/ros/ros.h)
+[ -f /usr/include/sensor_msgs/PointCloud2.h ] || missing+=(sensor_msgs headers)
+[ -f /usr/include/visualization_msgs/MarkerArray.h ] || missing+=(visualization_msgs headers)
+[ -f /usr/include/tf2_ros/transform_listener.h ] || missing+=(tf2_ros headers)
+command -v cmake >/dev/null || missing+=(cmake)
+/usr/bin/python3 -c 'import rosbag, rospy, numpy, sensor_msgs.msg, visualization_msgs.msg, tf2_msgs.msg' 2>/dev/null ||
+  missing+=(python3 rosbag/rospy/numpy/sensor_msgs/visualization_msgs/tf2_msgs)
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "ros group: NOT RUN: ROS 1 is not installed here (missing: ${missing[*]}); apt-get install ros-core libroscpp-dev libsensor-msgs-dev libvisualization-msgs-dev librosbag-dev python3-rosbag python3-sensor-msgs python3-visualization-msgs python3-numpy cmake libtf2-ros-dev python3-tf2-msgs"
+  exit 0
+fi
+echo "ros group: running (roscpp $(pkg-config --modversion roscpp 2>/dev/null || echo '?'))"
+
+if [ -z "${LMSC_LIB_DIR:-}" ]; then
+  cargo build -p lmsc-capi
+  LMSC_LIB_DIR=$root/target/debug
+fi
+build=$root/ros/lmsc_node/build
+cmake -S ros/lmsc_node -B "$build" -DLMSC_LIB_DIR="$LMSC_LIB_DIR" >/dev/null
+cmake --build "$build" -j2
+export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$root/.lmsc/libonnxruntime.so}
+export LD_LIBRARY_PATH=$LMSC_LIB_DIR${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
+
+tmp=$(mktemp -d)
+pids=()
+# Every process started here leads its own process group (setsid), so cleanup ends roscore's children too.
+cleanup() {
+  for p in "${pids[@]}"; do kill -INT -- "-$p" 2>/dev/null || true; done
+  for _ in $(seq 30); do
+    alive=0
+    for p in "${pids[@]}"; do kill -0 -- "-$p" 2>/dev/null && alive=1; done
+    [ $alive = 0 ] && break
+    sleep 0.1
+  done
+  for p in "${pids[@]}"; do kill -KILL -- "-$p" 2>/dev/null || true; done
+  rm -rf "$tmp"
+}
+trap cleanup EXIT
+fail() { echo "ros group: FAIL: $*"; for f in "$tmp"/*.log; do echo "--- $f"; tail -30 "$f"; done; exit 1; }
+
+fx=runtime/tests/fixtures/semantickitti
+for f in 000000 000005; do gunzip -c $fx/$f.bin.gz >"$tmp/$f.bin"; done
+/usr/bin/python3 ros/scripts/kitti_to_bag.py --out "$tmp/scans.bag" "$tmp/000000.bin" "$tmp/000005.bin"
+for s in 1 2 4 8; do
+  mkdir -p "$tmp/ref/s$s"
+  "$build/lmsc_reference" models $s "$tmp/ref/s$s" "$tmp/000000.bin" "$tmp/000005.bin"
+done
+
+# The pose tf2 gives in the tf phase (lmsc_grid <- velodyne: x + 2 m), for the reference.
+mkdir -p "$tmp/ref_tf/s4"
+LMSC_POSE="1 0 0 2  0 1 0 0  0 0 1 0  0 0 0 1" \
+  "$build/lmsc_reference" models 4 "$tmp/ref_tf/s4" "$tmp/000000.bin" "$tmp/000005.bin"
+cmp -s "$tmp/ref/s4/000000.voxels" "$tmp/ref_tf/s4/000000.voxels" && fail "the tf pose does not change the reference"
+
+port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log
+start_master() {
+  setsid roscore -p "$port" >>"$tmp/roscore.log" 2>&1 &
+  master=$!
+  pids+=($master)
+  for _ in $(seq 100); do rosparam get /rosdistro >/dev/null 2>&1 && break; sleep 0.2; done
+  rosparam get /rosdistro >/dev/null 2>&1 || fail "roscore did not come up on port $port"
+}
+start_master
+
+# start_node NAME_LOG ARGS...: lmsc_node on /velodyne_points; sets $node
+start_node() {
+  local log=$1; shift
+  setsid "$build/lmsc_node" input:=/velodyne_points _models_dir:="$root/models" _threads:=2 "$@" >"$tmp/$log" 2>&1 &
+  node=$!
+  pids+=($node)
+}
+# stop_node: SIGINT, then it must exit 0 within a second
+stop_node() {
+  local t0=$(date +%s%N)
+  kill -INT "$node"
+  for _ in $(seq 20); do kill -0 "$node" 2>/dev/null || break; sleep 0.05; done
+  kill -0 "$node" 2>/dev/null && fail "lmsc_node still running 1 s after SIGINT"
+  wait "$node" || fail "lmsc_node exited $? after SIGINT"
+  echo "ros group: lmsc_node stopped $(( ($(date +%s%N) - t0) / 1000000 )) ms after SIGINT"
+}
+
+start_node node_fixed.log _scale:=4
+png_dir=${LMSC_ROS_PNG_DIR:-$root/target/ros}
+mkdir -p "$png_dir"
+LMSC_ROS_PNG_DIR=$png_dir /usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 4 || fail "replay"
+/usr/bin/python3 ros/test/check.py hostile "$tmp/scans.bag" "$tmp/ref" 4 || fail "hostile"
+n=$(grep -c 'rejected a PointCloud2' "$tmp/node_fixed.log" || true)
+[ "$n" = 1 ] || fail "expected one throttled 'rejected' log line for 5 hostile clouds, got $n"
+grep 'rejected a PointCloud2' "$tmp/node_fixed.log"
+stop_node
+grep -q "lmsc_node: shut down (engine freed)" "$tmp/node_fixed.log" || fail "no clean shutdown line"
+
+start_node node_fast.log _deadline_ms:=1000000
+/usr/bin/python3 ros/test/check.py deadline "$tmp/scans.bag" "$tmp/ref" fast || fail "deadline fast"
+stop_node
+start_node node_slow.log _deadline_ms:=0.001
+/usr/bin/python3 ros/test/check.py deadline "$tmp/scans.bag" "$tmp/ref" slow || fail "deadline slow"
+stop_node
+# The launch file, as the README runs it (rospack finds lmsc_node in ros/lmsc_node/build).
+ROS_PACKAGE_PATH=$root/ros${ROS_PACKAGE_PATH:+:$ROS_PACKAGE_PATH} \
+  setsid roslaunch ros/launch/lmsc.launch models_dir:="$root/models" scale:=2 >"$tmp/launch.log" 2>&1 &
+launch=$!
+pids+=($launch)
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 2 || fail "replay through ros/launch/lmsc.launch"
+kill -INT "$launch"
+for _ in $(seq 100); do kill -0 "$launch" 2>/dev/null || break; sleep 0.1; done
+kill -0 "$launch" 2>/dev/null && fail "roslaunch still running 10 s after SIGINT"
+grep -q "lmsc_node: shut down (engine freed)" "$tmp/launch.log" || fail "no clean shutdown under roslaunch"
+# ~grid_frame: the pose from tf2 (a static transform on /tf_static), not the default mount.
+start_node node_tf.log _scale:=4 _grid_frame:=lmsc_grid
+/usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf" 4 || fail "replay with the pose from tf2"
+grep -q "no tf" "$tmp/node_tf.log" && fail "lmsc_node did not find the static transform"
+stop_node
+
+# The master killed and restarted: the node registers again (its /run_id watch) and completes a replay.
+start_node node_restart.log _scale:=8
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay before the master restart"
+kill -INT -- "-$master"
+for _ in $(seq 100); do kill -0 -- "-$master" 2>/dev/null || break; sleep 0.1; done
+kill -0 "$node" 2>/dev/null || fail "lmsc_node died with the master"
+start_master
+/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay after the master restart"
+grep -q "the master restarted" "$tmp/node_restart.log" || fail "no re-registration line"
+stop_node
+echo "ros group: OK"
