@@ -484,6 +484,12 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             .int64_value(&[0]) as usize;
         records = read_log(&paths.log)?;
         records.retain(|r| r.epoch <= start_epoch);
+        // A resumed run already at its schedule's end would otherwise "succeed" doing nothing.
+        if start_epoch >= opts.epochs {
+            bail!(
+                "nothing to do: the run already completed {start_epoch} epochs (raise --epochs to continue)"
+            );
+        }
         eprintln!("resuming {} after epoch {start_epoch}", opts.out.display());
     } else {
         std::fs::create_dir_all(paths.last.parent().context("run dir")?)
