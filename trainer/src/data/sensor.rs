@@ -24,6 +24,21 @@ pub struct SensorAugment {
 }
 
 impl SensorAugment {
+    /// Refuses values that would silently do something else (a negative yaw, a chance above 1).
+    pub fn validate(&self) -> Result<()> {
+        anyhow::ensure!(
+            (0.0..=180.0).contains(&self.yaw_deg),
+            "--yaw {}: must be degrees in 0..=180",
+            self.yaw_deg
+        );
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.beam_drop),
+            "--beam-drop {}: must be a probability in 0..=1",
+            self.beam_drop
+        );
+        Ok(())
+    }
+
     /// Applies what is switched on; draws from `rng` only then, so runs without it stay as they were.
     pub fn apply(&self, sample: &mut Sample, rng: &mut impl Rng) -> Result<()> {
         if self.yaw_deg > 0.0 {
@@ -159,6 +174,15 @@ mod tests {
             }
         }
         assert_ne!(r, g);
+    }
+
+    #[test]
+    fn out_of_range_settings_are_refused() {
+        assert!(SensorAugment::default().validate().is_ok());
+        for (yaw_deg, beam_drop) in [(-1.0, 0.0), (f32::NAN, 0.0), (0.0, 1.5), (0.0, -0.1)] {
+            let err = SensorAugment { yaw_deg, beam_drop }.validate().unwrap_err();
+            assert!(err.to_string().contains("must be"), "{err}");
+        }
     }
 
     #[test]

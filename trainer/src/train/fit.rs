@@ -431,6 +431,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             "--crop {c}: must be a positive multiple of 8"
         );
     }
+    opts.sensor.validate()?;
     train_ds
         .load(0)
         .context("reading the first training frame")?;
