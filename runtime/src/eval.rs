@@ -380,52 +380,49 @@ pub struct EvalArgs {
 /// `lmsc-runtime eval`: scores a predictions tree (or merges shards' scores) and prints a table or
 /// one JSON object.
 pub fn eval_command(a: &EvalArgs) -> Result<()> {
-    if !a.merge.is_empty() {
-        let (result, merged) = merge(&a.merge)?;
+    let (result, heading) = if a.merge.is_empty() {
+        let dataset = a.dataset.clone().context("--data is required")?;
+        let opts = EvalOptions {
+            predictions: a.predictions.clone().unwrap_or_else(|| dataset.clone()),
+            dataset,
+            sequences: a.sequences.clone(),
+            scale: a.scale,
+            release: a.release,
+            dims: a.grid,
+            shard: Shard::resolve(a.shard)?,
+        };
+        let result = evaluate(&opts)?;
+        if let Some(n) = &result.notice {
+            eprintln!("{n}");
+        }
         if let Some(path) = &a.confusion {
-            merged.write(path)?;
+            Partial::new(&opts, &result).write(path)?;
         }
-        if a.json {
-            println!("{}", serde_json::to_string(&result.report)?);
-        } else {
-            println!(
-                "{} frames from {} shards, sequences {}, scale {}",
-                result.frames,
-                a.merge.len(),
-                merged.sequences.join(","),
-                merged.scale
-            );
-            println!("{}", result.report);
-        }
-        return Ok(());
-    }
-    let dataset = a.dataset.clone().context("--data is required")?;
-    let opts = EvalOptions {
-        predictions: a.predictions.clone().unwrap_or_else(|| dataset.clone()),
-        dataset,
-        sequences: a.sequences.clone(),
-        scale: a.scale,
-        release: a.release,
-        dims: a.grid,
-        shard: Shard::resolve(a.shard)?,
-    };
-    let result = evaluate(&opts)?;
-    if let Some(n) = &result.notice {
-        eprintln!("{n}");
-    }
-    if let Some(path) = &a.confusion {
-        Partial::new(&opts, &result).write(path)?;
-    }
-    if a.json {
-        println!("{}", serde_json::to_string(&result.report)?);
-    } else {
-        println!(
+        let heading = format!(
             "{} frames, sequences {}, scale {}",
             result.frames,
             a.sequences.join(","),
             a.scale
         );
-        println!("{}", result.report);
+        (result, heading)
+    } else {
+        let (result, merged) = merge(&a.merge)?;
+        if let Some(path) = &a.confusion {
+            merged.write(path)?;
+        }
+        let heading = format!(
+            "{} frames from {} shards, sequences {}, scale {}",
+            result.frames,
+            a.merge.len(),
+            merged.sequences.join(","),
+            merged.scale
+        );
+        (result, heading)
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&result.report)?);
+    } else {
+        println!("{heading}\n{}", result.report);
     }
     Ok(())
 }
