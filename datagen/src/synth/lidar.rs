@@ -75,7 +75,7 @@ pub struct Scan {
 }
 
 /// Standard normal draw (Box-Muller; `rand_distr` is not worth a dependency for this).
-fn normal(rng: &mut ChaCha8Rng) -> f64 {
+pub(super) fn normal(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.random::<f64>().max(1e-300);
     let u2: f64 = rng.random();
     (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
@@ -87,7 +87,7 @@ pub fn scan(world: &World, pose: &SensorPose, t: f64, cfg: &LidarConfig, seed: u
     let mut scratch = CastScratch::new(world);
     let o = pose.position;
     let dynamic = world.dynamic_at(t, [o[0], o[1]], cfg.max_range);
-    let (sy, cy) = pose.yaw.sin_cos();
+    let rot = pose.rotation();
     let elevations = cfg.elevations();
     let mut points = Vec::with_capacity(elevations.len() * cfg.azimuth_steps / 2);
     let mut labels = Vec::with_capacity(points.capacity());
@@ -97,11 +97,7 @@ pub fn scan(world: &World, pose: &SensorPose, t: f64, cfg: &LidarConfig, seed: u
             let az = std::f64::consts::TAU * a as f64 / cfg.azimuth_steps as f64;
             let (sa, ca) = az.sin_cos();
             let local = [ce * ca, ce * sa, se];
-            let dir = [
-                cy * local[0] - sy * local[1],
-                sy * local[0] + cy * local[1],
-                local[2],
-            ];
+            let dir = rot.map(|row| row[0] * local[0] + row[1] * local[1] + row[2] * local[2]);
             let key = seed ^ ((b as u64) << 40 | a as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93);
             let Some(hit) = world.cast(o, dir, cfg.max_range, &dynamic, key, &mut scratch) else {
                 continue;
@@ -138,7 +134,72 @@ pub fn scan(world: &World, pose: &SensorPose, t: f64, cfg: &LidarConfig, seed: u
 
 #[cfg(test)]
 mod tests {
+    use super::super::scene::{self, Layout, Tilt};
     use super::*;
+
+    /// Least-squares plane `z = a x + b y + c` through the points.
+    fn plane(points: &[[f32; 4]]) -> [f64; 3] {
+        let mut m = [[0.0f64; 4]; 3];
+        for p in points {
+            let r = [p[0] as f64, p[1] as f64, 1.0];
+            for i in 0..3 {
+                for j in 0..3 {
+                    m[i][j] += r[i] * r[j];
+                }
+                m[i][3] += r[i] * p[2] as f64;
+            }
+        }
+        // Gauss-Jordan on the 3x3 normal equations.
+        for c in 0..3 {
+            let piv = m[c][c];
+            for v in m[c].iter_mut() {
+                *v /= piv;
+            }
+            for r in 0..3 {
+                if r != c {
+                    let f = m[r][c];
+                    let row = m[c];
+                    for (v, w) in m[r].iter_mut().zip(row) {
+                        *v -= f * w;
+                    }
+                }
+            }
+        }
+        [m[0][3], m[1][3], m[2][3]]
+    }
+
+    /// The road, fitted in the sensor frame, slopes and sits as the scene's tilt says; a level tilt
+    /// gives the old flat road 1.73 m below.
+    #[test]
+    fn the_road_plane_follows_the_sensor_tilt() {
+        let cfg = LidarConfig {
+            beams: 32,
+            azimuth_steps: 1500,
+            ..LidarConfig::default()
+        };
+        for (pitch, roll, height) in [(0.0, 0.0, 1.73), (1.2f64, -1.5f64, 1.8)] {
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut sc = scene::generate(&mut rng, Layout::for_grid_half_width(25.6), 2.0);
+            sc.tilt = Tilt::fixed(pitch.to_radians(), roll.to_radians(), height);
+            let s = scan(&sc.world, &sc.sensor_at(0.0), 0.0, &cfg, 1);
+            let road: Vec<[f32; 4]> = s
+                .points
+                .iter()
+                .zip(&s.labels)
+                .filter(|(p, &l)| {
+                    let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
+                    l & 0xFFFF == 40 && (4.0..30.0).contains(&r)
+                })
+                .map(|(p, _)| *p)
+                .collect();
+            assert!(road.len() > 1000, "{} road points", road.len());
+            let [a, b, c] = plane(&road);
+            let (da, db) = (a.atan().to_degrees(), b.atan().to_degrees());
+            assert!((da - pitch).abs() < 0.1, "slope along x {da} deg, want {pitch}");
+            assert!((db - roll).abs() < 0.1, "slope along y {db} deg, want {roll}");
+            assert!((-c - height).abs() < 0.05, "height {} m, want {height}", -c);
+        }
+    }
 
     #[test]
     fn beam_subsets_keep_every_kth_beam() {

@@ -138,13 +138,14 @@ fn rigid_inverse(m: &Mat4) -> Mat4 {
 }
 
 fn sensor_matrix(p: &scene::SensorPose) -> Mat4 {
-    let (s, c) = p.yaw.sin_cos();
-    [
-        [c, -s, 0.0, p.position[0]],
-        [s, c, 0.0, p.position[1]],
-        [0.0, 0.0, 1.0, p.position[2]],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
+    let r = p.rotation();
+    let mut m = [[0.0; 4]; 4];
+    for i in 0..3 {
+        m[i][..3].copy_from_slice(&r[i]);
+        m[i][3] = p.position[i];
+    }
+    m[3][3] = 1.0;
+    m
 }
 
 /// Camera-frame poses `P_t = Tr V_t Tr^-1` from the sensor's world poses (`V_t = L_0^-1 L_t`).
@@ -333,10 +334,14 @@ mod tests {
         let a = scene::SensorPose {
             position: [10.0, 5.0, 1.73],
             yaw: 0.3,
+            pitch: 0.01,
+            roll: -0.02,
         };
         let b = scene::SensorPose {
-            position: [12.0, 6.0, 1.73],
+            position: [12.0, 6.0, 1.8],
             yaw: 0.35,
+            pitch: 0.015,
+            roll: 0.01,
         };
         let cam = camera_poses(&[sensor_matrix(&a), sensor_matrix(&b)]);
         let v = ssc_labels::pose::velodyne_poses(&cam, &KITTI_TR).unwrap();

@@ -9,7 +9,8 @@ use super::geom::{Shape, V3};
 use super::world::{ids, Material, Mover, Prim, Road, Section, World, Zone};
 use rand::{Rng, RngCore};
 use rand_chacha::ChaCha8Rng;
-use std::f64::consts::PI;
+use super::lidar::normal;
+use std::f64::consts::{PI, TAU};
 
 /// Lateral scale of the street cross-section: 1 for the official 51.2 m wide grid, down to 0.25.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -29,8 +30,75 @@ impl Layout {
     }
 }
 
-/// The LiDAR's height above the road (KITTI's HDL-64E mount).
+/// The LiDAR's nominal height above the road (KITTI's HDL-64E mount).
 pub const MOUNT_HEIGHT: f64 = 1.73;
+
+/// How the road plane sits in the sensor frame: the mean and spread over sequences of the ground
+/// plane's slope along x and y (degrees) and of the sensor's height (m), measured by fitting a plane
+/// to the road points (4-35 m) of the 100 real SemanticKITTI scans of sequences 00-07, 09, 10: pitch
+/// 0.59 +- 0.36, roll -0.27 +- 1.41, height 1.77 +- 0.05; within a sequence the slopes vary by ~0.12.
+/// A level sensor over a flat world (as before) put every road voxel in one z layer, where real roads
+/// spread over 2-4.
+const GROUND_PITCH_DEG: (f64, f64) = (0.59, 0.36);
+const GROUND_ROLL_DEG: (f64, f64) = (-0.27, 1.41);
+const GROUND_HEIGHT_M: (f64, f64) = (1.77, 0.05);
+const GROUND_WOBBLE_DEG: f64 = 0.15;
+
+/// The sensor's tilt over a sequence: per-sequence ground slopes and height, plus a slow wobble
+/// (suspension, road grade).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tilt {
+    /// Ground slope along the sensor's x and y, radians.
+    pub pitch: f64,
+    pub roll: f64,
+    pub height: f64,
+    /// Amplitude of the slow wobble of both slopes, radians.
+    wobble: f64,
+    phase: [f64; 2],
+}
+
+impl Tilt {
+    /// The old level mount: a flat road at [`MOUNT_HEIGHT`] below the sensor.
+    pub const LEVEL: Tilt = Tilt::fixed(0.0, 0.0, MOUNT_HEIGHT);
+
+    /// Constant slopes (radians) and height, no wobble.
+    pub const fn fixed(pitch: f64, roll: f64, height: f64) -> Tilt {
+        Tilt {
+            pitch,
+            roll,
+            height,
+            wobble: 0.0,
+            phase: [0.0; 2],
+        }
+    }
+
+    fn draw(rng: &mut ChaCha8Rng) -> Tilt {
+        let mut gauss = |(mean, sd): (f64, f64), limit: f64| {
+            (mean + sd * normal(rng)).clamp(mean - limit * sd, mean + limit * sd)
+        };
+        let pitch = gauss(GROUND_PITCH_DEG, 2.5).to_radians();
+        let roll = gauss(GROUND_ROLL_DEG, 2.0).to_radians();
+        let height = gauss(GROUND_HEIGHT_M, 2.5);
+        let phase = [uniform(rng, 0.0, TAU), uniform(rng, 0.0, TAU)];
+        Tilt {
+            pitch,
+            roll,
+            height,
+            wobble: GROUND_WOBBLE_DEG.to_radians(),
+            phase,
+        }
+    }
+
+    /// Ground slope angles (along x, along y) at time `t`.
+    fn slopes_at(&self, t: f64) -> (f64, f64) {
+        let w = self.wobble;
+        (
+            self.pitch + w * (0.31 * t + self.phase[0]).sin(),
+            self.roll + w * (0.23 * t + self.phase[1]).sin(),
+        )
+    }
+}
+
 
 /// A generated sequence: the world and the ego LiDAR's track.
 pub struct Scene {
@@ -40,13 +108,33 @@ pub struct Scene {
     pub ego_speed: f64,
     pub ego_d: f64,
     pub road_half_width: f64,
+    pub tilt: Tilt,
 }
 
-/// Ego LiDAR pose in the world: position and yaw (the sensor is kept level).
+/// Ego LiDAR pose in the world: position, heading and tilt. The world's ground is flat, so the
+/// tilt is what makes the road slope in the sensor frame as real roads do.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SensorPose {
     pub position: V3,
     pub yaw: f64,
+    /// Rotation about the sensor's y axis (positive: the ground rises ahead in the sensor frame).
+    pub pitch: f64,
+    /// Rotation about the sensor's x axis (positive: the ground falls to the left).
+    pub roll: f64,
+}
+
+impl SensorPose {
+    /// Sensor-to-world rotation `Rz(yaw) Ry(pitch) Rx(roll)`.
+    pub fn rotation(&self) -> [[f64; 3]; 3] {
+        let (sy, cy) = self.yaw.sin_cos();
+        let (sp, cp) = self.pitch.sin_cos();
+        let (sr, cr) = self.roll.sin_cos();
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    }
 }
 
 impl Scene {
@@ -58,9 +146,14 @@ impl Scene {
         let p = self.world.road.point(s, d);
         let (_, h) = self.world.road.at(s);
         let yaw = h + (0.12 * 0.37 * (0.37 * t).cos() / self.ego_speed.max(0.1)).atan();
+        let (slope_x, slope_y) = self.tilt.slopes_at(t);
+        // With `rotation`'s convention the flat ground reads z = tan(pitch) x - tan(roll) y - h/cos
+        // in the sensor frame.
         SensorPose {
-            position: [p[0], p[1], MOUNT_HEIGHT],
+            position: [p[0], p[1], self.tilt.height],
             yaw,
+            pitch: slope_x,
+            roll: -slope_y,
         }
     }
 }
@@ -156,14 +249,21 @@ fn template(kind: Kind, rng: &mut ChaCha8Rng, moving: bool) -> Vec<Prim> {
             let l = uniform(rng, 1.9, 2.35);
             let w = uniform(rng, 0.85, 0.95);
             let label = if moving { ids::MOVING_CAR } else { ids::CAR };
-            vec![
-                solid(bx([0.0, 0.0, 0.7], [l, w, 0.4]), label, paint),
+            // Body from 0.25 m, cabin to ~1.5 m, and four wheels down to the road: real cars fill the
+            // grid's ground layer too (SemanticKITTI's car voxels start in the road's layer).
+            let mut parts = vec![
+                solid(bx([0.0, 0.0, 0.65], [l, w, 0.4]), label, paint),
                 solid(
-                    bx([-0.25, 0.0, 1.32], [l * 0.55, w - 0.08, 0.24]),
+                    bx([-0.25, 0.0, 1.27], [l * 0.55, w - 0.08, 0.24]),
                     label,
                     0.15,
                 ),
-            ]
+            ];
+            for (sx, sy) in [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)] {
+                let c = [sx * (l - 0.6), sy * (w - 0.1), 0.32];
+                parts.push(solid(bx(c, [0.32, 0.1, 0.32]), label, 0.05));
+            }
+            parts
         }
         Kind::Truck => {
             let label = if moving {
@@ -778,8 +878,9 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
                 while s < s1 - 2.5 {
                     let kind = match b.rng.next_u32() % 100 {
                         0..=84 => Kind::Car,
-                        85..=89 => Kind::Truck,
-                        90..=93 => Kind::OtherVehicle,
+                        // Trucks were 4.8x too common against the real scans' labels (5% of slots).
+                        85..=86 => Kind::Truck,
+                        87..=93 => Kind::OtherVehicle,
                         94..=96 => Kind::Motorcycle,
                         _ => Kind::Bicycle,
                     };
@@ -968,11 +1069,14 @@ pub fn generate(rng: &mut ChaCha8Rng, layout: Layout, duration: f64) -> Scene {
         s += uniform(b.rng, 60.0, 150.0);
     }
     let Builder { prims, movers, .. } = b;
+    // Drawn last, so the layout of a seed's world is what it was before tilts existed.
+    let tilt = Tilt::draw(rng);
     Scene {
         world: World::new(road, prims, movers),
         ego_s0,
         ego_speed,
         ego_d,
         road_half_width,
+        tilt,
     }
 }

@@ -45,6 +45,11 @@ pub enum ClassWeighting {
     Enet,
     /// The square root of [`ClassWeighting::Enet`]: halfway, in log terms.
     EnetSqrt,
+    /// Empty against occupied as the reference weighs them; among the occupied classes, ENet's
+    /// `1 / ln(1.02 + q_c)` of each class's share `q_c` of the labelled voxels. The other weightings are
+    /// all nearly flat among the occupied classes (every class is < 3% of few-scan ground truth), so
+    /// they balance occupancy, not semantics.
+    Semantic,
 }
 
 /// Weights from class voxel counts (valid voxels only), scaled so empty weighs 1.
@@ -55,8 +60,27 @@ pub fn weights_from_counts(counts: &[u64; 20], w: ClassWeighting) -> [f64; 20] {
         ClassWeighting::Reference => class_weights(),
         ClassWeighting::Enet => enet,
         ClassWeighting::EnetSqrt => enet.map(f64::sqrt),
+        ClassWeighting::Semantic => return semantic_weights(counts),
     };
     raw.map(|x| x / raw[0])
+}
+
+/// [`ClassWeighting::Semantic`]: empty weighs 1, the occupied classes `s / ln(1.02 + q_c)` with `s` set
+/// so that their labelled-voxel-weighted mean equals the reference's (the reference's empty-vs-occupied
+/// balance, which decides completion IoU, is kept).
+fn semantic_weights(counts: &[u64; 20]) -> [f64; 20] {
+    let reference = class_weights().map(|x| x / class_weights()[0]);
+    let occupied = counts[1..].iter().sum::<u64>().max(1) as f64;
+    let q = |c: usize| counts[c] as f64 / occupied;
+    let raw: Vec<f64> = (1..20).map(|c| 1.0 / (1.02 + q(c)).ln()).collect();
+    let want: f64 = (1..20).map(|c| q(c) * reference[c]).sum();
+    let have: f64 = (1..20).map(|c| q(c) * raw[c - 1]).sum();
+    let s = if have > 0.0 { want / have } else { 1.0 };
+    let mut w = [1.0; 20];
+    for (wc, r) in w[1..].iter_mut().zip(&raw) {
+        *wc = s * r;
+    }
+    w
 }
 
 /// Weighted cross-entropy of logits `[B, K, ...]` against int64 targets `[B, ...]`.
@@ -107,6 +131,14 @@ mod tests {
         assert!((w[5] - (1.02f64 + 0.975).ln() / 1.02f64.ln()).abs() < 1e-9);
         let s = weights_from_counts(&counts, ClassWeighting::EnetSqrt);
         assert!((s[1] - w[1].sqrt()).abs() < 1e-9);
+        // Semantic: car (5 x rarer than road among occupied voxels) outweighs road, and the occupied
+        // classes' mean weight is the reference's.
+        let m = weights_from_counts(&counts, ClassWeighting::Semantic);
+        assert_eq!(m[0], 1.0);
+        assert!(m[1] > 2.0 * m[9] && m[5] > m[1], "{m:?}");
+        let refw = class_weights().map(|x| x / class_weights()[0]);
+        let mean = |w: &[f64; 20]| (counts[1] as f64 * w[1] + counts[9] as f64 * w[9]) / 25_000.0;
+        assert!((mean(&m) - mean(&refw)).abs() < 1e-9);
         let r = weights_from_counts(&counts, ClassWeighting::Reference);
         assert!((r[2] / r[0] - 0.085200 / 0.044617).abs() < 1e-4);
     }
