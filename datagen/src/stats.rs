@@ -13,6 +13,9 @@ use std::path::{Path, PathBuf};
 /// SemanticKITTI voxel counts per class, the reference the histogram is compared with.
 pub use lmsc_runtime::labels::VOXEL_COUNTS as REFERENCE_COUNTS;
 
+/// The road's learning id (SemanticKITTI raw 40).
+const ROAD: usize = 9;
+
 #[derive(Clone, Copy, Debug, Default, Serialize, PartialEq)]
 pub struct Range {
     pub mean: f64,
@@ -57,6 +60,9 @@ pub struct DatasetStats {
     /// Voxels mapped to 255 (outlier, other-structure, other-object, unused ids) among the valid ones.
     pub ignored_voxels: u64,
     pub classes: Vec<ClassRow>,
+    /// Share of the road's valid voxels in its most common z layer: 1.0 for a level sensor over flat
+    /// ground, ~0.4 in real scans (sensor pitch and roll, road grade and camber).
+    pub road_top_layer: f64,
 }
 
 /// Every `sequences/*/voxels/*.bin` under `root` with its `.label` and `.invalid`, sorted.
@@ -100,6 +106,7 @@ pub fn dataset_stats(root: &Path, dims: GridDims) -> Result<DatasetStats> {
     let mut known = Vec::new();
     let mut counts = [0u64; NUM_CLASSES];
     let mut ignored = 0u64;
+    let mut road_layers = vec![0u64; dims.z];
     let files = frames(root)?;
     for bin in &files {
         let input = read_packed(bin, dims)?;
@@ -107,12 +114,18 @@ pub fn dataset_stats(root: &Path, dims: GridDims) -> Result<DatasetStats> {
         let labels = read_labels_raw(&bin.with_extension("label"), dims)?;
         occupancy.push(input.iter().filter(|&&v| v != 0).count() as f64 / n);
         known.push(invalid.iter().filter(|&&v| v == 0).count() as f64 / n);
-        for (&raw, &inv) in labels.iter().zip(&invalid) {
+        for (i, (&raw, &inv)) in labels.iter().zip(&invalid).enumerate() {
             if inv != 0 {
                 continue;
             }
             match remap(raw) as usize {
-                c if c < NUM_CLASSES => counts[c] += 1,
+                c if c < NUM_CLASSES => {
+                    counts[c] += 1;
+                    if c == ROAD {
+                        // Voxel order is [X][Y][Z]: z is the fastest index.
+                        road_layers[i % dims.z] += 1;
+                    }
+                }
                 _ => ignored += 1,
             }
         }
@@ -136,6 +149,8 @@ pub fn dataset_stats(root: &Path, dims: GridDims) -> Result<DatasetStats> {
         known_fraction: Range::of(&known),
         ignored_voxels: ignored,
         classes,
+        road_top_layer: road_layers.iter().max().copied().unwrap_or(0) as f64
+            / road_layers.iter().sum::<u64>().max(1) as f64,
     })
 }
 
@@ -183,6 +198,11 @@ impl DatasetStats {
         let _ = writeln!(s, "ignored (255) valid voxels: {}", self.ignored_voxels);
         let _ = writeln!(
             s,
+            "road voxels in their most common z layer: {:.1}%",
+            100.0 * self.road_top_layer
+        );
+        let _ = writeln!(
+            s,
             "{:>3} {:<14} {:>12} {:>9} {:>9} {:>6}",
             "id", "class", "voxels", "share%", "ref%", "ratio"
         );
@@ -213,5 +233,15 @@ impl DatasetStats {
             let _ = writeln!(s, "missing classes: {}", missing.join(", "));
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn road_id_names_the_road() {
+        assert_eq!(class_name(ROAD as u8), "road");
     }
 }

@@ -195,8 +195,14 @@ mod tests {
             assert!(road.len() > 1000, "{} road points", road.len());
             let [a, b, c] = plane(&road);
             let (da, db) = (a.atan().to_degrees(), b.atan().to_degrees());
-            assert!((da - pitch).abs() < 0.1, "slope along x {da} deg, want {pitch}");
-            assert!((db - roll).abs() < 0.1, "slope along y {db} deg, want {roll}");
+            assert!(
+                (da - pitch).abs() < 0.1,
+                "slope along x {da} deg, want {pitch}"
+            );
+            assert!(
+                (db - roll).abs() < 0.1,
+                "slope along y {db} deg, want {roll}"
+            );
             assert!((-c - height).abs() < 0.05, "height {} m, want {height}", -c);
         }
     }

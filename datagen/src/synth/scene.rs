@@ -6,10 +6,10 @@
 //! shrink with the grid (`Layout`), so small test grids still see every class; object sizes do not.
 
 use super::geom::{Shape, V3};
+use super::lidar::normal;
 use super::world::{ids, Material, Mover, Prim, Road, Section, World, Zone};
 use rand::{Rng, RngCore};
 use rand_chacha::ChaCha8Rng;
-use super::lidar::normal;
 use std::f64::consts::{PI, TAU};
 
 /// Lateral scale of the street cross-section: 1 for the official 51.2 m wide grid, down to 0.25.
@@ -98,7 +98,6 @@ impl Tilt {
         )
     }
 }
-
 
 /// A generated sequence: the world and the ego LiDAR's track.
 pub struct Scene {

@@ -313,6 +313,12 @@ pub fn sim_real_table(sim_root: &Path, real_root: &Path, dims: GridDims) -> Resu
         100.0 * ls / total(&sim),
         ratio(ls / total(&sim), lr / total(&real)),
     );
+    t += &format!(
+        "| road voxels in their most common z layer | {:.1}% | {:.1}% | {} |\n",
+        100.0 * real.road_top_layer,
+        100.0 * sim.road_top_layer,
+        ratio(sim.road_top_layer, real.road_top_layer),
+    );
     for (name, r, s) in rows {
         t += &format!(
             "| {name} (% of labelled) | {:.2} | {:.2} | {} |\n",

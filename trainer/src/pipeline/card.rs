@@ -96,14 +96,34 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     s += "\n## Schedule\n\n";
     match &o.pretrained {
         Some(p) => {
+            let run = &o.pretrained_run;
+            let field = |k: &str| {
+                run.get(k)
+                    .map(|v| v.to_string().trim_matches('"').to_string())
+            };
+            let made = match (field("data"), field("epochs")) {
+                (Some(data), Some(epochs)) => format!(
+                    ", made by `trainer train` on `{data}` ({epochs} epochs, lr {}{})",
+                    field("lr").unwrap_or_default(),
+                    field("init")
+                        .filter(|i| i != "null")
+                        .map(|i| format!(", starting from `{i}`"))
+                        .unwrap_or_default()
+                ),
+                _ => String::new(),
+            };
             s += &format!(
-                "- Simulated pre-training: not run by this job; it started from `{}` (best epoch {}).\n",
+                "- Simulated pre-training: not run by this job; it started from `{}` (best epoch {}{made}).\n",
                 p.display(),
                 o.sim_best_epoch
             )
         }
         None => {
-            let min: f64 = o.sim_records.iter().map(|r| (r.train_seconds + r.val_seconds) / 60.0).sum();
+            let min: f64 = o
+                .sim_records
+                .iter()
+                .map(|r| (r.train_seconds + r.val_seconds) / 60.0)
+                .sum();
             s += &format!(
                 "- Simulated pre-training: {} epochs, batch {}, random {2}x{2} x-y crops with flips, Adam lr 1e-3 x 0.98\n  per epoch, seed {3}; {4:.0} min. Best epoch by simulated validation 1:1 mIoU: {5}.\n",
                 o.sim_records.last().map_or(0, |r| r.epoch),

@@ -212,6 +212,8 @@ pub struct Outcome {
     pub sim_best_epoch: usize,
     pub sim_val: Option<Vec<fit::ScaleMetrics>>,
     pub pretrained: Option<PathBuf>,
+    /// How the pre-trained checkpoint was made, from the run options it records.
+    pub pretrained_run: serde_json::Value,
     pub real: Option<RealOutcome>,
     pub manifest: crate::export::manifest::Manifest,
     pub stages: String,
@@ -329,12 +331,13 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
     let sim_records = fit::read_log(&paths.log).unwrap_or_default();
     let sim_meta = checkpoint::read_meta(&sim_ckpt)?;
     let sim_best_epoch = sim_meta.best_epoch;
-    // Simulated validation of the pre-trained weights: this run's log, or what the checkpoint recorded.
-    let sim_val = sim_records
-        .iter()
-        .find(|r| r.epoch == sim_best_epoch)
-        .map(|r| r.val.clone())
-        .or_else(|| serde_json::from_value(sim_meta.run.get("val")?.clone()).ok());
+    // Simulated validation of the pre-trained weights: this run's log, or, for weights trained
+    // elsewhere, scored here on this run's validation frames (their own record may be of another
+    // simulator version, and the card sets it beside the shipped weights' score on these frames).
+    let sim_val = match sim_records.iter().find(|r| r.epoch == sim_best_epoch) {
+        Some(r) => Some(r.val.clone()),
+        None => Some(score_on_sim_val(a, &sim_ckpt, &val_seqs)?),
+    };
 
     let real = match &real_source {
         Some(src) => Some(real_stages(a, src, &sim_ckpt, &val_seqs, &mut st)?),
@@ -390,6 +393,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
     let outcome = Outcome {
         sim_records,
         sim_best_epoch,
+        pretrained_run: sim_meta.run.clone(),
         sim_val,
         pretrained: pretrained.clone(),
         real,
@@ -404,6 +408,18 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
     }
     println!("{}", summary(a, &outcome, &models, &out, t0));
     Ok(())
+}
+
+/// The checkpoint's metrics on the simulated validation frames the pre-training would have used.
+fn score_on_sim_val(
+    a: &PipelineArgs,
+    ckpt: &Path,
+    val_seqs: &[String],
+) -> Result<Vec<fit::ScaleMetrics>> {
+    let (net, _) = checkpoint::load(ckpt, tch::Device::cuda_if_available())
+        .with_context(|| format!("loading {}", ckpt.display()))?;
+    let ds = crate::data::dataset::Dataset::open(&a.data, val_seqs, a.grid, "v1.1".parse()?)?;
+    Ok(fit::evaluate(&net, &ds, Some(a.val_frames), 1, false)?.metrics())
 }
 
 /// Real training and evaluation frames, the protocol (with the pre-trained baseline on the same
