@@ -29,11 +29,15 @@ sys.path.insert(0, HERE)
 
 def export(args):
     import torch
-    import safetensors_io
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
     from bench_train_torch import LMSCNet, parse_grid
 
     x, y, z = parse_grid(args.grid)
-    tensors, _ = safetensors_io.read(args.checkpoint)
+    try:
+        tensors = load_file(args.checkpoint)
+    except (OSError, SafetensorError) as e:
+        sys.exit(f"{args.checkpoint}: cannot read it as a safetensors checkpoint: {e}")
     net = LMSCNet(f=z).eval()
     state = net.state_dict()
     # Checkpoints may carry extra state (optimizer moments); the module takes exactly its own keys.

@@ -18,12 +18,11 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 
 import numpy as np
 import torch
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import safetensors_io  # noqa: E402
+from safetensors.numpy import save as safetensors_bytes
 
 VARIANTS = ("LMSCNet", "LMSCNet-SS")
 BN_LEAVES = ("weight", "bias", "running_mean", "running_var")
@@ -188,12 +187,28 @@ def convert(args):
         raise SystemExit(f"{out}: the output must end in .safetensors (the trainer reads NAME.safetensors + NAME.json)")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     # Weights first, then the JSON: a reader that finds the JSON always finds complete weights.
-    safetensors_io.write(out, tensors, {"format": "pt"})
-    text = (json.dumps(meta, indent=2) + "\n").encode()
-    safetensors_io.write_atomic(out[: -len(".safetensors")] + ".json", [text])
+    write_atomic(out, safetensors_bytes(tensors, metadata={"format": "pt"}))
+    write_atomic(out[: -len(".safetensors")] + ".json", (json.dumps(meta, indent=2) + "\n").encode())
     dropped = sum(1 for k in sd if k.endswith(".num_batches_tracked"))
     print(f"{variant} {'x'.join(map(str, grid))}: {len(tensors)} tensors -> {out} "
           f"(dropped {dropped} num_batches_tracked), epoch {epoch}")
+
+
+def write_atomic(path, data):
+    """Writes `data` (bytes) to `path` through a temporary file in the same directory and a rename, so
+    that a crash or a full disk never leaves a partial checkpoint where the trainer would read it."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def main():

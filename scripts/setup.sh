@@ -4,11 +4,15 @@
 #
 # The venv is ~4.8 GB, so it lives outside the checkout and is shared by every clone:
 #   LMSC_CACHE (default: $XDG_CACHE_HOME/lmsc or ~/.cache/lmsc) / venv
-# Re-running is cheap: an existing venv with the right versions is reused.
+# Re-running is cheap: an existing venv with the right versions is reused; one that lacks a pin added
+# since it was made (or has another version of it) gets the pins installed into it in place, and only
+# when that does not give the pinned versions is it made anew.
 set -euo pipefail
 
 TORCH_VERSION=2.13.0
 ORT_VERSION=1.31.1
+# The scripts read and write checkpoints with it (scripts/convert_reference_checkpoint.py, bench_peer.py).
+SAFETENSORS_VERSION=0.8.0
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cache="${LMSC_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/lmsc}"
@@ -16,14 +20,17 @@ venv="$cache/venv"
 python="${PYTHON:-python3}"
 
 have_versions() {
-  "$venv/bin/python" - "$TORCH_VERSION" "$ORT_VERSION" <<'PY' 2>/dev/null
+  "$venv/bin/python" - "$TORCH_VERSION" "$ORT_VERSION" "$SAFETENSORS_VERSION" <<'PY' 2>/dev/null
 import sys, importlib.metadata as m
-want = {"torch": sys.argv[1], "onnxruntime": sys.argv[2]}
+want = {"torch": sys.argv[1], "onnxruntime": sys.argv[2], "safetensors": sys.argv[3]}
 ok = all(m.version(k).split("+")[0] == v for k, v in want.items())
 m.version("onnx"); m.version("numpy")
 sys.exit(0 if ok else 1)
 PY
 }
+
+pins=("torch==$TORCH_VERSION" "onnxruntime==$ORT_VERSION" "safetensors==$SAFETENSORS_VERSION" numpy onnx)
+pip_install() { "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${pins[@]}"; }
 
 mkdir -p "$cache"
 # One set-up at a time per cache (two clones set up at once would corrupt the venv).
@@ -33,13 +40,15 @@ flock 9
 # `.complete` is written last, so an interrupted install is never mistaken for a good one.
 if [ -f "$venv/.complete" ] && have_versions; then
   echo "setup: reusing $venv"
+elif [ -f "$venv/.complete" ] && echo "setup: $venv lacks a pinned version; installing ${pins[*]} into it" &&
+  pip_install && have_versions; then
+  echo "setup: updated $venv"
 else
-  echo "setup: creating $venv (torch==$TORCH_VERSION, onnxruntime==$ORT_VERSION; ~4.8 GB, a few minutes)"
+  echo "setup: creating $venv (${pins[*]}; ~4.8 GB, a few minutes)"
   rm -rf "$venv"
   "$python" -m venv "$venv"
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
-    "torch==$TORCH_VERSION" "onnxruntime==$ORT_VERSION" numpy onnx
-  have_versions || { echo "setup: installed versions do not match the pins" >&2; exit 1; }
+  pip_install
+  have_versions || { echo "setup: installed versions do not match the pins (${pins[*]})" >&2; exit 1; }
   touch "$venv/.complete"
 fi
 

@@ -11,17 +11,19 @@ import os
 import sys
 
 import torch
+from safetensors import safe_open
 
 SCRIPTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts")
 sys.path.insert(0, SCRIPTS)
 import convert_reference_checkpoint as crc  # noqa: E402
-import safetensors_io  # noqa: E402
 
 
 def main():
     src, out, f = sys.argv[1], sys.argv[2], int(sys.argv[3])
     broken = sys.argv[4] if len(sys.argv) > 4 else None
-    tensors, meta = safetensors_io.read(src)
+    with safe_open(src, framework="np") as st:
+        tensors = {k: st.get_tensor(k) for k in st.keys()}
+        meta = st.metadata() or {}
     variant = meta.get("lmsc.model", "LMSCNet")
     expected = crc.expected_shapes(variant, f, 20)
     bns = sorted({k[: -len(".running_mean")] for k in expected if k.endswith(".running_mean")})
