@@ -5,7 +5,8 @@
 # as a bag (ros/scripts/kitti_to_bag.py) played by `rosbag play`; ros/test/check.py checks one output per
 # scan, each byte for byte equal to lmsc_reference's (the C API without ROS), hostile clouds rejected
 # without output, the deadline mode's scale choice, SIGINT stopping the node within a second, the launch
-# file, and a master killed and restarted under a running node.
+# file, and a master killed and restarted under a running node. First, ros/test/kitti_to_bag_times.py
+# checks the converter's --times stamps and point layout (it needs only ROS's Python packages).
 # Without ROS 1 (roscore, roscpp headers) it prints "ros group: NOT RUN: ..." and exits 0.
 #
 # LMSC_LIB_DIR: a directory holding liblmsc.so (default: `cargo build -p lmsc-capi`, target/debug, which
@@ -13,6 +14,14 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 root=$PWD
+
+# The bag converter's --times stamps and point layout: needs only ROS's Python packages, so it runs (or
+# says NOT RUN itself) before the check for the whole of ROS 1 below.
+if [ -x /usr/bin/python3 ]; then
+  /usr/bin/python3 ros/test/kitti_to_bag_times.py
+else
+  echo "ros group: kitti_to_bag --times: NOT RUN: no /usr/bin/python3"
+fi
 
 missing=()
 command -v roscore >/dev/null || missing+=(roscore)
