@@ -1,7 +1,8 @@
-//! Builds `examples/cpp/lmsc_node.cpp` with the system C++ compiler against `include/lmsc.h` and the
-//! cdylib cargo just built, runs it on a real fixture scan laid out as a padded PointCloud2, and checks
-//! that its labels equal the Rust engine's byte for byte at the scale its deadline logic chose. Also
-//! checks that the header compiles as strict C99.
+//! Builds `examples/cpp/lmsc_node.cpp` with the system C++ compiler against `include/lmsc.h` (and
+//! `include/lmsc_node.hpp`, shared with ros/lmsc_node) and the cdylib cargo just built, runs it on a
+//! real fixture scan laid out as a padded PointCloud2, and checks that its labels equal the Rust
+//! engine's byte for byte at the scale its deadline logic chose. Also checks that the header compiles
+//! as strict C99, and the C++ helpers header on its own.
 //!
 //! The compiler is `$CXX` (default `g++`) and `$CC` (default `gcc`); a missing one fails the test.
 
@@ -78,6 +79,26 @@ fn header_is_strict_c99() {
         .arg(dir.path().join("use")));
     let status = Command::new(dir.path().join("use")).status().unwrap();
     assert!(status.success(), "the C program found an ABI mismatch");
+}
+
+/// `include/lmsc_node.hpp` (the anytime scale choice and PointCloud2 borrowing that the example and
+/// ros/lmsc_node share) on its own, under the example's strict flags: `tests/cpp/node_helpers.cpp` checks
+/// the scale sequence for known latencies, which the example's run on a real scan cannot pin down.
+#[test]
+fn node_helpers_header_chooses_scales_as_documented() {
+    let dir = tempfile::tempdir().unwrap();
+    let exe = dir.path().join("node_helpers");
+    let cxx = std::env::var("CXX").unwrap_or_else(|_| "g++".into());
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cpp/node_helpers.cpp");
+    run(Command::new(&cxx)
+        .args(["-std=c++17", "-Wall", "-Wextra", "-Werror", "-pedantic"])
+        .arg("-I")
+        .arg(include())
+        .arg(&src)
+        .arg("-o")
+        .arg(&exe));
+    let out = run(&mut Command::new(&exe));
+    assert!(out.contains("node helpers: ok"), "{out}");
 }
 
 #[test]

@@ -3,13 +3,15 @@
 //
 // In a real ROS 2 node, `sensor_msgs::PointCloud2` below is the generated message type, `on_cloud` is
 // the subscription callback and `publish` fills a PointCloud2 or MarkerArray; the LMSC calls stay the
-// same. Build: g++ -std=c++17 -I capi/include lmsc_node.cpp -L target/release -llmsc
+// same. The message borrowing and the scale choice come from lmsc_node.hpp, which ros/lmsc_node uses too.
+// Build: g++ -std=c++17 -I capi/include lmsc_node.cpp -L target/release -llmsc
 //
 // Usage: lmsc_node MODELS_DIR SCAN.bin DEADLINE_MS FRAMES [LABELS_OUT]
 //   SCAN.bin is a KITTI velodyne scan (float32 x, y, z, intensity), laid out here as a Velodyne-driver
 //   PointCloud2 with padding; the last frame's label grid is written raw to LABELS_OUT.
 
 #include "lmsc.h"
+#include "lmsc_node.hpp"
 
 #include <chrono>
 #include <cstdint>
@@ -17,6 +19,7 @@
 #include <cstring>
 #include <fstream>
 #include <map>
+#include <optional>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -53,20 +56,21 @@ void check(int32_t code, const char* what) {
 
 class SceneCompletionNode {
  public:
-  SceneCompletionNode(const std::string& models_dir, double deadline_ms) : deadline_ms_(deadline_ms) {
+  SceneCompletionNode(const std::string& models_dir, double deadline_ms) {
     if (lmsc_abi_version() != LMSC_ABI_VERSION) {
       throw std::runtime_error("liblmsc does not match lmsc.h");
     }
     LmscEngineOptions options = lmsc_engine_options_default();
     options.threads = 2;
     check(lmsc_engine_open(models_dir.c_str(), &options, &engine_), "lmsc_engine_open");
-    check(lmsc_engine_scales(engine_, &scales_mask_), "lmsc_engine_scales");
+    uint32_t scales_mask = 0;
+    check(lmsc_engine_scales(engine_, &scales_mask), "lmsc_engine_scales");
     uint32_t n = 0;
     check(lmsc_engine_num_classes(engine_, &n), "lmsc_engine_num_classes");
     classes_.resize(n);
     for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_, c, &classes_[c]), "lmsc_engine_class");
-    // Start coarse: 1:8 is the cheapest graph (an early exit of the network).
-    scale_ = coarsest();
+    // Starts coarse (1:8 is the cheapest graph) and moves finer while the deadline allows.
+    scale_.emplace(scales_mask, deadline_ms);
   }
   ~SceneCompletionNode() { lmsc_engine_free(engine_); }
   SceneCompletionNode(const SceneCompletionNode&) = delete;
@@ -75,57 +79,22 @@ class SceneCompletionNode {
   // The subscription callback.
   void on_cloud(const sensor_msgs::PointCloud2& msg) {
     std::vector<LmscPointField> fields;
-    for (const auto& f : msg.fields) fields.push_back({f.name.c_str(), f.offset, f.datatype, f.count});
-    LmscPointCloud2 cloud{};
-    cloud.fields = fields.data();
-    cloud.num_fields = fields.size();
-    cloud.point_step = msg.point_step;
-    cloud.row_step = msg.row_step;
-    cloud.width = msg.width;
-    cloud.height = msg.height;
-    cloud.is_bigendian = msg.is_bigendian;
-    cloud.is_dense = msg.is_dense;
-    cloud.data = msg.data.data();  // borrowed, not copied
-    cloud.data_len = msg.data.size();
+    const LmscPointCloud2 cloud = lmsc::borrow_cloud(msg, fields);  // the data borrowed, not copied
 
-    const uint32_t scale = scale_;
+    const uint32_t scale = scale_->next();
     auto t0 = std::chrono::steady_clock::now();
     LmscCompletion* out = nullptr;
     // NULL pose: the LiDAR sits like KITTI's HDL-64E; pass 16 doubles (sensor -> grid) otherwise.
     check(lmsc_complete_points(engine_, &cloud, nullptr, scale, &out), "lmsc_complete_points");
     double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
-    latency_ms_[scale] = ms;
     publish(*out, ms);
     lmsc_completion_free(out);
-    adapt(scale, ms);
+    scale_->record(scale, ms);
   }
 
   const std::vector<uint8_t>& last_labels() const { return last_labels_; }
 
  private:
-  bool has(uint32_t s) const { return s >= 1 && s <= 8 && (scales_mask_ >> __builtin_ctz(s) & 1u); }
-  uint32_t coarsest() const {
-    for (uint32_t s = 8; s >= 1; s /= 2)
-      if (has(s)) return s;
-    throw std::runtime_error("the engine offers no scale");
-  }
-
-  // Next frame: coarser if this one missed the deadline, finer if a finer graph (a few times slower)
-  // should still fit.
-  void adapt(uint32_t scale, double ms) {
-    if (ms > deadline_ms_) {
-      for (uint32_t s = scale * 2; s <= 8; s *= 2)
-        if (has(s)) { scale_ = s; return; }
-      return;
-    }
-    uint32_t finer = scale / 2;
-    while (finer >= 1 && !has(finer)) finer /= 2;
-    if (finer == 0) return;
-    auto known = latency_ms_.find(finer);
-    double estimate = known != latency_ms_.end() ? known->second : 3.0 * ms;
-    if (estimate <= deadline_ms_) scale_ = finer;
-  }
-
   // Where a node would publish: here the centres are summarised per class and the labels kept.
   void publish(const LmscCompletion& c, double ms) {
     std::map<uint8_t, size_t> per_class;
@@ -146,10 +115,7 @@ class SceneCompletionNode {
   }
 
   LmscEngine* engine_ = nullptr;
-  uint32_t scales_mask_ = 0;
-  uint32_t scale_ = 8;
-  double deadline_ms_;
-  std::map<uint32_t, double> latency_ms_;
+  std::optional<lmsc::AnytimeScale> scale_;  // made once the engine says which scales it offers
   std::vector<LmscClass> classes_;
   std::vector<uint8_t> last_labels_;
   size_t frame_ = 0;

@@ -14,8 +14,6 @@ void check(int32_t code, const char* what) {
   throw std::runtime_error(msg);
 }
 
-uint32_t bit(uint32_t scale) { return scale == 1 ? 1u : scale == 2 ? 2u : scale == 4 ? 4u : scale == 8 ? 8u : 0u; }
-
 // PCL's packed rgb: 0x00RRGGBB reinterpreted as float32.
 float pack_rgb(const uint8_t c[3]) {
   const uint32_t v = (uint32_t(c[0]) << 16) | (uint32_t(c[1]) << 8) | uint32_t(c[2]);
@@ -43,25 +41,23 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
   LmscEngineOptions o = lmsc_engine_options_default();
   o.threads = opts.threads;
   if (opts.deadline_ms <= 0) {
-    if (!bit(opts.scale)) throw std::invalid_argument("scale must be 1, 2, 4 or 8, not " + std::to_string(opts.scale));
-    o.scales_mask = bit(opts.scale);  // load only the graph it will run
+    if (!is_scale(opts.scale))
+      throw std::invalid_argument("scale must be 1, 2, 4 or 8, not " + std::to_string(opts.scale));
+    o.scales_mask = opts.scale;  // load only the graph it will run (the mask bit of 1:s has the value s)
   }
   if (!opts.ort_library.empty()) o.ort_library = opts_.ort_library.c_str();
   check(lmsc_engine_open(opts.models_dir.c_str(), &o, &engine_), "lmsc_engine_open");
   try {
-    check(lmsc_engine_scales(engine_, &scales_mask_), "lmsc_engine_scales");
+    uint32_t scales_mask = 0;
+    check(lmsc_engine_scales(engine_, &scales_mask), "lmsc_engine_scales");
     uint32_t n = 0;
     check(lmsc_engine_num_classes(engine_, &n), "lmsc_engine_num_classes");
     classes_.resize(n);
     for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_, c, &classes_[c]), "lmsc_engine_class");
     if (opts.deadline_ms > 0) {
-      scale_ = 0;
-      for (uint32_t s = 8; s >= 1 && !scale_; s /= 2)
-        if (has(s)) scale_ = s;  // start at the coarsest (cheapest) graph
-      if (!scale_) throw std::runtime_error("the engine offers no scale");
-    } else {
-      if (!has(opts.scale)) throw std::runtime_error("the models lack scale 1:" + std::to_string(opts.scale));
-      scale_ = opts.scale;
+      anytime_.emplace(scales_mask, opts.deadline_ms);  // starts at the coarsest (cheapest) graph
+    } else if (!offers(scales_mask, opts.scale)) {
+      throw std::runtime_error("the models lack scale 1:" + std::to_string(opts.scale));
     }
   } catch (...) {
     lmsc_engine_free(engine_);
@@ -71,10 +67,8 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
 
 Core::~Core() { lmsc_engine_free(engine_); }
 
-bool Core::has(uint32_t s) const { return bit(s) && (scales_mask_ & bit(s)); }
-
 Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid) {
-  const uint32_t scale = scale_;
+  const uint32_t scale = next_scale();
   const auto t0 = std::chrono::steady_clock::now();
   CompletionGuard g;
   const double* pose = sensor_to_grid ? sensor_to_grid : opts_.has_pose ? opts_.sensor_to_grid.data() : nullptr;
@@ -104,25 +98,8 @@ Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid
     r.per_class[v.class_id].push_back({v.x, v.y, v.z});
   }
   r.latency_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
-  latency_ms_[scale] = r.latency_ms;
-  if (opts_.deadline_ms > 0) adapt(scale, r.latency_ms);
+  if (anytime_) anytime_->record(scale, r.latency_ms);
   return r;
-}
-
-// Anytime choice for the next scan: coarser after a missed deadline; finer when that graph's last
-// latency (or, unseen, 3x this one) fits.
-void Core::adapt(uint32_t scale, double ms) {
-  if (ms > opts_.deadline_ms) {
-    for (uint32_t s = scale * 2; s <= 8; s *= 2)
-      if (has(s)) { scale_ = s; return; }
-    return;
-  }
-  uint32_t finer = scale / 2;
-  while (finer >= 1 && !has(finer)) finer /= 2;
-  if (finer == 0) return;
-  auto known = latency_ms_.find(finer);
-  const double estimate = known != latency_ms_.end() ? known->second : 3.0 * ms;
-  if (estimate <= opts_.deadline_ms) scale_ = finer;
 }
 
 }  // namespace lmsc

@@ -4,11 +4,13 @@
 #pragma once
 
 #include "lmsc.h"
+#include "lmsc_node.hpp"
 
 #include <array>
 #include <cstdint>
 #include <map>
 #include <memory>
+#include <optional>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -63,17 +65,12 @@ class Core {
 
   const LmscClass& cls(uint8_t id) const { return classes_.at(id); }
   size_t num_classes() const { return classes_.size(); }
-  uint32_t next_scale() const { return scale_; }
+  uint32_t next_scale() const { return anytime_ ? anytime_->next() : opts_.scale; }
 
  private:
-  bool has(uint32_t s) const;
-  void adapt(uint32_t scale, double ms);
-
   CoreOptions opts_;
   LmscEngine* engine_ = nullptr;
-  uint32_t scales_mask_ = 0;
-  uint32_t scale_ = 8;
-  std::map<uint32_t, double> latency_ms_;
+  std::optional<AnytimeScale> anytime_;  // deadline mode only (lmsc_node.hpp, shared with the C++ example)
   std::vector<LmscClass> classes_;
 };
 

@@ -128,19 +128,7 @@ class Ros1Node {
 
   void process(const sensor_msgs::PointCloud2& msg) {
     std::vector<LmscPointField> fields;
-    fields.reserve(msg.fields.size());
-    for (const auto& f : msg.fields) fields.push_back({f.name.c_str(), f.offset, f.datatype, f.count});
-    LmscPointCloud2 cloud{};
-    cloud.fields = fields.data();
-    cloud.num_fields = fields.size();
-    cloud.point_step = msg.point_step;
-    cloud.row_step = msg.row_step;
-    cloud.width = msg.width;
-    cloud.height = msg.height;
-    cloud.is_bigendian = msg.is_bigendian;
-    cloud.is_dense = msg.is_dense;
-    cloud.data = msg.data.data();
-    cloud.data_len = msg.data.size();
+    const LmscPointCloud2 cloud = lmsc::borrow_cloud(msg, fields);
 
     std::array<double, 16> pose;
     const bool from_tf = !grid_frame_.empty() && lookup_pose(msg.header, pose);
