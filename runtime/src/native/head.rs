@@ -9,6 +9,7 @@
 //! the convolutions' stores, so the 20-class logits never exist unless asked for.
 
 use super::simd::{Isa, IsaKind, Portable, Simd};
+use super::winograd::{self, HeadAlgo};
 use super::ConvWeights;
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
@@ -48,9 +49,34 @@ impl Volume {
         }
     }
 
+    pub(super) fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    pub(super) fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// Input offsets of the 27 taps of a dilation-`d` 3x3x3 convolution relative to the output voxel
+    /// (kz, kx, ky order, the order of the Conv3d weight).
+    pub(super) fn taps(&self, d: usize) -> [isize; TAPS] {
+        let d = d as isize;
+        let mut t = [0isize; TAPS];
+        let mut n = 0;
+        for dz in -1..=1isize {
+            for dx in -1..=1isize {
+                for dy in -1..=1isize {
+                    t[n] = d * (dz * self.plane as isize + dx * self.row as isize + dy);
+                    n += 1;
+                }
+            }
+        }
+        t
+    }
+
     /// Index of interior voxel (c, z, x, y).
     #[inline]
-    fn at(&self, c: usize, z: usize, x: usize, y: usize) -> usize {
+    pub(super) fn at(&self, c: usize, z: usize, x: usize, y: usize) -> usize {
         c * self.chan + (z + PAD) * self.plane + (x + PAD) * self.row + y + PAD
     }
 
@@ -69,7 +95,7 @@ impl Volume {
 
 /// Asks for transparent huge pages on a large, still untouched buffer: each output row reads 72 input
 /// rows spread over ~80 MB, which thrashes the TLB with 4 KiB pages. A hint only; errors are ignored.
-fn advise_huge_pages(data: &[f32]) {
+pub(super) fn advise_huge_pages(data: &[f32]) {
     #[cfg(target_os = "linux")]
     {
         const HUGE: usize = 2 << 20;
@@ -129,22 +155,6 @@ impl Conv {
         })
     }
 
-    /// Input offsets of the 27 taps relative to the output voxel, in `vol`'s layout (kz, kx, ky order,
-    /// the order of the Conv3d weight).
-    fn taps(&self, vol: &Volume) -> [isize; TAPS] {
-        let d = self.dilation as isize;
-        let mut t = [0isize; TAPS];
-        let mut n = 0;
-        for dz in -1..=1isize {
-            for dx in -1..=1isize {
-                for dy in -1..=1isize {
-                    t[n] = d * (dz * vol.plane as isize + dx * vol.row as isize + dy);
-                    n += 1;
-                }
-            }
-        }
-        t
-    }
 }
 
 /// Where a convolution's results go.
@@ -165,7 +175,7 @@ enum Store {
 
 /// A raw pointer the worker threads share; every thread writes a disjoint set of x rows.
 #[derive(Clone, Copy)]
-struct Ptr<T>(*mut T);
+pub(super) struct Ptr<T>(pub(super) *mut T);
 // SAFETY: only the head's kernels dereference it, each worker within its own x row.
 unsafe impl<T> Send for Ptr<T> {}
 // SAFETY: as for `Send`.
@@ -179,14 +189,21 @@ pub struct Head {
     branches: Vec<(Conv, Conv)>,
     conv_classes: Conv,
     isa: Isa,
+    /// The same weights for [`HeadAlgo::Winograd`].
+    wino: winograd::Plan,
+    algo: HeadAlgo,
 }
 
 /// The head's working buffers (~4 x 83 MB at 1:1), kept between calls.
 pub struct Scratch {
     input: Volume,
-    x0: Volume,
-    t: Volume,
-    sum: Volume,
+    bufs: Buffers,
+}
+
+/// The volumes between the convolutions, in the layout of the algorithm they were made for.
+enum Buffers {
+    Direct { x0: Volume, t: Volume, sum: Volume },
+    Winograd(winograd::Buffers),
 }
 
 pub const PLANES: usize = 8;
@@ -227,7 +244,10 @@ impl Head {
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
+        let wino = winograd::Plan::new(dims, conv0, conv1, conv2, classes, dilations)?;
         Ok(Head {
+            wino,
+            algo: HeadAlgo::from_env(isa)?,
             dims,
             classes: nc,
             conv0: Conv::new(conv0, 1, 1, PLANES)?,
@@ -241,12 +261,29 @@ impl Head {
         self.dims
     }
 
+    /// Which algorithm [`Head::run`] uses: [`HeadAlgo::from_env`] unless set with [`Head::with_algo`].
+    pub fn algo(&self) -> HeadAlgo {
+        self.algo
+    }
+
+    /// This head computing with `algo` (scratch made for the other algorithm is then refused).
+    pub fn with_algo(mut self, algo: HeadAlgo) -> Head {
+        self.algo = algo;
+        self
+    }
+
     pub fn scratch(&self) -> Scratch {
+        let bufs = match self.algo {
+            HeadAlgo::Direct => Buffers::Direct {
+                x0: Volume::zeros(PLANES, self.dims),
+                t: Volume::zeros(PLANES, self.dims),
+                sum: Volume::zeros(PLANES, self.dims),
+            },
+            HeadAlgo::Winograd => Buffers::Winograd(self.wino.buffers()),
+        };
         Scratch {
             input: Volume::zeros(1, self.dims),
-            x0: Volume::zeros(PLANES, self.dims),
-            t: Volume::zeros(PLANES, self.dims),
-            sum: Volume::zeros(PLANES, self.dims),
+            bufs,
         }
     }
 
@@ -275,11 +312,23 @@ impl Head {
             );
         }
         ensure!(
-            scratch.x0.dims == self.dims && scratch.x0.c == PLANES,
+            scratch.input.dims == self.dims && scratch.input.c == 1,
             "scratch buffers were made for another head"
         );
         scratch.input.fill_channel0(map);
-        let Scratch { input, x0, t, sum } = scratch;
+        let (input, x0, t, sum) = match (&mut scratch.bufs, self.algo) {
+            (Buffers::Direct { x0, t, sum }, HeadAlgo::Direct) => (&scratch.input, x0, t, sum),
+            (Buffers::Winograd(b), HeadAlgo::Winograd) => {
+                return self.wino.run(self.isa, &scratch.input, b, labels, logits)
+            }
+            _ => anyhow::bail!("scratch buffers were made for the other head algorithm"),
+        };
+        ensure!(
+            [&*x0, &*t, &*sum]
+                .iter()
+                .all(|v| v.dims == self.dims && v.c == PLANES),
+            "scratch buffers were made for another head"
+        );
         let x0_ptr = Ptr(x0.data.as_mut_ptr());
         let t_ptr = Ptr(t.data.as_mut_ptr());
         let sum_ptr = Ptr(sum.data.as_mut_ptr());
@@ -333,7 +382,7 @@ impl Head {
     /// One convolution over the whole volume, x rows spread over the rayon pool.
     unsafe fn conv(&self, conv: &Conv, input: &Volume, store: Store) {
         let [_, nx, _] = self.dims;
-        let taps = conv.taps(input);
+        let taps = input.taps(conv.dilation);
         let job = RowJob {
             head: self,
             conv,
@@ -540,11 +589,11 @@ impl RowJob<'_> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
     /// A direct, obviously-correct Conv3d (zero padding = dilation) on dense [C][Z][X][Y].
-    fn conv3d_ref(
+    pub(crate) fn conv3d_ref(
         input: &[f32],
         ic: usize,
         dims: [usize; 3],
@@ -594,7 +643,7 @@ mod tests {
         out
     }
 
-    fn weights(oc: usize, ic: usize, seed: &mut u64) -> ConvWeights {
+    pub(crate) fn weights(oc: usize, ic: usize, seed: &mut u64) -> ConvWeights {
         let mut next = || {
             *seed = seed
                 .wrapping_mul(6364136223846793005)
@@ -630,7 +679,14 @@ mod tests {
         conv3d_ref(&relu(sum), 8, dims, cc, 1)
     }
 
-    fn check(dims: [usize; 3], isa: Isa) {
+    /// Runs the head with `algo` on `isa` against the reference; returns the worst logit difference
+    /// `|a - b| / (1 + |a|)`, and the labels and logits (`[C][X][Y][Z]`).
+    pub(crate) fn check(
+        dims: [usize; 3],
+        isa: Isa,
+        algo: HeadAlgo,
+        tolerance: f32,
+    ) -> (f32, Vec<u8>, Vec<f32>) {
         let mut seed = 7u64;
         let c0 = weights(8, 1, &mut seed);
         let c1: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
@@ -642,7 +698,9 @@ mod tests {
             .map(|i| ((i * 7919 % 13) as f32 - 6.0) / 4.0)
             .collect();
         let want = head_ref(&map, dims, &c0, &c1, &c2, &cc);
-        let head = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa).unwrap();
+        let head = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)
+            .unwrap()
+            .with_algo(algo);
         let mut scratch = head.scratch();
         let mut labels = vec![0u8; n];
         let mut logits = vec![0.0f32; 20 * n];
@@ -663,7 +721,10 @@ mod tests {
                 }
             }
         }
-        assert!(worst < 1e-4, "{isa:?} {dims:?}: logits differ by {worst}");
+        assert!(
+            worst < tolerance,
+            "{isa:?} {algo:?} {dims:?}: logits differ by {worst}"
+        );
         for z in 0..nz {
             for x in 0..nx {
                 for y in 0..ny {
@@ -676,6 +737,7 @@ mod tests {
                 }
             }
         }
+        (worst, labels, logits)
     }
 
     #[test]
@@ -685,7 +747,7 @@ mod tests {
         // Row lengths below, at and above a block, with a ragged tail.
         for dims in [[4, 5, 3], [8, 6, 37], [5, 3, 64]] {
             for &isa in &isas {
-                check(dims, isa);
+                check(dims, isa, HeadAlgo::Direct, 1e-4);
             }
         }
     }

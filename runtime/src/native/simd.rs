@@ -37,9 +37,11 @@ impl Isa {
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 v.push(Isa(IsaKind::Avx2));
-            }
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                v.push(Isa(IsaKind::Avx512));
+                // Inside the AVX2 test: an AVX-512 token also proves AVX2+FMA, so kernels with no
+                // 16-lane variant may run their AVX2 code on it.
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    v.push(Isa(IsaKind::Avx512));
+                }
             }
         }
         v
@@ -114,6 +116,8 @@ pub trait Simd: Copy {
     /// `a * b + c`, fused where the hardware has it.
     unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
     unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn sub(a: Self::V, b: Self::V) -> Self::V;
+    unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
     unsafe fn relu(a: Self::V) -> Self::V;
     unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
     /// Where `v > best`: `best = v` and `index = class`. Strictly greater, so the first maximum wins, as
@@ -169,6 +173,16 @@ mod x86 {
         unsafe fn add(a: __m512, b: __m512) -> __m512 {
             // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
             unsafe { _mm512_add_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn sub(a: __m512, b: __m512) -> __m512 {
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_sub_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn mul(a: __m512, b: __m512) -> __m512 {
+            // SAFETY: the trait's contract: the CPU has AVX-512F (the caller holds an `Isa` of this kind).
+            unsafe { _mm512_mul_ps(a, b) }
         }
         #[inline(always)]
         unsafe fn relu(a: __m512) -> __m512 {
@@ -235,6 +249,16 @@ mod x86 {
             unsafe { _mm256_add_ps(a, b) }
         }
         #[inline(always)]
+        unsafe fn sub(a: __m256, b: __m256) -> __m256 {
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_sub_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn mul(a: __m256, b: __m256) -> __m256 {
+            // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
+            unsafe { _mm256_mul_ps(a, b) }
+        }
+        #[inline(always)]
         unsafe fn relu(a: __m256) -> __m256 {
             // SAFETY: the trait's contract: the CPU has AVX2 and FMA (the caller holds an `Isa` of this kind).
             unsafe { _mm256_max_ps(a, _mm256_setzero_ps()) }
@@ -295,6 +319,14 @@ impl Simd for Portable {
     #[inline(always)]
     unsafe fn add(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
         std::array::from_fn(|i| a[i] + b[i])
+    }
+    #[inline(always)]
+    unsafe fn sub(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
+        std::array::from_fn(|i| a[i] - b[i])
+    }
+    #[inline(always)]
+    unsafe fn mul(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
+        std::array::from_fn(|i| a[i] * b[i])
     }
     #[inline(always)]
     unsafe fn relu(a: [f32; 8]) -> [f32; 8] {
