@@ -2,8 +2,12 @@
 //! Run: `cargo bench -p lmsc-runtime --bench kernels` (`ONLY=head` or `ONLY=2d` for one half, `RUNS=N`,
 //! `PORTABLE=0` to skip the slow portable build). Prints figures; asserts nothing.
 //!
-//! The 1:1 head is 31.3 GMAC (spec §2.4); GMAC/s here is that count over the measured time, so the
-//! figures compare directly with the machine's FMA peak and with ONNX Runtime's Conv3d (~18 GMAC/s).
+//! The 1:1 head is 31.3 GMAC (spec §2.4) computed directly; GMAC/s and GFLOP/s (2 per MAC) here are that
+//! count over the measured time for both head algorithms, so the Winograd head's figure is what a direct
+//! kernel would need to match it, and compares with the machine's FMA peak (2 cores x 2 FMA x 8 lanes x
+//! 2 x 2.45 GHz = 157 GFLOP/s on a Zen 3) and with ONNX Runtime's Conv3d (~18 GMAC/s). The direct and
+//! Winograd heads alternate in this process over `ROUNDS` rounds (default 3), as the machine's speed
+//! drifts; each line is one round's median.
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -14,6 +18,7 @@ use lmsc_runtime::native::head::Head;
 use lmsc_runtime::native::plane::Plane;
 use lmsc_runtime::native::simd::Isa;
 use lmsc_runtime::native::stem::Stem;
+use lmsc_runtime::native::winograd::HeadAlgo;
 use lmsc_runtime::native::ConvWeights;
 use ndarray::Array3;
 
@@ -56,6 +61,11 @@ fn main() -> anyhow::Result<()> {
         isas.retain(|i| !i.is_portable());
     }
     println!("{}", lmsc_runtime::native::simd::coverage_line());
+    println!("CPU: {}", lmsc_runtime::bench::cpu_model());
+    let rounds: usize = std::env::var("ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!("native kernels, median of {runs} (load: {})", load());
     // ONLY=head or ONLY=2d runs one half.
@@ -76,21 +86,45 @@ fn main() -> anyhow::Result<()> {
             .map(|i| ((i * 7919 % 17) as f32 - 8.0) / 8.0)
             .collect();
         for &isa in &isas {
-            let head = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)?;
-            let mut scratch = head.scratch();
-            let mut labels = vec![0u8; n];
             for threads in [1, cores] {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()?;
-                let ms = median_ms(runs, || {
-                    pool.install(|| head.run(&map, &mut scratch, &mut labels, None))
-                        .expect("head run");
-                });
+                let mut labels = vec![0u8; n];
+                let mut best = [f64::INFINITY; 2];
+                for round in 0..rounds {
+                    for (i, algo) in [HeadAlgo::Direct, HeadAlgo::Winograd]
+                        .into_iter()
+                        .enumerate()
+                    {
+                        let head =
+                            Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)?.with_algo(algo);
+                        let mut scratch = head.scratch();
+                        let ms = median_ms(runs, || {
+                            pool.install(|| head.run(&map, &mut scratch, &mut labels, None))
+                                .expect("head run");
+                        });
+                        best[i] = best[i].min(ms);
+                        println!(
+                            "head {label:<4} {:<9} {:<8} {threads} thread(s) round {round}: {ms:9.1} ms  \
+                             {:6.1} GMAC/s {:6.1} GFLOP/s (direct count)  load {}",
+                            isa.name(),
+                            algo.name(),
+                            gmac / (ms / 1e3),
+                            2.0 * gmac / (ms / 1e3),
+                            load()
+                        );
+                    }
+                }
                 println!(
-                    "head {label:<4} {:<9} {threads} thread(s): {ms:9.1} ms  {:6.1} GMAC/s",
+                    "head {label:<4} {:<9} {threads} thread(s) best of {rounds} rounds: direct {:.1} ms \
+                     ({:.1} GFLOP/s), winograd {:.1} ms ({:.1} GFLOP/s), winograd/direct {:.2}",
                     isa.name(),
-                    gmac / (ms / 1e3)
+                    best[0],
+                    2.0 * gmac / (best[0] / 1e3),
+                    best[1],
+                    2.0 * gmac / (best[1] / 1e3),
+                    best[1] / best[0]
                 );
             }
         }

@@ -131,6 +131,9 @@ pub enum Record {
         cpu: String,
         /// The instruction set the native kernels dispatch to.
         isa: String,
+        /// The head algorithm the native kernels use here (`LMSC_HEAD` or the per-ISA default).
+        #[serde(default)]
+        head: String,
         logical_cores: usize,
     },
     /// Something not measured, and why.
@@ -152,9 +155,12 @@ pub fn cpu_model() -> String {
 
 /// This machine, as [`Record::Host`].
 pub fn host() -> Record {
+    let isa = crate::native::simd::Isa::detect();
     Record::Host {
         cpu: cpu_model(),
-        isa: crate::native::simd::Isa::detect().name().to_string(),
+        isa: isa.name().to_string(),
+        head: crate::native::winograd::HeadAlgo::from_env(isa)
+            .map_or_else(|e| e.to_string(), |h| h.name().to_string()),
         logical_cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
     }
 }
@@ -598,11 +604,12 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         Record::Host {
             cpu,
             isa,
+            head,
             logical_cores,
         },
     ) = (args.json, &host)
     {
-        println!("CPU: {cpu} (native kernels: {isa}; {logical_cores} logical cores)");
+        println!("CPU: {cpu} (native kernels: {isa}, {head} head; {logical_cores} logical cores)");
     }
     if !args.json {
         println!(

@@ -154,7 +154,6 @@ impl Conv {
             bias: w.bias.clone(),
         })
     }
-
 }
 
 /// Where a convolution's results go.

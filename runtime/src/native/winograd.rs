@@ -65,13 +65,15 @@ impl HeadAlgo {
         }
     }
 
-    /// What runs unless `LMSC_HEAD` says otherwise, from measurement (runtime/benches/kernels.rs):
-    /// Winograd where its 8-lane code is the widest the CPU has; direct on AVX-512, whose 16-lane direct
-    /// kernel has not been measured against Winograd-as-AVX2.
+    /// What runs unless `LMSC_HEAD` says otherwise, from measurement (runtime/benches/kernels.rs, the
+    /// two alternated in one process): on AVX2 (Zen 3) Winograd took 0.71-0.75x the direct head's time
+    /// at 1:1 and 1:2 and tied at 1:8, so it runs at every scale. AVX-512 keeps its 16-lane direct
+    /// kernel (Winograd runs as AVX2 there, not yet measured against it); portable code keeps direct
+    /// too (not measured; the engine runs ORT alone on such CPUs anyway).
     pub fn default_for(isa: Isa) -> HeadAlgo {
         match isa.kind() {
-            IsaKind::Avx512 => HeadAlgo::Direct,
-            IsaKind::Avx2 | IsaKind::Portable => HeadAlgo::Winograd,
+            IsaKind::Avx2 => HeadAlgo::Winograd,
+            IsaKind::Avx512 | IsaKind::Portable => HeadAlgo::Direct,
         }
     }
 
@@ -316,10 +318,7 @@ impl Plan {
     }
 
     /// Runs `f` for every x row on the rayon pool.
-    ///
-    /// # Safety
-    /// `f(x)` must be sound for every `x < nx` concurrently with the other rows.
-    unsafe fn each_x(&self, f: impl Fn(usize) + Sync + Send) {
+    fn each_x(&self, f: impl Fn(usize) + Sync + Send) {
         (0..self.dims[1]).into_par_iter().for_each(f);
     }
 
@@ -339,7 +338,6 @@ impl Plan {
             }
         }
     }
-
 }
 
 /// One Winograd convolution for one x row.
@@ -347,14 +345,7 @@ impl Plan {
 /// # Safety
 /// `input` and the store's buffers have geometry `geom` (this plan's dims); `x < nx`, and no other
 /// thread writes row `x`.
-unsafe fn conv_rows(
-    isa: Isa,
-    conv: &WConv,
-    input: Ptr<f32>,
-    geom: &Geom,
-    store: Store,
-    x: usize,
-) {
+unsafe fn conv_rows(isa: Isa, conv: &WConv, input: Ptr<f32>, geom: &Geom, store: Store, x: usize) {
     let job = Job {
         conv,
         input: input.0,
@@ -633,7 +624,13 @@ mod tests {
     use crate::native::head::tests::{check, conv3d_ref, weights};
 
     /// One Winograd convolution (no epilogue) on a dense `[8][Z][X][Y]` input, every x row.
-    fn conv_dense(isa: Isa, cw: &ConvWeights, d: usize, dims: [usize; 3], input: &[f32]) -> Vec<f32> {
+    fn conv_dense(
+        isa: Isa,
+        cw: &ConvWeights,
+        d: usize,
+        dims: [usize; 3],
+        input: &[f32],
+    ) -> Vec<f32> {
         let [nz, nx, ny] = dims;
         let n = nz * nx * ny;
         let conv = WConv::new(cw, d, PLANES).unwrap();
@@ -671,7 +668,10 @@ mod tests {
         // The margins must still be zero: later convolutions read them as padding.
         let interior: f64 = dense.iter().map(|v| v.abs() as f64).sum();
         let all: f64 = out.data.iter().map(|v| v.abs() as f64).sum();
-        assert!((all - interior).abs() <= 1e-6 * all.max(1.0), "a margin was written");
+        assert!(
+            (all - interior).abs() <= 1e-6 * all.max(1.0),
+            "a margin was written"
+        );
         dense
     }
 
@@ -683,7 +683,14 @@ mod tests {
         eprintln!("{}", crate::native::simd::coverage_line());
         let mut seed = 11u64;
         let mut worst_all = 0.0f32;
-        for dims in [[1, 1, 1], [2, 3, 2], [3, 4, 7], [4, 5, 13], [3, 3, 37], [2, 2, 64]] {
+        for dims in [
+            [1, 1, 1],
+            [2, 3, 2],
+            [3, 4, 7],
+            [4, 5, 13],
+            [3, 3, 37],
+            [2, 2, 64],
+        ] {
             let [nz, nx, ny] = dims;
             let n = nz * nx * ny;
             let input: Vec<f32> = (0..PLANES * n)
@@ -705,7 +712,9 @@ mod tests {
                 }
             }
         }
-        eprintln!("Winograd convolution vs f64 reference: worst {worst_all:.2e} of the output scale");
+        eprintln!(
+            "Winograd convolution vs f64 reference: worst {worst_all:.2e} of the output scale"
+        );
     }
 
     /// The whole head against the closed-form reference and against the direct kernels: logits within
@@ -718,7 +727,7 @@ mod tests {
         let mut worst_all = 0.0f32;
         for dims in [[4, 5, 3], [8, 6, 37], [5, 3, 64], [3, 2, 25]] {
             for isa in Isa::available() {
-                let (worst, labels, logits) = check(dims, isa, HeadAlgo::Winograd, 2e-4);
+                let (worst, labels, _) = check(dims, isa, HeadAlgo::Winograd, 2e-4);
                 worst_all = worst_all.max(worst);
                 let (_, dlabels, dlogits) = check(dims, isa, HeadAlgo::Direct, 1e-4);
                 let n = labels.len();
@@ -732,7 +741,6 @@ mod tests {
                         );
                     }
                 }
-                let _ = logits;
             }
         }
         eprintln!("Winograd head vs f64 reference: worst logit difference {worst_all:.2e}");
