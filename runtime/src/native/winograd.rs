@@ -224,6 +224,25 @@ impl Plan {
         dilations: &[usize],
     ) -> Result<Plan> {
         ensure!(
+            conv1.len() == dilations.len() && conv2.len() == dilations.len(),
+            "head: {} conv1, {} conv2 and {} dilations; expected one of each per branch",
+            conv1.len(),
+            conv2.len(),
+            dilations.len()
+        );
+        for c in std::iter::once(conv0)
+            .chain(conv1)
+            .chain(conv2)
+            .chain([classes])
+        {
+            ensure!(
+                c.weight.len() == c.shape.iter().product::<usize>(),
+                "head convolution holds {} weights for shape {:?}",
+                c.weight.len(),
+                c.shape
+            );
+        }
+        ensure!(
             conv0.shape == [PLANES, 1, 3, 3, 3] && conv0.bias.len() == PLANES,
             "head conv0 has weight shape {:?}, expected [{PLANES}, 1, 3, 3, 3]",
             conv0.shape
@@ -482,6 +501,8 @@ impl Job<'_> {
     /// `input` and the store's buffers have geometry `geom`; `x < nx`, and only this thread writes row
     /// `x`; `S::LANES == 8`.
     #[inline(always)]
+    // Register-blocked loops over two small constant dimensions read clearest as indices.
+    #[allow(clippy::needless_range_loop)]
     unsafe fn rows<S: Simd, const OV: usize, const NT: usize>(&self, x: usize) {
         const { assert!(NT <= MAX_TILES && OV <= 3) };
         let [nz, _, ny] = self.geom.dims;
