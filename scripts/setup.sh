@@ -13,6 +13,9 @@ TORCH_VERSION=2.13.0
 ORT_VERSION=1.31.1
 # The scripts read and write checkpoints with it (scripts/convert_reference_checkpoint.py, bench_peer.py).
 SAFETENSORS_VERSION=0.8.0
+# The exporter's golden tests and the peer bench read graphs with onnx; every script uses numpy.
+NUMPY_VERSION=2.4.6
+ONNX_VERSION=1.23.2
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cache="${LMSC_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/lmsc}"
@@ -20,16 +23,17 @@ venv="$cache/venv"
 python="${PYTHON:-python3}"
 
 have_versions() {
-  "$venv/bin/python" - "$TORCH_VERSION" "$ORT_VERSION" "$SAFETENSORS_VERSION" <<'PY' 2>/dev/null
+  "$venv/bin/python" - "$TORCH_VERSION" "$ORT_VERSION" "$SAFETENSORS_VERSION" "$NUMPY_VERSION" "$ONNX_VERSION" <<'PY' 2>/dev/null
 import sys, importlib.metadata as m
-want = {"torch": sys.argv[1], "onnxruntime": sys.argv[2], "safetensors": sys.argv[3]}
+names = ["torch", "onnxruntime", "safetensors", "numpy", "onnx"]
+want = dict(zip(names, sys.argv[1:]))
 ok = all(m.version(k).split("+")[0] == v for k, v in want.items())
-m.version("onnx"); m.version("numpy")
 sys.exit(0 if ok else 1)
 PY
 }
 
-pins=("torch==$TORCH_VERSION" "onnxruntime==$ORT_VERSION" "safetensors==$SAFETENSORS_VERSION" numpy onnx)
+pins=("torch==$TORCH_VERSION" "onnxruntime==$ORT_VERSION" "safetensors==$SAFETENSORS_VERSION"
+  "numpy==$NUMPY_VERSION" "onnx==$ONNX_VERSION")
 pip_install() { "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${pins[@]}"; }
 
 mkdir -p "$cache"
