@@ -156,10 +156,11 @@ impl Conv {
     }
 }
 
-/// Where a convolution's results go.
+/// Where a convolution's results go (both head algorithms; all volumes share one geometry).
 #[derive(Clone, Copy)]
-enum Store {
-    /// `out = [relu](conv + addend)`, 8 channels into a volume; `addend` may be `out` itself.
+pub(super) enum Store {
+    /// `out = [relu](conv + addend)`, 8 channels into a volume; `addend` may be `out` itself (each
+    /// voxel is read, then written).
     Volume {
         out: Ptr<f32>,
         addend: Option<Ptr<f32>>,

@@ -17,7 +17,7 @@
 //! memory. conv0 (one input channel) stays direct. Only 8-lane code exists: on AVX-512 CPUs it runs as
 //! AVX2 (an AVX-512 `Isa` implies AVX2+FMA), which is why the default there stays direct.
 
-use super::head::{Ptr, Volume, PLANES};
+use super::head::{Ptr, Store, Volume, PLANES};
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
 use anyhow::{ensure, Result};
@@ -196,22 +196,6 @@ pub struct Plan {
     conv0: Conv0,
     branches: Vec<(WConv, WConv)>,
     classes: WConv,
-}
-
-/// Where one convolution's outputs go (all volumes share one geometry).
-#[derive(Clone, Copy)]
-enum Store {
-    /// `out = [relu](conv + addend)`; `addend` may be `out` itself (each voxel is read, then written).
-    Volume {
-        out: Ptr<f32>,
-        addend: Option<Ptr<f32>>,
-        relu: bool,
-    },
-    /// Arg-max over the classes into `labels[x][y][z]`, and the logits `[c][x][y][z]` when asked.
-    Classes {
-        labels: Ptr<u8>,
-        logits: Option<Ptr<f32>>,
-    },
 }
 
 impl Plan {
