@@ -244,4 +244,31 @@ mod tests {
     fn road_id_names_the_road() {
         assert_eq!(class_name(ROAD as u8), "road");
     }
+
+    /// Road voxels 3 in layer 1 and 1 in layer 2 (one more, invalid, in layer 3 is not counted):
+    /// the most common layer holds 3 of 4.
+    #[test]
+    fn road_top_layer_counts_valid_road_voxels_by_z() {
+        use lmsc_runtime::formats::voxel::{write_labels_raw, write_packed};
+        let dims = GridDims::new(8, 8, 4);
+        let dir = tempfile::tempdir().unwrap();
+        let vox = dir.path().join("sequences/00/voxels");
+        std::fs::create_dir_all(&vox).unwrap();
+        let at = |x: usize, y: usize, z: usize| (x * 8 + y) * 4 + z;
+        let mut labels = vec![0u16; dims.len()];
+        let mut invalid = vec![0u8; dims.len()];
+        for (x, y, z) in [(0, 0, 1), (1, 0, 1), (2, 0, 1), (3, 0, 2), (4, 0, 3)] {
+            labels[at(x, y, z)] = 40;
+        }
+        invalid[at(4, 0, 3)] = 1;
+        write_packed(&vox.join("000000.bin"), &vec![0u8; dims.len()], dims).unwrap();
+        write_packed(&vox.join("000000.invalid"), &invalid, dims).unwrap();
+        write_labels_raw(&vox.join("000000.label"), &labels, dims).unwrap();
+        let s = dataset_stats(dir.path(), dims).unwrap();
+        assert!(
+            (s.road_top_layer - 0.75).abs() < 1e-12,
+            "{}",
+            s.road_top_layer
+        );
+    }
 }
