@@ -3,8 +3,8 @@
 //!
 //! The exporter measured each 2D tensor's range on calibration frames ([`super::Range`]); here every
 //! tensor with a range (but those of [`FLOAT_PREFIXES`] and the trunk's outputs, which the float head
-//! reads) gets a QuantizeLinear -> DequantizeLinear pair, and every Conv a per-channel
-//! symmetric int8 weight and an int32 bias behind DequantizeLinear nodes. A Conv output read only by a
+//! reads) gets a QuantizeLinear -> DequantizeLinear pair, and every Conv that reads such a pair a
+//! per-channel symmetric int8 weight and an int32 bias behind DequantizeLinear nodes. A Conv output read only by a
 //! Relu is left alone: ORT folds the Relu into the quantization of its output. The graph stays valid
 //! float ONNX at every edge, so unfused ops just run in float between the pairs.
 
@@ -16,11 +16,19 @@ use onnx_protobuf::{AttributeProto, ModelProto, NodeProto, TensorProto};
 use protobuf::{EnumOrUnknown, Message};
 use std::collections::{HashMap, HashSet};
 
-/// Tensors (by their reference state-dict names) kept in float: the encoder at 1:4 and 1:8 of the grid.
-/// Rounding them moved 0.2-0.6% of the labels at 1:4 and 1:8 on real scans (the shipped models,
-/// `tests/tests/shipped_models.rs`); in float every scale stays >= 99.85% equal to the float path.
-/// They hold a fifth of the trunk's multiply-adds at 1:8 and less above, so int8 keeps most of its gain.
-pub const FLOAT_PREFIXES: [&str; 3] = ["Encoder_block3", "Encoder_block4", "conv_out_scale_1_8"];
+/// Tensors (by their reference state-dict names) kept in float: the encoder at 1:4 and 1:8 of the grid,
+/// and the 1:4 concat, which carries `Encoder_block3`'s float output into `conv1_4`.
+/// Rounding the encoder moved 0.2-0.6% of the labels at 1:4 and 1:8 on real scans; rounding the concat
+/// moved 0.3% at 1:4 on a model fine-tuned on real scans (20 real frames of ten sequences: 99.55% ->
+/// 99.87% equal to float). With these in float every scale stays >= 99.8% equal there
+/// (`tests/tests/shipped_models.rs` checks the committed models). They hold a fifth of the trunk's
+/// multiply-adds at 1:8 and less above, so int8 keeps most of its gain.
+pub const FLOAT_PREFIXES: [&str; 4] = [
+    "Encoder_block3",
+    "Encoder_block4",
+    "conv_out_scale_1_8",
+    "cat_1_4",
+];
 
 /// What [`int8_trunk`] changed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -83,20 +91,21 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
     let mut stats = QuantStats::default();
     let mut new_inits: Vec<TensorProto> = Vec::new();
     let mut nodes: Vec<NodeProto> = Vec::new();
+    // Tensors read through a Q/DQ pair, with their scale: a Conv gets int8 weights only when its input is
+    // one of them (ORT then fuses it into a QLinearConv); a Conv on a float input would only round its
+    // weights and still run in float.
+    let mut paired: HashMap<String, f32> = HashMap::new();
     // Graph inputs: pairs up front, consumers read the dequantized copy.
     let mut rename: HashMap<String, String> = HashMap::new();
     for name in graph.input.iter().map(|v| v.name.clone()) {
         if let Some((scale, zp)) = wanted(&name, None) {
             let dq = format!("{name}.dq");
             push_pair(&mut nodes, &mut new_inits, &name, &dq, scale, zp);
+            paired.insert(dq.clone(), scale);
             rename.insert(name, dq);
             stats.tensors += 1;
         }
     }
-    let act_scale: HashMap<&str, f32> = ranges
-        .iter()
-        .map(|r| (r.tensor.as_str(), uint8_params(r.min, r.max).0))
-        .collect();
     for mut node in std::mem::take(&mut graph.node) {
         for i in node.input.iter_mut() {
             if let Some(r) = rename.get(i.as_str()) {
@@ -106,8 +115,7 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
         if node.op_type == "Conv" {
             // The input's scale: its own range (a graph input or a produced tensor with a pair).
             let x = node.input.first().cloned().unwrap_or_default();
-            let x_orig = x.strip_suffix(".dq").unwrap_or(&x).to_string();
-            if let Some(&sx) = act_scale.get(x_orig.as_str()) {
+            if let Some(&sx) = paired.get(x.as_str()) {
                 quantize_conv(&mut node, &mut inits, &mut new_inits, &mut nodes, sx)?;
                 stats.convs += 1;
             }
@@ -131,6 +139,7 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
         nodes.push(node);
         for (raw, out, scale, zp) in pairs {
             push_pair(&mut nodes, &mut new_inits, &raw, &out, scale, zp);
+            paired.insert(out, scale);
             stats.tensors += 1;
         }
     }
@@ -360,6 +369,76 @@ mod tests {
         // ReLU outputs: ORT folds the ReLU into the quantization only with zero point 0.
         assert_eq!(uint8_params(0.0, 6.0).1, 0);
         assert_eq!(uint8_params(0.3, 6.0).1, 0);
+    }
+
+    /// `x -> Conv a -> Encoder_block3.c -> Conv b -> Relu -> Conv c -> out`, every tensor calibrated.
+    fn chain() -> (Vec<u8>, Vec<Range>) {
+        let conv = |x: &str, w: &str, y: &str| NodeProto {
+            input: vec![x.into(), w.into()],
+            ..node("Conv", &[], y, None)
+        };
+        let value = |name: &str| onnx_protobuf::ValueInfoProto {
+            name: name.into(),
+            ..Default::default()
+        };
+        let graph = onnx_protobuf::GraphProto {
+            node: vec![
+                conv("x", "a.w", "Encoder_block3.c#1"),
+                conv("Encoder_block3.c#1", "b.w", "b#2"),
+                node("Relu", &["b#2"], "b.relu#3", None),
+                conv("b.relu#3", "c.w", "c#4"),
+            ],
+            initializer: ["a.w", "b.w", "c.w"]
+                .iter()
+                .map(|w| tensor_f32(w, &[2, 1, 1, 1], &[0.5, -0.25]))
+                .collect(),
+            input: vec![value("x")],
+            output: vec![value("c#4")],
+            ..Default::default()
+        };
+        let model = ModelProto {
+            graph: protobuf::MessageField::some(graph),
+            ..Default::default()
+        };
+        let ranges = ["x", "Encoder_block3.c#1", "b#2", "b.relu#3", "c#4"]
+            .iter()
+            .map(|t| Range {
+                tensor: t.to_string(),
+                min: -1.0,
+                max: 2.0,
+            })
+            .collect();
+        (model.write_to_bytes().unwrap(), ranges)
+    }
+
+    #[test]
+    fn only_convolutions_on_quantized_inputs_get_int8_weights() {
+        let (bytes, ranges) = chain();
+        let (q, stats) = int8_trunk(&bytes, &ranges).unwrap();
+        // Pairs on the graph input and the Relu's output; not on the float-kept tensor, the Conv output
+        // that only a Relu reads, or the graph output.
+        assert_eq!(
+            stats,
+            QuantStats {
+                tensors: 2,
+                convs: 2
+            }
+        );
+        let g = ModelProto::parse_from_bytes(&q).unwrap().graph.unwrap();
+        let weight_of = |out: &str| {
+            let n = g
+                .node
+                .iter()
+                .find(|n| n.output.iter().any(|o| o.starts_with(out)))
+                .unwrap();
+            n.input[1].clone()
+        };
+        assert_eq!(weight_of("Encoder_block3.c#1"), "a.w.int8.dq");
+        // Conv b reads a float tensor: rounding its weights would cost accuracy and buy no QLinearConv.
+        assert_eq!(weight_of("b#2"), "b.w");
+        assert_eq!(weight_of("c#4"), "c.w.int8.dq");
+        assert!(g.initializer.iter().any(|t| t.name == "b.w"));
+        assert!(!g.initializer.iter().any(|t| t.name == "a.w"));
     }
 
     #[test]
