@@ -83,11 +83,10 @@ pub struct PipelineArgs {
     /// Folds of the real-data protocol (by sequence); 0 skips the protocol.
     #[arg(long, default_value_t = 5)]
     pub folds: usize,
-    /// Fine-tuning epochs on the real frames (each fold and the final model; ~40 s each on 2 cores).
+    /// Fine-tuning epochs on the real frames (each fold and the final model; ~55 s each on 2 cores).
     /// 12, with the tilted simulator's frames mixed in, scored 1:1 IoU / mIoU 46.5 / 5.6 over the 5
-    /// folds against 45.5 / 5.0 (README, "Real data"); not the default yet: its int8 1:4 graph agrees
-    /// with float on only 99.4-99.8% of labels.
-    #[arg(long, default_value_t = 8)]
+    /// folds against 45.5 / 5.0 for 8 (README, "Real data").
+    #[arg(long, default_value_t = 12)]
     pub real_epochs: usize,
     /// Fine-tuning crop side.
     #[arg(long, default_value_t = 64)]
