@@ -8,10 +8,18 @@
 
 #include <cstdint>
 #include <map>
+#include <memory>
 #include <stdexcept>
 #include <vector>
 
 namespace lmsc {
+
+// Owns an engine from lmsc_engine_open, so that a constructor which throws after opening it (a missing
+// scale, a class-table error) still frees it: open into a raw pointer, then `handle.reset(raw)` at once.
+struct EngineFree {
+  void operator()(LmscEngine* engine) const { lmsc_engine_free(engine); }
+};
+using EngineHandle = std::unique_ptr<LmscEngine, EngineFree>;
 
 // Borrows `msg` (sensor_msgs/PointCloud2 of ROS 1 or ROS 2, or any struct with the same member names)
 // as the LmscPointCloud2 that lmsc_complete_points reads, without copying its data. `fields` receives

@@ -15,10 +15,10 @@ mod common;
 use lmsc_runtime::formats::voxel::unpack_bits;
 use lmsc_runtime::native::encoder::{Conv3x3, Outputs};
 use lmsc_runtime::native::head::Head;
+use lmsc_runtime::native::head::HeadAlgo;
 use lmsc_runtime::native::plane::Plane;
 use lmsc_runtime::native::simd::Isa;
 use lmsc_runtime::native::stem::Stem;
-use lmsc_runtime::native::winograd::HeadAlgo;
 use lmsc_runtime::native::ConvWeights;
 use ndarray::Array3;
 

@@ -159,7 +159,7 @@ pub fn host() -> Record {
     Record::Host {
         cpu: cpu_model(),
         isa: isa.name().to_string(),
-        head: crate::native::winograd::HeadAlgo::from_env(isa)
+        head: crate::native::head::HeadAlgo::from_env(isa)
             .map_or_else(|e| e.to_string(), |h| h.name().to_string()),
         logical_cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
     }

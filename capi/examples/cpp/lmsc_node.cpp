@@ -62,19 +62,19 @@ class SceneCompletionNode {
     }
     LmscEngineOptions options = lmsc_engine_options_default();
     options.threads = 2;
-    check(lmsc_engine_open(models_dir.c_str(), &options, &engine_), "lmsc_engine_open");
+    LmscEngine* raw = nullptr;
+    check(lmsc_engine_open(models_dir.c_str(), &options, &raw), "lmsc_engine_open");
+    engine_.reset(raw);  // owned from here on: a throw below frees it
     uint32_t scales_mask = 0;
-    check(lmsc_engine_scales(engine_, &scales_mask), "lmsc_engine_scales");
+    check(lmsc_engine_scales(engine_.get(), &scales_mask), "lmsc_engine_scales");
     uint32_t n = 0;
-    check(lmsc_engine_num_classes(engine_, &n), "lmsc_engine_num_classes");
+    check(lmsc_engine_num_classes(engine_.get(), &n), "lmsc_engine_num_classes");
     classes_.resize(n);
-    for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_, c, &classes_[c]), "lmsc_engine_class");
+    for (uint32_t c = 0; c < n; ++c)
+      check(lmsc_engine_class(engine_.get(), c, &classes_[c]), "lmsc_engine_class");
     // Starts coarse (1:8 is the cheapest graph) and moves finer while the deadline allows.
     scale_.emplace(scales_mask, deadline_ms);
   }
-  ~SceneCompletionNode() { lmsc_engine_free(engine_); }
-  SceneCompletionNode(const SceneCompletionNode&) = delete;
-  SceneCompletionNode& operator=(const SceneCompletionNode&) = delete;
 
   // The subscription callback.
   void on_cloud(const sensor_msgs::PointCloud2& msg) {
@@ -85,7 +85,7 @@ class SceneCompletionNode {
     auto t0 = std::chrono::steady_clock::now();
     LmscCompletion* out = nullptr;
     // NULL pose: the LiDAR sits like KITTI's HDL-64E; pass 16 doubles (sensor -> grid) otherwise.
-    check(lmsc_complete_points(engine_, &cloud, nullptr, scale, &out), "lmsc_complete_points");
+    check(lmsc_complete_points(engine_.get(), &cloud, nullptr, scale, &out), "lmsc_complete_points");
     double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
     publish(*out, ms);
     lmsc_completion_free(out);
@@ -114,7 +114,7 @@ class SceneCompletionNode {
     last_labels_.assign(c.labels, c.labels + c.num_labels);
   }
 
-  LmscEngine* engine_ = nullptr;
+  lmsc::EngineHandle engine_;
   std::optional<lmsc::AnytimeScale> scale_;  // made once the engine says which scales it offers
   std::vector<LmscClass> classes_;
   std::vector<uint8_t> last_labels_;

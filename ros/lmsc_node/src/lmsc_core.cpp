@@ -46,33 +46,28 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
     o.scales_mask = opts.scale;  // load only the graph it will run (the mask bit of 1:s has the value s)
   }
   if (!opts.ort_library.empty()) o.ort_library = opts_.ort_library.c_str();
-  check(lmsc_engine_open(opts.models_dir.c_str(), &o, &engine_), "lmsc_engine_open");
-  try {
-    uint32_t scales_mask = 0;
-    check(lmsc_engine_scales(engine_, &scales_mask), "lmsc_engine_scales");
-    uint32_t n = 0;
-    check(lmsc_engine_num_classes(engine_, &n), "lmsc_engine_num_classes");
-    classes_.resize(n);
-    for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_, c, &classes_[c]), "lmsc_engine_class");
-    if (opts.deadline_ms > 0) {
-      anytime_.emplace(scales_mask, opts.deadline_ms);  // starts at the coarsest (cheapest) graph
-    } else if (!offers(scales_mask, opts.scale)) {
-      throw std::runtime_error("the models lack scale 1:" + std::to_string(opts.scale));
-    }
-  } catch (...) {
-    lmsc_engine_free(engine_);
-    throw;
+  LmscEngine* raw = nullptr;
+  check(lmsc_engine_open(opts.models_dir.c_str(), &o, &raw), "lmsc_engine_open");
+  engine_.reset(raw);  // owned from here on: a throw below frees it
+  uint32_t scales_mask = 0;
+  check(lmsc_engine_scales(engine_.get(), &scales_mask), "lmsc_engine_scales");
+  uint32_t n = 0;
+  check(lmsc_engine_num_classes(engine_.get(), &n), "lmsc_engine_num_classes");
+  classes_.resize(n);
+  for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_.get(), c, &classes_[c]), "lmsc_engine_class");
+  if (opts.deadline_ms > 0) {
+    anytime_.emplace(scales_mask, opts.deadline_ms);  // starts at the coarsest (cheapest) graph
+  } else if (!offers(scales_mask, opts.scale)) {
+    throw std::runtime_error("the models lack scale 1:" + std::to_string(opts.scale));
   }
 }
-
-Core::~Core() { lmsc_engine_free(engine_); }
 
 Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid) {
   const uint32_t scale = next_scale();
   const auto t0 = std::chrono::steady_clock::now();
   CompletionGuard g;
   const double* pose = sensor_to_grid ? sensor_to_grid : opts_.has_pose ? opts_.sensor_to_grid.data() : nullptr;
-  check(lmsc_complete_points(engine_, &cloud, pose, scale, &g.p), "lmsc_complete_points");
+  check(lmsc_complete_points(engine_.get(), &cloud, pose, scale, &g.p), "lmsc_complete_points");
   const LmscCompletion& c = *g.p;
   if (c.points_kept == 0) {
     throw std::invalid_argument("no finite point in range (" + std::to_string(c.points_in) +

@@ -54,7 +54,6 @@ const std::vector<OutField>& out_fields();
 class Core {
  public:
   explicit Core(const CoreOptions& opts);
-  ~Core();
   Core(const Core&) = delete;
   Core& operator=(const Core&) = delete;
 
@@ -69,7 +68,7 @@ class Core {
 
  private:
   CoreOptions opts_;
-  LmscEngine* engine_ = nullptr;
+  EngineHandle engine_;
   std::optional<AnytimeScale> anytime_;  // deadline mode only (lmsc_node.hpp, shared with the C++ example)
   std::vector<LmscClass> classes_;
 };

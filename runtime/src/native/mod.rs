@@ -23,7 +23,6 @@ pub mod simd;
 pub mod split;
 pub mod stem;
 pub mod verify;
-pub mod winograd;
 
 use anyhow::{ensure, Context, Result};
 use base64::Engine as _;

@@ -17,9 +17,10 @@
 //! memory. conv0 (one input channel) stays direct. Only 8-lane code exists: on AVX-512 CPUs it runs as
 //! AVX2 (an AVX-512 `Isa` implies AVX2+FMA), which is why the default there stays direct.
 
-use super::head::{Ptr, Store, Volume, PLANES};
-use super::simd::{Isa, IsaKind, Portable, Simd};
-use super::ConvWeights;
+use super::volume::{advise_huge_pages, Volume};
+use super::{Ptr, Store, PLANES};
+use crate::native::simd::{Isa, IsaKind, Portable, Simd};
+use crate::native::ConvWeights;
 use anyhow::{ensure, Result};
 use rayon::prelude::*;
 
@@ -47,49 +48,6 @@ const G: [[f64; 3]; POINTS] = [
     [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
     [0.0, 0.0, 1.0],
 ];
-
-/// Which algorithm computes the head's 8-channel convolutions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum HeadAlgo {
-    /// Direct convolution ([`super::head`]), the reference path.
-    Direct,
-    /// 1D Winograd F(4,3) along y (this module): half the multiplies, slightly different rounding.
-    Winograd,
-}
-
-impl HeadAlgo {
-    pub fn name(self) -> &'static str {
-        match self {
-            HeadAlgo::Direct => "direct",
-            HeadAlgo::Winograd => "winograd",
-        }
-    }
-
-    /// What runs unless `LMSC_HEAD` says otherwise, from measurement (runtime/benches/kernels.rs, the
-    /// two alternated in one process): on AVX2 (Zen 3) Winograd took 0.71-0.75x the direct head's time
-    /// at 1:1 and 1:2 and tied at 1:8, so it runs at every scale. AVX-512 keeps its 16-lane direct
-    /// kernel (Winograd runs as AVX2 there, not yet measured against it); portable code keeps direct
-    /// too (not measured; the engine runs ORT alone on such CPUs anyway).
-    pub fn default_for(isa: Isa) -> HeadAlgo {
-        match isa.kind() {
-            IsaKind::Avx2 => HeadAlgo::Winograd,
-            IsaKind::Avx512 | IsaKind::Portable => HeadAlgo::Direct,
-        }
-    }
-
-    /// `LMSC_HEAD=direct|winograd` when set (for before/after measurements), else [`Self::default_for`].
-    pub fn from_env(isa: Isa) -> Result<HeadAlgo> {
-        match std::env::var("LMSC_HEAD") {
-            Err(_) => Ok(HeadAlgo::default_for(isa)),
-            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
-                "direct" => Ok(HeadAlgo::Direct),
-                "winograd" => Ok(HeadAlgo::Winograd),
-                "" | "default" => Ok(HeadAlgo::default_for(isa)),
-                _ => anyhow::bail!("LMSC_HEAD={v:?}: expected direct, winograd or default"),
-            },
-        }
-    }
-}
 
 /// Where the voxels of a channel-last volume `[Z][X][Y][8]` lie: zero margins of `PAD` around z and
 /// x, `PAD` before and `TAIL` after each y row.
@@ -133,7 +91,7 @@ impl ClVolume {
     fn zeros(dims: [usize; 3]) -> ClVolume {
         let geom = Geom::new(dims);
         let data = vec![0.0; geom.len()];
-        super::head::advise_huge_pages(&data);
+        advise_huge_pages(&data);
         ClVolume { geom, data }
     }
 }
@@ -373,14 +331,14 @@ unsafe fn conv_rows(isa: Isa, conv: &WConv, input: Ptr<f32>, geom: &Geom, store:
 unsafe fn avx2_conv0(plan: &Plan, input: &Volume, out: Ptr<f32>, geom: &Geom, x: usize) {
     // SAFETY: this function enables the features `Avx2` is written for (an AVX-512 token implies
     // them, see `Isa::available`); the caller's contract carries over.
-    unsafe { conv0_generic::<super::simd::Avx2>(plan, input, out, geom, x) }
+    unsafe { conv0_generic::<crate::native::simd::Avx2>(plan, input, out, geom, x) }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn avx2_rows<const OV: usize, const NT: usize>(job: &Job, x: usize) {
     // SAFETY: as for `avx2_conv0`.
-    unsafe { job.rows::<super::simd::Avx2, OV, NT>(x) }
+    unsafe { job.rows::<crate::native::simd::Avx2, OV, NT>(x) }
 }
 
 /// conv0 + ReLU: eight y voxels at a time, each an 8-channel accumulator, 27 broadcast taps.
@@ -627,6 +585,7 @@ impl Job<'_> {
 mod tests {
     use super::*;
     use crate::native::head::tests::{check, conv3d_ref, weights};
+    use crate::native::head::HeadAlgo;
 
     /// One Winograd convolution (no epilogue) on a dense `[8][Z][X][Y]` input, every x row.
     fn conv_dense(

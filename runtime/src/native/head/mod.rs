@@ -1,0 +1,366 @@
+//! The 3D segmentation head (spec §2.3) on hand kernels, in one of two algorithms ([`HeadAlgo`]):
+//! direct convolutions (`direct.rs`), or [`winograd`] transforms along y (half the multiplies).
+//!
+//! Why not ONNX Runtime: the head is 88% of the 1:1 compute, and its 8-channel 3x3x3 convolutions fit
+//! neither of ORT's CPU paths (vol2col + SGEMM moves 27x the data; NCHWc wants 16-channel blocks).
+//! BatchNorm is already folded into the weights by the exporter; ReLU, the residual sum and the final
+//! arg-max are fused into the convolutions' stores, so the 20-class logits never exist unless asked for.
+
+mod direct;
+mod volume;
+pub mod winograd;
+
+use super::simd::{Isa, IsaKind};
+use super::ConvWeights;
+use anyhow::{ensure, Result};
+use volume::Volume;
+
+/// Channels between the head's convolutions.
+pub const PLANES: usize = 8;
+
+/// Which algorithm computes the head's 8-channel convolutions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HeadAlgo {
+    /// Direct convolution (`head/direct.rs`), the reference path.
+    Direct,
+    /// 1D Winograd F(4,3) along y ([`winograd`]): half the multiplies, slightly different rounding.
+    Winograd,
+}
+
+impl HeadAlgo {
+    pub fn name(self) -> &'static str {
+        match self {
+            HeadAlgo::Direct => "direct",
+            HeadAlgo::Winograd => "winograd",
+        }
+    }
+
+    /// What runs unless `LMSC_HEAD` says otherwise, from measurement (runtime/benches/kernels.rs, the
+    /// two alternated in one process): on AVX2 (Zen 3) Winograd took 0.71-0.75x the direct head's time
+    /// at 1:1 and 1:2 and tied at 1:8, so it runs at every scale. AVX-512 keeps its 16-lane direct
+    /// kernel (Winograd runs as AVX2 there, not yet measured against it); portable code keeps direct
+    /// too (not measured; the engine runs ORT alone on such CPUs anyway).
+    pub fn default_for(isa: Isa) -> HeadAlgo {
+        match isa.kind() {
+            IsaKind::Avx2 => HeadAlgo::Winograd,
+            IsaKind::Avx512 | IsaKind::Portable => HeadAlgo::Direct,
+        }
+    }
+
+    /// `LMSC_HEAD=direct|winograd` when set (for before/after measurements), else [`Self::default_for`].
+    pub fn from_env(isa: Isa) -> Result<HeadAlgo> {
+        match std::env::var("LMSC_HEAD") {
+            Err(_) => Ok(HeadAlgo::default_for(isa)),
+            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
+                "direct" => Ok(HeadAlgo::Direct),
+                "winograd" => Ok(HeadAlgo::Winograd),
+                "" | "default" => Ok(HeadAlgo::default_for(isa)),
+                _ => anyhow::bail!("LMSC_HEAD={v:?}: expected direct, winograd or default"),
+            },
+        }
+    }
+}
+
+/// Where a convolution's results go (both head algorithms; all volumes share one geometry).
+#[derive(Clone, Copy)]
+pub(super) enum Store {
+    /// `out = [relu](conv + addend)`, 8 channels into a volume; `addend` may be `out` itself (each
+    /// voxel is read, then written).
+    Volume {
+        out: Ptr<f32>,
+        addend: Option<Ptr<f32>>,
+        relu: bool,
+    },
+    /// Arg-max over the classes into `labels[x][y][z]`, and the logits `[c][x][y][z]` when asked.
+    Classes {
+        labels: Ptr<u8>,
+        logits: Option<Ptr<f32>>,
+    },
+}
+
+/// A raw pointer the worker threads share; every thread writes a disjoint set of x rows.
+#[derive(Clone, Copy)]
+pub(super) struct Ptr<T>(pub(super) *mut T);
+// SAFETY: only the head's kernels dereference it, each worker within its own x row.
+unsafe impl<T> Send for Ptr<T> {}
+// SAFETY: as for `Send`.
+unsafe impl<T> Sync for Ptr<T> {}
+
+/// The whole head with its weights, for one output grid `[Z][X][Y]`.
+pub struct Head {
+    dims: [usize; 3],
+    classes: usize,
+    isa: Isa,
+    direct: direct::Direct,
+    wino: winograd::Plan,
+    algo: HeadAlgo,
+}
+
+/// The head's working buffers (~4 x 83 MB at 1:1), kept between calls.
+pub struct Scratch {
+    input: Volume,
+    bufs: Buffers,
+}
+
+/// The volumes between the convolutions, in the layout of the algorithm they were made for.
+enum Buffers {
+    Direct(direct::Buffers),
+    Winograd(winograd::Buffers),
+}
+
+impl Head {
+    pub fn new(
+        dims: [usize; 3],
+        conv0: &ConvWeights,
+        conv1: &[ConvWeights],
+        conv2: &[ConvWeights],
+        classes: &ConvWeights,
+        dilations: &[usize],
+        isa: Isa,
+    ) -> Result<Head> {
+        ensure!(
+            conv1.len() == dilations.len()
+                && conv2.len() == dilations.len()
+                && !dilations.is_empty(),
+            "head: {} conv1, {} conv2 and {} dilations; expected one of each per branch",
+            conv1.len(),
+            conv2.len(),
+            dilations.len()
+        );
+        let nc = classes.shape.first().copied().unwrap_or(0);
+        ensure!(
+            nc == crate::grid::NUM_CLASSES,
+            "head predicts {nc} classes; the native kernels are built for {}",
+            crate::grid::NUM_CLASSES
+        );
+        Ok(Head {
+            dims,
+            classes: nc,
+            isa,
+            direct: direct::Direct::new(conv0, conv1, conv2, classes, dilations)?,
+            wino: winograd::Plan::new(dims, conv0, conv1, conv2, classes, dilations)?,
+            algo: HeadAlgo::from_env(isa)?,
+        })
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    /// Which algorithm [`Head::run`] uses: [`HeadAlgo::from_env`] unless set with [`Head::with_algo`].
+    pub fn algo(&self) -> HeadAlgo {
+        self.algo
+    }
+
+    /// This head computing with `algo` (scratch made for the other algorithm is then refused).
+    pub fn with_algo(mut self, algo: HeadAlgo) -> Head {
+        self.algo = algo;
+        self
+    }
+
+    pub fn scratch(&self) -> Scratch {
+        let bufs = match self.algo {
+            HeadAlgo::Direct => Buffers::Direct(direct::Direct::buffers(self.dims)),
+            HeadAlgo::Winograd => Buffers::Winograd(self.wino.buffers()),
+        };
+        Scratch {
+            input: Volume::zeros(1, self.dims),
+            bufs,
+        }
+    }
+
+    /// Runs the head on one `[Z][X][Y]` map: labels `[X][Y][Z]`, and logits `[C][X][Y][Z]` when given.
+    pub fn run(
+        &self,
+        map: &[f32],
+        scratch: &mut Scratch,
+        labels: &mut [u8],
+        logits: Option<&mut [f32]>,
+    ) -> Result<()> {
+        let [z, x, y] = self.dims;
+        let n = z * x * y;
+        ensure!(
+            map.len() == n && labels.len() == n,
+            "head input holds {} values and the label buffer {}, expected {n} ({z}x{x}x{y})",
+            map.len(),
+            labels.len()
+        );
+        if let Some(l) = &logits {
+            ensure!(
+                l.len() == n * self.classes,
+                "logits buffer holds {} values, expected {}",
+                l.len(),
+                n * self.classes
+            );
+        }
+        ensure!(
+            scratch.input.dims == self.dims && scratch.input.c == 1,
+            "scratch buffers were made for another head"
+        );
+        scratch.input.fill_channel0(map);
+        match (&mut scratch.bufs, self.algo) {
+            (Buffers::Direct(b), HeadAlgo::Direct) => {
+                self.direct.run(self.isa, &scratch.input, b, labels, logits)
+            }
+            (Buffers::Winograd(b), HeadAlgo::Winograd) => {
+                self.wino.run(self.isa, &scratch.input, b, labels, logits)
+            }
+            _ => anyhow::bail!("scratch buffers were made for the other head algorithm"),
+        }
+    }
+}
+
+#[cfg(test)]
+/// The reference both algorithms are checked against.
+pub(crate) mod tests {
+    use super::*;
+    use crate::native::ConvWeights;
+
+    /// A direct, obviously-correct Conv3d (zero padding = dilation) on dense [C][Z][X][Y].
+    pub(crate) fn conv3d_ref(
+        input: &[f32],
+        ic: usize,
+        dims: [usize; 3],
+        w: &ConvWeights,
+        d: usize,
+    ) -> Vec<f32> {
+        let [nz, nx, ny] = dims;
+        let oc = w.shape[0];
+        let n = nz * nx * ny;
+        let mut out = vec![0.0f32; oc * n];
+        for o in 0..oc {
+            for z in 0..nz {
+                for x in 0..nx {
+                    for y in 0..ny {
+                        let mut s = w.bias[o] as f64;
+                        for i in 0..ic {
+                            for kz in 0..3 {
+                                for kx in 0..3 {
+                                    for ky in 0..3 {
+                                        let zz = z as isize + (kz as isize - 1) * d as isize;
+                                        let xx = x as isize + (kx as isize - 1) * d as isize;
+                                        let yy = y as isize + (ky as isize - 1) * d as isize;
+                                        if zz < 0
+                                            || xx < 0
+                                            || yy < 0
+                                            || zz >= nz as isize
+                                            || xx >= nx as isize
+                                            || yy >= ny as isize
+                                        {
+                                            continue;
+                                        }
+                                        let v = input[i * n
+                                            + (zz as usize * nx + xx as usize) * ny
+                                            + yy as usize];
+                                        s += (v * w.weight
+                                            [(((o * ic + i) * 3 + kz) * 3 + kx) * 3 + ky])
+                                            as f64;
+                                    }
+                                }
+                            }
+                        }
+                        out[o * n + (z * nx + x) * ny + y] = s as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    pub(crate) fn weights(oc: usize, ic: usize, seed: &mut u64) -> ConvWeights {
+        let mut next = || {
+            *seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((*seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.6
+        };
+        ConvWeights {
+            shape: vec![oc, ic, 3, 3, 3],
+            weight: (0..oc * ic * 27).map(|_| next()).collect(),
+            bias: (0..oc).map(|_| next()).collect(),
+        }
+    }
+
+    /// The head from the closed form in spec §2.3, on the reference convolution.
+    fn head_ref(
+        map: &[f32],
+        dims: [usize; 3],
+        c0: &ConvWeights,
+        c1: &[ConvWeights],
+        c2: &[ConvWeights],
+        cc: &ConvWeights,
+    ) -> Vec<f32> {
+        let relu = |v: Vec<f32>| v.into_iter().map(|x| x.max(0.0)).collect::<Vec<_>>();
+        let x0 = relu(conv3d_ref(map, 1, dims, c0, 1));
+        let mut sum = x0.clone();
+        for (d, (a, b)) in c1.iter().zip(c2).enumerate() {
+            let t = relu(conv3d_ref(&x0, 8, dims, a, d + 1));
+            let u = conv3d_ref(&t, 8, dims, b, d + 1);
+            for (s, v) in sum.iter_mut().zip(u) {
+                *s += v;
+            }
+        }
+        conv3d_ref(&relu(sum), 8, dims, cc, 1)
+    }
+
+    /// Runs the head with `algo` on `isa` against the reference; returns the worst logit difference
+    /// `|a - b| / (1 + |a|)`, and the labels and logits (`[C][X][Y][Z]`).
+    pub(crate) fn check(
+        dims: [usize; 3],
+        isa: Isa,
+        algo: HeadAlgo,
+        tolerance: f32,
+    ) -> (f32, Vec<u8>, Vec<f32>) {
+        let mut seed = 7u64;
+        let c0 = weights(8, 1, &mut seed);
+        let c1: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
+        let c2: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
+        let cc = weights(20, 8, &mut seed);
+        let [nz, nx, ny] = dims;
+        let n = nz * nx * ny;
+        let map: Vec<f32> = (0..n)
+            .map(|i| ((i * 7919 % 13) as f32 - 6.0) / 4.0)
+            .collect();
+        let want = head_ref(&map, dims, &c0, &c1, &c2, &cc);
+        let head = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)
+            .unwrap()
+            .with_algo(algo);
+        let mut scratch = head.scratch();
+        let mut labels = vec![0u8; n];
+        let mut logits = vec![0.0f32; 20 * n];
+        // Twice: the second call reuses the scratch and must not see the first call's values.
+        for _ in 0..2 {
+            head.run(&map, &mut scratch, &mut labels, Some(&mut logits))
+                .unwrap();
+        }
+        let mut worst = 0.0f32;
+        for c in 0..20 {
+            for z in 0..nz {
+                for x in 0..nx {
+                    for y in 0..ny {
+                        let a = want[c * n + (z * nx + x) * ny + y];
+                        let b = logits[c * n + (x * ny + y) * nz + z];
+                        worst = worst.max((a - b).abs() / (1.0 + a.abs()));
+                    }
+                }
+            }
+        }
+        assert!(
+            worst < tolerance,
+            "{isa:?} {algo:?} {dims:?}: logits differ by {worst}"
+        );
+        for z in 0..nz {
+            for x in 0..nx {
+                for y in 0..ny {
+                    let l = labels[(x * ny + y) * nz + z] as usize;
+                    let got = logits[l * n + (x * ny + y) * nz + z];
+                    let max = (0..20)
+                        .map(|c| logits[c * n + (x * ny + y) * nz + z])
+                        .fold(f32::NEG_INFINITY, f32::max);
+                    assert_eq!(got, max, "label is not the arg-max at {z},{x},{y}");
+                }
+            }
+        }
+        (worst, labels, logits)
+    }
+}
