@@ -33,7 +33,8 @@ pub struct RgbImage {
 }
 
 impl RgbImage {
-    fn new(width: usize, height: usize, fill: [u8; 3]) -> Self {
+    /// A `width` x `height` image filled with `fill`; it is an embedded-graphics `DrawTarget`.
+    pub fn new(width: usize, height: usize, fill: [u8; 3]) -> Self {
         let mut data = Vec::with_capacity(width * height * 3);
         for _ in 0..width * height {
             data.extend_from_slice(&fill);
@@ -63,20 +64,29 @@ impl RgbImage {
         }
     }
 
+    /// The image as 8-bit RGB PNG bytes.
+    pub fn encode_png(&self) -> Result<Vec<u8>> {
+        let mut out = Vec::new();
+        self.encode_into(&mut out)?;
+        Ok(out)
+    }
+
     /// Writes the image as an 8-bit RGB PNG, atomically.
     pub fn write_png(&self, path: &Path) -> Result<()> {
+        write_atomic_with(path, |out| self.encode_into(out))
+    }
+
+    fn encode_into<W: std::io::Write>(&self, out: W) -> Result<()> {
         let (w, h) = (u32::try_from(self.width)?, u32::try_from(self.height)?);
-        write_atomic_with(path, |out| {
-            let mut enc = png::Encoder::new(&mut *out, w, h);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut writer = enc.write_header().context("writing the PNG header")?;
-            writer
-                .write_image_data(&self.data)
-                .context("writing the PNG pixels")?;
-            writer.finish().context("finishing the PNG")?;
-            Ok(())
-        })
+        let mut enc = png::Encoder::new(out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().context("writing the PNG header")?;
+        writer
+            .write_image_data(&self.data)
+            .context("writing the PNG pixels")?;
+        writer.finish().context("finishing the PNG")?;
+        Ok(())
     }
 }
 

@@ -1,10 +1,10 @@
 //! The training-curve PNG: loss per epoch (left) and validation IoU / mIoU at 1:1 (right).
 //!
-//! Drawn with embedded-graphics' primitives and built-in bitmap font (no system fonts needed) into an
-//! RGB buffer that the `png` crate encodes.
+//! Drawn with embedded-graphics' primitives and built-in bitmap font (no system fonts needed) on the
+//! runtime's [`RgbImage`], which encodes the PNG.
 
 use super::fit::EpochRecord;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use embedded_graphics::mono_font::{ascii::FONT_6X10, MonoTextStyle};
 use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::*;
@@ -12,37 +12,8 @@ use embedded_graphics::primitives::{Circle, Line, PrimitiveStyle, Rectangle};
 use embedded_graphics::text::Text;
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::Scale;
-use std::convert::Infallible;
+use lmsc_runtime::render::RgbImage;
 use std::path::Path;
-
-struct Canvas {
-    w: u32,
-    h: u32,
-    rgb: Vec<u8>,
-}
-
-impl OriginDimensions for Canvas {
-    fn size(&self) -> Size {
-        Size::new(self.w, self.h)
-    }
-}
-
-impl DrawTarget for Canvas {
-    type Color = Rgb888;
-    type Error = Infallible;
-    fn draw_iter<I: IntoIterator<Item = Pixel<Rgb888>>>(
-        &mut self,
-        pixels: I,
-    ) -> Result<(), Infallible> {
-        for Pixel(p, c) in pixels {
-            if p.x >= 0 && p.y >= 0 && (p.x as u32) < self.w && (p.y as u32) < self.h {
-                let i = 3 * (p.y as usize * self.w as usize + p.x as usize);
-                self.rgb[i..i + 3].copy_from_slice(&[c.r(), c.g(), c.b()]);
-            }
-        }
-        Ok(())
-    }
-}
 
 struct Series<'a> {
     name: &'a str,
@@ -51,7 +22,7 @@ struct Series<'a> {
 }
 
 /// One panel: axes, min/max tick labels and a polyline per series, with a legend.
-fn panel(c: &mut Canvas, area: Rectangle, title: &str, series: &[Series]) {
+fn panel(c: &mut RgbImage, area: Rectangle, title: &str, series: &[Series]) {
     let black = Rgb888::new(30, 30, 30);
     let grey = Rgb888::new(200, 200, 200);
     let text = MonoTextStyle::new(&FONT_6X10, black);
@@ -129,11 +100,7 @@ fn panel(c: &mut Canvas, area: Rectangle, title: &str, series: &[Series]) {
 
 pub fn render_curve(records: &[EpochRecord]) -> Result<Vec<u8>> {
     let (w, h) = (960u32, 400u32);
-    let mut c = Canvas {
-        w,
-        h,
-        rgb: vec![255; (w * h * 3) as usize],
-    };
+    let mut c = RgbImage::new(w as usize, h as usize, [255; 3]);
     let e = |r: &EpochRecord| r.epoch as f64;
     let val1 = |f: fn(&super::fit::ScaleMetrics) -> f64| -> Vec<(f64, f64)> {
         records
@@ -177,15 +144,7 @@ pub fn render_curve(records: &[EpochRecord]) -> Result<Vec<u8>> {
         "validation",
         &quality,
     );
-    let mut out = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut out, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut wr = enc.write_header().context("encoding curve PNG")?;
-        wr.write_image_data(&c.rgb).context("encoding curve PNG")?;
-    }
-    Ok(out)
+    c.encode_png()
 }
 
 pub fn write_curve(path: &Path, records: &[EpochRecord]) -> Result<()> {
