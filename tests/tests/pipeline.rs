@@ -1,5 +1,6 @@
 //! The default job end to end on a tiny grid: simulated data -> train -> export -> runtime prediction,
-//! then a rerun that reuses every completed stage and installs the graphs.
+//! then a rerun that reuses every completed stage and installs the graphs, and a run from weights made
+//! elsewhere (`--pretrained`).
 
 use lmsc_trainer::pipeline::{run_pipeline, PipelineArgs};
 
@@ -56,4 +57,40 @@ fn the_default_pipeline_runs_end_to_end_and_resumes() {
         card.contains("| all |"),
         "the card has no stage times:\n{card}"
     );
+
+    // From the first run's weights: no pre-training here, and the card scores them on this run's
+    // simulated validation frames, which must give what the run that made them logged.
+    let best = a.run.join("checkpoints/best.safetensors");
+    let b = PipelineArgs {
+        run: tmp.path().join("runs/from_pretrained"),
+        models: tmp.path().join("models_b"),
+        pretrained: Some(best.clone()),
+        install: false,
+        ..a.clone()
+    };
+    run_pipeline(&b).unwrap();
+    assert!(
+        !b.run.join("metrics.jsonl").exists(),
+        "--pretrained still pre-trained"
+    );
+    let card_b = std::fs::read_to_string(b.run.join("models/MODEL_CARD.md")).unwrap();
+    assert!(
+        card_b.contains(&format!(
+            "not run by this job; it started from `{}`",
+            best.display()
+        )) && card_b.contains(&format!(
+            "made by `trainer train` on `{}`",
+            a.data.display()
+        )),
+        "the card does not say where the pre-trained weights came from:\n{card_b}"
+    );
+    let sim_val = |c: &str| {
+        let start = c
+            .find("## Simulated validation")
+            .expect("no simulated validation section");
+        let end = start + c[start..].find("## Time").expect("no time section");
+        c[start..end].to_string()
+    };
+    assert!(sim_val(&card_b).contains("| 1_1 |"), "{card_b}");
+    assert_eq!(sim_val(&card_b), sim_val(&card));
 }

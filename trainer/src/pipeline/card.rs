@@ -190,10 +190,11 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     let last_final = o.real.as_ref().and_then(|r| r.final_records.last());
     if let Some(val) = &o.sim_val {
         s += &format!(
-            "Pre-trained weights (epoch {}), simulated sequence {:02}, {} full 256x256x32 frames:\n\n{}",
+            "Pre-trained weights (epoch {}), simulated sequence {:02}, {} full {} frames:\n\n{}",
             o.sim_best_epoch,
             a.sequences - 1,
             a.val_frames,
+            a.grid,
             val_table(val)
         );
     }
