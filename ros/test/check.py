@@ -5,7 +5,8 @@
                                         byte for byte the reference's (lmsc_reference) at SCALE, markers too
   check.py hostile  BAG REF_DIR SCALE   malformed clouds are rejected without output, then a good one passes
   check.py bench    BAG - -             rosbag play BAG at its stamps; prints outputs, drops, p50/p95 latency
-  check.py tf       BAG REF_DIR SCALE   replay with a static tf lmsc_grid <- velodyne (x + 2 m) on /tf_static
+  check.py tf       BAG REF_DIR SCALE [X]  replay with a static tf lmsc_grid <- velodyne (x + X m, default 2)
+                                         on /tf_static
   check.py deadline BAG REF_DIR MODE    the same scan 5 times to a deadline-mode node; MODE "fast": scales
                                         8, 4, 2, 1, 1; "slow": always 8; each result equals the reference
 Exit status 0 on success; every failure says what differed.
@@ -281,13 +282,13 @@ def bench(bag_path, out):
           f"{status[-1]['dropped']} dropped, latency p50 {pct(0.5):.1f} ms p95 {pct(0.95):.1f} ms", flush=True)
 
 
-def publish_static_tf():
+def publish_static_tf(x):
     from geometry_msgs.msg import TransformStamped
     from tf2_msgs.msg import TFMessage
     t = TransformStamped()
     t.header.stamp = rospy.Time(0)
     t.header.frame_id, t.child_frame_id = "lmsc_grid", "velodyne"
-    t.transform.translation.x = 2.0
+    t.transform.translation.x = x
     t.transform.rotation.w = 1.0
     pub = rospy.Publisher("/tf_static", TFMessage, queue_size=1, latch=True)
     pub.publish(TFMessage([t]))
@@ -304,7 +305,8 @@ def main():
     elif mode == "hostile":
         hostile(bag_path, ref_dir, int(arg), out)
     elif mode == "tf":
-        keep = publish_static_tf()  # noqa: F841 (the latched publisher must outlive the replay)
+        x = float(sys.argv[5]) if len(sys.argv) > 5 else 2.0
+        keep = publish_static_tf(x)  # noqa: F841 (the latched publisher must outlive the replay)
         time.sleep(1.0)
         replay(bag_path, ref_dir, int(arg), out)
     elif mode == "bench":

@@ -74,11 +74,17 @@ for s in 1 2 4 8; do
   "$build/lmsc_reference" models $s "$tmp/ref/s$s" "$tmp/000000.bin" "$tmp/000005.bin"
 done
 
-# The pose tf2 gives in the tf phase (lmsc_grid <- velodyne: x + 2 m), for the reference.
-mkdir -p "$tmp/ref_tf/s4"
-LMSC_POSE="1 0 0 2  0 1 0 0  0 0 1 0  0 0 0 1" \
-  "$build/lmsc_reference" models 4 "$tmp/ref_tf/s4" "$tmp/000000.bin" "$tmp/000005.bin"
-cmp -s "$tmp/ref/s4/000000.voxels" "$tmp/ref_tf/s4/000000.voxels" && fail "the tf pose does not change the reference"
+# The poses tf2 gives in the tf phases (lmsc_grid <- velodyne: x + 2 m; x + 4 m after the master
+# restart), for the reference.
+for dx in 2 4; do
+  for s in 4 8; do
+    mkdir -p "$tmp/ref_tf$dx/s$s"
+    LMSC_POSE="1 0 0 $dx  0 1 0 0  0 0 1 0  0 0 0 1" \
+      "$build/lmsc_reference" models $s "$tmp/ref_tf$dx/s$s" "$tmp/000000.bin" "$tmp/000005.bin"
+    cmp -s "$tmp/ref/s$s/000000.voxels" "$tmp/ref_tf$dx/s$s/000000.voxels" && fail "the tf pose x + $dx m does not change the 1:$s reference"
+  done
+done
+cmp -s "$tmp/ref_tf2/s8/000000.voxels" "$tmp/ref_tf4/s8/000000.voxels" && fail "x + 2 m and x + 4 m give the same 1:8 reference"
 
 port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log
@@ -137,18 +143,19 @@ kill -0 "$launch" 2>/dev/null && fail "roslaunch still running 10 s after SIGINT
 grep -q "lmsc_node: shut down (engine freed)" "$tmp/launch.log" || fail "no clean shutdown under roslaunch"
 # ~grid_frame: the pose from tf2 (a static transform on /tf_static), not the default mount.
 start_node node_tf.log _scale:=4 _grid_frame:=lmsc_grid
-/usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf" 4 || fail "replay with the pose from tf2"
+/usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf2" 4 || fail "replay with the pose from tf2"
 grep -q "no tf" "$tmp/node_tf.log" && fail "lmsc_node did not find the static transform"
 stop_node
 
-# The master killed and restarted: the node registers again (its /run_id watch) and completes a replay.
-start_node node_restart.log _scale:=8
-/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay before the master restart"
+# The master killed and restarted: the node registers again (its /run_id watch), its tf listener too,
+# and completes a replay with the new master's transform (x + 4 m; the old one, x + 2 m, is forgotten).
+start_node node_restart.log _scale:=8 _grid_frame:=lmsc_grid
+/usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf2" 8 2 || fail "replay before the master restart"
 kill -INT -- "-$master"
 for _ in $(seq 100); do kill -0 -- "-$master" 2>/dev/null || break; sleep 0.1; done
 kill -0 "$node" 2>/dev/null || fail "lmsc_node died with the master"
 start_master
-/usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay after the master restart"
+/usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf4" 8 4 || fail "replay after the master restart (tf x + 4 m)"
 grep -q "the master restarted" "$tmp/node_restart.log" || fail "no re-registration line"
 stop_node
 echo "ros group: OK"

@@ -37,7 +37,6 @@ class Ros1Node {
   Ros1Node(ros::NodeHandle& nh, ros::NodeHandle& pnh, const lmsc::CoreOptions& opts)
       : core_(opts), nh_(nh), pnh_(pnh) {
     pnh_.param<std::string>("grid_frame", grid_frame_, "");
-    if (!grid_frame_.empty()) tf_listener_ = std::make_unique<tf2_ros::TransformListener>(tf_);
     ros::param::get("/run_id", run_id_);
     connect();
     worker_ = std::thread([this] { run(); });
@@ -63,6 +62,14 @@ class Ros1Node {
   void connect() {
     std::lock_guard<std::mutex> l(pub_m_);
     sub_.shutdown();
+    if (!grid_frame_.empty()) {
+      // A restarted master knows nothing of the old listener's /tf subscriptions, and its /tf_static may
+      // say something else: start over with an empty buffer and a listener registered with this master,
+      // before the input subscription (which tells publishers the node is ready).
+      tf_listener_.reset();
+      tf_.clear();
+      tf_listener_ = std::make_unique<tf2_ros::TransformListener>(tf_);
+    }
     voxels_.shutdown();
     markers_.shutdown();
     status_.shutdown();
