@@ -52,6 +52,9 @@ pub const LMSC_KERNELS_ONNX: u32 = 1;
 /// `LmscEngineOptions::kernels`: native kernels with an int8 trunk (labels may differ where two classes
 /// are nearly tied).
 pub const LMSC_KERNELS_NATIVE_INT8: u32 = 2;
+/// `LmscEngineOptions::kernels`: per scale, what measured fastest: the int8 trunk at 1:2-1:8 when the
+/// graphs are calibrated, the float native path at 1:1.
+pub const LMSC_KERNELS_AUTO: u32 = 3;
 
 /// `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.
 pub const LMSC_INT8: u8 = 1;
@@ -345,9 +348,10 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
         LMSC_KERNELS_NATIVE => Kernels::Native,
         LMSC_KERNELS_ONNX => Kernels::Onnx,
         LMSC_KERNELS_NATIVE_INT8 => Kernels::NativeInt8,
+        LMSC_KERNELS_AUTO => Kernels::Auto,
         k => {
             return Err(bad(anyhow!(
-            "options.kernels {k}: expected LMSC_KERNELS_NATIVE (0), _ONNX (1) or _NATIVE_INT8 (2)"
+            "options.kernels {k}: expected LMSC_KERNELS_NATIVE (0), _ONNX (1), _NATIVE_INT8 (2) or _AUTO (3)"
         )))
         }
     };

@@ -1,6 +1,7 @@
 //! The committed `models/` at full size (256x256x32), every scale, on the two real fixture scans and one
 //! simulated scan: the native kernels against ONNX Runtime end to end (labels >= 99.99% equal, logits
-//! within the golden tolerance), and the int8 trunk against float (labels >= 99.8% equal). The golden
+//! within the golden tolerance), the int8 trunk against float (labels >= 99.8% equal), and `auto` choosing
+//! float at 1:1 and int8 below. The golden
 //! tests check the same paths on a tiny network; this is what a user runs.
 
 use lmsc_runtime::engine::{Completion, Engine, EngineOptions, Kernels, Want};
@@ -82,10 +83,11 @@ fn shipped_models_agree_across_kernels_at_full_size() {
         ("real 00/000005", grid_of(&real_scan("000005"))),
         ("simulated", grid_of(&simulated_scan(sim.path()))),
     ];
-    let (native, onnx, int8) = (
+    let (native, onnx, int8, auto) = (
         open(Kernels::Native),
         open(Kernels::Onnx),
         open(Kernels::NativeInt8),
+        open(Kernels::Auto),
     );
     let mut failures = Vec::new();
     for (name, grid) in &frames {
@@ -117,6 +119,16 @@ fn shipped_models_agree_across_kernels_at_full_size() {
             }
             if int8_equal < 0.998 {
                 failures.push(format!("{name} {scale}: int8 vs float labels {int8_equal}"));
+            }
+            // --kernels auto: float at 1:1, the int8 trunk at the coarser scales, exactly.
+            let chosen = auto.complete_one(grid.view(), scale, Want::LABELS).unwrap();
+            let (want, what) = if scale == Scale::S1_1 {
+                (&a, "native")
+            } else {
+                (&q, "native-int8")
+            };
+            if chosen.labels != want.labels {
+                failures.push(format!("{name} {scale}: --kernels auto is not {what}"));
             }
         }
     }

@@ -111,8 +111,10 @@ pub(super) fn load_graph(
     info.file_bytes = file_bytes;
     // Without AVX2+FMA the portable kernels are slower than ORT's own, so ORT runs everything.
     let spec = match options.kernels {
-        Kernels::Native | Kernels::NativeInt8 if Isa::detect().is_portable() => None,
-        Kernels::Native | Kernels::NativeInt8 => first
+        Kernels::Native | Kernels::NativeInt8 | Kernels::Auto if Isa::detect().is_portable() => {
+            None
+        }
+        Kernels::Native | Kernels::NativeInt8 | Kernels::Auto => first
             .metadata()
             .ok()
             .and_then(|m| m.custom(crate::native::METADATA_KEY)),
@@ -191,7 +193,13 @@ fn load_native(
         Isa::detect(),
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
-    if options.kernels == Kernels::NativeInt8 {
+    let int8 = match options.kernels {
+        Kernels::NativeInt8 => true,
+        // Where int8 measured faster (see `Kernels::Auto`), and only with the ranges it needs.
+        Kernels::Auto => info.scale != Scale::S1_1 && !spec.ranges.is_empty(),
+        Kernels::Native | Kernels::Onnx => false,
+    };
+    if int8 {
         ensure!(
             !spec.ranges.is_empty(),
             "{name} was exported without calibration ranges, which the int8 trunk needs: re-export it \

@@ -106,6 +106,11 @@ pub enum Kernels {
     NativeInt8,
     /// ONNX Runtime end to end, the graph as exported.
     Onnx,
+    /// Per graph, the path that measured fastest: [`Kernels::NativeInt8`] at 1:2-1:8 when the graph is
+    /// calibrated, [`Kernels::Native`] at 1:1 (and for uncalibrated graphs). On Zen 3 (AVX2) the int8
+    /// trunk took 0.78-0.94x the float path's time at 1:2-1:8 and 0.99-1.05x at 1:1; on an AVX-512 host
+    /// 0.63-0.88x and 0.99x (README, "Speed"). Opt-in, as int8 is: labels move where classes are close.
+    Auto,
 }
 
 impl Kernels {
@@ -114,6 +119,7 @@ impl Kernels {
             Kernels::Native => "native",
             Kernels::NativeInt8 => "native-int8",
             Kernels::Onnx => "onnx",
+            Kernels::Auto => "auto",
         }
     }
 }
@@ -121,7 +127,12 @@ impl Kernels {
 /// So `--help` lists the kernel choices; `int8` and `ort` stay accepted, as [`FromStr`] takes them.
 impl clap::ValueEnum for Kernels {
     fn value_variants<'a>() -> &'a [Self] {
-        &[Kernels::Native, Kernels::NativeInt8, Kernels::Onnx]
+        &[
+            Kernels::Native,
+            Kernels::NativeInt8,
+            Kernels::Onnx,
+            Kernels::Auto,
+        ]
     }
 
     fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
@@ -136,6 +147,9 @@ impl clap::ValueEnum for Kernels {
             Kernels::Onnx => p
                 .alias("ort")
                 .help("ONNX Runtime end to end, the graph as exported"),
+            Kernels::Auto => p.help(
+                "per scale, what measured fastest: native-int8 at 1:2-1:8 (calibrated graphs), native at 1:1",
+            ),
         })
     }
 }
@@ -153,7 +167,8 @@ impl FromStr for Kernels {
             "native" => Ok(Kernels::Native),
             "native-int8" | "int8" => Ok(Kernels::NativeInt8),
             "onnx" | "ort" => Ok(Kernels::Onnx),
-            _ => bail!("kernels {s:?}: expected native, native-int8 or onnx"),
+            "auto" => Ok(Kernels::Auto),
+            _ => bail!("kernels {s:?}: expected native, native-int8, onnx or auto"),
         }
     }
 }
