@@ -7,6 +7,8 @@
   check.py bench    BAG - -             rosbag play BAG at its stamps; prints outputs, drops, p50/p95 latency
   check.py tf       BAG REF_DIR SCALE [X]  replay with a static tf lmsc_grid <- velodyne (x + X m, default 2)
                                          on /tf_static
+  check.py rviz     BAG DISPLAY PNG     loop BAG to the node while RViz on DISPLAY draws its markers; screenshot
+                                        to PNG once the road shows
   check.py deadline BAG REF_DIR MODE    the same scan 5 times to a deadline-mode node; MODE "fast": scales
                                         8, 4, 2, 1, 1; "slow": always 8; each result equals the reference
 Exit status 0 on success; every failure says what differed.
@@ -67,16 +69,16 @@ def status_fields(msg):
     return dict(kv.split("=", 1) for kv in msg.data.split())
 
 
-def wait_for_subscriber(topic, timeout=60):
+def wait_for_subscriber(topic, timeout=60, node=NODE):
     end = time.time() + timeout
     master = rospy.get_master()
     while time.time() < end:
         _, _, state = master.getSystemState()
         subs = dict((t, n) for t, n in state[1])
-        if NODE in subs.get(topic, []):
+        if any(n == node or n.startswith(node + "_") for n in subs.get(topic, [])):
             return
         time.sleep(0.1)
-    fail(f"{NODE} never subscribed to {topic}")
+    fail(f"{node} never subscribed to {topic}")
 
 
 def wait_for_publishers(pubs, timeout=20):
@@ -282,6 +284,33 @@ def bench(bag_path, out):
           f"{status[-1]['dropped']} dropped, latency p50 {pct(0.5):.1f} ms p95 {pct(0.95):.1f} ms", flush=True)
 
 
+def rviz_shot(bag_path, display, path, timeout=60):
+    """Loops the bag to lmsc_node while RViz (on X display `display`, ros/rviz/lmsc.rviz) draws its
+    markers; saves a screenshot of the display to `path` once the road class colour covers a fair share of
+    it (RViz renders in software here, at a few frames per second)."""
+    from PIL import ImageGrab
+    wait_for_subscriber(INPUT)
+    wait_for_subscriber("/lmsc_node/markers", node="/rviz")
+    play = subprocess.Popen(["rosbag", "play", "--quiet", "--loop", bag_path],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    try:
+        end, road = time.time() + timeout, 0
+        while time.time() < end:
+            time.sleep(2.0)
+            img = ImageGrab.grab(xdisplay=display).convert("RGB")
+            # road is (255, 0, 255) in the class table; lit faces keep it far from every other class
+            road = sum(1 for r, g, b in img.getdata() if r > 200 and g < 80 and b > 200)
+            if road > 0.01 * img.width * img.height:
+                img.save(path)
+                print(f"check: rviz: screenshot {img.width}x{img.height} with {road} road pixels: {path}",
+                      flush=True)
+                return
+        fail(f"RViz never showed the road of the markers (last screenshot: {road} road pixels)")
+    finally:
+        play.terminate()
+        play.wait()
+
+
 def publish_static_tf(x):
     from geometry_msgs.msg import TransformStamped
     from tf2_msgs.msg import TFMessage
@@ -309,6 +338,8 @@ def main():
         keep = publish_static_tf(x)  # noqa: F841 (the latched publisher must outlive the replay)
         time.sleep(1.0)
         replay(bag_path, ref_dir, int(arg), out)
+    elif mode == "rviz":
+        rviz_shot(bag_path, ref_dir, arg)
     elif mode == "bench":
         bench(bag_path, out)
     elif mode == "deadline":

@@ -141,6 +141,22 @@ kill -INT "$launch"
 for _ in $(seq 100); do kill -0 "$launch" 2>/dev/null || break; sleep 0.1; done
 kill -0 "$launch" 2>/dev/null && fail "roslaunch still running 10 s after SIGINT"
 grep -q "lmsc_node: shut down (engine freed)" "$tmp/launch.log" || fail "no clean shutdown under roslaunch"
+# RViz under Xvfb, as the launch file starts it (ros/rviz/lmsc.rviz), drawing the node's markers: a
+# screenshot for the README when rviz, Xvfb and python3-pil are installed (.ci/run tries to install them).
+if command -v rviz >/dev/null && command -v Xvfb >/dev/null && /usr/bin/python3 -c "from PIL import ImageGrab" 2>/dev/null; then
+  start_node node_rviz.log _scale:=4
+  display=:$(( port % 400 + 100 ))
+  setsid Xvfb "$display" -screen 0 1400x900x24 -nolisten tcp >"$tmp/xvfb.log" 2>&1 &
+  pids+=($!)
+  DISPLAY=$display LIBGL_ALWAYS_SOFTWARE=1 setsid rviz -d ros/rviz/lmsc.rviz >"$tmp/rviz.log" 2>&1 &
+  rviz=$!
+  pids+=($rviz)
+  /usr/bin/python3 ros/test/check.py rviz "$tmp/scans.bag" "$display" "$png_dir/rviz_000000_1_4.png" || fail "RViz screenshot"
+  kill -INT -- "-$rviz" 2>/dev/null || true
+  stop_node
+else
+  echo "ros group: RViz screenshot NOT TAKEN: needs rviz, Xvfb and python3-pil (apt-get install rviz xvfb python3-pil)"
+fi
 # ~grid_frame: the pose from tf2 (a static transform on /tf_static), not the default mount.
 start_node node_tf.log _scale:=4 _grid_frame:=lmsc_grid
 /usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf2" 4 || fail "replay with the pose from tf2"
