@@ -181,11 +181,13 @@ fn int8_trunk_stays_close_to_tch() {
         ..Default::default()
     };
     export_net(&net, &Provenance::default(), dir.path(), &opts).unwrap();
+    // Every layer in int8, whatever the exporter chose to keep in float: the rounding under test.
     let engine = Engine::open_with(
         dir.path(),
         &EngineOptions {
             threads: Some(1),
             kernels: Kernels::NativeInt8,
+            int8_float: Some(Vec::new()),
             ..Default::default()
         },
     )
@@ -197,6 +199,7 @@ fn int8_trunk_stays_close_to_tch() {
             "{scale}: {:?}",
             info.native_kernels
         );
+        assert_eq!(info.int8_float.as_deref(), Some(&[][..]), "{scale}");
         let expected = tch_logits(&net, &x, scale).unwrap();
         let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
         let got = c.logits.as_ref().unwrap();
@@ -216,4 +219,56 @@ fn int8_trunk_stays_close_to_tch() {
             "{scale}: bit-identical to float, so nothing was quantized"
         );
     }
+}
+
+/// The exporter's measured choice of float layers ([`lmsc_trainer::export::int8_float`]): each graph
+/// records one, the engine uses it, and with it int8 keeps at least the target share of labels equal to
+/// float on the calibration grids it was measured on.
+#[test]
+fn int8_float_layers_chosen_at_export_hold_the_target() {
+    if Isa::detect().is_portable() {
+        eprintln!("NOT exercised: no AVX2+FMA, so the native path (and the int8 trunk) does not run here");
+        return;
+    }
+    let net = random_net(GRID, Variant::Multiscale, 5).unwrap();
+    briefly_train(&net, 3, 2, 23).unwrap();
+    let (calib, _) = occupancy(4, GRID, 0.01, 14).unwrap();
+    let calibration = lmsc_trainer::export::Calibration::measure(&net, &calib, 2).unwrap();
+    let grids = calibration.grids.clone();
+    let dir = tempfile::tempdir().unwrap();
+    let opts = ExportOptions {
+        calibration: Some(calibration),
+        ..Default::default()
+    };
+    export_net(&net, &Provenance::default(), dir.path(), &opts).unwrap();
+    let open = |kernels| {
+        Engine::open_with(
+            dir.path(),
+            &EngineOptions {
+                threads: Some(1),
+                kernels,
+                ..Default::default()
+            },
+        )
+        .unwrap()
+    };
+    let (float, int8) = (open(Kernels::Native), open(Kernels::NativeInt8));
+    let mut rounded = false;
+    for scale in int8.scales() {
+        let layers = int8.info(scale).unwrap().int8_float.clone();
+        let layers = layers.unwrap_or_else(|| panic!("{scale}: no int8 trunk"));
+        let a = float.complete(grids.view(), scale, Want::LOGITS).unwrap();
+        let b = int8.complete(grids.view(), scale, Want::LOGITS).unwrap();
+        let same = a.labels.iter().zip(b.labels.iter()).filter(|(x, y)| x == y).count() as f64
+            / a.labels.len() as f64;
+        eprintln!("{scale}: float layers {layers:?}, {:.3}% equal", 100.0 * same);
+        assert!(
+            same >= lmsc_trainer::export::int8_float::TARGET,
+            "{scale}: {:.3}% with {layers:?}",
+            100.0 * same
+        );
+        rounded |= a.logits != b.logits;
+    }
+    // Some layer was left to int8 somewhere; all in float would pass the target trivially.
+    assert!(rounded, "every graph kept its whole trunk in float");
 }

@@ -8,7 +8,7 @@ use super::{
 };
 use crate::grid::Scale;
 use crate::native::runner::NativeRunner;
-use crate::native::{simd::Isa, NativePlan, NativeSpec};
+use crate::native::{quantize, simd::Isa, NativePlan, NativeSpec};
 use crate::pool::Pool;
 use anyhow::{anyhow, ensure, Context, Result};
 use ort::session::Session;
@@ -144,6 +144,7 @@ pub(super) fn load_graph(
         let native = load_native(path, &info, &spec, options, pool)?;
         info.native_isa = Some(native.plan().isa.name());
         info.native_kernels = native.plan().kernel_names();
+        info.int8_float = native.plan().int8.then(|| native.plan().int8_float.clone());
         return Ok(Graph {
             info,
             sessions: Pool::new([]),
@@ -205,10 +206,15 @@ fn load_native(
             "{name} was exported without calibration ranges, which the int8 trunk needs: re-export it \
              with `trainer export --calibrate DATA`, or use --kernels native"
         );
-        let (trunk, _) = crate::native::quantize::int8_trunk(&plan.trunk, &spec.ranges)
+        let float: Vec<String> = match (&options.int8_float, &spec.int8_float) {
+            (Some(f), _) | (None, Some(f)) => f.clone(),
+            (None, None) => quantize::DEFAULT_FLOAT.map(String::from).to_vec(),
+        };
+        let (trunk, _) = quantize::int8_trunk(&plan.trunk, &spec.ranges, &float)
             .with_context(|| format!("{name}: cannot build the int8 trunk"))?;
         plan.trunk = trunk;
         plan.int8 = true;
+        plan.int8_float = float;
     }
     // ORT's workers spin inside a run (fast hand-offs between its ops) but stop when it returns: the
     // native kernels run next on the same cores, and at 1:8 a spinning pool slowed them ~1.5x.

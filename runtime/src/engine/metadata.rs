@@ -40,6 +40,8 @@ pub struct GraphInfo {
     pub native_isa: Option<&'static str>,
     /// The native kernels in use (`stem`, `encoder`, `head`), in execution order; empty with ORT alone.
     pub native_kernels: Vec<&'static str>,
+    /// With an int8 trunk, the layers it kept in float (the graph's measured choice, or the override).
+    pub int8_float: Option<Vec<String>>,
     /// Something the user should hear about how this graph runs (native kernels asked for but not
     /// usable on it, say); the CLI prints it once.
     pub notice: Option<String>,
@@ -194,6 +196,7 @@ pub(super) fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
         file_bytes: 0,
         native_isa: None,
         native_kernels: Vec::new(),
+        int8_float: None,
         notice: None,
     })
 }

@@ -195,6 +195,9 @@ pub struct EngineOptions {
     /// Check each graph against the sha256 its `manifest.json` records (a copy cut short or a flipped
     /// byte is refused at open). Off only for a graph edited on purpose.
     pub verify_checksums: bool,
+    /// The layers the int8 trunk keeps in float, instead of the set each graph records (for measuring
+    /// another choice; see `native::quantize::layer_of`).
+    pub int8_float: Option<Vec<String>>,
 }
 
 impl Default for EngineOptions {
@@ -209,6 +212,7 @@ impl Default for EngineOptions {
             scales: None,
             kernels: Kernels::default(),
             verify_checksums: true,
+            int8_float: None,
         }
     }
 }

@@ -45,6 +45,11 @@ pub struct NativeSpec {
     /// ([`quantize`]); empty when the exporter had no calibration data.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ranges: Vec<Range>,
+    /// The layers ([`quantize::layer_of`]) the int8 trunk keeps in float, chosen by the exporter from
+    /// measured agreement with float; `None` for graphs exported before it measured
+    /// ([`quantize::DEFAULT_FLOAT`] applies).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub int8_float: Option<Vec<String>>,
 }
 
 /// The `[min, max]` one tensor took over the calibration frames.
@@ -210,6 +215,8 @@ pub struct NativePlan {
     pub isa: simd::Isa,
     /// Whether `trunk` has been rewritten to int8 ([`quantize::int8_trunk`]).
     pub int8: bool,
+    /// The layers the int8 trunk kept in float.
+    pub int8_float: Vec<String>,
 }
 
 /// Which tensor feeds one input of the trunk.
@@ -344,6 +351,7 @@ impl NativePlan {
             trunk_inputs,
             isa,
             int8: false,
+            int8_float: Vec::new(),
         })
     }
 }
@@ -406,6 +414,7 @@ mod tests {
                 conv_classes: blob.clone(),
             },
             ranges: vec![],
+            int8_float: None,
         };
         let json = serde_json::to_string(&spec).unwrap();
         assert!(!json.contains("next"), "{json}");

@@ -2,8 +2,8 @@
 //! convolutions into QLinearConv, which MLAS runs with VNNI / AMX int8 instructions.
 //!
 //! The exporter measured each 2D tensor's range on calibration frames ([`super::Range`]); here every
-//! tensor with a range (but those of [`FLOAT_PREFIXES`] and the trunk's outputs, which the float head
-//! reads) gets a QuantizeLinear -> DequantizeLinear pair, and every Conv that reads such a pair a
+//! tensor with a range (but those of the layers kept in float and the trunk's outputs, which the float
+//! head reads) gets a QuantizeLinear -> DequantizeLinear pair, and every Conv that reads such a pair a
 //! per-channel symmetric int8 weight and an int32 bias behind DequantizeLinear nodes. A Conv output read only by a
 //! Relu is left alone: ORT folds the Relu into the quantization of its output. The graph stays valid
 //! float ONNX at every edge, so unfused ops just run in float between the pairs.
@@ -16,19 +16,34 @@ use onnx_protobuf::{AttributeProto, ModelProto, NodeProto, TensorProto};
 use protobuf::{EnumOrUnknown, Message};
 use std::collections::{HashMap, HashSet};
 
-/// Tensors (by their reference state-dict names) kept in float: the encoder at 1:4 and 1:8 of the grid,
-/// and the 1:4 concat, which carries `Encoder_block3`'s float output into `conv1_4`.
-/// Rounding the encoder moved 0.2-0.6% of the labels at 1:4 and 1:8 on real scans; rounding the concat
-/// moved 0.3% at 1:4 on a model fine-tuned on real scans (20 real frames of ten sequences: 99.55% ->
-/// 99.87% equal to float). With these in float every scale stays >= 99.8% equal there
-/// (`tests/tests/shipped_models.rs` checks the committed models). They hold a fifth of the trunk's
-/// multiply-adds at 1:8 and less above, so int8 keeps most of its gain.
-pub const FLOAT_PREFIXES: [&str; 4] = [
+/// The layers kept in float for a graph that records no choice of its own (`NativeSpec::int8_float`,
+/// which the exporter measures since): the encoder at 1:4 and 1:8 of the grid, and the 1:4 concat, which
+/// carries `Encoder_block3`'s float output into `conv1_4`. On the models fine-tuned on real scans before
+/// the exporter measured, these kept every scale >= 99.8% equal to float on 20 real frames; a model
+/// trained longer needed more (99.59% at 1:2 with only these), hence the measured choice.
+pub const DEFAULT_FLOAT: [&str; 4] = [
     "Encoder_block3",
     "Encoder_block4",
     "conv_out_scale_1_8",
     "cat_1_4",
 ];
+
+/// The layer a tensor belongs to: its reference state-dict name up to the first `.` or `#`
+/// (`Encoder_block2.1.relu#15` -> `Encoder_block2`), the unit in which layers are kept in float.
+pub fn layer_of(tensor: &str) -> &str {
+    tensor.split(['.', '#']).next().unwrap_or(tensor)
+}
+
+/// The layers of `ranges`, in graph order, each once: the candidates for keeping in float.
+pub fn layers(ranges: &[Range]) -> Vec<String> {
+    let mut seen = HashSet::new();
+    ranges
+        .iter()
+        .map(|r| layer_of(&r.tensor))
+        .filter(|l| seen.insert(*l))
+        .map(str::to_string)
+        .collect()
+}
 
 /// What [`int8_trunk`] changed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -39,8 +54,13 @@ pub struct QuantStats {
     pub convs: usize,
 }
 
-/// The QDQ form of the `trunk` model (as [`super::split::subgraph`] writes it).
-pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats)> {
+/// The QDQ form of the `trunk` model (as [`super::split::subgraph`] writes it), with the tensors of the
+/// layers in `float` (see [`layer_of`]) left in float.
+pub fn int8_trunk(
+    trunk: &[u8],
+    ranges: &[Range],
+    float: &[impl AsRef<str>],
+) -> Result<(Vec<u8>, QuantStats)> {
     let mut model = ModelProto::parse_from_bytes(trunk)
         .context("the ORT trunk is not a valid ONNX protobuf")?;
     for op in &mut model.opset_import {
@@ -54,6 +74,7 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
         .as_mut()
         .context("the ONNX trunk holds no graph")?;
     let range: HashMap<&str, &Range> = ranges.iter().map(|r| (r.tensor.as_str(), r)).collect();
+    let float: HashSet<&str> = float.iter().map(|l| l.as_ref()).collect();
     let mut consumers: HashMap<String, Vec<String>> = HashMap::new();
     for n in &graph.node {
         for i in &n.input {
@@ -65,6 +86,20 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
     }
     let inputs: HashSet<String> = graph.input.iter().map(|v| v.name.clone()).collect();
     let outputs: HashSet<String> = graph.output.iter().map(|v| v.name.clone()).collect();
+    // Ranges that name none of the trunk's tensors come from another graph; keeping every layer in
+    // float, by contrast, is a valid (if pointless) choice.
+    let known: HashSet<&str> = graph
+        .node
+        .iter()
+        .flat_map(|n| n.output.iter())
+        .chain(graph.input.iter().map(|v| &v.name))
+        .map(|s| s.as_str())
+        .collect();
+    ensure!(
+        ranges.iter().any(|r| known.contains(r.tensor.as_str())),
+        "no tensor of the ORT trunk has a calibrated range: the graph's lmsc.native ranges do not match \
+         it; re-export with --calibrate"
+    );
     let mut inits: HashMap<String, TensorProto> = std::mem::take(&mut graph.initializer)
         .into_iter()
         .map(|t| (t.name.clone(), t))
@@ -73,7 +108,7 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
     // Which tensors get a Q/DQ pair, with (scale, zero point).
     let wanted = |name: &str, producer: Option<&str>| -> Option<(f32, u8)> {
         let r = range.get(name)?;
-        if FLOAT_PREFIXES.iter().any(|p| name.starts_with(p)) {
+        if float.contains(layer_of(name)) {
             return None;
         }
         let read = consumers.get(name).map_or(&[][..], |v| &v[..]);
@@ -143,11 +178,6 @@ pub fn int8_trunk(trunk: &[u8], ranges: &[Range]) -> Result<(Vec<u8>, QuantStats
             stats.tensors += 1;
         }
     }
-    ensure!(
-        stats.convs > 0,
-        "no convolution of the ORT trunk has a calibrated input range: the graph's lmsc.native ranges \
-         do not match it; re-export with --calibrate"
-    );
     // The float weights the int8 ones replaced would only make ORT warn about unused initializers.
     let read: HashSet<&str> = nodes
         .iter()
@@ -414,7 +444,7 @@ mod tests {
     #[test]
     fn only_convolutions_on_quantized_inputs_get_int8_weights() {
         let (bytes, ranges) = chain();
-        let (q, stats) = int8_trunk(&bytes, &ranges).unwrap();
+        let (q, stats) = int8_trunk(&bytes, &ranges, &["Encoder_block3"]).unwrap();
         // Pairs on the graph input and the Relu's output; not on the float-kept tensor, the Conv output
         // that only a Relu reads, or the graph output.
         assert_eq!(
@@ -442,10 +472,39 @@ mod tests {
     }
 
     #[test]
-    fn ranges_that_match_no_convolution_are_an_error() {
+    fn layers_kept_in_float_get_no_pairs_and_no_int8_weights() {
+        let (bytes, ranges) = chain();
+        assert_eq!(layers(&ranges), ["x", "Encoder_block3", "b", "c"]);
+        assert_eq!(layer_of("Encoder_block2.1.relu#15"), "Encoder_block2");
+        // Nothing in float: the Conv output read by Conv b gets a pair, so b gets int8 weights too.
+        let none: [&str; 0] = [];
+        let (_, all) = int8_trunk(&bytes, &ranges, &none).unwrap();
+        assert_eq!(
+            all,
+            QuantStats {
+                tensors: 3,
+                convs: 3
+            }
+        );
+        // Layer b in float: its Relu output keeps no pair, so Conv c stays float as well.
+        let (_, b) = int8_trunk(&bytes, &ranges, &["Encoder_block3", "b"]).unwrap();
+        assert_eq!(
+            b,
+            QuantStats {
+                tensors: 1,
+                convs: 1
+            }
+        );
+        // Every layer in float is a valid choice: the trunk stays float.
+        let (_, f) = int8_trunk(&bytes, &ranges, &layers(&ranges)).unwrap();
+        assert_eq!(f, QuantStats::default());
+    }
+
+    #[test]
+    fn ranges_that_match_no_tensor_are_an_error() {
         let model = ModelProto::default();
         let bytes = model.write_to_bytes().unwrap();
-        assert!(int8_trunk(&bytes, &[]).is_err());
+        assert!(int8_trunk(&bytes, &[], &DEFAULT_FLOAT).is_err());
         let r = [Range {
             tensor: "nowhere".into(),
             min: 0.0,
@@ -455,7 +514,7 @@ mod tests {
             graph: protobuf::MessageField::some(Default::default()),
             ..Default::default()
         };
-        let err = int8_trunk(&m.write_to_bytes().unwrap(), &r).unwrap_err();
+        let err = int8_trunk(&m.write_to_bytes().unwrap(), &r, &DEFAULT_FLOAT).unwrap_err();
         assert!(err.to_string().contains("--calibrate"), "{err}");
     }
 }

@@ -5,6 +5,7 @@
 //! lowered op by op in [`onnx`]: `lmsc_1_8.onnx` holds only the encoder, `conv_out_scale_1_8` and
 //! its head; `lmsc_1_1.onnx` has no auxiliary heads.
 
+pub mod int8_float;
 pub mod manifest;
 pub mod metadata;
 pub mod onnx;
@@ -21,6 +22,7 @@ use anyhow::{bail, ensure, Context, Result};
 use clap::{Args, ValueEnum};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::Scale;
+use lmsc_runtime::native::NativeSpec;
 use protobuf::Message;
 use std::path::{Path, PathBuf};
 use tch::Device;
@@ -122,27 +124,65 @@ pub fn export_checkpoint(ckpt: &Path, out_dir: &Path, opts: &ExportOptions) -> R
     export_net(&net, &Provenance::of_checkpoint(ckpt, &meta), out_dir, opts)
 }
 
-/// The ONNX bytes of one scale's graph, with its metadata.
-pub fn onnx_bytes(
+/// The ONNX bytes of one scale's graph, with its metadata, and the native spec they carry.
+fn graph_bytes(
     net: &Net,
     scale: Scale,
     lower: &LowerOptions,
     calibration: Option<&Calibration>,
+    int8_float: Option<&[String]>,
     training_run: &serde_json::Value,
-) -> Result<Vec<u8>> {
-    let (graph, native) = onnx::lower_with_native(net, scale, lower, calibration)
+) -> Result<(Vec<u8>, Option<NativeSpec>)> {
+    let (graph, mut native) = onnx::lower_with_native(net, scale, lower, calibration)
         .with_context(|| format!("lowering the {scale} graph"))?;
     let mut meta = metadata::metadata(&net.config, scale, training_run)?;
-    if let Some(native) = native {
+    if let Some(native) = native.as_mut() {
+        native.int8_float = int8_float.map(<[String]>::to_vec);
         meta.push((
             lmsc_runtime::native::METADATA_KEY.to_string(),
             serde_json::to_string(&native)?,
         ));
     }
     let model = proto::model(graph, &meta, env!("CARGO_PKG_VERSION"));
-    model
+    let bytes = model
         .write_to_bytes()
-        .with_context(|| format!("serializing the {scale} graph"))
+        .with_context(|| format!("serializing the {scale} graph"))?;
+    Ok((bytes, native))
+}
+
+/// The graph's int8 float layers, measured on the calibration grids (see [`int8_float`]).
+fn choose_int8_float(
+    bytes: &[u8],
+    file: &str,
+    spec: &NativeSpec,
+    calibration: &Calibration,
+    out_dir: &Path,
+) -> Result<int8_float::FloatChoice> {
+    let dir = tempfile::tempdir_in(out_dir)
+        .with_context(|| format!("creating a scratch directory in {}", out_dir.display()))?;
+    let path = dir.path().join(file);
+    std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    let candidates = lmsc_runtime::native::quantize::layers(&spec.ranges);
+    eprintln!(
+        "{file}: measuring which of {} layers int8 keeps in float, on {} calibration frames",
+        candidates.len(),
+        calibration.frames
+    );
+    let choice = int8_float::choose(
+        &path,
+        &candidates,
+        calibration.grids.view(),
+        int8_float::TARGET,
+    )
+    .with_context(|| format!("choosing the int8 float layers of {file}"))?;
+    eprintln!(
+        "{file}: int8 keeps [{}] in float: {:.3}% of labels equal to float (all int8: {:.3}%; {} trials)",
+        choice.layers.join(", "),
+        100.0 * choice.agreement,
+        100.0 * choice.all_int8,
+        choice.trials
+    );
+    Ok(choice)
 }
 
 /// Writes `lmsc_<scale>.onnx` for each scale and then `manifest.json` (last, so a manifest only ever
@@ -181,14 +221,22 @@ pub fn export_net(
     let grid = net.config.grid;
     let mut graphs = Vec::new();
     for &scale in &scales {
-        let bytes = onnx_bytes(
-            net,
-            scale,
-            &opts.lower,
-            opts.calibration.as_ref(),
-            &source.training_run,
-        )?;
+        let cal = opts.calibration.as_ref();
         let file = graph_file_name(scale);
+        let (mut bytes, spec) =
+            graph_bytes(net, scale, &opts.lower, cal, None, &source.training_run)?;
+        if let (Some(cal), Some(spec)) = (cal, spec.filter(|s| !s.ranges.is_empty())) {
+            let choice = choose_int8_float(&bytes, &file, &spec, cal, out_dir)?;
+            bytes = graph_bytes(
+                net,
+                scale,
+                &opts.lower,
+                Some(cal),
+                Some(&choice.layers),
+                &source.training_run,
+            )?
+            .0;
+        }
         write_atomic(&out_dir.join(&file), &bytes)?;
         let params = net.trainable_params(&[scale])?;
         let gflops = 2.0 * net.graph.macs(scale, grid.shape())? as f64 / 1e9;

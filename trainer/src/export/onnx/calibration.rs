@@ -2,7 +2,7 @@
 
 use crate::model::graph::{Op, ValueId};
 use crate::model::Net;
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use lmsc_runtime::native::Range;
 
 /// Activation ranges of every network value, measured by the tch forward on calibration grids.
@@ -12,6 +12,9 @@ pub struct Calibration {
     pub ranges: Vec<Option<(f32, f32)>>,
     /// How many grids the ranges cover.
     pub frames: usize,
+    /// The grids themselves (`[N, X, Y, Z]`), on which the exporter measures which layers the int8 path
+    /// keeps in float ([`crate::export::int8_float`]).
+    pub grids: ndarray::Array4<u8>,
 }
 
 impl Calibration {
@@ -33,9 +36,20 @@ impl Calibration {
             }
             start += len;
         }
+        let dims: Vec<usize> = grids.size().iter().map(|&d| d as usize).collect();
+        let flat = Vec::<u8>::try_from(
+            grids
+                .to_device(tch::Device::Cpu)
+                .to_kind(tch::Kind::Uint8)
+                .flatten(0, -1),
+        )
+        .context("copying the calibration grids")?;
+        let grids = ndarray::Array4::from_shape_vec((dims[0], dims[1], dims[2], dims[3]), flat)
+            .context("calibration grids must be [N, X, Y, Z]")?;
         Ok(Calibration {
             ranges,
             frames: n as usize,
+            grids,
         })
     }
 

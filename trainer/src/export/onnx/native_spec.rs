@@ -159,5 +159,6 @@ pub(super) fn native_spec(
             conv_classes,
         },
         ranges: Vec::new(),
+        int8_float: None,
     }))
 }
