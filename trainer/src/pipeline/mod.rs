@@ -84,9 +84,9 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = 5)]
     pub folds: usize,
     /// Fine-tuning epochs on the real frames (each fold and the final model; ~55 s each on 2 cores).
-    /// 12, with the tilted simulator's frames mixed in, scored 1:1 IoU / mIoU 46.5 / 5.6 over the 5
-    /// folds against 45.5 / 5.0 for 8 (README, "Real data").
-    #[arg(long, default_value_t = 12)]
+    /// 16, with the tilted simulator's frames mixed in, scored 1:1 IoU / mIoU 50.9 / 5.8 over the 5
+    /// folds against 46.5 / 5.6 for 12 and 45.5 / 5.0 for 8 (README, "Real data").
+    #[arg(long, default_value_t = 16)]
     pub real_epochs: usize,
     /// Fine-tuning crop side.
     #[arg(long, default_value_t = 64)]
