@@ -55,8 +55,8 @@
 // are nearly tied).
 #define LMSC_KERNELS_NATIVE_INT8 2
 
-// `LmscEngineOptions::kernels`: per scale, what measured fastest: the int8 trunk at 1:2-1:8 when the
-// graphs are calibrated, the float native path at 1:1.
+// `LmscEngineOptions::kernels`: per scale, the int8 trunk where `lmsc-runtime bench --tune` measured it
+// faster on this CPU (`tuning.json` in the models directory), else the float native path.
 #define LMSC_KERNELS_AUTO 3
 
 // `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.

@@ -52,8 +52,8 @@ pub const LMSC_KERNELS_ONNX: u32 = 1;
 /// `LmscEngineOptions::kernels`: native kernels with an int8 trunk (labels may differ where two classes
 /// are nearly tied).
 pub const LMSC_KERNELS_NATIVE_INT8: u32 = 2;
-/// `LmscEngineOptions::kernels`: per scale, what measured fastest: the int8 trunk at 1:2-1:8 when the
-/// graphs are calibrated, the float native path at 1:1.
+/// `LmscEngineOptions::kernels`: per scale, the int8 trunk where `lmsc-runtime bench --tune` measured it
+/// faster on this CPU (`tuning.json` in the models directory), else the float native path.
 pub const LMSC_KERNELS_AUTO: u32 = 3;
 
 /// `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.

@@ -71,6 +71,10 @@ pub struct BenchArgs {
     /// all and the ratios stay honest.
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
+    /// Record in MODELS/tuning.json, per scale, whether the int8 trunk beat float in every round on this
+    /// CPU; `--kernels auto` runs what it says (needs --kernels with native and native-int8).
+    #[arg(long)]
+    pub tune: bool,
     /// Measure in this process instead of one child per scale (peak RSS is then cumulative).
     #[arg(long)]
     pub in_process: bool,
@@ -140,18 +144,7 @@ pub enum Record {
     Note { text: String },
 }
 
-/// The CPU's model name (`/proc/cpuinfo`), else the architecture.
-pub fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
-        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
-}
+pub use crate::engine::tuning::cpu_model;
 
 /// This machine, as [`Record::Host`].
 pub fn host() -> Record {
@@ -643,6 +636,14 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         "--kernels lists nothing to measure"
     );
     ensure!(args.rounds >= 1, "--rounds must be at least 1");
+    ensure!(
+        !args.tune
+            || (args.kernels.contains(&Kernels::Native)
+                && args.kernels.contains(&Kernels::NativeInt8)
+                && args.models.is_dir()),
+        "--tune compares the int8 trunk with float in a models directory: pass --models DIR \
+         --kernels native,native-int8 (and --rounds 3 or more on a shared machine)"
+    );
     let peer = if args.peer {
         let prepared = manifest
             .as_ref()
@@ -701,6 +702,81 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
     } else {
         print_tables(&all);
     }
+    if args.tune {
+        write_tuning(args, &all, &scales)?;
+    }
+    Ok(())
+}
+
+/// The p50s of paths `a` and `b` (kernel-name prefixes) at `scale`, one pair per round both ran in: the
+/// same scale on two paths, measured in the same rounds, so the ratio survives a noisy machine.
+fn paired_p50s(records: &[Record], scale: &str, a: &str, b: &str) -> Vec<(f64, f64)> {
+    let p50 = |path: &str, round: usize| {
+        records.iter().find_map(|r| match r {
+            Record::Scale {
+                scale: s,
+                kernels,
+                p50_ms,
+                round: n,
+                ..
+            } if s == scale && kernels.starts_with(path) && *n == round => Some(*p50_ms),
+            _ => None,
+        })
+    };
+    let mut rounds: Vec<usize> = records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Scale { round, .. } => Some(*round),
+            _ => None,
+        })
+        .collect();
+    rounds.sort_unstable();
+    rounds.dedup();
+    rounds
+        .iter()
+        .filter_map(|&n| Some((p50(a, n)?, p50(b, n)?)))
+        .collect()
+}
+
+/// Writes what `--tune` measured into `models/tuning.json` and says what `auto` will run.
+fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale]) -> Result<()> {
+    use crate::engine::tuning::{Entry, Tuning, TUNING_NAME};
+    let mut tuning = Tuning::read(&args.models)?;
+    let isa = crate::native::simd::Isa::detect().name().to_string();
+    for &scale in scales {
+        let pairs = paired_p50s(records, scale.name(), "native-int8", "native (");
+        let graph = records.iter().find_map(|r| match r {
+            Record::Scale {
+                scale: s, graph, ..
+            } if s == scale.name() => Some(graph.clone()),
+            _ => None,
+        });
+        let (Some(graph), false) = (graph, pairs.is_empty()) else {
+            eprintln!("tuning {scale}: not measured (no calibrated int8 trunk against float here)");
+            continue;
+        };
+        let path = args.models.join(&graph);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let ratios: Vec<f64> = pairs.iter().map(|(i, f)| i / f).collect();
+        let e = Entry::new(
+            cpu_model(),
+            isa.clone(),
+            resolved_threads(args),
+            scale,
+            crate::manifest::sha256_hex(&bytes),
+            &ratios,
+        );
+        eprintln!(
+            "tuning {scale}: int8 / float {:.2}-{:.2} over {} round(s): auto runs {}",
+            e.int8_over_float[0],
+            e.int8_over_float[1],
+            e.rounds,
+            if e.int8 { "the int8 trunk" } else { "float" }
+        );
+        tuning.record(e);
+    }
+    tuning.write(&args.models)?;
+    eprintln!("wrote {}", args.models.join(TUNING_NAME).display());
     Ok(())
 }
 
@@ -750,37 +826,8 @@ fn print_tables(records: &[Record]) {
             );
         }
     }
-    // The same scale on two paths, measured in the same rounds: the ratio is what survives a noisy
-    // machine, so it is given per round (as a range), beside each path's best p50.
-    let p50 = |scale: &str, path: &str, round: usize| {
-        records.iter().find_map(|r| match r {
-            Record::Scale {
-                scale: s,
-                kernels,
-                p50_ms,
-                round: n,
-                ..
-            } if s == scale && kernels.starts_with(path) && *n == round => Some(*p50_ms),
-            _ => None,
-        })
-    };
-    let rounds: Vec<usize> = {
-        let mut v: Vec<usize> = records
-            .iter()
-            .filter_map(|r| match r {
-                Record::Scale { round, .. } => Some(*round),
-                _ => None,
-            })
-            .collect();
-        v.sort_unstable();
-        v.dedup();
-        v
-    };
     let compare = |scale: &str, a: &str, b: &str, what: &str| {
-        let pairs: Vec<(f64, f64)> = rounds
-            .iter()
-            .filter_map(|&n| Some((p50(scale, a, n)?, p50(scale, b, n)?)))
-            .collect();
+        let pairs = paired_p50s(records, scale, a, b);
         if pairs.is_empty() {
             return;
         }

@@ -227,7 +227,9 @@ fn int8_trunk_stays_close_to_tch() {
 #[test]
 fn int8_float_layers_chosen_at_export_hold_the_target() {
     if Isa::detect().is_portable() {
-        eprintln!("NOT exercised: no AVX2+FMA, so the native path (and the int8 trunk) does not run here");
+        eprintln!(
+            "NOT exercised: no AVX2+FMA, so the native path (and the int8 trunk) does not run here"
+        );
         return;
     }
     let net = random_net(GRID, Variant::Multiscale, 5).unwrap();
@@ -259,9 +261,17 @@ fn int8_float_layers_chosen_at_export_hold_the_target() {
         let layers = layers.unwrap_or_else(|| panic!("{scale}: no int8 trunk"));
         let a = float.complete(grids.view(), scale, Want::LOGITS).unwrap();
         let b = int8.complete(grids.view(), scale, Want::LOGITS).unwrap();
-        let same = a.labels.iter().zip(b.labels.iter()).filter(|(x, y)| x == y).count() as f64
+        let same = a
+            .labels
+            .iter()
+            .zip(b.labels.iter())
+            .filter(|(x, y)| x == y)
+            .count() as f64
             / a.labels.len() as f64;
-        eprintln!("{scale}: float layers {layers:?}, {:.3}% equal", 100.0 * same);
+        eprintln!(
+            "{scale}: float layers {layers:?}, {:.3}% equal",
+            100.0 * same
+        );
         assert!(
             same >= lmsc_trainer::export::int8_float::TARGET,
             "{scale}: {:.3}% with {layers:?}",
@@ -271,4 +281,92 @@ fn int8_float_layers_chosen_at_export_hold_the_target() {
     }
     // Some layer was left to int8 somewhere; all in float would pass the target trivially.
     assert!(rounded, "every graph kept its whole trunk in float");
+}
+
+/// `--kernels auto` runs the int8 trunk exactly where `tuning.json` records it winning on this host
+/// for that graph, float elsewhere and for any graph or CPU it does not name.
+#[test]
+fn auto_runs_what_the_tuning_file_measured_for_this_host() {
+    use lmsc_runtime::engine::tuning::{cpu_model, Entry, Tuning};
+    if Isa::detect().is_portable() {
+        eprintln!(
+            "NOT exercised: no AVX2+FMA, so the native path (and the int8 trunk) does not run here"
+        );
+        return;
+    }
+    let net = random_net(GRID, Variant::Multiscale, 6).unwrap();
+    let (calib, _) = occupancy(2, GRID, 0.01, 15).unwrap();
+    let calibration = lmsc_trainer::export::Calibration::measure(&net, &calib, 2).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let opts = ExportOptions {
+        calibration: Some(calibration),
+        ..Default::default()
+    };
+    let m = export_net(&net, &Provenance::default(), dir.path(), &opts).unwrap();
+    let kernels_at = |scale: Scale| {
+        let e = Engine::open_with(
+            dir.path(),
+            &EngineOptions {
+                threads: Some(1),
+                kernels: Kernels::Auto,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        e.info(scale)
+            .unwrap()
+            .native_kernels
+            .contains(&"int8-trunk")
+    };
+    // No tuning file: float everywhere.
+    assert!(!Scale::ALL.iter().any(|&s| kernels_at(s)));
+    let sha = |scale: Scale| {
+        m.graphs
+            .iter()
+            .find(|g| g.scale == scale.name())
+            .and_then(|g| g.sha256.clone())
+            .unwrap()
+    };
+    let isa = Isa::detect().name().to_string();
+    let mut t = Tuning::default();
+    t.record(Entry::new(
+        cpu_model(),
+        isa.clone(),
+        1,
+        Scale::S1_4,
+        sha(Scale::S1_4),
+        &[0.8, 0.85],
+    ));
+    t.record(Entry::new(
+        cpu_model(),
+        isa.clone(),
+        1,
+        Scale::S1_8,
+        sha(Scale::S1_8),
+        &[0.9, 1.01],
+    ));
+    // Another CPU's win, and a win recorded for a graph that is not this one.
+    t.record(Entry::new(
+        "another CPU".into(),
+        isa.clone(),
+        1,
+        Scale::S1_2,
+        sha(Scale::S1_2),
+        &[0.5],
+    ));
+    t.record(Entry::new(
+        cpu_model(),
+        isa,
+        1,
+        Scale::S1_1,
+        "0".repeat(64),
+        &[0.5],
+    ));
+    t.write(dir.path()).unwrap();
+    let got: Vec<bool> = Scale::ALL.iter().map(|&s| kernels_at(s)).collect();
+    assert_eq!(
+        got,
+        [false, false, true, false],
+        "int8 at 1:1, 1:2, 1:4, 1:8"
+    );
 }

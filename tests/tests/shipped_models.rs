@@ -1,7 +1,7 @@
 //! The committed `models/` at full size (256x256x32), every scale, on the two real fixture scans and one
 //! simulated scan: the native kernels against ONNX Runtime end to end (labels >= 99.99% equal, logits
-//! within the golden tolerance), the int8 trunk against float (labels >= 99.8% equal), and `auto` choosing
-//! float at 1:1 and int8 below. The golden
+//! within the golden tolerance), the int8 trunk against float (labels >= 99.8% equal), and `auto` running
+//! exactly the path it says it chose. The golden
 //! tests check the same paths on a tiny network; this is what a user runs.
 
 use lmsc_runtime::engine::{Completion, Engine, EngineOptions, Kernels, Want};
@@ -120,12 +120,23 @@ fn shipped_models_agree_across_kernels_at_full_size() {
             if int8_equal < 0.998 {
                 failures.push(format!("{name} {scale}: int8 vs float labels {int8_equal}"));
             }
-            // --kernels auto: float at 1:1, the int8 trunk at the coarser scales, exactly.
+            // --kernels auto: exactly the path models/tuning.json records for this CPU (float without one).
             let chosen = auto.complete_one(grid.view(), scale, Want::LABELS).unwrap();
-            let (want, what) = if scale == Scale::S1_1 {
-                (&a, "native")
-            } else {
+            let tuned = auto
+                .info(scale)
+                .unwrap()
+                .native_kernels
+                .contains(&"int8-trunk");
+            if name.starts_with("real 00/000000") {
+                eprintln!(
+                    "--kernels auto at {scale} on this CPU: {}",
+                    if tuned { "int8" } else { "float" }
+                );
+            }
+            let (want, what) = if tuned {
                 (&q, "native-int8")
+            } else {
+                (&a, "native")
             };
             if chosen.labels != want.labels {
                 failures.push(format!("{name} {scale}: --kernels auto is not {what}"));

@@ -3,6 +3,7 @@
 
 use super::metadata::read_info;
 use super::session::{configure, create_session};
+use super::tuning::{cpu_model, Tuning};
 use super::{
     display_name, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, MANIFEST_NAME,
 };
@@ -84,6 +85,28 @@ pub(super) fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed
         None,
         files.into_iter().map(|f| (None, f, None, None)).collect(),
     ))
+}
+
+/// Whether `tuning.json` beside `path` says the int8 trunk is faster for this graph on this host.
+fn tuned_int8(path: &Path, bytes: &[u8], options: &EngineOptions) -> Result<bool> {
+    let Some(dir) = path.parent() else {
+        return Ok(false);
+    };
+    let tuning = Tuning::read(dir)?;
+    if tuning.entries.is_empty() {
+        return Ok(false);
+    }
+    let threads = options
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    Ok(tuning
+        .int8_for(
+            &cpu_model(),
+            Isa::detect().name(),
+            threads,
+            &crate::manifest::sha256_hex(bytes),
+        )
+        .unwrap_or(false))
 }
 
 pub(super) fn load_graph(
@@ -196,8 +219,8 @@ fn load_native(
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
     let int8 = match options.kernels {
         Kernels::NativeInt8 => true,
-        // Where int8 measured faster (see `Kernels::Auto`), and only with the ranges it needs.
-        Kernels::Auto => info.scale != Scale::S1_1 && !spec.ranges.is_empty(),
+        // Where `bench --tune` measured int8 faster on this CPU, and only with the ranges it needs.
+        Kernels::Auto => !spec.ranges.is_empty() && tuned_int8(path, &bytes, options)?,
         Kernels::Native | Kernels::Onnx => false,
     };
     if int8 {

@@ -18,6 +18,7 @@ mod metadata;
 mod options;
 mod ort_library;
 mod session;
+pub mod tuning;
 
 pub use metadata::GraphInfo;
 pub use options::{EngineOptions, Kernels, Optimization, Want};

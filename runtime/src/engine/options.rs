@@ -106,10 +106,12 @@ pub enum Kernels {
     NativeInt8,
     /// ONNX Runtime end to end, the graph as exported.
     Onnx,
-    /// Per graph, the path that measured fastest: [`Kernels::NativeInt8`] at 1:2-1:8 when the graph is
-    /// calibrated, [`Kernels::Native`] at 1:1 (and for uncalibrated graphs). On Zen 3 (AVX2) the int8
-    /// trunk took 0.78-0.94x the float path's time at 1:2-1:8 and 0.99-1.05x at 1:1; on an AVX-512 host
-    /// 0.63-0.88x and 0.99x (README, "Speed"). Opt-in, as int8 is: labels move where classes are close.
+    /// Per graph, the path that measured fastest on this CPU: [`Kernels::NativeInt8`] where
+    /// `lmsc-runtime bench --tune` recorded it beating float in every round (`tuning.json` in the
+    /// models directory, keyed by CPU, ISA and graph sha256, see [`super::tuning`]), else
+    /// [`Kernels::Native`]. Whether int8 pays depends on both: on Zen 3 it took 0.78-0.94x the float
+    /// time at 1:2-1:8 on one model and 0.94-1.02x on the next, which keeps more layers in float.
+    /// Opt-in, as int8 is: labels move where classes are close.
     Auto,
 }
 
@@ -148,7 +150,7 @@ impl clap::ValueEnum for Kernels {
                 .alias("ort")
                 .help("ONNX Runtime end to end, the graph as exported"),
             Kernels::Auto => p.help(
-                "per scale, what measured fastest: native-int8 at 1:2-1:8 (calibrated graphs), native at 1:1",
+                "per scale, native-int8 where `bench --tune` measured it faster on this CPU (tuning.json), else native",
             ),
         })
     }

@@ -1,0 +1,192 @@
+//! `tuning.json` in a models directory: per CPU and graph, whether [`Kernels::Auto`](super::Kernels)
+//! runs the int8 trunk, as `lmsc-runtime bench --tune` measured it.
+//!
+//! Whether int8 pays depends on the CPU (VNNI / AMX or not) and on the graph (how many layers it keeps in
+//! float): on Zen 3 it took 0.78-0.94x the float time on one model and 0.94-1.02x on the next, whose
+//! measured float layers cover most of the trunk. So it is measured where it runs, keyed by the CPU model,
+//! ISA and the graph's sha256; with no entry, `auto` runs float, which is never the wrong answer.
+
+use crate::fsutil::write_atomic;
+use crate::grid::Scale;
+use anyhow::{ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+pub const TUNING_NAME: &str = "tuning.json";
+
+/// The CPU's model name (`/proc/cpuinfo`), else the architecture.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+const FORMAT: u32 = 1;
+
+/// `auto` takes the int8 trunk only where it took at most this share of the float path's time in every
+/// round measured: below the few % a shared machine drifts between alternated runs.
+pub const INT8_WINS_BELOW: f64 = 0.95;
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct Tuning {
+    pub format: u32,
+    pub entries: Vec<Entry>,
+}
+
+/// One graph on one host.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Entry {
+    /// `/proc/cpuinfo`'s model name.
+    pub cpu: String,
+    /// The native kernels' ISA there (`avx2+fma`, `avx512`).
+    pub isa: String,
+    pub threads: usize,
+    /// The graph's scale (`1_4`), for the reader.
+    pub scale: String,
+    pub graph_sha256: String,
+    /// The int8 path's time over the float path's, lowest and highest over the rounds.
+    pub int8_over_float: [f64; 2],
+    pub rounds: usize,
+    /// What `auto` runs: the int8 trunk (`int8_over_float[1] <= INT8_WINS_BELOW`) or float.
+    pub int8: bool,
+}
+
+impl Entry {
+    pub fn new(
+        cpu: String,
+        isa: String,
+        threads: usize,
+        scale: Scale,
+        graph_sha256: String,
+        ratios: &[f64],
+    ) -> Entry {
+        let lo = ratios.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = ratios.iter().copied().fold(0.0, f64::max);
+        Entry {
+            cpu,
+            isa,
+            threads,
+            scale: scale.name().to_string(),
+            graph_sha256,
+            int8_over_float: [lo, hi],
+            rounds: ratios.len(),
+            int8: !ratios.is_empty() && hi <= INT8_WINS_BELOW,
+        }
+    }
+}
+
+impl Tuning {
+    /// The tuning of the models directory `dir`; empty when it has none.
+    pub fn read(dir: &Path) -> Result<Tuning> {
+        let path = dir.join(TUNING_NAME);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Tuning::default()),
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+        };
+        let t: Tuning = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{} is not a tuning file; delete it or rerun `lmsc-runtime bench --tune`",
+                path.display()
+            )
+        })?;
+        ensure!(
+            t.format == FORMAT,
+            "{} has format {}, this runtime reads {FORMAT}; rerun `lmsc-runtime bench --tune`",
+            path.display(),
+            t.format
+        );
+        Ok(t)
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)?;
+        write_atomic(&dir.join(TUNING_NAME), format!("{text}\n").as_bytes())
+    }
+
+    /// Adds `e`, replacing an entry for the same host, thread count and graph.
+    pub fn record(&mut self, e: Entry) {
+        self.format = FORMAT;
+        self.entries.retain(|o| {
+            !(o.cpu == e.cpu
+                && o.isa == e.isa
+                && o.threads == e.threads
+                && o.graph_sha256 == e.graph_sha256)
+        });
+        self.entries.push(e);
+    }
+
+    /// Whether `auto` runs the int8 trunk for this graph on this host: the entry measured with `threads`
+    /// if there is one, else any for the host; `None` when the host never measured this graph.
+    pub fn int8_for(
+        &self,
+        cpu: &str,
+        isa: &str,
+        threads: usize,
+        graph_sha256: &str,
+    ) -> Option<bool> {
+        let mine = |e: &&Entry| e.cpu == cpu && e.isa == isa && e.graph_sha256 == graph_sha256;
+        let found: Vec<&Entry> = self.entries.iter().filter(mine).collect();
+        found
+            .iter()
+            .find(|e| e.threads == threads)
+            .or(found.first())
+            .map(|e| e.int8)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry(threads: usize, sha: &str, ratios: &[f64]) -> Entry {
+        Entry::new(
+            "cpu".into(),
+            "avx2+fma".into(),
+            threads,
+            Scale::S1_4,
+            sha.into(),
+            ratios,
+        )
+    }
+
+    #[test]
+    fn int8_only_where_it_won_every_round_on_this_host_and_graph() {
+        assert!(entry(2, "a", &[0.80, 0.90]).int8);
+        assert!(!entry(2, "a", &[0.80, 0.97]).int8, "one round lost");
+        assert!(!entry(2, "a", &[]).int8);
+        let mut t = Tuning::default();
+        t.record(entry(2, "a", &[0.8, 0.9]));
+        t.record(entry(4, "a", &[0.99, 1.0]));
+        assert_eq!(t.int8_for("cpu", "avx2+fma", 2, "a"), Some(true));
+        assert_eq!(t.int8_for("cpu", "avx2+fma", 4, "a"), Some(false));
+        // Another thread count: the host's first entry.
+        assert_eq!(t.int8_for("cpu", "avx2+fma", 8, "a"), Some(true));
+        // Another graph, CPU or ISA: never measured.
+        assert_eq!(t.int8_for("cpu", "avx2+fma", 2, "b"), None);
+        assert_eq!(t.int8_for("other", "avx2+fma", 2, "a"), None);
+        assert_eq!(t.int8_for("cpu", "avx512", 2, "a"), None);
+        // Measuring again replaces.
+        t.record(entry(2, "a", &[1.0, 1.1]));
+        assert_eq!(t.entries.len(), 2);
+        assert_eq!(t.int8_for("cpu", "avx2+fma", 2, "a"), Some(false));
+    }
+
+    #[test]
+    fn files_round_trip_and_bad_ones_say_what_to_do() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(Tuning::read(dir.path()).unwrap(), Tuning::default());
+        let mut t = Tuning::default();
+        t.record(entry(2, "a", &[0.8, 0.9]));
+        t.write(dir.path()).unwrap();
+        assert_eq!(Tuning::read(dir.path()).unwrap(), t);
+        std::fs::write(dir.path().join(TUNING_NAME), "{").unwrap();
+        let err = format!("{:#}", Tuning::read(dir.path()).unwrap_err());
+        assert!(err.contains("bench --tune"), "{err}");
+    }
+}
