@@ -742,6 +742,18 @@ fn paired_p50s(records: &[Record], scale: &str, a: &str, b: &str) -> Vec<(f64, f
 fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale]) -> Result<()> {
     use crate::engine::tuning::{Entry, Tuning, TUNING_NAME};
     let mut tuning = Tuning::read(&args.models)?;
+    // Entries for graphs no longer in the directory (a re-export) can never match again.
+    let mut current = Vec::new();
+    for e in std::fs::read_dir(&args.models)
+        .with_context(|| format!("listing {}", args.models.display()))?
+    {
+        let p = e?.path();
+        if p.extension().is_some_and(|x| x == "onnx") {
+            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+            current.push(crate::manifest::sha256_hex(&bytes));
+        }
+    }
+    tuning.entries.retain(|e| current.contains(&e.graph_sha256));
     let isa = crate::native::simd::Isa::detect().name().to_string();
     for &scale in scales {
         let pairs = paired_p50s(records, scale.name(), "native-int8", "native (");

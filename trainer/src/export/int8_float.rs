@@ -2,10 +2,11 @@
 //!
 //! A fixed list went stale: a model trained longer lost 0.3-0.4% of its labels to rounding layers the list
 //! let through. So the exporter runs the graph it just wrote through `lmsc-runtime` on the calibration
-//! grids, float against int8, and keeps in float the fewest layers that hold the agreement at
-//! [`TARGET`]: first each layer alone in int8 (how much it moves), then the worst ones in float, one at
-//! a time, until the rest agrees. Sensitivity-ordered greedy search, as post-training quantization
-//! tools do it; the measured combination, not the ranking, decides.
+//! grids, float against int8, and keeps in float what holds the agreement at [`TARGET`] for the fewest
+//! multiply-adds: first each layer alone in int8 (how many labels it moves), then layers in float one at
+//! a time, most labels moved per multiply-add first, until the rest agrees. A sensitivity-ordered
+//! greedy search, as post-training quantization tools do it, weighted by cost so the big convolutions
+//! stay int8 where a cheap layer was the culprit; the measured combination, not the ranking, decides.
 
 use anyhow::{Context, Result};
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
@@ -30,10 +31,10 @@ pub struct FloatChoice {
 }
 
 /// Chooses the float layers of the graph at `graph` (a single `.onnx` with calibration ranges) among
-/// `candidates`, measured on `grids` (`[N, X, Y, Z]`, 0/1).
+/// `candidates` (layer, multiply-adds), measured on `grids` (`[N, X, Y, Z]`, 0/1).
 pub fn choose(
     graph: &Path,
-    candidates: &[String],
+    candidates: &[(String, u64)],
     grids: ArrayView4<'_, u8>,
     target: f64,
 ) -> Result<FloatChoice> {
@@ -72,13 +73,14 @@ pub fn choose(
     let mut layers = Vec::new();
     let mut reached = all_int8;
     if all_int8 < target {
-        // How much each layer moves on its own (every other layer in float).
+        // How much each layer moves on its own (every other layer in float), per multiply-add it holds.
+        let names: Vec<String> = candidates.iter().map(|(l, _)| l.clone()).collect();
         let mut moved = Vec::new();
-        for c in candidates {
-            let others: Vec<String> = candidates.iter().filter(|o| *o != c).cloned().collect();
+        for (c, macs) in candidates {
+            let others: Vec<String> = names.iter().filter(|o| *o != c).cloned().collect();
             let alone = agreement(&others)?;
             if alone < 1.0 {
-                moved.push((1.0 - alone, c.clone()));
+                moved.push(((1.0 - alone) / (*macs as f64 + 1.0), c.clone()));
             }
         }
         moved.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -91,7 +93,7 @@ pub fn choose(
         }
         if reached < target {
             // Only together do the rest move labels: every layer in float is always exact.
-            layers = candidates.to_vec();
+            layers = names;
             reached = agreement(&layers)?;
         }
     }

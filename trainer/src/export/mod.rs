@@ -152,6 +152,8 @@ fn graph_bytes(
 
 /// The graph's int8 float layers, measured on the calibration grids (see [`int8_float`]).
 fn choose_int8_float(
+    net: &Net,
+    scale: Scale,
     bytes: &[u8],
     file: &str,
     spec: &NativeSpec,
@@ -162,7 +164,14 @@ fn choose_int8_float(
         .with_context(|| format!("creating a scratch directory in {}", out_dir.display()))?;
     let path = dir.path().join(file);
     std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
-    let candidates = lmsc_runtime::native::quantize::layers(&spec.ranges);
+    let macs = net.graph.macs_by_layer(scale, net.config.grid.shape())?;
+    let candidates: Vec<(String, u64)> = lmsc_runtime::native::quantize::layers(&spec.ranges)
+        .into_iter()
+        .map(|l| {
+            let m = macs.iter().find(|(n, _)| *n == l).map_or(0, |(_, m)| *m);
+            (l, m)
+        })
+        .collect();
     eprintln!(
         "{file}: measuring which of {} layers int8 keeps in float, on {} calibration frames",
         candidates.len(),
@@ -175,9 +184,17 @@ fn choose_int8_float(
         int8_float::TARGET,
     )
     .with_context(|| format!("choosing the int8 float layers of {file}"))?;
+    let total: u64 = candidates.iter().map(|(_, m)| m).sum();
+    let kept: u64 = candidates
+        .iter()
+        .filter(|(l, _)| choice.layers.contains(l))
+        .map(|(_, m)| m)
+        .sum();
     eprintln!(
-        "{file}: int8 keeps [{}] in float: {:.3}% of labels equal to float (all int8: {:.3}%; {} trials)",
+        "{file}: int8 keeps [{}] in float ({:.0}% of the calibrated layers' multiply-adds): {:.3}% of \
+         labels equal to float (all int8: {:.3}%; {} trials)",
         choice.layers.join(", "),
+        100.0 * kept as f64 / total.max(1) as f64,
         100.0 * choice.agreement,
         100.0 * choice.all_int8,
         choice.trials
@@ -226,7 +243,7 @@ pub fn export_net(
         let (mut bytes, spec) =
             graph_bytes(net, scale, &opts.lower, cal, None, &source.training_run)?;
         if let (Some(cal), Some(spec)) = (cal, spec.filter(|s| !s.ranges.is_empty())) {
-            let choice = choose_int8_float(&bytes, &file, &spec, cal, out_dir)?;
+            let choice = choose_int8_float(net, scale, &bytes, &file, &spec, cal, out_dir)?;
             bytes = graph_bytes(
                 net,
                 scale,

@@ -360,6 +360,22 @@ impl Graph {
         Ok(shapes)
     }
 
+    /// [`Graph::macs`] by layer (a node's name up to its first `.`: `Encoder_block2`), in graph order.
+    pub fn macs_by_layer(&self, scale: Scale, grid: [usize; 3]) -> Result<Vec<(String, u64)>> {
+        let shapes = self.shapes([1, grid[0], grid[1], grid[2]])?;
+        let need = self.needed(&[scale])?;
+        let mut out: Vec<(String, u64)> = Vec::new();
+        for (i, n) in self.nodes.iter().enumerate().filter(|(i, _)| need[*i]) {
+            let layer = n.name.split('.').next().unwrap_or(&n.name);
+            let macs = n.op.macs(&shapes[i]);
+            match out.iter_mut().find(|(l, _)| l == layer) {
+                Some((_, m)) => *m += macs,
+                None => out.push((layer.to_string(), macs)),
+            }
+        }
+        Ok(out)
+    }
+
     /// Multiply-accumulates of one sample through the subgraph that produces `scale`.
     pub fn macs(&self, scale: Scale, grid: [usize; 3]) -> Result<u64> {
         let shapes = self.shapes([1, grid[0], grid[1], grid[2]])?;

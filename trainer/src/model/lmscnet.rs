@@ -275,6 +275,21 @@ mod tests {
     }
 
     #[test]
+    fn macs_by_layer_split_the_total() {
+        let g = build(&ModelConfig::semantic_kitti(Variant::Multiscale)).unwrap();
+        for scale in Scale::ALL {
+            let layers = g.macs_by_layer(scale, [256, 256, 32]).unwrap();
+            let sum: u64 = layers.iter().map(|(_, m)| m).sum();
+            assert_eq!(sum, g.macs(scale, [256, 256, 32]).unwrap(), "{scale}");
+        }
+        // Encoder_block2: 128^2 pixels x 9 taps x (32x48 + 48x48) (lmscnet.md's layer table).
+        let l = g.macs_by_layer(Scale::S1_8, [256, 256, 32]).unwrap();
+        let e2 = l.iter().find(|(n, _)| n == "Encoder_block2").unwrap().1;
+        assert_eq!(e2, 128 * 128 * 9 * (32 * 48 + 48 * 48));
+        assert!(!l.iter().any(|(n, _)| n.starts_with("seg_head_1_1")));
+    }
+
+    #[test]
     fn output_shapes_follow_the_scale() {
         let cfg = ModelConfig {
             grid: GridDims::new(32, 16, 8),

@@ -52,7 +52,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             s += &format!(
                 "The runtime's int8 ONNX Runtime part against the float one, same weights, on `{}` (measured by the\n\
                  job; `scripts/compare_kernels.py` does the same from the command line; \"occupied\" = voxels either\n\
-                 path calls non-empty).{}\n\n",
+                 path calls non-empty; \"kept in float\": the layers the exporter measured int8 must not round, see the README).{}\n\n",
                 o.int8_input.display(),
                 if o.real.is_some() {
                     " The shipped model trained on these sequences, so its IoU / mIoU here are not held-out\n\

@@ -3,7 +3,7 @@
 //! `scripts/compare_kernels.py` measures, done in-process so the card carries it).
 
 use anyhow::{Context, Result};
-use lmsc_runtime::engine::Kernels;
+use lmsc_runtime::engine::{Engine, EngineOptions, Kernels};
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::metrics::Report;
 use lmsc_runtime::run::{run, RunArgs};
@@ -17,6 +17,8 @@ pub struct Agreement {
     pub same_occupied: f64,
     pub float: Option<Report>,
     pub int8: Option<Report>,
+    /// The layers the graph's int8 trunk keeps in float (measured at export).
+    pub float_layers: Vec<String>,
 }
 
 fn label_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
@@ -33,6 +35,15 @@ fn label_files(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
 
 /// Runs both kernels over `input` (a SemanticKITTI tree with ground truth) into `work/`.
 pub fn measure(models: &Path, input: &Path, work: &Path) -> Result<Vec<Agreement>> {
+    let engine = Engine::open_with(
+        models,
+        &EngineOptions {
+            kernels: Kernels::NativeInt8,
+            threads: Some(1),
+            ..Default::default()
+        },
+    )
+    .with_context(|| format!("opening {} with the int8 trunk", models.display()))?;
     let mut rows = Vec::new();
     for scale in Scale::ALL {
         let mut reports = Vec::new();
@@ -79,6 +90,11 @@ pub fn measure(models: &Path, input: &Path, work: &Path) -> Result<Vec<Agreement
             same_occupied: occ_same as f64 / occ.max(1) as f64,
             float: reports.pop().flatten(),
             int8,
+            float_layers: engine
+                .info(scale)
+                .ok()
+                .and_then(|i| i.int8_float.clone())
+                .unwrap_or_default(),
         });
     }
     Ok(rows)
@@ -91,17 +107,21 @@ pub fn table(rows: &[Agreement]) -> String {
         })
     };
     let mut s = String::from(
-        "| scale | frames | voxels agreeing (occupied) | IoU / mIoU % float | int8 |\n|---|---|---|---|---|\n",
+        "| scale | frames | voxels agreeing (occupied) | IoU / mIoU % float | int8 | kept in float |\n|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s += &format!(
-            "| {} | {} | {:.3}% ({:.2}%) | {} | {} |\n",
+            "| {} | {} | {:.3}% ({:.2}%) | {} | {} | {} |\n",
             r.scale.name(),
             r.frames,
             100.0 * r.same,
             100.0 * r.same_occupied,
             pair(&r.float),
-            pair(&r.int8)
+            pair(&r.int8),
+            match &r.float_layers[..] {
+                [] => "-".to_string(),
+                l => l.join(", "),
+            }
         );
     }
     s
