@@ -8,7 +8,7 @@
 //! greedy search, as post-training quantization tools do it, weighted by cost so the big convolutions
 //! stay int8 where a cheap layer was the culprit; the measured combination, not the ranking, decides.
 
-use anyhow::{Context, Result};
+use anyhow::{ensure, Context, Result};
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use ndarray::ArrayView4;
 use std::path::Path;
@@ -60,6 +60,11 @@ pub fn choose(
     let mut agreement = |layers: &[String]| -> Result<f64> {
         trials += 1;
         let int8 = open(Kernels::NativeInt8, Some(layers.to_vec()))?;
+        ensure!(
+            int8.info(scale)?.native_kernels.contains(&"int8-trunk"),
+            "{} did not open with an int8 trunk, so its agreement cannot be measured",
+            graph.display()
+        );
         let labels = int8.complete(grids, scale, Want::LABELS)?.labels;
         let same = labels
             .iter()

@@ -150,7 +150,8 @@ fn graph_bytes(
     Ok((bytes, native))
 }
 
-/// The graph's int8 float layers, measured on the calibration grids (see [`int8_float`]).
+/// The graph's int8 float layers, measured on the calibration grids (see [`int8_float`]); `None` where
+/// this CPU cannot run the int8 trunk, so nothing could be measured.
 fn choose_int8_float(
     net: &Net,
     scale: Scale,
@@ -159,7 +160,15 @@ fn choose_int8_float(
     spec: &NativeSpec,
     calibration: &Calibration,
     out_dir: &Path,
-) -> Result<int8_float::FloatChoice> {
+) -> Result<Option<int8_float::FloatChoice>> {
+    if lmsc_runtime::native::simd::Isa::detect().is_portable() {
+        eprintln!(
+            "warning: {file}: this CPU has no AVX2+FMA, so the int8 trunk cannot run here to measure which \
+             layers it must keep in float; the graph records no choice (the runtime then keeps its \
+             default list). Export on an AVX2 machine to measure it."
+        );
+        return Ok(None);
+    }
     let dir = tempfile::tempdir_in(out_dir)
         .with_context(|| format!("creating a scratch directory in {}", out_dir.display()))?;
     let path = dir.path().join(file);
@@ -199,7 +208,7 @@ fn choose_int8_float(
         100.0 * choice.all_int8,
         choice.trials
     );
-    Ok(choice)
+    Ok(Some(choice))
 }
 
 /// Writes `lmsc_<scale>.onnx` for each scale and then `manifest.json` (last, so a manifest only ever
@@ -243,16 +252,18 @@ pub fn export_net(
         let (mut bytes, spec) =
             graph_bytes(net, scale, &opts.lower, cal, None, &source.training_run)?;
         if let (Some(cal), Some(spec)) = (cal, spec.filter(|s| !s.ranges.is_empty())) {
-            let choice = choose_int8_float(net, scale, &bytes, &file, &spec, cal, out_dir)?;
-            bytes = graph_bytes(
-                net,
-                scale,
-                &opts.lower,
-                Some(cal),
-                Some(&choice.layers),
-                &source.training_run,
-            )?
-            .0;
+            if let Some(choice) = choose_int8_float(net, scale, &bytes, &file, &spec, cal, out_dir)?
+            {
+                bytes = graph_bytes(
+                    net,
+                    scale,
+                    &opts.lower,
+                    Some(cal),
+                    Some(&choice.layers),
+                    &source.training_run,
+                )?
+                .0;
+            }
         }
         write_atomic(&out_dir.join(&file), &bytes)?;
         let params = net.trainable_params(&[scale])?;
