@@ -5,19 +5,20 @@
 //! Each scale is measured in a fresh child process of this executable, so its peak RSS (VmHWM) is that
 //! scale's alone rather than the high-water mark of everything measured before it.
 
-use crate::engine::{
-    loaded_ort_library, Engine, EngineOptions, Kernels, Manifest, Optimization, Want,
-};
+use crate::engine::{loaded_ort_library, Engine, EngineOptions, Kernels, Optimization, Want};
 use crate::grid::{GridDims, Scale};
 use crate::run::percentile_ms;
-use anyhow::{anyhow, bail, ensure, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use ndarray::Array4;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+mod libtorch;
 mod peer;
+mod report;
+mod tune;
 
 /// Options of `lmsc-runtime bench`.
 #[derive(clap::Args, Clone, Debug)]
@@ -458,102 +459,17 @@ fn parse_records(text: &str) -> Result<Vec<Record>> {
         .collect()
 }
 
-#[derive(Deserialize)]
-struct TorchTiming {
-    scale: String,
-    median_ms: f64,
-    min_ms: f64,
-}
-
-/// Times the same weights in libtorch through the trainer next to this executable, when possible.
-fn libtorch(args: &BenchArgs, manifest: Option<&Manifest>, ort: &[(Scale, f64)]) -> Vec<Record> {
-    let note = |text: String| vec![Record::Note { text }];
-    let Some(trainer) = std::env::current_exe()
-        .ok()
-        .and_then(|e| e.parent().map(|d| d.join("trainer")))
-        .filter(|t| t.is_file())
-    else {
-        return note(
-            "libtorch comparison skipped: no `trainer` binary next to lmsc-runtime (build it with \
-             `cargo build --release -p trainer` into the same target directory)"
-                .to_string(),
-        );
-    };
-    let checkpoint = match manifest.and_then(|m| m.checkpoint_in(&args.models)) {
-        Some(c) if c.exists() => c,
-        Some(c) => {
-            return note(format!(
-                "libtorch comparison skipped: the manifest's checkpoint {} does not exist",
-                c.display()
-            ))
-        }
-        None => {
-            return note(format!(
-                "libtorch comparison skipped: {} has no manifest with a \"checkpoint\" entry",
-                args.models.display()
-            ))
-        }
-    };
-    let mut records = Vec::new();
-    for &(scale, ort_p50) in ort {
-        let run = Command::new(&trainer)
-            .arg("bench-forward")
-            .arg("--checkpoint")
-            .arg(&checkpoint)
-            .arg("--scales")
-            .arg(scale.name())
-            .arg("--iters")
-            .arg(args.iters.to_string())
-            .arg("--threads")
-            .arg(resolved_threads(args).to_string())
-            .args(
-                args.grid
-                    .map(|g| vec!["--grid".to_string(), g.to_string()])
-                    .unwrap_or_default(),
-            )
-            .arg("--json")
-            .output();
-        let result = run
-            .map_err(|e| anyhow!("cannot start {}: {e}", trainer.display()))
-            .and_then(|o| {
-                if o.status.success() {
-                    Ok(String::from_utf8_lossy(&o.stdout).into_owned())
-                } else {
-                    let err = String::from_utf8_lossy(&o.stderr).into_owned();
-                    Err(anyhow!(
-                        "{}",
-                        err.lines()
-                            .rev()
-                            .find(|l| !l.trim().is_empty())
-                            .unwrap_or("failed")
-                    ))
-                }
-            })
-            .and_then(|text| {
-                text.lines()
-                    .filter_map(|l| serde_json::from_str::<TorchTiming>(l).ok())
-                    .find(|t| t.scale.parse::<Scale>().ok() == Some(scale))
-                    .ok_or_else(|| anyhow!("no JSON line for scale {scale} in its output"))
-            });
-        records.push(match result {
-            Ok(t) => Record::Libtorch {
-                scale: scale.name().to_string(),
-                median_ms: t.median_ms,
-                min_ms: t.min_ms,
-                ort_p50_ms: ort_p50,
-                speedup: t.median_ms / ort_p50,
-            },
-            Err(e) => Record::Note {
-                text: format!("libtorch comparison at {scale} failed: trainer bench-forward: {e}"),
-            },
-        });
-    }
-    records
-}
-
 /// Runs the bench and prints its figures (tables, or JSON lines with `--json`).
 pub fn bench(args: &BenchArgs) -> Result<()> {
     ensure!(args.iters >= 1, "--iters must be at least 1");
+    ensure!(
+        !args.tune
+            || (args.kernels.contains(&Kernels::Native)
+                && args.kernels.contains(&Kernels::NativeInt8)
+                && args.models.is_dir()),
+        "--tune compares the int8 trunk with float in a models directory: pass --models DIR \
+         --kernels native,native-int8 (and --rounds 3 or more on a shared machine)"
+    );
     ensure!(
         (0.0..=1.0).contains(&args.density),
         "--density {} is not a fraction in 0..=1",
@@ -636,14 +552,6 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
         "--kernels lists nothing to measure"
     );
     ensure!(args.rounds >= 1, "--rounds must be at least 1");
-    ensure!(
-        !args.tune
-            || (args.kernels.contains(&Kernels::Native)
-                && args.kernels.contains(&Kernels::NativeInt8)
-                && args.models.is_dir()),
-        "--tune compares the int8 trunk with float in a models directory: pass --models DIR \
-         --kernels native,native-int8 (and --rounds 3 or more on a shared machine)"
-    );
     let peer = if args.peer {
         let prepared = manifest
             .as_ref()
@@ -694,101 +602,17 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
             }
         }
     }
-    all.extend(libtorch(args, manifest.as_ref(), &ort));
+    all.extend(libtorch::libtorch(args, manifest.as_ref(), &ort));
     if args.json {
         for r in &all {
             println!("{}", serde_json::to_string(r)?);
         }
     } else {
-        print_tables(&all);
+        report::print_tables(&all);
     }
     if args.tune {
-        write_tuning(args, &all, &scales)?;
+        tune::write_tuning(args, &all, &scales)?;
     }
-    Ok(())
-}
-
-/// The p50s of paths `a` and `b` (kernel-name prefixes) at `scale`, one pair per round both ran in: the
-/// same scale on two paths, measured in the same rounds, so the ratio survives a noisy machine.
-fn paired_p50s(records: &[Record], scale: &str, a: &str, b: &str) -> Vec<(f64, f64)> {
-    let p50 = |path: &str, round: usize| {
-        records.iter().find_map(|r| match r {
-            Record::Scale {
-                scale: s,
-                kernels,
-                p50_ms,
-                round: n,
-                ..
-            } if s == scale && kernels.starts_with(path) && *n == round => Some(*p50_ms),
-            _ => None,
-        })
-    };
-    let mut rounds: Vec<usize> = records
-        .iter()
-        .filter_map(|r| match r {
-            Record::Scale { round, .. } => Some(*round),
-            _ => None,
-        })
-        .collect();
-    rounds.sort_unstable();
-    rounds.dedup();
-    rounds
-        .iter()
-        .filter_map(|&n| Some((p50(a, n)?, p50(b, n)?)))
-        .collect()
-}
-
-/// Writes what `--tune` measured into `models/tuning.json` and says what `auto` will run.
-fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale]) -> Result<()> {
-    use crate::engine::tuning::{Entry, Tuning, TUNING_NAME};
-    let mut tuning = Tuning::read(&args.models)?;
-    // Entries for graphs no longer in the directory (a re-export) can never match again.
-    let mut current = Vec::new();
-    for e in std::fs::read_dir(&args.models)
-        .with_context(|| format!("listing {}", args.models.display()))?
-    {
-        let p = e?.path();
-        if p.extension().is_some_and(|x| x == "onnx") {
-            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-            current.push(crate::manifest::sha256_hex(&bytes));
-        }
-    }
-    tuning.entries.retain(|e| current.contains(&e.graph_sha256));
-    let isa = crate::native::simd::Isa::detect().name().to_string();
-    for &scale in scales {
-        let pairs = paired_p50s(records, scale.name(), "native-int8", "native (");
-        let graph = records.iter().find_map(|r| match r {
-            Record::Scale {
-                scale: s, graph, ..
-            } if s == scale.name() => Some(graph.clone()),
-            _ => None,
-        });
-        let (Some(graph), false) = (graph, pairs.is_empty()) else {
-            eprintln!("tuning {scale}: not measured (no calibrated int8 trunk against float here)");
-            continue;
-        };
-        let path = args.models.join(&graph);
-        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        let ratios: Vec<f64> = pairs.iter().map(|(i, f)| i / f).collect();
-        let e = Entry::new(
-            cpu_model(),
-            isa.clone(),
-            resolved_threads(args),
-            scale,
-            crate::manifest::sha256_hex(&bytes),
-            &ratios,
-        );
-        eprintln!(
-            "tuning {scale}: int8 / float {:.2}-{:.2} over {} round(s): auto runs {}",
-            e.int8_over_float[0],
-            e.int8_over_float[1],
-            e.rounds,
-            if e.int8 { "the int8 trunk" } else { "float" }
-        );
-        tuning.record(e);
-    }
-    tuning.write(&args.models)?;
-    eprintln!("wrote {}", args.models.join(TUNING_NAME).display());
     Ok(())
 }
 
@@ -797,130 +621,4 @@ fn in_round(mut r: Record, n: usize) -> Record {
         *round = n;
     }
     r
-}
-
-fn print_tables(records: &[Record]) {
-    println!(
-        "{:<6}{:>6}{:<16}{:<31}{:>9}{:>10}{:>9}{:>9}{:>8}{:>13}{:>10}",
-        "scale",
-        "round ",
-        "graph",
-        "kernels",
-        "params",
-        "start ms",
-        "p50 ms",
-        "min ms",
-        "FPS",
-        "+logits ms",
-        "peak MiB"
-    );
-    for r in records {
-        if let Record::Scale {
-            scale,
-            graph,
-            kernels,
-            params,
-            session_start_ms,
-            p50_ms,
-            min_ms,
-            fps,
-            p50_with_logits_ms,
-            peak_rss_mib,
-            round,
-            ..
-        } = r
-        {
-            println!(
-                "{scale:<6}{round:>5} {graph:<16}{kernels:<31}{:>9}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}\
-                 {fps:>8.1}{p50_with_logits_ms:>13.1}{:>10}",
-                params.map_or("-".to_string(), |p| p.to_string()),
-                peak_rss_mib.map_or("-".to_string(), |m| format!("{m:.0}"))
-            );
-        }
-    }
-    let compare = |scale: &str, a: &str, b: &str, what: &str| {
-        let pairs = paired_p50s(records, scale, a, b);
-        if pairs.is_empty() {
-            return;
-        }
-        let best = |f: fn(&(f64, f64)) -> f64| pairs.iter().map(f).fold(f64::INFINITY, f64::min);
-        let ratios: Vec<f64> = pairs.iter().map(|(x, y)| x / y).collect();
-        let (lo, hi) = ratios
-            .iter()
-            .fold((f64::INFINITY, 0f64), |(l, h), &r| (l.min(r), h.max(r)));
-        println!(
-            "{scale}: {what}: best p50 {:.1} vs {:.1} ms; time ratio {lo:.2}-{hi:.2} over {} round(s)",
-            best(|p| p.0),
-            best(|p| p.1),
-            pairs.len()
-        );
-    };
-    let mut seen = Vec::new();
-    for r in records {
-        if let Record::Scale { scale, .. } = r {
-            if seen.contains(scale) {
-                continue;
-            }
-            seen.push(scale.clone());
-            compare(
-                scale,
-                "native (",
-                "onnx",
-                "native kernels / ONNX Runtime end to end",
-            );
-            compare(
-                scale,
-                "native-int8",
-                "native (",
-                "native int8 trunk / native float",
-            );
-            compare(
-                scale,
-                "native (",
-                "peer",
-                "native kernels / the PyTorch user's torch.onnx + ORT",
-            );
-        }
-    }
-    let settings: Vec<&Record> = records
-        .iter()
-        .filter(|r| matches!(r, Record::Setting { .. }))
-        .collect();
-    if !settings.is_empty() {
-        println!("\nONNX Runtime options (labels only):");
-        println!(
-            "{:<6}{:<56}{:>10}{:>9}{:>9}",
-            "scale", "setting", "start ms", "p50 ms", "min ms"
-        );
-        for r in settings {
-            if let Record::Setting {
-                scale,
-                setting,
-                session_start_ms,
-                p50_ms,
-                min_ms,
-            } = r
-            {
-                println!(
-                    "{scale:<6}{setting:<56}{session_start_ms:>10.1}{p50_ms:>9.1}{min_ms:>9.1}"
-                );
-            }
-        }
-    }
-    for r in records {
-        match r {
-            Record::Libtorch {
-                scale,
-                median_ms,
-                min_ms,
-                ort_p50_ms,
-                speedup,
-            } => println!(
-                "libtorch eager {scale}: median {median_ms:.1} ms, min {min_ms:.1} ms; ORT p50 {ort_p50_ms:.1} ms; \
-                 ORT is {speedup:.2}x the speed"
-            ),
-            Record::Note { text } => println!("{text}"),
-            _ => {}
-        }
-    }
 }

@@ -1,0 +1,60 @@
+//! `bench --tune`: what the rounds measured, int8 against float per graph, into `tuning.json`.
+
+use super::report::paired_p50s;
+use super::{cpu_model, resolved_threads, BenchArgs, Record};
+use crate::grid::Scale;
+use anyhow::{Context, Result};
+
+/// Writes what `--tune` measured into `models/tuning.json` and says what `auto` will run.
+pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale]) -> Result<()> {
+    use crate::engine::tuning::{Entry, Tuning, TUNING_NAME};
+    let mut tuning = Tuning::read(&args.models)?;
+    // Entries for graphs no longer in the directory (a re-export) can never match again.
+    let mut current = Vec::new();
+    for e in std::fs::read_dir(&args.models)
+        .with_context(|| format!("listing {}", args.models.display()))?
+    {
+        let p = e?.path();
+        if p.extension().is_some_and(|x| x == "onnx") {
+            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+            current.push(crate::manifest::sha256_hex(&bytes));
+        }
+    }
+    tuning.entries.retain(|e| current.contains(&e.graph_sha256));
+    let isa = crate::native::simd::Isa::detect().name().to_string();
+    for &scale in scales {
+        let pairs = paired_p50s(records, scale.name(), "native-int8", "native (");
+        let graph = records.iter().find_map(|r| match r {
+            Record::Scale {
+                scale: s, graph, ..
+            } if s == scale.name() => Some(graph.clone()),
+            _ => None,
+        });
+        let (Some(graph), false) = (graph, pairs.is_empty()) else {
+            eprintln!("tuning {scale}: not measured (no calibrated int8 trunk against float here)");
+            continue;
+        };
+        let path = args.models.join(&graph);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let ratios: Vec<f64> = pairs.iter().map(|(i, f)| i / f).collect();
+        let e = Entry::new(
+            cpu_model(),
+            isa.clone(),
+            resolved_threads(args),
+            scale,
+            crate::manifest::sha256_hex(&bytes),
+            &ratios,
+        );
+        eprintln!(
+            "tuning {scale}: int8 / float {:.2}-{:.2} over {} round(s): auto runs {}",
+            e.int8_over_float[0],
+            e.int8_over_float[1],
+            e.rounds,
+            if e.int8 { "the int8 trunk" } else { "float" }
+        );
+        tuning.record(e);
+    }
+    tuning.write(&args.models)?;
+    eprintln!("wrote {}", args.models.join(TUNING_NAME).display());
+    Ok(())
+}
