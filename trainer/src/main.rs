@@ -5,7 +5,22 @@ use clap::{CommandFactory, Parser};
 use lmsc_trainer::cli::{Cli, Command};
 use lmsc_trainer::commands;
 
+/// Keeps freed memory in the process. Each training step allocates and frees the same large
+/// activations; glibc's defaults hand them back to the kernel (unmap, heap trim) and the next step
+/// faults every page in again, zeroed: ~7% of a fine-tuning step's time in the kernel. With these, a
+/// 64x64x32 batch-2 step took 0.57-0.59 s against 0.62-0.64 (channels-last heads on in both; README,
+/// "Training speed"). The price is that the process keeps its peak heap.
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets allocator parameters; called first thing in main, before any thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}
+
 fn main() {
+    keep_freed_memory();
     let cli = Cli::parse();
     let result: Result<()> = match cli.command {
         None => commands::default_pipeline(),

@@ -177,14 +177,13 @@ impl Net {
                     ..
                 } => {
                     let b = if bias { Some(p("bias")?) } else { None };
-                    ins[0].f_conv3d(
-                        p("weight")?,
-                        b,
-                        [1, 1, 1],
-                        [pad as i64; 3],
-                        [dilation as i64; 3],
-                        1,
-                    )?
+                    // Channels-last (NDHWC strides) on CPU: oneDNN then runs its direct kernels instead
+                    // of im2col + GEMM, which took ~10% of a training step (README, "Training speed").
+                    let (x, w) = match ins[0].device() {
+                        Device::Cpu => (channels_last_3d(ins[0]), channels_last_3d(p("weight")?)),
+                        _ => (ins[0].shallow_clone(), p("weight")?.shallow_clone()),
+                    };
+                    x.f_conv3d(&w, b, [1, 1, 1], [pad as i64; 3], [dilation as i64; 3], 1)?
                 }
                 Op::BatchNorm3d { .. } => ins[0].f_batch_norm(
                     Some(p("weight")?),
@@ -242,11 +241,35 @@ impl Net {
     }
 }
 
+/// The same `[N, C, D, H, W]` tensor with channels-last strides (`permute` + `contiguous`; autograd
+/// passes through).
+fn channels_last_3d(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 4, 1])
+        .contiguous()
+        .permute([0, 4, 1, 2, 3])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::Variant;
     use lmsc_runtime::grid::GridDims;
+
+    #[test]
+    fn channels_last_conv3d_equals_the_plain_one_and_keeps_gradients() {
+        tch::manual_seed(1);
+        let x = Tensor::randn([2, 3, 4, 6, 5], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let w = Tensor::randn([8, 3, 3, 3, 3], (Kind::Float, Device::Cpu));
+        let cl = channels_last_3d(&x);
+        assert_eq!(cl.size(), x.size());
+        assert_eq!(cl.stride(), [360, 1, 90, 15, 3], "NDHWC strides");
+        let conv = |x: &Tensor, w: &Tensor| x.conv3d(w, None::<Tensor>, [1; 3], [1; 3], [1; 3], 1);
+        let (a, b) = (conv(&x, &w), conv(&cl, &channels_last_3d(&w)));
+        assert!(a.allclose(&b, 1e-4, 1e-5, false));
+        b.sum(Kind::Float).backward();
+        let g = x.grad();
+        assert!(g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0);
+    }
 
     fn tiny(variant: Variant) -> Net {
         tch::manual_seed(0);
