@@ -221,6 +221,29 @@ fn int8_trunk_stays_close_to_tch() {
     }
 }
 
+/// Exports `net` with activation ranges (and so the measured int8 float layers) from `frames` random
+/// calibration grids; the directory, its manifest and the grids.
+fn export_calibrated(
+    net: &Net,
+    frames: usize,
+    seed: i64,
+) -> (
+    tempfile::TempDir,
+    lmsc_trainer::export::Manifest,
+    ndarray::Array4<u8>,
+) {
+    let (calib, _) = occupancy(frames, GRID, 0.01, seed).unwrap();
+    let calibration = lmsc_trainer::export::Calibration::measure(net, &calib, 2).unwrap();
+    let grids = calibration.grids.clone();
+    let dir = tempfile::tempdir().unwrap();
+    let opts = ExportOptions {
+        calibration: Some(calibration),
+        ..Default::default()
+    };
+    let m = export_net(net, &Provenance::default(), dir.path(), &opts).unwrap();
+    (dir, m, grids)
+}
+
 /// The exporter's measured choice of float layers ([`lmsc_trainer::export::int8_float`]): each graph
 /// records one, the engine uses it, and with it int8 keeps at least the target share of labels equal to
 /// float on the calibration grids it was measured on.
@@ -234,15 +257,7 @@ fn int8_float_layers_chosen_at_export_hold_the_target() {
     }
     let net = random_net(GRID, Variant::Multiscale, 5).unwrap();
     briefly_train(&net, 3, 2, 23).unwrap();
-    let (calib, _) = occupancy(4, GRID, 0.01, 14).unwrap();
-    let calibration = lmsc_trainer::export::Calibration::measure(&net, &calib, 2).unwrap();
-    let grids = calibration.grids.clone();
-    let dir = tempfile::tempdir().unwrap();
-    let opts = ExportOptions {
-        calibration: Some(calibration),
-        ..Default::default()
-    };
-    export_net(&net, &Provenance::default(), dir.path(), &opts).unwrap();
+    let (dir, _, grids) = export_calibrated(&net, 4, 14);
     let open = |kernels| {
         Engine::open_with(
             dir.path(),
@@ -295,14 +310,7 @@ fn auto_runs_what_the_tuning_file_measured_for_this_host() {
         return;
     }
     let net = random_net(GRID, Variant::Multiscale, 6).unwrap();
-    let (calib, _) = occupancy(2, GRID, 0.01, 15).unwrap();
-    let calibration = lmsc_trainer::export::Calibration::measure(&net, &calib, 2).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let opts = ExportOptions {
-        calibration: Some(calibration),
-        ..Default::default()
-    };
-    let m = export_net(&net, &Provenance::default(), dir.path(), &opts).unwrap();
+    let (dir, m, _) = export_calibrated(&net, 2, 15);
     let kernels_at = |scale: Scale| {
         let e = Engine::open_with(
             dir.path(),
