@@ -31,13 +31,18 @@ fn lowerings() -> [LowerOptions; 3] {
 
 /// Exports `net` with `lower`, runs every scale through the engine and compares with tch.
 fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
+    assert_golden_on(net, GRID, lower, what)
+}
+
+/// [`assert_golden`] on another grid.
+fn assert_golden_on(net: &Net, grid: GridDims, lower: LowerOptions, what: &str) {
     let dir = tempfile::tempdir().unwrap();
     let opts = ExportOptions {
         lower,
         ..Default::default()
     };
     let manifest = export_net(net, &Provenance::default(), dir.path(), &opts).unwrap();
-    let (x, mut occ) = occupancy(2, GRID, 0.01, 11).unwrap();
+    let (x, mut occ) = occupancy(2, grid, 0.01, 11).unwrap();
     // The second frame keeps its voxels in one corner, like a scan's clustered returns: the native
     // encoder kernel then takes its constant path over most of the plane.
     for ((b, gx, gy, _), v) in occ.indexed_iter_mut() {
@@ -46,7 +51,7 @@ fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
         }
     }
     let x = tch::Tensor::from_slice(occ.as_slice().unwrap())
-        .view([2, GRID.x as i64, GRID.y as i64, GRID.z as i64])
+        .view([2, grid.x as i64, grid.y as i64, grid.z as i64])
         .to_kind(x.kind());
     for kernels in [Kernels::Native, Kernels::Onnx] {
         let engine = Engine::open_with(
@@ -76,7 +81,7 @@ fn assert_golden(net: &Net, lower: LowerOptions, what: &str) {
             if expect_native {
                 assert_eq!(
                     info.native_kernels,
-                    ["stem", "encoder", "head"],
+                    ["stem", "encoder", "winograd-encoder", "head"],
                     "{what} {scale}: a freshly exported graph runs every native kernel"
                 );
             }
@@ -109,6 +114,15 @@ fn random_init_matches_tch_at_every_scale() {
     for lower in lowerings() {
         assert_golden(&net, lower, "random init");
     }
+}
+
+/// 24 x 24: the 1:8 maps are 3 x 3, too odd for 2x2 Winograd tiles, so the native chain stops after
+/// `Encoder_block3` and ORT runs from there.
+#[test]
+fn a_chain_that_stops_early_still_matches_tch() {
+    let grid = GridDims::new(24, 24, 16);
+    let net = random_net(grid, Variant::Multiscale, 4).unwrap();
+    assert_golden_on(&net, grid, lowerings()[1], "24x24 grid");
 }
 
 #[test]

@@ -90,6 +90,16 @@ fn shipped_models_agree_across_kernels_at_full_size() {
         open(Kernels::Auto),
     );
     let mut failures = Vec::new();
+    // The encoder blocks after the first run natively (Winograd) on the float path, so the
+    // comparisons below cover them at full size.
+    for scale in Scale::ALL {
+        let kernels = &native.info(scale).unwrap().native_kernels;
+        if !kernels.contains(&"winograd-encoder") {
+            failures.push(format!(
+                "{scale}: the float path runs {kernels:?}, without the Winograd encoder"
+            ));
+        }
+    }
     for (name, grid) in &frames {
         for scale in Scale::ALL {
             let a = native

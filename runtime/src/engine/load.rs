@@ -209,20 +209,24 @@ fn load_native(
     })?;
     let g = info.grid;
     let o = info.output;
-    let mut plan = NativePlan::new(
-        &bytes,
-        &spec,
-        [g.x, g.y, g.z],
-        [o.x, o.y, o.z],
-        Isa::detect(),
-    )
-    .with_context(|| format!("{name}: cannot set up the native kernels"))?;
     let int8 = match options.kernels {
         Kernels::NativeInt8 => true,
         // Where `bench --tune` measured int8 faster on this CPU, and only with the ranges it needs.
         Kernels::Auto => !spec.ranges.is_empty() && tuned_int8(path, &bytes, options)?,
         Kernels::Native | Kernels::Onnx => false,
     };
+    // The int8 trunk's float layers were measured over the whole trunk, so int8 keeps the encoder
+    // blocks in ORT; `LMSC_ENCODER=ort` does so in float too (to compare).
+    let use_chain = !int8 && std::env::var("LMSC_ENCODER").as_deref() != Ok("ort");
+    let mut plan = NativePlan::new(
+        &bytes,
+        &spec,
+        [g.x, g.y, g.z],
+        [o.x, o.y, o.z],
+        Isa::detect(),
+        use_chain,
+    )
+    .with_context(|| format!("{name}: cannot set up the native kernels"))?;
     if int8 {
         ensure!(
             !spec.ranges.is_empty(),
@@ -233,9 +237,13 @@ fn load_native(
             (Some(f), _) | (None, Some(f)) => f.clone(),
             (None, None) => quantize::DEFAULT_FLOAT.map(String::from).to_vec(),
         };
-        let (trunk, _) = quantize::int8_trunk(&plan.trunk, &spec.ranges, &float)
+        let whole = plan
+            .trunk
+            .as_deref()
+            .context("the int8 path needs an ONNX Runtime trunk")?;
+        let (trunk, _) = quantize::int8_trunk(whole, &spec.ranges, &float)
             .with_context(|| format!("{name}: cannot build the int8 trunk"))?;
-        plan.trunk = trunk;
+        plan.trunk = Some(trunk);
         plan.int8 = true;
         plan.int8_float = float;
     }
@@ -243,10 +251,14 @@ fn load_native(
     // native kernels run next on the same cores, and at 1:8 a spinning pool slowed them ~1.5x.
     let sessions = (0..options.sessions_per_graph)
         .map(|_| {
+            let Some(trunk) = &plan.trunk else {
+                return Ok(None);
+            };
             configure(path, options, options.optimization)?
                 .with_config_entry("session.force_spinning_stop", "1")
                 .map_err(|e| anyhow!("{name}: cannot set ONNX Runtime spinning: {e}"))?
-                .commit_from_memory(&plan.trunk)
+                .commit_from_memory(trunk)
+                .map(Some)
                 .map_err(|e| anyhow!("ONNX Runtime cannot load the trunk of {name}: {e}"))
         })
         .collect::<Result<Vec<_>>>()?;

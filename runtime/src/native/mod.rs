@@ -14,6 +14,8 @@
 //! ONNX that any runtime can execute end to end; this is the same math, bit-for-bit modulo float
 //! summation order, and the golden tests check it against libtorch and against the pure-ORT path.
 
+pub mod chain;
+pub mod conv2d;
 pub mod encoder;
 pub mod head;
 pub mod plane;
@@ -207,9 +209,14 @@ impl NativeSpec {
 pub struct NativePlan {
     pub stem: Option<stem::Stem>,
     pub next: Option<encoder::Conv3x3>,
+    /// The encoder blocks after the first, as Winograd convolutions, when the plan runs them.
+    pub chain: Option<chain::Chain>,
     pub head: head::Head,
-    /// The ORT part: from the native kernels' outputs (or the occupancy input) to the head's input.
-    pub trunk: Vec<u8>,
+    /// The ORT part: from the native kernels' outputs (or the occupancy input) to the head's input;
+    /// `None` when the chain produces the head's input itself.
+    pub trunk: Option<Vec<u8>>,
+    /// The head's input tensor when the chain produces it (and there is no trunk).
+    pub chain_head: Option<String>,
     /// The trunk's inputs, in the order it declares them.
     pub trunk_inputs: Vec<TrunkInput>,
     pub isa: simd::Isa,
@@ -230,6 +237,8 @@ pub enum TrunkInput {
     Next(String),
     /// Its max-pool, `[N, C, X/2, Y/2]`.
     Pooled(String),
+    /// A tensor the [`chain`] produces, `[N, C, X', Y']`.
+    Chain(chain::Tensor),
 }
 
 impl TrunkInput {
@@ -239,6 +248,7 @@ impl TrunkInput {
             | TrunkInput::Stem(n)
             | TrunkInput::Next(n)
             | TrunkInput::Pooled(n) => n,
+            TrunkInput::Chain(t) => &t.name,
         }
     }
 }
@@ -253,6 +263,9 @@ impl NativePlan {
         if self.next.is_some() {
             v.push("encoder");
         }
+        if self.chain.is_some() {
+            v.push("winograd-encoder");
+        }
         if self.int8 {
             v.push("int8-trunk");
         }
@@ -261,13 +274,15 @@ impl NativePlan {
     }
 
     /// Builds the plan for a graph whose input grid is `grid` ([X, Y, Z]) and whose head produces
-    /// `out` ([X, Y, Z] at the graph's scale).
+    /// `out` ([X, Y, Z] at the graph's scale). With `use_chain`, the encoder blocks after the first run
+    /// natively too ([`chain`]; not on portable CPUs, where ORT's kernels are faster).
     pub fn new(
         model_bytes: &[u8],
         spec: &NativeSpec,
         grid: [usize; 3],
         out: [usize; 3],
         isa: simd::Isa,
+        use_chain: bool,
     ) -> Result<NativePlan> {
         let model = onnx_protobuf::ModelProto::parse_from_bytes(model_bytes)
             .context("the graph is not a valid ONNX protobuf")?;
@@ -328,10 +343,43 @@ impl NativePlan {
             }
             _ => {}
         }
-        let cut: Vec<(&str, &[Option<usize>])> =
+        // The chain starts at the encoder's pooled output.
+        let chain = match (&next, next_spec) {
+            (Some(conv), Some(n)) if use_chain && !isa.is_portable() => chain::Chain::find(
+                graph,
+                &n.pooled,
+                [conv.channels(), grid[0] / 2, grid[1] / 2],
+                isa,
+            )
+            .context("cannot set up the Winograd encoder")?,
+            _ => None,
+        };
+        let chain_tensors = chain.as_ref().map(|c| c.tensors()).unwrap_or_default();
+        let stop_in_chain = chain_tensors.iter().any(|t| t.name == h.input);
+        let chain_dims: Vec<[Option<usize>; 4]> = chain_tensors
+            .iter()
+            .map(|t| [None, Some(t.channels), Some(t.dims[0]), Some(t.dims[1])])
+            .collect();
+        let mut cut: Vec<(&str, &[Option<usize>])> =
             starts.iter().map(|(t, d)| (t.name(), &d[..])).collect();
-        let (trunk, used) = split::subgraph(model_bytes, &cut, &h.input)?;
-        let trunk_inputs = if starts.is_empty() {
+        cut.extend(
+            chain_tensors
+                .iter()
+                .zip(&chain_dims)
+                .map(|(t, d)| (t.name.as_str(), &d[..])),
+        );
+        let (trunk, used) = if stop_in_chain {
+            (None, Vec::new())
+        } else {
+            let (t, u) = split::subgraph(model_bytes, &cut, &h.input)?;
+            (Some(t), u)
+        };
+        let mut read: std::collections::HashSet<String> = used.iter().cloned().collect();
+        if stop_in_chain {
+            read.insert(h.input.clone());
+        }
+        let chain = chain.and_then(|c| c.keep(&read));
+        let trunk_inputs = if trunk.is_some() && starts.is_empty() {
             vec![TrunkInput::Occupancy(crate::engine::INPUT_NAME.to_string())]
         } else {
             used.iter()
@@ -340,12 +388,20 @@ impl NativePlan {
                         .iter()
                         .find(|(t, _)| t.name() == u)
                         .map(|(t, _)| t.clone())
+                        .or_else(|| {
+                            chain_tensors
+                                .iter()
+                                .find(|t| &t.name == u)
+                                .map(|t| TrunkInput::Chain(t.clone()))
+                        })
                 })
                 .collect()
         };
         Ok(NativePlan {
             stem,
             next,
+            chain,
+            chain_head: stop_in_chain.then(|| h.input.clone()),
             head,
             trunk,
             trunk_inputs,

@@ -2,11 +2,13 @@
 
 /// `[X + 2][Y + 2][C]` floats: channels contiguous per pixel, with a one-pixel zero margin so a 3x3
 /// convolution reads its padding like any other pixel. The margin is written once, at allocation.
+/// The fields are private so the buffer always holds `(X + 2) * (Y + 2) * C` floats: the kernels
+/// index it unchecked on the strength of `dims()`.
 pub struct Plane {
-    pub c: usize,
-    pub nx: usize,
-    pub ny: usize,
-    pub data: Vec<f32>,
+    c: usize,
+    nx: usize,
+    ny: usize,
+    data: Vec<f32>,
 }
 
 impl Plane {
@@ -45,18 +47,47 @@ impl Plane {
 
     /// Copies the interior out channel-major, `[C][X][Y]`, as ONNX Runtime takes it.
     pub fn to_channel_major(&self, out: &mut [f32]) {
+        self.channels_to_channel_major(self.c, out)
+    }
+
+    /// Copies the first `k` channels of the interior out channel-major, `[k][X][Y]` (planes whose
+    /// channel count is padded to a vector width hold zeros beyond the real ones).
+    pub fn channels_to_channel_major(&self, k: usize, out: &mut [f32]) {
         let (nx, ny, c) = (self.nx, self.ny, self.c);
+        assert!(k <= c, "{k} channels asked of a plane of {c}");
         assert_eq!(
             out.len(),
-            c * nx * ny,
+            k * nx * ny,
             "channel-major buffer of the wrong size"
         );
         for x in 0..nx {
             let row = &self.data[self.at(x, 0)..][..ny * c];
-            for o in 0..c {
+            for o in 0..k {
                 let dst = &mut out[(o * nx + x) * ny..][..ny];
                 for (y, d) in dst.iter_mut().enumerate() {
                     *d = row[y * c + o];
+                }
+            }
+        }
+    }
+
+    /// Writes a channel-major `[k][X][Y]` map into the first `k` channels of the interior; the other
+    /// channels and the margin keep what they hold (zeros, for a plane only this fills).
+    pub fn fill_from_channel_major(&mut self, k: usize, src: &[f32]) {
+        let (nx, ny, c) = (self.nx, self.ny, self.c);
+        assert!(k <= c, "{k} channels written to a plane of {c}");
+        assert_eq!(
+            src.len(),
+            k * nx * ny,
+            "channel-major buffer of the wrong size"
+        );
+        for x in 0..nx {
+            let at = self.at(x, 0);
+            let row = &mut self.data[at..][..ny * c];
+            for o in 0..k {
+                let s = &src[(o * nx + x) * ny..][..ny];
+                for (y, v) in s.iter().enumerate() {
+                    row[y * c + o] = *v;
                 }
             }
         }

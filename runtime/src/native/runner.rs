@@ -1,10 +1,10 @@
-//! Runs one graph as native stem (-> encoder conv) -> ORT trunk -> native head, with per-session
-//! scratch buffers.
+//! Runs one graph as native stem (-> encoder conv -> Winograd encoder blocks) -> ORT trunk -> native
+//! head, with per-session scratch buffers. At 1:8 the chain reaches the head and ORT runs nothing.
 
 use super::encoder::Outputs;
 use super::head::Scratch;
 use super::plane::Plane;
-use super::{NativePlan, TrunkInput};
+use super::{chain, NativePlan, TrunkInput};
 use crate::pool::Pool;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView4, Axis, Ix4};
@@ -15,8 +15,14 @@ use std::sync::Arc;
 /// One trunk session and the buffers a call through it reuses (the head's ~330 MB at 1:1 are
 /// allocated once, not per frame).
 pub struct Slot {
-    session: Session,
+    /// `None` when the plan has no ORT part.
+    session: Option<Session>,
     scratch: Option<Scratch>,
+    chain: Option<chain::Buffers>,
+    /// The encoder's pooled output, channel-major, when only the chain reads it.
+    pooled: Vec<f32>,
+    /// The head's input `[N, Z, X, Y]` when the chain produces it.
+    head_in: Array4<f32>,
     plane: Option<Plane>,
     occupied: Vec<u8>,
     /// One buffer per trunk input, `[N, C, X', Y']`, in `plan.trunk_inputs` order.
@@ -30,14 +36,18 @@ pub struct NativeRunner {
 }
 
 impl NativeRunner {
+    /// One slot per entry of `sessions` (each `None` when the plan has no ORT part).
     pub fn new(
         plan: NativePlan,
-        sessions: Vec<Session>,
+        sessions: Vec<Option<Session>>,
         pool: Arc<rayon::ThreadPool>,
     ) -> NativeRunner {
         let slots = Pool::new(sessions.into_iter().map(|session| Slot {
             session,
             scratch: None,
+            chain: None,
+            pooled: Vec::new(),
+            head_in: Array4::zeros((0, 0, 0, 0)),
             plane: None,
             occupied: Vec::new(),
             trunk_in: Vec::new(),
@@ -47,6 +57,39 @@ impl NativeRunner {
 
     pub fn plan(&self) -> &NativePlan {
         &self.plan
+    }
+
+    /// The chain on item `i`'s pooled encoder map (channel-major), its outputs copied to the trunk's
+    /// inputs and, at 1:8, to the head's input.
+    fn run_chain(
+        &self,
+        c: &chain::Chain,
+        b: &mut chain::Buffers,
+        pooled: &[f32],
+        trunk_in: &mut [Array4<f32>],
+        head_in: &mut Array4<f32>,
+        i: usize,
+    ) -> Result<()> {
+        let (k, _) = c.input_shape();
+        b.input_mut().fill_from_channel_major(k, pooled);
+        self.pool.install(|| c.run(b))?;
+        for (buf, input) in trunk_in.iter_mut().zip(&self.plan.trunk_inputs) {
+            if let TrunkInput::Chain(t) = input {
+                let mut item = buf.index_axis_mut(Axis(0), i);
+                let item = item
+                    .as_slice_mut()
+                    .context("trunk input buffer is not contiguous")?;
+                c.export(b, &t.name, item)?;
+            }
+        }
+        if let Some(h) = &self.plan.chain_head {
+            let mut item = head_in.index_axis_mut(Axis(0), i);
+            let item = item
+                .as_slice_mut()
+                .context("head input buffer is not contiguous")?;
+            c.export(b, h, item)?;
+        }
+        Ok(())
     }
 
     /// Labels `[N, X, Y, Z]` and, when `logits`, the logits `[N, C, X, Y, Z]` at the graph's scale.
@@ -61,6 +104,9 @@ impl NativeRunner {
         let Slot {
             session,
             scratch,
+            chain: chain_bufs,
+            pooled: pooled_cm,
+            head_in,
             plane,
             occupied,
             trunk_in,
@@ -92,6 +138,7 @@ impl NativeRunner {
                             };
                             (n, conv.channels(), gx / div, gy / div)
                         }
+                        TrunkInput::Chain(t) => (n, t.channels, t.dims[0], t.dims[1]),
                         TrunkInput::Occupancy(_) => {
                             bail!("{name}: the trunk reads the grid after a stem")
                         }
@@ -101,6 +148,12 @@ impl NativeRunner {
                         *buf = Array4::<f32>::zeros(dims);
                     }
                 }
+                let [hz, hx, hy] = plan.head.dims();
+                if plan.chain_head.is_some() && head_in.dim() != (n, hz, hx, hy) {
+                    *head_in = Array4::zeros((n, hz, hx, hy));
+                }
+                let chain = plan.chain.as_ref();
+                let mut bufs = chain.map(|c| &mut *chain_bufs.get_or_insert_with(|| c.buffers()));
                 for (i, occ) in occupancy.outer_iter().enumerate() {
                     self.pool.install(|| stem.run(occ, plane, occupied))?;
                     let mut outs = Outputs {
@@ -116,8 +169,15 @@ impl NativeRunner {
                             TrunkInput::Stem(_) => plane.to_channel_major(item),
                             TrunkInput::Next(_) => outs.full = Some(item),
                             TrunkInput::Pooled(_) => outs.pooled = Some(item),
-                            TrunkInput::Occupancy(_) => {}
+                            TrunkInput::Occupancy(_) | TrunkInput::Chain(_) => {}
                         }
+                    }
+                    // The chain reads the pooled map; from the trunk's buffer when ORT reads it too.
+                    let pooled_for_trunk = outs.pooled.is_some();
+                    if let (Some(c), None) = (chain, outs.pooled.as_ref()) {
+                        let (k, [px, py]) = c.input_shape();
+                        pooled_cm.resize(k * px * py, 0.0);
+                        outs.pooled = Some(&mut pooled_cm[..]);
                     }
                     if outs.full.is_some() || outs.pooled.is_some() {
                         let conv = plan
@@ -126,15 +186,37 @@ impl NativeRunner {
                             .context("trunk input without its kernel")?;
                         self.pool.install(|| conv.run(plane, occupied, outs))?;
                     }
+                    if let (Some(c), Some(b)) = (chain, bufs.as_deref_mut()) {
+                        let pooled = match plan
+                            .trunk_inputs
+                            .iter()
+                            .position(|t| matches!(t, TrunkInput::Pooled(_)))
+                        {
+                            Some(at) if pooled_for_trunk => trunk_in[at]
+                                .index_axis(Axis(0), i)
+                                .to_slice()
+                                .context("trunk input buffer is not contiguous")?
+                                .to_vec(),
+                            _ => std::mem::take(pooled_cm),
+                        };
+                        let r = self.run_chain(c, b, &pooled, trunk_in, head_in, i);
+                        *pooled_cm = pooled;
+                        r?;
+                    }
                 }
-                let mut inputs = Vec::with_capacity(trunk_in.len());
-                for (buf, input) in trunk_in.iter().zip(&plan.trunk_inputs) {
-                    let t = TensorRef::from_array_view(buf).map_err(|e| {
-                        anyhow!("cannot pass {} to ONNX Runtime: {e}", input.name())
-                    })?;
-                    inputs.push((input.name().to_string(), t));
+                match session {
+                    None => None,
+                    Some(session) => {
+                        let mut inputs = Vec::with_capacity(trunk_in.len());
+                        for (buf, input) in trunk_in.iter().zip(&plan.trunk_inputs) {
+                            let t = TensorRef::from_array_view(buf).map_err(|e| {
+                                anyhow!("cannot pass {} to ONNX Runtime: {e}", input.name())
+                            })?;
+                            inputs.push((input.name().to_string(), t));
+                        }
+                        Some(session.run(inputs))
+                    }
                 }
-                session.run(inputs)
             }
             None => {
                 let input = occupancy.as_standard_layout();
@@ -144,15 +226,26 @@ impl NativeRunner {
                     .trunk_inputs
                     .first()
                     .context("the trunk has no input")?;
-                session.run(ort::inputs![first.name() => t])
+                let session = session
+                    .as_mut()
+                    .context("the plan has no ONNX Runtime part")?;
+                Some(session.run(ort::inputs![first.name() => t]))
             }
         }
+        .transpose()
         .map_err(|e| anyhow!("{name}: the ONNX Runtime part failed on a batch of {n}: {e}"))?;
-        let map = outputs[0]
-            .try_extract_array::<f32>()
-            .map_err(|e| anyhow!("{name}: the head input is not a float tensor: {e}"))?
-            .into_dimensionality::<Ix4>()
-            .map_err(|_| anyhow!("{name}: the head input is not 4-dimensional"))?;
+        let ort_map;
+        let map = match &outputs {
+            Some(outputs) => {
+                ort_map = outputs[0]
+                    .try_extract_array::<f32>()
+                    .map_err(|e| anyhow!("{name}: the head input is not a float tensor: {e}"))?
+                    .into_dimensionality::<Ix4>()
+                    .map_err(|_| anyhow!("{name}: the head input is not 4-dimensional"))?;
+                ort_map.view()
+            }
+            None => head_in.view(),
+        };
         let [z, x, y] = self.plan.head.dims();
         ensure!(
             map.shape() == [n, z, x, y],

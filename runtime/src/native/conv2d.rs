@@ -1,0 +1,577 @@
+//! Dense 3x3 convolutions (padding 1, stride 1) + bias [+ ReLU] [+ the 2x2 max-pool after them] over
+//! pixel-major [`Plane`]s, as Winograd F(2x2, 3x3): a 2x2 output tile costs 16 multiplies per
+//! channel pair instead of 36. The encoder blocks after the first are such convolutions and sit at
+//! ~86% of the FMA peak in ONNX Runtime, so only fewer multiplies make them faster.
+//!
+//! Per row of tiles: the input tiles are transformed (`B^T d B`, adds only), then the 16 transformed
+//! positions are 16 small matrix products `[tiles x C_in] x [C_in x C_out]` with the transformed
+//! weights (`G g G^T`, made once at load), then `A^T m A` (adds only) gives the 2x2 outputs, with bias,
+//! ReLU and the max-pool in the same pass. F(2x2, 3x3)'s transforms hold only 0, +-1 and 1/2, so the
+//! results differ from direct convolution by float rounding only.
+
+use super::plane::Plane;
+#[cfg(target_arch = "x86_64")]
+use super::simd::{Avx2, Avx512};
+use super::simd::{Isa, IsaKind, Portable, Simd};
+use super::ConvWeights;
+use anyhow::{ensure, Result};
+use rayon::prelude::*;
+
+/// Tiles per register block of the matrix products.
+const MR: usize = 6;
+/// Vectors of output channels per register block: 6 x 2 accumulators + 2 weight vectors + 1
+/// broadcast leave AVX2's 16 registers one spare (4 x 3 needs all 16, and the compiler spills).
+const NR: usize = 2;
+
+/// One convolution's transformed weights, padded to the ISA's vector width on both channel axes.
+pub struct Conv2d {
+    cin: usize,
+    cinp: usize,
+    cout: usize,
+    coutp: usize,
+    relu: bool,
+    /// `U[k][ci][co]`, `k = 4a + b` over the transformed 4x4 tile; zero in the padding.
+    u: Vec<f32>,
+    bias: Vec<f32>,
+    isa: Isa,
+}
+
+/// Where one convolution writes: the full-resolution map, its 2x2 max-pool, or both.
+pub struct Outputs<'a> {
+    pub full: Option<&'a mut Plane>,
+    pub pooled: Option<&'a mut Plane>,
+}
+
+/// The vector width the kernels use on `isa`; planes passed between them pad channels to it.
+pub fn lanes(isa: Isa) -> usize {
+    match isa.kind() {
+        IsaKind::Avx512 => 16,
+        IsaKind::Avx2 | IsaKind::Portable => 8,
+    }
+}
+
+/// `n` rounded up to a multiple of `l`.
+pub fn padded(n: usize, l: usize) -> usize {
+    n.div_ceil(l) * l
+}
+
+impl Conv2d {
+    /// `w` is `[C_out, C_in, 3, 3]` as in ONNX (the first kernel axis runs along the plane's X).
+    #[allow(clippy::needless_range_loop)] // the transform reads as its formula
+    pub fn new(w: &ConvWeights, relu: bool, isa: Isa) -> Result<Conv2d> {
+        ensure!(
+            w.shape.len() == 4 && w.shape[2] == 3 && w.shape[3] == 3 && w.bias.len() == w.shape[0],
+            "2D convolution weights of shape {:?} are not [C_out, C_in, 3, 3] with C_out biases",
+            w.shape
+        );
+        let (cout, cin) = (w.shape[0], w.shape[1]);
+        let l = lanes(isa);
+        let (cinp, coutp) = (padded(cin, l), padded(cout, l));
+        // G = [[1, 0, 0], [1/2, 1/2, 1/2], [1/2, -1/2, 1/2], [0, 0, 1]], in f64 then rounded once.
+        const G: [[f64; 3]; 4] = [
+            [1.0, 0.0, 0.0],
+            [0.5, 0.5, 0.5],
+            [0.5, -0.5, 0.5],
+            [0.0, 0.0, 1.0],
+        ];
+        let mut u = vec![0.0f32; 16 * cinp * coutp];
+        for co in 0..cout {
+            for ci in 0..cin {
+                let g = |p: usize, q: usize| w.weight[((co * cin + ci) * 3 + p) * 3 + q] as f64;
+                for a in 0..4 {
+                    for b in 0..4 {
+                        let mut s = 0.0;
+                        for p in 0..3 {
+                            for q in 0..3 {
+                                s += G[a][p] * g(p, q) * G[b][q];
+                            }
+                        }
+                        u[((a * 4 + b) * cinp + ci) * coutp + co] = s as f32;
+                    }
+                }
+            }
+        }
+        let mut bias = vec![0.0f32; coutp];
+        bias[..cout].copy_from_slice(&w.bias);
+        Ok(Conv2d {
+            cin,
+            cinp,
+            cout,
+            coutp,
+            relu,
+            u,
+            bias,
+            isa,
+        })
+    }
+
+    /// Output channels (unpadded).
+    pub fn channels(&self) -> usize {
+        self.cout
+    }
+
+    /// Output channels as the planes hold them.
+    pub fn padded_channels(&self) -> usize {
+        self.coutp
+    }
+
+    /// Input channels as the input plane must hold them.
+    pub fn padded_inputs(&self) -> usize {
+        self.cinp
+    }
+
+    /// Convolves `input` (`[C_in padded, X, Y]`, X and Y even) into the requested outputs; rows of
+    /// tiles run in parallel on the current rayon pool.
+    pub fn run(&self, input: &Plane, out: Outputs<'_>) -> Result<()> {
+        let [c, nx, ny] = input.dims();
+        ensure!(
+            c == self.cinp && nx > 0 && ny > 0 && nx % 2 == 0 && ny % 2 == 0,
+            "2D convolution: input plane {:?} does not hold {} channels over an even, non-empty map",
+            input.dims(),
+            self.cinp
+        );
+        let Outputs { full, pooled } = out;
+        ensure!(
+            full.is_some() || pooled.is_some(),
+            "2D convolution: no output asked for"
+        );
+        if let Some(f) = &full {
+            ensure!(
+                f.dims() == [self.coutp, nx, ny],
+                "2D convolution: output plane {:?}, expected {:?}",
+                f.dims(),
+                [self.coutp, nx, ny]
+            );
+        }
+        if let Some(p) = &pooled {
+            ensure!(
+                p.dims() == [self.coutp, nx / 2, ny / 2],
+                "2D convolution: pooled plane {:?}, expected {:?}",
+                p.dims(),
+                [self.coutp, nx / 2, ny / 2]
+            );
+        }
+        let tiles = ny / 2;
+        let scratch = || {
+            (
+                vec![0.0f32; 16 * tiles * self.cinp],
+                vec![0.0f32; 16 * tiles * self.coutp],
+            )
+        };
+        // Tile row i writes padded rows 2i + 1, 2i + 2 of `full` and padded row i + 1 of `pooled`:
+        // chunks of the interior rows, so each worker owns what it writes.
+        let frs = (ny + 2) * self.coutp;
+        let prs = (ny / 2 + 2) * self.coutp;
+        match (full, pooled) {
+            (Some(f), Some(p)) => {
+                let fd = &mut f.data_mut()[frs..(nx + 1) * frs];
+                let pd = &mut p.data_mut()[prs..(nx / 2 + 1) * prs];
+                fd.par_chunks_mut(2 * frs)
+                    .zip(pd.par_chunks_mut(prs))
+                    .enumerate()
+                    .for_each_init(scratch, |(v, m), (i, (f, p))| {
+                        self.tile_row(input, i, v, m, Some(f), Some(p))
+                    });
+            }
+            (Some(f), None) => {
+                let fd = &mut f.data_mut()[frs..(nx + 1) * frs];
+                fd.par_chunks_mut(2 * frs)
+                    .enumerate()
+                    .for_each_init(scratch, |(v, m), (i, f)| {
+                        self.tile_row(input, i, v, m, Some(f), None)
+                    });
+            }
+            (None, Some(p)) => {
+                let pd = &mut p.data_mut()[prs..(nx / 2 + 1) * prs];
+                pd.par_chunks_mut(prs)
+                    .enumerate()
+                    .for_each_init(scratch, |(v, m), (i, p)| {
+                        self.tile_row(input, i, v, m, None, Some(p))
+                    });
+            }
+            (None, None) => {}
+        }
+        Ok(())
+    }
+
+    /// Tile row `i`: `full` is its two padded output rows, `pooled` its padded pooled row; `v` and `m`
+    /// hold `16 * tiles` rows of `cinp` and `coutp` floats.
+    fn tile_row(
+        &self,
+        input: &Plane,
+        i: usize,
+        v: &mut [f32],
+        m: &mut [f32],
+        full: Option<&mut [f32]>,
+        pooled: Option<&mut [f32]>,
+    ) {
+        let [_, nx, ny] = input.dims();
+        let tiles = ny / 2;
+        // The bounds every unchecked access below relies on.
+        assert!(
+            i < nx / 2
+                && v.len() == 16 * tiles * self.cinp
+                && m.len() == 16 * tiles * self.coutp
+                && input.data().len() == (nx + 2) * (ny + 2) * self.cinp
+                && full
+                    .as_ref()
+                    .is_none_or(|f| f.len() == 2 * (ny + 2) * self.coutp)
+                && pooled
+                    .as_ref()
+                    .is_none_or(|p| p.len() == (tiles + 2) * self.coutp),
+            "2D convolution: tile row buffers do not match the plane"
+        );
+        let job = Row {
+            conv: self,
+            src: input.data(),
+            i,
+            ny,
+            v,
+            m,
+            full,
+            pooled,
+        };
+        // SAFETY: `isa` was made by CPU detection (an `Isa` cannot be made otherwise), so the CPU runs
+        // the kernel this dispatches to; the sizes were checked just above.
+        unsafe {
+            match self.isa.kind() {
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx512 => job.run_avx512(),
+                #[cfg(target_arch = "x86_64")]
+                IsaKind::Avx2 => job.run_avx2(),
+                _ => job.run::<Portable>(),
+            }
+        }
+    }
+}
+
+/// One row of tiles and the buffers it works in (sizes checked by [`Conv2d::tile_row`]).
+struct Row<'a> {
+    conv: &'a Conv2d,
+    src: &'a [f32],
+    i: usize,
+    ny: usize,
+    v: &'a mut [f32],
+    m: &'a mut [f32],
+    full: Option<&'a mut [f32]>,
+    pooled: Option<&'a mut [f32]>,
+}
+
+impl Row<'_> {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(self) {
+        // SAFETY: this function enables exactly the features `Avx512` is written for; the caller's
+        // contract carries over.
+        unsafe { self.run::<Avx512>() }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_avx2(self) {
+        // SAFETY: this function enables exactly the features `Avx2` is written for; the caller's
+        // contract carries over.
+        unsafe { self.run::<Avx2>() }
+    }
+
+    /// # Safety
+    /// The CPU runs `S`, and the buffers have the sizes [`Conv2d::tile_row`] checks.
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // the transforms read as their formulas
+    unsafe fn run<S: Simd>(self) {
+        let Row {
+            conv,
+            src,
+            i,
+            ny,
+            v,
+            m,
+            full,
+            pooled,
+        } = self;
+        let (cinp, coutp, l) = (conv.cinp, conv.coutp, S::LANES);
+        debug_assert_eq!(l, lanes(conv.isa));
+        let tiles = ny / 2;
+        let rs = (ny + 2) * cinp;
+        let src = src.as_ptr();
+        let vp = v.as_mut_ptr();
+        let mp = m.as_mut_ptr();
+        // SAFETY (whole body): the input tile of (i, j) spans padded rows 2i..2i+4 <= nx + 2 and columns
+        // 2j..2j+4 <= ny + 2 of `src`; `v` / `m` hold 16 * tiles rows of cinp / coutp floats; `full`
+        // holds two padded rows and `pooled` one, of which interior pixels 1..=ny (1..=tiles) are
+        // written; every vector access starts at a multiple of `l` below the padded channel count.
+        unsafe {
+            // 1. B^T d B for every tile and input channel vector.
+            for j in 0..tiles {
+                for cv in (0..cinp).step_by(l) {
+                    let at = |r: usize, s: usize| {
+                        S::load(src.add((2 * i + r) * rs + (2 * j + s) * cinp + cv))
+                    };
+                    let mut t = [[S::zero(); 4]; 4];
+                    for (r, row) in t.iter_mut().enumerate() {
+                        let d = [at(r, 0), at(r, 1), at(r, 2), at(r, 3)];
+                        *row = [
+                            S::sub(d[0], d[2]),
+                            S::add(d[1], d[2]),
+                            S::sub(d[2], d[1]),
+                            S::sub(d[1], d[3]),
+                        ];
+                    }
+                    for s in 0..4 {
+                        let w = [
+                            S::sub(t[0][s], t[2][s]),
+                            S::add(t[1][s], t[2][s]),
+                            S::sub(t[2][s], t[1][s]),
+                            S::sub(t[1][s], t[3][s]),
+                        ];
+                        for (r, x) in w.into_iter().enumerate() {
+                            S::store(vp.add(((r * 4 + s) * tiles + j) * cinp + cv), x);
+                        }
+                    }
+                }
+            }
+            // 2. Sixteen products V_k [tiles x cin] x U_k [cin x coutp].
+            for k in 0..16 {
+                let vk = vp.add(k * tiles * cinp) as *const f32;
+                let uk = conv.u.as_ptr().add(k * cinp * coutp);
+                let mk = mp.add(k * tiles * coutp);
+                let mut t0 = 0;
+                while t0 < tiles {
+                    let rows = (tiles - t0).min(MR);
+                    let mut c0 = 0;
+                    while c0 < coutp {
+                        let vecs = ((coutp - c0) / l).min(NR);
+                        let (a, b, c) = (vk.add(t0 * cinp), uk.add(c0), mk.add(t0 * coutp + c0));
+                        let g = Gemm {
+                            a,
+                            b,
+                            c,
+                            cin: conv.cin,
+                            lda: cinp,
+                            ldb: coutp,
+                            ldc: coutp,
+                        };
+                        match (rows, vecs) {
+                            (6, 2) => g.block::<S, 6, 2>(),
+                            (6, _) => g.block::<S, 6, 1>(),
+                            (5, 2) => g.block::<S, 5, 2>(),
+                            (5, _) => g.block::<S, 5, 1>(),
+                            (4, 2) => g.block::<S, 4, 2>(),
+                            (4, _) => g.block::<S, 4, 1>(),
+                            (3, 2) => g.block::<S, 3, 2>(),
+                            (3, _) => g.block::<S, 3, 1>(),
+                            (2, 2) => g.block::<S, 2, 2>(),
+                            (2, _) => g.block::<S, 2, 1>(),
+                            (_, 2) => g.block::<S, 1, 2>(),
+                            (_, _) => g.block::<S, 1, 1>(),
+                        }
+                        c0 += vecs * l;
+                    }
+                    t0 += rows;
+                }
+            }
+            // 3. A^T m A + bias [-> ReLU] [-> 2x2 max], written to the outputs.
+            let fp = full.map(|f| f.as_mut_ptr());
+            let pp = pooled.map(|p| p.as_mut_ptr());
+            let frs = (ny + 2) * coutp;
+            for j in 0..tiles {
+                for cv in (0..coutp).step_by(l) {
+                    let at = |k: usize| S::load(mp.add((k * tiles + j) * coutp + cv) as *const f32);
+                    // p = A^T m: two rows of four.
+                    let mut p = [[S::zero(); 4]; 2];
+                    for s in 0..4 {
+                        let (m0, m1, m2, m3) = (at(s), at(4 + s), at(8 + s), at(12 + s));
+                        p[0][s] = S::add(S::add(m0, m1), m2);
+                        p[1][s] = S::sub(S::sub(m1, m2), m3);
+                    }
+                    let bias = S::load(conv.bias.as_ptr().add(cv));
+                    let mut y = [[S::zero(); 2]; 2];
+                    for e in 0..2 {
+                        let q = p[e];
+                        y[e][0] = S::add(S::add(S::add(q[0], q[1]), q[2]), bias);
+                        y[e][1] = S::add(S::sub(S::sub(q[1], q[2]), q[3]), bias);
+                        if conv.relu {
+                            y[e][0] = S::relu(y[e][0]);
+                            y[e][1] = S::relu(y[e][1]);
+                        }
+                    }
+                    if let Some(fp) = fp {
+                        for (e, ye) in y.iter().enumerate() {
+                            for (f, yf) in ye.iter().enumerate() {
+                                S::store(fp.add(e * frs + (2 * j + f + 1) * coutp + cv), *yf);
+                            }
+                        }
+                    }
+                    if let Some(pp) = pp {
+                        let mx = S::max(S::max(y[0][0], y[0][1]), S::max(y[1][0], y[1][1]));
+                        S::store(pp.add((j + 1) * coutp + cv), mx);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One register block of `C = A B`: `ROWS` rows of `A` (`cin` floats each, `lda` apart) times the
+/// `VECS` vectors of columns of `B` at `b` (`ldb` apart per input channel).
+struct Gemm {
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    cin: usize,
+    lda: usize,
+    ldb: usize,
+    ldc: usize,
+}
+
+impl Gemm {
+    /// # Safety
+    /// The CPU runs `S`; `a` is valid for `ROWS` rows of `cin`, `b` for `cin` rows of `VECS` vectors,
+    /// `c` for `ROWS` rows of `VECS` vectors, at the given strides.
+    #[inline(always)]
+    unsafe fn block<S: Simd, const ROWS: usize, const VECS: usize>(&self) {
+        let l = S::LANES;
+        // SAFETY: the bounds are the caller's contract.
+        unsafe {
+            let mut acc = [[S::zero(); VECS]; ROWS];
+            for ci in 0..self.cin {
+                let mut w = [S::zero(); VECS];
+                for (n, wn) in w.iter_mut().enumerate() {
+                    *wn = S::load(self.b.add(ci * self.ldb + n * l));
+                }
+                for (r, accr) in acc.iter_mut().enumerate() {
+                    let x = S::splat(*self.a.add(r * self.lda + ci));
+                    for (n, an) in accr.iter_mut().enumerate() {
+                        *an = S::fma(x, w[n], *an);
+                    }
+                }
+            }
+            for (r, accr) in acc.iter().enumerate() {
+                for (n, an) in accr.iter().enumerate() {
+                    S::store(self.c.add(r * self.ldc + n * l), *an);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::native::reference;
+
+    fn weights(cout: usize, cin: usize, seed: u64) -> ConvWeights {
+        let mut s = seed;
+        let mut next = move || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        };
+        ConvWeights {
+            shape: vec![cout, cin, 3, 3],
+            weight: (0..cout * cin * 9).map(|_| next() * 0.3).collect(),
+            bias: (0..cout).map(|_| next() * 0.1).collect(),
+        }
+    }
+
+    /// Winograd equals the direct convolution (f64 reference) on every ISA this CPU has, full and
+    /// pooled outputs, channel counts that do and do not fill a vector.
+    #[test]
+    fn winograd_equals_direct_convolution() {
+        println!("{}", crate::native::simd::coverage_line());
+        for isa in Isa::available() {
+            for &(cin, cout, nx, ny) in &[
+                (3, 5, 4, 6),
+                (32, 48, 12, 10),
+                (20, 9, 2, 2),
+                (8, 16, 6, 18),
+            ] {
+                let w = weights(cout, cin, (cin * 31 + cout) as u64);
+                let conv = Conv2d::new(&w, true, isa).unwrap();
+                let mut s = 7u64;
+                let input: Vec<f32> = (0..cin * nx * ny)
+                    .map(|_| {
+                        s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+                        ((s >> 41) as f32 / (1u64 << 23) as f32) - 0.3
+                    })
+                    .collect();
+                let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny);
+                plane.fill_from_channel_major(cin, &input);
+                let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
+                let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2);
+                conv.run(
+                    &plane,
+                    Outputs {
+                        full: Some(&mut full),
+                        pooled: Some(&mut pooled),
+                    },
+                )
+                .unwrap();
+                let want = reference::conv2d_relu(&input, &w, [cin, nx, ny]);
+                let mut got = vec![0.0; cout * nx * ny];
+                full.channels_to_channel_major(cout, &mut got);
+                for (k, (g, e)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g - e).abs() < 1e-4,
+                        "{} {cin}->{cout} at {k}: {g} vs {e}",
+                        isa.name()
+                    );
+                }
+                let mut gp = vec![0.0; cout * (nx / 2) * (ny / 2)];
+                pooled.channels_to_channel_major(cout, &mut gp);
+                for o in 0..cout {
+                    for x in 0..nx / 2 {
+                        for y in 0..ny / 2 {
+                            let e = (0..4)
+                                .map(|q| want[(o * nx + 2 * x + q / 2) * ny + 2 * y + q % 2])
+                                .fold(f32::MIN, f32::max);
+                            let g = gp[(o * (nx / 2) + x) * (ny / 2) + y];
+                            assert!((g - e).abs() < 1e-4, "{} pooled: {g} vs {e}", isa.name());
+                        }
+                    }
+                }
+                // The margin stays zero, so the next convolution reads its padding.
+                let d = full.data();
+                let rs = (ny + 2) * conv.padded_channels();
+                assert!(d[..rs].iter().chain(&d[(nx + 1) * rs..]).all(|&x| x == 0.0));
+            }
+        }
+    }
+
+    #[test]
+    fn bad_planes_are_refused() {
+        let conv = Conv2d::new(&weights(8, 8, 1), false, Isa::PORTABLE).unwrap();
+        let input = Plane::zeros(8, 4, 4);
+        let mut wrong = Plane::zeros(8, 2, 2);
+        assert!(conv
+            .run(
+                &input,
+                Outputs {
+                    full: Some(&mut wrong),
+                    pooled: None
+                }
+            )
+            .is_err());
+        let odd = Plane::zeros(8, 3, 4);
+        let mut out = Plane::zeros(8, 3, 4);
+        assert!(conv
+            .run(
+                &odd,
+                Outputs {
+                    full: Some(&mut out),
+                    pooled: None
+                }
+            )
+            .is_err());
+        assert!(conv
+            .run(
+                &input,
+                Outputs {
+                    full: None,
+                    pooled: None
+                }
+            )
+            .is_err());
+    }
+}
