@@ -1,5 +1,5 @@
 //! Throughput of the native kernels at SemanticKITTI size, per instruction set and thread count.
-//! Run: `cargo bench -p lmsc-runtime --bench kernels` (`ONLY=head` or `ONLY=2d` for one half, `RUNS=N`,
+//! Run: `cargo bench -p lmsc-runtime --bench kernels` (`ONLY=head`, `ONLY=2d` or `ONLY=blocks` for one part, `RUNS=N`,
 //! `PORTABLE=0` to skip the slow portable build). Prints figures; asserts nothing.
 //!
 //! The 1:1 head is 31.3 GMAC (spec §2.4) computed directly; GMAC/s and GFLOP/s (2 per MAC) here are that
@@ -8,11 +8,15 @@
 //! 2 x 2.45 GHz = 157 GFLOP/s on a Zen 3) and with ONNX Runtime's Conv3d (~18 GMAC/s). The direct and
 //! Winograd heads alternate in this process over `ROUNDS` rounds (default 3), as the machine's speed
 //! drifts; each line is one round's median.
+//!
+//! The encoder blocks after the first (`Encoder_block2-4` + `conv_out_scale_1_8`, 0.94 GMAC counted
+//! directly) run as Winograd F(2x2,3x3); their GFLOP/s are likewise the direct count over the time.
 
 #[path = "../tests/common/mod.rs"]
 mod common;
 
 use lmsc_runtime::formats::voxel::unpack_bits;
+use lmsc_runtime::native::conv2d::{self, Conv2d, Outputs as Outputs2d};
 use lmsc_runtime::native::encoder::{Conv3x3, Outputs};
 use lmsc_runtime::native::head::Head;
 use lmsc_runtime::native::head::HeadAlgo;
@@ -70,6 +74,12 @@ fn main() -> anyhow::Result<()> {
     println!("native kernels, median of {runs} (load: {})", load());
     // ONLY=head or ONLY=2d runs one half.
     let only = std::env::var("ONLY").unwrap_or_default();
+    if only.is_empty() || only == "blocks" {
+        encoder_blocks(&isas, cores, runs, rounds, &mut seed)?;
+    }
+    if only == "blocks" {
+        return Ok(());
+    }
     let heads: &[([usize; 3], &str)] = if only == "2d" {
         &[]
     } else {
@@ -186,6 +196,95 @@ fn main() -> anyhow::Result<()> {
                 "{:<9} {threads} thread(s): stem {stem_ms:6.2} ms | encoder conv pooled only {pooled_ms:6.2} ms, \
                  full + pooled (1:1) {both_ms:6.2} ms",
                 isa.name()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `Encoder_block2-4` and `conv_out_scale_1_8` at full size (the maps they read: 128, 64, 32 pixels
+/// square), Winograd, with the pools fused as the engine runs them.
+fn encoder_blocks(
+    isas: &[Isa],
+    cores: usize,
+    runs: usize,
+    rounds: usize,
+    seed: &mut u64,
+) -> anyhow::Result<()> {
+    // (C_in, C_out, map side, whether the next block pools this output)
+    const LAYERS: [(usize, usize, usize, bool); 7] = [
+        (32, 48, 128, false),
+        (48, 48, 128, true),
+        (48, 64, 64, false),
+        (64, 64, 64, true),
+        (64, 80, 32, false),
+        (80, 80, 32, false),
+        (80, 4, 32, false),
+    ];
+    let gmac: f64 = LAYERS
+        .iter()
+        .map(|&(ci, co, n, _)| (n * n * 9 * ci * co) as f64)
+        .sum::<f64>()
+        / 1e9;
+    for &isa in isas.iter().filter(|i| !i.is_portable()) {
+        let l = conv2d::lanes(isa);
+        let convs = LAYERS
+            .iter()
+            .enumerate()
+            .map(|(i, &(ci, co, _, _))| {
+                Conv2d::new(&weights(&[co, ci, 3, 3], seed), i + 1 < LAYERS.len(), isa)
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        // planes[i] is layer i's input; the last is the 1:8 output.
+        let mut planes: Vec<Plane> = LAYERS
+            .iter()
+            .map(|&(ci, _, n, _)| Plane::zeros(conv2d::padded(ci, l), n, n))
+            .collect();
+        planes.push(Plane::zeros(conv2d::padded(4, l), 32, 32));
+        let input = &mut planes[0];
+        let (ci, _, n, _) = LAYERS[0];
+        let map: Vec<f32> = (0..ci * n * n)
+            .map(|i| ((i * 7919 % 13) as f32) / 13.0)
+            .collect();
+        input.fill_from_channel_major(ci, &map);
+        for threads in [1, cores] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()?;
+            let mut best = f64::INFINITY;
+            for round in 0..rounds {
+                let ms = median_ms(runs.max(5), || {
+                    pool.install(|| {
+                        for (i, &(_, _, _, pools)) in LAYERS.iter().enumerate() {
+                            let (done, rest) = planes.split_at_mut(i + 1);
+                            let out = if pools {
+                                Outputs2d {
+                                    full: None,
+                                    pooled: Some(&mut rest[0]),
+                                }
+                            } else {
+                                Outputs2d {
+                                    full: Some(&mut rest[0]),
+                                    pooled: None,
+                                }
+                            };
+                            convs[i].run(&done[i], out).expect("encoder block run");
+                        }
+                    })
+                });
+                best = best.min(ms);
+                println!(
+                    "encoder blocks 2-4 {:<9} {threads} thread(s) round {round}: {ms:7.2} ms  {:6.1} GFLOP/s \
+                     (direct count {gmac:.2} GMAC)  load {}",
+                    isa.name(),
+                    2.0 * gmac / (ms / 1e3),
+                    load()
+                );
+            }
+            println!(
+                "encoder blocks 2-4 {:<9} {threads} thread(s) best of {rounds} rounds: {best:.2} ms, {:.1} GFLOP/s",
+                isa.name(),
+                2.0 * gmac / (best / 1e3)
             );
         }
     }

@@ -1,15 +1,17 @@
-//! Hand-written kernels for the two parts of LMSCNet that ONNX Runtime's CPU kernels serve worst, and
+//! Hand-written kernels for the parts of LMSCNet that ONNX Runtime's CPU kernels serve worst, and
 //! the plan that splices them around an ORT run of the rest.
 //!
 //! * [`stem`]: the first 2D convolution reads a binary grid that is ~0.6% occupied, so it is a scatter of
 //!   weight columns from the occupied voxels (~100x less work than the dense convolution).
 //! * [`encoder`]: the convolution after it, computed only near occupied columns (its output is one
 //!   constant vector elsewhere), with the next block's 2x2 max-pool fused in.
+//! * [`chain`]: the encoder blocks after that, dense, as Winograd F(2x2, 3x3) ([`conv2d`]): ORT runs
+//!   them near the FMA peak already, so only fewer multiplies beat it. Read from the graph itself.
 //! * [`head`]: the 3D segmentation head, direct 8-channel convolutions with fused epilogues.
 //!
 //! [`quantize`] can rewrite the ORT part to int8 from activation ranges the exporter measured.
 //!
-//! The exporter describes both in the graph's `lmsc.native` metadata ([`NativeSpec`]): the tensor names
+//! The exporter describes the stem, encoder and head in the graph's `lmsc.native` metadata ([`NativeSpec`]): the tensor names
 //! where the ORT part starts and stops, and the (BatchNorm-folded) weights. The graph itself stays plain
 //! ONNX that any runtime can execute end to end; this is the same math, bit-for-bit modulo float
 //! summation order, and the golden tests check it against libtorch and against the pure-ORT path.
