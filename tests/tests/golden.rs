@@ -81,7 +81,7 @@ fn assert_golden_on(net: &Net, grid: GridDims, lower: LowerOptions, what: &str) 
             if expect_native {
                 assert_eq!(
                     info.native_kernels,
-                    ["stem", "encoder", "winograd-encoder", "head"],
+                    ["stem", "winograd-encoder", "head"],
                     "{what} {scale}: a freshly exported graph runs every native kernel"
                 );
             }

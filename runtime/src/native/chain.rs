@@ -37,6 +37,8 @@ struct Step {
     /// Whether the run writes each output (something reads it).
     write_full: bool,
     write_pooled: bool,
+    /// Computes only the tiles near occupied columns (the first step, over the stem's output).
+    masked: bool,
 }
 
 /// The chain's convolutions, ready to run.
@@ -56,28 +58,26 @@ pub struct Tensor {
 
 /// The planes one run of a [`Chain`] writes, allocated once per session.
 pub struct Buffers {
-    input: Plane,
     full: Vec<Option<Plane>>,
     pooled: Vec<Option<Plane>>,
 }
 
-impl Buffers {
-    /// The input plane, to fill with the encoder's pooled output.
-    pub fn input_mut(&mut self) -> &mut Plane {
-        &mut self.input
-    }
-}
-
 impl Chain {
-    /// Walks the graph from tensor `start` (`[C, X, Y]`) along 3x3 convolutions and 2x2 max-pools
-    /// while each tensor has exactly one such consumer; `None` when the first op is neither. Every
+    /// Walks the graph from tensor `start` (`[C, X, Y]`, the stem's output) along 3x3 convolutions
+    /// and 2x2 max-pools while each tensor has exactly one such consumer; `None` when the first op is
+    /// neither or the stem's plane does not fill the kernels' vectors. `constant` is the start's value
+    /// away from occupied columns: the first convolution then computes only the tiles near them. Every
     /// output is marked unread until [`Chain::keep`] says what is read.
     pub fn find(
         graph: &GraphProto,
         start: &str,
         [c0, nx0, ny0]: [usize; 3],
+        constant: Option<&[f32]>,
         isa: Isa,
     ) -> Result<Option<Chain>> {
+        if super::conv2d::padded(c0, super::conv2d::lanes(isa)) != c0 {
+            return Ok(None);
+        }
         let mut consumers: HashMap<&str, Vec<&NodeProto>> = HashMap::new();
         for n in &graph.node {
             for i in &n.input {
@@ -126,9 +126,14 @@ impl Chain {
                 }
                 _ => None,
             };
-            let conv = Conv2d::new(&w, relu.is_some(), isa)?;
+            let mut conv = Conv2d::new(&w, relu.is_some(), isa)?;
+            let masked = steps.is_empty() && constant.is_some();
+            if let (true, Some(k)) = (masked, constant) {
+                conv = conv.with_input_constant(k)?;
+            }
             c = conv.channels();
             steps.push(Step {
+                masked,
                 conv,
                 input: at,
                 full_name: relu.unwrap_or_else(|| out.clone()),
@@ -187,24 +192,17 @@ impl Chain {
         Some(self)
     }
 
-    /// Channels the input plane holds (padded to the kernels' vector width).
-    pub fn input_channels(&self) -> usize {
-        self.steps[0].conv.padded_inputs()
-    }
-
     /// Real channels and `[X, Y]` of the input.
     pub fn input_shape(&self) -> (usize, [usize; 2]) {
         self.input
     }
 
     pub fn buffers(&self) -> Buffers {
-        let (_, [nx, ny]) = self.input;
         let plane = |s: &Step, pooled: bool| {
             let div = if pooled { 2 } else { 1 };
             Plane::zeros(s.conv.padded_channels(), s.dims[0] / div, s.dims[1] / div)
         };
         Buffers {
-            input: Plane::zeros(self.input_channels(), nx, ny),
             full: self
                 .steps
                 .iter()
@@ -218,28 +216,41 @@ impl Chain {
         }
     }
 
-    /// Runs every step on `bufs.input`, on the current rayon pool.
-    pub fn run(&self, bufs: &mut Buffers) -> Result<()> {
+    /// Runs every step on `input` (the stem's plane; `occupied` its `[X * Y]` column flags), on the
+    /// current rayon pool.
+    pub fn run(&self, input: &Plane, occupied: &[u8], bufs: &mut Buffers) -> Result<()> {
+        let (c0, [nx, ny]) = self.input;
         ensure!(
             bufs.full.len() == self.steps.len() && bufs.pooled.len() == self.steps.len(),
             "chain buffers made for another chain"
         );
+        ensure!(
+            input.dims() == [c0, nx, ny] && occupied.len() == nx * ny,
+            "chain: input plane {:?} with {} column flags, expected [{c0}, {nx}, {ny}]",
+            input.dims(),
+            occupied.len()
+        );
+        let start = input;
         for (i, s) in self.steps.iter().enumerate() {
             let (full_done, full_rest) = bufs.full.split_at_mut(i);
             let (pooled_done, pooled_rest) = bufs.pooled.split_at_mut(i);
             let input = match s.input {
-                Input::Start => Some(&bufs.input),
+                Input::Start => Some(start),
                 Input::Full(p) => full_done[p].as_ref(),
                 Input::Pooled(p) => pooled_done[p].as_ref(),
             }
             .context("chain buffers lack a step's input")?;
-            s.conv.run(
-                input,
-                Outputs {
-                    full: full_rest[0].as_mut(),
-                    pooled: pooled_rest[0].as_mut(),
-                },
-            )?;
+            let out = Outputs {
+                full: full_rest[0].as_mut(),
+                pooled: pooled_rest[0].as_mut(),
+            };
+            if s.masked {
+                let [_, sx, sy] = input.dims();
+                let active = super::conv2d::active_tiles(occupied, sx, sy);
+                s.conv.run_masked(input, &active, out)?;
+            } else {
+                s.conv.run(input, out)?;
+            }
         }
         Ok(())
     }

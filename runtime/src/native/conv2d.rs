@@ -33,6 +33,11 @@ pub struct Conv2d {
     /// `U[k][ci][co]`, `k = 4a + b` over the transformed 4x4 tile; zero in the padding.
     u: Vec<f32>,
     bias: Vec<f32>,
+    /// The output (`coutp`) where every input in the 3x3 window equals the input constant
+    /// ([`Conv2d::with_input_constant`]): what [`Conv2d::run_masked`] writes for inactive tiles.
+    constant: Option<Vec<f32>>,
+    /// `sum over the 9 taps of w[co][ci]`, `[C_out][C_in]`, for the constant.
+    tap_sums: Vec<f64>,
     isa: Isa,
 }
 
@@ -48,6 +53,21 @@ pub fn lanes(isa: Isa) -> usize {
         IsaKind::Avx512 => 16,
         IsaKind::Avx2 | IsaKind::Portable => 8,
     }
+}
+
+/// The 2x2 output tiles (`[X/2][Y/2]`) of a convolution over the stem's output that are not all the
+/// constant: those with a pixel within two of an `occupied` column (`[X][Y]` flags), or on the border
+/// (where the zero padding enters).
+pub fn active_tiles(occupied: &[u8], nx: usize, ny: usize) -> Vec<u8> {
+    let pixels = super::encoder::active_pixels(occupied, nx, ny);
+    let (tx, ty) = (nx / 2, ny / 2);
+    let mut tiles = vec![0u8; tx * ty];
+    for (i, row) in tiles.chunks_exact_mut(ty).enumerate() {
+        for (j, t) in row.iter_mut().enumerate() {
+            *t = (0..4).any(|k| pixels[(2 * i + k / 2) * ny + 2 * j + k % 2] != 0) as u8;
+        }
+    }
+    tiles
 }
 
 /// `n` rounded up to a multiple of `l`.
@@ -101,8 +121,38 @@ impl Conv2d {
             relu,
             u,
             bias,
+            constant: None,
+            tap_sums: (0..cout * cin)
+                .map(|k| w.weight[k * 9..][..9].iter().map(|&x| x as f64).sum())
+                .collect(),
             isa,
         })
+    }
+
+    /// Records the output at pixels whose whole 3x3 input window holds `input` (per channel, the
+    /// real ones): the stem's output is one vector away from occupied columns, so most of the
+    /// first encoder convolution's tiles need no arithmetic.
+    pub fn with_input_constant(mut self, input: &[f32]) -> Result<Conv2d> {
+        ensure!(
+            input.len() == self.cin,
+            "an input constant of {} channels for a convolution over {}",
+            input.len(),
+            self.cin
+        );
+        let mut c = vec![0.0f32; self.coutp];
+        for (co, out) in c.iter_mut().enumerate().take(self.cout) {
+            let mut s = self.bias[co] as f64;
+            for (ci, &v) in input.iter().enumerate() {
+                s += self.tap_sums[co * self.cin + ci] * v as f64;
+            }
+            *out = if self.relu {
+                s.max(0.0) as f32
+            } else {
+                s as f32
+            };
+        }
+        self.constant = Some(c);
+        Ok(self)
     }
 
     /// Output channels (unpadded).
@@ -123,6 +173,27 @@ impl Conv2d {
     /// Convolves `input` (`[C_in padded, X, Y]`, X and Y even) into the requested outputs; rows of
     /// tiles run in parallel on the current rayon pool.
     pub fn run(&self, input: &Plane, out: Outputs<'_>) -> Result<()> {
+        self.run_inner(input, None, out)
+    }
+
+    /// As [`Conv2d::run`], computing only the 2x2 output tiles flagged in `active` (`[X/2][Y/2]`) and
+    /// writing the constant ([`Conv2d::with_input_constant`]) to the others: the caller flags every
+    /// tile whose inputs are not all the constant, borders included.
+    pub fn run_masked(&self, input: &Plane, active: &[u8], out: Outputs<'_>) -> Result<()> {
+        let [_, nx, ny] = input.dims();
+        ensure!(
+            self.constant.is_some(),
+            "2D convolution: a masked run needs the input constant"
+        );
+        ensure!(
+            active.len() == (nx / 2) * (ny / 2),
+            "2D convolution: {} tile flags for a {nx}x{ny} map",
+            active.len()
+        );
+        self.run_inner(input, Some(active), out)
+    }
+
+    fn run_inner(&self, input: &Plane, active: Option<&[u8]>, out: Outputs<'_>) -> Result<()> {
         let [c, nx, ny] = input.dims();
         ensure!(
             c == self.cinp && nx > 0 && ny > 0 && nx % 2 == 0 && ny % 2 == 0,
@@ -152,12 +223,12 @@ impl Conv2d {
             );
         }
         let tiles = ny / 2;
-        let scratch = || {
-            (
-                vec![0.0f32; 16 * tiles * self.cinp],
-                vec![0.0f32; 16 * tiles * self.coutp],
-            )
+        let scratch = || Scratch {
+            v: vec![0.0f32; 16 * tiles * self.cinp],
+            m: vec![0.0f32; 16 * tiles * self.coutp],
+            list: Vec::with_capacity(tiles),
         };
+        let mask = |i: usize| active.map(|a| &a[i * tiles..][..tiles]);
         // Tile row i writes padded rows 2i + 1, 2i + 2 of `full` and padded row i + 1 of `pooled`:
         // chunks of the interior rows, so each worker owns what it writes.
         let frs = (ny + 2) * self.coutp;
@@ -169,24 +240,24 @@ impl Conv2d {
                 fd.par_chunks_mut(2 * frs)
                     .zip(pd.par_chunks_mut(prs))
                     .enumerate()
-                    .for_each_init(scratch, |(v, m), (i, (f, p))| {
-                        self.tile_row(input, i, v, m, Some(f), Some(p))
+                    .for_each_init(scratch, |sc, (i, (f, p))| {
+                        self.tile_row(input, i, mask(i), sc, Some(f), Some(p))
                     });
             }
             (Some(f), None) => {
                 let fd = &mut f.data_mut()[frs..(nx + 1) * frs];
                 fd.par_chunks_mut(2 * frs)
                     .enumerate()
-                    .for_each_init(scratch, |(v, m), (i, f)| {
-                        self.tile_row(input, i, v, m, Some(f), None)
+                    .for_each_init(scratch, |sc, (i, f)| {
+                        self.tile_row(input, i, mask(i), sc, Some(f), None)
                     });
             }
             (None, Some(p)) => {
                 let pd = &mut p.data_mut()[prs..(nx / 2 + 1) * prs];
                 pd.par_chunks_mut(prs)
                     .enumerate()
-                    .for_each_init(scratch, |(v, m), (i, p)| {
-                        self.tile_row(input, i, v, m, None, Some(p))
+                    .for_each_init(scratch, |sc, (i, p)| {
+                        self.tile_row(input, i, mask(i), sc, None, Some(p))
                     });
             }
             (None, None) => {}
@@ -194,31 +265,54 @@ impl Conv2d {
         Ok(())
     }
 
-    /// Tile row `i`: `full` is its two padded output rows, `pooled` its padded pooled row; `v` and `m`
-    /// hold `16 * tiles` rows of `cinp` and `coutp` floats.
+    /// Tile row `i`: `full` is its two padded output rows, `pooled` its padded pooled row; `mask`
+    /// flags the tiles to compute (all when `None`; the others get the constant).
     fn tile_row(
         &self,
         input: &Plane,
         i: usize,
-        v: &mut [f32],
-        m: &mut [f32],
-        full: Option<&mut [f32]>,
-        pooled: Option<&mut [f32]>,
+        mask: Option<&[u8]>,
+        sc: &mut Scratch,
+        mut full: Option<&mut [f32]>,
+        mut pooled: Option<&mut [f32]>,
     ) {
         let [_, nx, ny] = input.dims();
         let tiles = ny / 2;
+        let cp = self.coutp;
+        sc.list.clear();
+        match mask {
+            None => sc.list.extend(0..tiles as u32),
+            Some(m) => sc
+                .list
+                .extend((0..tiles as u32).filter(|&j| m[j as usize] != 0)),
+        }
+        if let (Some(m), Some(c)) = (mask, &self.constant) {
+            for j in (0..tiles).filter(|&j| m[j] == 0) {
+                if let Some(f) = full.as_deref_mut() {
+                    for e in 0..2 {
+                        for x in 0..2 {
+                            let at = e * (ny + 2) * cp + (2 * j + x + 1) * cp;
+                            f[at..at + cp].copy_from_slice(c);
+                        }
+                    }
+                }
+                if let Some(p) = pooled.as_deref_mut() {
+                    p[(j + 1) * cp..(j + 2) * cp].copy_from_slice(c);
+                }
+            }
+        }
+        if sc.list.is_empty() {
+            return;
+        }
         // The bounds every unchecked access below relies on.
         assert!(
             i < nx / 2
-                && v.len() == 16 * tiles * self.cinp
-                && m.len() == 16 * tiles * self.coutp
+                && sc.list.iter().all(|&j| (j as usize) < tiles)
+                && sc.v.len() == 16 * tiles * self.cinp
+                && sc.m.len() == 16 * tiles * cp
                 && input.data().len() == (nx + 2) * (ny + 2) * self.cinp
-                && full
-                    .as_ref()
-                    .is_none_or(|f| f.len() == 2 * (ny + 2) * self.coutp)
-                && pooled
-                    .as_ref()
-                    .is_none_or(|p| p.len() == (tiles + 2) * self.coutp),
+                && full.as_ref().is_none_or(|f| f.len() == 2 * (ny + 2) * cp)
+                && pooled.as_ref().is_none_or(|p| p.len() == (tiles + 2) * cp),
             "2D convolution: tile row buffers do not match the plane"
         );
         let job = Row {
@@ -226,8 +320,9 @@ impl Conv2d {
             src: input.data(),
             i,
             ny,
-            v,
-            m,
+            list: &sc.list,
+            v: &mut sc.v,
+            m: &mut sc.m,
             full,
             pooled,
         };
@@ -245,12 +340,21 @@ impl Conv2d {
     }
 }
 
+/// One worker's buffers: the transformed inputs and products of one tile row, and its tile list.
+struct Scratch {
+    v: Vec<f32>,
+    m: Vec<f32>,
+    list: Vec<u32>,
+}
+
 /// One row of tiles and the buffers it works in (sizes checked by [`Conv2d::tile_row`]).
 struct Row<'a> {
     conv: &'a Conv2d,
     src: &'a [f32],
     i: usize,
     ny: usize,
+    /// The tiles (columns `j`) to compute, each `< ny / 2`.
+    list: &'a [u32],
     v: &'a mut [f32],
     m: &'a mut [f32],
     full: Option<&'a mut [f32]>,
@@ -284,6 +388,7 @@ impl Row<'_> {
             src,
             i,
             ny,
+            list,
             v,
             m,
             full,
@@ -291,18 +396,21 @@ impl Row<'_> {
         } = self;
         let (cinp, coutp, l) = (conv.cinp, conv.coutp, S::LANES);
         debug_assert_eq!(l, lanes(conv.isa));
-        let tiles = ny / 2;
+        // V and M hold the listed tiles only, `tiles` rows per transformed position.
+        let tiles = list.len();
         let rs = (ny + 2) * cinp;
         let src = src.as_ptr();
         let vp = v.as_mut_ptr();
         let mp = m.as_mut_ptr();
-        // SAFETY (whole body): the input tile of (i, j) spans padded rows 2i..2i+4 <= nx + 2 and columns
-        // 2j..2j+4 <= ny + 2 of `src`; `v` / `m` hold 16 * tiles rows of cinp / coutp floats; `full`
-        // holds two padded rows and `pooled` one, of which interior pixels 1..=ny (1..=tiles) are
-        // written; every vector access starts at a multiple of `l` below the padded channel count.
+        // SAFETY (whole body): every listed j is < ny / 2 (checked by the caller), so the input tile of
+        // (i, j) spans padded rows 2i..2i+4 <= nx + 2 and columns 2j..2j+4 <= ny + 2 of `src`; `v` /
+        // `m` hold 16 * (ny / 2) >= 16 * tiles rows of cinp / coutp floats; `full` holds two padded rows
+        // and `pooled` one, of which interior pixels 1..=ny (1..=ny / 2) are written; every vector
+        // access starts at a multiple of `l` below the padded channel count.
         unsafe {
-            // 1. B^T d B for every tile and input channel vector.
-            for j in 0..tiles {
+            // 1. B^T d B for every listed tile (j) and input channel vector, into row q.
+            for (q, &j) in list.iter().enumerate() {
+                let j = j as usize;
                 for cv in (0..cinp).step_by(l) {
                     let at = |r: usize, s: usize| {
                         S::load(src.add((2 * i + r) * rs + (2 * j + s) * cinp + cv))
@@ -325,7 +433,7 @@ impl Row<'_> {
                             S::sub(t[1][s], t[3][s]),
                         ];
                         for (r, x) in w.into_iter().enumerate() {
-                            S::store(vp.add(((r * 4 + s) * tiles + j) * cinp + cv), x);
+                            S::store(vp.add(((r * 4 + s) * tiles + q) * cinp + cv), x);
                         }
                     }
                 }
@@ -374,9 +482,10 @@ impl Row<'_> {
             let fp = full.map(|f| f.as_mut_ptr());
             let pp = pooled.map(|p| p.as_mut_ptr());
             let frs = (ny + 2) * coutp;
-            for j in 0..tiles {
+            for (q, &j) in list.iter().enumerate() {
+                let j = j as usize;
                 for cv in (0..coutp).step_by(l) {
-                    let at = |k: usize| S::load(mp.add((k * tiles + j) * coutp + cv) as *const f32);
+                    let at = |k: usize| S::load(mp.add((k * tiles + q) * coutp + cv) as *const f32);
                     // p = A^T m: two rows of four.
                     let mut p = [[S::zero(); 4]; 2];
                     for s in 0..4 {
@@ -537,6 +646,81 @@ mod tests {
                 assert!(d[..rs].iter().chain(&d[(nx + 1) * rs..]).all(|&x| x == 0.0));
             }
         }
+    }
+
+    /// A map that is one vector except near a few "occupied" columns, as the stem writes it: the
+    /// masked run computes only the active tiles and still equals the dense convolution.
+    #[test]
+    fn masked_run_equals_the_dense_convolution() {
+        let (cin, cout, nx, ny) = (8, 16, 20, 14);
+        let constant: Vec<f32> = (0..cin).map(|c| 0.1 * c as f32).collect();
+        let mut occupied = vec![0u8; nx * ny];
+        for &(x, y) in &[(3usize, 4usize), (12, 9), (17, 2)] {
+            occupied[x * ny + y] = 1;
+        }
+        let mut s = 3u64;
+        let mut input = vec![0.0f32; cin * nx * ny];
+        for c in 0..cin {
+            for x in 0..nx {
+                for y in 0..ny {
+                    let near = (x.saturating_sub(1)..(x + 2).min(nx)).any(|a| {
+                        (y.saturating_sub(1)..(y + 2).min(ny)).any(|b| occupied[a * ny + b] != 0)
+                    });
+                    s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+                    input[(c * nx + x) * ny + y] = if near {
+                        (s >> 41) as f32 / (1u64 << 23) as f32
+                    } else {
+                        constant[c]
+                    };
+                }
+            }
+        }
+        let active = active_tiles(&occupied, nx, ny);
+        assert!(active.contains(&0), "the test needs inactive tiles");
+        let w = weights(cout, cin, 5);
+        for isa in Isa::available() {
+            let conv = Conv2d::new(&w, true, isa)
+                .unwrap()
+                .with_input_constant(&constant)
+                .unwrap();
+            let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny);
+            plane.fill_from_channel_major(cin, &input);
+            let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
+            let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2);
+            conv.run_masked(
+                &plane,
+                &active,
+                Outputs {
+                    full: Some(&mut full),
+                    pooled: Some(&mut pooled),
+                },
+            )
+            .unwrap();
+            let want = reference::conv2d_relu(&input, &w, [cin, nx, ny]);
+            let mut got = vec![0.0; cout * nx * ny];
+            full.channels_to_channel_major(cout, &mut got);
+            for (k, (g, e)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - e).abs() < 1e-4,
+                    "{} masked at {k}: {g} vs {e}",
+                    isa.name()
+                );
+            }
+        }
+        // Without the constant a masked run is refused rather than guessed.
+        let conv = Conv2d::new(&w, true, Isa::PORTABLE).unwrap();
+        let plane = Plane::zeros(conv.padded_inputs(), nx, ny);
+        let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
+        assert!(conv
+            .run_masked(
+                &plane,
+                &active,
+                Outputs {
+                    full: Some(&mut full),
+                    pooled: None
+                }
+            )
+            .is_err());
     }
 
     #[test]

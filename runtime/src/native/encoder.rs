@@ -387,7 +387,7 @@ impl Conv3x3 {
 }
 
 /// Pixels within Chebyshev distance 2 of an occupied column, or on the border: `[X * Y]` flags.
-fn active_pixels(occupied: &[u8], nx: usize, ny: usize) -> Vec<u8> {
+pub(super) fn active_pixels(occupied: &[u8], nx: usize, ny: usize) -> Vec<u8> {
     let mut rows = vec![0u8; nx * ny];
     for x in 0..nx {
         let src = &occupied[x * ny..][..ny];

@@ -315,9 +315,22 @@ impl NativePlan {
             .as_ref()
             .map(|s| stem::Stem::new(&s.conv.decode("stem.conv")?, grid[2], isa))
             .transpose()?;
+        // With the chain, everything after the stem up to the decoder runs as Winograd convolutions,
+        // `Encoder_block1`'s second one included (only near occupied columns, like `encoder`).
+        let chain = match (&stem, spec.stem.as_ref()) {
+            (Some(st), Some(s)) if use_chain && !isa.is_portable() => chain::Chain::find(
+                graph,
+                &s.output,
+                [st.channels(), grid[0], grid[1]],
+                Some(&st.constant()),
+                isa,
+            )
+            .context("cannot set up the Winograd encoder")?,
+            _ => None,
+        };
         let next_spec = spec.stem.as_ref().and_then(|s| s.next.as_ref());
-        let next = match (&stem, next_spec) {
-            (Some(stem), Some(n)) => Some(encoder::Conv3x3::new(
+        let next = match (&stem, next_spec, &chain) {
+            (Some(stem), Some(n), None) => Some(encoder::Conv3x3::new(
                 &n.conv.decode("stem.next.conv")?,
                 &stem.constant(),
                 isa,
@@ -345,17 +358,6 @@ impl NativePlan {
             }
             _ => {}
         }
-        // The chain starts at the encoder's pooled output.
-        let chain = match (&next, next_spec) {
-            (Some(conv), Some(n)) if use_chain && !isa.is_portable() => chain::Chain::find(
-                graph,
-                &n.pooled,
-                [conv.channels(), grid[0] / 2, grid[1] / 2],
-                isa,
-            )
-            .context("cannot set up the Winograd encoder")?,
-            _ => None,
-        };
         let chain_tensors = chain.as_ref().map(|c| c.tensors()).unwrap_or_default();
         let stop_in_chain = chain_tensors.iter().any(|t| t.name == h.input);
         let chain_dims: Vec<[Option<usize>; 4]> = chain_tensors

@@ -19,8 +19,6 @@ pub struct Slot {
     session: Option<Session>,
     scratch: Option<Scratch>,
     chain: Option<chain::Buffers>,
-    /// The encoder's pooled output, channel-major, when only the chain reads it.
-    pooled: Vec<f32>,
     /// The head's input `[N, Z, X, Y]` when the chain produces it.
     head_in: Array4<f32>,
     plane: Option<Plane>,
@@ -46,7 +44,6 @@ impl NativeRunner {
             session,
             scratch: None,
             chain: None,
-            pooled: Vec::new(),
             head_in: Array4::zeros((0, 0, 0, 0)),
             plane: None,
             occupied: Vec::new(),
@@ -59,20 +56,20 @@ impl NativeRunner {
         &self.plan
     }
 
-    /// The chain on item `i`'s pooled encoder map (channel-major), its outputs copied to the trunk's
-    /// inputs and, at 1:8, to the head's input.
+    /// The chain on item `i`'s stem plane, its outputs copied to the trunk's inputs and, at 1:8, to
+    /// the head's input.
+    #[allow(clippy::too_many_arguments)]
     fn run_chain(
         &self,
         c: &chain::Chain,
         b: &mut chain::Buffers,
-        pooled: &[f32],
+        plane: &Plane,
+        occupied: &[u8],
         trunk_in: &mut [Array4<f32>],
         head_in: &mut Array4<f32>,
         i: usize,
     ) -> Result<()> {
-        let (k, _) = c.input_shape();
-        b.input_mut().fill_from_channel_major(k, pooled);
-        self.pool.install(|| c.run(b))?;
+        self.pool.install(|| c.run(plane, occupied, b))?;
         for (buf, input) in trunk_in.iter_mut().zip(&self.plan.trunk_inputs) {
             if let TrunkInput::Chain(t) = input {
                 let mut item = buf.index_axis_mut(Axis(0), i);
@@ -105,7 +102,6 @@ impl NativeRunner {
             session,
             scratch,
             chain: chain_bufs,
-            pooled: pooled_cm,
             head_in,
             plane,
             occupied,
@@ -172,13 +168,6 @@ impl NativeRunner {
                             TrunkInput::Occupancy(_) | TrunkInput::Chain(_) => {}
                         }
                     }
-                    // The chain reads the pooled map; from the trunk's buffer when ORT reads it too.
-                    let pooled_for_trunk = outs.pooled.is_some();
-                    if let (Some(c), None) = (chain, outs.pooled.as_ref()) {
-                        let (k, [px, py]) = c.input_shape();
-                        pooled_cm.resize(k * px * py, 0.0);
-                        outs.pooled = Some(&mut pooled_cm[..]);
-                    }
                     if outs.full.is_some() || outs.pooled.is_some() {
                         let conv = plan
                             .next
@@ -187,21 +176,7 @@ impl NativeRunner {
                         self.pool.install(|| conv.run(plane, occupied, outs))?;
                     }
                     if let (Some(c), Some(b)) = (chain, bufs.as_deref_mut()) {
-                        let pooled = match plan
-                            .trunk_inputs
-                            .iter()
-                            .position(|t| matches!(t, TrunkInput::Pooled(_)))
-                        {
-                            Some(at) if pooled_for_trunk => trunk_in[at]
-                                .index_axis(Axis(0), i)
-                                .to_slice()
-                                .context("trunk input buffer is not contiguous")?
-                                .to_vec(),
-                            _ => std::mem::take(pooled_cm),
-                        };
-                        let r = self.run_chain(c, b, &pooled, trunk_in, head_in, i);
-                        *pooled_cm = pooled;
-                        r?;
+                        self.run_chain(c, b, plane, occupied, trunk_in, head_in, i)?;
                     }
                 }
                 match session {
