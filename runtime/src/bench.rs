@@ -290,6 +290,13 @@ fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec
             Some(isa) if info.native_kernels.contains(&"int8-trunk") => {
                 format!("native-int8 ({isa})")
             }
+            // Named apart only when asked for (`--tune`'s comparison); else it is the default path.
+            Some(isa)
+                if std::env::var("LMSC_ENCODER").as_deref() == Ok("ort")
+                    && !info.native_kernels.contains(&"winograd-encoder") =>
+            {
+                format!("{ORT_ENCODER} ({isa})")
+            }
             Some(isa) => format!("native ({isa})"),
             None => Kernels::Onnx.name().to_string(),
         },
@@ -400,11 +407,21 @@ fn study(args: &BenchArgs, scale: Scale, occ: &Array4<u8>) -> Result<Vec<Record>
     Ok(out)
 }
 
-/// Runs one scale in a fresh child process and parses its records.
-fn measure_in_child(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec<Record>> {
+/// How the records name the float path when ORT runs the encoder blocks (`LMSC_ENCODER=ort`, or a
+/// host where `--tune` measured ORT faster).
+pub(crate) const ORT_ENCODER: &str = "native, ORT encoder";
+
+/// Runs one scale in a fresh child process (with `env` set) and parses its records.
+fn measure_in_child(
+    args: &BenchArgs,
+    scale: Scale,
+    kernels: Kernels,
+    env: &[(&str, &str)],
+) -> Result<Vec<Record>> {
     let exe = std::env::current_exe()
         .context("cannot find this executable to measure in a child process")?;
     let mut cmd = Command::new(&exe);
+    cmd.envs(env.iter().copied());
     cmd.arg("bench")
         .arg("--child")
         .arg("--json")
@@ -577,8 +594,20 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
                 let records = if args.in_process {
                     measure_scale(args, s, k)?
                 } else {
-                    measure_in_child(args, s, k)?
+                    // --tune weighs Winograd against ORT below, whatever an earlier tuning chose.
+                    let env: &[(&str, &str)] = if args.tune {
+                        &[("LMSC_ENCODER", "winograd")]
+                    } else {
+                        &[]
+                    };
+                    measure_in_child(args, s, k, env)?
                 };
+                all.extend(records.into_iter().map(|r| in_round(r, round)));
+            }
+            // --tune also weighs the float path's Winograd encoder blocks against ORT running them.
+            if args.tune && !args.in_process {
+                let records =
+                    measure_in_child(args, s, Kernels::Native, &[("LMSC_ENCODER", "ort")])?;
                 all.extend(records.into_iter().map(|r| in_round(r, round)));
             }
             if let Some(p) = &peer {

@@ -392,3 +392,62 @@ fn auto_runs_what_the_tuning_file_measured_for_this_host() {
         "int8 at 1:1, 1:2, 1:4, 1:8"
     );
 }
+
+/// The float path runs the encoder blocks as Winograd convolutions unless `tuning.json` records ORT
+/// beating them in every round on this host for that graph; the labels do not depend on it.
+#[test]
+fn native_leaves_the_encoder_to_ort_only_where_the_tuning_file_measured_it_faster() {
+    use lmsc_runtime::engine::tuning::{cpu_model, Entry, Tuning};
+    if Isa::detect().is_portable() {
+        eprintln!("NOT exercised: no AVX2+FMA, so the native path does not run here");
+        return;
+    }
+    let net = random_net(GRID, Variant::Multiscale, 7).unwrap();
+    let (dir, m, _) = export_calibrated(&net, 2, 16);
+    let open = || {
+        Engine::open_with(
+            dir.path(),
+            &EngineOptions {
+                threads: Some(1),
+                ..Default::default()
+            },
+        )
+        .unwrap()
+    };
+    let winograd = |e: &Engine, s: Scale| {
+        e.info(s)
+            .unwrap()
+            .native_kernels
+            .contains(&"winograd-encoder")
+    };
+    let before = open();
+    assert!(Scale::ALL.iter().all(|&s| winograd(&before, s)));
+    let sha = |scale: Scale| {
+        m.graphs
+            .iter()
+            .find(|g| g.scale == scale.name())
+            .and_then(|g| g.sha256.clone())
+            .unwrap()
+    };
+    let isa = Isa::detect().name().to_string();
+    let mut t = Tuning::default();
+    let entry = |scale: Scale, encoder: &[f64]| {
+        Entry::new(cpu_model(), isa.clone(), 1, scale, sha(scale), &[1.0]).with_encoder(encoder)
+    };
+    t.record(entry(Scale::S1_4, &[1.1, 1.2]));
+    t.record(entry(Scale::S1_8, &[0.9, 1.2]));
+    t.write(dir.path()).unwrap();
+    let after = open();
+    let got: Vec<bool> = Scale::ALL.iter().map(|&s| winograd(&after, s)).collect();
+    assert_eq!(
+        got,
+        [true, true, false, true],
+        "Winograd at 1:1, 1:2, 1:4, 1:8"
+    );
+    let (_, occ) = occupancy(1, GRID, 0.02, 3).unwrap();
+    for s in Scale::ALL {
+        let a = before.complete(occ.view(), s, Want::LABELS).unwrap();
+        let b = after.complete(occ.view(), s, Want::LABELS).unwrap();
+        assert_eq!(a.labels, b.labels, "{s}: the encoder's path moved labels");
+    }
+}

@@ -110,6 +110,12 @@ pub(super) fn print_tables(records: &[Record]) {
             compare(
                 scale,
                 "native (",
+                super::ORT_ENCODER,
+                "native Winograd encoder blocks / ORT running them",
+            );
+            compare(
+                scale,
+                "native (",
                 "peer",
                 "native kernels / the PyTorch user's torch.onnx + ORT",
             );

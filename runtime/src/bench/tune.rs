@@ -1,4 +1,5 @@
-//! `bench --tune`: what the rounds measured, int8 against float per graph, into `tuning.json`.
+//! `bench --tune`: what the rounds measured, per graph int8 against float and the float path's
+//! Winograd encoder blocks against ORT running them, into `tuning.json`.
 
 use super::report::paired_p50s;
 use super::{cpu_model, resolved_threads, BenchArgs, Record};
@@ -37,6 +38,10 @@ pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale
         let path = args.models.join(&graph);
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let ratios: Vec<f64> = pairs.iter().map(|(i, f)| i / f).collect();
+        let encoder: Vec<f64> = paired_p50s(records, scale.name(), "native (", super::ORT_ENCODER)
+            .iter()
+            .map(|(w, o)| w / o)
+            .collect();
         let e = Entry::new(
             cpu_model(),
             isa.clone(),
@@ -44,7 +49,8 @@ pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale
             scale,
             crate::manifest::sha256_hex(&bytes),
             &ratios,
-        );
+        )
+        .with_encoder(&encoder);
         eprintln!(
             "tuning {scale}: int8 / float {:.2}-{:.2} over {} round(s): auto runs {}",
             e.int8_over_float[0],
@@ -52,6 +58,17 @@ pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale
             e.rounds,
             if e.int8 { "the int8 trunk" } else { "float" }
         );
+        match e.winograd_over_ort {
+            Some([lo, hi]) => {
+                eprintln!(
+                "tuning {scale}: Winograd encoder blocks / ORT {lo:.2}-{hi:.2}: float runs them {}",
+                if e.encoder_ort { "in ORT" } else { "as Winograd" }
+            )
+            }
+            None => eprintln!(
+                "tuning {scale}: encoder blocks not compared (this graph has none, or --in-process)"
+            ),
+        }
         tuning.record(e);
     }
     tuning.write(&args.models)?;

@@ -3,7 +3,7 @@
 
 use super::metadata::read_info;
 use super::session::{configure, create_session};
-use super::tuning::{cpu_model, Tuning};
+use super::tuning::{cpu_model, Entry, Tuning};
 use super::{
     display_name, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, MANIFEST_NAME,
 };
@@ -88,25 +88,26 @@ pub(super) fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed
 }
 
 /// Whether `tuning.json` beside `path` says the int8 trunk is faster for this graph on this host.
-fn tuned_int8(path: &Path, bytes: &[u8], options: &EngineOptions) -> Result<bool> {
+/// What `bench --tune` measured for this graph on this host, if it did.
+fn tuned(path: &Path, bytes: &[u8], options: &EngineOptions) -> Result<Option<Entry>> {
     let Some(dir) = path.parent() else {
-        return Ok(false);
+        return Ok(None);
     };
     let tuning = Tuning::read(dir)?;
     if tuning.entries.is_empty() {
-        return Ok(false);
+        return Ok(None);
     }
     let threads = options
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     Ok(tuning
-        .int8_for(
+        .entry_for(
             &cpu_model(),
             Isa::detect().name(),
             threads,
             &crate::manifest::sha256_hex(bytes),
         )
-        .unwrap_or(false))
+        .cloned())
 }
 
 pub(super) fn load_graph(
@@ -209,15 +210,22 @@ fn load_native(
     })?;
     let g = info.grid;
     let o = info.output;
+    let tuned = tuned(path, &bytes, options)?;
     let int8 = match options.kernels {
         Kernels::NativeInt8 => true,
         // Where `bench --tune` measured int8 faster on this CPU, and only with the ranges it needs.
-        Kernels::Auto => !spec.ranges.is_empty() && tuned_int8(path, &bytes, options)?,
+        Kernels::Auto => !spec.ranges.is_empty() && tuned.as_ref().is_some_and(|t| t.int8),
         Kernels::Native | Kernels::Onnx => false,
     };
     // The int8 trunk's float layers were measured over the whole trunk, so int8 keeps the encoder
-    // blocks in ORT; `LMSC_ENCODER=ort` does so in float too (to compare).
-    let use_chain = !int8 && std::env::var("LMSC_ENCODER").as_deref() != Ok("ort");
+    // blocks in ORT. Float runs them as Winograd convolutions unless `bench --tune` measured ORT
+    // faster on this host; `LMSC_ENCODER=ort|winograd` overrides (to compare).
+    let use_chain = !int8
+        && match std::env::var("LMSC_ENCODER").as_deref() {
+            Ok("ort") => false,
+            Ok("winograd") => true,
+            _ => !tuned.as_ref().is_some_and(|t| t.encoder_ort),
+        };
     let mut plan = NativePlan::new(
         &bytes,
         &spec,

@@ -1,5 +1,6 @@
 //! `tuning.json` in a models directory: per CPU and graph, whether [`Kernels::Auto`](super::Kernels)
-//! runs the int8 trunk, as `lmsc-runtime bench --tune` measured it.
+//! runs the int8 trunk, and whether the float path runs the encoder blocks as Winograd convolutions
+//! or leaves them to ORT, as `lmsc-runtime bench --tune` measured it.
 //!
 //! Whether int8 pays depends on the CPU (VNNI / AMX or not) and on the graph (how many layers it keeps in
 //! float): on Zen 3 it took 0.78-0.94x the float time on one model and 0.94-1.02x on the next, whose
@@ -54,6 +55,14 @@ pub struct Entry {
     pub rounds: usize,
     /// What `auto` runs: the int8 trunk (`int8_over_float[1] <= INT8_WINS_BELOW`) or float.
     pub int8: bool,
+    /// The float path's time with the native Winograd encoder blocks over its time with ORT running
+    /// them (`LMSC_ENCODER=ort`), lowest and highest over the rounds; absent in older files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub winograd_over_ort: Option<[f64; 2]>,
+    /// Whether the float path leaves the encoder blocks to ORT on this host: only where ORT was
+    /// faster in every round (`winograd_over_ort[0] > 1`).
+    #[serde(default)]
+    pub encoder_ort: bool,
 }
 
 impl Entry {
@@ -76,7 +85,21 @@ impl Entry {
             int8_over_float: [lo, hi],
             rounds: ratios.len(),
             int8: !ratios.is_empty() && hi <= INT8_WINS_BELOW,
+            winograd_over_ort: None,
+            encoder_ort: false,
         }
+    }
+
+    /// Adds the Winograd-against-ORT encoder rounds (time ratios).
+    pub fn with_encoder(mut self, ratios: &[f64]) -> Entry {
+        if ratios.is_empty() {
+            return self;
+        }
+        let lo = ratios.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = ratios.iter().copied().fold(0.0, f64::max);
+        self.winograd_over_ort = Some([lo, hi]);
+        self.encoder_ort = lo > 1.0;
+        self
     }
 }
 
@@ -121,8 +144,25 @@ impl Tuning {
         self.entries.push(e);
     }
 
-    /// Whether `auto` runs the int8 trunk for this graph on this host: the entry measured with `threads`
-    /// if there is one, else any for the host; `None` when the host never measured this graph.
+    /// What this host measured for this graph: the entry measured with `threads` if there is one,
+    /// else any for the host; `None` when the host never measured this graph.
+    pub fn entry_for(
+        &self,
+        cpu: &str,
+        isa: &str,
+        threads: usize,
+        graph_sha256: &str,
+    ) -> Option<&Entry> {
+        let mine = |e: &&Entry| e.cpu == cpu && e.isa == isa && e.graph_sha256 == graph_sha256;
+        let found: Vec<&Entry> = self.entries.iter().filter(mine).collect();
+        found
+            .iter()
+            .find(|e| e.threads == threads)
+            .or(found.first())
+            .copied()
+    }
+
+    /// Whether `auto` runs the int8 trunk for this graph on this host ([`Tuning::entry_for`]).
     pub fn int8_for(
         &self,
         cpu: &str,
@@ -130,12 +170,7 @@ impl Tuning {
         threads: usize,
         graph_sha256: &str,
     ) -> Option<bool> {
-        let mine = |e: &&Entry| e.cpu == cpu && e.isa == isa && e.graph_sha256 == graph_sha256;
-        let found: Vec<&Entry> = self.entries.iter().filter(mine).collect();
-        found
-            .iter()
-            .find(|e| e.threads == threads)
-            .or(found.first())
+        self.entry_for(cpu, isa, threads, graph_sha256)
             .map(|e| e.int8)
     }
 }
@@ -175,6 +210,18 @@ mod tests {
         t.record(entry(2, "a", &[1.0, 1.1]));
         assert_eq!(t.entries.len(), 2);
         assert_eq!(t.int8_for("cpu", "avx2+fma", 2, "a"), Some(false));
+    }
+
+    #[test]
+    fn ort_runs_the_encoder_only_where_it_won_every_round() {
+        assert!(!entry(2, "a", &[1.0]).encoder_ort, "not measured: Winograd");
+        assert!(!entry(2, "a", &[1.0]).with_encoder(&[0.8, 1.1]).encoder_ort);
+        assert!(entry(2, "a", &[1.0]).with_encoder(&[1.05, 1.2]).encoder_ort);
+        // Files written before the field read as Winograd.
+        let old = r#"{"cpu":"c","isa":"avx2+fma","threads":2,"scale":"1_4","graph_sha256":"a",
+            "int8_over_float":[1.0,1.0],"rounds":1,"int8":false}"#;
+        let e: Entry = serde_json::from_str(old).unwrap();
+        assert!(!e.encoder_ort && e.winograd_over_ort.is_none());
     }
 
     #[test]
