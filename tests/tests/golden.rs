@@ -79,9 +79,15 @@ fn assert_golden_on(net: &Net, grid: GridDims, lower: LowerOptions, what: &str) 
                 "{what} {scale}: kernels {kernels}"
             );
             if expect_native {
+                // The decoder runs natively below 1:8 (where the encoder reaches the head) when every
+                // map is even for the Winograd tiles; ORT runs it otherwise.
+                let mut want = vec!["stem", "winograd-encoder"];
+                if scale != Scale::S1_8 && grid.x.is_multiple_of(16) && grid.y.is_multiple_of(16) {
+                    want.push("decoder");
+                }
+                want.push("head");
                 assert_eq!(
-                    info.native_kernels,
-                    ["stem", "winograd-encoder", "head"],
+                    info.native_kernels, want,
                     "{what} {scale}: a freshly exported graph runs every native kernel"
                 );
             }

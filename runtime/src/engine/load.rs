@@ -233,6 +233,7 @@ fn load_native(
         [o.x, o.y, o.z],
         Isa::detect(),
         use_chain,
+        use_chain && std::env::var("LMSC_DECODER").as_deref() != Ok("ort"),
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
     if int8 {

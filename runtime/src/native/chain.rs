@@ -279,6 +279,41 @@ impl Chain {
         anyhow::bail!("the chain does not produce {name:?}")
     }
 
+    /// The step and whether it is the pool, for tensor `name`.
+    fn find_tensor(&self, name: &str) -> Option<(usize, bool)> {
+        self.steps.iter().enumerate().find_map(|(i, s)| {
+            if s.full_name == name {
+                Some((i, false))
+            } else if s.pooled_name.as_deref() == Some(name) {
+                Some((i, true))
+            } else {
+                None
+            }
+        })
+    }
+
+    /// The plane holding tensor `name` after a run, when the chain keeps it.
+    pub fn plane<'a>(&self, bufs: &'a Buffers, name: &str) -> Option<&'a Plane> {
+        let (i, pooled) = self.find_tensor(name)?;
+        if pooled {
+            bufs.pooled.get(i)?.as_ref()
+        } else {
+            bufs.full.get(i)?.as_ref()
+        }
+    }
+
+    /// Real channels of tensor `name`.
+    pub fn channels_of(&self, name: &str) -> Option<usize> {
+        self.find_tensor(name)
+            .map(|(i, _)| self.steps[i].conv.channels())
+    }
+
+    /// Channels the plane of tensor `name` holds.
+    pub fn padded_channels(&self, name: &str) -> Option<usize> {
+        self.find_tensor(name)
+            .map(|(i, _)| self.steps[i].conv.padded_channels())
+    }
+
     /// Convolution count, for reports.
     pub fn len(&self) -> usize {
         self.steps.len()
@@ -291,7 +326,7 @@ impl Chain {
 
 /// The weights of `n` if it is a 3x3, stride-1, padding-1, ungrouped `Conv` over `c` channels whose
 /// weight (and bias) are initializers.
-fn conv3x3(
+pub(super) fn conv3x3(
     n: &NodeProto,
     inits: &HashMap<&str, &TensorProto>,
     c: usize,

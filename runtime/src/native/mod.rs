@@ -18,6 +18,8 @@
 
 pub mod chain;
 pub mod conv2d;
+pub mod decoder;
+pub mod deconv;
 pub mod encoder;
 pub mod head;
 pub mod plane;
@@ -211,13 +213,15 @@ impl NativeSpec {
 pub struct NativePlan {
     pub stem: Option<stem::Stem>,
     pub next: Option<encoder::Conv3x3>,
-    /// The encoder blocks after the first, as Winograd convolutions, when the plan runs them.
+    /// The encoder convolutions after the stem, as Winograd convolutions, when the plan runs them.
     pub chain: Option<chain::Chain>,
+    /// The decoder after the chain, when the plan runs it (then there is no trunk).
+    pub decoder: Option<decoder::Decoder>,
     pub head: head::Head,
     /// The ORT part: from the native kernels' outputs (or the occupancy input) to the head's input;
     /// `None` when the chain produces the head's input itself.
     pub trunk: Option<Vec<u8>>,
-    /// The head's input tensor when the chain produces it (and there is no trunk).
+    /// The head's input tensor when the chain produces it (and there is neither trunk nor decoder).
     pub chain_head: Option<String>,
     /// The trunk's inputs, in the order it declares them.
     pub trunk_inputs: Vec<TrunkInput>,
@@ -268,6 +272,9 @@ impl NativePlan {
         if self.chain.is_some() {
             v.push("winograd-encoder");
         }
+        if self.decoder.is_some() {
+            v.push("decoder");
+        }
         if self.int8 {
             v.push("int8-trunk");
         }
@@ -285,6 +292,7 @@ impl NativePlan {
         out: [usize; 3],
         isa: simd::Isa,
         use_chain: bool,
+        use_decoder: bool,
     ) -> Result<NativePlan> {
         let model = onnx_protobuf::ModelProto::parse_from_bytes(model_bytes)
             .context("the graph is not a valid ONNX protobuf")?;
@@ -372,18 +380,32 @@ impl NativePlan {
                 .zip(&chain_dims)
                 .map(|(t, d)| (t.name.as_str(), &d[..])),
         );
-        let (trunk, used) = if stop_in_chain {
+        let (mut trunk, mut used) = if stop_in_chain {
             (None, Vec::new())
         } else {
             let (t, u) = split::subgraph(model_bytes, &cut, &h.input)?;
             (Some(t), u)
         };
+        // What is left after the chain is the decoder: natively too, when its nodes allow.
+        let decoder = match (&chain, &trunk) {
+            (Some(c), Some(t)) if use_decoder => {
+                decoder::Decoder::from_trunk(t, &chain_tensors, c, isa)
+                    .context("cannot set up the native decoder")?
+            }
+            _ => None,
+        };
+        if let Some(d) = &decoder {
+            trunk = None;
+            used = d.reads().to_vec();
+        }
         let mut read: std::collections::HashSet<String> = used.iter().cloned().collect();
         if stop_in_chain {
             read.insert(h.input.clone());
         }
         let chain = chain.and_then(|c| c.keep(&read));
-        let trunk_inputs = if trunk.is_some() && starts.is_empty() {
+        let trunk_inputs = if decoder.is_some() {
+            Vec::new()
+        } else if trunk.is_some() && starts.is_empty() {
             vec![TrunkInput::Occupancy(crate::engine::INPUT_NAME.to_string())]
         } else {
             used.iter()
@@ -405,6 +427,7 @@ impl NativePlan {
             stem,
             next,
             chain,
+            decoder,
             chain_head: stop_in_chain.then(|| h.input.clone()),
             head,
             trunk,

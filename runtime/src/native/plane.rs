@@ -92,4 +92,25 @@ impl Plane {
             }
         }
     }
+
+    /// Copies the first `k` channels of `src` (same `[X, Y]`) into channels `at..at + k` of this
+    /// plane's interior: a channel concatenation.
+    pub fn copy_channels(&mut self, at: usize, src: &Plane, k: usize) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            src.nx == self.nx && src.ny == self.ny && k <= src.c && at + k <= self.c,
+            "channel copy of {k} channels from {:?} to channel {at} of {:?}",
+            src.dims(),
+            self.dims()
+        );
+        for x in 0..self.nx {
+            let (d0, s0) = (self.at(x, 0), src.at(x, 0));
+            let (dc, sc) = (self.c, src.c);
+            let dst = &mut self.data[d0..d0 + self.ny * dc];
+            let from = &src.data[s0..s0 + self.ny * sc];
+            for (d, s) in dst.chunks_exact_mut(dc).zip(from.chunks_exact(sc)) {
+                d[at..at + k].copy_from_slice(&s[..k]);
+            }
+        }
+        Ok(())
+    }
 }

@@ -4,7 +4,7 @@
 use super::encoder::Outputs;
 use super::head::Scratch;
 use super::plane::Plane;
-use super::{chain, NativePlan, TrunkInput};
+use super::{chain, decoder, NativePlan, TrunkInput};
 use crate::pool::Pool;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView4, Axis, Ix4};
@@ -19,6 +19,7 @@ pub struct Slot {
     session: Option<Session>,
     scratch: Option<Scratch>,
     chain: Option<chain::Buffers>,
+    decoder: Option<decoder::Buffers>,
     /// The head's input `[N, Z, X, Y]` when the chain produces it.
     head_in: Array4<f32>,
     plane: Option<Plane>,
@@ -44,6 +45,7 @@ impl NativeRunner {
             session,
             scratch: None,
             chain: None,
+            decoder: None,
             head_in: Array4::zeros((0, 0, 0, 0)),
             plane: None,
             occupied: Vec::new(),
@@ -102,6 +104,7 @@ impl NativeRunner {
             session,
             scratch,
             chain: chain_bufs,
+            decoder: decoder_bufs,
             head_in,
             plane,
             occupied,
@@ -145,7 +148,8 @@ impl NativeRunner {
                     }
                 }
                 let [hz, hx, hy] = plan.head.dims();
-                if plan.chain_head.is_some() && head_in.dim() != (n, hz, hx, hy) {
+                let head_native = plan.chain_head.is_some() || plan.decoder.is_some();
+                if head_native && head_in.dim() != (n, hz, hx, hy) {
                     *head_in = Array4::zeros((n, hz, hx, hy));
                 }
                 let chain = plan.chain.as_ref();
@@ -177,6 +181,14 @@ impl NativeRunner {
                     }
                     if let (Some(c), Some(b)) = (chain, bufs.as_deref_mut()) {
                         self.run_chain(c, b, plane, occupied, trunk_in, head_in, i)?;
+                        if let Some(d) = &plan.decoder {
+                            let db = decoder_bufs.get_or_insert_with(|| d.buffers());
+                            let mut item = head_in.index_axis_mut(Axis(0), i);
+                            let item = item
+                                .as_slice_mut()
+                                .context("head input buffer is not contiguous")?;
+                            self.pool.install(|| d.run(c, b, db, item))?;
+                        }
                     }
                 }
                 match session {
