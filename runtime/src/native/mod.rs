@@ -5,8 +5,10 @@
 //!   weight columns from the occupied voxels (~100x less work than the dense convolution).
 //! * [`encoder`]: the convolution after it, computed only near occupied columns (its output is one
 //!   constant vector elsewhere), with the next block's 2x2 max-pool fused in.
-//! * [`chain`]: the encoder blocks after that, dense, as Winograd F(2x2, 3x3) ([`conv2d`]): ORT runs
-//!   them near the FMA peak already, so only fewer multiplies beat it. Read from the graph itself.
+//! * [`chain`]: the encoder convolutions after the stem as Winograd F(2x2, 3x3) ([`conv2d`]), the
+//!   first only near occupied columns: ORT runs them near the FMA peak already, so only fewer
+//!   multiplies beat it; and [`decoder`] the rest up to the head (with [`deconv`]). Both are read
+//!   from the graph itself; with them ORT runs nothing.
 //! * [`head`]: the 3D segmentation head, direct 8-channel convolutions with fused epilogues.
 //!
 //! [`quantize`] can rewrite the ORT part to int8 from activation ranges the exporter measured.
