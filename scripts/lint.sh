@@ -6,4 +6,10 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 cargo fmt --all --check
 cargo clippy --workspace --all-targets -- -D warnings
-RUSTDOCFLAGS=-Dwarnings cargo doc --workspace --no-deps
+# rustdoc warnings are errors per library (`cargo rustdoc ... -- -D warnings`) rather than through
+# RUSTDOCFLAGS: with RUSTDOCFLAGS set, cargo first probes rustc with those flags on stdin-fed input, and
+# that probe failed intermittently on fresh target directories here ("failed to run `rustc` to learn
+# about target-specific information", garbage read as source), then stays failed in the cache.
+for p in lmsc-runtime lmsc-datagen trainer lmsc-tests lmsc-capi; do
+  cargo rustdoc -q -p "$p" --lib -- -D warnings
+done
