@@ -153,6 +153,9 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             f.crop_candidates,
             f.class_weights
         );
+        if !r.shipped_bias.is_empty() {
+            s += "  Its heads then carry the logit adjustment chosen on the protocol's folds (see \"Logit adjustment\").\n";
+        }
         if f.sensor != Default::default() {
             s += &format!(
                 "  Sensor augmentation: yaw drawn from +-{} degrees, every other beam dropped with probability {}.\n",
@@ -177,6 +180,15 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                         .unwrap_or_default()
                 );
                 s += &p.markdown();
+                if let Some(adj) = &r.adjust {
+                    s += "\n### Logit adjustment\n\n\
+                          Each head's class logits shifted by `-tau * ln q_c` (`q_c`: the class's share of the\n\
+                          labelled voxels of the fold's training frames, centred; empty unshifted), see\n\
+                          `trainer/src/train/logit_adjust.rs`. 1:s IoU / mIoU %, mean over folds, per tau; the\n\
+                          nested figure scores each fold with the tau the other folds chose. The shipped heads\n\
+                          carry the tau all folds chose, over the class shares of all ten sequences:\n\n";
+                    s += &adj.markdown();
+                }
                 if let Some(b) = base {
                     s += "\n### Before: the simulation-only pre-trained weights on the same frames\n\n";
                     s += &b.markdown();
@@ -200,8 +212,14 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     }
     if let Some(f) = last_final {
         s += &format!(
-            "\nShipped (real fine-tuned) weights, same frames:\n\n{}",
+            "\nReal fine-tuned weights, same frames:\n\n{}",
             val_table(&f.val)
+        );
+    }
+    if let Some(v) = &o.shipped_sim_val {
+        s += &format!(
+            "\nShipped weights (fine-tuned, logit-adjusted), same frames:\n\n{}",
+            val_table(v)
         );
     }
 

@@ -14,6 +14,7 @@ use crate::export::{calibrate, export_net, ExportOptions, Provenance};
 use crate::model::Variant;
 use crate::train::checkpoint;
 use crate::train::fit::{self, MixData, RunPaths, TrainOptions};
+use crate::train::logit_adjust;
 use crate::train::protocol::{self, FineTune, ProtocolReport};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -213,6 +214,8 @@ pub struct Outcome {
     pub sim_records: Vec<fit::EpochRecord>,
     pub sim_best_epoch: usize,
     pub sim_val: Option<Vec<fit::ScaleMetrics>>,
+    /// The shipped weights on the same frames, when the logit adjustment changed them.
+    pub shipped_sim_val: Option<Vec<fit::ScaleMetrics>>,
     pub pretrained: Option<PathBuf>,
     /// How the pre-trained checkpoint was made, from the run options it records.
     pub pretrained_run: serde_json::Value,
@@ -235,6 +238,10 @@ pub struct RealOutcome {
     pub final_records: Vec<fit::EpochRecord>,
     /// Class mix and densities of the simulated and the real training frames.
     pub sim_vs_real: String,
+    /// Logit adjustment chosen on the protocol's folds (None without the protocol).
+    pub adjust: Option<logit_adjust::Adjustment>,
+    /// The shift the shipped model's heads got, per scale (empty without the protocol).
+    pub shipped_bias: Vec<(Scale, [f32; lmsc_runtime::grid::NUM_CLASSES])>,
 }
 
 pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
@@ -357,9 +364,20 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
     st.start(&format!("exporting ONNX graphs to {}", models.display()));
     let manifest = export_models(
         &ship,
+        real.as_ref().map_or(&[][..], |r| &r.shipped_bias),
         &models,
         &calibration_dir(a, real.as_ref(), &train_seqs),
     )?;
+
+    // The adjustment changes the shipped weights after their last validation: score them again.
+    let shipped_sim_val = match real.as_ref().is_some_and(|r| !r.shipped_bias.is_empty()) {
+        true => Some(score_on_sim_val(
+            a,
+            &models.join("checkpoint.safetensors"),
+            &val_seqs,
+        )?),
+        false => None,
+    };
 
     st.start("lmsc-runtime on a held-out frame");
     let frame = match &real {
@@ -397,6 +415,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         sim_best_epoch,
         pretrained_run: sim_meta.run.clone(),
         sim_val,
+        shipped_sim_val,
         pretrained: pretrained.clone(),
         real,
         manifest,
@@ -466,7 +485,7 @@ fn real_stages(
         progress: true,
     };
     let dir = a.run.join("real");
-    let (mut baseline, mut proto) = (None, None);
+    let (mut baseline, mut proto, mut adjust) = (None, None, None);
     if a.folds > 0 {
         st.start("the pre-trained weights on the held-out real frames (baseline)");
         let base = ProtocolReport {
@@ -489,6 +508,10 @@ fn real_stages(
         let p = protocol::run_protocol(&data, a.folds, &schedule, &dir)?;
         p.write(&dir)?;
         eprint!("{}", p.markdown());
+        st.start("logit adjustment: tau per scale, nested over the folds");
+        let adj = logit_adjust::run(&data, &p, &dir)?;
+        eprint!("{}", adj.markdown());
+        adjust = Some(adj);
         proto = Some(p);
     }
     st.start("fine-tuning on every real sequence (validation: simulated)");
@@ -502,7 +525,13 @@ fn real_stages(
     );
     protocol::train_or_reuse(opts)?;
     let final_records = fit::read_log(&RunPaths::new(&dir.join("final")).log)?;
+    let shipped_bias = match &adjust {
+        Some(adj) => adj.shipped_biases(&logit_adjust::training_counts(&data, &data.sequences)?)?,
+        None => Vec::new(),
+    };
     Ok(RealOutcome {
+        adjust,
+        shipped_bias,
         data,
         source_shown: src.to_path_buf(),
         baseline,
@@ -525,9 +554,11 @@ fn calibration_dir(a: &PipelineArgs, real: Option<&RealOutcome>, sim_train: &[St
 }
 
 /// Graphs, calibration ranges (measured on 8 training frames) and the weights beside them, so
-/// `lmsc-runtime bench` can time libtorch on the same weights.
+/// `lmsc-runtime bench` can time libtorch on the same weights. `bias` (the logit adjustment) goes into
+/// the heads first, so the checkpoint, the graphs and their golden agreement all carry it.
 fn export_models(
     ckpt: &Path,
+    bias: &[(Scale, [f32; lmsc_runtime::grid::NUM_CLASSES])],
     models: &Path,
     calib_dir: &Path,
 ) -> Result<crate::export::manifest::Manifest> {
@@ -535,8 +566,22 @@ fn export_models(
     // Weights only: a run's `last` checkpoint also carries the Adam moments (3x the size), which
     // nobody loading the shipped model needs.
     let ck = models.join("checkpoint.safetensors");
-    let (net, meta) = checkpoint::load(ckpt, tch::Device::Cpu)
+    let (net, mut meta) = checkpoint::load(ckpt, tch::Device::Cpu)
         .with_context(|| format!("loading {}", ckpt.display()))?;
+    for (scale, b) in bias {
+        logit_adjust::apply(&net, *scale, b)?;
+    }
+    if !bias.is_empty() {
+        if let serde_json::Value::Object(m) = &mut meta.run {
+            m.insert(
+                "logit_adjustment".into(),
+                serde_json::json!(bias
+                    .iter()
+                    .map(|(s, b)| (s.name(), b.to_vec()))
+                    .collect::<std::collections::BTreeMap<_, _>>()),
+            );
+        }
+    }
     checkpoint::save(&net, &ck, &meta, &[])?;
     let calibration = calibrate(&net, calib_dir, 8)?;
     let opts = ExportOptions {

@@ -242,18 +242,7 @@ pub fn evaluate_into(
 ) -> Result<EvalResult> {
     let scales = trained_scales(net.config.variant);
     let weights = class_weight_tensor(net.config.num_classes, net.device())?;
-    let opts = LoaderOptions {
-        batch,
-        shuffle: false,
-        flips: false,
-        crop: None,
-        crop_candidates: 1,
-        sensor: SensorAugment::default(),
-        seed: 0,
-        workers: 2,
-        limit,
-    };
-    let loader = EpochLoader::new(Arc::new(ds.clone()), opts, 0);
+    let loader = eval_loader(ds, limit, batch);
     let bar = bar(loader.len_samples() as u64, "validate", progress);
     let mut confs: Vec<Confusion> = scales.iter().map(|_| Confusion::new()).collect();
     let mut losses = vec![0.0; scales.len()];
@@ -265,19 +254,8 @@ pub fn evaluate_into(
         for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
             losses[i] += super::loss::scale_loss(logits, target, &weights).double_value(&[])
                 * b.len() as f64;
-            let pred = Vec::<u8>::try_from(
-                logits
-                    .argmax(1, false)
-                    .to_kind(Kind::Uint8)
-                    .flatten(0, -1)
-                    .to_device(Device::Cpu),
-            )?;
-            let gt = Vec::<u8>::try_from(
-                target
-                    .to_kind(Kind::Uint8)
-                    .flatten(0, -1)
-                    .to_device(Device::Cpu),
-            )?;
+            let pred = to_u8(&logits.argmax(1, false))?;
+            let gt = to_u8(target)?;
             confs[i].add(&pred, &gt, None)?;
             if let (Some(root), Scale::S1_1) = (predictions, scales[i]) {
                 let per = pred.len() / b.len();
@@ -311,12 +289,28 @@ pub fn evaluate_into(
     })
 }
 
+/// Full-size frames in dataset order, unaugmented: what every evaluation reads.
+pub fn eval_loader(ds: &Dataset, limit: Option<usize>, batch: usize) -> EpochLoader {
+    let opts = LoaderOptions {
+        batch,
+        shuffle: false,
+        flips: false,
+        crop: None,
+        crop_candidates: 1,
+        sensor: SensorAugment::default(),
+        seed: 0,
+        workers: 2,
+        limit,
+    };
+    EpochLoader::new(Arc::new(ds.clone()), opts, 0)
+}
+
 fn labels_of(logits: &Tensor) -> Tensor {
     tch::no_grad(|| logits.argmax(1, false))
 }
 
 /// A label tensor (any integer kind, any device) as bytes in memory order.
-fn to_u8(t: &Tensor) -> Result<Vec<u8>> {
+pub fn to_u8(t: &Tensor) -> Result<Vec<u8>> {
     Ok(Vec::<u8>::try_from(
         t.to_kind(Kind::Uint8).flatten(0, -1).to_device(Device::Cpu),
     )?)

@@ -4,6 +4,7 @@
 pub mod checkpoint;
 pub mod curve;
 pub mod fit;
+pub mod logit_adjust;
 pub mod loss;
 pub mod optim;
 pub mod protocol;

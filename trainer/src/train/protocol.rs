@@ -156,6 +156,11 @@ pub struct ProtocolReport {
     pub schedule: FineTune,
 }
 
+/// Where fold `index`'s fine-tuning run lives.
+pub fn fold_dir(out: &Path, index: usize) -> PathBuf {
+    out.join(format!("fold_{index}"))
+}
+
 /// Runs (or resumes) every fold in `out/fold_K`.
 pub fn run_protocol(
     real: &RealData,
@@ -171,7 +176,7 @@ pub fn run_protocol(
             fold.train.join(","),
             fold.test.join(",")
         );
-        let dir = out.join(format!("fold_{}", fold.index));
+        let dir = fold_dir(out, fold.index);
         // No validation while training: the fold is scored once, on its last epoch.
         let opts = schedule.options(
             real,
