@@ -30,7 +30,7 @@ pub const TAUS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
 
 /// Floor on a class share: a class absent from the training frames gets the boost of one this rare,
 /// not an infinite one.
-const MIN_SHARE: f64 = 1e-4;
+pub const MIN_SHARE: f64 = 1e-4;
 
 /// Each occupied class's share of the labelled (occupied, valid) voxels; index 0 (empty) is 0.
 pub fn occupied_shares(counts: &[u64; NUM_CLASSES]) -> [f64; NUM_CLASSES] {
