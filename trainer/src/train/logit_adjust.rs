@@ -64,9 +64,9 @@ pub fn apply(net: &Net, scale: Scale, bias: &[f32; NUM_CLASSES]) -> Result<()> {
         p.size()
     );
     let b = Tensor::from_slice(bias).to_device(p.device());
-    tch::no_grad(|| {
-        let _ = p.f_add_(&b);
-    });
+    // In place: the returned handle is the same storage.
+    let _same = tch::no_grad(|| p.f_add_(&b))
+        .with_context(|| format!("adding the logit shift to {name}"))?;
     Ok(())
 }
 
