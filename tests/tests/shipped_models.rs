@@ -90,15 +90,36 @@ fn shipped_models_agree_across_kernels_at_full_size() {
         open(Kernels::Auto),
     );
     let mut failures = Vec::new();
-    // The encoder blocks after the first run natively (Winograd) on the float path, so the
-    // comparisons below cover them at full size.
+    // The encoder blocks after the first run natively (Winograd) on the float path except where
+    // models/tuning.json measured ORT faster on this CPU, so the comparisons below cover the Winograd
+    // blocks at full size wherever they run; at least one scale must run them.
+    let tuning = lmsc_runtime::engine::tuning::Tuning::read(&root().join("models")).unwrap();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut winograd_somewhere = false;
     for scale in Scale::ALL {
         let kernels = &native.info(scale).unwrap().native_kernels;
-        if !kernels.contains(&"winograd-encoder") {
+        let bytes =
+            std::fs::read(root().join(format!("models/lmsc_{}.onnx", scale.name()))).unwrap();
+        let ort_measured_faster = tuning
+            .entry_for(
+                &lmsc_runtime::engine::tuning::cpu_model(),
+                Isa::detect().name(),
+                threads,
+                &lmsc_runtime::manifest::sha256_hex(&bytes),
+            )
+            .is_some_and(|e| e.encoder_ort);
+        let winograd = kernels.contains(&"winograd-encoder");
+        winograd_somewhere |= winograd;
+        if winograd == ort_measured_faster {
             failures.push(format!(
-                "{scale}: the float path runs {kernels:?}, without the Winograd encoder"
+                "{scale}: the float path runs {kernels:?}, but models/tuning.json says the encoder \
+                 blocks belong to {} on this CPU",
+                if ort_measured_faster { "ORT" } else { "Winograd" }
             ));
         }
+    }
+    if !winograd_somewhere {
+        failures.push("no scale runs the Winograd encoder blocks: nothing covers them".into());
     }
     for (name, grid) in &frames {
         for scale in Scale::ALL {
