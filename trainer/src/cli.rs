@@ -118,6 +118,9 @@ pub struct TrainArgs {
     /// Learning-rate factor per epoch.
     #[arg(long, default_value_t = 0.98)]
     pub lr_decay: f64,
+    /// The first N epochs train the 1:2-1:8 heads only, skipping the costly 1:1 branch (0 = none).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub coarse_epochs: usize,
     /// Seed of the initialization, crops, flips and loader order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

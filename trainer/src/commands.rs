@@ -86,6 +86,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
                 sequences: a.mix_sequences.clone(),
                 per_epoch: a.mix_per_epoch,
             }),
+            coarse_epochs: a.coarse_epochs,
             progress: true,
         },
         resume,

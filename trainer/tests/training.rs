@@ -41,6 +41,7 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         val_data: None,
         repeat: 1,
         mix: None,
+        coarse_epochs: 0,
         progress: false,
     }
 }
@@ -227,5 +228,70 @@ fn bad_datasets_fail_with_the_file_named_and_no_run_directory() {
     assert!(
         !run.exists(),
         "nothing may be written for a dataset that fails to load"
+    );
+}
+
+/// A coarse epoch never touches the parameters only 1:1 uses (it does not compute that branch) and
+/// still trains the trunk the coarse heads share; the epoch after it trains everything.
+#[test]
+fn coarse_epochs_train_the_trunk_and_leave_the_1_1_branch_alone() {
+    use lmsc_runtime::grid::Scale;
+    use lmsc_trainer::train::checkpoint;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, &["00"], 2);
+    let cfg = ModelConfig {
+        grid: DIMS,
+        num_classes: 20,
+        variant: Variant::Multiscale,
+    };
+    // fit::train seeds libtorch with opts.seed before creating the network: the same initial weights.
+    tch::manual_seed(0);
+    let init = Net::new(cfg, Device::Cpu).unwrap();
+    let coarse: Vec<Scale> = Scale::ALL
+        .into_iter()
+        .filter(|&s| s != Scale::S1_1)
+        .collect();
+    let shared: std::collections::HashSet<String> = init
+        .graph
+        .params(&coarse)
+        .unwrap()
+        .into_iter()
+        .map(|p| p.name)
+        .collect();
+    let only_1_1: Vec<String> = init
+        .graph
+        .params(&Scale::ALL)
+        .unwrap()
+        .into_iter()
+        .filter(|p| p.trainable && !shared.contains(&p.name))
+        .map(|p| p.name)
+        .collect();
+    assert!(only_1_1.iter().any(|n| n.starts_with("seg_head_1_1")));
+    let moved = |net: &Net, name: &str| {
+        let (a, b) = (net.param(name).unwrap(), init.param(name).unwrap());
+        (a - b).abs().max().double_value(&[]) > 0.0
+    };
+
+    let mut o = options(&data, &tmp.path().join("run"), 1);
+    o.coarse_epochs = 1;
+    let s = fit::train(o.clone(), false).unwrap();
+    assert_eq!(s.records[0].train_scale, "1_2");
+    let (net, _) = checkpoint::load(&s.last, Device::Cpu).unwrap();
+    for n in &only_1_1 {
+        assert!(!moved(&net, n), "{n} changed in a coarse epoch");
+    }
+    assert!(
+        moved(&net, "Encoder_block1.0.weight"),
+        "the trunk did not train"
+    );
+
+    o.epochs = 2;
+    let s = fit::train(o, true).unwrap();
+    assert_eq!(s.records[1].train_scale, "1_1");
+    let (net, _) = checkpoint::load(&s.last, Device::Cpu).unwrap();
+    assert!(
+        only_1_1.iter().all(|n| moved(&net, n)),
+        "a full epoch left 1:1 parameters untrained"
     );
 }

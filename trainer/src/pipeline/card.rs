@@ -138,7 +138,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     if let Some(r) = &o.real {
         let f = &r.schedule;
         s += &format!(
-            "- Real fine-tuning (each protocol fold and the shipped model alike): from the pre-trained weights,\n  {} epochs, batch {}, {2}x{2} crops (the most labelled of {8} random ones) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
+            "- Real fine-tuning (each protocol fold and the shipped model alike): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops (the most labelled of {8} random ones) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
             f.epochs,
             f.batch,
             f.crop,
@@ -151,7 +151,15 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             f.lr_decay,
             f.seed,
             f.crop_candidates,
-            f.class_weights
+            f.class_weights,
+            if f.coarse_epochs > 0 {
+                format!(
+                    " (the first {} train the 1:2-1:8 heads only, without the costly 1:1 branch)",
+                    f.coarse_epochs
+                )
+            } else {
+                String::new()
+            }
         );
         if !r.shipped_bias.is_empty() {
             s += "  Its heads then carry the logit adjustment chosen on the protocol's folds (see \"Logit adjustment\").\n";

@@ -84,11 +84,18 @@ pub struct PipelineArgs {
     /// Folds of the real-data protocol (by sequence); 0 skips the protocol.
     #[arg(long, default_value_t = 5)]
     pub folds: usize,
-    /// Fine-tuning epochs on the real frames (each fold and the final model; ~55 s each on 2 cores).
-    /// 16, with the tilted simulator's frames mixed in, scored 1:1 IoU / mIoU 50.9 / 5.8 over the 5
-    /// folds against 46.5 / 5.6 for 12 and 45.5 / 5.0 for 8 (README, "Real data").
-    #[arg(long, default_value_t = 16)]
+    /// Fine-tuning epochs on the real frames (each fold and the final model), `--real-coarse-epochs`
+    /// of them first (~6 s each on 2 cores), then full ones (~30 s each) (README, "Real data").
+    #[arg(long, default_value_t = 52)]
     pub real_epochs: usize,
+    /// Of those, the first N train the 1:2-1:8 heads only: no 1:1 branch, a fifth of a full epoch's
+    /// cost. On fold 1, 40 of them before 12 full epochs scored 1:1 54.7 / 6.1 against 50.5 / 5.6 for
+    /// 16 full epochs.
+    #[arg(long, value_name = "N", default_value_t = 40)]
+    pub real_coarse_epochs: usize,
+    /// Fine-tuning learning-rate factor per epoch.
+    #[arg(long, default_value_t = 0.965)]
+    pub real_lr_decay: f64,
     /// Fine-tuning crop side.
     #[arg(long, default_value_t = 64)]
     pub real_crop: usize,
@@ -107,7 +114,7 @@ pub struct PipelineArgs {
     /// Simulated frames mixed into every fine-tuning epoch (keeps the simulated skills).
     #[arg(long, default_value_t = 20)]
     pub mix_sim: usize,
-    /// Fine-tuning learning rate (x 0.9 per epoch).
+    /// Fine-tuning learning rate (x `--real-lr-decay` per epoch).
     #[arg(long, default_value_t = 1e-3)]
     pub real_lr: f64,
     /// Fine-tuning loss weights per class.
@@ -331,6 +338,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
                 val_data: None,
                 repeat: 1,
                 mix: None,
+                coarse_epochs: 0,
                 progress: true,
             };
             protocol::train_or_reuse(opts)?;
@@ -464,6 +472,7 @@ fn real_stages(
     let schedule = FineTune {
         init: sim_ckpt.to_path_buf(),
         epochs: a.real_epochs,
+        coarse_epochs: a.real_coarse_epochs,
         batch: a.batch,
         crop: a.real_crop,
         crop_candidates: a.real_crop_candidates,
@@ -473,7 +482,7 @@ fn real_stages(
         },
         class_weights: a.real_class_weights,
         lr: a.real_lr,
-        lr_decay: 0.9,
+        lr_decay: a.real_lr_decay,
         repeat: a.real_repeat,
         mix: (a.mix_sim > 0).then(|| MixData {
             data: a.data.clone(),

@@ -73,12 +73,20 @@ pub struct TrainOptions {
     /// Extra training frames from another root (e.g. simulated ones beside real fine-tuning frames).
     #[serde(default)]
     pub mix: Option<MixData>,
+    /// The first this many epochs train the coarse heads only and never compute the 1:1 branch,
+    /// whose 3D head is most of a step's cost: several trunk updates for the price of one.
+    #[serde(default)]
+    pub coarse_epochs: usize,
     #[serde(skip)]
     pub progress: bool,
 }
 
 fn one() -> usize {
     1
+}
+
+fn scale_1_1() -> String {
+    Scale::S1_1.name().to_string()
 }
 
 /// Training frames of a second dataset, mixed into every epoch.
@@ -106,9 +114,12 @@ pub struct EpochRecord {
     pub train_loss: f64,
     pub train_samples: usize,
     pub train_seconds: f64,
-    /// Completion IoU and mIoU at 1:1 of the train-mode outputs over the epoch (as the reference logs).
+    /// Completion IoU and mIoU of the train-mode outputs over the epoch (as the reference logs), at
+    /// `train_scale`: 1:1, or the finest head a coarse epoch trained.
     pub train_iou: f64,
     pub train_miou: f64,
+    #[serde(default = "scale_1_1")]
+    pub train_scale: String,
     pub val: Vec<ScaleMetrics>,
     pub val_seconds: f64,
 }
@@ -426,6 +437,12 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         );
     }
     opts.sensor.validate()?;
+    ensure!(
+        opts.coarse_epochs == 0 || opts.coarse_epochs < opts.epochs,
+        "--coarse-epochs {} must be below --epochs {}: the 1:1 head trains only in the epochs after them",
+        opts.coarse_epochs,
+        opts.epochs
+    );
     train_ds
         .load(0)
         .context("reading the first training frame")?;
@@ -529,6 +546,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let lr = opts.lr * opts.lr_decay.powi(epoch as i32 - 1);
         adam.lr = lr;
         tch::manual_seed(opts.seed as i64 + epoch as i64);
+        let epoch_scales = epoch_scales(&scales, epoch, opts.coarse_epochs);
         let loader = EpochLoader::new(epoch_set(&train_ds, &opts, epoch), loader_opts, epoch);
         let total = loader.len_samples();
         let pb = bar(total as u64, &format!("epoch {epoch}"), opts.progress);
@@ -537,8 +555,8 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let mut train_conf = Confusion::new();
         for b in loader {
             let b = b?;
-            let (x, targets) = batch_tensors(&b, &scales, device)?;
-            let outs = net.forward(&x, &scales, true)?;
+            let (x, targets) = batch_tensors(&b, &epoch_scales, device)?;
+            let outs = net.forward(&x, &epoch_scales, true)?;
             let (loss, _) = total_loss(&outs, &targets, &weights)?;
             adam.zero_grad();
             loss.backward();
@@ -585,6 +603,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             train_seconds,
             train_iou: train_conf.report().iou_completion,
             train_miou: train_conf.report().miou,
+            train_scale: epoch_scales[0].name().to_string(),
             val: eval.metrics(),
             val_seconds: t1.elapsed().as_secs_f64(),
         };
@@ -665,6 +684,21 @@ fn training_set(opts: &TrainOptions, release: Release) -> Result<Dataset> {
     Ok(ds)
 }
 
+/// The heads an epoch trains: all of `scales` (finest first), less 1:1 during the first
+/// `coarse_epochs` when a coarser head is there to train instead.
+fn epoch_scales(scales: &[Scale], epoch: usize, coarse_epochs: usize) -> Vec<Scale> {
+    let coarse: Vec<Scale> = scales
+        .iter()
+        .copied()
+        .filter(|&s| s != Scale::S1_1)
+        .collect();
+    if epoch <= coarse_epochs && !coarse.is_empty() {
+        coarse
+    } else {
+        scales.to_vec()
+    }
+}
+
 /// One epoch's frames: all of `data`'s (repeated), plus a fresh random `per_epoch` of the mixed-in ones.
 fn epoch_set(ds: &Arc<Dataset>, opts: &TrainOptions, epoch: usize) -> Arc<Dataset> {
     let (Some(m), Some(start)) = (&opts.mix, ds.mix_start) else {
@@ -691,6 +725,7 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
         "batch": opts.batch,
         "crop": opts.crop,
         "crop_candidates": opts.crop_candidates,
+        "coarse_epochs": opts.coarse_epochs,
         "sensor_augment": opts.sensor,
         "class_weights": opts.class_weights,
         "lr": opts.lr,
@@ -758,6 +793,7 @@ mod tests {
             val_data: None,
             repeat: 1,
             mix: None,
+            coarse_epochs: 0,
             progress: false,
         };
         let mut given = saved.clone();

@@ -56,6 +56,9 @@ pub struct FineTune {
     /// Pre-trained weights every run starts from.
     pub init: PathBuf,
     pub epochs: usize,
+    /// Of `epochs`, the first this many train the coarse heads only.
+    #[serde(default)]
+    pub coarse_epochs: usize,
     pub batch: usize,
     pub crop: usize,
     /// Random crops drawn per sample, the most labelled kept.
@@ -113,6 +116,7 @@ impl FineTune {
             val_data: Some(val_root.to_path_buf()),
             repeat: self.repeat,
             mix: self.mix.clone(),
+            coarse_epochs: self.coarse_epochs,
             progress: self.progress,
         }
     }
@@ -422,6 +426,7 @@ mod tests {
             schedule: FineTune {
                 init: PathBuf::new(),
                 epochs: 1,
+                coarse_epochs: 0,
                 batch: 1,
                 crop: 8,
                 crop_candidates: 1,
