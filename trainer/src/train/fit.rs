@@ -437,12 +437,13 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         );
     }
     opts.sensor.validate()?;
-    ensure!(
-        opts.coarse_epochs == 0 || opts.coarse_epochs < opts.epochs,
-        "--coarse-epochs {} must be below --epochs {}: the 1:1 head trains only in the epochs after them",
-        opts.coarse_epochs,
-        opts.epochs
-    );
+    if opts.coarse_epochs > 0 && opts.coarse_epochs >= opts.epochs {
+        // Legitimate as the first stage of a run resumed later with more epochs; a slip otherwise.
+        eprintln!(
+            "warning: --coarse-epochs {} >= --epochs {}: the 1:1 head does not train in this run",
+            opts.coarse_epochs, opts.epochs
+        );
+    }
     train_ds
         .load(0)
         .context("reading the first training frame")?;
