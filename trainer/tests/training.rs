@@ -232,7 +232,8 @@ fn bad_datasets_fail_with_the_file_named_and_no_run_directory() {
 }
 
 /// A coarse epoch never touches the parameters only 1:1 uses (it does not compute that branch) and
-/// still trains the trunk the coarse heads share; the epoch after it trains everything.
+/// still trains the trunk the coarse heads share; only the last coarse epoch validates, and the epoch
+/// after them trains everything.
 #[test]
 fn coarse_epochs_train_the_trunk_and_leave_the_1_1_branch_alone() {
     use lmsc_runtime::grid::Scale;
@@ -273,10 +274,12 @@ fn coarse_epochs_train_the_trunk_and_leave_the_1_1_branch_alone() {
         (a - b).abs().max().double_value(&[]) > 0.0
     };
 
-    let mut o = options(&data, &tmp.path().join("run"), 1);
-    o.coarse_epochs = 1;
+    let mut o = options(&data, &tmp.path().join("run"), 2);
+    o.coarse_epochs = 2;
     let s = fit::train(o.clone(), false).unwrap();
-    assert_eq!(s.records[0].train_scale, "1_2");
+    assert!(s.records.iter().all(|r| r.train_scale == "1_2"));
+    // Only the last coarse epoch validates.
+    assert!(s.records[0].val.is_empty() && !s.records[1].val.is_empty());
     let (net, _) = checkpoint::load(&s.last, Device::Cpu).unwrap();
     for n in &only_1_1 {
         assert!(!moved(&net, n), "{n} changed in a coarse epoch");
@@ -286,9 +289,9 @@ fn coarse_epochs_train_the_trunk_and_leave_the_1_1_branch_alone() {
         "the trunk did not train"
     );
 
-    o.epochs = 2;
+    o.epochs = 3;
     let s = fit::train(o, true).unwrap();
-    assert_eq!(s.records[1].train_scale, "1_1");
+    assert_eq!(s.records[2].train_scale, "1_1");
     let (net, _) = checkpoint::load(&s.last, Device::Cpu).unwrap();
     assert!(
         only_1_1.iter().all(|n| moved(&net, n)),

@@ -581,8 +581,10 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         pb.finish_and_clear();
         let train_seconds = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        // `max_val: Some(0)` trains without validation (the protocol scores its folds once, at the end).
-        let eval = if opts.max_val == Some(0) {
+        // `max_val: Some(0)` trains without validation (the protocol scores its folds once, at the end);
+        // coarse epochs validate only at their last: a validation pass costs about one coarse epoch.
+        let skip = opts.max_val == Some(0) || (epoch < opts.coarse_epochs && epoch < opts.epochs);
+        let eval = if skip {
             EvalResult {
                 per_scale: vec![],
                 confusions: vec![],
