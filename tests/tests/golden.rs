@@ -241,6 +241,15 @@ fn int8_trunk_stays_close_to_tch() {
     }
 }
 
+/// The manifest's sha256 of the graph at `scale` (what `tuning.json` entries are keyed by).
+fn graph_sha(m: &lmsc_trainer::export::Manifest, scale: Scale) -> String {
+    m.graphs
+        .iter()
+        .find(|g| g.scale == scale.name())
+        .and_then(|g| g.sha256.clone())
+        .expect("the exporter records every graph's sha256")
+}
+
 /// Exports `net` with activation ranges (and so the measured int8 float layers) from `frames` random
 /// calibration grids; the directory, its manifest and the grids.
 fn export_calibrated(
@@ -348,13 +357,7 @@ fn auto_runs_what_the_tuning_file_measured_for_this_host() {
     };
     // No tuning file: float everywhere.
     assert!(!Scale::ALL.iter().any(|&s| kernels_at(s)));
-    let sha = |scale: Scale| {
-        m.graphs
-            .iter()
-            .find(|g| g.scale == scale.name())
-            .and_then(|g| g.sha256.clone())
-            .unwrap()
-    };
+    let sha = |scale: Scale| graph_sha(&m, scale);
     let isa = Isa::detect().name().to_string();
     let mut t = Tuning::default();
     t.record(Entry::new(
@@ -428,13 +431,7 @@ fn native_leaves_the_encoder_to_ort_only_where_the_tuning_file_measured_it_faste
     };
     let before = open();
     assert!(Scale::ALL.iter().all(|&s| winograd(&before, s)));
-    let sha = |scale: Scale| {
-        m.graphs
-            .iter()
-            .find(|g| g.scale == scale.name())
-            .and_then(|g| g.sha256.clone())
-            .unwrap()
-    };
+    let sha = |scale: Scale| graph_sha(&m, scale);
     let isa = Isa::detect().name().to_string();
     let mut t = Tuning::default();
     let entry = |scale: Scale, encoder: &[f64]| {

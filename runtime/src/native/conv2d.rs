@@ -584,6 +584,42 @@ mod tests {
         }
     }
 
+    /// Runs `conv` on a channel-major `input` (over the `active` tiles only, when given) and checks its
+    /// full output against the reference convolution; returns both output planes and the reference.
+    fn run_against_reference(
+        conv: &Conv2d,
+        w: &ConvWeights,
+        input: &[f32],
+        [cin, nx, ny]: [usize; 3],
+        active: Option<&[u8]>,
+        what: &str,
+    ) -> (Plane, Plane, Vec<f32>) {
+        let cout = w.shape[0];
+        let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny);
+        plane.fill_from_channel_major(cin, input);
+        let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
+        let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2);
+        let out = Outputs {
+            full: Some(&mut full),
+            pooled: Some(&mut pooled),
+        };
+        match active {
+            Some(a) => conv.run_masked(&plane, a, out),
+            None => conv.run(&plane, out),
+        }
+        .unwrap();
+        let want = reference::conv2d_relu(input, w, [cin, nx, ny]);
+        let mut got = vec![0.0; cout * nx * ny];
+        full.channels_to_channel_major(cout, &mut got);
+        for (k, (g, e)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (g - e).abs() < 1e-4,
+                "{what} {cin}->{cout} at {k}: {g} vs {e}"
+            );
+        }
+        (full, pooled, want)
+    }
+
     /// Winograd equals the direct convolution (f64 reference) on every ISA this CPU has, full and
     /// pooled outputs, channel counts that do and do not fill a vector.
     #[test]
@@ -605,28 +641,8 @@ mod tests {
                         ((s >> 41) as f32 / (1u64 << 23) as f32) - 0.3
                     })
                     .collect();
-                let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny);
-                plane.fill_from_channel_major(cin, &input);
-                let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
-                let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2);
-                conv.run(
-                    &plane,
-                    Outputs {
-                        full: Some(&mut full),
-                        pooled: Some(&mut pooled),
-                    },
-                )
-                .unwrap();
-                let want = reference::conv2d_relu(&input, &w, [cin, nx, ny]);
-                let mut got = vec![0.0; cout * nx * ny];
-                full.channels_to_channel_major(cout, &mut got);
-                for (k, (g, e)) in got.iter().zip(&want).enumerate() {
-                    assert!(
-                        (g - e).abs() < 1e-4,
-                        "{} {cin}->{cout} at {k}: {g} vs {e}",
-                        isa.name()
-                    );
-                }
+                let (full, pooled, want) =
+                    run_against_reference(&conv, &w, &input, [cin, nx, ny], None, isa.name());
                 let mut gp = vec![0.0; cout * (nx / 2) * (ny / 2)];
                 pooled.channels_to_channel_major(cout, &mut gp);
                 for o in 0..cout {
@@ -683,29 +699,14 @@ mod tests {
                 .unwrap()
                 .with_input_constant(&constant)
                 .unwrap();
-            let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny);
-            plane.fill_from_channel_major(cin, &input);
-            let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
-            let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2);
-            conv.run_masked(
-                &plane,
-                &active,
-                Outputs {
-                    full: Some(&mut full),
-                    pooled: Some(&mut pooled),
-                },
-            )
-            .unwrap();
-            let want = reference::conv2d_relu(&input, &w, [cin, nx, ny]);
-            let mut got = vec![0.0; cout * nx * ny];
-            full.channels_to_channel_major(cout, &mut got);
-            for (k, (g, e)) in got.iter().zip(&want).enumerate() {
-                assert!(
-                    (g - e).abs() < 1e-4,
-                    "{} masked at {k}: {g} vs {e}",
-                    isa.name()
-                );
-            }
+            run_against_reference(
+                &conv,
+                &w,
+                &input,
+                [cin, nx, ny],
+                Some(&active),
+                &format!("{} masked", isa.name()),
+            );
         }
         // Without the constant a masked run is refused rather than guessed.
         let conv = Conv2d::new(&w, true, Isa::PORTABLE).unwrap();
