@@ -94,3 +94,23 @@ fn the_default_pipeline_runs_end_to_end_and_resumes() {
     assert!(sim_val(&card_b).contains("| 1_1 |"), "{card_b}");
     assert_eq!(sim_val(&card_b), sim_val(&card));
 }
+
+/// A fine-tuning schedule whose coarse epochs leave none for the 1:1 head is refused before any work.
+#[test]
+fn coarse_epochs_past_the_schedule_are_refused_up_front() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = PipelineArgs {
+        data: tmp.path().join("data/synth"),
+        run: tmp.path().join("runs/default"),
+        models: tmp.path().join("models"),
+        real_epochs: 16,
+        ..PipelineArgs::default()
+    };
+    assert_eq!(a.real_coarse_epochs, 40, "the default this test is about");
+    let err = format!("{:#}", run_pipeline(&a).unwrap_err());
+    assert!(err.contains("--real-coarse-epochs 40"), "{err}");
+    assert!(
+        !a.run.exists() && !a.data.exists(),
+        "work started before the check"
+    );
+}

@@ -258,6 +258,13 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         "--num-sequences {}: need at least one training and one validation sequence",
         a.sequences
     );
+    anyhow::ensure!(
+        a.real_coarse_epochs == 0 || a.real_coarse_epochs < a.real_epochs,
+        "--real-coarse-epochs {} must be below --real-epochs {}: the 1:1 head trains only in the epochs \
+         after them (--real-coarse-epochs 0 trains full epochs only)",
+        a.real_coarse_epochs,
+        a.real_epochs
+    );
     let seqs: Vec<String> = (0..a.sequences).map(|i| format!("{i:02}")).collect();
     let (train_seqs, val_seqs) = (
         seqs[..seqs.len() - 1].to_vec(),
