@@ -103,12 +103,20 @@ pub struct TrainArgs {
     /// Random crops drawn per sample; the one with the most labelled voxels is kept (1 = plain random).
     #[arg(long, default_value_t = 1)]
     pub crop_candidates: usize,
+    /// Which candidate crop wins: the most labelled voxels, or labelled voxels weighted towards rare
+    /// classes (cars, poles, trunks), which leaves the loss as it is.
+    #[arg(long, value_enum, default_value_t = crate::data::augment::CropFocus::Labelled)]
+    pub crop_focus: crate::data::augment::CropFocus,
     /// Rotate each training sample by a yaw drawn from +-DEG about the sensor (0 = off).
     #[arg(long, value_name = "DEG", default_value_t = 0.0)]
     pub yaw: f32,
     /// Chance per training sample of dropping every other beam, as a 32-beam sensor sees (0 = off).
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub beam_drop: f32,
+    /// Pitch each training sample by an angle drawn from +-DEG about the sensor's lateral axis, as
+    /// when the road climbs or falls (0 = off).
+    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    pub pitch: f32,
     /// Per-class loss weights: the reference's nearly flat ones, or ENet's from the training frames.
     #[arg(long, value_enum, default_value_t = crate::train::loss::ClassWeighting::Reference)]
     pub class_weights: crate::train::loss::ClassWeighting,

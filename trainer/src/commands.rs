@@ -59,9 +59,11 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             batch: a.batch,
             crop: a.crop,
             crop_candidates: a.crop_candidates,
+            crop_focus: a.crop_focus,
             sensor: crate::data::sensor::SensorAugment {
                 yaw_deg: a.yaw,
                 beam_drop: a.beam_drop,
+                pitch_deg: a.pitch,
             },
             class_weights: a.class_weights,
             lr: a.lr,

@@ -64,16 +64,52 @@ pub fn crop_grid<T: Copy>(
 
 /// A random x-y crop of `side` voxels: the offset is a multiple of 8 so the 1:8 labels crop exactly.
 pub fn random_crop(sample: &Sample, side: usize, rng: &mut impl Rng) -> Result<Sample> {
-    informed_crop(sample, side, 1, rng)
+    informed_crop(sample, side, 1, None, rng)
 }
 
-/// The crop with the most labelled (non-empty, valid) 1:1 voxels among `candidates` random ones. A real
-/// scan's labels crowd near the sensor and a random crop is often nearly all empty or invalid space, so
-/// choosing among a few gives each costly training step more to learn from; 1 is a plain random crop.
+/// What makes one candidate crop better than another.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum CropFocus {
+    /// The most labelled (non-empty, valid) voxels: mostly road, terrain and vegetation, which fill
+    /// whole crops, so a small object class lands in few of them.
+    #[default]
+    Labelled,
+    /// Each labelled voxel counts by ENet's `1 / ln(1.02 + q_c)` of its class's share `q_c` of the
+    /// training frames' labelled voxels: crops holding cars, poles and trunks win more often, while
+    /// the loss stays as it is (loss weights cost occupancy IoU; README, "Real data").
+    Rare,
+}
+
+/// [`CropFocus::Rare`]'s per-class scores from the training frames' class counts (empty scores 0).
+pub fn rare_scores(counts: &[u64; 20]) -> [f32; 20] {
+    let labelled = counts[1..].iter().sum::<u64>().max(1) as f64;
+    let mut s = [0f32; 20];
+    for (c, n) in counts.iter().enumerate().skip(1) {
+        s[c] = (1.0 / (1.02 + *n as f64 / labelled).ln()) as f32;
+    }
+    s
+}
+
+/// The crop with the highest score among `candidates` random ones: the count of labelled (non-empty,
+/// valid) 1:1 voxels, or with `scores` their sum of per-class scores. A real scan's labels crowd near
+/// the sensor and a random crop is often nearly all empty or invalid space, so choosing among a few
+/// gives each costly training step more to learn from; 1 is a plain random crop.
 pub fn informed_crop(
     sample: &Sample,
     side: usize,
     candidates: usize,
+    scores: Option<&[f32; 20]>,
     rng: &mut impl Rng,
 ) -> Result<Sample> {
     let d = sample.dims;
@@ -85,6 +121,11 @@ pub fn informed_crop(
         return Ok(sample.clone());
     }
     let (sx, sy) = (side.min(d.x), side.min(d.y));
+    let score = |l: u8| match scores {
+        _ if l == 0 || l == lmsc_runtime::grid::IGNORE_LABEL => 0.0,
+        None => 1.0,
+        Some(s) => s.get(l as usize).copied().unwrap_or(0.0),
+    };
     let labelled = |x0: usize, y0: usize| {
         let fine = &sample.labels[0];
         (x0..x0 + sx)
@@ -92,17 +133,17 @@ pub fn informed_crop(
                 let start = d.index(x, y0, 0);
                 fine[start..start + sy * d.z]
                     .iter()
-                    .filter(|&&l| l != 0 && l != lmsc_runtime::grid::IGNORE_LABEL)
-                    .count()
+                    .map(|&l| score(l))
+                    .sum::<f32>()
             })
-            .sum::<usize>()
+            .sum::<f32>()
     };
-    let mut best = (0, 0, 0);
+    let mut best = (0, 0, 0.0);
     for k in 0..candidates.max(1) {
         let x0 = 8 * rng.random_range(0..=(d.x - sx) / 8);
         let y0 = 8 * rng.random_range(0..=(d.y - sy) / 8);
         if candidates <= 1 {
-            best = (x0, y0, 0);
+            best = (x0, y0, 0.0);
             break;
         }
         let n = labelled(x0, y0);
@@ -198,14 +239,14 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..5 {
             let c = random_crop(&s, 16, &mut rng).unwrap();
-            let b = informed_crop(&s, 16, 4, &mut rng).unwrap();
+            let b = informed_crop(&s, 16, 4, None, &mut rng).unwrap();
             assert_aligned(&b);
             assert_eq!(c.dims, GridDims::new(16, 16, 8));
             assert_eq!(c.labels[3].len(), 2 * 2);
             assert_aligned(&c);
         }
         assert!(random_crop(&s, 12, &mut rng).is_err());
-        assert!(informed_crop(&s, 12, 4, &mut rng).is_err());
+        assert!(informed_crop(&s, 12, 4, None, &mut rng).is_err());
     }
 
     #[test]
@@ -231,7 +272,7 @@ mod tests {
         let (mut plain, mut informed) = (0, 0);
         for _ in 0..20 {
             plain += (hits(&random_crop(&s, 16, &mut rng).unwrap()) > 0) as usize;
-            let c = informed_crop(&s, 16, 64, &mut rng).unwrap();
+            let c = informed_crop(&s, 16, 64, None, &mut rng).unwrap();
             assert_aligned_labels(&c);
             informed += (hits(&c) > 0) as usize;
         }
@@ -243,6 +284,49 @@ mod tests {
             plain < 10,
             "plain random crops found it {plain} times in 20"
         );
+    }
+
+    #[test]
+    fn rare_focus_prefers_the_crop_with_the_rare_class() {
+        // One corner holds a road (9) of 256 voxels, the opposite one a car (1) of 32.
+        let d = GridDims::new(64, 64, 8);
+        let mut fine = vec![0u8; d.len()];
+        for x in 0..16 {
+            for y in 0..16 {
+                fine[d.index(x, y, 0)] = 9;
+            }
+        }
+        for x in 48..52 {
+            for y in 48..52 {
+                for z in 0..2 {
+                    fine[d.index(x, y, z)] = 1;
+                }
+            }
+        }
+        let mut labels = vec![fine.clone()];
+        for sc in &Scale::ALL[1..] {
+            labels.push(pool_labels(&fine, d, *sc).unwrap());
+        }
+        let s = Sample {
+            dims: d,
+            occupancy: vec![0; d.len()],
+            labels,
+        };
+        let mut counts = [0u64; 20];
+        counts[9] = 1000;
+        counts[1] = 50;
+        let scores = rare_scores(&counts);
+        // Shares 95% and 5%: ENet's weights 1.5 and 15.3.
+        assert!(scores[1] > 10.0 * scores[9], "{scores:?}");
+        assert_eq!(scores[0], 0.0);
+        let has = |c: &Sample, l: u8| c.labels[0].contains(&l);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..10 {
+            assert!(has(&informed_crop(&s, 16, 64, None, &mut rng).unwrap(), 9));
+            let c = informed_crop(&s, 16, 64, Some(&scores), &mut rng).unwrap();
+            assert!(has(&c, 1), "the car corner wins under rare focus");
+            assert_aligned_labels(&c);
+        }
     }
 
     /// Coarse labels are the pooled fine ones after the crop.

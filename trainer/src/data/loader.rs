@@ -23,6 +23,8 @@ pub struct LoaderOptions {
     pub crop: Option<usize>,
     /// Random crops drawn per sample; the one with the most labelled voxels is kept (1 = plain random).
     pub crop_candidates: usize,
+    /// Per-class crop scores ([`super::augment::CropFocus::Rare`]); None counts labelled voxels.
+    pub crop_scores: Option<[f32; 20]>,
     /// Yaw and dropped beams, applied before the crop.
     pub sensor: super::sensor::SensorAugment,
     pub seed: u64,
@@ -51,7 +53,13 @@ fn prepare(ds: &Dataset, index: usize, opts: &LoaderOptions, seed: u64) -> Resul
     let mut s = ds.load(index)?;
     opts.sensor.apply(&mut s, &mut rng)?;
     if let Some(side) = opts.crop {
-        s = informed_crop(&s, side, opts.crop_candidates, &mut rng)?;
+        s = informed_crop(
+            &s,
+            side,
+            opts.crop_candidates,
+            opts.crop_scores.as_ref(),
+            &mut rng,
+        )?;
     }
     if opts.flips {
         flip_sample(&mut s, Flip::random(&mut rng))?;

@@ -1,6 +1,8 @@
 //! Augmentations that model the LiDAR rather than the scene: a small yaw about the sensor (a vehicle
-//! is never exactly aligned with the street, and flips alone give four headings), and dropped beams
-//! (real scans lose rings to the sensor model, rain and dark surfaces; a 32-beam sensor sees half).
+//! is never exactly aligned with the street, and flips alone give four headings), a small pitch (the
+//! road ahead climbs or falls: in sequence 10 it falls below the grid's floor, in 09 it climbs 3 m over
+//! 45 m, while most training scans sit on nearly level road), and dropped beams (real scans lose rings
+//! to the sensor model, rain and dark surfaces; a 32-beam sensor sees half).
 //!
 //! Both work on voxel grids in voxel units, with the sensor at x = 0, laterally centred, and at the
 //! SemanticKITTI height (z index 10 of 32, i.e. 2 m above the grid's floor), so they apply to any grid
@@ -21,6 +23,9 @@ pub struct SensorAugment {
     /// Chance per sample of keeping only every other beam.
     #[serde(default)]
     pub beam_drop: f32,
+    /// Pitch drawn uniformly from +-this many degrees per sample, about the sensor's lateral axis.
+    #[serde(default)]
+    pub pitch_deg: f32,
 }
 
 impl SensorAugment {
@@ -36,6 +41,11 @@ impl SensorAugment {
             "--beam-drop {}: must be a probability in 0..=1",
             self.beam_drop
         );
+        anyhow::ensure!(
+            (0.0..=30.0).contains(&self.pitch_deg),
+            "--pitch {}: must be degrees in 0..=30",
+            self.pitch_deg
+        );
         Ok(())
     }
 
@@ -44,6 +54,10 @@ impl SensorAugment {
         if self.yaw_deg > 0.0 {
             let a = rng.random_range(-self.yaw_deg..=self.yaw_deg);
             rotate_sample(sample, a)?;
+        }
+        if self.pitch_deg > 0.0 {
+            let a = rng.random_range(-self.pitch_deg..=self.pitch_deg);
+            pitch_sample(sample, a)?;
         }
         if self.beam_drop > 0.0 && rng.random::<f32>() < self.beam_drop {
             drop_beams(sample, rng);
@@ -96,6 +110,47 @@ pub fn rotate_grid(grid: &[u8], d: GridDims, degrees: f32, outside: u8) -> Vec<u
             }
             let (dst, src) = (d.index(x, y, 0), d.index(sx, syi, 0));
             out[dst..dst + d.z].copy_from_slice(&grid[src..src + d.z]);
+        }
+    }
+    out
+}
+
+/// Pitches the sample by `degrees` about the sensor's lateral (y) axis, nearest voxel, every scale
+/// alike: positive raises what lies ahead, as when the road climbs. As for the yaw, what comes in from
+/// beyond the grid is empty in the input and ignored in the labels.
+pub fn pitch_sample(sample: &mut Sample, degrees: f32) -> Result<()> {
+    if degrees == 0.0 {
+        return Ok(());
+    }
+    let d = sample.dims;
+    sample.occupancy = pitch_grid(&sample.occupancy, d, degrees, 0);
+    for (scale, l) in Scale::ALL.iter().zip(sample.labels.iter_mut()) {
+        *l = pitch_grid(l, d.at(*scale)?, degrees, IGNORE_LABEL);
+    }
+    Ok(())
+}
+
+/// A file-layout grid pitched by `degrees` about the sensor; `outside` fills what comes from beyond it.
+pub fn pitch_grid(grid: &[u8], d: GridDims, degrees: f32, outside: u8) -> Vec<u8> {
+    let (sin, cos) = degrees.to_radians().sin_cos();
+    let [_, _, sz] = sensor(d);
+    // The source (x, z) of every output (x, z): the inverse rotation, the same for every y.
+    let source = |x: usize, z: usize| {
+        let (u, w) = (x as f32 + 0.5, z as f32 + 0.5 - sz);
+        let (su, sw) = (cos * u + sin * w, -sin * u + cos * w + sz);
+        (su >= 0.0 && sw >= 0.0)
+            .then(|| (su as usize, sw as usize))
+            .filter(|&(sx, szi)| sx < d.x && szi < d.z)
+    };
+    let mut out = vec![outside; grid.len()];
+    for x in 0..d.x {
+        for z in 0..d.z {
+            let Some((sx, szi)) = source(x, z) else {
+                continue;
+            };
+            for y in 0..d.y {
+                out[d.index(x, y, z)] = grid[d.index(sx, y, szi)];
+            }
         }
     }
     out
@@ -177,10 +232,72 @@ mod tests {
     }
 
     #[test]
+    fn a_pitch_raises_what_lies_ahead_and_zero_pitch_changes_nothing() {
+        let d = GridDims::new(64, 8, 32);
+        // A voxel 40 ahead of the sensor, at its height (z 10), in every y row.
+        let g = grid(d, |x, _, z| (x == 40 && z == 10) as u8);
+        assert_eq!(pitch_grid(&g, d, 0.0, 9), g);
+        let r = pitch_grid(&g, d, 5.0, 9);
+        // +5 degrees about the sensor (0, 10.5): (40.5, 0) -> (40.35, 3.53), i.e. voxel (40, 14).
+        for y in 0..d.y {
+            assert_eq!(r[d.index(40, y, 14)], 1, "row {y}");
+            assert_eq!(r[d.index(40, y, 10)], 0, "row {y}");
+        }
+        assert_eq!(r.iter().filter(|&&v| v == 1).count(), d.y);
+        // A downward pitch lowers it, and what came from above the grid was never observed.
+        let r = pitch_grid(&g, d, -5.0, 9);
+        assert_eq!(r[d.index(40, 3, 6)], 1);
+        assert_eq!(r[d.index(63, 0, 31)], 9);
+        assert_eq!(r[d.index(0, 0, 10)], 0, "the sensor's own voxel stays put");
+    }
+
+    #[test]
+    fn a_pitched_sample_keeps_its_scales_on_one_slope() {
+        let d = GridDims::new(64, 16, 32);
+        // A level floor two layers thick; pitched, the floor ahead rises at every scale alike.
+        let floor: Vec<u8> = grid(d, |_, _, z| (z < 2) as u8 * 9);
+        let labels = Scale::ALL
+            .iter()
+            .map(|s| lmsc_runtime::pooling::pool_labels(&floor, d, *s).unwrap())
+            .collect::<Vec<_>>();
+        let mut s = Sample {
+            dims: d,
+            occupancy: floor.iter().map(|&l| (l != 0) as u8).collect(),
+            labels,
+        };
+        pitch_sample(&mut s, 8.0).unwrap();
+        // 8 degrees: 56 voxels ahead the floor has risen ~7.9 layers (to z 8-9).
+        let top =
+            |g: &[u8], d: GridDims, x: usize| (0..d.z).rev().find(|&z| g[d.index(x, 0, z)] == 9);
+        let fine = top(&s.labels[0], d, 56).unwrap();
+        assert!((8..=9).contains(&fine), "top {fine}");
+        assert_eq!(s.occupancy[d.index(56, 0, fine)], 1);
+        let d4 = d.at(Scale::S1_4).unwrap();
+        let coarse = top(&s.labels[2], d4, 14).unwrap();
+        assert!(
+            (fine / 4).abs_diff(coarse) <= 1,
+            "1:4 top {coarse} against 1:1 {fine}"
+        );
+    }
+
+    #[test]
     fn out_of_range_settings_are_refused() {
         assert!(SensorAugment::default().validate().is_ok());
-        for (yaw_deg, beam_drop) in [(-1.0, 0.0), (f32::NAN, 0.0), (0.0, 1.5), (0.0, -0.1)] {
-            let err = SensorAugment { yaw_deg, beam_drop }.validate().unwrap_err();
+        for (yaw_deg, beam_drop, pitch_deg) in [
+            (-1.0, 0.0, 0.0),
+            (f32::NAN, 0.0, 0.0),
+            (0.0, 1.5, 0.0),
+            (0.0, -0.1, 0.0),
+            (0.0, 0.0, -2.0),
+            (0.0, 0.0, 45.0),
+            (0.0, 0.0, f32::NAN),
+        ] {
+            let aug = SensorAugment {
+                yaw_deg,
+                beam_drop,
+                pitch_deg,
+            };
+            let err = aug.validate().unwrap_err();
             assert!(err.to_string().contains("must be"), "{err}");
         }
     }

@@ -102,12 +102,20 @@ pub struct PipelineArgs {
     /// Fine-tuning crops drawn per sample, the most labelled one kept.
     #[arg(long, default_value_t = 4)]
     pub real_crop_candidates: usize,
+    /// Which fine-tuning crop wins: the most labelled, or weighted towards rare classes.
+    #[arg(long, value_enum, default_value_t = crate::data::augment::CropFocus::Labelled)]
+    pub real_crop_focus: crate::data::augment::CropFocus,
     /// Fine-tuning yaw about the sensor, +-DEG per sample (0 = off).
     #[arg(long, value_name = "DEG", default_value_t = 0.0)]
     pub real_yaw: f32,
     /// Fine-tuning chance per sample of dropping every other beam (0 = off).
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub real_beam_drop: f32,
+    /// Fine-tuning pitch about the sensor's lateral axis, +-DEG per sample (0 = off). Real roads climb
+    /// and fall (sequence 09 climbs ~4 degrees, 10 falls below the grid); on fold 09+10, +-3 lifted
+    /// 1:1 IoU / mIoU from 31.1 / 4.6 to 55.3 / 6.8 (README, "Real data").
+    #[arg(long, value_name = "DEG", default_value_t = 3.0)]
+    pub real_pitch: f32,
     /// Each real training frame this many times per fine-tuning epoch (own crop and flip each time).
     #[arg(long, default_value_t = 1)]
     pub real_repeat: usize,
@@ -325,6 +333,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
                 batch: a.batch,
                 crop: Some(a.crop),
                 crop_candidates: 1,
+                crop_focus: Default::default(),
                 sensor: Default::default(),
                 class_weights: Default::default(),
                 lr: 1e-3,
@@ -483,9 +492,11 @@ fn real_stages(
         batch: a.batch,
         crop: a.real_crop,
         crop_candidates: a.real_crop_candidates,
+        crop_focus: a.real_crop_focus,
         sensor: crate::data::sensor::SensorAugment {
             yaw_deg: a.real_yaw,
             beam_drop: a.real_beam_drop,
+            pitch_deg: a.real_pitch,
         },
         class_weights: a.real_class_weights,
         lr: a.real_lr,

@@ -9,6 +9,7 @@ use super::checkpoint::{self, CheckpointMeta};
 use super::curve;
 use super::loss::{class_weight_tensor, total_loss, weights_from_counts, ClassWeighting};
 use super::optim::Adam;
+use crate::data::augment::{rare_scores, CropFocus};
 use crate::data::dataset::{Dataset, Sample};
 use crate::data::loader::{EpochLoader, LoaderOptions};
 use crate::data::sensor::SensorAugment;
@@ -36,6 +37,9 @@ pub struct TrainOptions {
     /// Crops drawn per sample, the most labelled one kept ([`crate::data::augment::informed_crop`]).
     #[serde(default = "one")]
     pub crop_candidates: usize,
+    /// What makes one candidate crop better ([`CropFocus`]).
+    #[serde(default)]
+    pub crop_focus: CropFocus,
     /// Yaw about the sensor and dropped beams ([`crate::data::sensor`]).
     #[serde(default)]
     pub sensor: SensorAugment,
@@ -308,6 +312,7 @@ pub fn eval_loader(ds: &Dataset, limit: Option<usize>, batch: usize) -> EpochLoa
         flips: false,
         crop: None,
         crop_candidates: 1,
+        crop_scores: None,
         sensor: SensorAugment::default(),
         seed: 0,
         workers: 2,
@@ -527,12 +532,24 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
                 .to_device(device)
         }
     };
+    let crop_scores = match opts.crop_focus {
+        CropFocus::Labelled => None,
+        CropFocus::Rare => {
+            let own = train_ds.mix_start.unwrap_or(train_ds.frames.len());
+            let scores = rare_scores(&train_ds.class_counts(&train_ds.frames[..own])?);
+            if opts.progress {
+                eprintln!("crop scores per class (rare focus): {scores:.1?}");
+            }
+            Some(scores)
+        }
+    };
     let loader_opts = LoaderOptions {
         batch: opts.batch,
         shuffle: true,
         flips: opts.flips,
         crop: opts.crop,
         crop_candidates: opts.crop_candidates,
+        crop_scores,
         sensor: opts.sensor,
         seed: opts.seed,
         workers: opts.workers,
@@ -728,6 +745,7 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
         "batch": opts.batch,
         "crop": opts.crop,
         "crop_candidates": opts.crop_candidates,
+        "crop_focus": opts.crop_focus,
         "coarse_epochs": opts.coarse_epochs,
         "sensor_augment": opts.sensor,
         "class_weights": opts.class_weights,
@@ -776,6 +794,7 @@ mod tests {
             batch: 4,
             crop: Some(64),
             crop_candidates: 1,
+            crop_focus: Default::default(),
             sensor: SensorAugment::default(),
             class_weights: ClassWeighting::Reference,
             lr: 1e-3,

@@ -63,7 +63,10 @@ pub struct FineTune {
     pub crop: usize,
     /// Random crops drawn per sample, the most labelled kept.
     pub crop_candidates: usize,
-    /// Yaw and dropped beams per sample.
+    /// What makes one candidate crop better.
+    #[serde(default)]
+    pub crop_focus: crate::data::augment::CropFocus,
+    /// Yaw, pitch and dropped beams per sample.
     pub sensor: crate::data::sensor::SensorAugment,
     pub class_weights: super::loss::ClassWeighting,
     pub lr: f64,
@@ -96,6 +99,7 @@ impl FineTune {
             batch: self.batch,
             crop: Some(self.crop),
             crop_candidates: self.crop_candidates,
+            crop_focus: self.crop_focus,
             sensor: self.sensor,
             class_weights: self.class_weights,
             lr: self.lr,
@@ -430,6 +434,7 @@ mod tests {
                 batch: 1,
                 crop: 8,
                 crop_candidates: 1,
+                crop_focus: Default::default(),
                 sensor: Default::default(),
                 class_weights: Default::default(),
                 lr: 1e-3,
