@@ -258,15 +258,7 @@ mod tests {
                 fine[d.index(x, y, 0)] = 3;
             }
         }
-        let mut labels = vec![fine.clone()];
-        for sc in &Scale::ALL[1..] {
-            labels.push(pool_labels(&fine, d, *sc).unwrap());
-        }
-        let s = Sample {
-            dims: d,
-            occupancy: vec![0; d.len()],
-            labels,
-        };
+        let s = labelled_only(d, fine);
         let hits = |c: &Sample| c.labels[0].iter().filter(|&&l| l == 3).count();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         let (mut plain, mut informed) = (0, 0);
@@ -303,15 +295,7 @@ mod tests {
                 }
             }
         }
-        let mut labels = vec![fine.clone()];
-        for sc in &Scale::ALL[1..] {
-            labels.push(pool_labels(&fine, d, *sc).unwrap());
-        }
-        let s = Sample {
-            dims: d,
-            occupancy: vec![0; d.len()],
-            labels,
-        };
+        let s = labelled_only(d, fine);
         let mut counts = [0u64; 20];
         counts[9] = 1000;
         counts[1] = 50;
@@ -326,6 +310,19 @@ mod tests {
             let c = informed_crop(&s, 16, 64, Some(&scores), &mut rng).unwrap();
             assert!(has(&c, 1), "the car corner wins under rare focus");
             assert_aligned_labels(&c);
+        }
+    }
+
+    /// A sample with these 1:1 labels, the coarse ones pooled from them, and an empty input.
+    fn labelled_only(d: GridDims, fine: Vec<u8>) -> Sample {
+        let mut labels = vec![fine.clone()];
+        for sc in &Scale::ALL[1..] {
+            labels.push(pool_labels(&fine, d, *sc).unwrap());
+        }
+        Sample {
+            dims: d,
+            occupancy: vec![0; d.len()],
+            labels,
         }
     }
 

@@ -80,13 +80,23 @@ fn sensor(d: GridDims) -> [f32; 3] {
 /// rotated in from outside the grid are empty in the input and ignored (255) in the labels: nothing
 /// was observed there.
 pub fn rotate_sample(sample: &mut Sample, degrees: f32) -> Result<()> {
+    resample(sample, degrees, rotate_grid)
+}
+
+/// Applies one nearest-voxel rotation to the input (empty outside) and to every label scale (ignored
+/// outside), so they stay aligned; zero degrees leaves the sample as it is.
+fn resample(
+    sample: &mut Sample,
+    degrees: f32,
+    rotate: fn(&[u8], GridDims, f32, u8) -> Vec<u8>,
+) -> Result<()> {
     if degrees == 0.0 {
         return Ok(());
     }
     let d = sample.dims;
-    sample.occupancy = rotate_grid(&sample.occupancy, d, degrees, 0);
+    sample.occupancy = rotate(&sample.occupancy, d, degrees, 0);
     for (scale, l) in Scale::ALL.iter().zip(sample.labels.iter_mut()) {
-        *l = rotate_grid(l, d.at(*scale)?, degrees, IGNORE_LABEL);
+        *l = rotate(l, d.at(*scale)?, degrees, IGNORE_LABEL);
     }
     Ok(())
 }
@@ -119,15 +129,7 @@ pub fn rotate_grid(grid: &[u8], d: GridDims, degrees: f32, outside: u8) -> Vec<u
 /// alike: positive raises what lies ahead, as when the road climbs. As for the yaw, what comes in from
 /// beyond the grid is empty in the input and ignored in the labels.
 pub fn pitch_sample(sample: &mut Sample, degrees: f32) -> Result<()> {
-    if degrees == 0.0 {
-        return Ok(());
-    }
-    let d = sample.dims;
-    sample.occupancy = pitch_grid(&sample.occupancy, d, degrees, 0);
-    for (scale, l) in Scale::ALL.iter().zip(sample.labels.iter_mut()) {
-        *l = pitch_grid(l, d.at(*scale)?, degrees, IGNORE_LABEL);
-    }
-    Ok(())
+    resample(sample, degrees, pitch_grid)
 }
 
 /// A file-layout grid pitched by `degrees` about the sensor; `outside` fills what comes from beyond it.
