@@ -21,6 +21,7 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         batch: 2,
         crop: None,
         crop_candidates: 1,
+        crop_focus: Default::default(),
         sensor: Default::default(),
         class_weights: Default::default(),
         lr: 5e-3,

@@ -141,7 +141,7 @@ pub fn pitch_grid(grid: &[u8], d: GridDims, degrees: f32, outside: u8) -> Vec<u8
         let (u, w) = (x as f32 + 0.5, z as f32 + 0.5 - sz);
         let (su, sw) = (cos * u + sin * w, -sin * u + cos * w + sz);
         (su >= 0.0 && sw >= 0.0)
-            .then(|| (su as usize, sw as usize))
+            .then_some((su as usize, sw as usize))
             .filter(|&(sx, szi)| sx < d.x && szi < d.z)
     };
     let mut out = vec![outside; grid.len()];
