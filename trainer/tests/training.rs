@@ -299,3 +299,37 @@ fn coarse_epochs_train_the_trunk_and_leave_the_1_1_branch_alone() {
         "a full epoch left 1:1 parameters untrained"
     );
 }
+
+/// Rare crop focus and pitch reach the loader: with everything else equal, the run trains on other
+/// crops (other weights) than the labelled-count run, and its options record both.
+#[test]
+fn rare_crop_focus_and_pitch_change_what_a_run_trains_on() {
+    use lmsc_trainer::data::augment::CropFocus;
+    use lmsc_trainer::train::loss::ClassWeighting;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, &["00"], 2);
+    let run = |name: &str, focus: CropFocus, pitch: f32| {
+        let out = tmp.path().join(name);
+        let mut o = options(&data, &out, 2);
+        o.crop = Some(16);
+        o.crop_candidates = 4;
+        o.crop_focus = focus;
+        o.class_weights = ClassWeighting::Enet;
+        o.sensor.pitch_deg = pitch;
+        o.max_val = Some(0);
+        fit::train(o, false).unwrap();
+        let options = std::fs::read_to_string(out.join("options.json")).unwrap();
+        let weights = std::fs::read(out.join("checkpoints/last.safetensors")).unwrap();
+        (options, weights)
+    };
+    let (_, labelled) = run("labelled", CropFocus::Labelled, 0.0);
+    let (_, again) = run("again", CropFocus::Labelled, 0.0);
+    assert!(again == labelled, "a seeded run repeats bit for bit");
+    let (opts, rare) = run("rare", CropFocus::Rare, 0.0);
+    assert!(opts.contains("\"crop_focus\": \"rare\""), "{opts}");
+    assert_ne!(rare, labelled, "rare focus chose the same crops");
+    let (opts, pitched) = run("pitched", CropFocus::Labelled, 5.0);
+    assert!(opts.contains("\"pitch_deg\": 5.0"), "{opts}");
+    assert_ne!(pitched, labelled, "the pitch changed nothing");
+}

@@ -516,12 +516,18 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     }
 
     let scales = trained_scales(opts.variant);
-    let weights = match opts.class_weights {
-        ClassWeighting::Reference => class_weight_tensor(cfg.num_classes, device)?,
-        w => {
+    // The class counts of the run's own frames (not the mixed-in ones), read once for whichever of
+    // the loss weights and the crop scores needs them.
+    let own_counts =
+        if opts.class_weights != ClassWeighting::Reference || opts.crop_focus == CropFocus::Rare {
             let own = train_ds.mix_start.unwrap_or(train_ds.frames.len());
-            let counts = train_ds.class_counts(&train_ds.frames[..own])?;
-            let values = weights_from_counts(&counts, w);
+            Some(train_ds.class_counts(&train_ds.frames[..own])?)
+        } else {
+            None
+        };
+    let weights = match (opts.class_weights, &own_counts) {
+        (w, Some(counts)) if w != ClassWeighting::Reference => {
+            let values = weights_from_counts(counts, w);
             if opts.progress {
                 eprintln!(
                     "class weights ({w:?}, from the training frames, empty = 1): {values:.1?}"
@@ -531,17 +537,17 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
                 .to_kind(Kind::Float)
                 .to_device(device)
         }
+        _ => class_weight_tensor(cfg.num_classes, device)?,
     };
-    let crop_scores = match opts.crop_focus {
-        CropFocus::Labelled => None,
-        CropFocus::Rare => {
-            let own = train_ds.mix_start.unwrap_or(train_ds.frames.len());
-            let scores = rare_scores(&train_ds.class_counts(&train_ds.frames[..own])?);
+    let crop_scores = match (opts.crop_focus, &own_counts) {
+        (CropFocus::Rare, Some(counts)) => {
+            let scores = rare_scores(counts);
             if opts.progress {
                 eprintln!("crop scores per class (rare focus): {scores:.1?}");
             }
             Some(scores)
         }
+        _ => None,
     };
     let loader_opts = LoaderOptions {
         batch: opts.batch,
