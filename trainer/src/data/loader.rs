@@ -25,7 +25,7 @@ pub struct LoaderOptions {
     pub crop_candidates: usize,
     /// Per-class crop scores ([`super::augment::CropFocus::Rare`]); None counts labelled voxels.
     pub crop_scores: Option<[f32; 20]>,
-    /// Yaw and dropped beams, applied before the crop.
+    /// Yaw, pitch and dropped beams, applied before the crop.
     pub sensor: super::sensor::SensorAugment,
     pub seed: u64,
     pub workers: usize,

@@ -138,7 +138,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     if let Some(r) = &o.real {
         let f = &r.schedule;
         s += &format!(
-            "- Real fine-tuning (each protocol fold and the shipped model alike): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops (the {8} random ones) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
+            "- Real fine-tuning (each protocol fold and the shipped model alike): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
             f.epochs,
             f.batch,
             f.crop,
@@ -152,9 +152,9 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             f.seed,
             match f.crop_focus {
                 crate::data::augment::CropFocus::Labelled =>
-                    format!("most labelled of {}", f.crop_candidates),
+                    format!("the most labelled of {} random ones", f.crop_candidates),
                 crate::data::augment::CropFocus::Rare => format!(
-                    "best of {}, labelled voxels weighted towards rare classes,",
+                    "the best of {} random ones, labelled voxels weighted towards rare classes",
                     f.crop_candidates
                 ),
             },

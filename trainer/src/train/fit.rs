@@ -40,7 +40,7 @@ pub struct TrainOptions {
     /// What makes one candidate crop better ([`CropFocus`]).
     #[serde(default)]
     pub crop_focus: CropFocus,
-    /// Yaw about the sensor and dropped beams ([`crate::data::sensor`]).
+    /// Yaw and pitch about the sensor and dropped beams ([`crate::data::sensor`]).
     #[serde(default)]
     pub sensor: SensorAugment,
     /// Loss weights per class: the reference's, or from the class shares of `data`'s training frames.
