@@ -5,7 +5,7 @@ use anyhow::{ensure, Context, Result};
 use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_trainer::bench::random_occupancy;
 use lmsc_trainer::model::{ModelConfig, Net, Variant};
-use lmsc_trainer::train::fit::trained_scales;
+use lmsc_trainer::train::evaluate::trained_scales;
 use lmsc_trainer::train::loss::{class_weight_tensor, total_loss};
 use lmsc_trainer::train::optim::Adam;
 use ndarray::{Array4, Array5, ArrayView5, Axis};

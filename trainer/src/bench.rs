@@ -3,7 +3,7 @@
 
 use crate::model::{ModelConfig, Net, Variant};
 use crate::train::checkpoint;
-use crate::train::fit::trained_scales;
+use crate::train::evaluate::trained_scales;
 use crate::train::loss::{class_weight_tensor, total_loss};
 use crate::train::optim::Adam;
 use anyhow::Result;

@@ -2,7 +2,7 @@
 //! schedule, the real-data protocol table, simulated validation, stage times.
 
 use super::{Outcome, PipelineArgs};
-use crate::train::fit::ScaleMetrics;
+use crate::train::run_log::ScaleMetrics;
 use anyhow::Result;
 use lmsc_runtime::fsutil::write_atomic;
 use std::path::Path;

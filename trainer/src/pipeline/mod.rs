@@ -13,9 +13,11 @@ use crate::data::real::{self, RealData, RealOptions};
 use crate::export::{calibrate, export_net, ExportOptions, Provenance};
 use crate::model::Variant;
 use crate::train::checkpoint;
-use crate::train::fit::{self, MixData, RunPaths, TrainOptions};
+use crate::train::evaluate::evaluate;
+use crate::train::fit::{MixData, TrainOptions};
 use crate::train::logit_adjust;
 use crate::train::protocol::{self, FineTune, ProtocolReport};
+use crate::train::run_log::{self, RunPaths};
 use anyhow::{Context, Result};
 use clap::Args;
 use lmsc_datagen::synth::{generate, SynthOptions};
@@ -227,11 +229,11 @@ fn default_real() -> Option<PathBuf> {
 
 /// What the card needs to know about the run.
 pub struct Outcome {
-    pub sim_records: Vec<fit::EpochRecord>,
+    pub sim_records: Vec<run_log::EpochRecord>,
     pub sim_best_epoch: usize,
-    pub sim_val: Option<Vec<fit::ScaleMetrics>>,
+    pub sim_val: Option<Vec<run_log::ScaleMetrics>>,
     /// The shipped weights on the same frames, when the logit adjustment changed them.
-    pub shipped_sim_val: Option<Vec<fit::ScaleMetrics>>,
+    pub shipped_sim_val: Option<Vec<run_log::ScaleMetrics>>,
     pub pretrained: Option<PathBuf>,
     /// How the pre-trained checkpoint was made, from the run options it records.
     pub pretrained_run: serde_json::Value,
@@ -251,7 +253,7 @@ pub struct RealOutcome {
     pub protocol: Option<ProtocolReport>,
     pub schedule: FineTune,
     /// The final fine-tuning's log (validation on the simulated validation sequence).
-    pub final_records: Vec<fit::EpochRecord>,
+    pub final_records: Vec<run_log::EpochRecord>,
     /// Class mix and densities of the simulated and the real training frames.
     pub sim_vs_real: String,
     /// Logit adjustment chosen on the protocol's folds (None without the protocol).
@@ -362,7 +364,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
             paths.best.clone()
         }
     };
-    let sim_records = fit::read_log(&paths.log).unwrap_or_default();
+    let sim_records = run_log::read_log(&paths.log).unwrap_or_default();
     let sim_meta = checkpoint::read_meta(&sim_ckpt)?;
     let sim_best_epoch = sim_meta.best_epoch;
     // Simulated validation of the pre-trained weights: this run's log, or, for weights trained
@@ -461,11 +463,11 @@ fn score_on_sim_val(
     a: &PipelineArgs,
     ckpt: &Path,
     val_seqs: &[String],
-) -> Result<Vec<fit::ScaleMetrics>> {
+) -> Result<Vec<run_log::ScaleMetrics>> {
     let (net, _) = checkpoint::load(ckpt, tch::Device::cuda_if_available())
         .with_context(|| format!("loading {}", ckpt.display()))?;
     let ds = crate::data::dataset::Dataset::open(&a.data, val_seqs, a.grid, "v1.1".parse()?)?;
-    Ok(fit::evaluate(&net, &ds, Some(a.val_frames), 1, false)?.metrics())
+    Ok(evaluate(&net, &ds, Some(a.val_frames), 1, false)?.metrics())
 }
 
 /// Real training and evaluation frames, the protocol (with the pre-trained baseline on the same
@@ -552,7 +554,7 @@ fn real_stages(
         Some(a.val_frames),
     );
     protocol::train_or_reuse(opts)?;
-    let final_records = fit::read_log(&RunPaths::new(&dir.join("final")).log)?;
+    let final_records = run_log::read_log(&RunPaths::new(&dir.join("final")).log)?;
     let shipped_bias = match &adjust {
         Some(adj) => adj.shipped_biases(&logit_adjust::training_counts(&data, &data.sequences)?)?,
         None => Vec::new(),

@@ -3,7 +3,7 @@
 //! Drawn with embedded-graphics' primitives and built-in bitmap font (no system fonts needed) on the
 //! runtime's [`RgbImage`], which encodes the PNG.
 
-use super::fit::EpochRecord;
+use super::run_log::EpochRecord;
 use anyhow::Result;
 use embedded_graphics::mono_font::{ascii::FONT_6X10, MonoTextStyle};
 use embedded_graphics::pixelcolor::Rgb888;
@@ -102,7 +102,7 @@ pub fn render_curve(records: &[EpochRecord]) -> Result<Vec<u8>> {
     let (w, h) = (960u32, 400u32);
     let mut c = RgbImage::new(w as usize, h as usize, [255; 3]);
     let e = |r: &EpochRecord| r.epoch as f64;
-    let val1 = |f: fn(&super::fit::ScaleMetrics) -> f64| -> Vec<(f64, f64)> {
+    let val1 = |f: fn(&super::run_log::ScaleMetrics) -> f64| -> Vec<(f64, f64)> {
         records
             .iter()
             .filter_map(|r| r.val_at(Scale::S1_1).map(|m| (e(r), f(m))))

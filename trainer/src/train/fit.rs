@@ -7,21 +7,22 @@
 
 use super::checkpoint::{self, CheckpointMeta};
 use super::curve;
+use super::evaluate::{batch_tensors, evaluate, labels_of, to_u8, trained_scales, EvalResult};
 use super::loss::{class_weight_tensor, total_loss, weights_from_counts, ClassWeighting};
 use super::optim::Adam;
+use super::run_log::{read_log, write_log, EpochRecord, RunPaths};
 use crate::data::augment::{rare_scores, CropFocus};
-use crate::data::dataset::{Dataset, Sample};
+use crate::data::dataset::Dataset;
 use crate::data::loader::{EpochLoader, LoaderOptions};
 use crate::data::sensor::SensorAugment;
 use crate::model::{ModelConfig, Net, Variant};
 use anyhow::{bail, ensure, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, Scale};
-use lmsc_runtime::metrics::{Confusion, Report};
+use lmsc_runtime::metrics::Confusion;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -89,10 +90,6 @@ fn one() -> usize {
     1
 }
 
-fn scale_1_1() -> String {
-    Scale::S1_1.name().to_string()
-}
-
 /// Training frames of a second dataset, mixed into every epoch.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MixData {
@@ -100,38 +97,6 @@ pub struct MixData {
     pub sequences: Vec<String>,
     /// At most this many of its frames per epoch (a different random subset each epoch).
     pub per_epoch: usize,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ScaleMetrics {
-    pub scale: String,
-    pub loss: f64,
-    pub iou: f64,
-    pub miou: f64,
-}
-
-/// One line of `metrics.jsonl`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct EpochRecord {
-    pub epoch: usize,
-    pub lr: f64,
-    pub train_loss: f64,
-    pub train_samples: usize,
-    pub train_seconds: f64,
-    /// Completion IoU and mIoU of the train-mode outputs over the epoch (as the reference logs), at
-    /// `train_scale`: 1:1, or the finest head a coarse epoch trained.
-    pub train_iou: f64,
-    pub train_miou: f64,
-    #[serde(default = "scale_1_1")]
-    pub train_scale: String,
-    pub val: Vec<ScaleMetrics>,
-    pub val_seconds: f64,
-}
-
-impl EpochRecord {
-    pub fn val_at(&self, scale: Scale) -> Option<&ScaleMetrics> {
-        self.val.iter().find(|m| m.scale == scale.name())
-    }
 }
 
 #[derive(Debug)]
@@ -152,249 +117,6 @@ pub fn parse_device(name: &str) -> Result<Device> {
     }
 }
 
-/// Converts samples to the network's input `[B, X, Y, Z]` float and int64 targets per scale.
-pub fn batch_tensors(
-    batch: &[Sample],
-    scales: &[Scale],
-    device: Device,
-) -> Result<(Tensor, Vec<Tensor>)> {
-    ensure!(!batch.is_empty(), "empty batch");
-    let d = batch[0].dims;
-    ensure!(
-        batch.iter().all(|s| s.dims == d),
-        "samples of one batch differ in size"
-    );
-    let b = batch.len() as i64;
-    let occ: Vec<u8> = batch
-        .iter()
-        .flat_map(|s| s.occupancy.iter().copied())
-        .collect();
-    let x = Tensor::from_slice(&occ)
-        .view([b, d.x as i64, d.y as i64, d.z as i64])
-        .to_kind(Kind::Float)
-        .to_device(device);
-    let mut targets = Vec::new();
-    for scale in scales {
-        let i = Scale::ALL
-            .iter()
-            .position(|s| s == scale)
-            .context("unknown scale")?;
-        let cd = d.at(*scale)?;
-        let lab: Vec<u8> = batch
-            .iter()
-            .flat_map(|s| s.labels[i].iter().copied())
-            .collect();
-        let t = Tensor::from_slice(&lab)
-            .view([b, cd.x as i64, cd.y as i64, cd.z as i64])
-            .to_kind(Kind::Int64);
-        targets.push(t.to_device(device));
-    }
-    Ok((x, targets))
-}
-
-/// Scales trained and validated for a variant, finest first.
-pub fn trained_scales(variant: Variant) -> Vec<Scale> {
-    match variant {
-        Variant::Multiscale => Scale::ALL.to_vec(),
-        Variant::SingleScale => vec![Scale::S1_1],
-    }
-}
-
-pub struct EvalResult {
-    pub per_scale: Vec<(Scale, f64, Report)>,
-    /// The confusion matrix behind each report, same order (merged across folds by the protocol).
-    pub confusions: Vec<Confusion>,
-}
-
-impl EvalResult {
-    pub fn metrics(&self) -> Vec<ScaleMetrics> {
-        self.per_scale
-            .iter()
-            .map(|(s, loss, r)| ScaleMetrics {
-                scale: s.name().into(),
-                loss: *loss,
-                iou: r.iou_completion,
-                miou: r.miou,
-            })
-            .collect()
-    }
-
-    pub fn table(&self) -> String {
-        let mut s = String::from("scale    loss     IoU    mIoU\n");
-        for (scale, loss, r) in &self.per_scale {
-            s += &format!(
-                "1:{:<5} {:>6.4} {:>7.2} {:>7.2}\n",
-                scale.factor(),
-                loss,
-                100.0 * r.iou_completion,
-                100.0 * r.miou
-            );
-        }
-        s
-    }
-}
-
-/// Eval-mode forward over a dataset at full size, scored with the runtime's metrics.
-pub fn evaluate(
-    net: &Net,
-    ds: &Dataset,
-    limit: Option<usize>,
-    batch: usize,
-    progress: bool,
-) -> Result<EvalResult> {
-    evaluate_into(net, ds, limit, batch, progress, None)
-}
-
-/// [`evaluate`], also writing each frame's 1:1 prediction as `PRED/sequences/NN/predictions/FRAME.label`
-/// (raw ids, the layout `lmsc-runtime eval` and `evaluate_completion.py` read) when `predictions` is set.
-pub fn evaluate_into(
-    net: &Net,
-    ds: &Dataset,
-    limit: Option<usize>,
-    batch: usize,
-    progress: bool,
-    predictions: Option<&Path>,
-) -> Result<EvalResult> {
-    let scales = trained_scales(net.config.variant);
-    let weights = class_weight_tensor(net.config.num_classes, net.device())?;
-    let loader = eval_loader(ds, limit, batch);
-    let bar = bar(loader.len_samples() as u64, "validate", progress);
-    let mut confs: Vec<Confusion> = scales.iter().map(|_| Confusion::new()).collect();
-    let mut losses = vec![0.0; scales.len()];
-    let mut n = 0usize;
-    for b in loader {
-        let b = b?;
-        let (x, targets) = batch_tensors(&b, &scales, net.device())?;
-        let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
-        for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
-            losses[i] += super::loss::scale_loss(logits, target, &weights).double_value(&[])
-                * b.len() as f64;
-            let pred = to_u8(&logits.argmax(1, false))?;
-            let gt = to_u8(target)?;
-            confs[i].add(&pred, &gt, None)?;
-            if let (Some(root), Scale::S1_1) = (predictions, scales[i]) {
-                let per = pred.len() / b.len();
-                for (k, p) in pred.chunks(per).enumerate() {
-                    let f = &ds.frames[n + k];
-                    let dir = root.join("sequences").join(&f.sequence).join("predictions");
-                    std::fs::create_dir_all(&dir)
-                        .with_context(|| format!("creating {}", dir.display()))?;
-                    let raw = lmsc_runtime::labels::to_raw(p)?;
-                    lmsc_runtime::formats::voxel::write_labels_raw(
-                        &dir.join(format!("{}.label", f.id)),
-                        &raw,
-                        ds.dims,
-                    )?;
-                }
-            }
-        }
-        n += b.len();
-        bar.inc(b.len() as u64);
-    }
-    bar.finish_and_clear();
-    ensure!(n > 0, "no validation frames");
-    Ok(EvalResult {
-        per_scale: scales
-            .iter()
-            .zip(&confs)
-            .zip(losses)
-            .map(|((s, c), l)| (*s, l / n as f64, c.report()))
-            .collect(),
-        confusions: confs,
-    })
-}
-
-/// Full-size frames in dataset order, unaugmented: what every evaluation reads.
-pub fn eval_loader(ds: &Dataset, limit: Option<usize>, batch: usize) -> EpochLoader {
-    let opts = LoaderOptions {
-        batch,
-        shuffle: false,
-        flips: false,
-        crop: None,
-        crop_candidates: 1,
-        crop_scores: None,
-        sensor: SensorAugment::default(),
-        seed: 0,
-        workers: 2,
-        limit,
-    };
-    EpochLoader::new(Arc::new(ds.clone()), opts, 0)
-}
-
-fn labels_of(logits: &Tensor) -> Tensor {
-    tch::no_grad(|| logits.argmax(1, false))
-}
-
-/// A label tensor (any integer kind, any device) as bytes in memory order.
-pub fn to_u8(t: &Tensor) -> Result<Vec<u8>> {
-    Ok(Vec::<u8>::try_from(
-        t.to_kind(Kind::Uint8).flatten(0, -1).to_device(Device::Cpu),
-    )?)
-}
-
-fn bar(len: u64, what: &str, visible: bool) -> ProgressBar {
-    if !visible {
-        return ProgressBar::hidden();
-    }
-    let pb = ProgressBar::new(len);
-    let style = ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} {msg} ETA {eta}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
-    pb.set_style(style);
-    pb.set_prefix(what.to_string());
-    pb
-}
-
-/// The epoch records of a run's `metrics.jsonl` (none when it does not exist yet).
-pub fn read_log(path: &Path) -> Result<Vec<EpochRecord>> {
-    if !path.exists() {
-        return Ok(vec![]);
-    }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l)
-                .with_context(|| format!("{} line {}: not an epoch record", path.display(), i + 1))
-        })
-        .collect()
-}
-
-fn write_log(path: &Path, records: &[EpochRecord]) -> Result<()> {
-    let mut s = String::new();
-    for r in records {
-        s += &serde_json::to_string(r)?;
-        s.push('\n');
-    }
-    write_atomic(path, s.as_bytes())
-}
-
-pub struct RunPaths {
-    pub dir: PathBuf,
-    pub options: PathBuf,
-    pub log: PathBuf,
-    pub last: PathBuf,
-    pub best: PathBuf,
-    pub curve: PathBuf,
-}
-
-impl RunPaths {
-    pub fn new(dir: &Path) -> RunPaths {
-        let ck = dir.join("checkpoints");
-        RunPaths {
-            dir: dir.to_path_buf(),
-            options: dir.join("options.json"),
-            log: dir.join("metrics.jsonl"),
-            last: ck.join("last.safetensors"),
-            best: ck.join("best.safetensors"),
-            curve: dir.join("curve.png"),
-        }
-    }
-}
-
-/// Trains a fresh run in `opts.out`, or continues the run there when `resume` is set.
 /// The options a resumed run goes on with: the saved ones, except that the schedule may be extended
 /// and libtorch's thread count fit to the machine it resumes on.
 fn resumed_options(mut prev: TrainOptions, given: &TrainOptions) -> TrainOptions {
@@ -407,6 +129,7 @@ fn resumed_options(mut prev: TrainOptions, given: &TrainOptions) -> TrainOptions
     prev
 }
 
+/// Trains a fresh run in `opts.out`, or continues the run there when `resume` is set.
 pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     let paths = RunPaths::new(&opts.out);
     if resume {
@@ -573,7 +296,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let epoch_scales = epoch_scales(&scales, epoch, opts.coarse_epochs);
         let loader = EpochLoader::new(epoch_set(&train_ds, &opts, epoch), loader_opts, epoch);
         let total = loader.len_samples();
-        let pb = bar(total as u64, &format!("epoch {epoch}"), opts.progress);
+        let pb = super::progress_bar(total as u64, &format!("epoch {epoch}"), opts.progress);
         let t0 = Instant::now();
         let (mut loss_sum, mut seen) = (0.0, 0usize);
         let mut train_conf = Confusion::new();

@@ -12,8 +12,9 @@
 //! *other* folds score best with, so no fold's own frames pick what it is scored with.
 
 use super::checkpoint;
-use super::fit::{self, trained_scales, RunPaths};
+use super::evaluate::{batch_tensors, eval_loader, to_u8, trained_scales};
 use super::protocol::{self, ProtocolReport};
+use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
 use crate::data::real::RealData;
 use crate::model::Net;
@@ -88,14 +89,14 @@ pub fn sweep(
         })
         .collect();
     let mut n = 0usize;
-    for b in fit::eval_loader(ds, None, 1) {
+    for b in eval_loader(ds, None, 1) {
         let b = b?;
-        let (x, targets) = fit::batch_tensors(&b, &scales, net.device())?;
+        let (x, targets) = batch_tensors(&b, &scales, net.device())?;
         let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
         for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
-            let gt = fit::to_u8(target)?;
+            let gt = to_u8(target)?;
             for (v, shift) in shifts.iter().enumerate() {
-                let pred = fit::to_u8(&tch::no_grad(|| (logits + shift).argmax(1, false)))?;
+                let pred = to_u8(&tch::no_grad(|| (logits + shift).argmax(1, false)))?;
                 confs[v][i].add(&pred, &gt, None)?;
             }
         }

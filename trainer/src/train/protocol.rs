@@ -6,7 +6,9 @@
 //! held-out frame, all with the runtime's `evaluate_completion.py` metrics.
 
 use super::checkpoint;
-use super::fit::{self, MixData, RunPaths, TrainOptions};
+use super::evaluate::evaluate_into;
+use super::fit::{self, MixData, TrainOptions};
+use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
 use crate::data::real::RealData;
 use crate::model::Variant;
@@ -226,7 +228,7 @@ pub fn score_fold(real: &RealData, fold: Fold, ckpt: &Path, dir: &Path) -> Resul
         "v1.1".parse()?,
     )?;
     let predictions = dir.join("predictions");
-    let eval = fit::evaluate_into(&net, &ds, None, 1, false, Some(&predictions))?;
+    let eval = evaluate_into(&net, &ds, None, 1, false, Some(&predictions))?;
     Ok(FoldResult {
         frames: ds.len(),
         scales: eval
