@@ -20,6 +20,7 @@ pub mod labels;
 pub mod manifest;
 pub mod metrics;
 pub mod native;
+pub mod observed;
 pub(crate) mod pool;
 pub mod pooling;
 pub mod render;

@@ -85,6 +85,10 @@ pub struct RunArgs {
     /// Frames whose outputs already exist are inferred again for scoring but not rewritten.
     #[arg(long)]
     pub eval: bool,
+    /// Label every voxel the scan hit with its best non-empty class (a return is a surface; the ground
+    /// truth labels every voxel the scan hit). Costs the float logits (README, "Observed voxels").
+    #[arg(long)]
+    pub observed: bool,
     /// Recompute frames whose outputs already exist.
     #[arg(long)]
     pub overwrite: bool,
@@ -512,7 +516,22 @@ fn process(
     })?;
 
     let t = Instant::now();
-    let completion = ctx.engine.complete_one(occ, ctx.scale, Want::LABELS)?;
+    let want = match ctx.args.observed {
+        true => Want::LOGITS,
+        false => Want::LABELS,
+    };
+    let mut completion = ctx.engine.complete_one(occ, ctx.scale, want)?;
+    if ctx.args.observed {
+        let logits = completion
+            .logits
+            .take()
+            .context("the engine returned no logits for --observed")?;
+        crate::observed::relabel_observed_batch(
+            completion.labels.view_mut(),
+            logits.view(),
+            occ.insert_axis(ndarray::Axis(0)),
+        )?;
+    }
     let inference = t.elapsed();
     let pred = completion.labels_of(0)?;
     let pred_flat: Vec<u8> = pred.iter().copied().collect();

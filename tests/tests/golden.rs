@@ -454,3 +454,62 @@ fn native_leaves_the_encoder_to_ort_only_where_the_tuning_file_measured_it_faste
         assert_eq!(a.labels, b.labels, "{s}: the encoder's path moved labels");
     }
 }
+
+/// The observed-voxel rule is one rule in both crates: the runtime's `relabel_observed` on the engine's
+/// labels and logits equals the trainer's `observed_labels` on the same logits, at every scale, and
+/// leaves no voxel the scan hit empty.
+#[test]
+fn observed_rule_agrees_between_trainer_and_runtime() {
+    use lmsc_runtime::observed::relabel_observed_batch;
+    use lmsc_trainer::train::evaluate::{observed_labels, to_u8};
+    let net = random_net(GRID, Variant::Multiscale, 3).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    export_net(
+        &net,
+        &Provenance::default(),
+        dir.path(),
+        &ExportOptions::default(),
+    )
+    .unwrap();
+    let (x, occ) = occupancy(2, GRID, 0.05, 5).unwrap();
+    let engine = Engine::open_with(
+        dir.path(),
+        &EngineOptions {
+            threads: Some(1),
+            kernels: Kernels::Onnx,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut changed_total = 0;
+    for scale in engine.scales() {
+        let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
+        let logits = c.logits.unwrap();
+        let mut labels = c.labels.clone();
+        changed_total +=
+            relabel_observed_batch(labels.view_mut(), logits.view(), occ.view()).unwrap();
+        let shape: Vec<i64> = logits.shape().iter().map(|&d| d as i64).collect();
+        let t = tch::Tensor::from_slice(logits.as_slice().unwrap()).view(shape.as_slice());
+        let ours = to_u8(&observed_labels(&t, &x, scale).unwrap()).unwrap();
+        assert_eq!(
+            labels.iter().copied().collect::<Vec<_>>(),
+            ours,
+            "{scale}: the trainer's and the runtime's observed labels differ"
+        );
+        let s = scale.factor();
+        for ((b, gx, gy, gz), &v) in occ.indexed_iter() {
+            if v == 1 {
+                assert_ne!(
+                    labels[[b, gx / s, gy / s, gz / s]],
+                    0,
+                    "{scale}: a hit voxel stayed empty"
+                );
+            }
+        }
+    }
+    // A random network calls about one voxel in 20 empty, hit ones among them: the rule must change some.
+    assert!(
+        changed_total > 0,
+        "the rule changed nothing: the test would not see it broken"
+    );
+}

@@ -213,6 +213,10 @@ pub struct EvalArgs {
     /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Label every voxel the input scan hit with its best non-empty class (a return is a surface, and
+    /// the ground truth labels every voxel the scan hit): README, "Observed voxels".
+    #[arg(long)]
+    pub observed: bool,
 }
 
 #[derive(Args, Debug)]

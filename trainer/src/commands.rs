@@ -115,7 +115,15 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     if let Some(n) = &ds.notice {
         eprintln!("{n}");
     }
-    let r = crate::train::evaluate::evaluate(&net, &ds, a.max_frames, 1, !a.json)?;
+    let r = crate::train::evaluate::evaluate_into(
+        &net,
+        &ds,
+        a.max_frames,
+        1,
+        !a.json,
+        None,
+        a.observed,
+    )?;
     if a.json {
         println!("{}", serde_json::to_string(&r.metrics())?);
     } else {

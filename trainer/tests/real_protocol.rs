@@ -30,7 +30,7 @@ fn written_predictions_score_the_same_in_lmsc_runtime_eval() {
     .unwrap();
     let ds = Dataset::open(&root, &seqs, DIMS, Release::V1_1).unwrap();
     let pred = tmp.path().join("pred");
-    let ours = evaluate::evaluate_into(&net, &ds, None, 1, false, Some(&pred)).unwrap();
+    let ours = evaluate::evaluate_into(&net, &ds, None, 1, false, Some(&pred), false).unwrap();
     let theirs = evaluate(&EvalOptions {
         dataset: root.clone(),
         predictions: pred.clone(),

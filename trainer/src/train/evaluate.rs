@@ -104,11 +104,14 @@ pub fn evaluate(
     batch: usize,
     progress: bool,
 ) -> Result<EvalResult> {
-    evaluate_into(net, ds, limit, batch, progress, None)
+    evaluate_into(net, ds, limit, batch, progress, None, false)
 }
 
 /// [`evaluate`], also writing each frame's 1:1 prediction as `PRED/sequences/NN/predictions/FRAME.label`
 /// (raw ids, the layout `lmsc-runtime eval` and `evaluate_completion.py` read) when `predictions` is set.
+///
+/// With `observed`, every voxel the input scan hit is labelled with its best non-empty class
+/// ([`observed_labels`]).
 pub fn evaluate_into(
     net: &Net,
     ds: &Dataset,
@@ -116,6 +119,7 @@ pub fn evaluate_into(
     batch: usize,
     progress: bool,
     predictions: Option<&Path>,
+    observed: bool,
 ) -> Result<EvalResult> {
     let scales = trained_scales(net.config.variant);
     let weights = class_weight_tensor(net.config.num_classes, net.device())?;
@@ -131,7 +135,10 @@ pub fn evaluate_into(
         for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
             losses[i] += super::loss::scale_loss(logits, target, &weights).double_value(&[])
                 * b.len() as f64;
-            let pred = to_u8(&logits.argmax(1, false))?;
+            let pred = match observed {
+                true => to_u8(&observed_labels(logits, &x, scales[i])?)?,
+                false => to_u8(&logits.argmax(1, false))?,
+            };
             let gt = to_u8(target)?;
             confs[i].add(&pred, &gt, None)?;
             if let (Some(root), Scale::S1_1) = (predictions, scales[i]) {
@@ -166,6 +173,40 @@ pub fn evaluate_into(
     })
 }
 
+/// Arg-max labels `[B, X/s, Y/s, Z/s]` in which no voxel the scan hit is empty: where `occupancy`
+/// `[B, X, Y, Z]` has a return inside the voxel (any of its `s^3` fine voxels), the best non-empty class.
+///
+/// Why: a LiDAR return is a surface, and SemanticKITTI's ground truth aggregates the scan itself, so
+/// every voxel it hit is labelled (coarse labels pool with "any semantic wins"); yet the fine-tuned
+/// networks call 66% of the car voxels, and 34% of the vegetation voxels, that the scan hit empty.
+pub fn observed_labels(logits: &Tensor, occupancy: &Tensor, scale: Scale) -> Result<Tensor> {
+    let s = scale.factor() as i64;
+    let size = logits.size();
+    ensure!(
+        size.len() == 5 && size[1] >= 2,
+        "logits must be [B, C, X, Y, Z] with at least two classes, got {size:?}"
+    );
+    let hit = tch::no_grad(|| {
+        occupancy
+            .unsqueeze(1)
+            .to_kind(Kind::Float)
+            .max_pool3d([s, s, s], [s, s, s], [0, 0, 0], [1, 1, 1], false)
+            .squeeze_dim(1)
+            .gt(0.5)
+    });
+    ensure!(
+        hit.size() == [size[0], size[2], size[3], size[4]],
+        "occupancy {:?} does not pool to the 1:{s} logits {size:?}",
+        occupancy.size()
+    );
+    Ok(tch::no_grad(|| {
+        let semantic = logits.narrow(1, 1, size[1] - 1).argmax(1, false) + 1;
+        logits
+            .argmax(1, false)
+            .where_self(&hit.logical_not(), &semantic)
+    }))
+}
+
 /// Full-size frames in dataset order, unaugmented: what every evaluation reads.
 pub fn eval_loader(ds: &Dataset, limit: Option<usize>, batch: usize) -> EpochLoader {
     let opts = LoaderOptions {
@@ -192,4 +233,44 @@ pub fn to_u8(t: &Tensor) -> Result<Vec<u8>> {
     Ok(Vec::<u8>::try_from(
         t.to_kind(Kind::Uint8).flatten(0, -1).to_device(Device::Cpu),
     )?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Logits `[1, 3, 2, 2, 2]`: empty wins everywhere, class 2 is second at voxel 0, class 1 elsewhere.
+    fn logits() -> Tensor {
+        let mut v = vec![0f32; 3 * 8];
+        for i in 0..8 {
+            v[i] = 2.0; // empty
+            v[8 + i] = 1.0;
+            v[16 + i] = if i == 0 { 1.5 } else { 0.5 };
+        }
+        Tensor::from_slice(&v).view([1, 3, 2, 2, 2])
+    }
+
+    #[test]
+    fn a_hit_voxel_takes_its_best_non_empty_class_and_the_rest_keep_the_arg_max() {
+        let mut occ = vec![0f32; 8];
+        occ[0] = 1.0;
+        occ[7] = 1.0;
+        let occ = Tensor::from_slice(&occ).view([1, 2, 2, 2]);
+        let l = observed_labels(&logits(), &occ, Scale::S1_1).unwrap();
+        let got = to_u8(&l).unwrap();
+        assert_eq!(got, vec![2, 0, 0, 0, 0, 0, 0, 1]);
+        assert_eq!(to_u8(&logits().argmax(1, false)).unwrap(), vec![0; 8]);
+    }
+
+    #[test]
+    fn a_coarse_voxel_counts_as_hit_when_any_of_its_fine_voxels_is() {
+        // A 4x4x4 grid pools to 2x2x2 at 1:2; one return in the last fine voxel hits coarse voxel 7.
+        let mut occ = vec![0f32; 64];
+        occ[63] = 1.0;
+        let occ = Tensor::from_slice(&occ).view([1, 4, 4, 4]);
+        let l = observed_labels(&logits(), &occ, Scale::S1_2).unwrap();
+        assert_eq!(to_u8(&l).unwrap(), vec![0, 0, 0, 0, 0, 0, 0, 1]);
+        // The wrong scale for these logits is an error, not a silent broadcast.
+        assert!(observed_labels(&logits(), &occ, Scale::S1_1).is_err());
+    }
 }

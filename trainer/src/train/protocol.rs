@@ -228,7 +228,7 @@ pub fn score_fold(real: &RealData, fold: Fold, ckpt: &Path, dir: &Path) -> Resul
         "v1.1".parse()?,
     )?;
     let predictions = dir.join("predictions");
-    let eval = evaluate_into(&net, &ds, None, 1, false, Some(&predictions))?;
+    let eval = evaluate_into(&net, &ds, None, 1, false, Some(&predictions), false)?;
     Ok(FoldResult {
         frames: ds.len(),
         scales: eval
