@@ -2,10 +2,10 @@
 //!
 //! A LiDAR return is a surface, and SemanticKITTI's ground truth aggregates the scan itself, so every
 //! voxel that holds a return is labelled (coarse labels pool with "any semantic wins", so the same
-//! holds for a coarse voxel with any return in its block). The fine-tuned networks still call 66% of
-//! the car voxels the scan hit, and a third of the vegetation ones, empty. The rule gives such a voxel
-//! its best non-empty class from the logits (the first maximum, as ONNX ArgMax and torch.argmax pick);
-//! the trainer's `train::evaluate::observed_labels` is the same rule on tch tensors (README, "Observed
+//! holds for a coarse voxel with any return in its block). The fine-tuned networks still call 69% of
+//! the car voxels the scan hit, and 29% of the vegetation ones, empty. The rule gives such a voxel its
+//! best non-empty class from the logits (the first maximum, as ONNX ArgMax and torch.argmax pick); the
+//! trainer's `train::evaluate::observed_labels` is the same rule on tch tensors (README, "Observed
 //! voxels").
 
 use anyhow::{ensure, Result};

@@ -178,7 +178,7 @@ pub fn evaluate_into(
 ///
 /// Why: a LiDAR return is a surface, and SemanticKITTI's ground truth aggregates the scan itself, so
 /// every voxel it hit is labelled (coarse labels pool with "any semantic wins"); yet the fine-tuned
-/// networks call 66% of the car voxels, and 34% of the vegetation voxels, that the scan hit empty.
+/// networks call 69% of the car voxels, and 29% of the vegetation voxels, that the scan hit empty.
 pub fn observed_labels(logits: &Tensor, occupancy: &Tensor, scale: Scale) -> Result<Tensor> {
     let s = scale.factor() as i64;
     let size = logits.size();
