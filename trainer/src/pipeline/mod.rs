@@ -114,10 +114,10 @@ pub struct PipelineArgs {
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub real_beam_drop: f32,
     /// Fine-tuning pitch about the sensor's lateral axis, +-DEG per sample (0 = off). Real roads climb
-    /// and fall (sequence 09 climbs ~4 degrees, 10 falls below the grid); +-3 lifted the protocol's 1:1
-    /// IoU 49.4 -> 55.1 (fold 09+10 31.1 -> 55.3) but cost 0.4-1.4 of mIoU, so it is off by default
-    /// (README, "Pitch").
-    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    /// and fall (sequence 09 climbs ~4 degrees, 10 falls below the grid). +-1.5 (`runs/r14`, shipped)
+    /// mends fold 09+10 (1:1 IoU 31.1 -> 49.7) and keeps the mIoU; +-3 (`runs/r13`) lifts IoU further
+    /// but costs 1.4 points of nested 1:1 mIoU (README, "Pitch").
+    #[arg(long, value_name = "DEG", default_value_t = 1.5)]
     pub real_pitch: f32,
     /// Each real training frame this many times per fine-tuning epoch (own crop and flip each time).
     #[arg(long, default_value_t = 1)]
