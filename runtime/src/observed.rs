@@ -39,17 +39,16 @@ pub fn relabel_observed(
         labels.shape()
     );
     let s = ox / lx;
+    // One pass over the fine grid marks the hit coarse voxels (2 M reads at 1:1, no per-voxel slicing).
+    let mut hit = vec![false; lx * ly * lz];
+    for ((x, y, z), &v) in occupancy.indexed_iter() {
+        if v != 0 {
+            hit[((x / s) * ly + y / s) * lz + z / s] = true;
+        }
+    }
     let mut changed = 0;
     for ((x, y, z), label) in labels.indexed_iter_mut() {
-        if *label != 0 {
-            continue;
-        }
-        let block = occupancy.slice(ndarray::s![
-            x * s..(x + 1) * s,
-            y * s..(y + 1) * s,
-            z * s..(z + 1) * s
-        ]);
-        if !block.iter().any(|&v| v != 0) {
+        if *label != 0 || !hit[(x * ly + y) * lz + z] {
             continue;
         }
         let scores = logits.slice(ndarray::s![1.., x, y, z]);
