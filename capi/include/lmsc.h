@@ -24,7 +24,7 @@
 
 // Bumped whenever a struct layout or a function signature in this header changes incompatibly;
 // compare with `lmsc_abi_version()` at start-up to catch a header/library mismatch.
-#define LMSC_ABI_VERSION 1
+#define LMSC_ABI_VERSION 2
 
 // Success.
 #define LMSC_OK 0
@@ -92,6 +92,9 @@ typedef struct LmscEngineOptions {
   uint32_t kernels;
   // Scales to load, as a bit mask (bit 0: 1:1, bit 1: 1:2, bit 2: 1:4, bit 3: 1:8); 0 loads all.
   uint32_t scales_mask;
+  // 1 (the default): the observed-voxel rule, no voxel the scan hit is labelled empty (the ground
+  // truth labels every such voxel; README, "Observed voxels"). 0: the graph's own arg-max.
+  uint32_t observed;
   // Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, then the usual places).
   const char *ort_library;
 } LmscEngineOptions;
@@ -180,7 +183,8 @@ const char *lmsc_version(void);
 // failing call on the same thread; copy it to keep it.
 const char *lmsc_last_error(void);
 
-// Default options: ONNX Runtime's threads, one session per graph, native kernels, every scale.
+// Default options: ONNX Runtime's threads, one session per graph, native kernels, every scale, the
+// observed-voxel rule on.
 struct LmscEngineOptions lmsc_engine_options_default(void);
 
 // Opens a models directory (`manifest.json` and `lmsc_1_*.onnx`) or a single `.onnx` graph.

@@ -29,7 +29,7 @@ pub const LMSC_VERSION_MINOR: u32 = 1;
 pub const LMSC_VERSION_PATCH: u32 = 0;
 /// Bumped whenever a struct layout or a function signature in this header changes incompatibly;
 /// compare with `lmsc_abi_version()` at start-up to catch a header/library mismatch.
-pub const LMSC_ABI_VERSION: u32 = 1;
+pub const LMSC_ABI_VERSION: u32 = 2;
 
 /// Success.
 pub const LMSC_OK: i32 = 0;
@@ -87,6 +87,9 @@ pub struct LmscEngineOptions {
     pub kernels: u32,
     /// Scales to load, as a bit mask (bit 0: 1:1, bit 1: 1:2, bit 2: 1:4, bit 3: 1:8); 0 loads all.
     pub scales_mask: u32,
+    /// 1 (the default): the observed-voxel rule, no voxel the scan hit is labelled empty (the ground
+    /// truth labels every such voxel; README, "Observed voxels"). 0: the graph's own arg-max.
+    pub observed: u32,
     /// Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, then the usual places).
     pub ort_library: *const c_char,
 }
@@ -321,7 +324,8 @@ pub extern "C" fn lmsc_last_error() -> *const c_char {
         .unwrap_or(c"(the thread is exiting)".as_ptr())
 }
 
-/// Default options: ONNX Runtime's threads, one session per graph, native kernels, every scale.
+/// Default options: ONNX Runtime's threads, one session per graph, native kernels, every scale, the
+/// observed-voxel rule on.
 #[no_mangle]
 pub extern "C" fn lmsc_engine_options_default() -> LmscEngineOptions {
     LmscEngineOptions {
@@ -330,6 +334,7 @@ pub extern "C" fn lmsc_engine_options_default() -> LmscEngineOptions {
         sessions_per_graph: 1,
         kernels: LMSC_KERNELS_NATIVE,
         scales_mask: 0,
+        observed: 1,
         ort_library: std::ptr::null(),
     }
 }
@@ -361,6 +366,15 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
             o.scales_mask
         )));
     }
+    let observed = match o.observed {
+        0 => false,
+        1 => true,
+        v => {
+            return Err(bad(anyhow!(
+                "options.observed {v}: expected 0 (off) or 1 (on)"
+            )))
+        }
+    };
     let scales = (o.scales_mask != 0).then(|| {
         Scale::ALL
             .iter()
@@ -382,6 +396,7 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
         sessions_per_graph: o.sessions_per_graph.max(1) as usize,
         scales,
         kernels,
+        observed,
         ..EngineOptions::default()
     })
 }

@@ -76,6 +76,12 @@ pub struct BenchArgs {
     /// CPU; `--kernels auto` runs what it says (needs --kernels with native and native-int8).
     #[arg(long)]
     pub tune: bool,
+    /// Time the graphs' own arg-max, without the observed-voxel rule (the default applies it).
+    #[arg(long)]
+    pub no_observed: bool,
+    /// Also measure every path without the observed-voxel rule in each round, to price the rule.
+    #[arg(long, conflicts_with = "no_observed")]
+    pub observed_cost: bool,
     /// Measure in this process instead of one child per scale (peak RSS is then cumulative).
     #[arg(long)]
     pub in_process: bool,
@@ -252,9 +258,14 @@ fn options(args: &BenchArgs, scale: Scale, kernels: Kernels) -> EngineOptions {
         threads: Some(resolved_threads(args)),
         scales: Some(vec![scale]),
         kernels,
+        observed: !args.no_observed,
         ..Default::default()
     }
 }
+
+/// How records name a path timed without the observed-voxel rule (a prefix, so no other path's
+/// name starts with it).
+pub(crate) const NO_RULE: &str = "no rule: ";
 
 fn open_timed(args: &BenchArgs, opts: &EngineOptions, scale: Scale) -> Result<(Engine, f64)> {
     let engine = Engine::open_with(&args.models, opts)?;
@@ -286,20 +297,21 @@ fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
-        kernels: match info.native_isa {
-            Some(isa) if info.native_kernels.contains(&"int8-trunk") => {
-                format!("native-int8 ({isa})")
-            }
-            // Named apart only when asked for (`--tune`'s comparison); else it is the default path.
-            Some(isa)
-                if std::env::var("LMSC_ENCODER").as_deref() == Ok("ort")
-                    && !info.native_kernels.contains(&"winograd-encoder") =>
-            {
-                format!("{ORT_ENCODER} ({isa})")
-            }
-            Some(isa) => format!("native ({isa})"),
-            None => Kernels::Onnx.name().to_string(),
-        },
+        kernels: (if args.no_observed { NO_RULE } else { "" }).to_string()
+            + &match info.native_isa {
+                Some(isa) if info.native_kernels.contains(&"int8-trunk") => {
+                    format!("native-int8 ({isa})")
+                }
+                // Named apart only when asked for (`--tune`'s comparison); else it is the default path.
+                Some(isa)
+                    if std::env::var("LMSC_ENCODER").as_deref() == Ok("ort")
+                        && !info.native_kernels.contains(&"winograd-encoder") =>
+                {
+                    format!("{ORT_ENCODER} ({isa})")
+                }
+                Some(isa) => format!("native ({isa})"),
+                None => Kernels::Onnx.name().to_string(),
+            },
         params: info.params,
         threads,
         iters: args.iters,
@@ -453,6 +465,9 @@ fn measure_in_child(
     if let Some(l) = &args.ort_library {
         cmd.arg("--ort-library").arg(l);
     }
+    if args.no_observed {
+        cmd.arg("--no-observed");
+    }
     let out = cmd
         .output()
         .with_context(|| format!("cannot start {} for scale {scale}", exe.display()))?;
@@ -603,6 +618,17 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
                     measure_in_child(args, s, k, env)?
                 };
                 all.extend(records.into_iter().map(|r| in_round(r, round)));
+                if args.observed_cost {
+                    let off = BenchArgs {
+                        no_observed: true,
+                        ..args.clone()
+                    };
+                    let records = match args.in_process {
+                        true => measure_scale(&off, s, k)?,
+                        false => measure_in_child(&off, s, k, &[])?,
+                    };
+                    all.extend(records.into_iter().map(|r| in_round(r, round)));
+                }
             }
             // --tune also weighs the float path's Winograd encoder blocks against ORT running them.
             if args.tune && !args.in_process {

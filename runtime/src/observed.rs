@@ -8,7 +8,7 @@
 //! trainer's `train::evaluate::observed_labels` is the same rule on tch tensors (README, "Observed
 //! voxels").
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use ndarray::{ArrayView3, ArrayView4, ArrayViewMut3, Axis};
 
 /// Relabels, in `labels` `[X/s, Y/s, Z/s]`, each empty voxel whose `s x s x s` block of `occupancy`
@@ -38,17 +38,11 @@ pub fn relabel_observed(
         occupancy.shape(),
         labels.shape()
     );
-    let s = ox / lx;
-    // One pass over the fine grid marks the hit coarse voxels (2 M reads at 1:1, no per-voxel slicing).
-    let mut hit = vec![false; lx * ly * lz];
-    for ((x, y, z), &v) in occupancy.indexed_iter() {
-        if v != 0 {
-            hit[((x / s) * ly + y / s) * lz + z / s] = true;
-        }
-    }
+    let mut hit = Vec::new();
+    hit_mask_into(occupancy, [lx, ly, lz], &mut hit)?;
     let mut changed = 0;
     for ((x, y, z), label) in labels.indexed_iter_mut() {
-        if *label != 0 || !hit[(x * ly + y) * lz + z] {
+        if *label != 0 || hit[(x * ly + y) * lz + z] == 0 {
             continue;
         }
         let scores = logits.slice(ndarray::s![1.., x, y, z]);
@@ -63,6 +57,43 @@ pub fn relabel_observed(
         changed += 1;
     }
     Ok(changed)
+}
+
+/// Marks in `hit` (resized to `X/s * Y/s * Z/s`, C order) each voxel of the `dims` = `[X/s, Y/s, Z/s]`
+/// grid whose `s x s x s` block of `occupancy` `[X, Y, Z]` holds a return (1), the others 0. The
+/// native head reads it in this layout, its labels' own.
+pub fn hit_mask_into(
+    occupancy: ArrayView3<'_, u8>,
+    dims: [usize; 3],
+    hit: &mut Vec<u8>,
+) -> Result<()> {
+    let [lx, ly, lz] = dims;
+    let (ox, oy, oz) = occupancy.dim();
+    ensure!(
+        lx > 0 && ly > 0 && lz > 0 && ox % lx == 0 && ox / lx * ly == oy && ox / lx * lz == oz,
+        "occupancy {:?} is not a whole multiple of the {dims:?} grid",
+        occupancy.shape()
+    );
+    let s = ox / lx;
+    hit.clear();
+    hit.resize(lx * ly * lz, 0);
+    // One pass over the fine grid, a z column at a time (2 M reads at 1:1; a real scan leaves ~99% of
+    // the columns empty).
+    let standard = occupancy.as_standard_layout();
+    let cells = standard
+        .as_slice()
+        .context("occupancy in standard layout is contiguous")?;
+    for (col, column) in cells.chunks_exact(oz).enumerate() {
+        if column.iter().all(|&v| v == 0) {
+            continue;
+        }
+        let (x, y) = (col / oy, col % oy);
+        let row = ((x / s) * ly + y / s) * lz;
+        for (z, _) in column.iter().enumerate().filter(|(_, &v)| v != 0) {
+            hit[row + z / s] = 1;
+        }
+    }
+    Ok(())
 }
 
 /// [`relabel_observed`] over a batch: `labels` `[N, ...]`, `logits` `[N, C, ...]`, `occupancy` `[N, ...]`.

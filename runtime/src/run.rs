@@ -85,10 +85,11 @@ pub struct RunArgs {
     /// Frames whose outputs already exist are inferred again for scoring but not rewritten.
     #[arg(long)]
     pub eval: bool,
-    /// Label every voxel the scan hit with its best non-empty class (a return is a surface; the ground
-    /// truth labels every voxel the scan hit). Costs the float logits (README, "Observed voxels").
+    /// Turn off the observed-voxel rule: by default every voxel the scan hit takes its best non-empty
+    /// class (a return is a surface, and the ground truth labels it); this gives the graph's own
+    /// arg-max (README, "Observed voxels").
     #[arg(long)]
-    pub observed: bool,
+    pub no_observed: bool,
     /// Recompute frames whose outputs already exist.
     #[arg(long)]
     pub overwrite: bool,
@@ -420,6 +421,7 @@ fn open_engine(args: &RunArgs) -> Result<(Engine, Scale)> {
         optimized_cache_dir: args.optimized_cache.clone(),
         kernels: args.kernels,
         verify_checksums: !args.no_verify,
+        observed: !args.no_observed,
         ..Default::default()
     };
     let (source, scale) = match (&args.model, &args.models) {
@@ -516,22 +518,7 @@ fn process(
     })?;
 
     let t = Instant::now();
-    let want = match ctx.args.observed {
-        true => Want::LOGITS,
-        false => Want::LABELS,
-    };
-    let mut completion = ctx.engine.complete_one(occ, ctx.scale, want)?;
-    if ctx.args.observed {
-        let logits = completion
-            .logits
-            .take()
-            .context("the engine returned no logits for --observed")?;
-        crate::observed::relabel_observed_batch(
-            completion.labels.view_mut(),
-            logits.view(),
-            occ.insert_axis(ndarray::Axis(0)),
-        )?;
-    }
+    let completion = ctx.engine.complete_one(occ, ctx.scale, Want::LABELS)?;
     let inference = t.elapsed();
     let pred = completion.labels_of(0)?;
     let pred_flat: Vec<u8> = pred.iter().copied().collect();

@@ -604,3 +604,62 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
     let o = lmsc(&["--input", s(&ds), "--out", s(&out)]);
     assert_clean_failure(&o, "no model given");
 }
+
+/// The observed-voxel rule is the default: no voxel the scan hit comes out empty; `--no-observed`
+/// gives the graph's own arg-max, which the shipped model at 1:8 on a real scan does leave empty in
+/// places (so this test sees the rule missing). The tiny contract graphs never call a hit voxel empty.
+#[test]
+fn hit_voxels_are_never_empty_unless_no_observed() {
+    use lmsc_runtime::grid::{GridDims, Scale};
+    let t = tempfile::tempdir().unwrap();
+    let scan = common::fixture_file(t.path(), "000005.bin");
+    let grid = GridDims::SEMANTIC_KITTI;
+    let occ = lmsc_runtime::voxelize::voxelize(
+        &lmsc_runtime::formats::velodyne::read_scan(&scan).unwrap(),
+        None,
+        grid,
+    )
+    .unwrap()
+    .grid;
+    let out_dims = grid.at(Scale::S1_8).unwrap();
+    let mut hit = Vec::new();
+    lmsc_runtime::observed::hit_mask_into(
+        ndarray::ArrayView3::from_shape(grid.shape(), &occ).unwrap(),
+        [out_dims.x, out_dims.y, out_dims.z],
+        &mut hit,
+    )
+    .unwrap();
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let hit_empty = |extra: &[&str]| {
+        let out = t.path().join(format!("out{}", extra.len()));
+        let mut args = vec![
+            "--models",
+            s(&models),
+            "--scale",
+            "1_8",
+            "--input",
+            s(&scan),
+            "--input-kind",
+            "velodyne",
+            "--threads",
+            "2",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        let o = lmsc(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let labels = read_u16(&out.join("000005_1_8.label"));
+        assert_eq!(labels.len(), hit.len());
+        hit.iter()
+            .zip(&labels)
+            .filter(|(&h, &l)| h == 1 && l == 0)
+            .count()
+    };
+    assert!(hit.contains(&1), "the scan must hit something");
+    assert_eq!(hit_empty(&[]), 0, "a voxel the scan hit came out empty");
+    assert!(
+        hit_empty(&["--no-observed"]) > 0,
+        "without the rule the model calls no hit voxel empty: this test cannot see the rule"
+    );
+}

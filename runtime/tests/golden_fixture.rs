@@ -5,6 +5,7 @@
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::formats::npy::read_npy;
 use lmsc_runtime::native::simd::Isa;
+use lmsc_runtime::observed::relabel_observed_batch;
 use ndarray::{Axis, Ix4, Ix5};
 use std::path::PathBuf;
 
@@ -60,7 +61,13 @@ fn check_fixture(dir: &std::path::Path, kernels: Kernels) {
                 (0..v.len()).fold(0usize, |best, i| if v[i] > v[best] { i } else { best }) as u8
             })
         };
-        let reference = argmax(&expected);
+        // The engine's labels follow the observed-voxel rule (its default), so the reference does too.
+        let observed = |a: &ndarray::Array5<f32>| {
+            let mut l = argmax(a);
+            relabel_observed_batch(l.view_mut(), a.view(), input.view()).unwrap();
+            l
+        };
+        let reference = observed(&expected);
         let same = reference
             .iter()
             .zip(c.labels.iter())
@@ -73,8 +80,8 @@ fn check_fixture(dir: &std::path::Path, kernels: Kernels) {
         );
         assert_eq!(
             c.labels,
-            argmax(got),
-            "scale {scale}: labels are not the arg-max of the logits"
+            observed(got),
+            "scale {scale}: labels are not the arg-max of the logits under the observed-voxel rule"
         );
     }
 }

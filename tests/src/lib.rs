@@ -8,7 +8,7 @@ use lmsc_trainer::model::{ModelConfig, Net, Variant};
 use lmsc_trainer::train::evaluate::trained_scales;
 use lmsc_trainer::train::loss::{class_weight_tensor, total_loss};
 use lmsc_trainer::train::optim::Adam;
-use ndarray::{Array4, Array5, ArrayView5, Axis};
+use ndarray::{Array4, Array5, ArrayView4, ArrayView5, Axis};
 use tch::{Device, Kind, Tensor};
 
 /// The golden tolerance: `max |diff| <= 1e-4 * (1 + max |logit|)`.
@@ -137,6 +137,15 @@ impl std::fmt::Display for Agreement {
             100.0 * self.argmax
         )
     }
+}
+
+/// [`argmax_classes`] under the observed-voxel rule (the engine's default labels): a voxel with a
+/// return of `occupancy` `[N, X, Y, Z]` in its block takes its best non-empty class.
+pub fn observed_classes(logits: ArrayView5<'_, f32>, occupancy: ArrayView4<'_, u8>) -> Array4<u8> {
+    let mut labels = argmax_classes(logits.view());
+    lmsc_runtime::observed::relabel_observed_batch(labels.view_mut(), logits, occupancy)
+        .expect("logits, labels and occupancy of one batch");
+    labels
 }
 
 /// Arg-max over the class axis (first index on ties, like torch and the graphs' ArgMax).

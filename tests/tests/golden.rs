@@ -5,7 +5,9 @@
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_runtime::native::simd::Isa;
-use lmsc_tests::{argmax_classes, briefly_train, occupancy, random_net, tch_logits, Agreement};
+use lmsc_tests::{
+    argmax_classes, briefly_train, observed_classes, occupancy, random_net, tch_logits, Agreement,
+};
 use lmsc_trainer::export::{export_net, Conv3dLowering, ExportOptions, LowerOptions, Provenance};
 use lmsc_trainer::model::{Net, Variant};
 
@@ -101,8 +103,9 @@ fn assert_golden_on(net: &Net, grid: GridDims, lower: LowerOptions, what: &str) 
             );
             assert_eq!(
                 c.labels,
-                argmax_classes(got.view()),
-                "{what} {kernels} {scale}: labels are not the arg-max of the logits"
+                observed_classes(got.view(), occ.view()),
+                "{what} {kernels} {scale}: labels are not the arg-max of the logits under the \
+                 observed-voxel rule"
             );
             // Labels alone (the fast path) must be the same labels.
             let l = engine.complete(occ.view(), scale, Want::LABELS).unwrap();
@@ -455,9 +458,10 @@ fn native_leaves_the_encoder_to_ort_only_where_the_tuning_file_measured_it_faste
     }
 }
 
-/// The observed-voxel rule is one rule in both crates: the runtime's `relabel_observed` on the engine's
-/// labels and logits equals the trainer's `observed_labels` on the same logits, at every scale, and
-/// leaves no voxel the scan hit empty.
+/// The observed-voxel rule is one rule in three places: the native head's fused arg-max and the ONNX
+/// Runtime path (the engine's default) give the labels of the runtime's `relabel_observed` on the raw
+/// labels and logits, which equal the trainer's `observed_labels` on the same logits, at every scale;
+/// and no voxel the scan hit is left empty.
 #[test]
 fn observed_rule_agrees_between_trainer_and_runtime() {
     use lmsc_runtime::observed::relabel_observed_batch;
@@ -472,19 +476,25 @@ fn observed_rule_agrees_between_trainer_and_runtime() {
     )
     .unwrap();
     let (x, occ) = occupancy(2, GRID, 0.05, 5).unwrap();
-    let engine = Engine::open_with(
-        dir.path(),
-        &EngineOptions {
-            threads: Some(1),
-            kernels: Kernels::Onnx,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let open = |kernels, observed| {
+        Engine::open_with(
+            dir.path(),
+            &EngineOptions {
+                threads: Some(1),
+                kernels,
+                observed,
+                ..Default::default()
+            },
+        )
+        .unwrap()
+    };
+    let raw = open(Kernels::Onnx, false);
+    let ruled = [open(Kernels::Onnx, true), open(Kernels::Native, true)];
     let mut changed_total = 0;
-    for scale in engine.scales() {
-        let c = engine.complete(occ.view(), scale, Want::LOGITS).unwrap();
+    for scale in raw.scales() {
+        let c = raw.complete(occ.view(), scale, Want::LOGITS).unwrap();
         let logits = c.logits.unwrap();
+        assert_eq!(c.labels, argmax_classes(logits.view()), "{scale}: rule off");
         let mut labels = c.labels.clone();
         changed_total +=
             relabel_observed_batch(labels.view_mut(), logits.view(), occ.view()).unwrap();
@@ -496,6 +506,18 @@ fn observed_rule_agrees_between_trainer_and_runtime() {
             ours,
             "{scale}: the trainer's and the runtime's observed labels differ"
         );
+        for engine in &ruled {
+            let path = match engine.info(scale).unwrap().native_isa {
+                Some(_) => "native",
+                None => "onnx",
+            };
+            // Labels alone: the native head applies the rule without being asked for logits.
+            let got = engine.complete(occ.view(), scale, Want::LABELS).unwrap();
+            assert_eq!(
+                got.labels, labels,
+                "{scale} {path}: the engine's rule differs"
+            );
+        }
         let s = scale.factor();
         for ((b, gx, gy, gz), &v) in occ.indexed_iter() {
             if v == 1 {

@@ -40,6 +40,7 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
   if (lmsc_abi_version() != LMSC_ABI_VERSION) throw std::runtime_error("liblmsc does not match lmsc.h");
   LmscEngineOptions o = lmsc_engine_options_default();
   o.threads = opts.threads;
+  o.observed = opts.observed ? 1 : 0;
   if (opts.deadline_ms <= 0) {
     if (!is_scale(opts.scale))
       throw std::invalid_argument("scale must be 1, 2, 4 or 8, not " + std::to_string(opts.scale));

@@ -6,6 +6,7 @@
 //   ~markers (visualization_msgs/MarkerArray: one CUBE_LIST per class)
 //   ~status  (std_msgs/String: "seq=.. stamp=.. scale=.. latency_ms=.. points_in=.. points_kept=.. voxels=.. dropped=..")
 // Parameters: ~models_dir, ~ort_library, ~threads (2), ~scale (4), ~deadline_ms (0: fixed scale),
+//   ~observed (true: no voxel the scan hit is labelled empty; false: the graph's own arg-max),
 //   ~sensor_to_grid (16 doubles, row-major; absent: mounted like KITTI's HDL-64E), ~grid_frame (when set
 //   and tf2 has grid_frame <- the scan's frame at its stamp, that transform is the pose; else the above).
 //
@@ -248,6 +249,7 @@ lmsc::CoreOptions read_params(ros::NodeHandle& pnh) {
   pnh.param("threads", threads, 2);
   pnh.param("scale", scale, 4);
   pnh.param("deadline_ms", o.deadline_ms, 0.0);
+  pnh.param("observed", o.observed, true);
   if (threads < 0 || scale < 1) throw std::invalid_argument("~threads must be >= 0 and ~scale one of 1, 2, 4, 8");
   o.threads = static_cast<uint32_t>(threads);
   o.scale = static_cast<uint32_t>(scale);

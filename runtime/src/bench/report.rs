@@ -113,6 +113,17 @@ pub(super) fn print_tables(records: &[Record]) {
                 super::ORT_ENCODER,
                 "native Winograd encoder blocks / ORT running them",
             );
+            for path in ["native (", "native-int8", "onnx"] {
+                compare(
+                    scale,
+                    path,
+                    &format!("{}{path}", super::NO_RULE),
+                    &format!(
+                        "{path}{}: with the observed-voxel rule / without",
+                        if path.ends_with('(') { "..)" } else { "" }
+                    ),
+                );
+            }
             compare(
                 scale,
                 "native (",

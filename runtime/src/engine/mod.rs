@@ -85,6 +85,8 @@ pub struct Engine {
     /// Every scale the source offers, loaded or not.
     offered: Vec<Scale>,
     grid: GridDims,
+    /// [`EngineOptions::observed`].
+    observed: bool,
 }
 
 impl fmt::Debug for Engine {
@@ -216,10 +218,16 @@ impl Engine {
             graphs,
             offered,
             grid,
+            observed: options.observed,
         })
     }
 
     /// The file or directory this engine was opened from.
+    /// Whether the labels follow the observed-voxel rule ([`EngineOptions::observed`]).
+    pub fn observed(&self) -> bool {
+        self.observed
+    }
+
     pub fn source(&self) -> &Path {
         &self.source
     }
@@ -290,7 +298,8 @@ impl Engine {
     /// Completes a batch of occupancy grids [N, X, Y, Z] (values 0/1, file layout) at `scale`.
     ///
     /// The u8 grid goes to ONNX Runtime as is (no float copy; contiguous input is not copied at all). Only
-    /// the outputs `want` needs are requested, so a labels-only call never materialises the float logits.
+    /// the outputs `want` needs are requested, so a labels-only call never materialises the float logits
+    /// (except on the ONNX Runtime path with [`EngineOptions::observed`], whose rule reads them).
     pub fn complete(
         &self,
         occupancy: ArrayView4<'_, u8>,
@@ -323,6 +332,7 @@ impl Engine {
                 occupancy,
                 info.num_classes,
                 want.needs_logits(),
+                self.observed,
             )?;
             let probabilities = match (&logits, want.contains(Want::PROBABILITIES)) {
                 (Some(l), true) => Some(softmax_classes(&l.view())),
@@ -341,8 +351,10 @@ impl Engine {
         let tensor = TensorRef::from_array_view(&input)
             .map_err(|e| anyhow!("cannot pass the occupancy grid to ONNX Runtime: {e}"))?;
 
+        // The observed-voxel rule needs the logits here; the native head fuses it into its arg-max.
+        let logits_needed = want.needs_logits() || self.observed;
         let mut selector = OutputSelector::no_default().with(LABELS_NAME);
-        if want.needs_logits() {
+        if logits_needed {
             selector = selector.with(LOGITS_NAME);
         }
         let run_options = RunOptions::new()
@@ -382,9 +394,9 @@ impl Engine {
                 info.num_classes
             );
         }
-        let labels = labels.to_owned();
+        let mut labels = labels.to_owned();
 
-        let (logits, probabilities) = if want.needs_logits() {
+        let (logits, probabilities) = if logits_needed {
             let value = outputs.get(LOGITS_NAME).with_context(|| {
                 format!("{} returned no `{LOGITS_NAME}` output", info.file_name())
             })?;
@@ -407,6 +419,10 @@ impl Engine {
                 info.file_name(),
                 view.shape()
             );
+            if self.observed {
+                crate::observed::relabel_observed_batch(labels.view_mut(), view.view(), occupancy)
+                    .with_context(|| format!("{}: the observed-voxel rule", info.file_name()))?;
+            }
             let probs = want
                 .contains(Want::PROBABILITIES)
                 .then(|| softmax_classes(&view));

@@ -200,6 +200,12 @@ pub struct EngineOptions {
     /// The layers the int8 trunk keeps in float, instead of the set each graph records (for measuring
     /// another choice; see `native::quantize::layer_of`).
     pub int8_float: Option<Vec<String>>,
+    /// The observed-voxel rule: a voxel the scan hit (any return in its block at the output scale) is
+    /// labelled with its best non-empty class, never empty ([`crate::observed`]). On by default: the
+    /// ground truth labels such voxels, and the networks alone call many of them empty (README,
+    /// "Observed voxels"). The native head applies it inside its arg-max; on the ONNX Runtime path it
+    /// costs the float logits. Off gives the graph's own arg-max.
+    pub observed: bool,
 }
 
 impl Default for EngineOptions {
@@ -215,6 +221,7 @@ impl Default for EngineOptions {
             kernels: Kernels::default(),
             verify_checksums: true,
             int8_float: None,
+            observed: true,
         }
     }
 }

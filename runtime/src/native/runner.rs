@@ -24,6 +24,8 @@ pub struct Slot {
     head_in: Array4<f32>,
     plane: Option<Plane>,
     occupied: Vec<u8>,
+    /// The observed-voxel rule's hit mask at the head's scale, `[X][Y][Z]`.
+    hit: Vec<u8>,
     /// One buffer per trunk input, `[N, C, X', Y']`, in `plan.trunk_inputs` order.
     trunk_in: Vec<Array4<f32>>,
 }
@@ -49,6 +51,7 @@ impl NativeRunner {
             head_in: Array4::zeros((0, 0, 0, 0)),
             plane: None,
             occupied: Vec::new(),
+            hit: Vec::new(),
             trunk_in: Vec::new(),
         }));
         NativeRunner { plan, slots, pool }
@@ -91,13 +94,15 @@ impl NativeRunner {
         Ok(())
     }
 
-    /// Labels `[N, X, Y, Z]` and, when `logits`, the logits `[N, C, X, Y, Z]` at the graph's scale.
+    /// Labels `[N, X, Y, Z]` and, when `logits`, the logits `[N, C, X, Y, Z]` at the graph's scale;
+    /// with `observed`, no voxel the scan hit is labelled empty ([`crate::observed`]).
     pub fn run(
         &self,
         name: &str,
         occupancy: ArrayView4<'_, u8>,
         classes: usize,
         logits: bool,
+        observed: bool,
     ) -> Result<(Array4<u8>, Option<Array5<f32>>)> {
         let mut slot = self.slots.acquire(name)?;
         let Slot {
@@ -108,6 +113,7 @@ impl NativeRunner {
             head_in,
             plane,
             occupied,
+            hit,
             trunk_in,
         } = &mut *slot;
         let (n, gx, gy, _) = occupancy.dim();
@@ -257,8 +263,20 @@ impl NativeRunner {
                 ),
                 None => None,
             };
+            let hit = match observed {
+                true => {
+                    crate::observed::hit_mask_into(
+                        occupancy.index_axis(Axis(0), i),
+                        [x, y, z],
+                        hit,
+                    )
+                    .with_context(|| format!("{name}: the observed-voxel rule"))?;
+                    Some(hit.as_slice())
+                }
+                false => None,
+            };
             let head = &self.plan.head;
-            self.pool.install(|| head.run(m, scratch, l, lg))?;
+            self.pool.install(|| head.run(m, scratch, l, lg, hit))?;
         }
         Ok((labels, all_logits))
     }

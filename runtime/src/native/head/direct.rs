@@ -111,6 +111,7 @@ impl Direct {
         bufs: &mut Buffers,
         labels: &mut [u8],
         logits: Option<&mut [f32]>,
+        hit: Option<&[u8]>,
     ) -> Result<()> {
         let dims = input.dims;
         let Buffers { x0, t, sum } = bufs;
@@ -167,6 +168,8 @@ impl Direct {
             Store::Classes {
                 labels: Ptr(labels.as_mut_ptr()),
                 logits: logits.map(|l| Ptr(l.as_mut_ptr())),
+                // Only read (`Store::Classes`).
+                hit: hit.map(|h| Ptr(h.as_ptr().cast_mut())),
             },
         );
         Ok(())
@@ -350,27 +353,43 @@ impl RowJob<'_> {
 
     #[inline(always)]
     unsafe fn block_classes<S: Simd>(&self, z: usize, x: usize, y0: usize, valid: usize) {
-        // SAFETY: `accumulate`'s contract; `labels` holds `nx * ny * nz` bytes and `logits` `C` times as
+        // SAFETY: `accumulate`'s contract; `labels` (and `hit`) hold `nx * ny * nz` bytes and `logits` `C` times as
         // many floats (`run` checks both), and `first + l * nz` with `l < valid` is voxel `(x, y0 + l, z)`
         // of this worker's x row.
         unsafe {
             let base = self.input.at(0, z, x, y0);
             let acc = self.accumulate::<S, { crate::grid::NUM_CLASSES }, 1>(base);
-            let Store::Classes { labels, logits } = self.store else {
+            let Store::Classes {
+                labels,
+                logits,
+                hit,
+            } = self.store
+            else {
                 return;
             };
             let [nz, nx, ny] = self.dims;
-            let mut best = acc[0][0];
-            let mut index = S::zero();
-            for (c, a) in acc.iter().enumerate().skip(1) {
+            // The best non-empty class first; empty wins where it is at least as high (the first
+            // maximum, as before) unless the voxel is hit.
+            let mut best = acc[1][0];
+            let mut index = S::splat(1.0);
+            for (c, a) in acc.iter().enumerate().skip(2) {
                 (best, index) = S::argmax_step(best, index, a[0], S::splat(c as f32));
             }
-            let mut idx = [0.0f32; 16];
+            let (mut idx, mut top, mut empty) = ([0.0f32; 16], [0.0f32; 16], [0.0f32; 16]);
             S::store(idx.as_mut_ptr(), index);
+            S::store(top.as_mut_ptr(), best);
+            S::store(empty.as_mut_ptr(), acc[0][0]);
             // Output layout [X][Y][Z]: consecutive y are Z apart.
             let first = (x * ny + y0) * nz + z;
-            for (l, &i) in idx.iter().take(valid).enumerate() {
-                *labels.0.add(first + l * nz) = i as u8;
+            for l in 0..valid {
+                let at = first + l * nz;
+                let observed = hit.is_some_and(|h| *h.0.add(at) != 0);
+                let label = if !observed && empty[l] >= top[l] {
+                    0
+                } else {
+                    idx[l] as u8
+                };
+                *labels.0.add(at) = label;
             }
             if let Some(lg) = logits {
                 let per_class = nx * ny * nz;

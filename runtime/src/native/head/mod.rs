@@ -72,9 +72,12 @@ pub(super) enum Store {
         relu: bool,
     },
     /// Arg-max over the classes into `labels[x][y][z]`, and the logits `[c][x][y][z]` when asked.
+    /// Where `hit[x][y][z]` is non-zero (the observed-voxel rule, [`crate::observed`]), over the
+    /// non-empty classes only. `hit` is only read.
     Classes {
         labels: Ptr<u8>,
         logits: Option<Ptr<f32>>,
+        hit: Option<Ptr<u8>>,
     },
 }
 
@@ -170,12 +173,15 @@ impl Head {
     }
 
     /// Runs the head on one `[Z][X][Y]` map: labels `[X][Y][Z]`, and logits `[C][X][Y][Z]` when given.
+    /// With `hit` (`[X][Y][Z]`, from [`crate::observed::hit_mask_into`]) a voxel marked there takes its
+    /// best non-empty class: the observed-voxel rule, fused into the arg-max.
     pub fn run(
         &self,
         map: &[f32],
         scratch: &mut Scratch,
         labels: &mut [u8],
         logits: Option<&mut [f32]>,
+        hit: Option<&[u8]>,
     ) -> Result<()> {
         let [z, x, y] = self.dims;
         let n = z * x * y;
@@ -184,6 +190,11 @@ impl Head {
             "head input holds {} values and the label buffer {}, expected {n} ({z}x{x}x{y})",
             map.len(),
             labels.len()
+        );
+        ensure!(
+            hit.is_none_or(|h| h.len() == n),
+            "the hit mask holds {} voxels, expected {n} ({x}x{y}x{z})",
+            hit.map_or(0, <[u8]>::len)
         );
         if let Some(l) = &logits {
             ensure!(
@@ -200,10 +211,12 @@ impl Head {
         scratch.input.fill_channel0(map);
         match (&mut scratch.bufs, self.algo) {
             (Buffers::Direct(b), HeadAlgo::Direct) => {
-                self.direct.run(self.isa, &scratch.input, b, labels, logits)
+                self.direct
+                    .run(self.isa, &scratch.input, b, labels, logits, hit)
             }
             (Buffers::Winograd(b), HeadAlgo::Winograd) => {
-                self.wino.run(self.isa, &scratch.input, b, labels, logits)
+                self.wino
+                    .run(self.isa, &scratch.input, b, labels, logits, hit)
             }
             _ => anyhow::bail!("scratch buffers were made for the other head algorithm"),
         }
@@ -330,7 +343,7 @@ pub(crate) mod tests {
         let mut logits = vec![0.0f32; 20 * n];
         // Twice: the second call reuses the scratch and must not see the first call's values.
         for _ in 0..2 {
-            head.run(&map, &mut scratch, &mut labels, Some(&mut logits))
+            head.run(&map, &mut scratch, &mut labels, Some(&mut logits), None)
                 .unwrap();
         }
         let mut worst = 0.0f32;
@@ -361,6 +374,35 @@ pub(crate) mod tests {
                 }
             }
         }
+        // The observed-voxel rule: a hit voxel takes its first best non-empty class, the others keep
+        // their labels.
+        // Every third voxel, and every other one of those the head called empty (the others stay empty).
+        let mut empties = 0;
+        let hit: Vec<u8> = (0..n)
+            .map(|i| {
+                let empty = labels[i] == 0;
+                empties += usize::from(empty);
+                u8::from(i % 3 == 0 || (empty && empties % 2 == 1))
+            })
+            .collect();
+        let mut observed = vec![0u8; n];
+        head.run(&map, &mut scratch, &mut observed, None, Some(&hit))
+            .unwrap();
+        let mut relabelled = 0;
+        for at in 0..n {
+            if hit[at] == 0 {
+                assert_eq!(observed[at], labels[at], "a voxel not hit changed at {at}");
+                continue;
+            }
+            let score = |c: usize| logits[c * n + at];
+            let best = (2..20).fold(1, |b, c| if score(c) > score(b) { c } else { b });
+            assert_eq!(observed[at] as usize, best, "hit voxel {at}");
+            relabelled += usize::from(labels[at] == 0);
+        }
+        assert!(
+            relabelled > 0,
+            "no hit voxel was empty: the rule went untested"
+        );
         (worst, labels, logits)
     }
 }

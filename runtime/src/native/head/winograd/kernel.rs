@@ -250,8 +250,8 @@ impl Job<'_> {
     #[inline(always)]
     unsafe fn store<S: Simd, const OV: usize>(&self, z: usize, x: usize, y: usize, v: &[S::V; OV]) {
         // SAFETY: the caller's contract; `at` of an interior voxel indexes 8 floats inside every volume
-        // of this geometry, and `(x * ny + y) * nz + z` (+ `c * n`) indexes inside the label (logit)
-        // buffers `Plan::run` checked.
+        // of this geometry, and `(x * ny + y) * nz + z` (+ `c * n`) indexes inside the label (hit,
+        // logit) buffers `Plan::run` checked.
         unsafe {
             match self.store {
                 Store::Volume { out, addend, relu } => {
@@ -265,21 +265,27 @@ impl Job<'_> {
                     }
                     S::store(out.0.add(at), r);
                 }
-                Store::Classes { labels, logits } => {
+                Store::Classes {
+                    labels,
+                    logits,
+                    hit,
+                } => {
                     let [nz, nx, ny] = self.geom.dims;
                     let mut vals = [0.0f32; 3 * LANES];
                     for (o, vo) in v.iter().enumerate() {
                         S::store(vals.as_mut_ptr().add(o * LANES), *vo);
                     }
                     let classes = &vals[..crate::grid::NUM_CLASSES];
+                    let at = (x * ny + y) * nz + z;
+                    // A hit voxel (the observed-voxel rule) never considers empty.
+                    let from = usize::from(hit.is_some_and(|h| *h.0.add(at) != 0));
                     // Strictly greater: the first maximum wins, as ONNX ArgMax does.
-                    let mut best = 0;
-                    for (c, &l) in classes.iter().enumerate().skip(1) {
+                    let mut best = from;
+                    for (c, &l) in classes.iter().enumerate().skip(from + 1) {
                         if l > classes[best] {
                             best = c;
                         }
                     }
-                    let at = (x * ny + y) * nz + z;
                     *labels.0.add(at) = best as u8;
                     if let Some(lg) = logits {
                         let n = nx * ny * nz;

@@ -233,6 +233,7 @@ impl Plan {
         bufs: &mut Buffers,
         labels: &mut [u8],
         logits: Option<&mut [f32]>,
+        hit: Option<&[u8]>,
     ) -> Result<()> {
         let n: usize = self.dims.iter().product();
         let classes = crate::grid::NUM_CLASSES;
@@ -242,7 +243,8 @@ impl Plan {
                     .iter()
                     .all(|b| b.geom.dims == self.dims && b.data.len() == b.geom.len())
                 && labels.len() == n
-                && logits.as_ref().is_none_or(|l| l.len() == n * classes),
+                && logits.as_ref().is_none_or(|l| l.len() == n * classes)
+                && hit.is_none_or(|h| h.len() == n),
             "Winograd head buffers do not match its {:?} grid",
             self.dims
         );
@@ -275,6 +277,8 @@ impl Plan {
             let store = Store::Classes {
                 labels: Ptr(labels.as_mut_ptr()),
                 logits: logits.map(|l| Ptr(l.as_mut_ptr())),
+                // Only read (`Store::Classes`).
+                hit: hit.map(|h| Ptr(h.as_ptr().cast_mut())),
             };
             self.each_x(|x| conv_rows(isa, &self.classes, sump, geom, store, x));
         }
