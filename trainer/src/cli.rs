@@ -213,10 +213,10 @@ pub struct EvalArgs {
     /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Label every voxel the input scan hit with its best non-empty class (a return is a surface, and
-    /// the ground truth labels every voxel the scan hit): README, "Observed voxels".
+    /// Score the network's own arg-max, without the observed-voxel rule (by default every voxel the
+    /// input scan hit takes its best non-empty class, as the runtime does): README, "Observed voxels".
     #[arg(long)]
-    pub observed: bool,
+    pub no_observed: bool,
 }
 
 #[derive(Args, Debug)]

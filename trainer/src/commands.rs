@@ -122,7 +122,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         1,
         !a.json,
         None,
-        a.observed,
+        !a.no_observed,
     )?;
     if a.json {
         println!("{}", serde_json::to_string(&r.metrics())?);

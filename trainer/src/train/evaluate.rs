@@ -96,7 +96,8 @@ impl EvalResult {
     }
 }
 
-/// Eval-mode forward over a dataset at full size, scored with the runtime's metrics.
+/// Eval-mode forward over a dataset at full size, scored with the runtime's metrics, labels as the
+/// runtime gives them by default (the observed-voxel rule on).
 pub fn evaluate(
     net: &Net,
     ds: &Dataset,
@@ -104,7 +105,7 @@ pub fn evaluate(
     batch: usize,
     progress: bool,
 ) -> Result<EvalResult> {
-    evaluate_into(net, ds, limit, batch, progress, None, false)
+    evaluate_into(net, ds, limit, batch, progress, None, true)
 }
 
 /// [`evaluate`], also writing each frame's 1:1 prediction as `PRED/sequences/NN/predictions/FRAME.label`

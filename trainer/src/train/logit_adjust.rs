@@ -12,7 +12,7 @@
 //! *other* folds score best with, so no fold's own frames pick what it is scored with.
 
 use super::checkpoint;
-use super::evaluate::{batch_tensors, eval_loader, to_u8, trained_scales};
+use super::evaluate::{batch_tensors, eval_loader, observed_labels, to_u8, trained_scales};
 use super::protocol::{self, ProtocolReport};
 use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
@@ -72,7 +72,8 @@ pub fn apply(net: &Net, scale: Scale, bias: &[f32; NUM_CLASSES]) -> Result<()> {
 }
 
 /// One eval-mode pass over `ds`: for each of `biases` (outer) and each trained scale (inner, finest
-/// first), the confusion matrix of `argmax(logits + bias)`.
+/// first), the confusion matrix of the labels of `logits + bias` under the observed-voxel rule (as
+/// the runtime labels them).
 pub fn sweep(
     net: &Net,
     ds: &Dataset,
@@ -96,7 +97,8 @@ pub fn sweep(
         for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
             let gt = to_u8(target)?;
             for (v, shift) in shifts.iter().enumerate() {
-                let pred = to_u8(&tch::no_grad(|| (logits + shift).argmax(1, false)))?;
+                let shifted = tch::no_grad(|| logits + shift);
+                let pred = to_u8(&observed_labels(&shifted, &x, scales[i])?)?;
                 confs[v][i].add(&pred, &gt, None)?;
             }
         }

@@ -217,7 +217,8 @@ pub fn run_protocol(
     })
 }
 
-/// Scores a fold's last checkpoint on its evaluation frames and writes its 1:1 predictions.
+/// Scores a fold's last checkpoint on its evaluation frames (labels as the runtime gives them: the
+/// observed-voxel rule on) and writes its 1:1 predictions.
 pub fn score_fold(real: &RealData, fold: Fold, ckpt: &Path, dir: &Path) -> Result<FoldResult> {
     let (net, _) = checkpoint::load(ckpt, tch::Device::cuda_if_available())
         .with_context(|| format!("loading {}", ckpt.display()))?;
@@ -228,7 +229,7 @@ pub fn score_fold(real: &RealData, fold: Fold, ckpt: &Path, dir: &Path) -> Resul
         "v1.1".parse()?,
     )?;
     let predictions = dir.join("predictions");
-    let eval = evaluate_into(&net, &ds, None, 1, false, Some(&predictions), false)?;
+    let eval = evaluate_into(&net, &ds, None, 1, false, Some(&predictions), true)?;
     Ok(FoldResult {
         frames: ds.len(),
         scales: eval
