@@ -84,7 +84,8 @@ pub fn hit_mask_into(
         .as_slice()
         .context("occupancy in standard layout is contiguous")?;
     for (col, column) in cells.chunks_exact(oz).enumerate() {
-        if column.iter().all(|&v| v == 0) {
+        // A branch-free OR (vectorized), not `all`, whose early exit measured 1-3 ms a frame at 1:8.
+        if column.iter().fold(0u8, |a, &v| a | v) == 0 {
             continue;
         }
         let (x, y) = (col / oy, col % oy);
