@@ -41,6 +41,8 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     }
     s += &format!(
         "\nInput `occupancy` uint8 [N, {}]; outputs `logits` float32 and `labels` uint8 at each scale (see README).\n\
+         The runtime labels with the observed-voxel rule by default (a voxel the scan hit takes its best\n\
+         non-empty class; `--no-observed` gives the graphs' own arg-max), and every figure below is scored so.\n\
          The graphs carry the native-kernel description and activation ranges measured on 8 training frames\n\
          (`trainer export --calibrate`), so `--kernels native-int8` works on them.\n",
         o.manifest.grid_dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
