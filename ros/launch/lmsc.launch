@@ -7,6 +7,7 @@
   <arg name="scale" default="4"/>
   <arg name="deadline_ms" default="0"/>
   <arg name="threads" default="2"/>
+  <arg name="observed" default="true" doc="false: the graph's own arg-max instead of the observed-voxel rule (no voxel the scan hit labelled empty)"/>
   <arg name="ort_library" default=""/>
   <arg name="grid_frame" default="" doc="set: the sensor pose comes from tf2 (the transform from the scan frame into grid_frame)"/>
   <arg name="rviz" default="false"/>
@@ -17,6 +18,7 @@
     <param name="scale" value="$(arg scale)"/>
     <param name="deadline_ms" value="$(arg deadline_ms)" type="double"/>
     <param name="threads" value="$(arg threads)"/>
+    <param name="observed" value="$(arg observed)" type="bool"/>
     <param name="ort_library" value="$(arg ort_library)"/>
     <param name="grid_frame" value="$(arg grid_frame)"/>
     <!-- sensor_to_grid: 16 numbers, row-major 4x4 sensor -> grid; absent: mounted like KITTI's HDL-64E

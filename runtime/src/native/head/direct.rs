@@ -353,9 +353,9 @@ impl RowJob<'_> {
 
     #[inline(always)]
     unsafe fn block_classes<S: Simd>(&self, z: usize, x: usize, y0: usize, valid: usize) {
-        // SAFETY: `accumulate`'s contract; `labels` (and `hit`) hold `nx * ny * nz` bytes and `logits` `C` times as
-        // many floats (`run` checks both), and `first + l * nz` with `l < valid` is voxel `(x, y0 + l, z)`
-        // of this worker's x row.
+        // SAFETY: `accumulate`'s contract; `labels` (and `hit`) hold `nx * ny * nz` bytes and `logits`
+        // `C` times as many floats (`Head::run` checks them), and `first + l * nz` with `l < valid` is
+        // voxel `(x, y0 + l, z)` of this worker's x row.
         unsafe {
             let base = self.input.at(0, z, x, y0);
             let acc = self.accumulate::<S, { crate::grid::NUM_CLASSES }, 1>(base);
