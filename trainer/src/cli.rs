@@ -129,6 +129,10 @@ pub struct TrainArgs {
     /// The first N epochs train the 1:2-1:8 heads only, skipping the costly 1:1 branch (0 = none).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub coarse_epochs: usize,
+    /// Train for the observed-voxel rule the runtime labels with: where the input scan hit a voxel,
+    /// the loss leaves empty out (the heads learn its class, never whether it is empty).
+    #[arg(long)]
+    pub observed_loss: bool,
     /// Seed of the initialization, crops, flips and loader order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

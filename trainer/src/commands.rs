@@ -89,6 +89,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
                 per_epoch: a.mix_per_epoch,
             }),
             coarse_epochs: a.coarse_epochs,
+            observed_loss: a.observed_loss,
             progress: true,
         },
         resume,

@@ -44,6 +44,7 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         repeat: 1,
         mix: None,
         coarse_epochs: 0,
+        observed_loss: false,
         progress: false,
     }
 }

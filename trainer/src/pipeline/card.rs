@@ -170,6 +170,9 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                 String::new()
             }
         );
+        if f.observed_loss {
+            s += "  Observed-voxel loss (`--real-observed-loss`): where the scan hit a voxel, empty is left out of the loss.\n";
+        }
         if !r.shipped_bias.is_empty() {
             s += "  Its heads then carry the logit adjustment chosen on the protocol's folds (see \"Logit adjustment\").\n";
         }

@@ -122,6 +122,10 @@ pub struct PipelineArgs {
     /// Each real training frame this many times per fine-tuning epoch (own crop and flip each time).
     #[arg(long, default_value_t = 1)]
     pub real_repeat: usize,
+    /// Fine-tune for the observed-voxel rule: no loss on whether a voxel the scan hit is empty
+    /// (`trainer train --observed-loss`).
+    #[arg(long)]
+    pub real_observed_loss: bool,
     /// Simulated frames mixed into every fine-tuning epoch (keeps the simulated skills).
     #[arg(long, default_value_t = 20)]
     pub mix_sim: usize,
@@ -358,6 +362,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
                 repeat: 1,
                 mix: None,
                 coarse_epochs: 0,
+                observed_loss: false,
                 progress: true,
             };
             protocol::train_or_reuse(opts)?;
@@ -504,6 +509,7 @@ fn real_stages(
         class_weights: a.real_class_weights,
         lr: a.real_lr,
         lr_decay: a.real_lr_decay,
+        observed_loss: a.real_observed_loss,
         repeat: a.real_repeat,
         mix: (a.mix_sim > 0).then(|| MixData {
             data: a.data.clone(),

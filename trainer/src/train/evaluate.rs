@@ -174,6 +174,25 @@ pub fn evaluate_into(
     })
 }
 
+/// `[B, X/s, Y/s, Z/s]` bool: whether any of a voxel's `s^3` fine voxels of `occupancy` `[B, X, Y, Z]`
+/// holds a return (the observed-voxel rule's mask).
+pub fn hit_mask(occupancy: &Tensor, scale: Scale) -> Result<Tensor> {
+    let s = scale.factor() as i64;
+    ensure!(
+        occupancy.dim() == 4,
+        "occupancy must be [B, X, Y, Z], got {:?}",
+        occupancy.size()
+    );
+    Ok(tch::no_grad(|| {
+        occupancy
+            .unsqueeze(1)
+            .to_kind(Kind::Float)
+            .max_pool3d([s, s, s], [s, s, s], [0, 0, 0], [1, 1, 1], false)
+            .squeeze_dim(1)
+            .gt(0.5)
+    }))
+}
+
 /// Arg-max labels `[B, X/s, Y/s, Z/s]` in which no voxel the scan hit is empty: where `occupancy`
 /// `[B, X, Y, Z]` has a return inside the voxel (any of its `s^3` fine voxels), the best non-empty class.
 ///
@@ -187,14 +206,7 @@ pub fn observed_labels(logits: &Tensor, occupancy: &Tensor, scale: Scale) -> Res
         size.len() == 5 && size[1] >= 2,
         "logits must be [B, C, X, Y, Z] with at least two classes, got {size:?}"
     );
-    let hit = tch::no_grad(|| {
-        occupancy
-            .unsqueeze(1)
-            .to_kind(Kind::Float)
-            .max_pool3d([s, s, s], [s, s, s], [0, 0, 0], [1, 1, 1], false)
-            .squeeze_dim(1)
-            .gt(0.5)
-    });
+    let hit = hit_mask(occupancy, scale)?;
     ensure!(
         hit.size() == [size[0], size[2], size[3], size[4]],
         "occupancy {:?} does not pool to the 1:{s} logits {size:?}",

@@ -82,8 +82,39 @@ pub struct TrainOptions {
     /// whose 3D head is most of a step's cost: several trunk updates for the price of one.
     #[serde(default)]
     pub coarse_epochs: usize,
+    /// Train for the observed-voxel rule the runtime labels with: where the input scan hit a voxel,
+    /// the loss leaves empty out of the softmax (and ignores the rare empty target there), so the
+    /// heads learn only which class a hit voxel is, never whether it is empty.
+    #[serde(default)]
+    pub observed_loss: bool,
     #[serde(skip)]
     pub progress: bool,
+}
+
+/// [`TrainOptions::observed_loss`]: per scale, the logits with empty pushed out of reach where the
+/// input `x` hit the voxel, and the targets with empty there ignored.
+fn observed_targets(
+    outs: &[Tensor],
+    targets: &[Tensor],
+    x: &Tensor,
+    scales: &[Scale],
+) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
+    let mut o = Vec::with_capacity(outs.len());
+    let mut t = Vec::with_capacity(outs.len());
+    for ((logits, target), &scale) in outs.iter().zip(targets).zip(scales) {
+        let hit = super::evaluate::hit_mask(x, scale)?;
+        let size = logits.size();
+        // -1e4 on class 0 (not -inf: the softmax stays finite and its gradient exact zero there).
+        let empty = hit.unsqueeze(1).to_kind(logits.kind()) * -1e4;
+        let rest = Tensor::zeros(
+            [size[0], size[1] - 1, size[2], size[3], size[4]],
+            (logits.kind(), logits.device()),
+        );
+        o.push(logits + Tensor::cat(&[empty, rest], 1));
+        let drop = hit.logical_and(&target.eq(0));
+        t.push(target.masked_fill(&drop, lmsc_runtime::grid::IGNORE_LABEL as i64));
+    }
+    Ok((o, t))
 }
 
 fn one() -> usize {
@@ -304,7 +335,13 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             let b = b?;
             let (x, targets) = batch_tensors(&b, &epoch_scales, device)?;
             let outs = net.forward(&x, &epoch_scales, true)?;
-            let (loss, _) = total_loss(&outs, &targets, &weights)?;
+            let (loss, _) = match opts.observed_loss {
+                true => {
+                    let (outs, targets) = observed_targets(&outs, &targets, &x, &epoch_scales)?;
+                    total_loss(&outs, &targets, &weights)?
+                }
+                false => total_loss(&outs, &targets, &weights)?,
+            };
             adam.zero_grad();
             loss.backward();
             adam.step();
@@ -512,6 +549,38 @@ mod tests {
         assert_eq!(parse_device("cpu").unwrap(), Device::Cpu);
     }
 
+    /// Where the input hit a voxel, empty is out of the softmax and an empty target ignored; elsewhere
+    /// logits and targets are untouched.
+    #[test]
+    fn observed_loss_leaves_empty_out_only_where_the_scan_hit() {
+        let x = Tensor::from_slice(&[1u8, 0, 0, 0, 0, 0, 0, 0]).view([1, 2, 2, 2]);
+        let logits = Tensor::zeros([1, 3, 2, 2, 2], (tch::Kind::Float, Device::Cpu));
+        // Targets: empty at the hit voxel (0) and at voxel 1; class 2 at voxel 7.
+        let target = Tensor::from_slice(&[0i64, 0, 1, 1, 1, 1, 1, 2]).view([1, 2, 2, 2]);
+        let (o, t) = observed_targets(
+            std::slice::from_ref(&logits),
+            std::slice::from_ref(&target),
+            &x,
+            &[Scale::S1_1],
+        )
+        .unwrap();
+        let empty: Vec<f32> = Vec::try_from(o[0].get(0).get(0).flatten(0, -1)).unwrap();
+        assert!(empty[0] < -1e3, "the hit voxel's empty logit {}", empty[0]);
+        assert!(empty[1..].iter().all(|&v| v == 0.0), "{empty:?}");
+        let rest: Vec<f32> = Vec::try_from(o[0].narrow(1, 1, 2).flatten(0, -1)).unwrap();
+        assert!(rest.iter().all(|&v| v == 0.0));
+        let t: Vec<i64> = Vec::try_from(t[0].flatten(0, -1)).unwrap();
+        assert_eq!(
+            t,
+            vec![lmsc_runtime::grid::IGNORE_LABEL as i64, 0, 1, 1, 1, 1, 1, 2]
+        );
+        // At 1:2 the one coarse voxel holds the hit, so its empty target is ignored too.
+        let coarse = Tensor::from_slice(&[0i64]).view([1, 1, 1, 1]);
+        let small = Tensor::zeros([1, 3, 1, 1, 1], (tch::Kind::Float, Device::Cpu));
+        let (_, t) = observed_targets(&[small], &[coarse], &x, &[Scale::S1_2]).unwrap();
+        assert_eq!(i64::try_from(t[0].flatten(0, -1).get(0)).unwrap(), 255);
+    }
+
     /// A resume keeps the saved schedule and data but takes a longer schedule, a new thread count and
     /// the progress setting from the command line; without `--threads` the saved count stays.
     #[test]
@@ -545,6 +614,7 @@ mod tests {
             repeat: 1,
             mix: None,
             coarse_epochs: 0,
+            observed_loss: false,
             progress: false,
         };
         let mut given = saved.clone();

@@ -63,6 +63,9 @@ pub struct FineTune {
     pub coarse_epochs: usize,
     pub batch: usize,
     pub crop: usize,
+    /// [`crate::train::fit::TrainOptions::observed_loss`].
+    #[serde(default)]
+    pub observed_loss: bool,
     /// Random crops drawn per sample, the most labelled kept.
     pub crop_candidates: usize,
     /// What makes one candidate crop better.
@@ -123,6 +126,7 @@ impl FineTune {
             repeat: self.repeat,
             mix: self.mix.clone(),
             coarse_epochs: self.coarse_epochs,
+            observed_loss: self.observed_loss,
             progress: self.progress,
         }
     }
@@ -436,6 +440,7 @@ mod tests {
                 coarse_epochs: 0,
                 batch: 1,
                 crop: 8,
+                observed_loss: false,
                 crop_candidates: 1,
                 crop_focus: Default::default(),
                 sensor: Default::default(),
