@@ -348,6 +348,14 @@ fn hostile_calls_give_a_code_and_a_message() {
         LMSC_ERROR_INVALID_ARGUMENT,
         "scales_mask",
     );
+    let mut o = lmsc_engine_options_default();
+    assert_eq!(o.observed, 1, "the observed-voxel rule is on by default");
+    o.observed = 2;
+    fails(
+        unsafe { lmsc_engine_open(dir.as_ptr(), &o, &mut out) },
+        LMSC_ERROR_INVALID_ARGUMENT,
+        "observed 2",
+    );
     assert!(out.is_null());
 
     // Queries.
