@@ -21,7 +21,6 @@ pub fn relabel_observed(
 ) -> Result<usize> {
     let (lx, ly, lz) = labels.dim();
     let (c, gx, gy, gz) = logits.dim();
-    let (ox, oy, oz) = occupancy.dim();
     ensure!(
         (gx, gy, gz) == (lx, ly, lz),
         "logits {:?} do not match labels {:?}",
@@ -32,12 +31,7 @@ pub fn relabel_observed(
         c >= 2,
         "logits hold {c} classes: the rule needs empty and at least one more"
     );
-    ensure!(
-        lx > 0 && ox % lx == 0 && ox / lx * ly == oy && ox / lx * lz == oz,
-        "occupancy {:?} is not a whole multiple of the labels {:?}",
-        occupancy.shape(),
-        labels.shape()
-    );
+    // `hit_mask_into` refuses an occupancy grid that is not a whole multiple of the labels.
     let mut hit = Vec::new();
     hit_mask_into(occupancy, [lx, ly, lz], &mut hit)?;
     let mut changed = 0;

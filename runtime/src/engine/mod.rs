@@ -222,12 +222,12 @@ impl Engine {
         })
     }
 
-    /// The file or directory this engine was opened from.
     /// Whether the labels follow the observed-voxel rule ([`EngineOptions::observed`]).
     pub fn observed(&self) -> bool {
         self.observed
     }
 
+    /// The file or directory this engine was opened from.
     pub fn source(&self) -> &Path {
         &self.source
     }
