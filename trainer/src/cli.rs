@@ -133,6 +133,10 @@ pub struct TrainArgs {
     /// the loss leaves empty out (the heads learn its class, never whether it is empty).
     #[arg(long)]
     pub observed_loss: bool,
+    /// In full epochs the 1:1 head runs on a random N x N window of each crop only (the rest of the
+    /// network sees the whole crop): about (N / crop)^2 of its cost.
+    #[arg(long, value_name = "N")]
+    pub head_window: Option<usize>,
     /// Seed of the initialization, crops, flips and loader order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

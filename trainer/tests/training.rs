@@ -45,6 +45,7 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         mix: None,
         coarse_epochs: 0,
         observed_loss: false,
+        head_window: None,
         progress: false,
     }
 }
@@ -334,4 +335,45 @@ fn rare_crop_focus_and_pitch_change_what_a_run_trains_on() {
     let (opts, pitched) = run("pitched", CropFocus::Labelled, 5.0);
     assert!(opts.contains("\"pitch_deg\": 5.0"), "{opts}");
     assert_ne!(pitched, labelled, "the pitch changed nothing");
+}
+
+/// A head window trains the 1:1 head on part of each sample (its logits and targets cut alike, or
+/// the loss would fail on the shapes); one wider than the sample is refused before a run
+/// directory exists.
+#[test]
+fn a_head_window_trains_the_1_1_head_and_a_wider_one_is_refused() {
+    use lmsc_trainer::train::checkpoint;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, &["00"], 2);
+    let run = tmp.path().join("run");
+    let mut o = options(&data, &run, 1);
+    o.head_window = Some(DIMS.x.min(DIMS.y) + 8);
+    let err = fit::train(o.clone(), false).unwrap_err();
+    assert!(format!("{err:#}").contains("--head-window"), "{err:#}");
+    assert!(!run.exists(), "a refused run left {}", run.display());
+
+    tch::manual_seed(0);
+    let init = Net::new(
+        ModelConfig {
+            grid: DIMS,
+            num_classes: 20,
+            variant: Variant::Multiscale,
+        },
+        Device::Cpu,
+    )
+    .unwrap();
+    o.head_window = Some(8);
+    let s = fit::train(o, false).unwrap();
+    assert_eq!(s.records[0].train_scale, "1_1");
+    let (net, _) = checkpoint::load(&s.last, Device::Cpu).unwrap();
+    let name = "seg_head_1_1.conv_classes.weight";
+    let moved = (net.param(name).unwrap() - init.param(name).unwrap())
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(moved > 0.0, "the windowed 1:1 head did not train");
+    let opts: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("options.json")).unwrap()).unwrap();
+    assert_eq!(opts["head_window"], 8);
 }

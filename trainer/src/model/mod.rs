@@ -7,4 +7,4 @@ pub mod lmscnet;
 pub mod net;
 
 pub use lmscnet::{ModelConfig, Variant};
-pub use net::Net;
+pub use net::{HeadWindow, Net};

@@ -14,12 +14,40 @@ pub struct Net {
     pub vs: nn::VarStore,
     /// Every parameter and buffer by state-dict key (shallow clones sharing storage with `vs`).
     params: HashMap<String, Tensor>,
+    /// The node that turns the 1:1 decoder map into the 1:1 head's volume, where a
+    /// [`HeadWindow`] cuts in (`None` for a network without a 1:1 head).
+    fine_head_entry: Option<ValueId>,
+}
+
+/// An `side` x `side` window of the 1:1 decoder map, at `(x, y)`, that the 1:1 head alone runs on
+/// in training: its 3D head is most of a step's cost, and it is fully convolutional, so a window
+/// trains the same weights for a fraction of the price (the rest of the network sees the whole crop).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HeadWindow {
+    pub x: usize,
+    pub y: usize,
+    pub side: usize,
 }
 
 impl Net {
     /// A freshly initialized network (lmscnet.md 2.5). Seed with `tch::manual_seed` for repeatability.
     pub fn new(config: ModelConfig, device: Device) -> Result<Net> {
         let graph = build(&config)?;
+        let fine_head_entry = match graph.output(Scale::S1_1) {
+            Ok(_) => {
+                let need = graph.needed(&[Scale::S1_1])?;
+                let entries: Vec<ValueId> = (0..graph.nodes.len())
+                    .filter(|&i| need[i] && graph.nodes[i].op == Op::ChannelsToHeight)
+                    .collect();
+                ensure!(
+                    entries.len() == 1,
+                    "the 1:1 output should need exactly one 2D-to-volume node, found {}",
+                    entries.len()
+                );
+                Some(entries[0])
+            }
+            Err(_) => None,
+        };
         let vs = nn::VarStore::new(device);
         let mut params = HashMap::new();
         for spec in graph.all_params() {
@@ -56,6 +84,7 @@ impl Net {
             graph,
             vs,
             params,
+            fine_head_entry,
         })
     }
 
@@ -77,7 +106,19 @@ impl Net {
         scales: &[Scale],
         train: bool,
     ) -> Result<Vec<Tensor>> {
-        self.evaluate(occupancy, scales, train, |_, _| Ok(()))
+        self.evaluate(occupancy, scales, train, None, |_, _| Ok(()))
+    }
+
+    /// [`Net::forward`] with the 1:1 head on `window` of the 1:1 map only: its logits come out
+    /// `[B, K, side, side, Z]`, to be scored against the same window of the 1:1 target.
+    pub fn forward_windowed(
+        &self,
+        occupancy: &Tensor,
+        scales: &[Scale],
+        train: bool,
+        window: HeadWindow,
+    ) -> Result<Vec<Tensor>> {
+        self.evaluate(occupancy, scales, train, Some(window), |_, _| Ok(()))
     }
 
     /// Eval-mode `(min, max)` of every value the given scales compute, over a batch of grids: the
@@ -89,7 +130,7 @@ impl Net {
     ) -> Result<Vec<Option<(f32, f32)>>> {
         let mut ranges = vec![None; self.graph.nodes.len()];
         tch::no_grad(|| {
-            self.evaluate(occupancy, scales, false, |id, t| {
+            self.evaluate(occupancy, scales, false, None, |id, t| {
                 let lo = t.f_min()?.f_double_value(&[])? as f32;
                 let hi = t.f_max()?.f_double_value(&[])? as f32;
                 ranges[id] = Some((lo, hi));
@@ -105,6 +146,7 @@ impl Net {
         occupancy: &Tensor,
         scales: &[Scale],
         train: bool,
+        window: Option<HeadWindow>,
         mut observe: impl FnMut(ValueId, &Tensor) -> Result<()>,
     ) -> Result<Vec<Tensor>> {
         let g = &self.config.grid;
@@ -114,6 +156,18 @@ impl Net {
             "input of shape {size:?}: expected [B, X, Y, {}] with X and Y divisible by 8",
             g.z
         );
+        if let Some(w) = window {
+            ensure!(
+                self.fine_head_entry.is_some(),
+                "a head window needs a 1:1 head, and this network has none"
+            );
+            ensure!(
+                w.side > 0 && w.x + w.side <= size[1] as usize && w.y + w.side <= size[2] as usize,
+                "head window {w:?} does not fit the input's {} x {} cells",
+                size[1],
+                size[2]
+            );
+        }
         let need = self.graph.needed(scales)?;
         // Free each value after its last consumer so eval at full size keeps few volumes alive.
         let mut last_use = vec![0usize; self.graph.nodes.len()];
@@ -169,7 +223,13 @@ impl Net {
                 Op::Relu => ins[0].relu(),
                 Op::Concat => Tensor::f_cat(&ins, 1)?,
                 Op::Add => ins[0] + ins[1],
-                Op::ChannelsToHeight => ins[0].unsqueeze(1),
+                Op::ChannelsToHeight => match window {
+                    Some(w) if Some(i) == self.fine_head_entry => ins[0]
+                        .narrow(2, w.x as i64, w.side as i64)
+                        .narrow(3, w.y as i64, w.side as i64)
+                        .unsqueeze(1),
+                    _ => ins[0].unsqueeze(1),
+                },
                 Op::Conv3d {
                     pad,
                     dilation,
@@ -296,6 +356,51 @@ mod tests {
         let full = net.forward(&x, &Scale::ALL, false).unwrap();
         let only8 = net.forward(&x, &[Scale::S1_8], false).unwrap();
         assert!(full[3].allclose(&only8[0], 1e-6, 1e-6, false));
+    }
+
+    #[test]
+    fn a_windowed_fine_head_equals_the_full_one_away_from_the_window_edge() {
+        tch::manual_seed(0);
+        let cfg = ModelConfig {
+            grid: GridDims::new(48, 40, 8),
+            num_classes: 20,
+            variant: Variant::Multiscale,
+        };
+        let net = Net::new(cfg, Device::Cpu).unwrap();
+        let x = Tensor::rand([1, 48, 40, 8], (Kind::Float, Device::Cpu))
+            .ge(0.8)
+            .to_kind(Kind::Float);
+        let full = net.forward(&x, &Scale::ALL, false).unwrap();
+        let w = HeadWindow {
+            x: 16,
+            y: 8,
+            side: 24,
+        };
+        let win = net.forward_windowed(&x, &Scale::ALL, false, w).unwrap();
+        assert_eq!(win[0].size(), vec![1, 20, 24, 24, 8]);
+        for s in 1..4 {
+            assert!(win[s].allclose(&full[s], 1e-6, 1e-6, false), "coarse {s}");
+        }
+        // The head sees 8 cells either side of a voxel (conv0, two dilation-3 convs, conv_classes);
+        // inside that margin the window's zero padding changes nothing.
+        let inner = |t: &Tensor, x0: i64, y0: i64| t.narrow(2, x0, 8).narrow(3, y0, 8);
+        let a = inner(&win[0], 8, 8);
+        let b = inner(&full[0], 16 + 8, 8 + 8);
+        assert!(a.allclose(&b, 1e-4, 1e-5, false));
+        // At the window's edge the padding does change the logits, so the test above can fail.
+        let edge = inner(&win[0], 0, 0);
+        assert!(!edge.allclose(&inner(&full[0], 16, 8), 1e-4, 1e-5, false));
+        let too_big = HeadWindow {
+            x: 30,
+            y: 0,
+            side: 24,
+        };
+        let err = net
+            .forward_windowed(&x, &Scale::ALL, false, too_big)
+            .unwrap_err();
+        assert!(err.to_string().contains("does not fit"), "{err}");
+        let ss = tiny(Variant::SingleScale);
+        assert!(ss.fine_head_entry.is_some());
     }
 
     #[test]

@@ -170,6 +170,9 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                 String::new()
             }
         );
+        if let Some(w) = f.head_window {
+            s += &format!("  In full epochs the 1:1 head trains on a random {w}x{w} window of each crop (`--real-head-window`).\n");
+        }
         if f.observed_loss {
             s += "  Observed-voxel loss (`--real-observed-loss`): where the scan hit a voxel, empty is left out of the loss.\n";
         }

@@ -126,6 +126,10 @@ pub struct PipelineArgs {
     /// (`trainer train --observed-loss`).
     #[arg(long)]
     pub real_observed_loss: bool,
+    /// Fine-tuning's full epochs run the 1:1 head on a random N x N window of each crop
+    /// (`trainer train --head-window`).
+    #[arg(long, value_name = "N")]
+    pub real_head_window: Option<usize>,
     /// Simulated frames mixed into every fine-tuning epoch (keeps the simulated skills).
     #[arg(long, default_value_t = 20)]
     pub mix_sim: usize,
@@ -363,6 +367,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
                 mix: None,
                 coarse_epochs: 0,
                 observed_loss: false,
+                head_window: None,
                 progress: true,
             };
             protocol::train_or_reuse(opts)?;
@@ -510,6 +515,7 @@ fn real_stages(
         lr: a.real_lr,
         lr_decay: a.real_lr_decay,
         observed_loss: a.real_observed_loss,
+        head_window: a.real_head_window,
         repeat: a.real_repeat,
         mix: (a.mix_sim > 0).then(|| MixData {
             data: a.data.clone(),

@@ -15,12 +15,14 @@ use crate::data::augment::{rare_scores, CropFocus};
 use crate::data::dataset::Dataset;
 use crate::data::loader::{EpochLoader, LoaderOptions};
 use crate::data::sensor::SensorAugment;
-use crate::model::{ModelConfig, Net, Variant};
+use crate::model::{HeadWindow, ModelConfig, Net, Variant};
 use anyhow::{bail, ensure, Context, Result};
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_runtime::metrics::Confusion;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -87,6 +89,11 @@ pub struct TrainOptions {
     /// heads learn only which class a hit voxel is, never whether it is empty.
     #[serde(default)]
     pub observed_loss: bool,
+    /// In epochs that train it, the 1:1 head runs on a random window of this side of each batch's
+    /// crop ([`HeadWindow`]), at about (side / crop)^2 of its cost; the rest of the network, and
+    /// every coarser head, still sees the whole crop.
+    #[serde(default)]
+    pub head_window: Option<usize>,
     #[serde(skip)]
     pub progress: bool,
 }
@@ -119,6 +126,18 @@ fn observed_targets(
 
 fn one() -> usize {
     1
+}
+
+/// A window of `side` (at most the batch's) at a uniform random place in the batch `x` `[B, X, Y, Z]`.
+fn head_window(x: &Tensor, side: usize, rng: &mut impl Rng) -> HeadWindow {
+    let size = x.size();
+    let (sx, sy) = (size[1] as usize, size[2] as usize);
+    let side = side.min(sx).min(sy);
+    HeadWindow {
+        x: rng.random_range(0..=sx - side),
+        y: rng.random_range(0..=sy - side),
+        side,
+    }
 }
 
 /// Training frames of a second dataset, mixed into every epoch.
@@ -196,6 +215,17 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         );
     }
     opts.sensor.validate()?;
+    if let Some(w) = opts.head_window {
+        let crop = opts.crop.unwrap_or(opts.grid.x.min(opts.grid.y));
+        ensure!(
+            w > 0 && w <= crop,
+            "--head-window {w}: must be between 1 and the training crop's side ({crop})"
+        );
+        ensure!(
+            !opts.observed_loss,
+            "--head-window and --observed-loss cannot be combined (the observed loss reads the whole crop's hits)"
+        );
+    }
     if opts.coarse_epochs > 0 && opts.coarse_epochs >= opts.epochs {
         // Legitimate as the first stage of a run resumed later with more epochs; a slip otherwise.
         eprintln!(
@@ -331,10 +361,26 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let t0 = Instant::now();
         let (mut loss_sum, mut seen) = (0.0, 0usize);
         let mut train_conf = Confusion::new();
+        let mut window_rng = ChaCha8Rng::seed_from_u64(opts.seed ^ ((epoch as u64) << 32));
         for b in loader {
             let b = b?;
-            let (x, targets) = batch_tensors(&b, &epoch_scales, device)?;
-            let outs = net.forward(&x, &epoch_scales, true)?;
+            let (x, mut targets) = batch_tensors(&b, &epoch_scales, device)?;
+            let window = match opts.head_window {
+                Some(side) if epoch_scales[0] == Scale::S1_1 => {
+                    let w = head_window(&x, side, &mut window_rng);
+                    targets[0] = targets[0].narrow(1, w.x as i64, w.side as i64).narrow(
+                        2,
+                        w.y as i64,
+                        w.side as i64,
+                    );
+                    Some(w)
+                }
+                _ => None,
+            };
+            let outs = match window {
+                Some(w) => net.forward_windowed(&x, &epoch_scales, true, w)?,
+                None => net.forward(&x, &epoch_scales, true)?,
+            };
             let (loss, _) = match opts.observed_loss {
                 true => {
                     let (outs, targets) = observed_targets(&outs, &targets, &x, &epoch_scales)?;
@@ -513,6 +559,7 @@ fn run_description(opts: &TrainOptions, records: &[EpochRecord]) -> serde_json::
         "crop_candidates": opts.crop_candidates,
         "crop_focus": opts.crop_focus,
         "coarse_epochs": opts.coarse_epochs,
+        "head_window": opts.head_window,
         "sensor_augment": opts.sensor,
         "class_weights": opts.class_weights,
         "lr": opts.lr,
@@ -615,6 +662,7 @@ mod tests {
             mix: None,
             coarse_epochs: 0,
             observed_loss: false,
+            head_window: None,
             progress: false,
         };
         let mut given = saved.clone();

@@ -66,6 +66,9 @@ pub struct FineTune {
     /// [`crate::train::fit::TrainOptions::observed_loss`].
     #[serde(default)]
     pub observed_loss: bool,
+    /// [`crate::train::fit::TrainOptions::head_window`].
+    #[serde(default)]
+    pub head_window: Option<usize>,
     /// Random crops drawn per sample, the most labelled kept.
     pub crop_candidates: usize,
     /// What makes one candidate crop better.
@@ -127,6 +130,7 @@ impl FineTune {
             mix: self.mix.clone(),
             coarse_epochs: self.coarse_epochs,
             observed_loss: self.observed_loss,
+            head_window: self.head_window,
             progress: self.progress,
         }
     }
@@ -441,6 +445,7 @@ mod tests {
                 batch: 1,
                 crop: 8,
                 observed_loss: false,
+                head_window: None,
                 crop_candidates: 1,
                 crop_focus: Default::default(),
                 sensor: Default::default(),
