@@ -95,6 +95,25 @@ fn the_default_pipeline_runs_end_to_end_and_resumes() {
     assert_eq!(sim_val(&card_b), sim_val(&card));
 }
 
+/// A head window wider than the fine-tuning crop is refused before any work.
+#[test]
+fn a_head_window_wider_than_the_crop_is_refused_up_front() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = PipelineArgs {
+        data: tmp.path().join("data/synth"),
+        run: tmp.path().join("runs/default"),
+        models: tmp.path().join("models"),
+        real_head_window: PipelineArgs::default().real_crop + 8,
+        ..PipelineArgs::default()
+    };
+    let err = format!("{:#}", run_pipeline(&a).unwrap_err());
+    assert!(err.contains("--real-head-window"), "{err}");
+    assert!(
+        !a.run.exists() && !a.data.exists(),
+        "work started before the check"
+    );
+}
+
 /// A fine-tuning schedule whose coarse epochs leave none for the 1:1 head is refused before any work.
 #[test]
 fn coarse_epochs_past_the_schedule_are_refused_up_front() {

@@ -87,8 +87,9 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = 5)]
     pub folds: usize,
     /// Fine-tuning epochs on the real frames (each fold and the final model), `--real-coarse-epochs`
-    /// of them first (~6 s each on 2 cores), then full ones (~30 s each) (README, "Real data").
-    #[arg(long, default_value_t = 52)]
+    /// of them first (~7 s each on 2 cores), then full ones (~12 s each with the 32 head window,
+    /// ~34 s without) (README, "Real data").
+    #[arg(long, default_value_t = 74)]
     pub real_epochs: usize,
     /// Of those, the first N train the 1:2-1:8 heads only: no 1:1 branch, a fifth of a full epoch's
     /// cost. On fold 1, 40 of them before 12 full epochs scored 1:1 54.7 / 6.1 against 50.5 / 5.6 for
@@ -127,9 +128,10 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub real_observed_loss: bool,
     /// Fine-tuning's full epochs run the 1:1 head on a random N x N window of each crop
-    /// (`trainer train --head-window`).
-    #[arg(long, value_name = "N")]
-    pub real_head_window: Option<usize>,
+    /// (`trainer train --head-window`; 0: on the whole crop). A 32 window of the 64 crop costs a
+    /// third of the time, so the schedule's 34 full epochs take what 12 took without it.
+    #[arg(long, value_name = "N", default_value_t = 32)]
+    pub real_head_window: usize,
     /// Simulated frames mixed into every fine-tuning epoch (keeps the simulated skills).
     #[arg(long, default_value_t = 20)]
     pub mix_sim: usize,
@@ -276,6 +278,12 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         a.sequences >= 2,
         "--num-sequences {}: need at least one training and one validation sequence",
         a.sequences
+    );
+    anyhow::ensure!(
+        a.real_head_window <= a.real_crop,
+        "--real-head-window {}: must be at most --real-crop {} (0: no window)",
+        a.real_head_window,
+        a.real_crop
     );
     anyhow::ensure!(
         a.real_coarse_epochs == 0 || a.real_coarse_epochs < a.real_epochs,
@@ -515,7 +523,7 @@ fn real_stages(
         lr: a.real_lr,
         lr_decay: a.real_lr_decay,
         observed_loss: a.real_observed_loss,
-        head_window: a.real_head_window,
+        head_window: (a.real_head_window > 0).then_some(a.real_head_window),
         repeat: a.real_repeat,
         mix: (a.mix_sim > 0).then(|| MixData {
             data: a.data.clone(),
