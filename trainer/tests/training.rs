@@ -59,13 +59,10 @@ struct FixedBatch {
     w: tch::Tensor,
 }
 
-fn fixed_batch() -> FixedBatch {
-    let tmp = tempfile::tempdir().unwrap();
-    write_dataset(tmp.path(), &["00"], 2);
-    let ds = Dataset::open(tmp.path(), &["00".into()], DIMS, "v1.1".parse().unwrap()).unwrap();
-    let batch = vec![ds.load(0).unwrap(), ds.load(1).unwrap()];
+/// The tiny multiscale network as `fit::train` creates it with seed 0 (it seeds libtorch first).
+fn seeded_net() -> Net {
     tch::manual_seed(0);
-    let net = Net::new(
+    Net::new(
         ModelConfig {
             grid: DIMS,
             num_classes: 20,
@@ -73,7 +70,15 @@ fn fixed_batch() -> FixedBatch {
         },
         Device::Cpu,
     )
-    .unwrap();
+    .unwrap()
+}
+
+fn fixed_batch() -> FixedBatch {
+    let tmp = tempfile::tempdir().unwrap();
+    write_dataset(tmp.path(), &["00"], 2);
+    let ds = Dataset::open(tmp.path(), &["00".into()], DIMS, "v1.1".parse().unwrap()).unwrap();
+    let batch = vec![ds.load(0).unwrap(), ds.load(1).unwrap()];
+    let net = seeded_net();
     let scales = trained_scales(Variant::Multiscale);
     let (x, t) = batch_tensors(&batch, &scales, Device::Cpu).unwrap();
     let w = class_weight_tensor(20, Device::Cpu).unwrap();
@@ -353,16 +358,7 @@ fn a_head_window_trains_the_1_1_head_and_a_wider_one_is_refused() {
     assert!(format!("{err:#}").contains("--head-window"), "{err:#}");
     assert!(!run.exists(), "a refused run left {}", run.display());
 
-    tch::manual_seed(0);
-    let init = Net::new(
-        ModelConfig {
-            grid: DIMS,
-            num_classes: 20,
-            variant: Variant::Multiscale,
-        },
-        Device::Cpu,
-    )
-    .unwrap();
+    let init = seeded_net();
     o.head_window = Some(8);
     let s = fit::train(o, false).unwrap();
     assert_eq!(s.records[0].train_scale, "1_1");
