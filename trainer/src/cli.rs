@@ -137,6 +137,9 @@ pub struct TrainArgs {
     /// network sees the whole crop): about (N / crop)^2 of its cost.
     #[arg(long, value_name = "N")]
     pub head_window: Option<usize>,
+    /// Validate after every Nth epoch and after the last.
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..).map(|n| n as usize))]
+    pub val_every: usize,
     /// Seed of the initialization, crops, flips and loader order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -46,6 +46,7 @@ fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
         coarse_epochs: 0,
         observed_loss: false,
         head_window: None,
+        val_every: 1,
         progress: false,
     }
 }
@@ -306,6 +307,23 @@ fn coarse_epochs_train_the_trunk_and_leave_the_1_1_branch_alone() {
         only_1_1.iter().all(|n| moved(&net, n)),
         "a full epoch left 1:1 parameters untrained"
     );
+}
+
+/// `val_every` validates every Nth epoch and always the last (the job's final run validates once).
+#[test]
+fn val_every_validates_every_nth_epoch_and_the_last() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, &["00"], 2);
+    let mut o = options(&data, &tmp.path().join("run"), 3);
+    o.val_every = 2;
+    let s = fit::train(o.clone(), false).unwrap();
+    let validated: Vec<bool> = s.records.iter().map(|r| !r.val.is_empty()).collect();
+    assert_eq!(validated, [false, true, true]);
+    o.val_every = 0;
+    o.out = tmp.path().join("zero");
+    let e = fit::train(o, false).unwrap_err();
+    assert!(format!("{e:#}").contains("--val-every 0"), "{e:#}");
 }
 
 /// Rare crop focus and pitch reach the loader: with everything else equal, the run trains on other

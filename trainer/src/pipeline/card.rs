@@ -205,11 +205,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                 s += &p.markdown();
                 if let Some(adj) = &r.adjust {
                     s += "\n### Logit adjustment\n\n\
-                          Each head's class logits shifted by `-tau * ln q_c` (`q_c`: the class's share of the\n\
-                          labelled voxels of the fold's training frames, centred; empty unshifted), see\n\
-                          `trainer/src/train/logit_adjust.rs`. 1:s IoU / mIoU %, mean over folds, per tau; the\n\
-                          nested figure scores each fold with the tau the other folds chose. The shipped heads\n\
-                          carry the tau all folds chose, over the class shares of all ten sequences:\n\n";
+                          Each head's class logits shifted by `-tau * ln max(q_c, floor)` (`q_c`: the class's\n\
+                          share of the labelled voxels of the fold's training frames, centred; empty unshifted;\n\
+                          a class rarer than the floor gets the floor's boost), see\n\
+                          `trainer/src/train/logit_adjust.rs`. 1:s IoU / mIoU %, mean over folds, per setting;\n\
+                          the nested figure scores each fold with the setting the other folds chose. The shipped\n\
+                          heads carry the setting all folds chose, over the class shares of all ten sequences:\n\n";
                     s += &adj.markdown();
                 }
                 if let Some(b) = base {

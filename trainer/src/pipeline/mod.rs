@@ -376,6 +376,7 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
                 coarse_epochs: 0,
                 observed_loss: false,
                 head_window: None,
+                val_every: 1,
                 progress: true,
             };
             protocol::train_or_reuse(opts)?;
@@ -564,8 +565,8 @@ fn real_stages(
         adjust = Some(adj);
         proto = Some(p);
     }
-    st.start("fine-tuning on every real sequence (validation: simulated)");
-    let opts = schedule.options(
+    st.start("fine-tuning on every real sequence (validation: simulated, last epoch)");
+    let mut opts = schedule.options(
         &data,
         &dir.join("final"),
         &data.sequences,
@@ -573,6 +574,8 @@ fn real_stages(
         sim_val,
         Some(a.val_frames),
     );
+    // Only the last epoch's simulated score reaches the card; validating every full epoch cost ~4 min.
+    opts.val_every = a.real_epochs;
     protocol::train_or_reuse(opts)?;
     let final_records = run_log::read_log(&RunPaths::new(&dir.join("final")).log)?;
     let shipped_bias = match &adjust {

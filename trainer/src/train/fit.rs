@@ -94,6 +94,10 @@ pub struct TrainOptions {
     /// every coarser head, still sees the whole crop.
     #[serde(default)]
     pub head_window: Option<usize>,
+    /// Validate after every this many epochs and after the last one (a full-size validation pass
+    /// costs about half a windowed fine-tuning epoch; a run whose last epoch alone matters skips the rest).
+    #[serde(default = "one")]
+    pub val_every: usize,
     #[serde(skip)]
     pub progress: bool,
 }
@@ -215,6 +219,11 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         );
     }
     opts.sensor.validate()?;
+    ensure!(
+        opts.val_every >= 1,
+        "--val-every {}: must be at least 1",
+        opts.val_every
+    );
     if let Some(w) = opts.head_window {
         let crop = opts.crop.unwrap_or(opts.grid.x.min(opts.grid.y));
         ensure!(
@@ -412,7 +421,10 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         let t1 = Instant::now();
         // `max_val: Some(0)` trains without validation (the protocol scores its folds once, at the end);
         // coarse epochs validate only at their last: a validation pass costs about one coarse epoch.
-        let skip = opts.max_val == Some(0) || (epoch < opts.coarse_epochs && epoch < opts.epochs);
+        let last = epoch == opts.epochs;
+        let skip = opts.max_val == Some(0)
+            || (epoch < opts.coarse_epochs && !last)
+            || (!epoch.is_multiple_of(opts.val_every) && !last);
         let eval = if skip {
             EvalResult {
                 per_scale: vec![],
@@ -663,6 +675,7 @@ mod tests {
             coarse_epochs: 0,
             observed_loss: false,
             head_window: None,
+            val_every: 1,
             progress: false,
         };
         let mut given = saved.clone();

@@ -8,8 +8,14 @@
 //! empty-or-not decision, and with it completion IoU, moves little. It folds into each head's
 //! `conv_classes.bias`, so the graphs, the native kernels and int8 carry it with nothing new.
 //!
-//! `tau` is chosen per scale from the protocol's folds, nested: a fold's figure uses the `tau` the
-//! *other* folds score best with, so no fold's own frames pick what it is scored with.
+//! The shares are floored: a class rarer than the floor gets the floor's boost. The network has seen
+//! too few voxels of a very rare class to rank it, so an unbounded boost hands that class the voxels
+//! of a neighbour it does know (on the `runs/r16` folds, tau 0.5 moved pooled 1:1 car 3.7 -> 0.8 IoU,
+//! towards the rarer truck and other-vehicle).
+//!
+//! The setting (`tau`, floor) is chosen per scale from the protocol's folds, nested: a fold's figure
+//! uses the setting the *other* folds score best with, so no fold's own frames pick what it is scored
+//! with.
 
 use super::checkpoint;
 use super::evaluate::{batch_tensors, eval_loader, observed_labels, to_u8, trained_scales};
@@ -22,16 +28,62 @@ use anyhow::{ensure, Context, Result};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, Scale, NUM_CLASSES};
 use lmsc_runtime::metrics::Confusion;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tch::Tensor;
 
 /// The strengths tried (0 = the network as trained; 1 = the prior fully divided out).
 pub const TAUS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
 
-/// Floor on a class share: a class absent from the training frames gets the boost of one this rare,
-/// not an infinite one.
-pub const MIN_SHARE: f64 = 1e-4;
+/// Share floors tried with every tau > 0; the first also keeps an absent class's boost finite.
+pub const FLOORS: [f64; 4] = [1e-4, 1e-3, 1e-2, 3e-2];
+
+/// One adjustment: strength and share floor.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Setting {
+    pub tau: f64,
+    pub floor: f64,
+}
+
+impl Setting {
+    /// The network as trained.
+    pub const NONE: Setting = Setting {
+        tau: 0.0,
+        floor: FLOORS[0],
+    };
+
+    /// Every setting the sweep tries: the network as trained, then each tau > 0 of [`TAUS`] with each
+    /// of [`FLOORS`] (tau 0 shifts nothing whatever the floor, so it comes once).
+    pub fn grid() -> Vec<Setting> {
+        let mut v = vec![Setting::NONE];
+        for &tau in TAUS.iter().filter(|&&t| t > 0.0) {
+            v.extend(FLOORS.iter().map(|&floor| Setting { tau, floor }));
+        }
+        v
+    }
+
+    /// The logit shift: `-tau * (ln q_c - sum_k q_k ln q_k)` for the occupied classes, each share
+    /// floored at `floor`; 0 for empty.
+    pub fn bias(&self, shares: &[f64; NUM_CLASSES]) -> [f32; NUM_CLASSES] {
+        let ln: Vec<f64> = shares.iter().map(|&q| q.max(self.floor).ln()).collect();
+        let centre: f64 = (1..NUM_CLASSES).map(|c| shares[c] * ln[c]).sum();
+        let mut b = [0.0f32; NUM_CLASSES];
+        for c in 1..NUM_CLASSES {
+            b[c] = (-self.tau * (ln[c] - centre)) as f32;
+        }
+        b
+    }
+}
+
+impl std::fmt::Display for Setting {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.tau == 0.0 {
+            write!(f, "tau 0")
+        } else {
+            write!(f, "tau {}, floor {:e}", self.tau, self.floor)
+        }
+    }
+}
 
 /// Each occupied class's share of the labelled (occupied, valid) voxels; index 0 (empty) is 0.
 pub fn occupied_shares(counts: &[u64; NUM_CLASSES]) -> [f64; NUM_CLASSES] {
@@ -41,18 +93,6 @@ pub fn occupied_shares(counts: &[u64; NUM_CLASSES]) -> [f64; NUM_CLASSES] {
         q[c] = counts[c] as f64 / occupied.max(1) as f64;
     }
     q
-}
-
-/// The logit shift for strength `tau`: `-tau * (ln q_c - sum_k q_k ln q_k)` for the occupied classes
-/// (shares floored at [`MIN_SHARE`]), 0 for empty.
-pub fn bias(shares: &[f64; NUM_CLASSES], tau: f64) -> [f32; NUM_CLASSES] {
-    let ln: Vec<f64> = shares.iter().map(|&q| q.max(MIN_SHARE).ln()).collect();
-    let centre: f64 = (1..NUM_CLASSES).map(|c| shares[c] * ln[c]).sum();
-    let mut b = [0.0f32; NUM_CLASSES];
-    for c in 1..NUM_CLASSES {
-        b[c] = (-tau * (ln[c] - centre)) as f32;
-    }
-    b
 }
 
 /// Adds `bias` to the class logits of `scale`'s head, in place (its `conv_classes.bias`).
@@ -108,26 +148,26 @@ pub fn sweep(
     Ok(confs)
 }
 
-/// Per fold, per tau, per scale: the held-out frames' confusion.
+/// Per fold, per setting, per scale: the held-out frames' confusion.
 #[derive(Clone, Debug)]
 pub struct FoldSweep {
     pub fold: usize,
     pub confusions: Vec<Vec<Confusion>>,
 }
 
-/// The outcome for one scale: every fold's mIoU at every tau, and the nested choice.
+/// The outcome for one scale: every fold's mIoU at every setting, and the nested choice.
 #[derive(Clone, Debug, Serialize)]
 pub struct ScaleChoice {
     pub scale: String,
-    /// `[tau][fold]` 1:s mIoU and completion IoU, fractions.
+    /// `[setting][fold]` 1:s mIoU and completion IoU, fractions.
     pub miou: Vec<Vec<f64>>,
     pub iou: Vec<Vec<f64>>,
-    /// Per fold, the tau the other folds chose, and that fold's (IoU, mIoU) with it.
-    pub nested_tau: Vec<f64>,
+    /// Per fold, the setting the other folds chose, and that fold's (IoU, mIoU) with it.
+    pub nested_setting: Vec<Setting>,
     pub nested: Vec<(f64, f64)>,
-    /// The tau all folds together score best with: what the shipped model gets.
-    pub chosen_tau: f64,
-    /// Per-class IoU (classes 1..19) pooled over every fold's frames, unadjusted and at `chosen_tau`.
+    /// The setting all folds together score best with: what the shipped model gets.
+    pub chosen: Setting,
+    /// Per-class IoU (classes 1..19) pooled over every fold's frames, unadjusted and at `chosen`.
     pub class_iou_before: Vec<f64>,
     pub class_iou_chosen: Vec<f64>,
 }
@@ -137,7 +177,7 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
     s / n.max(1) as f64
 }
 
-/// The index of the best mean over `folds` (first wins a tie, so smaller tau).
+/// The index of the best mean over `folds` (first wins a tie: smaller tau, then smaller floor).
 fn best(miou: &[Vec<f64>], folds: impl Fn(usize) -> bool + Copy) -> usize {
     let mut best = (0, f64::NEG_INFINITY);
     for (t, row) in miou.iter().enumerate() {
@@ -154,8 +194,12 @@ fn best(miou: &[Vec<f64>], folds: impl Fn(usize) -> bool + Copy) -> usize {
     best.0
 }
 
-/// Nested choice of tau for every scale from the folds' sweeps (`taus` as swept).
-pub fn choose(sweeps: &[FoldSweep], taus: &[f64], scales: &[Scale]) -> Result<Vec<ScaleChoice>> {
+/// Nested choice of a setting for every scale from the folds' sweeps (`settings` as swept).
+pub fn choose(
+    sweeps: &[FoldSweep],
+    settings: &[Setting],
+    scales: &[Scale],
+) -> Result<Vec<ScaleChoice>> {
     ensure!(
         sweeps.len() >= 2,
         "a nested choice needs at least two folds"
@@ -166,16 +210,16 @@ pub fn choose(sweeps: &[FoldSweep], taus: &[f64], scales: &[Scale]) -> Result<Ve
         .enumerate()
         .map(|(si, scale)| {
             let stat = |f: fn(&Confusion) -> f64| -> Vec<Vec<f64>> {
-                (0..taus.len())
+                (0..settings.len())
                     .map(|t| sweeps.iter().map(|s| f(&s.confusions[t][si])).collect())
                     .collect()
             };
             let miou = stat(Confusion::miou);
             let iou = stat(|c| c.completion().0);
-            let (mut nested_tau, mut nested) = (Vec::new(), Vec::new());
+            let (mut nested_setting, mut nested) = (Vec::new(), Vec::new());
             for f in 0..k {
                 let t = best(&miou, |g| g != f);
-                nested_tau.push(taus[t]);
+                nested_setting.push(settings[t]);
                 nested.push((iou[t][f], miou[t][f]));
             }
             let chosen = best(&miou, |_| true);
@@ -186,54 +230,63 @@ pub fn choose(sweeps: &[FoldSweep], taus: &[f64], scales: &[Scale]) -> Result<Ve
                 }
                 c.class_iou()[1..].to_vec()
             };
-            let none = taus.iter().position(|&t| t == 0.0).unwrap_or(0);
+            let none = settings.iter().position(|s| s.tau == 0.0).unwrap_or(0);
             Ok(ScaleChoice {
                 scale: scale.name().to_string(),
-                chosen_tau: taus[chosen],
+                chosen: settings[chosen],
                 class_iou_before: pooled(none),
                 class_iou_chosen: pooled(chosen),
                 miou,
                 iou,
-                nested_tau,
+                nested_setting,
                 nested,
             })
         })
         .collect()
 }
 
-/// Markdown: mean IoU / mIoU over folds at each tau and the nested figure, per scale.
-pub fn markdown(choices: &[ScaleChoice], taus: &[f64]) -> String {
+/// Markdown: mean IoU / mIoU over folds at each setting (rows) per scale (columns), the nested figure
+/// and the shipped setting; then 1:1's per-class IoU without and with its shipped setting.
+pub fn markdown(choices: &[ScaleChoice], settings: &[Setting]) -> String {
     let pct = |v: &[f64]| 100.0 * mean(v.iter().copied());
-    let mut s = String::from("| scale |");
-    for t in taus {
-        s += &format!(" tau {t} |");
-    }
-    s += " nested (tau per fold) | shipped tau |\n|---|";
-    s += &"---|".repeat(taus.len() + 2);
-    s += "\n";
+    let scale = |c: &ScaleChoice| format!("1:{}", c.scale.trim_start_matches("1_"));
+    let mut s = String::from("| setting |");
     for c in choices {
-        s += &format!("| 1:{} |", c.scale.trim_start_matches("1_"));
-        for t in 0..taus.len() {
-            s += &format!(" {:.1} / {:.1} |", pct(&c.iou[t]), pct(&c.miou[t]));
+        s += &format!(" {} |", scale(c));
+    }
+    s += "\n|---|";
+    s += &"---|".repeat(choices.len());
+    s += "\n";
+    for (t, setting) in settings.iter().enumerate() {
+        s += &format!("| {setting} |");
+        for c in choices {
+            let mark = if c.chosen == *setting { "*" } else { "" };
+            s += &format!(
+                " {mark}{:.1} / {:.1}{mark} |",
+                pct(&c.iou[t]),
+                pct(&c.miou[t])
+            );
         }
+        s += "\n";
+    }
+    s += "| **nested** (each fold with the others' choice) |";
+    for c in choices {
         let ni: Vec<f64> = c.nested.iter().map(|x| x.0).collect();
         let nm: Vec<f64> = c.nested.iter().map(|x| x.1).collect();
-        let taus: Vec<String> = c.nested_tau.iter().map(|t| t.to_string()).collect();
-        s += &format!(
-            " **{:.1} / {:.1}** ({}) | {} |\n",
-            pct(&ni),
-            pct(&nm),
-            taus.join(", "),
-            c.chosen_tau
-        );
+        s += &format!(" **{:.1} / {:.1}** |", pct(&ni), pct(&nm));
+    }
+    s += "\n\n*: the setting all folds chose, which the shipped heads carry. Per fold, the others chose:\n\n";
+    for c in choices {
+        let per: Vec<String> = c.nested_setting.iter().map(|t| format!("({t})")).collect();
+        s += &format!("- {}: {}\n", scale(c), per.join(", "));
     }
     if let Some(c) = choices.first() {
         s += &format!(
-            "\n1:{} per-class IoU, %, pooled over the folds' frames, without and with the shipped tau {} \
-             (classes at 0 in both left out):\n\n| class | tau 0 | tau {} |\n|---|---|---|\n",
-            c.scale.trim_start_matches("1_"),
-            c.chosen_tau,
-            c.chosen_tau
+            "\n{} per-class IoU, %, pooled over the folds' frames, without and with the shipped {} \
+             (classes at 0 in both left out):\n\n| class | tau 0 | {} |\n|---|---|---|\n",
+            scale(c),
+            c.chosen,
+            c.chosen
         );
         for (k, (b, a)) in c
             .class_iou_before
@@ -257,13 +310,13 @@ pub fn markdown(choices: &[ScaleChoice], taus: &[f64]) -> String {
 /// The protocol's outcome with the adjustment: the choice per scale and the shipped shift.
 #[derive(Clone, Debug, Serialize)]
 pub struct Adjustment {
-    pub taus: Vec<f64>,
+    pub settings: Vec<Setting>,
     pub scales: Vec<ScaleChoice>,
 }
 
 impl Adjustment {
-    /// The shift each scale's head of the shipped model gets: its chosen tau over `counts`, the class
-    /// counts of every real training frame.
+    /// The shift each scale's head of the shipped model gets: its chosen setting over `counts`, the
+    /// class counts of every real training frame.
     pub fn shipped_biases(
         &self,
         counts: &[u64; NUM_CLASSES],
@@ -271,12 +324,12 @@ impl Adjustment {
         let q = occupied_shares(counts);
         self.scales
             .iter()
-            .map(|c| Ok((c.scale.parse::<Scale>()?, bias(&q, c.chosen_tau))))
+            .map(|c| Ok((c.scale.parse::<Scale>()?, c.chosen.bias(&q))))
             .collect()
     }
 
     pub fn markdown(&self) -> String {
-        markdown(&self.scales, &self.taus)
+        markdown(&self.scales, &self.settings)
     }
 }
 
@@ -291,10 +344,11 @@ pub fn training_counts(real: &RealData, sequences: &[String]) -> Result<[u64; NU
     ds.class_counts(&ds.frames)
 }
 
-/// Sweeps [`TAUS`] over every fold of a finished protocol (each fold's last checkpoint on its held-out
+/// Sweeps [`Setting::grid`] over every fold of a finished protocol (each fold's last checkpoint on its held-out
 /// frames, the shift from its own training frames) and makes the nested choice; writes
 /// `adjust.md` and `adjust.json` into `dir`.
 pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjustment> {
+    let settings = Setting::grid();
     let mut sweeps = Vec::new();
     let mut scales = Vec::new();
     for f in &report.folds {
@@ -302,7 +356,7 @@ pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjus
         let (net, _) = checkpoint::load(&ckpt, tch::Device::cuda_if_available())
             .with_context(|| format!("loading {}", ckpt.display()))?;
         let q = occupied_shares(&training_counts(real, &f.fold.train)?);
-        let biases: Vec<_> = TAUS.iter().map(|&t| bias(&q, t)).collect();
+        let biases: Vec<_> = settings.iter().map(|s| s.bias(&q)).collect();
         let ds = Dataset::open(
             &real.eval_root,
             &f.fold.test,
@@ -314,11 +368,17 @@ pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjus
             confusions: sweep(&net, &ds, &biases)?,
         });
         scales = trained_scales(net.config.variant);
-        eprintln!("fold {}: swept tau {:?}", f.fold.index, TAUS);
+        eprintln!(
+            "fold {}: swept {} settings (tau {:?} x floor {:?})",
+            f.fold.index,
+            settings.len(),
+            TAUS,
+            FLOORS
+        );
     }
     let adj = Adjustment {
-        taus: TAUS.to_vec(),
-        scales: choose(&sweeps, &TAUS, &scales)?,
+        scales: choose(&sweeps, &settings, &scales)?,
+        settings,
     };
     write_atomic(&dir.join("adjust.md"), adj.markdown().as_bytes())?;
     write_atomic(
@@ -341,14 +401,47 @@ mod tests {
         counts[15] = 90;
         let q = occupied_shares(&counts);
         assert!((q[1..].iter().sum::<f64>() - 1.0).abs() < 1e-12);
-        let b = bias(&q, 1.0);
+        let full = |tau| Setting {
+            tau,
+            floor: FLOORS[0],
+        };
+        let b = full(1.0).bias(&q);
         assert_eq!(b[0], 0.0);
         assert!(b[1] > b[15] && b[15] > b[9], "{b:?}");
         let centred: f64 = (1..NUM_CLASSES).map(|c| q[c] * b[c] as f64).sum();
         assert!(centred.abs() < 1e-5, "{centred}");
         // An absent class gets the floor's boost, finite.
         assert!(b[2].is_finite() && b[2] > b[1]);
-        assert_eq!(bias(&q, 0.0), [0.0; NUM_CLASSES]);
+        assert_eq!(full(0.0).bias(&q), [0.0; NUM_CLASSES]);
+    }
+
+    #[test]
+    fn a_floor_gives_every_rarer_class_the_floors_boost_and_leaves_the_common_ones_ranked() {
+        let mut counts = [0u64; NUM_CLASSES];
+        counts[1] = 300; // car: 3%
+        counts[4] = 20; // truck: 0.2%
+        counts[18] = 5; // pole: 0.05%
+        counts[9] = 9_675; // road
+        let q = occupied_shares(&counts);
+        let b = Setting {
+            tau: 0.5,
+            floor: 1e-2,
+        }
+        .bias(&q);
+        assert!((b[4] - b[18]).abs() < 1e-6, "both under the floor: {b:?}");
+        assert!(b[4] > b[1] && b[1] > b[9], "{b:?}");
+        // Car to truck: the floor's gap, 0.5 * ln(3% / 1%), not 0.5 * ln(3% / 0.2%).
+        assert!((b[4] - b[1] - 0.5 * 3f32.ln()).abs() < 1e-4, "{b:?}");
+        let unfloored = Setting {
+            tau: 0.5,
+            floor: 1e-4,
+        }
+        .bias(&q);
+        assert!(unfloored[4] - unfloored[1] > b[4] - b[1] + 0.5);
+        let grid = Setting::grid();
+        assert_eq!(grid.len(), 1 + (TAUS.len() - 1) * FLOORS.len());
+        assert_eq!(grid[0], Setting::NONE);
+        assert_eq!(grid.iter().filter(|s| s.tau == 0.0).count(), 1);
     }
 
     #[test]
@@ -403,13 +496,21 @@ mod tests {
                 confusions: vec![vec![conf(f != 0)], vec![conf(f == 0)]],
             })
             .collect();
-        let ch = choose(&sweeps, &[0.0, 0.5], &[Scale::S1_1]).unwrap();
-        assert_eq!(ch[0].nested_tau, vec![0.0, 0.0, 0.0]);
-        assert_eq!(ch[0].chosen_tau, 0.0);
+        let settings = [
+            Setting::NONE,
+            Setting {
+                tau: 0.5,
+                floor: 1e-3,
+            },
+        ];
+        let ch = choose(&sweeps, &settings, &[Scale::S1_1]).unwrap();
+        assert_eq!(ch[0].nested_setting, vec![Setting::NONE; 3]);
+        assert_eq!(ch[0].chosen, Setting::NONE);
         // Fold 0 is scored with tau 0, where it is worse than with its own favourite.
         assert!(ch[0].nested[0].1 < ch[0].miou[1][0]);
-        let md = markdown(&ch, &[0.0, 0.5]);
+        let md = markdown(&ch, &settings);
         assert!(md.contains("| 1:1 |") && md.contains("| car |"), "{md}");
+        assert!(md.contains("| tau 0.5, floor 1e-3 |"), "{md}");
         assert!(
             !md.contains("| road |"),
             "classes at 0 both ways are left out: {md}"

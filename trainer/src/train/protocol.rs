@@ -131,6 +131,7 @@ impl FineTune {
             coarse_epochs: self.coarse_epochs,
             observed_loss: self.observed_loss,
             head_window: self.head_window,
+            val_every: 1,
             progress: self.progress,
         }
     }
