@@ -105,8 +105,9 @@ pub struct PipelineArgs {
     /// Fine-tuning crops drawn per sample, the most labelled one kept.
     #[arg(long, default_value_t = 4)]
     pub real_crop_candidates: usize,
-    /// Which fine-tuning crop wins: the most labelled, or weighted towards rare classes.
-    #[arg(long, value_enum, default_value_t = crate::data::augment::CropFocus::Labelled)]
+    /// Which fine-tuning crop wins: the most labelled, or weighted towards rare classes (`runs/r17`:
+    /// nested 1:1 62.4 / 8.5 against 61.1 / 7.8 for the labelled count; README, "Real data").
+    #[arg(long, value_enum, default_value_t = crate::data::augment::CropFocus::Rare)]
     pub real_crop_focus: crate::data::augment::CropFocus,
     /// Fine-tuning yaw about the sensor, +-DEG per sample (0 = off).
     #[arg(long, value_name = "DEG", default_value_t = 0.0)]
@@ -559,7 +560,7 @@ fn real_stages(
         let p = protocol::run_protocol(&data, a.folds, &schedule, &dir)?;
         p.write(&dir)?;
         eprint!("{}", p.markdown());
-        st.start("logit adjustment: tau per scale, nested over the folds");
+        st.start("logit adjustment: tau and share floor per scale, nested over the folds");
         let adj = logit_adjust::run(&data, &p, &dir)?;
         eprint!("{}", adj.markdown());
         adjust = Some(adj);
