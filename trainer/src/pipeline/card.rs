@@ -206,8 +206,9 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                 if let Some(adj) = &r.adjust {
                     s += "\n### Logit adjustment\n\n\
                           Each head's class logits shifted by `-tau * ln max(q_c, floor)` (`q_c`: the class's\n\
-                          share of the labelled voxels of the fold's training frames, centred; empty unshifted;\n\
-                          a class rarer than the floor gets the floor's boost), see\n\
+                          share of the labelled voxels of the fold's training frames, centred; a class rarer\n\
+                          than the floor gets the floor's boost) and its empty logit by the empty shift\n\
+                          (negative completes more of the space the scan missed), see\n\
                           `trainer/src/train/logit_adjust.rs`. 1:s IoU / mIoU %, mean over folds, per setting;\n\
                           the nested figure scores each fold with the setting the other folds chose. The shipped\n\
                           heads carry the setting all folds chose, over the class shares of all ten sequences:\n\n";

@@ -560,7 +560,9 @@ fn real_stages(
         let p = protocol::run_protocol(&data, a.folds, &schedule, &dir)?;
         p.write(&dir)?;
         eprint!("{}", p.markdown());
-        st.start("logit adjustment: tau and share floor per scale, nested over the folds");
+        st.start(
+            "logit adjustment: tau, share floor and empty shift per scale, nested over the folds",
+        );
         let adj = logit_adjust::run(&data, &p, &dir)?;
         eprint!("{}", adj.markdown());
         adjust = Some(adj);

@@ -13,12 +13,17 @@
 //! of a neighbour it does know (on the `runs/r16` folds, tau 0.5 moved pooled 1:1 car 3.7 -> 0.8 IoU,
 //! towards the rarer truck and other-vehicle).
 //!
-//! The setting (`tau`, floor) is chosen per scale from the protocol's folds, nested: a fold's figure
-//! uses the setting the *other* folds score best with, so no fold's own frames pick what it is scored
-//! with.
+//! A third knob shifts the empty logit alone, trading completion precision for recall (the r17 folds
+//! scored precision 80.5 against recall 72.8 at 1:1): a voxel the scan did not hit is called occupied
+//! when its best occupied logit beats the empty one plus the shift. Voxels the scan hit never turn
+//! empty (the observed-voxel rule), so the shift moves only the completed space.
+//!
+//! The setting (`tau`, floor, empty shift) is chosen per scale from the protocol's folds, nested: a
+//! fold's figure uses the setting the *other* folds score best with, so no fold's own frames pick what
+//! it is scored with.
 
 use super::checkpoint;
-use super::evaluate::{batch_tensors, eval_loader, observed_labels, to_u8, trained_scales};
+use super::evaluate::{batch_tensors, eval_loader, hit_mask, to_u8, trained_scales};
 use super::protocol::{self, ProtocolReport};
 use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
@@ -38,11 +43,18 @@ pub const TAUS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
 /// Share floors tried with every tau > 0; the first also keeps an absent class's boost finite.
 pub const FLOORS: [f64; 4] = [1e-4, 1e-3, 1e-2, 3e-2];
 
-/// One adjustment: strength and share floor.
+/// Shifts of the empty logit tried with every (tau, floor); negative completes more. 0 comes first so
+/// that a tie keeps the network's own empty-or-not decision.
+pub const EMPTIES: [f64; 5] = [0.0, -0.25, -0.5, -1.0, 0.25];
+
+/// One adjustment: strength, share floor and the empty logit's shift.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Setting {
     pub tau: f64,
     pub floor: f64,
+    /// Added to the empty logit (adjustments written before it existed read as 0).
+    #[serde(default)]
+    pub empty: f64,
 }
 
 impl Setting {
@@ -50,38 +62,60 @@ impl Setting {
     pub const NONE: Setting = Setting {
         tau: 0.0,
         floor: FLOORS[0],
+        empty: 0.0,
     };
 
     /// Every setting the sweep tries: the network as trained, then each tau > 0 of [`TAUS`] with each
-    /// of [`FLOORS`] (tau 0 shifts nothing whatever the floor, so it comes once).
+    /// of [`FLOORS`] (tau 0 shifts nothing whatever the floor, so it comes once), each of those with
+    /// every shift of [`EMPTIES`] (in that order, so settings sharing a (tau, floor) are adjacent).
     pub fn grid() -> Vec<Setting> {
-        let mut v = vec![Setting::NONE];
+        let mut pairs = vec![(0.0, FLOORS[0])];
         for &tau in TAUS.iter().filter(|&&t| t > 0.0) {
-            v.extend(FLOORS.iter().map(|&floor| Setting { tau, floor }));
+            pairs.extend(FLOORS.iter().map(|&floor| (tau, floor)));
         }
-        v
+        pairs
+            .into_iter()
+            .flat_map(|(tau, floor)| {
+                EMPTIES
+                    .iter()
+                    .map(move |&empty| Setting { tau, floor, empty })
+            })
+            .collect()
     }
 
     /// The logit shift: `-tau * (ln q_c - sum_k q_k ln q_k)` for the occupied classes, each share
-    /// floored at `floor`; 0 for empty.
+    /// floored at `floor`; `empty` for empty.
     pub fn bias(&self, shares: &[f64; NUM_CLASSES]) -> [f32; NUM_CLASSES] {
         let ln: Vec<f64> = shares.iter().map(|&q| q.max(self.floor).ln()).collect();
         let centre: f64 = (1..NUM_CLASSES).map(|c| shares[c] * ln[c]).sum();
         let mut b = [0.0f32; NUM_CLASSES];
+        b[0] = self.empty as f32;
         for c in 1..NUM_CLASSES {
             b[c] = (-self.tau * (ln[c] - centre)) as f32;
         }
         b
+    }
+
+    /// The same setting with the empty logit unshifted: what the occupied classes' ranking depends on.
+    fn occupied_only(&self) -> Setting {
+        Setting {
+            empty: 0.0,
+            ..*self
+        }
     }
 }
 
 impl std::fmt::Display for Setting {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         if self.tau == 0.0 {
-            write!(f, "tau 0")
+            write!(f, "tau 0")?;
         } else {
-            write!(f, "tau {}, floor {:e}", self.tau, self.floor)
+            write!(f, "tau {}, floor {:e}", self.tau, self.floor)?;
         }
+        if self.empty != 0.0 {
+            write!(f, ", empty {:+}", self.empty)?;
+        }
+        Ok(())
     }
 }
 
@@ -111,41 +145,126 @@ pub fn apply(net: &Net, scale: Scale, bias: &[f32; NUM_CLASSES]) -> Result<()> {
     Ok(())
 }
 
-/// One eval-mode pass over `ds`: for each of `biases` (outer) and each trained scale (inner, finest
-/// first), the confusion matrix of the labels of `logits + bias` under the observed-voxel rule (as
-/// the runtime labels them).
+/// A grid of settings over one fold's class shares, ready to score logits with.
+///
+/// Settings that differ only in the empty shift share one ranking of the occupied classes: a voxel
+/// the scan missed is occupied when `max_c (l_c + b_c) - l_0` beats the shift, so the grid's empty
+/// axis costs a comparison per voxel, not another arg-max over 20 classes.
+struct Scorer<'a> {
+    settings: &'a [Setting],
+    /// Per setting, its index in `shifts`.
+    which: Vec<usize>,
+    /// The distinct occupied-class shifts, `[1, C, 1, 1, 1]`.
+    shifts: Vec<Tensor>,
+}
+
+impl<'a> Scorer<'a> {
+    fn new(settings: &'a [Setting], shares: &[f64; NUM_CLASSES], device: tch::Device) -> Self {
+        let mut ranks: Vec<Setting> = Vec::new();
+        let which = settings
+            .iter()
+            .map(|s| {
+                let r = s.occupied_only();
+                ranks.iter().position(|x| *x == r).unwrap_or_else(|| {
+                    ranks.push(r);
+                    ranks.len() - 1
+                })
+            })
+            .collect();
+        let shifts = ranks
+            .iter()
+            .map(|r| {
+                Tensor::from_slice(&r.bias(shares))
+                    .view([1, NUM_CLASSES as i64, 1, 1, 1])
+                    .to_device(device)
+            })
+            .collect();
+        Scorer {
+            settings,
+            which,
+            shifts,
+        }
+    }
+
+    /// Adds one scale's labels under every setting to `confs` (one per setting): `logits`
+    /// `[B, C, X/s, Y/s, Z/s]`, the input `occupancy` `[B, X, Y, Z]`, `gt` the 1:s labels.
+    fn score(
+        &self,
+        logits: &Tensor,
+        occupancy: &Tensor,
+        scale: Scale,
+        gt: &[u8],
+        confs: &mut [Confusion],
+    ) -> Result<()> {
+        ensure!(
+            confs.len() == self.settings.len(),
+            "{} confusions for {} settings",
+            confs.len(),
+            self.settings.len()
+        );
+        let hit = hit_mask(occupancy, scale)?;
+        let c = logits.size()[1];
+        ensure!(
+            c == NUM_CLASSES as i64,
+            "logits have {c} classes, expected {NUM_CLASSES}"
+        );
+        for (r, shift) in self.shifts.iter().enumerate() {
+            let (label, margin) = tch::no_grad(|| {
+                let shifted = logits + shift;
+                let (top, arg) = shifted.narrow(1, 1, c - 1).max_dim(1, false);
+                let margin = (top - shifted.select(1, 0)).masked_fill(&hit, f64::INFINITY);
+                (arg + 1, margin)
+            });
+            let label = to_u8(&label)?;
+            let margin = Vec::<f32>::try_from(
+                margin
+                    .to_kind(tch::Kind::Float)
+                    .flatten(0, -1)
+                    .to_device(tch::Device::Cpu),
+            )?;
+            let mut pred = vec![0u8; label.len()];
+            for (v, s) in self.settings.iter().enumerate() {
+                if self.which[v] != r {
+                    continue;
+                }
+                let e = s.empty as f32;
+                for ((p, &l), &m) in pred.iter_mut().zip(&label).zip(&margin) {
+                    *p = if m > e { l } else { 0 };
+                }
+                confs[v].add(&pred, gt, None)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One eval-mode pass over `ds`: for each of `settings` (outer, over the class `shares`) and each
+/// trained scale (inner, finest first), the confusion matrix of the labels of `logits + bias` under
+/// the observed-voxel rule (as the runtime labels them).
 pub fn sweep(
     net: &Net,
     ds: &Dataset,
-    biases: &[[f32; NUM_CLASSES]],
+    settings: &[Setting],
+    shares: &[f64; NUM_CLASSES],
 ) -> Result<Vec<Vec<Confusion>>> {
     let scales = trained_scales(net.config.variant);
-    let mut confs = vec![vec![Confusion::new(); scales.len()]; biases.len()];
-    let shifts: Vec<Tensor> = biases
-        .iter()
-        .map(|b| {
-            Tensor::from_slice(b)
-                .view([1, NUM_CLASSES as i64, 1, 1, 1])
-                .to_device(net.device())
-        })
-        .collect();
+    let scorer = Scorer::new(settings, shares, net.device());
+    // [scale][setting] while scoring; transposed at the end.
+    let mut confs = vec![vec![Confusion::new(); settings.len()]; scales.len()];
     let mut n = 0usize;
     for b in eval_loader(ds, None, 1) {
         let b = b?;
         let (x, targets) = batch_tensors(&b, &scales, net.device())?;
         let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
         for (i, (logits, target)) in outs.iter().zip(&targets).enumerate() {
-            let gt = to_u8(target)?;
-            for (v, shift) in shifts.iter().enumerate() {
-                let shifted = tch::no_grad(|| logits + shift);
-                let pred = to_u8(&observed_labels(&shifted, &x, scales[i])?)?;
-                confs[v][i].add(&pred, &gt, None)?;
-            }
+            scorer.score(logits, &x, scales[i], &to_u8(target)?, &mut confs[i])?;
         }
         n += b.len();
     }
     ensure!(n > 0, "no evaluation frames");
-    Ok(confs)
+    Ok((0..settings.len())
+        .map(|v| confs.iter().map(|per| per[v].clone()).collect())
+        .collect())
 }
 
 /// Per fold, per setting, per scale: the held-out frames' confusion.
@@ -177,10 +296,15 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
     s / n.max(1) as f64
 }
 
-/// The index of the best mean over `folds` (first wins a tie: smaller tau, then smaller floor).
-fn best(miou: &[Vec<f64>], folds: impl Fn(usize) -> bool + Copy) -> usize {
+/// The index of the best mean over `folds` among the settings `among` keeps (first wins a tie:
+/// smaller tau, then smaller floor, then the empty shift in [`EMPTIES`]' order).
+fn best(
+    miou: &[Vec<f64>],
+    folds: impl Fn(usize) -> bool + Copy,
+    among: impl Fn(usize) -> bool,
+) -> usize {
     let mut best = (0, f64::NEG_INFINITY);
-    for (t, row) in miou.iter().enumerate() {
+    for (t, row) in miou.iter().enumerate().filter(|(t, _)| among(*t)) {
         let m = mean(
             row.iter()
                 .enumerate()
@@ -218,11 +342,11 @@ pub fn choose(
             let iou = stat(|c| c.completion().0);
             let (mut nested_setting, mut nested) = (Vec::new(), Vec::new());
             for f in 0..k {
-                let t = best(&miou, |g| g != f);
+                let t = best(&miou, |g| g != f, |_| true);
                 nested_setting.push(settings[t]);
                 nested.push((iou[t][f], miou[t][f]));
             }
-            let chosen = best(&miou, |_| true);
+            let chosen = best(&miou, |_| true, |_| true);
             let pooled = |t: usize| {
                 let mut c = Confusion::new();
                 for s in sweeps {
@@ -230,7 +354,10 @@ pub fn choose(
                 }
                 c.class_iou()[1..].to_vec()
             };
-            let none = settings.iter().position(|s| s.tau == 0.0).unwrap_or(0);
+            let none = settings
+                .iter()
+                .position(|s| *s == Setting::NONE)
+                .unwrap_or(0);
             Ok(ScaleChoice {
                 scale: scale.name().to_string(),
                 chosen: settings[chosen],
@@ -257,17 +384,40 @@ pub fn markdown(choices: &[ScaleChoice], settings: &[Setting]) -> String {
     s += "\n|---|";
     s += &"---|".repeat(choices.len());
     s += "\n";
+    let cell = |c: &ScaleChoice, t: usize| {
+        let mark = if c.chosen == settings[t] { "*" } else { "" };
+        format!("{mark}{:.1} / {:.1}{mark}", pct(&c.iou[t]), pct(&c.miou[t]))
+    };
     for (t, setting) in settings.iter().enumerate() {
+        if setting.empty != 0.0 {
+            continue;
+        }
         s += &format!("| {setting} |");
         for c in choices {
-            let mark = if c.chosen == *setting { "*" } else { "" };
-            s += &format!(
-                " {mark}{:.1} / {:.1}{mark} |",
-                pct(&c.iou[t]),
-                pct(&c.miou[t])
-            );
+            s += &format!(" {} |", cell(c, t));
         }
         s += "\n";
+    }
+    // The empty shift's axis: per shift, the best (tau, floor) with it.
+    let mut empties: Vec<f64> = Vec::new();
+    for e in settings.iter().map(|x| x.empty) {
+        if !empties.contains(&e) {
+            empties.push(e);
+        }
+    }
+    if empties.len() > 1 {
+        s += "| *each empty shift with its best tau and floor:* |";
+        s += &" |".repeat(choices.len());
+        s += "\n";
+        for e in empties {
+            s += &format!("| empty {e:+} |");
+            for c in choices {
+                let t = best(&c.miou, |_| true, |t| settings[t].empty == e);
+                let o = settings[t].occupied_only();
+                s += &format!(" {} ({o}) |", cell(c, t));
+            }
+            s += "\n";
+        }
     }
     s += "| **nested** (each fold with the others' choice) |";
     for c in choices {
@@ -356,7 +506,6 @@ pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjus
         let (net, _) = checkpoint::load(&ckpt, tch::Device::cuda_if_available())
             .with_context(|| format!("loading {}", ckpt.display()))?;
         let q = occupied_shares(&training_counts(real, &f.fold.train)?);
-        let biases: Vec<_> = settings.iter().map(|s| s.bias(&q)).collect();
         let ds = Dataset::open(
             &real.eval_root,
             &f.fold.test,
@@ -365,15 +514,16 @@ pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjus
         )?;
         sweeps.push(FoldSweep {
             fold: f.fold.index,
-            confusions: sweep(&net, &ds, &biases)?,
+            confusions: sweep(&net, &ds, &settings, &q)?,
         });
         scales = trained_scales(net.config.variant);
         eprintln!(
-            "fold {}: swept {} settings (tau {:?} x floor {:?})",
+            "fold {}: swept {} settings (tau {:?} x floor {:?} x empty shift {:?})",
             f.fold.index,
             settings.len(),
             TAUS,
-            FLOORS
+            FLOORS,
+            EMPTIES
         );
     }
     let adj = Adjustment {
@@ -404,6 +554,7 @@ mod tests {
         let full = |tau| Setting {
             tau,
             floor: FLOORS[0],
+            empty: 0.0,
         };
         let b = full(1.0).bias(&q);
         assert_eq!(b[0], 0.0);
@@ -426,6 +577,7 @@ mod tests {
         let b = Setting {
             tau: 0.5,
             floor: 1e-2,
+            empty: 0.0,
         }
         .bias(&q);
         assert!((b[4] - b[18]).abs() < 1e-6, "both under the floor: {b:?}");
@@ -435,13 +587,83 @@ mod tests {
         let unfloored = Setting {
             tau: 0.5,
             floor: 1e-4,
+            empty: 0.0,
         }
         .bias(&q);
         assert!(unfloored[4] - unfloored[1] > b[4] - b[1] + 0.5);
         let grid = Setting::grid();
-        assert_eq!(grid.len(), 1 + (TAUS.len() - 1) * FLOORS.len());
+        assert_eq!(
+            grid.len(),
+            (1 + (TAUS.len() - 1) * FLOORS.len()) * EMPTIES.len()
+        );
         assert_eq!(grid[0], Setting::NONE);
-        assert_eq!(grid.iter().filter(|s| s.tau == 0.0).count(), 1);
+        assert_eq!(grid.iter().filter(|s| s.tau == 0.0).count(), EMPTIES.len());
+        let shifted = Setting {
+            empty: -0.5,
+            ..Setting::NONE
+        };
+        assert_eq!(shifted.bias(&q)[0], -0.5);
+        assert_eq!(shifted.bias(&q)[1..], Setting::NONE.bias(&q)[1..]);
+        assert_eq!(shifted.to_string(), "tau 0, empty -0.5");
+    }
+
+    #[test]
+    fn the_sweep_labels_every_setting_as_its_bias_added_to_the_logits_would() {
+        use super::super::evaluate::observed_labels;
+        use tch::{Device, Kind};
+        let mut counts = [0u64; NUM_CLASSES];
+        for (c, n) in counts.iter_mut().enumerate().skip(1) {
+            *n = (c * c * 37) as u64;
+        }
+        let q = occupied_shares(&counts);
+        let settings = Setting::grid();
+        let scorer = Scorer::new(&settings, &q, Device::Cpu);
+        assert_eq!(
+            scorer.shifts.len(),
+            settings.len() / EMPTIES.len(),
+            "one ranking per (tau, floor)"
+        );
+        // Deterministic pseudo-random values (the global RNG is shared with tests running beside),
+        // small enough that the empty shifts flip some voxels.
+        let noise = |n: usize, k: f64| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i as f64 * k).sin() * 43758.55).fract() as f32)
+                .collect()
+        };
+        let occupancy = Tensor::from_slice(&noise(256, 12.9898))
+            .view([1, 8, 8, 4])
+            .abs()
+            .ge(0.8)
+            .to_kind(Kind::Float);
+        let scale = Scale::S1_2;
+        let logits = Tensor::from_slice(&noise(NUM_CLASSES * 32, 78.233)).view([
+            1,
+            NUM_CLASSES as i64,
+            4,
+            4,
+            2,
+        ]);
+        let gt: Vec<u8> = (0..32u8).map(|i| (i * 7) % NUM_CLASSES as u8).collect();
+        let mut confs = vec![Confusion::new(); settings.len()];
+        scorer
+            .score(&logits, &occupancy, scale, &gt, &mut confs)
+            .unwrap();
+        let mut empty_shift_mattered = false;
+        for (s, conf) in settings.iter().zip(&confs) {
+            let b = Tensor::from_slice(&s.bias(&q)).view([1, NUM_CLASSES as i64, 1, 1, 1]);
+            let pred = to_u8(&observed_labels(&(&logits + b), &occupancy, scale).unwrap()).unwrap();
+            let mut want = Confusion::new();
+            want.add(&pred, &gt, None).unwrap();
+            assert_eq!(conf.class_iou(), want.class_iou(), "{s}");
+            assert_eq!(conf.completion(), want.completion(), "{s}");
+            if s.empty != 0.0 && conf.completion() != confs[0].completion() {
+                empty_shift_mattered = true;
+            }
+        }
+        assert!(
+            empty_shift_mattered,
+            "some empty shift changes the completion"
+        );
     }
 
     #[test]
@@ -501,6 +723,7 @@ mod tests {
             Setting {
                 tau: 0.5,
                 floor: 1e-3,
+                empty: 0.0,
             },
         ];
         let ch = choose(&sweeps, &settings, &[Scale::S1_1]).unwrap();
