@@ -41,7 +41,7 @@ use tch::Tensor;
 pub const TAUS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
 
 /// Share floors tried with every tau > 0; the first also keeps an absent class's boost finite.
-pub const FLOORS: [f64; 4] = [1e-4, 1e-3, 1e-2, 3e-2];
+pub const FLOORS: [f64; 5] = [1e-4, 1e-3, 1e-2, 3e-2, 1e-1];
 
 /// Shifts of the empty logit tried with every (tau, floor); negative completes more. 0 comes first so
 /// that a tie keeps the network's own empty-or-not decision.
