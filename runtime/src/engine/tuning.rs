@@ -15,17 +15,33 @@ use std::path::Path;
 
 pub const TUNING_NAME: &str = "tuning.json";
 
-/// The CPU's model name (`/proc/cpuinfo`), else the architecture.
+/// The CPU's model name with its family and model numbers (`/proc/cpuinfo`), else the architecture.
+///
+/// Why the numbers: cloud VMs report a bare "AMD EPYC" for a Zen 1 (family 23 model 1) and a Zen 3
+/// (family 25) alike, which differ ~2x in speed, so a tuning measured on one must not steer the other.
 pub fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
+        .and_then(|t| cpu_model_from(&t))
         .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// [`cpu_model`] from the text of a `/proc/cpuinfo` (its first processor's lines).
+pub fn cpu_model_from(cpuinfo: &str) -> Option<String> {
+    let field = |key: &str| {
+        cpuinfo
+            .lines()
+            .take_while(|l| !l.trim().is_empty())
+            .find_map(|l| {
+                let (k, v) = l.split_once(':')?;
+                (k.trim() == key).then(|| v.trim().to_string())
+            })
+    };
+    let name = field("model name")?;
+    Some(match (field("cpu family"), field("model")) {
+        (Some(f), Some(m)) => format!("{name} (family {f} model {m})"),
+        _ => name,
+    })
 }
 const FORMAT: u32 = 1;
 
@@ -188,6 +204,23 @@ mod tests {
             sha.into(),
             ratios,
         )
+    }
+
+    #[test]
+    fn the_cpu_key_tells_apart_processors_that_share_a_model_name() {
+        let zen1 = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 99\n";
+        let zen3 = zen1.replace(": 23", ": 25");
+        assert_eq!(
+            cpu_model_from(zen1).unwrap(),
+            "AMD EPYC (family 23 model 1)"
+        );
+        assert_ne!(cpu_model_from(zen1), cpu_model_from(&zen3));
+        // No numbers (e.g. an ARM cpuinfo with a model name): the name alone; nothing: None.
+        assert_eq!(
+            cpu_model_from("model name\t: Some CPU\n").unwrap(),
+            "Some CPU"
+        );
+        assert_eq!(cpu_model_from("processor\t: 0\n"), None);
     }
 
     #[test]
