@@ -111,8 +111,10 @@ fn main() -> anyhow::Result<()> {
                             Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)?.with_algo(algo);
                         let mut scratch = head.scratch();
                         let ms = median_ms(runs, || {
-                            pool.install(|| head.run(&map, &mut scratch, &mut labels, None, None))
-                                .expect("head run");
+                            pool.install(|| {
+                                head.run(&map, &mut scratch, &mut labels, None, None, None)
+                            })
+                            .expect("head run");
                         });
                         best[i] = best[i].min(ms);
                         println!(

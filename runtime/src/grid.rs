@@ -159,6 +159,20 @@ impl FromStr for Scale {
     }
 }
 
+/// As its name ("1_4"), the spelling of files and flags.
+impl serde::Serialize for Scale {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Scale {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 /// So `--help` lists the scales; "1:4" and "4" stay accepted, as [`FromStr`] takes them.
 impl clap::ValueEnum for Scale {
     fn value_variants<'a>() -> &'a [Self] {

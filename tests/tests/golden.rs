@@ -87,6 +87,9 @@ fn assert_golden_on(net: &Net, grid: GridDims, lower: LowerOptions, what: &str) 
                 if scale != Scale::S1_8 && grid.x.is_multiple_of(16) && grid.y.is_multiple_of(16) {
                     want.push("decoder");
                 }
+                if scale == Scale::S1_1 && !net.fusion().is_identity() {
+                    want.push("fused-heads");
+                }
                 want.push("head");
                 assert_eq!(
                     info.native_kernels, want,
@@ -143,6 +146,33 @@ fn briefly_trained_matches_tch_at_every_scale() {
     assert!((var - 1.0).abs().max().double_value(&[]) > 1e-3);
     for lower in lowerings() {
         assert_golden(&net, lower, "briefly trained");
+    }
+}
+
+/// The 1:1 graph with the 1:2 and 1:4 heads' log-probabilities fused in: the Reshape-Expand
+/// upsampling and LogSoftmax in ORT, the fused arg-max of the native head (with a decoder that has
+/// three outputs on 32 x 32, an ORT trunk that has three on 24 x 24), all against tch.
+#[test]
+fn fused_coarse_heads_match_tch() {
+    use lmsc_trainer::model::Fusion;
+    for (grid, seed) in [(GRID, 6), (GridDims::new(24, 24, 16), 7)] {
+        let mut net = random_net(grid, Variant::Multiscale, seed).unwrap();
+        briefly_train(&net, 2, 2, 30).unwrap();
+        let fusion = Fusion::new(&[(Scale::S1_2, 1.5), (Scale::S1_4, 0.5)]);
+        net.set_fusion(fusion).unwrap();
+        // The fusion must change the 1:1 output, or the test compares nothing new.
+        let (x, _) = occupancy(1, grid, 0.02, 3).unwrap();
+        let fused = tch_logits(&net, &x, Scale::S1_1).unwrap();
+        let plain = {
+            let mut p = random_net(grid, Variant::Multiscale, seed).unwrap();
+            p.vs.copy(&net.vs).unwrap();
+            p.set_fusion(Fusion::default()).unwrap();
+            tch_logits(&p, &x, Scale::S1_1).unwrap()
+        };
+        assert_ne!(argmax_classes(fused.view()), argmax_classes(plain.view()));
+        for lower in &lowerings()[..2] {
+            assert_golden_on(&net, grid, *lower, &format!("fused, {grid}"));
+        }
     }
 }
 

@@ -56,6 +56,7 @@ fn reference_pth_round_trip_gives_identical_graphs_and_bad_files_are_refused() {
         best_miou: 0.0,
         best_epoch: 0,
         run: serde_json::json!({"test": "round trip"}),
+        fusion: Default::default(),
     };
     checkpoint::save(&net, &orig, &meta, &[]).unwrap();
 

@@ -25,6 +25,7 @@ fn checkpoint(dir: &Path, variant: Variant) -> std::path::PathBuf {
         best_miou: 0.25,
         best_epoch: 6,
         run: serde_json::json!({"data": "test"}),
+        fusion: Default::default(),
     };
     checkpoint::save(&net, &path, &meta, &[]).unwrap();
     path

@@ -9,7 +9,7 @@ use super::deconv::Deconv;
 use super::plane::Plane;
 use super::quantize::floats;
 use super::simd::Isa;
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use onnx_protobuf::{ModelProto, NodeProto, TensorProto};
 use protobuf::Message as _;
 use std::collections::HashMap;
@@ -41,6 +41,8 @@ struct Node {
 
 pub struct Decoder {
     nodes: Vec<Node>,
+    /// The node behind each of the trunk's outputs, in its order (the heads' inputs).
+    outputs: Vec<usize>,
     /// The chain tensors it reads (what the chain must keep).
     reads: Vec<String>,
 }
@@ -100,9 +102,8 @@ impl Decoder {
                 },
             );
         }
-        let Some(output) = graph.output.first().map(|o| o.name.clone()) else {
-            bail!("the ORT part has no output");
-        };
+        let outputs: Vec<String> = graph.output.iter().map(|o| o.name.clone()).collect();
+        ensure!(!outputs.is_empty(), "the ORT part has no output");
         let mut nodes: Vec<Node> = Vec::new();
         // Outputs of the Relus fused into the Conv before them.
         let mut fused: Vec<&str> = Vec::new();
@@ -215,10 +216,13 @@ impl Decoder {
             );
             nodes.push(node);
         }
-        // The head must read the last node.
-        match known.get(&output).map(|k| &k.src) {
-            Some(Src::Local(i)) if *i + 1 == nodes.len() => {}
-            _ => return Ok(None),
+        // Every head reads a decoder node.
+        let mut out_nodes = Vec::with_capacity(outputs.len());
+        for o in &outputs {
+            match known.get(o).map(|k| &k.src) {
+                Some(Src::Local(i)) => out_nodes.push(*i),
+                _ => return Ok(None),
+            }
         }
         let mut reads: Vec<String> = Vec::new();
         for n in &nodes {
@@ -230,7 +234,11 @@ impl Decoder {
                 }
             }
         }
-        Ok(Some(Decoder { nodes, reads }))
+        Ok(Some(Decoder {
+            nodes,
+            outputs: out_nodes,
+            reads,
+        }))
     }
 
     /// The chain tensors it reads.
@@ -248,15 +256,26 @@ impl Decoder {
         }
     }
 
-    /// Runs every node on the chain's last run, on the current rayon pool, and copies the head's
-    /// input out channel-major (`[C][X][Y]`).
+    /// How many outputs [`Decoder::run`] fills (the trunk's outputs).
+    pub fn outputs(&self) -> usize {
+        self.outputs.len()
+    }
+
+    /// Runs every node on the chain's last run, on the current rayon pool, and copies each head's
+    /// input out channel-major (`[C][X][Y]`), in the trunk's output order.
     pub fn run(
         &self,
         chain: &Chain,
         chain_bufs: &chain::Buffers,
         bufs: &mut Buffers,
-        head_in: &mut [f32],
+        heads_in: &mut [&mut [f32]],
     ) -> Result<()> {
+        ensure!(
+            heads_in.len() == self.outputs.len(),
+            "the decoder has {} outputs, {} buffers were given",
+            self.outputs.len(),
+            heads_in.len()
+        );
         ensure!(
             bufs.planes.len() == self.nodes.len(),
             "decoder buffers made for another decoder"
@@ -299,13 +318,14 @@ impl Decoder {
                 }
             }
         }
-        let last = self.nodes.last().context("empty decoder")?;
-        let p = bufs.planes.last().context("empty decoder")?;
-        ensure!(
-            head_in.len() == last.channels * last.dims[0] * last.dims[1],
-            "the head's input buffer does not match the decoder's output"
-        );
-        p.channels_to_channel_major(last.channels, head_in);
+        for (&i, head_in) in self.outputs.iter().zip(heads_in.iter_mut()) {
+            let (node, p) = (&self.nodes[i], &bufs.planes[i]);
+            ensure!(
+                head_in.len() == node.channels * node.dims[0] * node.dims[1],
+                "a head's input buffer does not match the decoder's output"
+            );
+            p.channels_to_channel_major(node.channels, head_in);
+        }
         Ok(())
     }
 }

@@ -23,6 +23,7 @@ pub mod conv2d;
 pub mod decoder;
 pub mod deconv;
 pub mod encoder;
+pub mod fusion;
 pub mod head;
 pub mod plane;
 pub mod quantize;
@@ -39,8 +40,9 @@ use serde::{Deserialize, Serialize};
 
 /// The metadata key holding a JSON [`NativeSpec`].
 pub const METADATA_KEY: &str = "lmsc.native";
-/// The only spec version this runtime reads.
-pub const SPEC_VERSION: u32 = 1;
+/// The newest spec version this runtime reads (it reads every older one too). 2 added
+/// [`NativeSpec::fused`]; an exporter writes 1 when a graph has no fused heads.
+pub const SPEC_VERSION: u32 = 2;
 
 /// What the native kernels need from a graph, written by the exporter.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -49,6 +51,11 @@ pub struct NativeSpec {
     /// The first convolution + ReLU, when it reads the occupancy grid directly.
     pub stem: Option<StemSpec>,
     pub head: HeadSpec,
+    /// Coarse heads fused into this graph's output (the 1:1 graph), coarsest first: the output is
+    /// the head's logits plus, per voxel, `sum weight * log_softmax(coarse logits)` of the coarse
+    /// voxel above it, summed coarsest first at each head's resolution. Empty for a plain head.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub fused: Vec<FusedHeadSpec>,
     /// Activation ranges of the graph's 2D tensors on calibration frames, for an int8 trunk
     /// ([`quantize`]); empty when the exporter had no calibration data.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -102,6 +109,15 @@ pub struct HeadSpec {
     pub conv1: Vec<Blob>,
     pub conv2: Vec<Blob>,
     pub conv_classes: Blob,
+}
+
+/// A coarse head whose log-probabilities the output adds ([`NativeSpec::fused`]).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FusedHeadSpec {
+    /// Its voxels' side in the output's voxels (2 for the 1:2 head of the 1:1 graph).
+    pub factor: usize,
+    pub weight: f32,
+    pub head: HeadSpec,
 }
 
 /// A weight tensor and its bias, as base64 little-endian f32.
@@ -202,9 +218,13 @@ impl NativeSpec {
         let spec: NativeSpec = serde_json::from_str(json)
             .context("the lmsc.native metadata is not a valid kernel description")?;
         ensure!(
-            spec.version == SPEC_VERSION,
-            "lmsc.native version {} is not supported (this runtime reads {SPEC_VERSION})",
+            (1..=SPEC_VERSION).contains(&spec.version),
+            "lmsc.native version {} is not supported (this runtime reads 1 to {SPEC_VERSION})",
             spec.version
+        );
+        ensure!(
+            spec.version >= 2 || spec.fused.is_empty(),
+            "lmsc.native version 1 cannot carry fused heads"
         );
         Ok(spec)
     }
@@ -220,11 +240,13 @@ pub struct NativePlan {
     /// The decoder after the chain, when the plan runs it (then there is no trunk).
     pub decoder: Option<decoder::Decoder>,
     pub head: head::Head,
-    /// The ORT part: from the native kernels' outputs (or the occupancy input) to the head's input;
-    /// `None` when the chain produces the head's input itself.
+    /// Coarse heads fused into the output, coarsest first ([`NativeSpec::fused`]).
+    pub fused: Vec<fusion::FusedHead>,
+    /// The ORT part: from the native kernels' outputs (or the occupancy input) to the heads' inputs
+    /// (its outputs); `None` when the chain produces every head's input itself.
     pub trunk: Option<Vec<u8>>,
-    /// The head's input tensor when the chain produces it (and there is neither trunk nor decoder).
-    pub chain_head: Option<String>,
+    /// Where each head's input comes from: the head's, then each fused head's.
+    pub head_inputs: Vec<HeadInput>,
     /// The trunk's inputs, in the order it declares them.
     pub trunk_inputs: Vec<TrunkInput>,
     pub isa: simd::Isa,
@@ -232,6 +254,15 @@ pub struct NativePlan {
     pub int8: bool,
     /// The layers the int8 trunk kept in float.
     pub int8_float: Vec<String>,
+}
+
+/// Where one head's input `[N, Z, X, Y]` comes from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum HeadInput {
+    /// A tensor the [`chain`] produces, by name.
+    Chain(String),
+    /// Output `k` of the trunk (of the [`decoder`] when it runs the trunk).
+    Trunk(usize),
 }
 
 /// Which tensor feeds one input of the trunk.
@@ -280,6 +311,9 @@ impl NativePlan {
         if self.int8 {
             v.push("int8-trunk");
         }
+        if !self.fused.is_empty() {
+            v.push("fused-heads");
+        }
         v.push("head");
         v
     }
@@ -320,6 +354,42 @@ impl NativePlan {
             &h.dilations,
             isa,
         )?;
+        let mut fused = Vec::with_capacity(spec.fused.len());
+        for (i, f) in spec.fused.iter().enumerate() {
+            let r = f.factor;
+            ensure!(
+                r >= 2 && out.iter().all(|&d| d % r == 0) && f.weight.is_finite(),
+                "lmsc.native fused head {i}: factor {r} and weight {} do not fit a {out:?} output",
+                f.weight
+            );
+            ensure!(
+                i == 0
+                    || (spec.fused[i - 1].factor > r && spec.fused[i - 1].factor.is_multiple_of(r)),
+                "lmsc.native fused heads must come coarsest first, each a multiple of the next"
+            );
+            let fh = &f.head;
+            let what = |part: &str| format!("fused.{i}.{part}");
+            let blobs = |blobs: &[Blob], part: &str| -> Result<Vec<ConvWeights>> {
+                blobs
+                    .iter()
+                    .enumerate()
+                    .map(|(k, b)| b.decode(&what(&format!("{part}.{k}"))))
+                    .collect()
+            };
+            fused.push(fusion::FusedHead {
+                head: head::Head::new(
+                    [out[2] / r, out[0] / r, out[1] / r],
+                    &fh.conv0.decode(&what("conv0"))?,
+                    &blobs(&fh.conv1, "conv1")?,
+                    &blobs(&fh.conv2, "conv2")?,
+                    &fh.conv_classes.decode(&what("conv_classes"))?,
+                    &fh.dilations,
+                    isa,
+                )?,
+                factor: r,
+                weight: f.weight,
+            });
+        }
         let stem = spec
             .stem
             .as_ref()
@@ -369,7 +439,6 @@ impl NativePlan {
             _ => {}
         }
         let chain_tensors = chain.as_ref().map(|c| c.tensors()).unwrap_or_default();
-        let stop_in_chain = chain_tensors.iter().any(|t| t.name == h.input);
         let chain_dims: Vec<[Option<usize>; 4]> = chain_tensors
             .iter()
             .map(|t| [None, Some(t.channels), Some(t.dims[0]), Some(t.dims[1])])
@@ -382,10 +451,23 @@ impl NativePlan {
                 .zip(&chain_dims)
                 .map(|(t, d)| (t.name.as_str(), &d[..])),
         );
-        let (mut trunk, mut used) = if stop_in_chain {
+        // Each head's input: a chain tensor, or the next output of the trunk.
+        let mut stops: Vec<&str> = Vec::new();
+        let head_inputs: Vec<HeadInput> = std::iter::once(&h.input)
+            .chain(spec.fused.iter().map(|f| &f.head.input))
+            .map(|name| {
+                if chain_tensors.iter().any(|t| &t.name == name) {
+                    HeadInput::Chain(name.clone())
+                } else {
+                    stops.push(name);
+                    HeadInput::Trunk(stops.len() - 1)
+                }
+            })
+            .collect();
+        let (mut trunk, mut used) = if stops.is_empty() {
             (None, Vec::new())
         } else {
-            let (t, u) = split::subgraph(model_bytes, &cut, &h.input)?;
+            let (t, u) = split::subgraph(model_bytes, &cut, &stops)?;
             (Some(t), u)
         };
         // What is left after the chain is the decoder: natively too, when its nodes allow.
@@ -401,8 +483,10 @@ impl NativePlan {
             used = d.reads().to_vec();
         }
         let mut read: std::collections::HashSet<String> = used.iter().cloned().collect();
-        if stop_in_chain {
-            read.insert(h.input.clone());
+        for input in &head_inputs {
+            if let HeadInput::Chain(name) = input {
+                read.insert(name.clone());
+            }
         }
         let chain = chain.and_then(|c| c.keep(&read));
         let trunk_inputs = if decoder.is_some() {
@@ -430,8 +514,9 @@ impl NativePlan {
             next,
             chain,
             decoder,
-            chain_head: stop_in_chain.then(|| h.input.clone()),
+            head_inputs,
             head,
+            fused,
             trunk,
             trunk_inputs,
             isa,
@@ -498,6 +583,7 @@ mod tests {
                 conv2: vec![],
                 conv_classes: blob.clone(),
             },
+            fused: vec![],
             ranges: vec![],
             int8_float: None,
         };

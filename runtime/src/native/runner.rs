@@ -4,10 +4,10 @@
 use super::encoder::Outputs;
 use super::head::Scratch;
 use super::plane::Plane;
-use super::{chain, decoder, NativePlan, TrunkInput};
+use super::{chain, decoder, fusion, HeadInput, NativePlan, TrunkInput};
 use crate::pool::Pool;
 use anyhow::{anyhow, bail, ensure, Context, Result};
-use ndarray::{Array4, Array5, ArrayView4, Axis, Ix4};
+use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4};
 use ort::session::Session;
 use ort::value::TensorRef;
 use std::sync::Arc;
@@ -20,8 +20,9 @@ pub struct Slot {
     scratch: Option<Scratch>,
     chain: Option<chain::Buffers>,
     decoder: Option<decoder::Buffers>,
-    /// The head's input `[N, Z, X, Y]` when the chain produces it.
-    head_in: Array4<f32>,
+    /// Each head's input `[N, Z, X, Y]` (the head's, then each fused head's).
+    heads_in: Vec<Array4<f32>>,
+    fusion: fusion::Buffers,
     plane: Option<Plane>,
     occupied: Vec<u8>,
     /// The observed-voxel rule's hit mask at the head's scale, `[X][Y][Z]`.
@@ -48,7 +49,8 @@ impl NativeRunner {
             scratch: None,
             chain: None,
             decoder: None,
-            head_in: Array4::zeros((0, 0, 0, 0)),
+            heads_in: Vec::new(),
+            fusion: fusion::Buffers::default(),
             plane: None,
             occupied: Vec::new(),
             hit: Vec::new(),
@@ -61,8 +63,8 @@ impl NativeRunner {
         &self.plan
     }
 
-    /// The chain on item `i`'s stem plane, its outputs copied to the trunk's inputs and, at 1:8, to
-    /// the head's input.
+    /// The chain on item `i`'s stem plane, its outputs copied to the trunk's inputs and to the heads'
+    /// inputs it produces (at 1:8, the head's).
     #[allow(clippy::too_many_arguments)]
     fn run_chain(
         &self,
@@ -71,7 +73,7 @@ impl NativeRunner {
         plane: &Plane,
         occupied: &[u8],
         trunk_in: &mut [Array4<f32>],
-        head_in: &mut Array4<f32>,
+        heads_in: &mut [Array4<f32>],
         i: usize,
     ) -> Result<()> {
         self.pool.install(|| c.run(plane, occupied, b))?;
@@ -84,14 +86,23 @@ impl NativeRunner {
                 c.export(b, &t.name, item)?;
             }
         }
-        if let Some(h) = &self.plan.chain_head {
-            let mut item = head_in.index_axis_mut(Axis(0), i);
-            let item = item
-                .as_slice_mut()
-                .context("head input buffer is not contiguous")?;
-            c.export(b, h, item)?;
+        for (buf, input) in heads_in.iter_mut().zip(&self.plan.head_inputs) {
+            if let HeadInput::Chain(h) = input {
+                let mut item = buf.index_axis_mut(Axis(0), i);
+                let item = item
+                    .as_slice_mut()
+                    .context("head input buffer is not contiguous")?;
+                c.export(b, h, item)?;
+            }
         }
         Ok(())
+    }
+
+    /// `[Z, X, Y]` of each head's input, in [`NativePlan::head_inputs`] order.
+    fn head_dims(&self) -> Vec<[usize; 3]> {
+        std::iter::once(self.plan.head.dims())
+            .chain(self.plan.fused.iter().map(|f| f.head.dims()))
+            .collect()
     }
 
     /// Labels `[N, X, Y, Z]` and, when `logits`, the logits `[N, C, X, Y, Z]` at the graph's scale;
@@ -110,7 +121,8 @@ impl NativeRunner {
             scratch,
             chain: chain_bufs,
             decoder: decoder_bufs,
-            head_in,
+            heads_in,
+            fusion: fusion_bufs,
             plane,
             occupied,
             hit,
@@ -153,11 +165,7 @@ impl NativeRunner {
                         *buf = Array4::<f32>::zeros(dims);
                     }
                 }
-                let [hz, hx, hy] = plan.head.dims();
-                let head_native = plan.chain_head.is_some() || plan.decoder.is_some();
-                if head_native && head_in.dim() != (n, hz, hx, hy) {
-                    *head_in = Array4::zeros((n, hz, hx, hy));
-                }
+                resize_heads_in(heads_in, n, &self.head_dims());
                 let chain = plan.chain.as_ref();
                 let mut bufs = chain.map(|c| &mut *chain_bufs.get_or_insert_with(|| c.buffers()));
                 for (i, occ) in occupancy.outer_iter().enumerate() {
@@ -186,14 +194,21 @@ impl NativeRunner {
                         self.pool.install(|| conv.run(plane, occupied, outs))?;
                     }
                     if let (Some(c), Some(b)) = (chain, bufs.as_deref_mut()) {
-                        self.run_chain(c, b, plane, occupied, trunk_in, head_in, i)?;
+                        self.run_chain(c, b, plane, occupied, trunk_in, heads_in, i)?;
                         if let Some(d) = &plan.decoder {
                             let db = decoder_bufs.get_or_insert_with(|| d.buffers());
-                            let mut item = head_in.index_axis_mut(Axis(0), i);
-                            let item = item
-                                .as_slice_mut()
-                                .context("head input buffer is not contiguous")?;
-                            self.pool.install(|| d.run(c, b, db, item))?;
+                            // The trunk's outputs, in order, are the heads' inputs it produces.
+                            let mut items = Vec::with_capacity(d.outputs());
+                            for (buf, input) in heads_in.iter_mut().zip(&plan.head_inputs) {
+                                if let HeadInput::Trunk(_) = input {
+                                    items.push(
+                                        buf.index_axis_mut(Axis(0), i)
+                                            .into_slice()
+                                            .context("head input buffer is not contiguous")?,
+                                    );
+                                }
+                            }
+                            self.pool.install(|| d.run(c, b, db, &mut items))?;
                         }
                     }
                 }
@@ -227,31 +242,34 @@ impl NativeRunner {
         }
         .transpose()
         .map_err(|e| anyhow!("{name}: the ONNX Runtime part failed on a batch of {n}: {e}"))?;
-        let ort_map;
-        let map = match &outputs {
-            Some(outputs) => {
-                ort_map = outputs[0]
+        resize_heads_in(heads_in, n, &self.head_dims());
+        if let Some(outputs) = &outputs {
+            for (j, (buf, input)) in heads_in.iter_mut().zip(&plan.head_inputs).enumerate() {
+                let HeadInput::Trunk(k) = *input else {
+                    continue;
+                };
+                let out = outputs[k]
                     .try_extract_array::<f32>()
-                    .map_err(|e| anyhow!("{name}: the head input is not a float tensor: {e}"))?
+                    .map_err(|e| anyhow!("{name}: head input {j} is not a float tensor: {e}"))?
                     .into_dimensionality::<Ix4>()
-                    .map_err(|_| anyhow!("{name}: the head input is not 4-dimensional"))?;
-                ort_map.view()
+                    .map_err(|_| anyhow!("{name}: head input {j} is not 4-dimensional"))?;
+                ensure!(
+                    out.dim() == buf.dim(),
+                    "{name}: head input {j} has shape {:?}, expected {:?}",
+                    out.shape(),
+                    buf.shape()
+                );
+                buf.assign(&out);
             }
-            None => head_in.view(),
-        };
+        }
         let [z, x, y] = self.plan.head.dims();
-        ensure!(
-            map.shape() == [n, z, x, y],
-            "{name}: the head input has shape {:?}, expected [{n}, {z}, {x}, {y}]",
-            map.shape()
-        );
-        let map = map.as_standard_layout();
 
         let mut labels = Array4::<u8>::zeros((n, x, y, z));
         let mut all_logits = logits.then(|| Array5::<f32>::zeros((n, classes, x, y, z)));
         let scratch = scratch.get_or_insert_with(|| self.plan.head.scratch());
         for i in 0..n {
-            let m = map.index_axis(Axis(0), i);
+            let (main_in, fused_in) = heads_in.split_first().context("no head input")?;
+            let m = main_in.index_axis(Axis(0), i);
             let m = m.as_slice().context("head input is not contiguous")?;
             let mut l = labels.index_axis_mut(Axis(0), i);
             let l = l.as_slice_mut().context("label buffer is not contiguous")?;
@@ -275,9 +293,32 @@ impl NativeRunner {
                 }
                 false => None,
             };
+            let maps: Vec<ArrayView3<'_, f32>> =
+                fused_in.iter().map(|b| b.index_axis(Axis(0), i)).collect();
+            let maps: Vec<&[f32]> = maps
+                .iter()
+                .map(|m| m.as_slice().context("fused head input is not contiguous"))
+                .collect::<Result<_>>()?;
+            let fused = &self.plan.fused;
+            let prior = self
+                .pool
+                .install(|| fusion::prior(fused, &maps, fusion_bufs))
+                .with_context(|| format!("{name}: the fused coarse heads"))?;
             let head = &self.plan.head;
-            self.pool.install(|| head.run(m, scratch, l, lg, hit))?;
+            self.pool
+                .install(|| head.run(m, scratch, l, lg, hit, prior))?;
         }
         Ok((labels, all_logits))
+    }
+}
+
+/// One `[N, Z, X, Y]` buffer per head input; a reused buffer of the right size is kept (every
+/// element is overwritten before a head reads it).
+fn resize_heads_in(heads_in: &mut Vec<Array4<f32>>, n: usize, dims: &[[usize; 3]]) {
+    heads_in.resize_with(dims.len(), || Array4::zeros((0, 0, 0, 0)));
+    for (buf, &[z, x, y]) in heads_in.iter_mut().zip(dims) {
+        if buf.dim() != (n, z, x, y) {
+            *buf = Array4::zeros((n, z, x, y));
+        }
     }
 }

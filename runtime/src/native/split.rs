@@ -8,14 +8,14 @@ use onnx_protobuf::{type_proto, ModelProto, TensorShapeProto, TypeProto, ValueIn
 use protobuf::{Message, MessageField};
 use std::collections::{HashMap, HashSet};
 
-/// The subgraph computing tensor `stop` from the tensors `starts` (each a new float input of the given
+/// The subgraph computing the tensors `stops` (its outputs, in that order) from the tensors `starts` (each a new float input of the given
 /// dims, where `None` is the batch axis), or from the original inputs when `starts` is empty; and the
 /// starts it reads, in the order given (a start the walk never meets is not an input). Metadata is
 /// dropped.
 pub fn subgraph(
     model_bytes: &[u8],
     starts: &[(&str, &[Option<usize>])],
-    stop: &str,
+    stops: &[&str],
 ) -> Result<(Vec<u8>, Vec<String>)> {
     let mut model = ModelProto::parse_from_bytes(model_bytes)
         .context("the graph is not a valid ONNX protobuf")?;
@@ -31,10 +31,13 @@ pub fn subgraph(
         .collect();
     let initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
     let inputs: HashSet<&str> = graph.input.iter().map(|v| v.name.as_str()).collect();
-    ensure!(
-        producer.contains_key(stop),
-        "no node produces tensor {stop:?} named by lmsc.native; re-export the models"
-    );
+    ensure!(!stops.is_empty(), "a trunk needs at least one output");
+    for &stop in stops {
+        ensure!(
+            producer.contains_key(stop),
+            "no node produces tensor {stop:?} named by lmsc.native; re-export the models"
+        );
+    }
     for &(s, _) in starts {
         ensure!(
             producer.contains_key(s),
@@ -48,7 +51,7 @@ pub fn subgraph(
     let mut keep = vec![false; graph.node.len()];
     let mut used_inits = HashSet::new();
     let mut used_inputs = HashSet::new();
-    let mut stack = vec![stop];
+    let mut stack = stops.to_vec();
     let mut seen = HashSet::new();
     while let Some(t) = stack.pop() {
         if t.is_empty() || !seen.insert(t) {
@@ -69,7 +72,7 @@ pub fn subgraph(
             if !starts.is_empty() {
                 let names: Vec<&str> = starts.iter().map(|&(s, _)| s).collect();
                 bail!(
-                    "tensor {stop:?} depends on graph input {t:?} other than through {names:?}: the \
+                    "tensors {stops:?} depend on graph input {t:?} other than through {names:?}: the \
                      lmsc.native cut does not separate the graph; re-export the models"
                 );
             }
@@ -101,7 +104,7 @@ pub fn subgraph(
             .map(|&(name, dims)| float_tensor(name, Some(dims)))
             .collect();
     }
-    graph.output = vec![float_tensor(stop, None)];
+    graph.output = stops.iter().map(|s| float_tensor(s, None)).collect();
     model.metadata_props.clear();
     let bytes = model
         .write_to_bytes()
@@ -171,7 +174,7 @@ mod tests {
                 (next.output.as_str(), &dims[..]),
                 (next.pooled.as_str(), &pooled[..]),
             ];
-            let (trunk, used) = subgraph(&bytes, &starts, &spec.head.input).unwrap();
+            let (trunk, used) = subgraph(&bytes, &starts, &[&spec.head.input]).unwrap();
             let mut want = vec![];
             if want_full {
                 want.push(next.output.clone());
@@ -199,12 +202,16 @@ mod tests {
         let err = subgraph(
             &bytes,
             &[(next.pooled.as_str(), &pooled[..])],
-            &spec.head.input,
+            &[&spec.head.input],
         )
         .unwrap_err();
         assert!(err.to_string().contains("does not separate"), "{err}");
-        let err =
-            subgraph(&bytes, &[("no such tensor", &pooled[..])], &spec.head.input).unwrap_err();
+        let err = subgraph(
+            &bytes,
+            &[("no such tensor", &pooled[..])],
+            &[&spec.head.input],
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("re-export"), "{err}");
     }
 }

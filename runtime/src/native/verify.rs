@@ -28,7 +28,8 @@ pub fn against_graph(graph: &GraphProto, spec: &NativeSpec) -> Result<()> {
         .flat_map(|s| {
             std::iter::once(&s.output).chain(s.next.iter().flat_map(|n| [&n.output, &n.pooled]))
         })
-        .chain([&spec.head.input]);
+        .chain([&spec.head.input])
+        .chain(spec.fused.iter().map(|f| &f.head.input));
     for t in named {
         ensure!(
             g.producer.contains_key(t.as_str()),
@@ -43,17 +44,30 @@ pub fn against_graph(graph: &GraphProto, spec: &NativeSpec) -> Result<()> {
             g.same_conv2d(conv, &next.conv, "stem.next.conv")?;
         }
     }
-    let h = &spec.head;
+    same_head(&g, &spec.head, "head")?;
+    for (i, f) in spec.fused.iter().enumerate() {
+        same_head(&g, &f.head, &format!("fused.{i}.head"))?;
+    }
+    Ok(())
+}
+
+/// The head convolutions `h` describes against those the graph runs after `h.input`.
+fn same_head(g: &Index<'_>, h: &super::HeadSpec, what: &str) -> Result<()> {
+    ensure!(
+        g.producer.contains_key(h.input.as_str()),
+        "no node produces tensor {:?} named by lmsc.native; re-export the models",
+        h.input
+    );
     let convs = g.convs_after(&h.input);
-    let mut expected: Vec<(&Blob, usize, String)> = vec![(&h.conv0, 1, "head.conv0".into())];
+    let mut expected: Vec<(&Blob, usize, String)> = vec![(&h.conv0, 1, format!("{what}.conv0"))];
     for (i, &d) in h.dilations.iter().enumerate() {
         let (Some(c1), Some(c2)) = (h.conv1.get(i), h.conv2.get(i)) else {
-            bail!("lmsc.native: head branch {i} lacks conv1 or conv2");
+            bail!("lmsc.native: {what} branch {i} lacks conv1 or conv2");
         };
-        expected.push((c1, d, format!("head.conv1.{i}")));
-        expected.push((c2, d, format!("head.conv2.{i}")));
+        expected.push((c1, d, format!("{what}.conv1.{i}")));
+        expected.push((c2, d, format!("{what}.conv2.{i}")));
     }
-    expected.push((&h.conv_classes, 1, "head.conv_classes".into()));
+    expected.push((&h.conv_classes, 1, format!("{what}.conv_classes")));
     ensure!(
         convs.len() == expected.len(),
         "lmsc.native describes a head of {} convolutions, but the graph has {} after {:?}",
@@ -123,7 +137,10 @@ impl<'a> Index<'a> {
         let mut reached: HashSet<&str> = HashSet::from([tensor]);
         let mut convs = Vec::new();
         for n in self.nodes {
-            if n.input.iter().any(|i| reached.contains(i.as_str())) {
+            // A head's input may also feed the decoder (a fused coarse head's does), which leaves it
+            // through a transposed convolution: only the head is followed.
+            if n.op_type != "ConvTranspose" && n.input.iter().any(|i| reached.contains(i.as_str()))
+            {
                 reached.extend(n.output.iter().map(|o| o.as_str()));
                 if n.op_type == "Conv" {
                     convs.push(n);

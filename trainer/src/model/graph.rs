@@ -56,6 +56,17 @@ pub enum Op {
     },
     /// `[B, K, Z, X, Y] -> [B, K, X, Y, Z]`: logits in file layout.
     VolumeToFileLayout,
+    /// Log-softmax over the classes (dim 1) of file-layout logits `[B, K, X, Y, Z]`.
+    LogSoftmax,
+    /// Multiplication by a constant.
+    Scale {
+        by: f32,
+    },
+    /// `a + nearest_upsample(b)` on file-layout volumes: `b` is `[B, K, X/f, Y/f, Z/f]` and each of
+    /// its values is added to the `f^3` voxels of `a` it covers.
+    AddUpsampled {
+        factor: usize,
+    },
 }
 
 /// BatchNorm constants of the reference (PyTorch defaults).
@@ -247,6 +258,19 @@ impl Op {
             Op::VolumeToFileLayout => {
                 let s = one(5)?;
                 vec![s[0], s[1], s[3], s[4], s[2]]
+            }
+            Op::LogSoftmax | Op::Scale { .. } => one(5)?.to_vec(),
+            Op::AddUpsampled { factor } => {
+                ensure!(
+                    ins.len() == 2 && ins[0].len() == 5 && ins[1].len() == 5,
+                    "AddUpsampled of {ins:?}"
+                );
+                let (a, b) = (ins[0], ins[1]);
+                ensure!(
+                    factor >= 1 && a[..2] == b[..2] && (2..5).all(|d| b[d] * factor == a[d]),
+                    "AddUpsampled({factor}): {b:?} does not upsample to {a:?}"
+                );
+                a.to_vec()
             }
         })
     }

@@ -1,6 +1,7 @@
 //! The tch module: creates the graph's parameters in a `VarStore` under their reference names and
 //! interprets the graph with libtorch ops.
 
+use super::fusion::Fusion;
 use super::graph::{Graph, Init, Op, ValueId, BN_EPS, BN_MOMENTUM};
 use super::lmscnet::{build, ModelConfig};
 use anyhow::{ensure, Context, Result};
@@ -17,6 +18,8 @@ pub struct Net {
     /// The node that turns the 1:1 decoder map into the 1:1 head's volume, where a
     /// [`HeadWindow`] cuts in (`None` for a network without a 1:1 head).
     fine_head_entry: Option<ValueId>,
+    /// The coarse heads fused into the 1:1 output ([`Net::set_fusion`]); none while training.
+    fusion: Fusion,
 }
 
 /// An `side` x `side` window of the 1:1 decoder map, at `(x, y)`, that the 1:1 head alone runs on
@@ -85,7 +88,23 @@ impl Net {
             vs,
             params,
             fine_head_entry,
+            fusion: Fusion::default(),
         })
+    }
+
+    /// The coarse heads fused into the 1:1 output.
+    pub fn fusion(&self) -> &Fusion {
+        &self.fusion
+    }
+
+    /// Fuses coarse heads into the 1:1 output ([`super::fusion`]) from now on: the deployed network.
+    /// The weights stay as they are; an empty fusion gives back the trained network.
+    pub fn set_fusion(&mut self, fusion: Fusion) -> Result<()> {
+        let mut graph = build(&self.config)?;
+        super::fusion::apply(&mut graph, &fusion)?;
+        self.graph = graph;
+        self.fusion = fusion;
+        Ok(())
     }
 
     pub fn device(&self) -> Device {
@@ -256,6 +275,16 @@ impl Net {
                     false,
                 )?,
                 Op::VolumeToFileLayout => ins[0].permute([0, 1, 3, 4, 2]),
+                Op::LogSoftmax => ins[0].f_log_softmax(1, Kind::Float)?,
+                Op::Scale { by } => ins[0] * f64::from(by),
+                Op::AddUpsampled { factor } => {
+                    let f = factor as i64;
+                    let mut up = ins[1].shallow_clone();
+                    for d in 2..5 {
+                        up = up.f_repeat_interleave_self_int(f, Some(d), None)?;
+                    }
+                    ins[0] + up
+                }
             };
             drop(ins);
             observe(i, &y)?;

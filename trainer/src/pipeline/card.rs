@@ -179,6 +179,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
         if !r.shipped_bias.is_empty() {
             s += "  Its heads then carry the logit adjustment chosen on the protocol's folds (see \"Logit adjustment\").\n";
         }
+        if let Some(fc) = r.fusion.as_ref().filter(|f| !f.fusion().is_identity()) {
+            s += &format!(
+                "  Its 1:1 output adds the coarse heads' log-probabilities, {} (see \"Fusion\").\n",
+                fc.fusion().describe()
+            );
+        }
         if f.sensor != Default::default() {
             s += &format!(
                 "  Sensor augmentation: yaw drawn from +-{} degrees, pitch from +-{} degrees, every other beam dropped with probability {}.\n",
@@ -209,10 +215,19 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                           share of the labelled voxels of the fold's training frames, centred; a class rarer\n\
                           than the floor gets the floor's boost) and its empty logit by the empty shift\n\
                           (negative completes more of the space the scan missed), see\n\
-                          `trainer/src/train/logit_adjust.rs`. 1:s IoU / mIoU %, mean over folds, per setting;\n\
+                          `trainer/src/train/logit_adjust/`. 1:s IoU / mIoU %, mean over folds, per setting;\n\
                           the nested figure scores each fold with the setting the other folds chose. The shipped\n\
                           heads carry the setting all folds chose, over the class shares of all ten sequences:\n\n";
                     s += &adj.markdown();
+                }
+                if let Some(fc) = &r.fusion {
+                    s += "\n### Fusion of the coarse heads into 1:1\n\n\
+                          The shipped 1:1 output is `l_1:1 + up(w_1:2 lp_1:2 + up(w_1:4 lp_1:4))`: the 1:2 and 1:4\n\
+                          heads' log-probabilities (after their logit adjustment) added to the 1:1 logits of the\n\
+                          fine voxels each coarse voxel covers (`trainer/src/model/fusion.rs`; the 1:1 graph runs\n\
+                          the two small heads too). Weights chosen after the adjustment, nested the same way: a\n\
+                          fold is scored with its nested adjustment and the weights the other folds chose under it.\n\n";
+                    s += &fc.markdown();
                 }
                 if let Some(b) = base {
                     s += "\n### Before: the simulation-only pre-trained weights on the same frames\n\n";
@@ -243,7 +258,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     }
     if let Some(v) = &o.shipped_sim_val {
         s += &format!(
-            "\nShipped weights (fine-tuned, logit-adjusted), same frames:\n\n{}",
+            "\nShipped network (fine-tuned, logit-adjusted{}), same frames:\n\n{}",
+            match o.real.as_ref().and_then(|r| r.fusion.as_ref()) {
+                Some(f) if !f.fusion().is_identity() =>
+                    format!(", 1:1 fused with {}", f.fusion().describe()),
+                _ => String::new(),
+            },
             val_table(v)
         );
     }

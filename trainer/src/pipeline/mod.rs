@@ -15,9 +15,9 @@ use crate::model::Variant;
 use crate::train::checkpoint;
 use crate::train::evaluate::evaluate;
 use crate::train::fit::{MixData, TrainOptions};
-use crate::train::logit_adjust;
 use crate::train::protocol::{self, FineTune, ProtocolReport};
 use crate::train::run_log::{self, RunPaths};
+use crate::train::{fusion_choice, logit_adjust};
 use anyhow::{Context, Result};
 use clap::Args;
 use lmsc_datagen::synth::{generate, SynthOptions};
@@ -142,6 +142,10 @@ pub struct PipelineArgs {
     /// Fine-tuning loss weights per class.
     #[arg(long, value_enum, default_value_t = crate::train::loss::ClassWeighting::Reference)]
     pub real_class_weights: crate::train::loss::ClassWeighting,
+    /// Leave the 1:1 output unfused: no 1:2 / 1:4 log-probabilities added to it (default: the
+    /// weights chosen on the folds, `trainer/src/train/fusion_choice.rs`).
+    #[arg(long)]
+    pub no_fusion: bool,
     /// Grid (tests use a small one; the default is SemanticKITTI's).
     #[arg(long, default_value = "256x256x32", hide = true)]
     pub grid: GridDims,
@@ -271,6 +275,9 @@ pub struct RealOutcome {
     pub adjust: Option<logit_adjust::Adjustment>,
     /// The shift the shipped model's heads got, per scale (empty without the protocol).
     pub shipped_bias: Vec<(Scale, [f32; lmsc_runtime::grid::NUM_CLASSES])>,
+    /// The coarse heads' fusion into 1:1, chosen on the folds after the adjustment (None without the
+    /// protocol or with `--no-fusion`).
+    pub fusion: Option<fusion_choice::FusionChoice>,
 }
 
 pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
@@ -409,15 +416,24 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
 
     let models = a.run.join("models");
     st.start(&format!("exporting ONNX graphs to {}", models.display()));
+    let fusion = real
+        .as_ref()
+        .and_then(|r| r.fusion.as_ref())
+        .map(|f| f.fusion())
+        .unwrap_or_default();
     let manifest = export_models(
         &ship,
         real.as_ref().map_or(&[][..], |r| &r.shipped_bias),
+        &fusion,
         &models,
         &calibration_dir(a, real.as_ref(), &train_seqs),
     )?;
 
-    // The adjustment changes the shipped weights after their last validation: score them again.
-    let shipped_sim_val = match real.as_ref().is_some_and(|r| !r.shipped_bias.is_empty()) {
+    // The adjustment and the fusion change the shipped network after its last validation: score it
+    // again.
+    let changed =
+        real.as_ref().is_some_and(|r| !r.shipped_bias.is_empty()) || !fusion.is_identity();
+    let shipped_sim_val = match changed {
         true => Some(score_on_sim_val(
             a,
             &models.join("checkpoint.safetensors"),
@@ -537,7 +553,7 @@ fn real_stages(
         progress: true,
     };
     let dir = a.run.join("real");
-    let (mut baseline, mut proto, mut adjust) = (None, None, None);
+    let (mut baseline, mut proto, mut adjust, mut fusion) = (None, None, None, None);
     if a.folds > 0 {
         st.start("the pre-trained weights on the held-out real frames (baseline)");
         let base = ProtocolReport {
@@ -565,6 +581,12 @@ fn real_stages(
         );
         let adj = logit_adjust::run(&data, &p, &dir)?;
         eprint!("{}", adj.markdown());
+        if !a.no_fusion && p.folds.len() >= 2 {
+            st.start("fusing the 1:2 and 1:4 heads into 1:1: weights nested over the folds");
+            let fc = fusion_choice::run(&data, &p, &adj, &dir)?;
+            eprint!("{}", fc.markdown());
+            fusion = Some(fc);
+        }
         adjust = Some(adj);
         proto = Some(p);
     }
@@ -587,6 +609,7 @@ fn real_stages(
     };
     Ok(RealOutcome {
         adjust,
+        fusion,
         shipped_bias,
         data,
         source_shown: src.to_path_buf(),
@@ -611,10 +634,12 @@ fn calibration_dir(a: &PipelineArgs, real: Option<&RealOutcome>, sim_train: &[St
 
 /// Graphs, calibration ranges (measured on 8 training frames) and the weights beside them, so
 /// `lmsc-runtime bench` can time libtorch on the same weights. `bias` (the logit adjustment) goes into
-/// the heads first, so the checkpoint, the graphs and their golden agreement all carry it.
+/// the heads first, and `fusion` into the 1:1 output, so the checkpoint, the graphs and their golden
+/// agreement all carry them.
 fn export_models(
     ckpt: &Path,
     bias: &[(Scale, [f32; lmsc_runtime::grid::NUM_CLASSES])],
+    fusion: &crate::model::Fusion,
     models: &Path,
     calib_dir: &Path,
 ) -> Result<crate::export::manifest::Manifest> {
@@ -622,8 +647,13 @@ fn export_models(
     // Weights only: a run's `last` checkpoint also carries the Adam moments (3x the size), which
     // nobody loading the shipped model needs.
     let ck = models.join("checkpoint.safetensors");
-    let (net, mut meta) = checkpoint::load(ckpt, tch::Device::Cpu)
+    let (mut net, mut meta) = checkpoint::load(ckpt, tch::Device::Cpu)
         .with_context(|| format!("loading {}", ckpt.display()))?;
+    net.set_fusion(fusion.clone())?;
+    meta.fusion = fusion.clone();
+    if let (serde_json::Value::Object(m), false) = (&mut meta.run, fusion.is_identity()) {
+        m.insert("fusion".into(), serde_json::json!(fusion.describe()));
+    }
     for (scale, b) in bias {
         logit_adjust::apply(&net, *scale, b)?;
     }

@@ -2,7 +2,7 @@
 //! plus `NAME.json` beside it (model config and training state). Both are written atomically, the
 //! weights first, so a reader that finds the JSON always finds complete weights.
 
-use crate::model::{ModelConfig, Net};
+use crate::model::{Fusion, ModelConfig, Net};
 use anyhow::{anyhow, bail, Context, Result};
 use lmsc_runtime::fsutil::write_atomic;
 use serde::{Deserialize, Serialize};
@@ -24,6 +24,10 @@ pub struct CheckpointMeta {
     /// Free-form description of the run (data, schedule, metrics), copied into exported graphs.
     #[serde(default)]
     pub run: serde_json::Value,
+    /// Coarse heads fused into the 1:1 output of the deployed network ([`crate::model::fusion`]);
+    /// [`load`] applies it. Absent in training checkpoints.
+    #[serde(default, skip_serializing_if = "Fusion::is_identity")]
+    pub fusion: Fusion,
 }
 
 pub const FORMAT: u32 = 1;
@@ -106,6 +110,8 @@ pub fn load(weights: &Path, device: Device) -> Result<(Net, CheckpointMeta)> {
             meta.model.variant.name()
         )
     })?;
+    net.set_fusion(meta.fusion.clone())
+        .with_context(|| format!("{}: the fusion it names", meta_path(weights).display()))?;
     Ok((net, meta))
 }
 
@@ -122,6 +128,43 @@ pub fn read_tensors(weights: &Path) -> Result<HashMap<String, Tensor>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The deployed network's fusion travels with its weights, and a checkpoint without one loads
+    /// plain.
+    #[test]
+    fn a_checkpoint_keeps_its_fusion() {
+        use crate::model::Variant;
+        use lmsc_runtime::grid::{GridDims, Scale};
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = ModelConfig {
+            grid: GridDims::new(16, 16, 8),
+            num_classes: 20,
+            variant: Variant::Multiscale,
+        };
+        let net = Net::new(cfg, Device::Cpu).unwrap();
+        let fusion = Fusion::new(&[(Scale::S1_2, 1.5), (Scale::S1_4, 0.5)]);
+        let mut meta = CheckpointMeta {
+            format: FORMAT,
+            model: cfg,
+            epoch: 1,
+            lr: 1e-3,
+            best_miou: 0.0,
+            best_epoch: 0,
+            run: serde_json::Value::Null,
+            fusion: fusion.clone(),
+        };
+        let fused = dir.path().join("fused.safetensors");
+        save(&net, &fused, &meta, &[]).unwrap();
+        let (back, m) = load(&fused, Device::Cpu).unwrap();
+        assert_eq!((back.fusion(), &m.fusion), (&fusion, &fusion));
+        assert_ne!(back.graph.nodes.len(), net.graph.nodes.len());
+        meta.fusion = Fusion::default();
+        let plain = dir.path().join("plain.safetensors");
+        save(&net, &plain, &meta, &[]).unwrap();
+        let text = std::fs::read_to_string(meta_path(&plain)).unwrap();
+        assert!(!text.contains("fusion"), "{text}");
+        assert!(load(&plain, Device::Cpu).unwrap().0.fusion().is_identity());
+    }
 
     #[test]
     fn a_file_that_is_not_safetensors_is_refused_in_one_line() {

@@ -481,6 +481,7 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
             },
             best_epoch,
             run: run_description(&opts, &records),
+            fusion: Default::default(),
         };
         write_log(&paths.log, &records)?;
         let mut extra = adam.state();

@@ -104,6 +104,7 @@ impl Direct {
 
     /// The head on `input` (channel 0 filled), `labels` and `logits` of the sizes [`super::Head::run`]
     /// checked.
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn run(
         &self,
         isa: Isa,
@@ -112,6 +113,7 @@ impl Direct {
         labels: &mut [u8],
         logits: Option<&mut [f32]>,
         hit: Option<&[u8]>,
+        prior: Option<super::PriorPtr>,
     ) -> Result<()> {
         let dims = input.dims;
         let Buffers { x0, t, sum } = bufs;
@@ -170,6 +172,7 @@ impl Direct {
                 logits: logits.map(|l| Ptr(l.as_mut_ptr())),
                 // Only read (`Store::Classes`).
                 hit: hit.map(|h| Ptr(h.as_ptr().cast_mut())),
+                prior,
             },
         );
         Ok(())
@@ -363,11 +366,39 @@ impl RowJob<'_> {
                 labels,
                 logits,
                 hit,
+                prior,
             } = self.store
             else {
                 return;
             };
             let [nz, nx, ny] = self.dims;
+            // Output layout [X][Y][Z]: consecutive y are Z apart.
+            let first = (x * ny + y0) * nz + z;
+            if let Some(p) = prior {
+                // Fused coarse heads: the prior differs per voxel, so the arg-max runs per lane.
+                const NC: usize = crate::grid::NUM_CLASSES;
+                let mut lanes = [[0.0f32; 16]; NC];
+                for (c, a) in acc.iter().enumerate() {
+                    S::store(lanes[c].as_mut_ptr(), a[0]);
+                }
+                let per_class = nx * ny * nz;
+                for l in 0..valid {
+                    let at = first + l * nz;
+                    let mut classes = [0.0f32; NC];
+                    for (v, lane) in classes.iter_mut().zip(&lanes) {
+                        *v = lane[l];
+                    }
+                    p.add_to(x, y0 + l, z, &mut classes);
+                    let from = usize::from(hit.is_some_and(|h| *h.0.add(at) != 0));
+                    *labels.0.add(at) = super::arg_max_from(&classes, from);
+                    if let Some(lg) = logits {
+                        for (c, &v) in classes.iter().enumerate() {
+                            *lg.0.add(c * per_class + at) = v;
+                        }
+                    }
+                }
+                return;
+            }
             // The best non-empty class first; empty wins where it is at least as high (the first
             // maximum, as before) unless the voxel is hit.
             let mut best = acc[1][0];
@@ -379,8 +410,6 @@ impl RowJob<'_> {
             S::store(idx.as_mut_ptr(), index);
             S::store(top.as_mut_ptr(), best);
             S::store(empty.as_mut_ptr(), acc[0][0]);
-            // Output layout [X][Y][Z]: consecutive y are Z apart.
-            let first = (x * ny + y0) * nz + z;
             for l in 0..valid {
                 let at = first + l * nz;
                 let observed = hit.is_some_and(|h| *h.0.add(at) != 0);

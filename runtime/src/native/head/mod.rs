@@ -78,7 +78,58 @@ pub(super) enum Store {
         labels: Ptr<u8>,
         logits: Option<Ptr<f32>>,
         hit: Option<Ptr<u8>>,
+        prior: Option<PriorPtr>,
     },
+}
+
+/// Scores added to the head's logits before the arg-max (the logits it writes include them):
+/// `values` `[C][X/f][Y/f][Z/f]`, each added to the `f^3` voxels it covers. The fused coarse heads
+/// of the 1:1 graph ([`crate::native::NativeSpec::fused`]).
+#[derive(Clone, Copy)]
+pub struct Prior<'a> {
+    pub values: &'a [f32],
+    pub factor: usize,
+}
+
+/// A [`Prior`] the head's kernels read, its size checked by [`Head::run`].
+#[derive(Clone, Copy)]
+pub(super) struct PriorPtr {
+    values: Ptr<f32>,
+    factor: usize,
+    /// `[X/f, Y/f, Z/f]`.
+    dims: [usize; 3],
+}
+
+impl PriorPtr {
+    /// Adds the prior of voxel `(x, y, z)` to its class scores.
+    ///
+    /// # Safety
+    /// `(x, y, z)` lies in the grid [`Head::run`] checked this prior against.
+    #[inline(always)]
+    pub(super) unsafe fn add_to(&self, x: usize, y: usize, z: usize, classes: &mut [f32]) {
+        let [px, py, pz] = self.dims;
+        let f = self.factor;
+        let n = px * py * pz;
+        let at = ((x / f) * py + y / f) * pz + z / f;
+        for (c, v) in classes.iter_mut().enumerate() {
+            // SAFETY: `Head::run` checked `values` holds one `[X/f][Y/f][Z/f]` block per class, and
+            // the caller that `(x, y, z)` is inside the head's grid.
+            *v += unsafe { *self.values.0.add(c * n + at) };
+        }
+    }
+}
+
+/// The arg-max over `classes` from class `from` (1 for a voxel the scan hit: the observed-voxel
+/// rule); strictly greater, so the first maximum wins as in ONNX ArgMax.
+#[inline(always)]
+pub(super) fn arg_max_from(classes: &[f32], from: usize) -> u8 {
+    let mut best = from;
+    for (c, &l) in classes.iter().enumerate().skip(from + 1) {
+        if l > classes[best] {
+            best = c;
+        }
+    }
+    best as u8
 }
 
 /// A raw pointer the worker threads share; every thread writes a disjoint set of x rows.
@@ -174,7 +225,8 @@ impl Head {
 
     /// Runs the head on one `[Z][X][Y]` map: labels `[X][Y][Z]`, and logits `[C][X][Y][Z]` when given.
     /// With `hit` (`[X][Y][Z]`, from [`crate::observed::hit_mask_into`]) a voxel marked there takes its
-    /// best non-empty class: the observed-voxel rule, fused into the arg-max.
+    /// best non-empty class: the observed-voxel rule, fused into the arg-max. A `prior` is added to
+    /// the logits first.
     pub fn run(
         &self,
         map: &[f32],
@@ -182,6 +234,7 @@ impl Head {
         labels: &mut [u8],
         logits: Option<&mut [f32]>,
         hit: Option<&[u8]>,
+        prior: Option<Prior<'_>>,
     ) -> Result<()> {
         let [z, x, y] = self.dims;
         let n = z * x * y;
@@ -208,15 +261,38 @@ impl Head {
             scratch.input.dims == self.dims && scratch.input.c == 1,
             "scratch buffers were made for another head"
         );
+        let prior = match prior {
+            None => None,
+            Some(p) => {
+                let f = p.factor;
+                ensure!(
+                    f >= 1 && x % f == 0 && y % f == 0 && z % f == 0,
+                    "a prior at 1:{f} of the head's {x}x{y}x{z} grid does not divide it"
+                );
+                let dims = [x / f, y / f, z / f];
+                ensure!(
+                    p.values.len() == self.classes * dims.iter().product::<usize>(),
+                    "the prior holds {} values, expected {} classes of {dims:?}",
+                    p.values.len(),
+                    self.classes
+                );
+                Some(PriorPtr {
+                    // Only read.
+                    values: Ptr(p.values.as_ptr().cast_mut()),
+                    factor: f,
+                    dims,
+                })
+            }
+        };
         scratch.input.fill_channel0(map);
         match (&mut scratch.bufs, self.algo) {
             (Buffers::Direct(b), HeadAlgo::Direct) => {
                 self.direct
-                    .run(self.isa, &scratch.input, b, labels, logits, hit)
+                    .run(self.isa, &scratch.input, b, labels, logits, hit, prior)
             }
             (Buffers::Winograd(b), HeadAlgo::Winograd) => {
                 self.wino
-                    .run(self.isa, &scratch.input, b, labels, logits, hit)
+                    .run(self.isa, &scratch.input, b, labels, logits, hit, prior)
             }
             _ => anyhow::bail!("scratch buffers were made for the other head algorithm"),
         }
@@ -343,8 +419,15 @@ pub(crate) mod tests {
         let mut logits = vec![0.0f32; 20 * n];
         // Twice: the second call reuses the scratch and must not see the first call's values.
         for _ in 0..2 {
-            head.run(&map, &mut scratch, &mut labels, Some(&mut logits), None)
-                .unwrap();
+            head.run(
+                &map,
+                &mut scratch,
+                &mut labels,
+                Some(&mut logits),
+                None,
+                None,
+            )
+            .unwrap();
         }
         let mut worst = 0.0f32;
         for c in 0..20 {
@@ -386,7 +469,7 @@ pub(crate) mod tests {
             })
             .collect();
         let mut observed = vec![0u8; n];
-        head.run(&map, &mut scratch, &mut observed, None, Some(&hit))
+        head.run(&map, &mut scratch, &mut observed, None, Some(&hit), None)
             .unwrap();
         let mut relabelled = 0;
         for at in 0..n {
@@ -402,6 +485,58 @@ pub(crate) mod tests {
         assert!(
             relabelled > 0,
             "no hit voxel was empty: the rule went untested"
+        );
+        // A prior (fused coarse heads) is added to every voxel it covers, before the arg-max and in
+        // the logits written; at 1:2 where the grid allows.
+        let f = if dims.iter().all(|d| d % 2 == 0) {
+            2
+        } else {
+            1
+        };
+        let (pz, px, py) = (nz / f, nx / f, ny / f);
+        let pn = pz * px * py;
+        let values: Vec<f32> = (0..20 * pn)
+            .map(|i| ((i * 4099 % 17) as f32 - 8.0) / 3.0)
+            .collect();
+        let prior = Prior {
+            values: &values,
+            factor: f,
+        };
+        let (mut plabels, mut plogits) = (vec![0u8; n], vec![0.0f32; 20 * n]);
+        head.run(
+            &map,
+            &mut scratch,
+            &mut plabels,
+            Some(&mut plogits),
+            Some(&hit),
+            Some(prior),
+        )
+        .unwrap();
+        let mut moved = 0;
+        for x in 0..nx {
+            for y in 0..ny {
+                for z in 0..nz {
+                    let at = (x * ny + y) * nz + z;
+                    let p_at = ((x / f) * py + y / f) * pz + z / f;
+                    let want: Vec<f32> = (0..20)
+                        .map(|c| logits[c * n + at] + values[c * pn + p_at])
+                        .collect();
+                    for (c, w) in want.iter().enumerate() {
+                        assert_eq!(
+                            plogits[c * n + at],
+                            *w,
+                            "prior not added at {at}, class {c}"
+                        );
+                    }
+                    let from = usize::from(hit[at] != 0);
+                    assert_eq!(plabels[at], arg_max_from(&want, from), "voxel {at}");
+                    moved += usize::from(plabels[at] != observed[at]);
+                }
+            }
+        }
+        assert!(
+            moved > 0,
+            "the prior changed no label: the test tests nothing"
         );
         (worst, labels, logits)
     }

@@ -98,6 +98,8 @@ enum Layout {
     Volume,
     /// `[B*L/group, group*C, X, Y]`, i.e. `[B, L, C, X, Y]` in memory, heights in slot `order`.
     Folded { order: ZOrder, group: usize },
+    /// `[B, K, X, Y, Z]`: a head's logits after `Op::VolumeToFileLayout`, inside the graph.
+    File,
 }
 
 struct Val {
@@ -252,22 +254,33 @@ pub fn lower_with_native(
                     ops::batch_norm3d(&mut b, net, hint, input(0)?, c)?
                 }
             }
-            Op::VolumeToFileLayout => {
-                ensure!(
-                    i == out_id,
-                    "{hint}: a file-layout volume that is not the graph output"
-                );
+            Op::VolumeToFileLayout if i == out_id => {
                 ops::output_heads(&mut b, hint, input(0)?, &shapes[node.inputs[0]])?;
                 Val {
                     name: LOGITS.into(),
                     layout: Layout::Grid,
                 }
             }
+            Op::VolumeToFileLayout => {
+                ops::to_file_layout(&mut b, hint, input(0)?, &shapes[node.inputs[0]])?
+            }
+            Op::LogSoftmax => ops::log_softmax(&mut b, hint, input(0)?)?,
+            Op::Scale { by } => ops::scale(&mut b, hint, input(0)?, by),
+            Op::AddUpsampled { factor } => {
+                let v = ops::add_upsampled(&mut b, hint, input(0)?, input(1)?, factor, &shapes[i])?;
+                if i == out_id {
+                    ops::file_outputs(&mut b, hint, &v)?;
+                }
+                v
+            }
         };
         values[i] = Some(val);
     }
     ensure!(
-        matches!(graph.nodes[out_id].op, Op::VolumeToFileLayout),
+        matches!(
+            graph.nodes[out_id].op,
+            Op::VolumeToFileLayout | Op::AddUpsampled { .. }
+        ),
         "scale {scale}: the output node {} is not a file-layout volume",
         graph.nodes[out_id].name
     );

@@ -5,7 +5,9 @@ use super::fold::{param, to_f32, Conv3dWeights};
 use crate::model::graph::{Op, ValueId};
 use crate::model::Net;
 use anyhow::Result;
-use lmsc_runtime::native::{Blob, HeadSpec, NativeSpec, NextSpec, StemSpec, SPEC_VERSION};
+use lmsc_runtime::native::{
+    Blob, FusedHeadSpec, HeadSpec, NativeSpec, NextSpec, StemSpec, SPEC_VERSION,
+};
 
 /// Finds the stem (first Conv2d + ReLU on the occupancy grid) and the output head of the subgraph by the
 /// structure [`crate::model::lmscnet`] builds, and packs their weights (BatchNorm folded, as lowered).
@@ -31,8 +33,13 @@ pub(super) fn native_spec(
             .find(|(i, n)| need[*i] && n.inputs == [j] && want(&n.op))
             .map(|(i, _)| i)
     };
-    let Some(prefix) = graph.nodes[out_id].name.strip_suffix(".to_file_layout") else {
-        return Ok(None);
+    // The fused 1:1 output ([`crate::model::fusion`]) ends in its own nodes; its head is the 1:1 one.
+    let fused = net.fusion().active();
+    let out_name = &graph.nodes[out_id].name;
+    let prefix = match out_name.strip_suffix(".to_file_layout") {
+        Some(p) => p.to_string(),
+        None if out_name == "fusion.1_1" => "seg_head_1_1".to_string(),
+        None => return Ok(None),
     };
     let conv3d = |name: &str, bn: Option<&str>| -> Result<Option<Blob>> {
         let Some(i) = find(name) else {
@@ -54,36 +61,62 @@ pub(super) fn native_spec(
             &to_f32(&w.bias),
         )))
     };
-    let (Some(to_volume), Some(conv0), Some(conv_classes)) = (
-        find(&format!("{prefix}.to_volume")),
-        conv3d(&format!("{prefix}.conv0"), None)?,
-        conv3d(&format!("{prefix}.conv_classes"), None)?,
-    ) else {
-        return Ok(None);
-    };
-    let (mut conv1, mut conv2, mut dilations) = (Vec::new(), Vec::new(), Vec::new());
-    for i in 0.. {
-        let name = format!("{prefix}.conv1.{i}");
-        let Some(node) = find(&name) else { break };
-        let Op::Conv3d { dilation, .. } = graph.nodes[node].op else {
-            return Ok(None);
-        };
-        let (Some(a), Some(b)) = (
-            conv3d(&name, Some(&format!("{prefix}.bn1.{i}")))?,
-            conv3d(
-                &format!("{prefix}.conv2.{i}"),
-                Some(&format!("{prefix}.bn2.{i}")),
-            )?,
+    let head_spec = |prefix: &str| -> Result<Option<HeadSpec>> {
+        let (Some(to_volume), Some(conv0), Some(conv_classes)) = (
+            find(&format!("{prefix}.to_volume")),
+            conv3d(&format!("{prefix}.conv0"), None)?,
+            conv3d(&format!("{prefix}.conv_classes"), None)?,
         ) else {
             return Ok(None);
         };
-        conv1.push(a);
-        conv2.push(b);
-        dilations.push(dilation);
-    }
-    let Some(input) = tensor(graph.nodes[to_volume].inputs[0]) else {
+        let (mut conv1, mut conv2, mut dilations) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0.. {
+            let name = format!("{prefix}.conv1.{i}");
+            let Some(node) = find(&name) else { break };
+            let Op::Conv3d { dilation, .. } = graph.nodes[node].op else {
+                return Ok(None);
+            };
+            let (Some(a), Some(b)) = (
+                conv3d(&name, Some(&format!("{prefix}.bn1.{i}")))?,
+                conv3d(
+                    &format!("{prefix}.conv2.{i}"),
+                    Some(&format!("{prefix}.bn2.{i}")),
+                )?,
+            ) else {
+                return Ok(None);
+            };
+            conv1.push(a);
+            conv2.push(b);
+            dilations.push(dilation);
+        }
+        let Some(input) = tensor(graph.nodes[to_volume].inputs[0]) else {
+            return Ok(None);
+        };
+        Ok(Some(HeadSpec {
+            input,
+            dilations,
+            conv0,
+            conv1,
+            conv2,
+            conv_classes,
+        }))
+    };
+    let Some(head) = head_spec(&prefix)? else {
         return Ok(None);
     };
+    let mut fused_heads = Vec::new();
+    if out_name == "fusion.1_1" {
+        for t in &fused {
+            let Some(h) = head_spec(&format!("seg_head_{}", t.scale.name()))? else {
+                return Ok(None);
+            };
+            fused_heads.push(FusedHeadSpec {
+                factor: t.scale.factor(),
+                weight: t.weight,
+                head: h,
+            });
+        }
+    }
 
     let grid_z = net.config.grid.z;
     let stem = (|| -> Result<Option<StemSpec>> {
@@ -148,16 +181,15 @@ pub(super) fn native_spec(
         }))
     })()?;
     Ok(Some(NativeSpec {
-        version: SPEC_VERSION,
-        stem,
-        head: HeadSpec {
-            input,
-            dilations,
-            conv0,
-            conv1,
-            conv2,
-            conv_classes,
+        // Unfused graphs stay readable by runtimes that predate fusion.
+        version: if fused_heads.is_empty() {
+            1
+        } else {
+            SPEC_VERSION
         },
+        stem,
+        head,
+        fused: fused_heads,
         ranges: Vec::new(),
         int8_float: None,
     }))

@@ -263,15 +263,14 @@ pub(super) fn batch_norm3d(
     Ok(Val { name, layout })
 }
 
-/// `Op::VolumeToFileLayout`: emits `logits` (file layout) and `labels` from the head's logits `x` (shape `[1, K, Z, X, Y]` in
-/// IR terms). The arg-max runs on the head's own layout so `labels` never waits for the big transpose.
+/// `Op::VolumeToFileLayout` at the graph output: emits `logits` (file layout) and `labels` from the
+/// head's logits `x` (shape `[1, K, Z, X, Y]` in IR terms). The arg-max runs on the head's own layout
+/// so `labels` never waits for the big transpose.
 pub(super) fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Result<()> {
-    let (k, z, xs, ys) = (s[1] as i64, s[2] as i64, s[3] as i64, s[4] as i64);
+    let z = s[2] as i64;
+    let (xs, ys) = (s[3] as i64, s[4] as i64);
     // ArgMax needs the classes alone on axis 1: natural order, one height per batch item.
-    let logits = match x.folded() {
-        Some(f) => zfold::to_natural(b, hint, &f, s[2], s[1], (s[3], s[4]))?.name,
-        None => x.name.clone(),
-    };
+    let logits = natural_logits(b, hint, x, s)?;
     let argmax = b.node(
         "ArgMax",
         hint,
@@ -288,32 +287,175 @@ pub(super) fn output_heads(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize
         &[&argmax],
         vec![attr_int("to", DataType::UINT8 as i64)],
     );
-    let transpose = |b: &mut GraphBuilder, x: &str, perm: &[i64], out: &str| {
-        b.node_named(
-            "Transpose",
-            hint,
-            &[x],
-            vec![attr_ints("perm", perm)],
-            Some(out),
-        );
-    };
+    file_logits(b, hint, &logits, &x.layout, s, Some(LOGITS))?;
     match x.layout {
+        // classes [B, Z, X, Y] -> [B, X, Y, Z].
         Layout::Volume => {
-            // [B, K, Z, X, Y] -> [B, K, X, Y, Z]; classes [B, Z, X, Y] -> [B, X, Y, Z].
-            transpose(b, &logits, &[0, 1, 3, 4, 2], LOGITS);
-            transpose(b, &classes, &[0, 2, 3, 1], LABELS);
+            b.node_named(
+                "Transpose",
+                hint,
+                &[&classes],
+                vec![attr_ints("perm", &[0, 2, 3, 1])],
+                Some(LABELS),
+            );
         }
-        Layout::Folded { .. } => {
-            // [B*Z, K, X, Y] = [B, Z, K, X, Y] -> [B, K, X, Y, Z]; classes [B*Z, X, Y] -> [B, X, Y, Z].
-            let shape = b.i64_tensor(&format!("{hint}.shape"), &[-1, z, k, xs, ys]);
-            let l5 = b.node("Reshape", hint, &[&logits, &shape], vec![]);
-            transpose(b, &l5, &[0, 2, 3, 4, 1], LOGITS);
+        // classes [B*Z, X, Y] -> [B, X, Y, Z].
+        _ => {
             let shape = b.i64_tensor(&format!("{hint}.labels_shape"), &[-1, z, xs, ys]);
             let c4 = b.node("Reshape", hint, &[&classes, &shape], vec![]);
-            transpose(b, &c4, &[0, 2, 3, 1], LABELS);
+            b.node_named(
+                "Transpose",
+                hint,
+                &[&c4],
+                vec![attr_ints("perm", &[0, 2, 3, 1])],
+                Some(LABELS),
+            );
         }
-        ref other => bail!("{hint}: logits in layout {other:?}, expected a head volume"),
     }
+    Ok(())
+}
+
+/// `Op::VolumeToFileLayout` inside the graph (a head the fused 1:1 output reads): the logits
+/// `[B, K, X, Y, Z]`.
+pub(super) fn to_file_layout(
+    b: &mut GraphBuilder,
+    hint: &str,
+    x: &Val,
+    s: &[usize],
+) -> Result<Val> {
+    let logits = natural_logits(b, hint, x, s)?;
+    let name = file_logits(b, hint, &logits, &x.layout, s, None)?;
+    Ok(Val {
+        name,
+        layout: Layout::File,
+    })
+}
+
+/// The head's logits with the classes alone on axis 1: as they are for a volume, in natural z order
+/// for a z-folded one.
+fn natural_logits(b: &mut GraphBuilder, hint: &str, x: &Val, s: &[usize]) -> Result<String> {
+    Ok(match x.folded() {
+        Some(f) => zfold::to_natural(b, hint, &f, s[2], s[1], (s[3], s[4]))?.name,
+        None => x.name.clone(),
+    })
+}
+
+/// [`natural_logits`] (of a value in `layout`) transposed to file layout `[B, K, X, Y, Z]`.
+fn file_logits(
+    b: &mut GraphBuilder,
+    hint: &str,
+    logits: &str,
+    layout: &Layout,
+    s: &[usize],
+    out: Option<&str>,
+) -> Result<String> {
+    let (k, z, xs, ys) = (s[1] as i64, s[2] as i64, s[3] as i64, s[4] as i64);
+    Ok(match layout {
+        // [B, K, Z, X, Y] -> [B, K, X, Y, Z].
+        Layout::Volume => b.node_named(
+            "Transpose",
+            hint,
+            &[logits],
+            vec![attr_ints("perm", &[0, 1, 3, 4, 2])],
+            out,
+        ),
+        // [B*Z, K, X, Y] = [B, Z, K, X, Y] -> [B, K, X, Y, Z].
+        Layout::Folded { .. } => {
+            let shape = b.i64_tensor(&format!("{hint}.shape"), &[-1, z, k, xs, ys]);
+            let l5 = b.node("Reshape", hint, &[logits, &shape], vec![]);
+            b.node_named(
+                "Transpose",
+                hint,
+                &[&l5],
+                vec![attr_ints("perm", &[0, 2, 3, 4, 1])],
+                out,
+            )
+        }
+        other => bail!("{hint}: logits in layout {other:?}, expected a head volume"),
+    })
+}
+
+/// `Op::LogSoftmax` over the classes of file-layout logits.
+pub(super) fn log_softmax(b: &mut GraphBuilder, hint: &str, x: &Val) -> Result<Val> {
+    ensure!(
+        x.layout == Layout::File,
+        "{hint}: LogSoftmax is lowered for file-layout logits"
+    );
+    let name = b.node("LogSoftmax", hint, &[&x.name], vec![attr_int("axis", 1)]);
+    Ok(Val {
+        name,
+        layout: Layout::File,
+    })
+}
+
+/// `Op::Scale`: a multiplication by a scalar initializer.
+pub(super) fn scale(b: &mut GraphBuilder, hint: &str, x: &Val, by: f32) -> Val {
+    let c = b.f32_tensor(&format!("{hint}.by"), &[], &[by]);
+    let name = b.node("Mul", hint, &[&x.name, &c], vec![]);
+    Val {
+        name,
+        layout: x.layout.clone(),
+    }
+}
+
+/// `Op::AddUpsampled`: `a + nearest_upsample(c)` on file-layout volumes, the upsampling as
+/// Reshape `[N, K, X', 1, Y', 1, Z', 1]` -> Expand (x factor on the unit axes) -> Reshape; `fine` is the
+/// IR shape `[1, K, X, Y, Z]` of `a`.
+pub(super) fn add_upsampled(
+    b: &mut GraphBuilder,
+    hint: &str,
+    a: &Val,
+    c: &Val,
+    factor: usize,
+    fine: &[usize],
+) -> Result<Val> {
+    ensure!(
+        a.layout == Layout::File && c.layout == Layout::File,
+        "{hint}: AddUpsampled is lowered for file-layout volumes"
+    );
+    let f = factor as i64;
+    let (x, y, z) = (fine[2] as i64, fine[3] as i64, fine[4] as i64);
+    let split = b.i64_tensor(
+        &format!("{hint}.split"),
+        &[0, 0, x / f, 1, y / f, 1, z / f, 1],
+    );
+    let s8 = b.node("Reshape", hint, &[&c.name, &split], vec![]);
+    let rep = b.i64_tensor(&format!("{hint}.repeat"), &[1, 1, 1, f, 1, f, 1, f]);
+    let e = b.node("Expand", hint, &[&s8, &rep], vec![]);
+    let merge = b.i64_tensor(&format!("{hint}.merge"), &[0, 0, x, y, z]);
+    let up = b.node("Reshape", hint, &[&e, &merge], vec![]);
+    let name = b.node("Add", hint, &[&a.name, &up], vec![]);
+    Ok(Val {
+        name,
+        layout: Layout::File,
+    })
+}
+
+/// The graph outputs from file-layout scores that are not a head's own (the fused 1:1 output):
+/// `logits` as they are, `labels` their arg-max.
+pub(super) fn file_outputs(b: &mut GraphBuilder, hint: &str, x: &Val) -> Result<()> {
+    ensure!(
+        x.layout == Layout::File,
+        "{hint}: the graph output is not a file-layout volume"
+    );
+    b.node_named("Identity", hint, &[&x.name], vec![], Some(LOGITS));
+    let argmax = b.node(
+        "ArgMax",
+        hint,
+        &[&x.name],
+        vec![
+            attr_int("axis", 1),
+            attr_int("keepdims", 0),
+            attr_int("select_last_index", 0),
+        ],
+    );
+    b.node_named(
+        "Cast",
+        hint,
+        &[&argmax],
+        vec![attr_int("to", DataType::UINT8 as i64)],
+        Some(LABELS),
+    );
     Ok(())
 }
 

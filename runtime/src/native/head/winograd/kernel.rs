@@ -3,7 +3,7 @@
 
 use super::{Geom, Plan, WConv, LANES, MAX_TILES, M_LEN, OUTS, POINTS, U_LEN};
 use crate::native::head::volume::Volume;
-use crate::native::head::{Ptr, Store, PLANES};
+use crate::native::head::{arg_max_from, Ptr, Store, PLANES};
 use crate::native::simd::{Isa, IsaKind, Portable, Simd};
 
 /// One Winograd convolution for one x row.
@@ -269,24 +269,23 @@ impl Job<'_> {
                     labels,
                     logits,
                     hit,
+                    prior,
                 } => {
                     let [nz, nx, ny] = self.geom.dims;
                     let mut vals = [0.0f32; 3 * LANES];
                     for (o, vo) in v.iter().enumerate() {
                         S::store(vals.as_mut_ptr().add(o * LANES), *vo);
                     }
-                    let classes = &vals[..crate::grid::NUM_CLASSES];
+                    let classes = &mut vals[..crate::grid::NUM_CLASSES];
+                    if let Some(p) = prior {
+                        p.add_to(x, y, z, classes);
+                    }
+                    let classes = &*classes;
                     let at = (x * ny + y) * nz + z;
                     // A hit voxel (the observed-voxel rule) never considers empty.
                     let from = usize::from(hit.is_some_and(|h| *h.0.add(at) != 0));
-                    // Strictly greater: the first maximum wins, as ONNX ArgMax does.
-                    let mut best = from;
-                    for (c, &l) in classes.iter().enumerate().skip(from + 1) {
-                        if l > classes[best] {
-                            best = c;
-                        }
-                    }
-                    *labels.0.add(at) = best as u8;
+                    let best = arg_max_from(classes, from);
+                    *labels.0.add(at) = best;
                     if let Some(lg) = logits {
                         let n = nx * ny * nz;
                         for (c, &l) in classes.iter().enumerate() {

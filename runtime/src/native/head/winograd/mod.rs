@@ -20,7 +20,7 @@
 mod kernel;
 
 use super::volume::{advise_huge_pages, Volume};
-use super::{Ptr, Store, PLANES};
+use super::{PriorPtr, Ptr, Store, PLANES};
 use crate::native::simd::{Isa, IsaKind, Portable};
 use crate::native::ConvWeights;
 use anyhow::{ensure, Result};
@@ -226,7 +226,8 @@ impl Plan {
 
     /// The head on `input` (channel 0 holds the map; its geometry is the direct head's): labels
     /// `[X][Y][Z]`, and logits `[C][X][Y][Z]` for the first `C` classes when given.
-    pub fn run(
+    #[allow(clippy::too_many_arguments)]
+    pub(in crate::native::head) fn run(
         &self,
         isa: Isa,
         input: &Volume,
@@ -234,6 +235,7 @@ impl Plan {
         labels: &mut [u8],
         logits: Option<&mut [f32]>,
         hit: Option<&[u8]>,
+        prior: Option<PriorPtr>,
     ) -> Result<()> {
         let n: usize = self.dims.iter().product();
         let classes = crate::grid::NUM_CLASSES;
@@ -279,6 +281,7 @@ impl Plan {
                 logits: logits.map(|l| Ptr(l.as_mut_ptr())),
                 // Only read (`Store::Classes`).
                 hit: hit.map(|h| Ptr(h.as_ptr().cast_mut())),
+                prior,
             };
             self.each_x(|x| conv_rows(isa, &self.classes, sump, geom, store, x));
         }

@@ -1,0 +1,201 @@
+//! Coarse heads fused into the 1:1 output ([`super::NativeSpec::fused`]): each coarse head runs
+//! with its logits kept, they become weighted log-probabilities, summed coarsest first at each head's
+//! resolution (`w_2 lp_2 + up(w_4 lp_4)`), and the sum is the [`Prior`] the fine head's arg-max adds.
+//! The float operations follow the exported graph's (`Mul`, `LogSoftmax`, `Add` of the upsampled
+//! coarser sum), so the native path and ONNX Runtime agree to rounding.
+
+use super::head::{Head, Prior, Scratch};
+use anyhow::{ensure, Result};
+use rayon::prelude::*;
+
+/// One fused coarse head.
+pub struct FusedHead {
+    pub head: Head,
+    /// Its voxel side in the fine head's voxels.
+    pub factor: usize,
+    pub weight: f32,
+}
+
+/// The buffers the prior is computed in, kept between calls.
+#[derive(Default)]
+pub struct Buffers {
+    scratch: Vec<Scratch>,
+    /// Per fused head: its logits, then its share of the prior, `[C][X'][Y'][Z']`.
+    scores: Vec<Vec<f32>>,
+    labels: Vec<u8>,
+}
+
+/// Runs the fused heads (coarsest first) on their inputs `maps` (`[Z'][X'][Y']` each) and returns
+/// the prior for the fine head, or `None` when there are none.
+pub fn prior<'b>(
+    heads: &[FusedHead],
+    maps: &[&[f32]],
+    bufs: &'b mut Buffers,
+) -> Result<Option<Prior<'b>>> {
+    ensure!(
+        heads.len() == maps.len(),
+        "{} fused heads but {} inputs",
+        heads.len(),
+        maps.len()
+    );
+    if heads.is_empty() {
+        return Ok(None);
+    }
+    let classes = crate::grid::NUM_CLASSES;
+    if bufs.scratch.len() != heads.len() {
+        bufs.scratch = heads.iter().map(|h| h.head.scratch()).collect();
+        bufs.scores = heads.iter().map(|_| Vec::new()).collect();
+    }
+    for (j, (h, map)) in heads.iter().zip(maps).enumerate() {
+        ensure!(
+            j == 0
+                || (heads[j - 1].factor.is_multiple_of(h.factor) && heads[j - 1].factor > h.factor),
+            "fused heads must come coarsest first, each a multiple of the next"
+        );
+        let [z, x, y] = h.head.dims();
+        let n = x * y * z;
+        bufs.labels.resize(n, 0);
+        let scores = &mut bufs.scores[j];
+        scores.resize(classes * n, 0.0);
+        h.head.run(
+            map,
+            &mut bufs.scratch[j],
+            &mut bufs.labels[..n],
+            Some(&mut scores[..]),
+            None,
+            None,
+        )?;
+        weighted_log_softmax(scores, classes, h.weight);
+        if j > 0 {
+            let (done, rest) = bufs.scores.split_at_mut(j);
+            let ratio = heads[j - 1].factor / h.factor;
+            add_upsampled(&mut rest[0], [x, y, z], &done[j - 1], ratio, classes);
+        }
+    }
+    let last = heads.len() - 1;
+    Ok(Some(Prior {
+        values: &bufs.scores[last],
+        factor: heads[last].factor,
+    }))
+}
+
+/// `weight * log_softmax` over the classes of `[C][N]` logits, in place (per voxel: `x - max - ln
+/// sum exp(x - max)`, as ONNX LogSoftmax), on the rayon pool.
+pub fn weighted_log_softmax(logits: &mut [f32], classes: usize, weight: f32) {
+    let n = logits.len() / classes.max(1);
+    const CHUNK: usize = 4096;
+    let mut columns: Vec<&mut [f32]> = logits.chunks_mut(n.max(1)).collect();
+    // Per chunk of voxels, one sub-slice per class.
+    let mut jobs: Vec<Vec<&mut [f32]>> = Vec::new();
+    let mut at = 0;
+    while at < n {
+        let len = CHUNK.min(n - at);
+        let mut job = Vec::with_capacity(classes);
+        for col in columns.iter_mut() {
+            let (head, tail) = std::mem::take(col).split_at_mut(len);
+            job.push(head);
+            *col = tail;
+        }
+        jobs.push(job);
+        at += len;
+    }
+    jobs.into_par_iter().for_each(|mut job| {
+        let len = job.first().map_or(0, |c| c.len());
+        let mut max = vec![f32::NEG_INFINITY; len];
+        for col in job.iter() {
+            for (m, &v) in max.iter_mut().zip(col.iter()) {
+                *m = m.max(v);
+            }
+        }
+        let mut sum = vec![0.0f32; len];
+        for col in job.iter() {
+            for ((s, &v), &m) in sum.iter_mut().zip(col.iter()).zip(&max) {
+                *s += (v - m).exp();
+            }
+        }
+        let shift: Vec<f32> = max.iter().zip(&sum).map(|(m, s)| m + s.ln()).collect();
+        for col in job.iter_mut() {
+            for (v, &s) in col.iter_mut().zip(&shift) {
+                *v = (*v - s) * weight;
+            }
+        }
+    });
+}
+
+/// `fine += up(coarse)`: each `[C][X/r][Y/r][Z/r]` value added to the `r^3` voxels of the
+/// `[C][X][Y][Z]` volume it covers.
+pub fn add_upsampled(
+    fine: &mut [f32],
+    [x, y, z]: [usize; 3],
+    coarse: &[f32],
+    r: usize,
+    classes: usize,
+) {
+    let (cx, cy, cz) = (x / r, y / r, z / r);
+    let (n, cn) = (x * y * z, cx * cy * cz);
+    fine.par_chunks_mut(y * z)
+        .enumerate()
+        .for_each(|(row, out)| {
+            let (c, xi) = (row / x, row % x);
+            if c >= classes {
+                return;
+            }
+            let src = &coarse[c * cn + (xi / r) * cy * cz..][..cy * cz];
+            for yi in 0..y {
+                let s = &src[(yi / r) * cz..][..cz];
+                let o = &mut out[yi * z..][..z];
+                for (zi, v) in o.iter_mut().enumerate() {
+                    *v += s[zi / r];
+                }
+            }
+        });
+    debug_assert_eq!(fine.len(), classes * n);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_softmax_normalizes_each_voxel_and_scales() {
+        let (classes, n) = (3, 5000);
+        let mut v: Vec<f32> = (0..classes * n)
+            .map(|i| ((i * 37 % 11) as f32) - 5.0)
+            .collect();
+        let orig = v.clone();
+        weighted_log_softmax(&mut v, classes, 0.5);
+        for at in [0, 1, 4095, 4096, 4999] {
+            let p: f64 = (0..classes)
+                .map(|c| (2.0 * v[c * n + at] as f64).exp())
+                .sum();
+            assert!(
+                (p - 1.0).abs() < 1e-5,
+                "voxel {at}: probabilities sum to {p}"
+            );
+            // Differences between classes are the logits' differences, halved.
+            let d = v[n + at] - v[at];
+            let want = 0.5 * (orig[n + at] - orig[at]);
+            assert!((d - want).abs() < 1e-5, "voxel {at}: {d} vs {want}");
+        }
+    }
+
+    #[test]
+    fn upsampling_adds_each_coarse_value_to_the_voxels_it_covers() {
+        let (classes, [x, y, z], r) = (2, [4, 6, 2], 2);
+        let (cx, cy, cz) = (x / r, y / r, z / r);
+        let coarse: Vec<f32> = (0..classes * cx * cy * cz).map(|i| i as f32).collect();
+        let mut fine = vec![1.0f32; classes * x * y * z];
+        add_upsampled(&mut fine, [x, y, z], &coarse, r, classes);
+        for c in 0..classes {
+            for xi in 0..x {
+                for yi in 0..y {
+                    for zi in 0..z {
+                        let want =
+                            1.0 + coarse[c * cx * cy * cz + ((xi / r) * cy + yi / r) * cz + zi / r];
+                        assert_eq!(fine[c * x * y * z + (xi * y + yi) * z + zi], want);
+                    }
+                }
+            }
+        }
+    }
+}
