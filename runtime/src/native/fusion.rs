@@ -1,6 +1,7 @@
 //! Coarse heads fused into the 1:1 output ([`super::NativeSpec::fused`]): each coarse head runs
 //! with its logits kept, they become weighted log-probabilities, summed coarsest first at each head's
-//! resolution (`w_2 lp_2 + up(w_4 lp_4)`), and the sum is the [`Prior`] the fine head's arg-max adds.
+//! resolution (`w_2 lp_2 + up(w_4 lp_4)`), and the sum, classes last, is the [`Prior`] the fine
+//! head's arg-max adds.
 //! The float operations follow the exported graph's (`Mul`, `LogSoftmax`, `Add` of the upsampled
 //! coarser sum), so the native path and ONNX Runtime agree to rounding.
 
@@ -23,6 +24,8 @@ pub struct Buffers {
     /// Per fused head: its logits, then its share of the prior, `[C][X'][Y'][Z']`.
     scores: Vec<Vec<f32>>,
     labels: Vec<u8>,
+    /// The prior classes last, `[X'][Y'][Z'][C]`, as [`Prior`] wants it.
+    prior: Vec<f32>,
 }
 
 /// Runs the fused heads (coarsest first) on their inputs `maps` (`[Z'][X'][Y']` each) and returns
@@ -73,8 +76,22 @@ pub fn prior<'b>(
         }
     }
     let last = heads.len() - 1;
+    let scores = &bufs.scores[last];
+    let n = scores.len() / classes;
+    bufs.prior.resize(scores.len(), 0.0);
+    bufs.prior
+        .par_chunks_mut(classes * 4096)
+        .enumerate()
+        .for_each(|(chunk, out)| {
+            for (i, voxel) in out.chunks_mut(classes).enumerate() {
+                let at = chunk * 4096 + i;
+                for (c, v) in voxel.iter_mut().enumerate() {
+                    *v = scores[c * n + at];
+                }
+            }
+        });
     Ok(Some(Prior {
-        values: &bufs.scores[last],
+        values: &bufs.prior,
         factor: heads[last].factor,
     }))
 }

@@ -248,6 +248,11 @@ impl NativeRunner {
                 let HeadInput::Trunk(k) = *input else {
                     continue;
                 };
+                ensure!(
+                    k < outputs.len(),
+                    "{name}: the ONNX Runtime part returned {} outputs, head input {j} is its output {k}",
+                    outputs.len()
+                );
                 let out = outputs[k]
                     .try_extract_array::<f32>()
                     .map_err(|e| anyhow!("{name}: head input {j} is not a float tensor: {e}"))?

@@ -277,14 +277,7 @@ impl Net {
                 Op::VolumeToFileLayout => ins[0].permute([0, 1, 3, 4, 2]),
                 Op::LogSoftmax => ins[0].f_log_softmax(1, Kind::Float)?,
                 Op::Scale { by } => ins[0] * f64::from(by),
-                Op::AddUpsampled { factor } => {
-                    let f = factor as i64;
-                    let mut up = ins[1].shallow_clone();
-                    for d in 2..5 {
-                        up = up.f_repeat_interleave_self_int(f, Some(d), None)?;
-                    }
-                    ins[0] + up
-                }
+                Op::AddUpsampled { factor } => add_upsampled(ins[0], ins[1], factor as i64)?,
             };
             drop(ins);
             observe(i, &y)?;
@@ -328,6 +321,23 @@ impl Net {
             .map(|p| p.numel())
             .sum())
     }
+}
+
+/// `a + nearest_upsample(b, f)` on `[B, C, X, Y, Z]` (`b` is `[B, C, X/f, Y/f, Z/f]`): each axis of
+/// `a` split into (coarse, f), `b` broadcast over the f's, so no upsampled copy of `b` is made.
+pub fn add_upsampled(a: &Tensor, b: &Tensor, f: i64) -> Result<Tensor> {
+    let (s, t) = (a.size(), b.size());
+    ensure!(
+        s.len() == 5 && t.len() == 5 && s[..2] == t[..2] && (2..5).all(|d| t[d] * f == s[d]),
+        "cannot add {t:?} upsampled {f}x to {s:?}"
+    );
+    let fine = a
+        .contiguous()
+        .f_view(&[s[0], s[1], t[2], f, t[3], f, t[4], f][..])?;
+    let coarse = b
+        .contiguous()
+        .f_view(&[t[0], t[1], t[2], 1, t[3], 1, t[4], 1][..])?;
+    Ok((fine + coarse).f_view([s[0], s[1], s[2], s[3], s[4]])?)
 }
 
 /// The same `[N, C, D, H, W]` tensor with channels-last strides (`permute` + `contiguous`; autograd

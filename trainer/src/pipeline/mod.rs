@@ -603,10 +603,20 @@ fn real_stages(
     opts.val_every = a.real_epochs;
     protocol::train_or_reuse(opts)?;
     let final_records = run_log::read_log(&RunPaths::new(&dir.join("final")).log)?;
-    let shipped_bias = match &adjust {
-        Some(adj) => adj.shipped_biases(&logit_adjust::training_counts(&data, &data.sequences)?)?,
+    let counts = logit_adjust::training_counts(&data, &data.sequences)?;
+    let mut shipped_bias = match &adjust {
+        Some(adj) => adj.shipped_biases(&counts)?,
         None => Vec::new(),
     };
+    // With the fusion the 1:1 head's adjustment is the one chosen on the fused scores.
+    if let Some(fc) = fusion.as_ref().filter(|f| !f.fusion().is_identity()) {
+        let q = logit_adjust::occupied_shares(&counts);
+        for (scale, b) in shipped_bias.iter_mut() {
+            if *scale == Scale::S1_1 {
+                *b = fc.chosen.fine.bias(&q);
+            }
+        }
+    }
     Ok(RealOutcome {
         adjust,
         fusion,

@@ -1,15 +1,19 @@
 //! Choosing the coarse-head fusion of the shipped 1:1 output ([`crate::model::fusion`]) on the
 //! protocol's folds, nested like the logit adjustment it follows.
 //!
-//! Each fold's last checkpoint scores its held-out frames at every pair of weights of [`W2`] x
-//! [`W4`], with the logit adjustment the fold would ship with: for fold `f`'s own figure the
-//! adjustment the *other* folds chose (its nested one), and the weights are then those the other
-//! folds score best with under that same adjustment; the shipped weights are the best over every
-//! fold under the shipped adjustment. So no fold's frames choose what it is scored with.
+//! A candidate is a pair of weights of [`W2`] x [`W4`] and a 1:1 logit adjustment of
+//! [`fine_settings`]: the 1:1 head's setting is chosen again on the fused scores, since the coarse
+//! terms bring rare-class boosts and completed space of their own (on the `runs/r18` folds, fused
+//! scores wanted a stronger tau and a positive empty shift where the plain 1:1 head wanted neither).
+//! The 1:2 and 1:4 heads keep the adjustment the previous stage chose for them. Each fold's last
+//! checkpoint scores its held-out frames at every candidate; fold `f`'s own figure uses the coarse
+//! heads' *nested* adjustment (chosen by the other folds) and the candidate the other folds score best
+//! with under it; the shipped candidate is the best over every fold under the shipped adjustment. So
+//! no fold's frames choose what it is scored with.
 
 use super::checkpoint;
-use super::evaluate::{batch_tensors, eval_loader, observed_labels, to_u8};
-use super::logit_adjust::{occupied_shares, training_counts, Adjustment, Setting};
+use super::evaluate::{batch_tensors, eval_loader, to_u8};
+use super::logit_adjust::{occupied_shares, training_counts, Adjustment, Scorer, Setting};
 use super::protocol::{self, ProtocolReport};
 use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
@@ -23,10 +27,11 @@ use serde::Serialize;
 use std::path::Path;
 use tch::{Kind, Tensor};
 
-/// Weights of the 1:2 head's log-probabilities tried (0 first: a tie keeps the plain 1:1 head).
-pub const W2: [f32; 5] = [0.0, 0.5, 1.0, 1.5, 2.0];
+/// Weights of the 1:2 head's log-probabilities tried (0 first: a tie keeps the plain 1:1 head). On
+/// the `runs/r18` folds 0.5 beat 1, 1.5 and 2 with every 1:4 weight.
+pub const W2: [f32; 2] = [0.0, 0.5];
 /// Weights of the 1:4 head's.
-pub const W4: [f32; 4] = [0.0, 0.25, 0.5, 1.0];
+pub const W4: [f32; 3] = [0.0, 0.25, 0.5];
 
 /// Every weight pair, `W2`-major.
 pub fn grid() -> Vec<(f32, f32)> {
@@ -35,120 +40,146 @@ pub fn grid() -> Vec<(f32, f32)> {
         .collect()
 }
 
-/// The outcome: per fold, the weights chosen without it and its 1:1 (IoU, mIoU) with them; the
-/// shipped weights; and every weight pair's mean over folds under the shipped adjustment.
+/// The 1:1 adjustments tried with each weight pair: tau from the plain head's choice (0.75 on the
+/// `runs/r17` folds) up, the floor it chose, empty shifts from 0 up. Each (tau, floor) is one ranking
+/// of the occupied classes for all its shifts, so taus cost and shifts hardly do.
+pub fn fine_settings() -> Vec<Setting> {
+    let mut v = Vec::new();
+    for tau in [0.75, 1.0, 1.25] {
+        for empty in [0.0, 0.25, 0.5, 0.75] {
+            v.push(Setting {
+                tau,
+                floor: 3e-2,
+                empty,
+            });
+        }
+    }
+    v
+}
+
+/// One candidate: the fusion weights and the 1:1 head's adjustment.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Candidate {
+    pub w2: f32,
+    pub w4: f32,
+    pub fine: Setting,
+}
+
+impl std::fmt::Display for Candidate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "w_1:2 {}, w_1:4 {}, 1:1 {}", self.w2, self.w4, self.fine)
+    }
+}
+
+/// The outcome: per fold, the candidate chosen without it and its 1:1 (IoU, mIoU) with it; the
+/// shipped candidate; and each weight pair's best 1:1 setting under the shipped adjustment.
 #[derive(Clone, Debug, Serialize)]
 pub struct FusionChoice {
-    pub grid: Vec<(f32, f32)>,
-    /// `[pair][fold]` 1:1 (IoU, mIoU) under the shipped adjustment, fractions.
+    pub candidates: Vec<Candidate>,
+    /// `[candidate][fold]` 1:1 (IoU, mIoU) under the shipped adjustment of the coarse heads.
     pub shipped_adjustment: Vec<Vec<(f64, f64)>>,
-    /// Per fold: the weights the other folds chose, and its (IoU, mIoU) with them (and its nested
-    /// adjustment).
-    pub nested_weights: Vec<(f32, f32)>,
+    /// Per fold: the candidate the other folds chose, and its (IoU, mIoU) with it.
+    pub nested_choice: Vec<Candidate>,
     pub nested: Vec<(f64, f64)>,
-    /// Per fold, with its nested adjustment and no fusion: the figure this stage starts from.
+    /// Per fold, the previous stage's nested 1:1 figure (no fusion): what this stage starts from.
     pub unfused: Vec<(f64, f64)>,
-    pub chosen: (f32, f32),
+    pub chosen: Candidate,
+}
+
+fn mean(v: &[(f64, f64)]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    (
+        v.iter().map(|x| x.0).sum::<f64>() / n,
+        v.iter().map(|x| x.1).sum::<f64>() / n,
+    )
 }
 
 impl FusionChoice {
     pub fn fusion(&self) -> Fusion {
-        Fusion::new(&[(Scale::S1_2, self.chosen.0), (Scale::S1_4, self.chosen.1)])
-    }
-
-    /// Mean over folds of a list of (IoU, mIoU).
-    fn mean(v: &[(f64, f64)]) -> (f64, f64) {
-        let n = v.len().max(1) as f64;
-        (
-            v.iter().map(|x| x.0).sum::<f64>() / n,
-            v.iter().map(|x| x.1).sum::<f64>() / n,
-        )
+        Fusion::new(&[(Scale::S1_2, self.chosen.w2), (Scale::S1_4, self.chosen.w4)])
     }
 
     pub fn nested_mean(&self) -> (f64, f64) {
-        Self::mean(&self.nested)
+        mean(&self.nested)
     }
 
     pub fn unfused_mean(&self) -> (f64, f64) {
-        Self::mean(&self.unfused)
+        mean(&self.unfused)
     }
 
-    /// Markdown: the grid's mean 1:1 IoU / mIoU over folds under the shipped adjustment, then the
-    /// nested figure against the unfused one, and the shipped weights.
+    /// Markdown: per weight pair, its best 1:1 setting's mean IoU / mIoU over folds (shipped
+    /// adjustment), then the nested figure against the unfused one, and the shipped candidate.
     pub fn markdown(&self) -> String {
         let mut s = String::from(
-            "1:1 IoU / mIoU (%), mean over folds, shipped logit adjustment; rows: 1:2 weight, \
-             columns: 1:4 weight\n\n| w_1:2 |",
+            "1:1 IoU / mIoU (%), mean over folds, coarse heads with the shipped adjustment; per weight \
+             pair its best 1:1 adjustment\n\n| w_1:2 | w_1:4 | best 1:1 adjustment | IoU / mIoU |\n|---|---|---|---|\n",
         );
-        for w4 in W4 {
-            s += &format!(" {w4} |");
-        }
-        s += "\n|---|";
-        s += &"---|".repeat(W4.len());
-        s += "\n";
-        for (i, w2) in W2.iter().enumerate() {
-            s += &format!("| {w2} |");
-            for j in 0..W4.len() {
-                let (u, m) = Self::mean(&self.shipped_adjustment[i * W4.len() + j]);
-                s += &format!(" {:.1} / {:.2} |", 100.0 * u, 100.0 * m);
+        for (w2, w4) in grid() {
+            let best = self
+                .candidates
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| c.w2 == w2 && c.w4 == w4)
+                .map(|(i, c)| (c, mean(&self.shipped_adjustment[i])))
+                .fold(None::<(&Candidate, (f64, f64))>, |b, x| match b {
+                    Some(b) if b.1 .1 >= x.1 .1 => Some(b),
+                    _ => Some(x),
+                });
+            if let Some((c, (u, m))) = best {
+                s += &format!(
+                    "| {w2} | {w4} | {} | {:.1} / {:.2} |\n",
+                    c.fine,
+                    100.0 * u,
+                    100.0 * m
+                );
             }
-            s += "\n";
         }
         let (nu, nm) = self.nested_mean();
         let (uu, um) = self.unfused_mean();
         s += &format!(
-            "\nnested (each fold's weights chosen by the others, its nested adjustment): 1:1 {:.1} / \
-             {:.2}, against {:.1} / {:.2} unfused; weights per fold {}\n\nshipped: w_1:2 {}, w_1:4 {}\n",
+            "\nnested (each fold scored with the candidate the other folds chose): 1:1 {:.1} / {:.2}, \
+             against {:.1} / {:.2} unfused (the adjustment stage's nested figure); per fold: {}\n\n\
+             shipped: {}\n",
             100.0 * nu,
             100.0 * nm,
             100.0 * uu,
             100.0 * um,
-            self.nested_weights
+            self.nested_choice
                 .iter()
-                .map(|(a, b)| format!("({a}, {b})"))
+                .map(|c| format!("({c})"))
                 .collect::<Vec<_>>()
                 .join(", "),
-            self.chosen.0,
-            self.chosen.1
+            self.chosen
         );
         s
     }
 }
 
-/// The biases of the 1:1, 1:2 and 1:4 heads for one adjustment (one setting per scale).
-type Biases = [Tensor; 3];
-
-fn biases(settings: [Setting; 3], shares: &[f64; NUM_CLASSES]) -> Biases {
-    settings.map(|s| Tensor::from_slice(&s.bias(shares)).view([1, NUM_CLASSES as i64, 1, 1, 1]))
-}
-
-/// `a + nearest_upsample(b, f)` on `[B, C, X, Y, Z]`.
-fn add_up(a: &Tensor, b: &Tensor, f: i64) -> Tensor {
-    let mut up = b.shallow_clone();
-    for d in 2..5 {
-        up = up.repeat_interleave_self_int(f, Some(d), None);
-    }
-    a + up
+/// `a + nearest_upsample(b, f)` on `[B, C, X, Y, Z]`, by broadcasting (no upsampled copy of `b`).
+fn add_up(a: &Tensor, b: &Tensor, f: i64) -> Result<Tensor> {
+    crate::model::net::add_upsampled(a, b, f)
 }
 
 /// The setting an adjustment gives `scale` (nested for `fold`, or the shipped one).
-fn setting(adj: &Adjustment, scale: Scale, fold: Option<usize>) -> Result<Setting> {
+fn setting(adj: &Adjustment, scale: Scale, fold: Option<usize>) -> Result<(Setting, (f64, f64))> {
     let c = adj
         .scales
         .iter()
         .find(|c| c.scale == scale.name())
         .with_context(|| format!("the logit adjustment has no {scale} head"))?;
     Ok(match fold {
-        Some(f) => *c
-            .nested_setting
-            .get(f)
-            .with_context(|| format!("the logit adjustment has no fold {f}"))?,
-        None => c.chosen,
+        Some(f) => (
+            *c.nested_setting
+                .get(f)
+                .with_context(|| format!("the logit adjustment has no fold {f}"))?,
+            c.nested.get(f).copied().unwrap_or_default(),
+        ),
+        None => (c.chosen, (0.0, 0.0)),
     })
 }
 
-/// Scores [`grid`] on every fold and makes the nested choice; writes `fusion.md` and `fusion.json`
-/// into `dir`.
+/// Scores every candidate on every fold and makes the nested choice; writes `fusion.md` and
+/// `fusion.json` into `dir`.
 pub fn run(
     real: &RealData,
     report: &ProtocolReport,
@@ -158,17 +189,24 @@ pub fn run(
     let k = report.folds.len();
     ensure!(k >= 2, "a nested choice needs at least two folds");
     let pairs = grid();
+    let fine = fine_settings();
+    let candidates: Vec<Candidate> = pairs
+        .iter()
+        .flat_map(|&(w2, w4)| fine.iter().map(move |&s| Candidate { w2, w4, fine: s }))
+        .collect();
     let scales = [Scale::S1_1, Scale::S1_2, Scale::S1_4];
-    // The adjustments scored: each fold's nested one, then the shipped one; those that set every
-    // head alike are scored once.
+    // The coarse heads' adjustments: each fold's nested one, then the shipped one; alike ones once.
     let adjustments: Vec<Option<usize>> = (0..k).map(Some).chain([None]).collect();
-    let mut distinct: Vec<[Setting; 3]> = Vec::new();
+    let mut distinct: Vec<[Setting; 2]> = Vec::new();
     let mut which = Vec::with_capacity(adjustments.len());
+    let mut unfused = Vec::with_capacity(k);
     for a in &adjustments {
+        if a.is_some() {
+            unfused.push(setting(adj, Scale::S1_1, *a)?.1);
+        }
         let s = [
-            setting(adj, Scale::S1_1, *a)?,
-            setting(adj, Scale::S1_2, *a)?,
-            setting(adj, Scale::S1_4, *a)?,
+            setting(adj, Scale::S1_2, *a)?.0,
+            setting(adj, Scale::S1_4, *a)?.0,
         ];
         which.push(match distinct.iter().position(|d| *d == s) {
             Some(i) => i,
@@ -178,14 +216,20 @@ pub fn run(
             }
         });
     }
-    // conf[distinct adjustment][pair][fold]
-    let mut conf = vec![vec![vec![Confusion::new(); k]; pairs.len()]; distinct.len()];
+    // conf[distinct adjustment][fold][candidate], the candidates pair-major as `candidates`.
+    let mut conf = vec![vec![vec![Confusion::new(); candidates.len()]; k]; distinct.len()];
     for (g, f) in report.folds.iter().enumerate() {
         let ckpt = RunPaths::new(&protocol::fold_dir(dir, f.fold.index)).last;
         let (net, _) = checkpoint::load(&ckpt, tch::Device::cuda_if_available())
             .with_context(|| format!("loading {}", ckpt.display()))?;
         let q = occupied_shares(&training_counts(real, &f.fold.train)?);
-        let per_adj: Vec<Biases> = distinct.iter().map(|s| biases(*s, &q)).collect();
+        let device = net.device();
+        let bias = |s: &Setting| {
+            Tensor::from_slice(&s.bias(&q))
+                .view([1, NUM_CLASSES as i64, 1, 1, 1])
+                .to_device(device)
+        };
+        let scorer = Scorer::new(&fine, &q, device);
         let ds = Dataset::open(
             &real.eval_root,
             &f.fold.test,
@@ -194,73 +238,69 @@ pub fn run(
         )?;
         for b in eval_loader(&ds, None, 1) {
             let b = b?;
-            let (x, targets) = batch_tensors(&b, &scales, net.device())?;
+            let (x, targets) = batch_tensors(&b, &scales, device)?;
             let gt = to_u8(&targets[0])?;
             let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
-            for (ai, bias) in per_adj.iter().enumerate() {
-                let dev = |t: &Tensor| t.to_device(net.device());
+            for (ai, [s12, s14]) in distinct.iter().enumerate() {
                 tch::no_grad(|| -> Result<()> {
-                    let fine = &outs[0] + dev(&bias[0]);
-                    let lp2 = (&outs[1] + dev(&bias[1])).f_log_softmax(1, Kind::Float)?;
-                    let lp4 = (&outs[2] + dev(&bias[2])).f_log_softmax(1, Kind::Float)?;
+                    let lp2 = (&outs[1] + bias(s12)).f_log_softmax(1, Kind::Float)?;
+                    let lp4 = (&outs[2] + bias(s14)).f_log_softmax(1, Kind::Float)?;
                     for (pi, &(w2, w4)) in pairs.iter().enumerate() {
-                        // As the fused graph sums: l_1:1 + up(w2 lp2 + up(w4 lp4)).
-                        let prior = add_up(&(&lp2 * f64::from(w2)), &(&lp4 * f64::from(w4)), 2);
-                        let scores = add_up(&fine, &prior, 2);
-                        let pred = to_u8(&observed_labels(&scores, &x, Scale::S1_1)?)?;
-                        conf[ai][pi][g].add(&pred, &gt, None)?;
+                        // As the fused graph sums: l_1:1 + up(w2 lp2 + up(w4 lp4)); the scorer
+                        // adds each 1:1 setting's bias.
+                        let prior = add_up(&(&lp2 * f64::from(w2)), &(&lp4 * f64::from(w4)), 2)?;
+                        let scores = add_up(&outs[0], &prior, 2)?;
+                        let at = pi * fine.len();
+                        let confs = &mut conf[ai][g][at..at + fine.len()];
+                        scorer.score(&scores, &x, Scale::S1_1, &gt, confs)?;
                     }
                     Ok(())
                 })?;
             }
         }
         eprintln!(
-            "fold {}: scored {} fusion weight pairs under {} distinct adjustments",
+            "fold {}: scored {} candidates ({} weight pairs x {} 1:1 adjustments) under {} coarse adjustments",
             f.fold.index,
+            candidates.len(),
             pairs.len(),
+            fine.len(),
             distinct.len()
         );
     }
     let figure = |c: &Confusion| (c.completion().0, c.miou());
-    // Indexed by adjustment (fold, or k for the shipped one).
-    let mean_miou = |ai: usize, pi: usize, folds: &dyn Fn(usize) -> bool| {
-        let v: Vec<f64> = (0..k)
-            .filter(|&g| folds(g))
-            .map(|g| conf[which[ai]][pi][g].miou())
-            .collect();
-        v.iter().sum::<f64>() / v.len().max(1) as f64
-    };
-    // First best wins a tie: the grid starts from no fusion.
+    // Indexed by adjustment (fold, or k for the shipped one). First best wins a tie.
     let best = |ai: usize, folds: &dyn Fn(usize) -> bool| {
         let mut b = (0, f64::NEG_INFINITY);
-        for pi in 0..pairs.len() {
-            let m = mean_miou(ai, pi, folds);
+        for (ci, _) in candidates.iter().enumerate() {
+            let v: Vec<f64> = (0..k)
+                .filter(|&g| folds(g))
+                .map(|g| conf[which[ai]][g][ci].miou())
+                .collect();
+            let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
             if m > b.1 + 1e-12 {
-                b = (pi, m);
+                b = (ci, m);
             }
         }
         b.0
     };
-    let none = 0;
-    let (mut nested_weights, mut nested, mut unfused) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut nested_choice, mut nested) = (Vec::new(), Vec::new());
     for f in 0..k {
-        let p = best(f, &|g| g != f);
-        nested_weights.push(pairs[p]);
-        nested.push(figure(&conf[which[f]][p][f]));
-        unfused.push(figure(&conf[which[f]][none][f]));
+        let c = best(f, &|g| g != f);
+        nested_choice.push(candidates[c]);
+        nested.push(figure(&conf[which[f]][f][c]));
     }
     let shipped = adjustments.len() - 1;
-    let chosen = pairs[best(shipped, &|_| true)];
+    let chosen = candidates[best(shipped, &|_| true)];
     let choice = FusionChoice {
-        shipped_adjustment: (0..pairs.len())
-            .map(|pi| {
+        shipped_adjustment: (0..candidates.len())
+            .map(|ci| {
                 (0..k)
-                    .map(|g| figure(&conf[which[shipped]][pi][g]))
+                    .map(|g| figure(&conf[which[shipped]][g][ci]))
                     .collect()
             })
             .collect(),
-        grid: pairs,
-        nested_weights,
+        candidates,
+        nested_choice,
         nested,
         unfused,
         chosen,
@@ -282,7 +322,7 @@ mod tests {
         let g = grid();
         assert_eq!(g[0], (0.0, 0.0));
         assert_eq!(g.len(), W2.len() * W4.len());
-        assert!(g.contains(&(1.5, 0.5)));
+        assert!(g.contains(&(0.5, 0.5)));
     }
 
     #[test]
@@ -304,8 +344,8 @@ mod tests {
         let (w2, w4) = (1.5f32, 0.5f32);
         let lp2 = outs[1].log_softmax(1, Kind::Float);
         let lp4 = outs[2].log_softmax(1, Kind::Float);
-        let prior = add_up(&(&lp2 * f64::from(w2)), &(&lp4 * f64::from(w4)), 2);
-        let here = add_up(&outs[0], &prior, 2);
+        let prior = add_up(&(&lp2 * f64::from(w2)), &(&lp4 * f64::from(w4)), 2).unwrap();
+        let here = add_up(&outs[0], &prior, 2).unwrap();
         net.set_fusion(Fusion::new(&[(Scale::S1_2, w2), (Scale::S1_4, w4)]))
             .unwrap();
         let graph = &net.forward(&x, &[Scale::S1_1], false).unwrap()[0];

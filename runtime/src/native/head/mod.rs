@@ -83,7 +83,8 @@ pub(super) enum Store {
 }
 
 /// Scores added to the head's logits before the arg-max (the logits it writes include them):
-/// `values` `[C][X/f][Y/f][Z/f]`, each added to the `f^3` voxels it covers. The fused coarse heads
+/// `values` `[X/f][Y/f][Z/f][C]`, each voxel's classes added to the `f^3` voxels it covers. Classes
+/// last, so a fine voxel reads one cache line pair, not `C` lines a class plane apart. The fused coarse heads
 /// of the 1:1 graph ([`crate::native::NativeSpec::fused`]).
 #[derive(Clone, Copy)]
 pub struct Prior<'a> {
@@ -98,6 +99,7 @@ pub(super) struct PriorPtr {
     factor: usize,
     /// `[X/f, Y/f, Z/f]`.
     dims: [usize; 3],
+    classes: usize,
 }
 
 impl PriorPtr {
@@ -107,14 +109,13 @@ impl PriorPtr {
     /// `(x, y, z)` lies in the grid [`Head::run`] checked this prior against.
     #[inline(always)]
     pub(super) unsafe fn add_to(&self, x: usize, y: usize, z: usize, classes: &mut [f32]) {
-        let [px, py, pz] = self.dims;
+        let [_, py, pz] = self.dims;
         let f = self.factor;
-        let n = px * py * pz;
-        let at = ((x / f) * py + y / f) * pz + z / f;
-        for (c, v) in classes.iter_mut().enumerate() {
-            // SAFETY: `Head::run` checked `values` holds one `[X/f][Y/f][Z/f]` block per class, and
-            // the caller that `(x, y, z)` is inside the head's grid.
-            *v += unsafe { *self.values.0.add(c * n + at) };
+        let at = (((x / f) * py + y / f) * pz + z / f) * self.classes;
+        for (c, v) in classes.iter_mut().enumerate().take(self.classes) {
+            // SAFETY: `Head::run` checked `values` holds `classes` values per `[X/f][Y/f][Z/f]`
+            // voxel, and the caller that `(x, y, z)` is inside the head's grid.
+            *v += unsafe { *self.values.0.add(at + c) };
         }
     }
 }
@@ -281,6 +282,7 @@ impl Head {
                     values: Ptr(p.values.as_ptr().cast_mut()),
                     factor: f,
                     dims,
+                    classes: self.classes,
                 })
             }
         };
@@ -519,7 +521,7 @@ pub(crate) mod tests {
                     let at = (x * ny + y) * nz + z;
                     let p_at = ((x / f) * py + y / f) * pz + z / f;
                     let want: Vec<f32> = (0..20)
-                        .map(|c| logits[c * n + at] + values[c * pn + p_at])
+                        .map(|c| logits[c * n + at] + values[p_at * 20 + c])
                         .collect();
                     for (c, w) in want.iter().enumerate() {
                         assert_eq!(

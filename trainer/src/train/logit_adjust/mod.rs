@@ -26,6 +26,7 @@ mod choice;
 mod sweep;
 
 pub use choice::{choose, markdown, ScaleChoice};
+pub(crate) use sweep::Scorer;
 pub use sweep::{sweep, FoldSweep};
 
 use super::checkpoint;

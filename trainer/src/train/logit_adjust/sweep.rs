@@ -14,7 +14,7 @@ use tch::Tensor;
 /// Settings that differ only in the empty shift share one ranking of the occupied classes: a voxel
 /// the scan missed is occupied when `max_c (l_c + b_c) - l_0` beats the shift, so the grid's empty
 /// axis costs a comparison per voxel, not another arg-max over 20 classes.
-struct Scorer<'a> {
+pub(crate) struct Scorer<'a> {
     settings: &'a [Setting],
     /// Per setting, its index in `shifts`.
     which: Vec<usize>,
@@ -23,7 +23,11 @@ struct Scorer<'a> {
 }
 
 impl<'a> Scorer<'a> {
-    fn new(settings: &'a [Setting], shares: &[f64; NUM_CLASSES], device: tch::Device) -> Self {
+    pub(crate) fn new(
+        settings: &'a [Setting],
+        shares: &[f64; NUM_CLASSES],
+        device: tch::Device,
+    ) -> Self {
         let mut ranks: Vec<Setting> = Vec::new();
         let which = settings
             .iter()
@@ -52,7 +56,7 @@ impl<'a> Scorer<'a> {
 
     /// Adds one scale's labels under every setting to `confs` (one per setting): `logits`
     /// `[B, C, X/s, Y/s, Z/s]`, the input `occupancy` `[B, X, Y, Z]`, `gt` the 1:s labels.
-    fn score(
+    pub(crate) fn score(
         &self,
         logits: &Tensor,
         occupancy: &Tensor,
