@@ -132,7 +132,11 @@ fn cpp_node_example_matches_the_rust_engine_on_a_real_scan() {
     let labels_path = dir.path().join("labels.raw");
     // 4 frames at a 300 ms deadline: it starts at 1:8 and moves finer while its estimate fits, so the
     // scale compared below depends on this machine's speed; every scale must match.
+    // g++ may write the rpath as a RUNPATH, which LD_LIBRARY_PATH overrides, and cargo's names
+    // target/PROFILE too, where an earlier `cargo build` can have left an older liblmsc.so (it made
+    // a reused CI checkout load a runtime that could not read the shipped graphs): this build's only.
     let out = run(Command::new(&exe)
+        .env("LD_LIBRARY_PATH", &lib)
         .arg(common::models())
         .arg(&scan_path)
         .args(["300", "4"])
