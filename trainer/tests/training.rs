@@ -208,6 +208,29 @@ fn resume_continues_after_the_last_completed_epoch() {
     assert!(format!("{err:#}").contains("--resume"), "{err:#}");
 }
 
+/// A run stopped before its first checkpoint (only `options.json` left, as `train::parallel` also
+/// leaves it before the child starts) resumes from its initial weights, like the fresh run.
+#[test]
+fn a_resume_before_the_first_checkpoint_starts_from_the_initial_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, &["00"], 2);
+    let pre = fit::train(options(&data, &tmp.path().join("pre"), 2), false).unwrap();
+    let mut o = options(&data, &tmp.path().join("fresh"), 1);
+    o.init = Some(pre.last.clone());
+    let fresh = fit::train(o.clone(), false).unwrap();
+    let run = tmp.path().join("resumed");
+    std::fs::create_dir_all(&run).unwrap();
+    o.out = run.clone();
+    std::fs::write(run.join("options.json"), serde_json::to_vec(&o).unwrap()).unwrap();
+    let resumed = fit::train(o, true).unwrap();
+    let (a, b) = (fresh.records[0].train_loss, resumed.records[0].train_loss);
+    assert!(
+        (a - b).abs() < 1e-5 * a.abs().max(1.0),
+        "fresh {a} vs resumed {b}"
+    );
+}
+
 #[test]
 fn bad_datasets_fail_with_the_file_named_and_no_run_directory() {
     let tmp = tempfile::tempdir().unwrap();

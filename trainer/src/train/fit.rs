@@ -256,7 +256,8 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         variant: opts.variant,
     };
     let mut net = Net::new(cfg, device)?;
-    if let (Some(init), false) = (&opts.init, resume) {
+    // A run resumed before its first checkpoint starts from its initial weights like a fresh one.
+    if let (Some(init), false) = (&opts.init, resume && paths.last.exists()) {
         let meta = checkpoint::read_meta(init).with_context(|| {
             format!(
                 "--init {}: not a checkpoint of this project",
@@ -277,6 +278,9 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
     let mut adam = Adam::new(trainable, opts.lr);
     let mut records = Vec::new();
     let mut start_epoch = 0;
+    // A run killed before its first checkpoint has only its options: the folder may be missing too.
+    std::fs::create_dir_all(paths.last.parent().context("run dir")?)
+        .with_context(|| format!("creating run directory {}", opts.out.display()))?;
     if resume && !paths.last.exists() {
         // Killed during its first epoch: nothing to load, and any log line has no checkpoint behind it.
         eprintln!(
@@ -303,8 +307,6 @@ pub fn train(mut opts: TrainOptions, resume: bool) -> Result<TrainSummary> {
         }
         eprintln!("resuming {} after epoch {start_epoch}", opts.out.display());
     } else {
-        std::fs::create_dir_all(paths.last.parent().context("run dir")?)
-            .with_context(|| format!("creating run directory {}", opts.out.display()))?;
         write_atomic(&paths.options, &serde_json::to_vec_pretty(&opts)?)?;
     }
 
