@@ -122,12 +122,12 @@ fn coarse_epochs_past_the_schedule_are_refused_up_front() {
         data: tmp.path().join("data/synth"),
         run: tmp.path().join("runs/default"),
         models: tmp.path().join("models"),
-        real_epochs: 16,
+        real_epochs: Some(16),
         ..PipelineArgs::default()
     };
-    assert_eq!(a.real_coarse_epochs, 40, "the default this test is about");
+    assert_eq!(a.real_schedule().1, 20, "the default this test is about");
     let err = format!("{:#}", run_pipeline(&a).unwrap_err());
-    assert!(err.contains("--real-coarse-epochs 40"), "{err}");
+    assert!(err.contains("--real-coarse-epochs 20"), "{err}");
     assert!(
         !a.run.exists() && !a.data.exists(),
         "work started before the check"

@@ -140,7 +140,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     if let Some(r) = &o.real {
         let f = &r.schedule;
         s += &format!(
-            "- Real fine-tuning (each protocol fold and the shipped model alike): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
+            "- Real fine-tuning (each protocol fold and the shipped model alike; `--recipe {11}`): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
             f.epochs,
             f.batch,
             f.crop,
@@ -168,7 +168,8 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                 )
             } else {
                 String::new()
-            }
+            },
+            recipe_name(a),
         );
         if let Some(w) = f.head_window {
             s += &format!("  In full epochs the 1:1 head trains on a random {w}x{w} window of each crop (`--real-head-window`).\n");
@@ -282,4 +283,19 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                  reference weights with `scripts/convert_reference_checkpoint.py`, then `trainer export`.\n",
     };
     write_atomic(path, s.as_bytes())
+}
+
+/// The recipe as `--recipe` spells it, marked when parts of it were overridden.
+fn recipe_name(a: &PipelineArgs) -> String {
+    use clap::ValueEnum;
+    let name = a
+        .recipe
+        .to_possible_value()
+        .map_or_else(|| format!("{:?}", a.recipe), |v| v.get_name().to_string());
+    match a.real_schedule() == a.recipe.schedule() {
+        true => name,
+        false => {
+            format!("{name}` with `--real-epochs`/`--real-coarse-epochs`/`--real-lr-decay` changed")
+        }
+    }
 }

@@ -17,7 +17,7 @@ use crate::train::evaluate::evaluate;
 use crate::train::fit::{MixData, TrainOptions};
 use crate::train::protocol::{self, FineTune, ProtocolReport};
 use crate::train::run_log::{self, RunPaths};
-use crate::train::{fusion_choice, logit_adjust};
+use crate::train::{fusion_choice, logit_adjust, parallel};
 use anyhow::{Context, Result};
 use clap::Args;
 use lmsc_datagen::synth::{generate, SynthOptions};
@@ -86,19 +86,30 @@ pub struct PipelineArgs {
     /// Folds of the real-data protocol (by sequence); 0 skips the protocol.
     #[arg(long, default_value_t = 5)]
     pub folds: usize,
+    /// How long the real fine-tuning trains: `quick` keeps the job near 30 min on 2 cores, `full`
+    /// is the shipped model's (~2.5x the job time). `--real-epochs`, `--real-coarse-epochs` and
+    /// `--real-lr-decay` override its parts.
+    #[arg(long, value_enum, default_value_t = Recipe::Quick)]
+    pub recipe: Recipe,
     /// Fine-tuning epochs on the real frames (each fold and the final model), `--real-coarse-epochs`
     /// of them first (~7 s each on 2 cores), then full ones (~12 s each with the 32 head window,
-    /// ~34 s without) (README, "Real data").
-    #[arg(long, default_value_t = 74)]
-    pub real_epochs: usize,
+    /// ~34 s without) (README, "Real data"). Default: the recipe's.
+    #[arg(long)]
+    pub real_epochs: Option<usize>,
     /// Of those, the first N train the 1:2-1:8 heads only: no 1:1 branch, a fifth of a full epoch's
     /// cost. On fold 1, 40 of them before 12 full epochs scored 1:1 54.7 / 6.1 against 50.5 / 5.6 for
-    /// 16 full epochs.
-    #[arg(long, value_name = "N", default_value_t = 40)]
-    pub real_coarse_epochs: usize,
-    /// Fine-tuning learning-rate factor per epoch.
-    #[arg(long, default_value_t = 0.965)]
-    pub real_lr_decay: f64,
+    /// 16 full epochs. Default: the recipe's.
+    #[arg(long, value_name = "N")]
+    pub real_coarse_epochs: Option<usize>,
+    /// Fine-tuning learning-rate factor per epoch. Default: the recipe's.
+    #[arg(long)]
+    pub real_lr_decay: Option<f64>,
+    /// Fine-tuning runs (the folds and the shipped model) trained at once on a CPU, each a child
+    /// process with its share of the cores; 0: one per core (two single-threaded runs train 1.5-1.7x
+    /// the samples per second of one two-threaded run on the 2-core Zen 3). With a CUDA device they
+    /// train one after another on it.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub jobs: usize,
     /// Fine-tuning crop side.
     #[arg(long, default_value_t = 64)]
     pub real_crop: usize,
@@ -149,6 +160,38 @@ pub struct PipelineArgs {
     /// Grid (tests use a small one; the default is SemanticKITTI's).
     #[arg(long, default_value = "256x256x32", hide = true)]
     pub grid: GridDims,
+}
+
+/// The real fine-tuning's length. Both keep the full recipe's shape (coarse epochs, then full ones with
+/// the 1:1 head on a window) and end at about the same learning rate.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Recipe {
+    /// 34 epochs, the first 20 coarse, lr x 0.925 per epoch: the default job, near 30 min on 2 cores.
+    Quick,
+    /// 74 epochs, the first 40 coarse, lr x 0.965 per epoch: the shipped model's.
+    Full,
+}
+
+impl Recipe {
+    /// (epochs, coarse epochs, lr decay per epoch).
+    pub fn schedule(self) -> (usize, usize, f64) {
+        match self {
+            Recipe::Quick => (34, 20, 0.925),
+            Recipe::Full => (74, 40, 0.965),
+        }
+    }
+}
+
+impl PipelineArgs {
+    /// The fine-tuning's (epochs, coarse epochs, lr decay): the recipe's, with any part overridden.
+    pub fn real_schedule(&self) -> (usize, usize, f64) {
+        let (e, c, d) = self.recipe.schedule();
+        (
+            self.real_epochs.unwrap_or(e),
+            self.real_coarse_epochs.unwrap_or(c),
+            self.real_lr_decay.unwrap_or(d),
+        )
+    }
 }
 
 impl Default for PipelineArgs {
@@ -293,12 +336,11 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         a.real_head_window,
         a.real_crop
     );
+    let (real_epochs, real_coarse_epochs, _) = a.real_schedule();
     anyhow::ensure!(
-        a.real_coarse_epochs == 0 || a.real_coarse_epochs < a.real_epochs,
-        "--real-coarse-epochs {} must be below --real-epochs {}: the 1:1 head trains only in the epochs \
-         after them (--real-coarse-epochs 0 trains full epochs only)",
-        a.real_coarse_epochs,
-        a.real_epochs
+        real_coarse_epochs == 0 || real_coarse_epochs < real_epochs,
+        "--real-coarse-epochs {real_coarse_epochs} must be below --real-epochs {real_epochs}: the 1:1 \
+         head trains only in the epochs after them (--real-coarse-epochs 0 trains full epochs only)"
     );
     let seqs: Vec<String> = (0..a.sequences).map(|i| format!("{i:02}")).collect();
     let (train_seqs, val_seqs) = (
@@ -524,10 +566,11 @@ fn real_stages(
     eprint!("{}", real::density_table(&data.density));
     let sim_vs_real = real::sim_real_table(&a.data, &data.train_root, a.grid)?;
     eprint!("{sim_vs_real}");
+    let (epochs, coarse_epochs, lr_decay) = a.real_schedule();
     let schedule = FineTune {
         init: sim_ckpt.to_path_buf(),
-        epochs: a.real_epochs,
-        coarse_epochs: a.real_coarse_epochs,
+        epochs,
+        coarse_epochs,
         batch: a.batch,
         crop: a.real_crop,
         crop_candidates: a.real_crop_candidates,
@@ -539,7 +582,7 @@ fn real_stages(
         },
         class_weights: a.real_class_weights,
         lr: a.real_lr,
-        lr_decay: a.real_lr_decay,
+        lr_decay,
         observed_loss: a.real_observed_loss,
         head_window: (a.real_head_window > 0).then_some(a.real_head_window),
         repeat: a.real_repeat,
@@ -553,6 +596,36 @@ fn real_stages(
         progress: true,
     };
     let dir = a.run.join("real");
+    // Every fine-tuning run at once (the shipped model's first: it has the most frames), side by side
+    // where that pays (train/parallel.rs); the protocol then scores the folds it finds trained.
+    let mut fin = schedule.options(
+        &data,
+        &dir.join("final"),
+        &data.sequences,
+        &a.data,
+        sim_val,
+        Some(a.val_frames),
+    );
+    // Only the last epoch's simulated score reaches the card; validating every full epoch cost ~4 min.
+    fin.val_every = epochs;
+    let mut runs = vec![fin];
+    if a.folds > 0 {
+        let folds = protocol::folds(&data.sequences, a.folds)?;
+        runs.extend(protocol::fold_options(&data, &folds, &schedule, &dir));
+    }
+    let workers = parallel::Workers::detect(a.jobs, runs.len());
+    st.start(&match &workers {
+        Some(w) => format!(
+            "fine-tuning: the shipped model and {} folds, {} at a time",
+            runs.len() - 1,
+            w.jobs
+        ),
+        None => format!(
+            "fine-tuning: the shipped model and {} folds, one after another",
+            runs.len() - 1
+        ),
+    });
+    parallel::train_all(&runs, workers.as_ref())?;
     let (mut baseline, mut proto, mut adjust, mut fusion) = (None, None, None, None);
     if a.folds > 0 {
         st.start("the pre-trained weights on the held-out real frames (baseline)");
@@ -570,7 +643,7 @@ fn real_stages(
         eprint!("{}", base.markdown());
         baseline = Some(base);
         st.start(&format!(
-            "real-data protocol: {} folds by sequence",
+            "real-data protocol: scoring {} folds by sequence",
             a.folds
         ));
         let p = protocol::run_protocol(&data, a.folds, &schedule, &dir)?;
@@ -590,18 +663,6 @@ fn real_stages(
         adjust = Some(adj);
         proto = Some(p);
     }
-    st.start("fine-tuning on every real sequence (validation: simulated, last epoch)");
-    let mut opts = schedule.options(
-        &data,
-        &dir.join("final"),
-        &data.sequences,
-        &a.data,
-        sim_val,
-        Some(a.val_frames),
-    );
-    // Only the last epoch's simulated score reaches the card; validating every full epoch cost ~4 min.
-    opts.val_every = a.real_epochs;
-    protocol::train_or_reuse(opts)?;
     let final_records = run_log::read_log(&RunPaths::new(&dir.join("final")).log)?;
     let counts = logit_adjust::training_counts(&data, &data.sequences)?;
     let mut shipped_bias = match &adjust {

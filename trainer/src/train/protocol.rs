@@ -180,7 +180,30 @@ pub fn fold_dir(out: &Path, index: usize) -> PathBuf {
     out.join(format!("fold_{index}"))
 }
 
-/// Runs (or resumes) every fold in `out/fold_K`.
+/// Each fold's training run in `out/fold_K`, in the order of `folds`.
+pub fn fold_options(
+    real: &RealData,
+    folds: &[Fold],
+    schedule: &FineTune,
+    out: &Path,
+) -> Vec<TrainOptions> {
+    folds
+        .iter()
+        .map(|fold| {
+            // No validation while training: the fold is scored once, on its last epoch.
+            schedule.options(
+                real,
+                &fold_dir(out, fold.index),
+                &fold.train,
+                &real.eval_root,
+                &fold.test,
+                Some(0),
+            )
+        })
+        .collect()
+}
+
+/// Runs (or resumes) every fold in `out/fold_K` and scores it.
 pub fn run_protocol(
     real: &RealData,
     k: usize,
@@ -188,25 +211,17 @@ pub fn run_protocol(
     out: &Path,
 ) -> Result<ProtocolReport> {
     let mut results = Vec::new();
-    for fold in folds(&real.sequences, k)? {
+    let folds = folds(&real.sequences, k)?;
+    for (fold, opts) in folds.iter().zip(fold_options(real, &folds, schedule, out)) {
         eprintln!(
             "\n-- fold {}/{k}: fine-tune on {}, score {}",
             fold.index,
             fold.train.join(","),
             fold.test.join(",")
         );
-        let dir = fold_dir(out, fold.index);
-        // No validation while training: the fold is scored once, on its last epoch.
-        let opts = schedule.options(
-            real,
-            &dir,
-            &fold.train,
-            &real.eval_root,
-            &fold.test,
-            Some(0),
-        );
+        let dir = opts.out.clone();
         let last = train_or_reuse(opts)?;
-        let r = score_fold(real, fold, &last, &dir)?;
+        let r = score_fold(real, fold.clone(), &last, &dir)?;
         if let Some(x) = r.scales.first() {
             eprintln!(
                 "fold {}: {} IoU {:.1} (precision {:.1}, recall {:.1}), mIoU {:.1}",
