@@ -1,7 +1,7 @@
 //! Choosing the coarse-head fusion of the shipped 1:1 output ([`crate::model::fusion`]) on the
 //! protocol's folds, nested like the logit adjustment it follows.
 //!
-//! A candidate is a pair of weights of [`W2`] x [`W4`] and a 1:1 logit adjustment of
+//! A candidate is a pair of weights of [`PAIRS`] and a 1:1 logit adjustment of
 //! [`fine_settings`]: the 1:1 head's setting is chosen again on the fused scores, since the coarse
 //! terms bring rare-class boosts and completed space of their own (on the `runs/r18` folds, fused
 //! scores wanted a stronger tau and a positive empty shift where the plain 1:1 head wanted neither).
@@ -11,42 +11,44 @@
 //! with under it; the shipped candidate is the best over every fold under the shipped adjustment. So
 //! no fold's frames choose what it is scored with.
 
-use super::checkpoint;
 use super::evaluate::{batch_tensors, eval_loader, to_u8};
-use super::logit_adjust::{occupied_shares, training_counts, Adjustment, Scorer, Setting};
-use super::protocol::{self, ProtocolReport};
-use super::run_log::RunPaths;
-use crate::data::dataset::Dataset;
+use super::logit_adjust::{write_report, Adjustment, HeldOut, Scorer, Setting};
+use super::protocol::ProtocolReport;
 use crate::data::real::RealData;
 use crate::model::Fusion;
 use anyhow::{ensure, Context, Result};
-use lmsc_runtime::fsutil::write_atomic;
-use lmsc_runtime::grid::{GridDims, Scale, NUM_CLASSES};
+use lmsc_runtime::grid::{Scale, NUM_CLASSES};
 use lmsc_runtime::metrics::Confusion;
 use serde::Serialize;
 use std::path::Path;
 use tch::{Kind, Tensor};
 
-/// Weights of the 1:2 head's log-probabilities tried (0 first: a tie keeps the plain 1:1 head). On
-/// the `runs/r18` folds 0.5 beat 1, 1.5 and 2 with every 1:4 weight.
-pub const W2: [f32; 2] = [0.0, 0.5];
-/// Weights of the 1:4 head's.
-pub const W4: [f32; 3] = [0.0, 0.25, 0.5];
+/// The (1:2, 1:4) weight pairs tried, no fusion first (a tie keeps the plain 1:1 head). On the
+/// `runs/r18` folds a 1:2 weight of 0.5 beat 1, 1.5 and 2 with every 1:4 weight, and beat 0 at 1:4
+/// 0.25 (9.76 against 9.50 nested-free mIoU) and 0.5 (9.93 against 9.84); the 1:4 weight rose to the
+/// edge of that grid (0.5). So 1:2 stays at 0.5, with one 1:2-free reference, and 1:4 reaches 1.
+pub const PAIRS: [(f32, f32); 6] = [
+    (0.0, 0.0),
+    (0.0, 0.5),
+    (0.5, 0.25),
+    (0.5, 0.5),
+    (0.5, 0.75),
+    (0.5, 1.0),
+];
 
-/// Every weight pair, `W2`-major.
+/// Every weight pair tried.
 pub fn grid() -> Vec<(f32, f32)> {
-    W2.iter()
-        .flat_map(|&a| W4.iter().map(move |&b| (a, b)))
-        .collect()
+    PAIRS.to_vec()
 }
 
 /// The 1:1 adjustments tried with each weight pair: tau from the plain head's choice (0.75 on the
-/// `runs/r17` folds) up, the floor it chose, empty shifts from 0 up. Each (tau, floor) is one ranking
-/// of the occupied classes for all its shifts, so taus cost and shifts hardly do.
+/// `runs/r17` folds) up, the floor it chose, empty shifts from 0 up (`runs/r18` chose tau 1 with +0.75,
+/// the edge of its grid then, so the shifts reach further now). Each (tau, floor) is one ranking of the
+/// occupied classes for all its shifts, so taus cost and shifts hardly do.
 pub fn fine_settings() -> Vec<Setting> {
     let mut v = Vec::new();
     for tau in [0.75, 1.0, 1.25] {
-        for empty in [0.0, 0.25, 0.5, 0.75] {
+        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25] {
             v.push(Setting {
                 tau,
                 floor: 3e-2,
@@ -219,10 +221,11 @@ pub fn run(
     // conf[distinct adjustment][fold][candidate], the candidates pair-major as `candidates`.
     let mut conf = vec![vec![vec![Confusion::new(); candidates.len()]; k]; distinct.len()];
     for (g, f) in report.folds.iter().enumerate() {
-        let ckpt = RunPaths::new(&protocol::fold_dir(dir, f.fold.index)).last;
-        let (net, _) = checkpoint::load(&ckpt, tch::Device::cuda_if_available())
-            .with_context(|| format!("loading {}", ckpt.display()))?;
-        let q = occupied_shares(&training_counts(real, &f.fold.train)?);
+        let HeldOut {
+            net,
+            shares: q,
+            frames: ds,
+        } = HeldOut::load(real, &f.fold, dir)?;
         let device = net.device();
         let bias = |s: &Setting| {
             Tensor::from_slice(&s.bias(&q))
@@ -230,12 +233,6 @@ pub fn run(
                 .to_device(device)
         };
         let scorer = Scorer::new(&fine, &q, device);
-        let ds = Dataset::open(
-            &real.eval_root,
-            &f.fold.test,
-            GridDims::SEMANTIC_KITTI,
-            "v1.1".parse()?,
-        )?;
         for b in eval_loader(&ds, None, 1) {
             let b = b?;
             let (x, targets) = batch_tensors(&b, &scales, device)?;
@@ -268,29 +265,15 @@ pub fn run(
         );
     }
     let figure = |c: &Confusion| (c.completion().0, c.miou());
-    // Indexed by adjustment (fold, or k for the shipped one). First best wins a tie.
-    let best = |ai: usize, folds: &dyn Fn(usize) -> bool| {
-        let mut b = (0, f64::NEG_INFINITY);
-        for (ci, _) in candidates.iter().enumerate() {
-            let v: Vec<f64> = (0..k)
-                .filter(|&g| folds(g))
-                .map(|g| conf[which[ai]][g][ci].miou())
-                .collect();
-            let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
-            if m > b.1 + 1e-12 {
-                b = (ci, m);
-            }
-        }
-        b.0
-    };
-    let (mut nested_choice, mut nested) = (Vec::new(), Vec::new());
-    for f in 0..k {
-        let c = best(f, &|g| g != f);
-        nested_choice.push(candidates[c]);
-        nested.push(figure(&conf[which[f]][f][c]));
-    }
+    let (picks, ship) = nested_choice(k, candidates.len(), |a, g, c| conf[which[a]][g][c].miou());
+    let nested_choice = picks.iter().map(|&c| candidates[c]).collect();
+    let nested = picks
+        .iter()
+        .enumerate()
+        .map(|(f, &c)| figure(&conf[which[f]][f][c]))
+        .collect();
     let shipped = adjustments.len() - 1;
-    let chosen = candidates[best(shipped, &|_| true)];
+    let chosen = candidates[ship];
     let choice = FusionChoice {
         shipped_adjustment: (0..candidates.len())
             .map(|ci| {
@@ -305,24 +288,73 @@ pub fn run(
         unfused,
         chosen,
     };
-    write_atomic(&dir.join("fusion.md"), choice.markdown().as_bytes())?;
-    write_atomic(
-        &dir.join("fusion.json"),
-        &serde_json::to_vec_pretty(&choice).context("serializing the fusion choice")?,
-    )?;
+    write_report(dir, "fusion", &choice.markdown(), &choice)?;
     Ok(choice)
+}
+
+/// Which candidate each fold is scored with, and which one ships, from `miou(adjustment, fold,
+/// candidate)` over `k` folds and `n` candidates (adjustment `f < k`: fold f's nested one of the coarse
+/// heads; `k`: the shipped one). Fold f gets the best mean over the *other* folds under its own nested
+/// adjustment; the shipped candidate is the best mean over every fold under the shipped adjustment.
+/// The first best wins a tie, so candidate 0 (no fusion) stays unless another beats it.
+fn nested_choice(
+    k: usize,
+    n: usize,
+    miou: impl Fn(usize, usize, usize) -> f64,
+) -> (Vec<usize>, usize) {
+    let best = |a: usize, use_fold: &dyn Fn(usize) -> bool| {
+        let mut b = (0, f64::NEG_INFINITY);
+        for c in 0..n {
+            let v: Vec<f64> = (0..k)
+                .filter(|&g| use_fold(g))
+                .map(|g| miou(a, g, c))
+                .collect();
+            let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
+            if m > b.1 + 1e-12 {
+                b = (c, m);
+            }
+        }
+        b.0
+    };
+    let picks = (0..k).map(|f| best(f, &|g| g != f)).collect();
+    (picks, best(k, &|_| true))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use lmsc_runtime::grid::GridDims;
+
+    /// A fold's own frames never pick its candidate: fold 0's frames favour candidate 1 strongly, the
+    /// others favour candidate 0 a little. Under adjustment 2 (fold 2's nested one) candidate 2 leads
+    /// everywhere, so fold 2 must be scored with it: the choice reads the fold's own adjustment.
+    #[test]
+    fn each_fold_gets_the_candidate_the_other_folds_chose_under_its_adjustment() {
+        let miou = |a: usize, g: usize, c: usize| match (a, g, c) {
+            (2, _, 2) => 0.95,
+            (_, _, 2) => 0.0,
+            (_, 0, 1) => 0.9,
+            (_, 0, 0) => 0.1,
+            (_, _, 0) => 0.5,
+            (_, _, _) => 0.4,
+        };
+        let (picks, shipped) = nested_choice(3, 3, miou);
+        // Fold 0 (others 1, 2): 0.5 > 0.4 -> 0. Fold 1 (others 0, 2): (0.1+0.5)/2 < (0.9+0.4)/2 -> 1.
+        assert_eq!(picks, vec![0, 1, 2]);
+        // Shipped (adjustment 3), every fold: (0.1+0.5+0.5)/3 < (0.9+0.4+0.4)/3 -> 1.
+        assert_eq!(shipped, 1);
+        // A tie keeps the first candidate (no fusion).
+        assert_eq!(nested_choice(2, 3, |_, _, _| 0.3), (vec![0, 0], 0));
+    }
 
     #[test]
-    fn the_grid_starts_from_no_fusion_and_covers_every_pair() {
+    fn the_grid_starts_from_no_fusion_and_tries_each_pair_once() {
         let g = grid();
         assert_eq!(g[0], (0.0, 0.0));
-        assert_eq!(g.len(), W2.len() * W4.len());
-        assert!(g.contains(&(0.5, 0.5)));
+        assert!(g.contains(&(0.5, 0.5)) && g.contains(&(0.0, 0.5)));
+        for (i, p) in g.iter().enumerate() {
+            assert!(!g[..i].contains(p), "{p:?} twice");
+        }
     }
 
     #[test]

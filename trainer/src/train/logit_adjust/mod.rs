@@ -188,6 +188,48 @@ pub fn training_counts(real: &RealData, sequences: &[String]) -> Result<[u64; NU
     ds.class_counts(&ds.frames)
 }
 
+/// A trained fold ready to score: its last checkpoint, its training frames' occupied-class shares
+/// (what the shifts are made of) and its held-out evaluation frames. The adjustment and the fusion
+/// stages both start each fold from this.
+pub(crate) struct HeldOut {
+    pub net: Net,
+    pub shares: [f64; NUM_CLASSES],
+    pub frames: Dataset,
+}
+
+impl HeldOut {
+    pub(crate) fn load(real: &RealData, fold: &protocol::Fold, dir: &Path) -> Result<HeldOut> {
+        let ckpt = RunPaths::new(&protocol::fold_dir(dir, fold.index)).last;
+        let (net, _) = checkpoint::load(&ckpt, tch::Device::cuda_if_available())
+            .with_context(|| format!("loading {}", ckpt.display()))?;
+        let frames = Dataset::open(
+            &real.eval_root,
+            &fold.test,
+            GridDims::SEMANTIC_KITTI,
+            "v1.1".parse()?,
+        )?;
+        Ok(HeldOut {
+            net,
+            shares: occupied_shares(&training_counts(real, &fold.train)?),
+            frames,
+        })
+    }
+}
+
+/// Writes a stage's `NAME.md` and `NAME.json` into `dir`.
+pub(crate) fn write_report(
+    dir: &Path,
+    name: &str,
+    md: &str,
+    value: &impl serde::Serialize,
+) -> Result<()> {
+    write_atomic(&dir.join(format!("{name}.md")), md.as_bytes())?;
+    write_atomic(
+        &dir.join(format!("{name}.json")),
+        &serde_json::to_vec_pretty(value).with_context(|| format!("serializing {name}.json"))?,
+    )
+}
+
 /// Sweeps [`Setting::grid`] over every fold of a finished protocol (each fold's last checkpoint on its held-out
 /// frames, the shift from its own training frames) and makes the nested choice; writes
 /// `adjust.md` and `adjust.json` into `dir`.
@@ -196,21 +238,12 @@ pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjus
     let mut sweeps = Vec::new();
     let mut scales = Vec::new();
     for f in &report.folds {
-        let ckpt = RunPaths::new(&protocol::fold_dir(dir, f.fold.index)).last;
-        let (net, _) = checkpoint::load(&ckpt, tch::Device::cuda_if_available())
-            .with_context(|| format!("loading {}", ckpt.display()))?;
-        let q = occupied_shares(&training_counts(real, &f.fold.train)?);
-        let ds = Dataset::open(
-            &real.eval_root,
-            &f.fold.test,
-            GridDims::SEMANTIC_KITTI,
-            "v1.1".parse()?,
-        )?;
+        let h = HeldOut::load(real, &f.fold, dir)?;
         sweeps.push(FoldSweep {
             fold: f.fold.index,
-            confusions: sweep(&net, &ds, &settings, &q)?,
+            confusions: sweep(&h.net, &h.frames, &settings, &h.shares)?,
         });
-        scales = trained_scales(net.config.variant);
+        scales = trained_scales(h.net.config.variant);
         eprintln!(
             "fold {}: swept {} settings (tau {:?} x floor {:?} x empty shift {:?})",
             f.fold.index,
@@ -224,11 +257,7 @@ pub fn run(real: &RealData, report: &ProtocolReport, dir: &Path) -> Result<Adjus
         scales: choose(&sweeps, &settings, &scales)?,
         settings,
     };
-    write_atomic(&dir.join("adjust.md"), adj.markdown().as_bytes())?;
-    write_atomic(
-        &dir.join("adjust.json"),
-        &serde_json::to_vec_pretty(&adj).context("serializing the adjustment")?,
-    )?;
+    write_report(dir, "adjust", &adj.markdown(), &adj)?;
     Ok(adj)
 }
 
