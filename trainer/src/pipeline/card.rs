@@ -140,7 +140,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     if let Some(r) = &o.real {
         let f = &r.schedule;
         s += &format!(
-            "- Real fine-tuning (each protocol fold and the shipped model alike; `--recipe {11}`): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
+            "- Real fine-tuning (each protocol fold and the shipped model alike; `{11}`): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
             f.epochs,
             f.batch,
             f.crop,
@@ -169,7 +169,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             } else {
                 String::new()
             },
-            recipe_name(a),
+            recipe_flags(a),
         );
         if let Some(w) = f.head_window {
             s += &format!("  In full epochs the 1:1 head trains on a random {w}x{w} window of each crop (`--real-head-window`).\n");
@@ -201,8 +201,9 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                 s += &format!(
                     "Scored like `evaluate_completion.py` (the runtime's metrics) on held-out sequences. Each fold fine-tunes\n\
                      from the same pre-trained weights on the other sequences only; the shipped model saw all ten.\n\
-                     Reproduce: `cargo run --release -p trainer -- pipeline --real ROOT{}` (the tables are\n\
+                     Reproduce: `cargo run --release -p trainer -- pipeline --real ROOT {}{}` (the tables are\n\
                      `RUN/real/report.md` and `RUN/real/baseline/report.md`).\n\n### Fine-tuned\n\n",
+                    recipe_flags(a),
                     o.pretrained
                         .as_ref()
                         .filter(|p| p.as_path() != std::path::Path::new(super::COMMITTED_PRETRAINED))
@@ -285,17 +286,23 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
     write_atomic(path, s.as_bytes())
 }
 
-/// The recipe as `--recipe` spells it, marked when parts of it were overridden.
-fn recipe_name(a: &PipelineArgs) -> String {
+/// The fine-tuning schedule as flags of `trainer pipeline`: the recipe, and any part of it overridden.
+fn recipe_flags(a: &PipelineArgs) -> String {
     use clap::ValueEnum;
     let name = a
         .recipe
         .to_possible_value()
         .map_or_else(|| format!("{:?}", a.recipe), |v| v.get_name().to_string());
-    match a.real_schedule() == a.recipe.schedule() {
-        true => name,
-        false => {
-            format!("{name}` with `--real-epochs`/`--real-coarse-epochs`/`--real-lr-decay` changed")
-        }
+    let mut s = format!("--recipe {name}");
+    let ((e, c, d), (re, rc, rd)) = (a.real_schedule(), a.recipe.schedule());
+    if e != re {
+        s += &format!(" --real-epochs {e}");
     }
+    if c != rc {
+        s += &format!(" --real-coarse-epochs {c}");
+    }
+    if d != rd {
+        s += &format!(" --real-lr-decay {d}");
+    }
+    s
 }
