@@ -4,46 +4,22 @@
 
 mod common;
 
-use common::{write_dataset, DIMS};
+use common::write_dataset;
 use lmsc_trainer::train::fit::{self, TrainOptions};
 use lmsc_trainer::train::parallel::{child_log, train_all, Workers};
 use lmsc_trainer::train::run_log::read_log;
 use std::path::{Path, PathBuf};
 
+/// A short run on one thread with flips and a coarse epoch, so the children exercise the loader's
+/// randomness and both epoch kinds.
 fn options(data: &Path, out: &Path, seed: u64) -> TrainOptions {
     TrainOptions {
-        data: data.to_path_buf(),
-        out: out.to_path_buf(),
-        epochs: 2,
-        batch: 2,
-        crop: None,
-        crop_candidates: 1,
-        crop_focus: Default::default(),
-        sensor: Default::default(),
-        class_weights: Default::default(),
-        lr: 5e-3,
-        lr_decay: 0.98,
         seed,
-        variant: lmsc_trainer::model::Variant::Multiscale,
-        grid: DIMS,
-        release: "v1.1".into(),
-        train_sequences: vec!["00".into()],
-        val_sequences: vec!["00".into()],
-        flips: true,
-        workers: 1,
-        max_train: None,
-        max_val: None,
         threads: Some(1),
-        device: "cpu".into(),
-        init: None,
-        val_data: None,
-        repeat: 1,
-        mix: None,
+        workers: 1,
+        flips: true,
         coarse_epochs: 1,
-        observed_loss: false,
-        head_window: None,
-        val_every: 1,
-        progress: false,
+        ..common::options(data, out, 2)
     }
 }
 

@@ -3,53 +3,15 @@
 
 mod common;
 
-use common::{write_dataset, DIMS};
+use common::{options, write_dataset, DIMS};
 use lmsc_runtime::metrics::Confusion;
 use lmsc_trainer::data::dataset::Dataset;
 use lmsc_trainer::model::{ModelConfig, Net, Variant};
 use lmsc_trainer::train::evaluate::{batch_tensors, trained_scales};
-use lmsc_trainer::train::fit::{self, TrainOptions};
+use lmsc_trainer::train::fit;
 use lmsc_trainer::train::loss::{class_weight_tensor, total_loss};
 use lmsc_trainer::train::optim::Adam;
-use std::path::Path;
 use tch::Device;
-
-fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
-    TrainOptions {
-        data: data.to_path_buf(),
-        out: out.to_path_buf(),
-        epochs,
-        batch: 2,
-        crop: None,
-        crop_candidates: 1,
-        crop_focus: Default::default(),
-        sensor: Default::default(),
-        class_weights: Default::default(),
-        lr: 5e-3,
-        lr_decay: 0.98,
-        seed: 0,
-        variant: Variant::Multiscale,
-        grid: DIMS,
-        release: "v1.1".into(),
-        train_sequences: vec!["00".into()],
-        val_sequences: vec!["00".into()],
-        flips: false,
-        workers: 2,
-        max_train: None,
-        max_val: None,
-        threads: Some(2),
-        device: "cpu".into(),
-        init: None,
-        val_data: None,
-        repeat: 1,
-        mix: None,
-        coarse_epochs: 0,
-        observed_loss: false,
-        head_window: None,
-        val_every: 1,
-        progress: false,
-    }
-}
 
 /// A seeded tiny network and both frames of the tiny dataset as one batch, with the loss weights.
 struct FixedBatch {
