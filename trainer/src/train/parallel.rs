@@ -2,7 +2,7 @@
 //!
 //! The fine-tuning crops are small, so libtorch keeps a second thread busy only part of the time: on
 //! the 2-core Zen 3, two single-threaded runs train 1.5x (coarse epochs) to 1.7x (full epochs) the
-//! samples per second of one run on both threads (README, "Parallel runs"). Each run is a child
+//! samples per second of one run on both threads (README, "Runs side by side"). Each run is a child
 //! `trainer train --resume DIR` process: libtorch's thread count and random seed are per process, so a
 //! run trains exactly as it would alone on that many threads, and a crash stays in its own log.
 
