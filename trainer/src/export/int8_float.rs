@@ -14,8 +14,10 @@ use ndarray::ArrayView4;
 use std::path::Path;
 
 /// Share of labels the int8 path must keep equal to float on the calibration grids. Above the 99.8%
-/// the shipped-models test asks on other frames, for the margin between frames.
-pub const TARGET: f64 = 0.999;
+/// the shipped-models test asks on other frames, for the margin between frames: at 99.9% `runs/r19`'s
+/// 1:4 graph passed here with no float layer (99.902%) and agreed on only 99.77% of the test's
+/// simulated frame, so the margin is now 0.2 points.
+pub const TARGET: f64 = 0.9995;
 
 /// The chosen layers and what they measured.
 #[derive(Clone, Debug, PartialEq)]
