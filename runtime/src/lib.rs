@@ -12,6 +12,7 @@ pub mod bench;
 pub mod cli;
 pub mod embed;
 pub mod engine;
+pub mod error;
 pub mod eval;
 pub mod formats;
 pub mod fsutil;
@@ -27,3 +28,5 @@ pub mod render;
 pub mod run;
 pub mod shard;
 pub mod voxelize;
+
+pub use error::{Error, Result};
