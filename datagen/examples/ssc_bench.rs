@@ -61,5 +61,5 @@ fn main() -> anyhow::Result<()> {
 
 /// User + system CPU time of this process (all threads) in seconds, from `getrusage`.
 fn process_cpu_s() -> Option<f64> {
-    lmsc_runtime::bench::process_cpu_s()
+    lmsc_runtime::host::process_cpu_s()
 }

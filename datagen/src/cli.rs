@@ -19,7 +19,7 @@ pub struct SscLabelsArgs {
     #[arg(long)]
     pub sequence: PathBuf,
     /// v1.1 (the fixed grid) or v1.0 (the original release's one-voxel z shift).
-    #[arg(long, default_value = "v1.1")]
+    #[arg(long, default_value = "v1.1", value_parser = lmsc_cli::choice::choice::<Release>())]
     pub release: Release,
     /// Output directory (default: SEQUENCE/voxels).
     #[arg(long)]

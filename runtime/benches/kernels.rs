@@ -65,7 +65,7 @@ fn main() -> anyhow::Result<()> {
         isas.retain(|i| !i.is_portable());
     }
     println!("{}", lmsc_runtime::native::simd::coverage_line());
-    println!("CPU: {}", lmsc_runtime::bench::cpu_model());
+    println!("CPU: {}", lmsc_runtime::host::cpu_model());
     let rounds: usize = std::env::var("ROUNDS")
         .ok()
         .and_then(|v| v.parse().ok())

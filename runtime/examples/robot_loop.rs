@@ -18,7 +18,7 @@ use clap::Parser;
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::formats::velodyne::read_scan;
 use lmsc_runtime::grid::Scale;
-use lmsc_runtime::run::percentile_ms;
+use lmsc_runtime::latency::percentile_ms;
 use lmsc_runtime::voxelize::voxelize;
 use ndarray::ArrayView3;
 use std::collections::BTreeMap;

@@ -4,6 +4,7 @@
 //! Messages read like the rest of LMSC's: context first, cause last, joined by ": " ("reading
 //! models/manifest.json: expected value at line 1"). [`Error::context`] adds a prefix and keeps the kind,
 //! so a caller matching on `Error::ModelRejected` still sees it after any number of layers.
+#![allow(unused_macros)]
 
 use std::fmt;
 use std::io;
@@ -170,6 +171,7 @@ macro_rules! bail {
         return Err($err.into())
     };
 }
+#[allow(unused_imports)] // used as the crate moves from anyhow to these
 pub(crate) use {bail, ensure, invalid, not_found, ort_failed, rejected, unsupported};
 
 #[cfg(test)]
@@ -182,7 +184,10 @@ mod tests {
             .context("graph lmsc_1_4.onnx")
             .context("opening models");
         assert!(matches!(e, Error::ModelRejected(_)));
-        assert_eq!(e.to_string(), "opening models: graph lmsc_1_4.onnx: bad digest");
+        assert_eq!(
+            e.to_string(),
+            "opening models: graph lmsc_1_4.onnx: bad digest"
+        );
     }
 
     #[test]
@@ -191,7 +196,10 @@ mod tests {
             Err(io::Error::new(io::ErrorKind::NotFound, "no such file"));
         let e = r.context("cannot read a.bin").unwrap_err();
         assert_eq!(e.to_string(), "cannot read a.bin: no such file");
-        assert_eq!(e.io_error().map(io::Error::kind), Some(io::ErrorKind::NotFound));
+        assert_eq!(
+            e.io_error().map(io::Error::kind),
+            Some(io::ErrorKind::NotFound)
+        );
         let bare = Error::from(io::Error::other("disk full"));
         assert_eq!(bare.to_string(), "disk full");
     }

@@ -7,6 +7,7 @@ use crate::formats::voxel::{
     read_labels_raw, read_labels_remapped, read_packed, scaled_name, Release, ReleaseSignature,
 };
 use crate::grid::{GridDims, Scale, IGNORE_LABEL};
+use crate::kitti;
 use crate::labels::remap_slice;
 use crate::metrics::{Confusion, Report};
 use crate::pooling::{pool_invalid, pool_labels};
@@ -44,14 +45,7 @@ pub struct EvalResult {
     pub notice: Option<String>,
 }
 
-/// Accepts "8" or "08" and returns the folder name "08".
-pub fn sequence_name(s: &str) -> Result<String> {
-    let t = s.trim();
-    match t.parse::<u32>() {
-        Ok(n) if t.chars().all(|c| c.is_ascii_digit()) => Ok(format!("{n:02}")),
-        _ => bail!("sequence {s:?}: expected a number such as 08"),
-    }
-}
+pub use crate::kitti::sequence_name;
 
 /// Frame stems (e.g. "000000") that have a 1:1 ground-truth `.label`, sorted. `.label_1_X` are skipped.
 pub fn list_frames(voxels_dir: &Path) -> Result<Vec<String>> {
@@ -147,12 +141,8 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
     let mut sig = ReleaseSignature::default();
     for seq in &opts.sequences {
         let seq = sequence_name(seq)?;
-        let voxels_dir = opts.dataset.join("sequences").join(&seq).join("voxels");
-        let pred_dir = opts
-            .predictions
-            .join("sequences")
-            .join(&seq)
-            .join("predictions");
+        let voxels_dir = kitti::Sequence::in_root(&opts.dataset, &seq).voxels();
+        let pred_dir = kitti::Sequence::in_root(&opts.predictions, &seq).predictions();
         let stems = list_frames(&voxels_dir)?;
         if stems.is_empty() {
             bail!(
@@ -336,97 +326,6 @@ pub fn merge(files: &[PathBuf]) -> Result<(EvalResult, Partial)> {
     ))
 }
 
-/// Options of `lmsc-runtime eval`.
-#[derive(clap::Args, Debug)]
-pub struct EvalArgs {
-    /// SemanticKITTI root with sequences/NN/voxels/*.label and *.invalid.
-    #[arg(
-        long = "data",
-        alias = "dataset",
-        value_name = "ROOT",
-        required_unless_present = "merge"
-    )]
-    pub dataset: Option<PathBuf>,
-    /// Root with sequences/NN/predictions/*.label (raw label ids); defaults to --data.
-    #[arg(long)]
-    pub predictions: Option<PathBuf>,
-    /// Sequences to score, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "08")]
-    pub sequences: Vec<String>,
-    /// Output scale to score.
-    #[arg(long, default_value = "1_1")]
-    pub scale: Scale,
-    /// Print one JSON object instead of a table.
-    #[arg(long)]
-    pub json: bool,
-    /// Release of the dataset's voxel files (v1.0 files are shifted back to v1.1 on reading).
-    #[arg(long, default_value = "v1.1")]
-    pub release: Release,
-    /// Full-resolution grid size in voxels.
-    #[arg(long, default_value = "256x256x32", hide = true)]
-    pub grid: GridDims,
-    /// Score only shard I of N (0-based) of the frames [default: from JOB_COMPLETION_INDEX +
-    /// LMSC_SHARDS or SLURM_ARRAY_TASK_ID/COUNT when set, else all].
-    #[arg(long, value_name = "I/N")]
-    pub shard: Option<Shard>,
-    /// Also write the confusion matrix to FILE (JSON), for `--merge` to combine the shards.
-    #[arg(long, value_name = "FILE")]
-    pub confusion: Option<PathBuf>,
-    /// Combine the shards' --confusion files into the whole dataset's scores (no scoring).
-    #[arg(long, value_name = "FILES", num_args = 1.., conflicts_with_all = ["dataset", "predictions", "shard"])]
-    pub merge: Vec<PathBuf>,
-}
-
-/// `lmsc-runtime eval`: scores a predictions tree (or merges shards' scores) and prints a table or
-/// one JSON object.
-pub fn eval_command(a: &EvalArgs) -> Result<()> {
-    let (result, heading) = if a.merge.is_empty() {
-        let dataset = a.dataset.clone().context("--data is required")?;
-        let opts = EvalOptions {
-            predictions: a.predictions.clone().unwrap_or_else(|| dataset.clone()),
-            dataset,
-            sequences: a.sequences.clone(),
-            scale: a.scale,
-            release: a.release,
-            dims: a.grid,
-            shard: Shard::resolve(a.shard)?,
-        };
-        let result = evaluate(&opts)?;
-        if let Some(n) = &result.notice {
-            eprintln!("{n}");
-        }
-        if let Some(path) = &a.confusion {
-            Partial::new(&opts, &result).write(path)?;
-        }
-        let heading = format!(
-            "{} frames, sequences {}, scale {}",
-            result.frames,
-            a.sequences.join(","),
-            a.scale
-        );
-        (result, heading)
-    } else {
-        let (result, merged) = merge(&a.merge)?;
-        if let Some(path) = &a.confusion {
-            merged.write(path)?;
-        }
-        let heading = format!(
-            "{} frames from {} shards, sequences {}, scale {}",
-            result.frames,
-            a.merge.len(),
-            merged.sequences.join(","),
-            merged.scale
-        );
-        (result, heading)
-    };
-    if a.json {
-        println!("{}", serde_json::to_string(&result.report)?);
-    } else {
-        println!("{heading}\n{}", result.report);
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -453,14 +352,5 @@ mod tests {
             prediction_path(d, "000005", Scale::S1_4),
             d.join("000005_1_4.label")
         );
-    }
-
-    #[test]
-    fn sequence_names() {
-        assert_eq!(sequence_name("8").unwrap(), "08");
-        assert_eq!(sequence_name("08").unwrap(), "08");
-        assert_eq!(sequence_name("21").unwrap(), "21");
-        assert!(sequence_name("x").is_err());
-        assert!(sequence_name("-1").is_err());
     }
 }

@@ -173,23 +173,6 @@ impl<'de> serde::Deserialize<'de> for Scale {
     }
 }
 
-/// So `--help` lists the scales; "1:4" and "4" stay accepted, as [`FromStr`] takes them.
-impl clap::ValueEnum for Scale {
-    fn value_variants<'a>() -> &'a [Self] {
-        &Scale::ALL
-    }
-
-    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
-        let aliases: [&'static str; 2] = match self {
-            Scale::S1_1 => ["1:1", "1"],
-            Scale::S1_2 => ["1:2", "2"],
-            Scale::S1_4 => ["1:4", "4"],
-            Scale::S1_8 => ["1:8", "8"],
-        };
-        Some(clap::builder::PossibleValue::new(self.name()).aliases(aliases))
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

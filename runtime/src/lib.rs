@@ -8,8 +8,6 @@
 // `unsafe fn`: the fn states a contract for callers, the block says why each use keeps it.
 #![deny(unsafe_op_in_unsafe_fn)]
 
-pub mod bench;
-pub mod cli;
 pub mod embed;
 pub mod engine;
 pub mod error;
@@ -17,15 +15,17 @@ pub mod eval;
 pub mod formats;
 pub mod fsutil;
 pub mod grid;
+pub mod host;
+pub mod input;
+pub mod kitti;
 pub mod labels;
+pub mod latency;
 pub mod manifest;
 pub mod metrics;
 pub mod native;
 pub mod observed;
 pub(crate) mod pool;
 pub mod pooling;
-pub mod render;
-pub mod run;
 pub mod shard;
 pub mod voxelize;
 

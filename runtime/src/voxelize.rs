@@ -4,11 +4,9 @@
 //! non-zero" (ties to the smaller id), which reproduces the released files exactly. Without labels any
 //! point makes its voxel occupied. Output is in the v1.1 convention and file layout.
 
-use crate::formats::velodyne::{read_point_labels, read_scan, semantic};
-use crate::formats::voxel::{write_packed, Release};
+use crate::formats::velodyne::semantic;
 use crate::grid::{GridDims, GRID_ORIGIN, VOXEL_SIZE};
-use anyhow::{bail, Context, Result};
-use std::path::PathBuf;
+use anyhow::{bail, Result};
 
 /// Points closer than this (3D range, sensor frame) are dropped.
 pub const MIN_RANGE: f32 = 2.5;
@@ -583,73 +581,6 @@ fn resolve_labelled(
             stats.majority_unlabeled += !occupied as usize;
         }
     }
-}
-
-/// Options of `lmsc-runtime voxelize`.
-#[derive(clap::Args, Debug)]
-pub struct VoxelizeArgs {
-    /// Scan: f32 little-endian (x, y, z, intensity) per point.
-    #[arg(long)]
-    pub input: PathBuf,
-    /// Output grid, bit-packed MSB first, file layout (x, y, z).
-    #[arg(long = "out", alias = "output")]
-    pub output: PathBuf,
-    /// Per-point SemanticKITTI labels (u32); with them a voxel is occupied only if its majority label is
-    /// non-zero, which reproduces the official inputs. Without them any point occupies its voxel.
-    #[arg(long)]
-    pub labels: Option<PathBuf>,
-    /// Release convention of the written file (v1.1 unless a v1.0 tool must read it).
-    #[arg(long, default_value = "v1.1")]
-    pub release: Release,
-    /// Grid size in voxels (for tests and experiments; the network expects 256x256x32).
-    #[arg(long, default_value = "256x256x32", hide = true)]
-    pub grid: GridDims,
-}
-
-/// `lmsc-runtime voxelize`: one scan to a packed input grid, with a summary of what was dropped.
-pub fn voxelize_command(a: &VoxelizeArgs) -> Result<()> {
-    a.grid.validate()?;
-    let points = if a.input.extension().is_some_and(|e| e == "pcd") {
-        crate::formats::pcd::read_pcd(&a.input)?
-    } else {
-        read_scan(&a.input)?
-    };
-    let labels = match &a.labels {
-        Some(p) => Some(read_point_labels(p, points.len())?),
-        None => None,
-    };
-    let mut v = voxelize(&points, labels.as_deref(), a.grid)
-        .with_context(|| format!("voxelizing {}", a.input.display()))?;
-    a.release.from_v11(&mut v.grid);
-    write_packed(&a.output, &v.grid, a.grid)?;
-    let s = v.stats;
-    println!(
-        "{}: {} points, {} in the grid; dropped: {} non-finite, {} out of range, {} ego car, {} outside grid",
-        a.input.display(),
-        s.points,
-        s.kept,
-        s.dropped_non_finite,
-        s.dropped_range,
-        s.dropped_ego_car,
-        s.dropped_outside_grid
-    );
-    let rule = if labels.is_some() {
-        format!(
-            "majority label non-zero; {} voxels with an unlabeled majority left empty",
-            s.majority_unlabeled
-        )
-    } else {
-        "any point".to_string()
-    };
-    println!(
-        "wrote {} ({} grid, {}): {} occupied voxels ({:.2}%), rule: {rule}",
-        a.output.display(),
-        a.grid,
-        a.release,
-        s.occupied,
-        100.0 * s.occupied as f64 / a.grid.len() as f64
-    );
-    Ok(())
 }
 
 #[cfg(test)]

@@ -138,6 +138,6 @@ pub fn bench_train(batch: usize, iters: usize, grid: GridDims) -> Result<TrainSt
     Ok(TrainStepTiming {
         batch,
         median_s: median(&mut times),
-        peak_rss_mib: lmsc_runtime::bench::peak_rss_mib(),
+        peak_rss_mib: lmsc_runtime::host::peak_rss_mib(),
     })
 }

@@ -14,7 +14,7 @@ fn device_parser() -> PossibleValuesParser {
 
 /// `--release` as a string for the same reason, parsed (and listed) as a [`Release`].
 fn release_parser() -> impl TypedValueParser<Value = String> {
-    clap::builder::EnumValueParser::<Release>::new().map(|r| r.to_string())
+    lmsc_cli::choice::choice::<Release>().map(|r| r.to_string())
 }
 
 /// `--threads 0` means "automatic" in every command (`ssc-labels` and `synth`: all cores; libtorch and
@@ -61,7 +61,7 @@ pub enum Command {
     Pipeline(crate::pipeline::PipelineArgs),
     /// Print a shell completion script (e.g. `trainer completions zsh > _trainer`).
     #[command(hide = true)]
-    Completions(lmsc_runtime::cli::CompletionsArgs),
+    Completions(lmsc_cli::args::CompletionsArgs),
     /// Print the man page (roff), e.g. `trainer man > trainer.1`.
     #[command(hide = true)]
     Man,
@@ -236,7 +236,7 @@ pub struct BenchForwardArgs {
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Scales to time, comma-separated [default: all the model has].
-    #[arg(long, alias = "scale", value_delimiter = ',')]
+    #[arg(long, alias = "scale", value_delimiter = ',', value_parser = lmsc_cli::choice::choice::<Scale>())]
     pub scales: Vec<Scale>,
     /// Timed forwards per scale (after one warm-up).
     #[arg(long, default_value_t = 3)]
@@ -290,7 +290,7 @@ mod tests {
         let mut cmd = Cli::command();
         cmd.build();
         assert_eq!(
-            lmsc_runtime::cli::undocumented_args(&cmd),
+            lmsc_cli::args::undocumented_args(&cmd),
             Vec::<String>::new()
         );
         for sub in cmd.get_subcommands_mut() {

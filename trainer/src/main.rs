@@ -35,11 +35,11 @@ fn main() {
         Some(Command::SynthStats(a)) => lmsc_datagen::cli::run_synth_stats(&a),
         Some(Command::Pipeline(a)) => lmsc_trainer::pipeline::run_pipeline(&a),
         Some(Command::Completions(a)) => {
-            lmsc_runtime::cli::write_completions(Cli::command(), a.shell, &mut std::io::stdout());
+            lmsc_cli::args::write_completions(Cli::command(), a.shell, &mut std::io::stdout());
             Ok(())
         }
         Some(Command::Man) => {
-            lmsc_runtime::cli::write_man(Cli::command(), &mut std::io::stdout().lock())
+            lmsc_cli::args::write_man(Cli::command(), &mut std::io::stdout().lock())
         }
     };
     if let Err(e) = result.context("trainer failed") {

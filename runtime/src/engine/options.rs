@@ -49,30 +49,6 @@ impl Optimization {
     }
 }
 
-/// So `--help` lists the levels.
-impl clap::ValueEnum for Optimization {
-    fn value_variants<'a>() -> &'a [Self] {
-        &Optimization::ALL_LEVELS
-    }
-
-    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
-        let help = match self {
-            Optimization::Disable => "no graph rewrites",
-            Optimization::Basic => "constant folding, redundant-node removal, simple fusions",
-            Optimization::Extended => "plus complex fusions such as Conv+activation",
-            Optimization::All => "plus layout rewrites (NCHWc); hardware-specific",
-        };
-        let p = clap::builder::PossibleValue::new(self.name()).help(help);
-        // FromStr ignores case; keep the capitalised spellings working.
-        Some(match self {
-            Optimization::Disable => p.alias("Disable"),
-            Optimization::Basic => p.alias("Basic"),
-            Optimization::Extended => p.alias("Extended"),
-            Optimization::All => p.alias("All"),
-        })
-    }
-}
-
 impl fmt::Display for Optimization {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
@@ -116,6 +92,13 @@ pub enum Kernels {
 }
 
 impl Kernels {
+    pub const ALL: [Kernels; 4] = [
+        Kernels::Native,
+        Kernels::NativeInt8,
+        Kernels::Onnx,
+        Kernels::Auto,
+    ];
+
     pub const fn name(self) -> &'static str {
         match self {
             Kernels::Native => "native",
@@ -123,36 +106,6 @@ impl Kernels {
             Kernels::Onnx => "onnx",
             Kernels::Auto => "auto",
         }
-    }
-}
-
-/// So `--help` lists the kernel choices; `int8` and `ort` stay accepted, as [`FromStr`] takes them.
-impl clap::ValueEnum for Kernels {
-    fn value_variants<'a>() -> &'a [Self] {
-        &[
-            Kernels::Native,
-            Kernels::NativeInt8,
-            Kernels::Onnx,
-            Kernels::Auto,
-        ]
-    }
-
-    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
-        let p = clap::builder::PossibleValue::new(self.name());
-        Some(match self {
-            Kernels::Native => p.help(
-                "the runtime's stem, encoder and head kernels around ONNX Runtime (AVX2/AVX-512)",
-            ),
-            Kernels::NativeInt8 => p.alias("int8").help(
-                "native, with the ONNX Runtime part in int8 (graphs exported with --calibrate)",
-            ),
-            Kernels::Onnx => p
-                .alias("ort")
-                .help("ONNX Runtime end to end, the graph as exported"),
-            Kernels::Auto => p.help(
-                "per scale, native-int8 where `bench --tune` measured it faster on this CPU (tuning.json), else native",
-            ),
-        })
     }
 }
 

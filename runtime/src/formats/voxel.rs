@@ -107,24 +107,6 @@ impl FromStr for Release {
     }
 }
 
-/// So `--help` lists the releases; "1.0", "1", "V1.1" ... stay accepted, as [`FromStr`] takes them.
-impl clap::ValueEnum for Release {
-    fn value_variants<'a>() -> &'a [Self] {
-        &[Release::V1_1, Release::V1_0]
-    }
-
-    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
-        Some(match self {
-            Release::V1_0 => clap::builder::PossibleValue::new("v1.0")
-                .aliases(["V1.0", "1.0", "1", "v1", "V1"])
-                .help("the original 2019 files, one voxel too high in z"),
-            Release::V1_1 => clap::builder::PossibleValue::new("v1.1")
-                .aliases(["V1.1", "1.1"])
-                .help("the fixed release (2020) and everything this project writes"),
-        })
-    }
-}
-
 impl Release {
     /// Converts a grid as read from a file of this release to v1.1, in place.
     ///

@@ -6,7 +6,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 pub fn fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/semantickitti")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/fixtures/semantickitti")
 }
 
 /// Decompressed bytes of `tests/fixtures/semantickitti/<name>.gz`.
@@ -44,7 +44,7 @@ pub fn fixture_file(dir: &Path, name: &str) -> PathBuf {
 
 /// The tiny contract graphs written by `fixtures/make_contract_graph.py` (16x16x8 grid, every scale).
 pub fn contract() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/fixtures/contract")
 }
 
 /// Voxels of the contract graphs' input grid.

@@ -62,7 +62,7 @@ pub struct ExportArgs {
     #[arg(long, value_enum, default_value_t = Conv3dLowering::default())]
     pub conv3d: Conv3dLowering,
     /// Only these scales, comma-separated (e.g. 1_1,1_8); default: all the model has.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = lmsc_cli::choice::choice::<Scale>())]
     pub scales: Option<Vec<Scale>>,
     /// As-conv2d only: z slices per 2D convolution (a divisor of every head height); default per layer.
     #[arg(long, hide = true)]
@@ -296,7 +296,7 @@ pub fn export_net(
 
 /// Measures activation ranges of `net` on up to `max_frames` frames found under `path`, spread evenly.
 pub fn calibrate(net: &Net, path: &Path, max_frames: usize) -> Result<Calibration> {
-    let frames = lmsc_runtime::run::discover(path, lmsc_runtime::run::InputKind::Auto)
+    let frames = lmsc_runtime::input::discover(path, lmsc_runtime::input::InputKind::Auto)
         .with_context(|| format!("finding calibration frames in {}", path.display()))?;
     let n = frames.len().min(max_frames.max(1));
     let grid = net.config.grid;
@@ -304,7 +304,7 @@ pub fn calibrate(net: &Net, path: &Path, max_frames: usize) -> Result<Calibratio
     for k in 0..n {
         let frame = &frames[k * frames.len() / n];
         flat.extend(
-            lmsc_runtime::run::load_frame_grid(frame, grid)
+            lmsc_runtime::input::load_frame_grid(frame, grid)
                 .with_context(|| format!("calibration frame {}", frame.input.display()))?,
         );
     }

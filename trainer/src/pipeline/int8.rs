@@ -3,10 +3,10 @@
 //! `scripts/compare_kernels.py` measures, done in-process so the card carries it).
 
 use anyhow::{Context, Result};
+use lmsc_cli::run::{run, ModelSource, RunConfig};
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels};
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::metrics::Report;
-use lmsc_runtime::run::{run, RunArgs};
 use std::path::{Path, PathBuf};
 
 pub struct Agreement {
@@ -53,18 +53,13 @@ pub fn measure(models: &Path, input: &Path, work: &Path) -> Result<Vec<Agreement
             ("native-int8", Kernels::NativeInt8),
         ] {
             let out = work.join(format!("{name}_{}", scale.name()));
-            let args = RunArgs {
-                models: Some(models.to_path_buf()),
-                scale: Some(scale),
-                input: Some(input.to_path_buf()),
-                output: Some(out.clone()),
-                kernels,
-                eval: true,
-                overwrite: true,
-                quiet: true,
-                ..RunArgs::default()
-            };
-            let s = run(&args).with_context(|| format!("--kernels {name} at {}", scale.name()))?;
+            let mut cfg = RunConfig::new(ModelSource::Directory(models.to_path_buf()), input, &out);
+            cfg.scale = Some(scale);
+            cfg.engine.kernels = kernels;
+            cfg.eval = true;
+            cfg.overwrite = true;
+            cfg.progress = false;
+            let s = run(&cfg).with_context(|| format!("--kernels {name} at {}", scale.name()))?;
             reports.push(s.report);
             dirs.push(out);
         }

@@ -20,10 +20,10 @@ use crate::train::run_log::{self, RunPaths};
 use crate::train::{fusion_choice, logit_adjust, parallel};
 use anyhow::{Context, Result};
 use clap::Args;
+use lmsc_cli::run::{run, Extras, ModelSource, RunConfig};
 use lmsc_datagen::synth::{generate, SynthOptions};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, Scale};
-use lmsc_runtime::run::{run, RunArgs};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -490,17 +490,17 @@ pub fn run_pipeline(a: &PipelineArgs) -> Result<()> {
         None => first_frame(&a.data, &val_seqs[0])?,
     };
     let out = a.run.join("prediction");
-    let args = RunArgs {
-        models: Some(models.clone()),
+    let cfg = RunConfig {
         scale: Some(Scale::S1_1),
-        input: Some(frame.clone()),
-        output: Some(out.clone()),
-        png: true,
+        extras: Extras {
+            png: true,
+            ..Extras::default()
+        },
         overwrite: true,
-        quiet: true,
-        ..RunArgs::default()
+        progress: false,
+        ..RunConfig::new(ModelSource::Directory(models.clone()), &frame, &out)
     };
-    run(&args).context("running the exported 1:1 graph")?;
+    run(&cfg).context("running the exported 1:1 graph")?;
 
     st.start("int8 agreement (--kernels native-int8 against native)");
     let int8_input = match &real {

@@ -10,9 +10,9 @@ use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::*;
 use embedded_graphics::primitives::{Circle, Line, PrimitiveStyle, Rectangle};
 use embedded_graphics::text::Text;
+use lmsc_cli::render::RgbImage;
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::Scale;
-use lmsc_runtime::render::RgbImage;
 use std::path::Path;
 
 struct Series<'a> {

@@ -1,8 +1,9 @@
-//! `lmsc-runtime`: command-line front end of the LMSC runtime. It parses the arguments
-//! ([`lmsc_runtime::cli::Cli`]) and hands them to the library; every command's logic lives there.
+//! `lmsc-runtime`: parses the arguments and hands them to [`lmsc_cli::dispatch`]; every command's logic
+//! lives in the library crates.
 
 use clap::Parser;
-use lmsc_runtime::cli::{dispatch, Cli, Outcome};
+use lmsc_cli::args::Cli;
+use lmsc_cli::{dispatch, Outcome};
 use std::process::ExitCode;
 
 fn main() -> ExitCode {

@@ -4,9 +4,9 @@
 //! bench measures it in every round between its own paths, so the machine's drift moves both.
 
 use super::Record;
-use crate::formats::npy::write_npy;
-use crate::grid::Scale;
 use anyhow::{bail, ensure, Context, Result};
+use lmsc_runtime::formats::npy::write_npy;
+use lmsc_runtime::grid::Scale;
 use ndarray::Array4;
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -3,12 +3,12 @@
 
 use super::report::paired_p50s;
 use super::{cpu_model, resolved_threads, BenchArgs, Record};
-use crate::grid::Scale;
 use anyhow::{Context, Result};
+use lmsc_runtime::grid::Scale;
 
 /// Writes what `--tune` measured into `models/tuning.json` and says what `auto` will run.
 pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale]) -> Result<()> {
-    use crate::engine::tuning::{Entry, Tuning, TUNING_NAME};
+    use lmsc_runtime::engine::tuning::{Entry, Tuning, TUNING_NAME};
     let mut tuning = Tuning::read(&args.models)?;
     // Entries for graphs no longer in the directory (a re-export) can never match again.
     let mut current = Vec::new();
@@ -18,11 +18,11 @@ pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale
         let p = e?.path();
         if p.extension().is_some_and(|x| x == "onnx") {
             let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-            current.push(crate::manifest::sha256_hex(&bytes));
+            current.push(lmsc_runtime::manifest::sha256_hex(&bytes));
         }
     }
     tuning.entries.retain(|e| current.contains(&e.graph_sha256));
-    let isa = crate::native::simd::Isa::detect().name().to_string();
+    let isa = lmsc_runtime::native::simd::Isa::detect().name().to_string();
     for &scale in scales {
         let pairs = paired_p50s(records, scale.name(), "native-int8", "native (");
         let graph = records.iter().find_map(|r| match r {
@@ -47,7 +47,7 @@ pub(super) fn write_tuning(args: &BenchArgs, records: &[Record], scales: &[Scale
             isa.clone(),
             resolved_threads(args),
             scale,
-            crate::manifest::sha256_hex(&bytes),
+            lmsc_runtime::manifest::sha256_hex(&bytes),
             &ratios,
         )
         .with_encoder(&encoder);

@@ -3,6 +3,7 @@
 //! kill each output file present must be byte-identical to the one an uninterrupted run writes (never half
 //! a file); after the last rerun the output must equal the uninterrupted run's exactly.
 
+#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use common::{contract, packed_grid, walk};

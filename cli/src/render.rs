@@ -5,13 +5,13 @@
 //! picture matches what the car sees. Both panels are scaled up to the same on-screen size whatever the
 //! output scale, so a 1:8 prediction sits beside its 1:1 input.
 
-use crate::fsutil::write_atomic_with;
-use crate::grid::IGNORE_LABEL;
 use anyhow::{ensure, Context, Result};
 use embedded_graphics::mono_font::{ascii::FONT_6X10, MonoTextStyle};
 use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::*;
 use embedded_graphics::text::{Baseline, Text};
+use lmsc_runtime::fsutil::write_atomic_with;
+use lmsc_runtime::grid::IGNORE_LABEL;
 use ndarray::ArrayView3;
 use std::convert::Infallible;
 use std::io::Write;

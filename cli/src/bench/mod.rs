@@ -5,10 +5,13 @@
 //! Each scale is measured in a fresh child process of this executable, so its peak RSS (VmHWM) is that
 //! scale's alone rather than the high-water mark of everything measured before it.
 
-use crate::engine::{loaded_ort_library, Engine, EngineOptions, Kernels, Optimization, Want};
-use crate::grid::{GridDims, Scale};
-use crate::run::percentile_ms;
+use crate::choice::choice;
 use anyhow::{bail, ensure, Context, Result};
+use lmsc_runtime::engine::{
+    loaded_ort_library, Engine, EngineOptions, Kernels, Optimization, Want,
+};
+use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::latency::percentile_ms;
 use ndarray::Array4;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -27,7 +30,7 @@ pub struct BenchArgs {
     #[arg(long, value_name = "DIR")]
     pub models: PathBuf,
     /// Scales to measure, comma-separated [default: all the models offer].
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = choice::<Scale>())]
     pub scales: Vec<Scale>,
     /// Intra-op threads for ONNX Runtime and libtorch; 0 = all available cores [default: 0].
     #[arg(long)]
@@ -55,7 +58,8 @@ pub struct BenchArgs {
     /// Which execution paths to measure, comma-separated: `native` (the runtime's stem and head kernels
     /// around ORT, the default path), `onnx` (ORT end to end, the baseline) and `native-int8` (int8 ORT
     /// part; graphs exported with `--calibrate`), each in its own process.
-    #[arg(long, value_delimiter = ',', default_values_t = [Kernels::Native, Kernels::Onnx])]
+    #[arg(long, value_delimiter = ',', value_parser = choice::<Kernels>(),
+          default_values_t = [Kernels::Native, Kernels::Onnx])]
     pub kernels: Vec<Kernels>,
     /// Also compare ORT options: optimization levels, 1 vs 2 threads, saved optimized model.
     #[arg(long)]
@@ -151,52 +155,25 @@ pub enum Record {
     Note { text: String },
 }
 
-pub use crate::engine::tuning::cpu_model;
+pub use lmsc_runtime::host::{cpu_model, peak_rss_mib, process_cpu_s};
 
 /// This machine, as [`Record::Host`].
 pub fn host() -> Record {
-    let isa = crate::native::simd::Isa::detect();
+    let isa = lmsc_runtime::native::simd::Isa::detect();
     Record::Host {
         cpu: cpu_model(),
         isa: isa.name().to_string(),
-        head: crate::native::head::HeadAlgo::from_env(isa)
+        head: lmsc_runtime::native::head::HeadAlgo::from_env(isa)
             .map_or_else(|e| e.to_string(), |h| h.name().to_string()),
         logical_cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
     }
-}
-
-/// This process's resource usage so far (all threads), from `getrusage`; `None` if the call fails.
-fn own_usage() -> Option<libc::rusage> {
-    let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
-    // SAFETY: `usage` is a valid, writable rusage; getrusage fills it or fails without writing.
-    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr()) };
-    // SAFETY: zero-initialised and, on success, written by the kernel: a valid rusage either way.
-    (rc == 0).then(|| unsafe { usage.assume_init() })
-}
-
-/// Peak resident memory of this process so far (VmHWM), in MiB; `None` where /proc is unavailable.
-///
-/// Not `getrusage`'s `ru_maxrss`: Linux carries that over `execve` from the process image being
-/// replaced (for a spawned child, the parent's memory), so a per-scale child would report its parent's
-/// peak; VmHWM belongs to the new address space alone.
-pub fn peak_rss_mib() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
-}
-
-/// User + system CPU time of this process so far (all threads), in seconds.
-pub fn process_cpu_s() -> Option<f64> {
-    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    own_usage().map(|u| seconds(u.ru_utime) + seconds(u.ru_stime))
 }
 
 /// The grid the bench times: `--input`, else the random one.
 fn bench_input(args: &BenchArgs, grid: GridDims) -> Result<Array4<u8>> {
     match &args.input {
         Some(path) => {
-            let flat = crate::run::load_input_grid(path, grid)?;
+            let flat = lmsc_runtime::input::load_input_grid(path, grid)?;
             Array4::from_shape_vec((1, grid.x, grid.y, grid.z), flat)
                 .context("the input grid does not match the graphs")
         }

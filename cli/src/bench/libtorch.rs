@@ -2,9 +2,9 @@
 //! PyTorch-in-Rust user would run, for comparison.
 
 use super::{resolved_threads, BenchArgs, Record};
-use crate::engine::Manifest;
-use crate::grid::Scale;
 use anyhow::anyhow;
+use lmsc_runtime::engine::Manifest;
+use lmsc_runtime::grid::Scale;
 use serde::Deserialize;
 use std::process::Command;
 

@@ -1,5 +1,6 @@
 //! End-to-end tests of the `lmsc-runtime` run mode on the tiny contract graphs (16x16x8 grid).
 
+#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use common::{contract, packed_grid, walk};

@@ -6,7 +6,8 @@ use std::process::Command;
 
 #[test]
 fn bench_emits_one_record_per_scale_and_explains_a_skipped_comparison() {
-    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract");
+    let models =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/fixtures/contract");
     let out = Command::new(env!("CARGO_BIN_EXE_lmsc-runtime"))
         .args([
             "bench",
@@ -99,7 +100,8 @@ fn bench_emits_one_record_per_scale_and_explains_a_skipped_comparison() {
 /// clear error.
 #[test]
 fn bench_times_a_given_frame() {
-    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/contract");
+    let models =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../runtime/tests/fixtures/contract");
     let dir = tempfile::tempdir().unwrap();
     let d = lmsc_runtime::grid::GridDims::new(16, 16, 8);
     let occ: Vec<u8> = (0..d.len()).map(|i| u8::from(i % 64 == 3)).collect();

@@ -1,5 +1,6 @@
 //! End-to-end tests of the `lmsc-runtime` binary on tiny synthetic data and the real fixture.
 
+#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use lmsc_runtime::formats::velodyne::{write_point_labels, write_scan};

@@ -1,6 +1,7 @@
 //! `.pcd` input through the CLI: `voxelize` and the run mode give for a real scan's `.pcd` what they
 //! give for its `.bin`.
 
+#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use lmsc_runtime::formats::velodyne::read_scan;

@@ -3,6 +3,7 @@
 //! scheduler's variables pick the same shard as the flag; merged eval confusion files equal the
 //! unsharded scores; a missing shard is refused at merge.
 
+#[path = "../../runtime/tests/common/mod.rs"]
 mod common;
 
 use common::{contract, packed_grid};

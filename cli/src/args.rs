@@ -1,0 +1,322 @@
+//! The `lmsc-runtime` command line, parsed in one place: its clap definition ([`Cli`]), and the run
+//! mode's flags turned into the typed [`RunConfig`] the rest of the crate (and the trainer) uses. Here
+//! rather than in the binary so tests can walk the definition (`Cli::command()`).
+
+use crate::choice::choice;
+use crate::run::{Extras, ModelSource, PlyFormat, RunConfig};
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use lmsc_runtime::engine::{EngineOptions, Kernels, Optimization};
+use lmsc_runtime::formats::voxel::Release;
+use lmsc_runtime::grid::Scale;
+use lmsc_runtime::input::InputKind;
+use lmsc_runtime::shard::Shard;
+use std::path::PathBuf;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "lmsc-runtime",
+    version,
+    about = "LMSCNet semantic scene completion runtime",
+    long_about = "LMSCNet semantic scene completion runtime.\n\nWithout a subcommand it completes frames: \
+                  lmsc-runtime --model models/lmsc_1_4.onnx --input PATH --out DIR",
+    args_conflicts_with_subcommands = true
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// The default mode: complete frames (see `lmsc_cli::run`).
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Turn a LiDAR scan (KITTI velodyne .bin) into a bit-packed SemanticKITTI input grid.
+    Voxelize(crate::voxelize::VoxelizeArgs),
+    /// Score predictions against SemanticKITTI ground truth, like evaluate_completion.py.
+    Eval(crate::eval::EvalArgs),
+    /// Print per-scale latency, FPS and peak memory of the ONNX graphs (and libtorch, when available).
+    Bench(crate::bench::BenchArgs),
+    /// Print a shell completion script (e.g. `lmsc-runtime completions bash > /etc/bash_completion.d/lmsc-runtime`).
+    #[command(hide = true)]
+    Completions(CompletionsArgs),
+    /// Print the man page (roff), e.g. `lmsc-runtime man > lmsc-runtime.1`.
+    #[command(hide = true)]
+    Man,
+}
+
+/// Options of the hidden `completions` subcommand (both binaries have it).
+#[derive(clap::Args, Debug)]
+pub struct CompletionsArgs {
+    /// The shell to write completions for.
+    #[arg(value_enum)]
+    pub shell: clap_complete::Shell,
+}
+
+/// Writes `cmd`'s completion script for `shell`, generated from its clap definition.
+pub fn write_completions(
+    mut cmd: clap::Command,
+    shell: clap_complete::Shell,
+    out: &mut impl std::io::Write,
+) {
+    let name = cmd.get_name().to_string();
+    clap_complete::generate(shell, &mut cmd, name, out);
+}
+
+/// Writes `cmd`'s man page (roff, section 1), then one page per visible subcommand.
+pub fn write_man(cmd: clap::Command, out: &mut impl std::io::Write) -> Result<()> {
+    use anyhow::Context;
+    clap_mangen::Man::new(cmd.clone())
+        .render(out)
+        .context("writing the man page")?;
+    for sub in cmd.get_subcommands().filter(|s| !s.is_hide_set()) {
+        let page = sub
+            .clone()
+            .name(format!("{}-{}", cmd.get_name(), sub.get_name()));
+        clap_mangen::Man::new(page)
+            .render(out)
+            .context("writing the man page")?;
+    }
+    Ok(())
+}
+
+/// Options of the run mode (the default mode of `lmsc-runtime`).
+#[derive(clap::Args, Clone, Debug)]
+pub struct RunArgs {
+    /// One exported graph, e.g. models/lmsc_1_4.onnx.
+    #[arg(long, value_name = "FILE", conflicts_with = "models")]
+    pub model: Option<PathBuf>,
+    /// A models directory (manifest.json + lmsc_*.onnx); choose the scale with --scale.
+    #[arg(long, value_name = "DIR")]
+    pub models: Option<PathBuf>,
+    /// Output scale [default: the model's only scale, or the finest in --models].
+    #[arg(long, value_parser = choice::<Scale>())]
+    pub scale: Option<Scale>,
+    /// A voxel .bin, a velodyne .bin, a .pcd point cloud, a .npy grid, or a SemanticKITTI-layout directory
+    /// (ROOT/sequences/NN/{voxels,velodyne}/*.bin, a single sequence folder, or a folder of files).
+    #[arg(long, value_name = "PATH")]
+    pub input: Option<PathBuf>,
+    /// Where predictions go: DIR/sequences/NN/predictions/ for SemanticKITTI inputs, else DIR/.
+    #[arg(long = "out", alias = "output", value_name = "DIR")]
+    pub output: Option<PathBuf>,
+    /// What the input files hold.
+    #[arg(long, default_value = "auto", value_parser = choice::<InputKind>())]
+    pub input_kind: InputKind,
+    /// SemanticKITTI voxel release of voxel inputs and ground truth (v1.0 files sit one voxel high).
+    #[arg(long, default_value = "v1.1", value_parser = choice::<Release>())]
+    pub release: Release,
+    /// Also write the predicted classes (0..19) as FRAME.npy, uint8 [X, Y, Z].
+    #[arg(long)]
+    pub npy: bool,
+    /// Also write a bird's-eye-view FRAME.png (input beside prediction).
+    #[arg(long)]
+    pub png: bool,
+    /// Also write the predicted voxels as a coloured point cloud FRAME.ply (binary).
+    #[arg(long)]
+    pub ply: bool,
+    /// Write the PLY as ASCII instead of binary.
+    #[arg(long, requires = "ply")]
+    pub ply_ascii: bool,
+    /// SemanticKITTI benchmark layout: 1:1 .label files only, in sequences/NN/predictions/.
+    #[arg(long)]
+    pub submission: bool,
+    /// Score against FRAME.label + FRAME.invalid in each sequence's voxels/ folder (pooled to the scale).
+    /// Frames whose outputs already exist are inferred again for scoring but not rewritten.
+    #[arg(long)]
+    pub eval: bool,
+    /// Turn off the observed-voxel rule: by default every voxel the scan hit takes its best non-empty
+    /// class (a return is a surface, and the ground truth labels it); this gives the graph's own
+    /// arg-max (README, "Observed voxels").
+    #[arg(long)]
+    pub no_observed: bool,
+    /// Recompute frames whose outputs already exist.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Report a bad frame and go on with the others (exit status is still non-zero).
+    #[arg(long)]
+    pub keep_going: bool,
+    /// ONNX Runtime intra-op threads; 0 = ONNX Runtime's choice, one per physical core [default: 0].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// ONNX Runtime graph optimization level.
+    #[arg(long, default_value = "all", value_parser = choice::<Optimization>())]
+    pub optimization: Optimization,
+    /// Which code runs the graph (`native-int8` labels may differ from float where classes are nearly
+    /// tied).
+    #[arg(long, default_value = "native", value_parser = choice::<Kernels>())]
+    pub kernels: Kernels,
+    /// Keep optimized graphs here so later runs start faster.
+    #[arg(long, value_name = "DIR")]
+    pub optimized_cache: Option<PathBuf>,
+    /// Skip checking each graph against the sha256 in manifest.json (for a graph edited on purpose).
+    #[arg(long)]
+    pub no_verify: bool,
+    /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
+    #[arg(long, value_name = "FILE")]
+    pub ort_library: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Process only shard I of N (0-based) of the input frames, so N machines share a dataset and
+    /// write one output tree [default: from JOB_COMPLETION_INDEX + LMSC_SHARDS or
+    /// SLURM_ARRAY_TASK_ID/COUNT when set, else all]. The rule is in `lmsc_runtime::shard`.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<Shard>,
+}
+
+impl RunArgs {
+    /// Whether the run mode was asked for at all (no flag of it given: print the help).
+    pub fn is_empty(&self) -> bool {
+        self.input.is_none() && self.model.is_none() && self.models.is_none()
+    }
+
+    /// The run these flags ask for.
+    pub fn config(&self) -> Result<RunConfig> {
+        let input = self.input.clone().context(
+            "no --input given: pass a voxel/velodyne .bin, a .pcd cloud, a .npy grid or a SemanticKITTI directory",
+        )?;
+        let output = self
+            .output
+            .clone()
+            .context("no --out given: pass the directory the predictions should go to")?;
+        let model = match (&self.model, &self.models) {
+            (Some(m), _) => ModelSource::Graph(m.clone()),
+            (None, Some(dir)) => ModelSource::Directory(dir.clone()),
+            (None, None) => {
+                bail!("no model given: pass --model FILE.onnx or --models DIR (with --scale)")
+            }
+        };
+        let ply_format = if self.ply_ascii {
+            PlyFormat::Ascii
+        } else {
+            PlyFormat::Binary
+        };
+        Ok(RunConfig {
+            scale: self.scale,
+            input_kind: self.input_kind,
+            release: self.release,
+            extras: Extras {
+                npy: self.npy,
+                png: self.png,
+                ply: self.ply.then_some(ply_format),
+            },
+            submission: self.submission,
+            eval: self.eval,
+            overwrite: self.overwrite,
+            keep_going: self.keep_going,
+            engine: EngineOptions {
+                ort_library: self.ort_library.clone(),
+                threads: self.threads.filter(|&t| t > 0),
+                optimization: self.optimization,
+                optimized_cache_dir: self.optimized_cache.clone(),
+                kernels: self.kernels,
+                verify_checksums: !self.no_verify,
+                observed: !self.no_observed,
+                ..Default::default()
+            },
+            progress: !self.quiet,
+            shard: self.shard,
+            ..RunConfig::new(model, input, output)
+        })
+    }
+}
+
+/// Every argument of `cmd` and its subcommands, at any depth, that `--help` would show without a
+/// line of help (as `command path --flag`). Hidden arguments and clap's own `--help`/`--version` are
+/// left out. Both binaries' tests call it, so a new flag without a doc comment fails the build's tests.
+pub fn undocumented_args(cmd: &clap::Command) -> Vec<String> {
+    fn walk(cmd: &clap::Command, path: &str, out: &mut Vec<String>) {
+        for arg in cmd.get_arguments() {
+            let builtin = matches!(arg.get_id().as_str(), "help" | "version");
+            if builtin || arg.is_hide_set() {
+                continue;
+            }
+            if arg.get_help().is_none() && arg.get_long_help().is_none() {
+                let name = arg
+                    .get_long()
+                    .map(|l| format!("--{l}"))
+                    .unwrap_or_else(|| arg.get_id().to_string());
+                out.push(format!("{path} {name}"));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            if sub.get_name() != "help" && !sub.is_hide_set() {
+                walk(sub, &format!("{path} {}", sub.get_name()), out);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(cmd, cmd.get_name(), &mut out);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    /// Every flag of every subcommand says what it does, and every `--help` renders.
+    #[test]
+    fn every_flag_has_help() {
+        Cli::command().debug_assert();
+        let mut cmd = Cli::command();
+        cmd.build();
+        assert_eq!(undocumented_args(&cmd), Vec::<String>::new());
+        for sub in cmd.get_subcommands_mut() {
+            assert!(!sub.render_long_help().to_string().is_empty());
+        }
+        assert!(cmd.render_long_help().to_string().contains("--kernels"));
+    }
+
+    /// Completions and the man page come from the same definition and name every subcommand.
+    #[test]
+    fn completions_and_man_page() {
+        let mut bash = Vec::new();
+        write_completions(Cli::command(), clap_complete::Shell::Bash, &mut bash);
+        let bash = String::from_utf8(bash).unwrap();
+        assert!(bash.contains("voxelize") && bash.contains("--kernels"));
+        let mut man = Vec::new();
+        write_man(Cli::command(), &mut man).unwrap();
+        let man = String::from_utf8(man).unwrap();
+        assert!(man.contains(".TH lmsc-runtime") && man.contains("lmsc-runtime-eval"));
+    }
+
+    /// Typed values list their choices in `--help`.
+    #[test]
+    fn help_lists_the_choices() {
+        let help = Cli::command().render_long_help().to_string();
+        for choice in ["native-int8", "extended", "1_8", "v1.0"] {
+            assert!(help.contains(choice), "--help does not list {choice}");
+        }
+    }
+
+    /// The spellings of the previous release still parse, as hidden aliases.
+    #[test]
+    fn old_spellings_still_parse() {
+        let c = Cli::try_parse_from(["lmsc-runtime", "--input", "a", "--output", "b"]).unwrap();
+        assert_eq!(c.run.output.as_deref(), Some(std::path::Path::new("b")));
+        let c = Cli::try_parse_from(["lmsc-runtime", "eval", "--dataset", "d"]).unwrap();
+        match c.command {
+            Some(Command::Eval(e)) => {
+                assert_eq!(e.dataset.as_deref(), Some(std::path::Path::new("d")))
+            }
+            _ => panic!("eval did not parse"),
+        }
+        let c = Cli::try_parse_from([
+            "lmsc-runtime",
+            "--input",
+            "a",
+            "--kernels",
+            "int8",
+            "--scale",
+            "1:4",
+        ])
+        .unwrap();
+        assert_eq!(c.run.kernels, Kernels::NativeInt8);
+        assert_eq!(c.run.scale, Some(Scale::S1_4));
+        assert!(
+            Cli::try_parse_from(["lmsc-runtime", "--input", "a", "--kernels", "fast"]).is_err()
+        );
+    }
+}

@@ -1,0 +1,149 @@
+//! The files one frame's run leaves behind: where they go, when they already exist (so a rerun skips the
+//! frame), and writing them, each atomically.
+
+use super::RunConfig;
+use crate::render::{self, VoxelGeometry};
+use anyhow::{Context, Result};
+use lmsc_runtime::engine::GraphInfo;
+use lmsc_runtime::formats::{npy, voxel};
+use lmsc_runtime::fsutil::write_atomic;
+use lmsc_runtime::grid::Scale;
+use lmsc_runtime::input::Frame;
+use lmsc_runtime::kitti;
+use ndarray::ArrayView3;
+use std::path::{Path, PathBuf};
+
+pub use crate::render::PlyFormat;
+
+/// Files written beside each `.label`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Extras {
+    /// The predicted classes (0..19) as `FRAME.npy`, uint8 `[X, Y, Z]`.
+    pub npy: bool,
+    /// A bird's-eye-view `FRAME.png`, input beside prediction.
+    pub png: bool,
+    /// The predicted voxels as a coloured point cloud `FRAME.ply`.
+    pub ply: Option<PlyFormat>,
+}
+
+impl Extras {
+    pub fn is_empty(&self) -> bool {
+        *self == Extras::default()
+    }
+}
+
+/// Creates the output directory and proves it is writable before any work is done.
+pub(super) fn prepare(output: &Path) -> Result<()> {
+    std::fs::create_dir_all(output).with_context(|| {
+        format!(
+            "cannot create output directory {}: check the path and permissions",
+            output.display()
+        )
+    })?;
+    let probe = output.join(".lmsc-write-probe");
+    write_atomic(&probe, b"")
+        .with_context(|| format!("output directory {} is not writable", output.display()))?;
+    std::fs::remove_file(&probe).with_context(|| format!("cannot clean up {}", probe.display()))?;
+    Ok(())
+}
+
+/// Output file stem: the frame name, with the scale appended below 1:1 so runs at several scales can
+/// share one output directory.
+fn stem(frame: &Frame, scale: Scale) -> String {
+    match scale {
+        Scale::S1_1 => frame.name.clone(),
+        s => format!("{}_{}", frame.name, s.name()),
+    }
+}
+
+/// `root/sequences/NN/predictions/` for a frame of a SemanticKITTI tree, else `root/`.
+pub(super) fn dir(root: &Path, frame: &Frame) -> PathBuf {
+    match &frame.sequence {
+        Some(seq) => kitti::Sequence::in_root(root, seq).predictions(),
+        None => root.to_path_buf(),
+    }
+}
+
+/// The files a frame's run must leave behind, with the exact size when it is known up front.
+pub(super) fn planned(
+    cfg: &RunConfig,
+    info: &GraphInfo,
+    scale: Scale,
+    frame: &Frame,
+) -> Vec<(PathBuf, Option<u64>)> {
+    let dir = dir(&cfg.output, frame);
+    let stem = stem(frame, scale);
+    let mut out = vec![(
+        dir.join(format!("{stem}.label")),
+        Some(info.output.len() as u64 * 2),
+    )];
+    let extras = &cfg.extras;
+    for (wanted, ext) in [
+        (extras.npy, "npy"),
+        (extras.png, "png"),
+        (extras.ply.is_some(), "ply"),
+    ] {
+        if wanted {
+            out.push((dir.join(format!("{stem}.{ext}")), None));
+        }
+    }
+    out
+}
+
+pub(super) fn is_complete(outputs: &[(PathBuf, Option<u64>)]) -> bool {
+    outputs.iter().all(|(p, size)| match std::fs::metadata(p) {
+        Ok(m) => m.is_file() && size.is_none_or(|s| m.len() == s),
+        Err(_) => false,
+    })
+}
+
+/// Writes the frame's extras, then its `.label` last: the label is what marks the frame done.
+pub(super) fn write(
+    cfg: &RunConfig,
+    info: &GraphInfo,
+    scale: Scale,
+    frame: &Frame,
+    occ: ArrayView3<'_, u8>,
+    pred: ArrayView3<'_, u8>,
+    pred_flat: &[u8],
+) -> Result<()> {
+    let dir = dir(&cfg.output, frame);
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("cannot create output directory {}", dir.display()))?;
+    let stem = stem(frame, scale);
+    let out = info.output;
+    if cfg.extras.npy {
+        npy::write_npy(&dir.join(format!("{stem}.npy")), pred_flat, &out.shape())?;
+    }
+    if cfg.extras.png {
+        render::write_bev_png(
+            &dir.join(format!("{stem}.png")),
+            occ,
+            pred,
+            &info.class_colors,
+            &render::Legend {
+                class_names: &info.class_names,
+                voxel_size: info.voxel_size,
+            },
+        )?;
+    }
+    if let Some(format) = cfg.extras.ply {
+        let geometry = VoxelGeometry {
+            origin: info.grid_origin,
+            voxel_size: info.voxel_size * scale.factor() as f32,
+        };
+        render::write_ply(
+            &dir.join(format!("{stem}.ply")),
+            pred,
+            geometry,
+            &info.class_colors,
+            format,
+        )?;
+    }
+    let raw: Vec<u16> = pred_flat
+        .iter()
+        .map(|&c| info.raw_id(c))
+        .collect::<Result<_, _>>()?;
+    voxel::write_labels_raw(&dir.join(format!("{stem}.label")), &raw, out)?;
+    Ok(())
+}
