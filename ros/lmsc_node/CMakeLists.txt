@@ -1,5 +1,6 @@
 # lmsc_node: plain CMake against Debian's ROS 1 packages (pkg-config) and the LMSC C API.
-#   cmake -S ros/lmsc_node -B ros/lmsc_node/build && cmake --build ros/lmsc_node/build   (after cargo build --release -p lmsc-capi)
+#   cmake -S ros/lmsc_node -B ros/lmsc_node/build && cmake --build ros/lmsc_node/build   (after cargo build --release -p lmsc-capi;
+#   liblmsc.so is looked for where cargo put it, CARGO_TARGET_DIR included, unless -DLMSC_LIB_DIR=DIR)
 cmake_minimum_required(VERSION 3.13)
 project(lmsc_node CXX)
 
@@ -11,9 +12,21 @@ endif()
 
 get_filename_component(LMSC_ROOT "${CMAKE_CURRENT_SOURCE_DIR}/../.." ABSOLUTE)
 set(LMSC_INCLUDE_DIR "${LMSC_ROOT}/capi/include" CACHE PATH "where lmsc.h is")
-set(LMSC_LIB_DIR "${LMSC_ROOT}/target/release" CACHE PATH "where liblmsc.so is (cargo build --release -p lmsc-capi)")
+set(LMSC_LIB_DIR "" CACHE PATH "where liblmsc.so is (empty: cargo's release folder, CARGO_TARGET_DIR included)")
+if(NOT LMSC_LIB_DIR)
+  # Asked at every configure (not cached), so it follows CARGO_TARGET_DIR as cargo itself does.
+  execute_process(COMMAND bash "${LMSC_ROOT}/scripts/target_dir.sh" release RESULT_VARIABLE lmsc_rc
+    OUTPUT_VARIABLE LMSC_LIB_DIR ERROR_VARIABLE lmsc_err OUTPUT_STRIP_TRAILING_WHITESPACE)
+  if(NOT lmsc_rc EQUAL 0)
+    message(FATAL_ERROR "cannot ask cargo where liblmsc.so is: ${lmsc_err}pass -DLMSC_LIB_DIR=DIR")
+  endif()
+endif()
 unset(LMSC_LIBRARY CACHE)  # follow LMSC_LIB_DIR when it changes
-find_library(LMSC_LIBRARY NAMES lmsc PATHS "${LMSC_LIB_DIR}" NO_DEFAULT_PATH REQUIRED)
+find_library(LMSC_LIBRARY NAMES lmsc PATHS "${LMSC_LIB_DIR}" NO_DEFAULT_PATH)
+if(NOT LMSC_LIBRARY)
+  message(FATAL_ERROR "no liblmsc.so in ${LMSC_LIB_DIR}: run `cargo build --release -p lmsc-capi` "
+    "with the same CARGO_TARGET_DIR, or pass -DLMSC_LIB_DIR=DIR")
+endif()
 
 # The ROS-free core: also what a ROS 2 wrapper would link.
 add_library(lmsc_core STATIC src/lmsc_core.cpp)

@@ -9,8 +9,9 @@
 # checks the converter's --times stamps and point layout (it needs only ROS's Python packages).
 # Without ROS 1 (roscore, roscpp headers) it prints "ros group: NOT RUN: ..." and exits 0.
 #
-# LMSC_LIB_DIR: a directory holding liblmsc.so (default: `cargo build -p lmsc-capi`, target/debug, which
-# scripts/test.sh's `cargo test` has already built; the dev profile is optimized, see Cargo.toml).
+# LMSC_LIB_DIR: a directory holding liblmsc.so (default: `cargo build -p lmsc-capi`, which
+# scripts/test.sh's `cargo test` has already built, in cargo's debug folder as scripts/target_dir.sh
+# finds it, CARGO_TARGET_DIR included; the dev profile is optimized, see Cargo.toml).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 root=$PWD
@@ -41,11 +42,12 @@ echo "ros group: running (roscpp $(pkg-config --modversion roscpp 2>/dev/null ||
 
 if [ -z "${LMSC_LIB_DIR:-}" ]; then
   cargo build -p lmsc-capi
-  LMSC_LIB_DIR=$root/target/debug
+  LMSC_LIB_DIR=$(bash scripts/target_dir.sh debug)
 fi
 build=$root/ros/lmsc_node/build
 cmake -S ros/lmsc_node -B "$build" -DLMSC_LIB_DIR="$LMSC_LIB_DIR" >/dev/null
 cmake --build "$build" -j2
+bash ros/test/lib_lookup.sh "$LMSC_LIB_DIR/liblmsc.so"
 export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$root/.lmsc/libonnxruntime.so}
 export LD_LIBRARY_PATH=$LMSC_LIB_DIR${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 
@@ -115,7 +117,7 @@ stop_node() {
 }
 
 start_node node_fixed.log _scale:=4
-png_dir=${LMSC_ROS_PNG_DIR:-$root/target/ros}
+png_dir=${LMSC_ROS_PNG_DIR:-$(bash scripts/target_dir.sh)/ros}
 mkdir -p "$png_dir"
 LMSC_ROS_PNG_DIR=$png_dir /usr/bin/python3 ros/test/check.py replay "$tmp/scans.bag" "$tmp/ref" 4 || fail "replay"
 /usr/bin/python3 ros/test/check.py hostile "$tmp/scans.bag" "$tmp/ref" 4 || fail "hostile"
