@@ -13,7 +13,7 @@ Usage (run with the project venv, /work/main/.lmsc/venv/bin/python):
   python scripts/bench_train_torch.py --batch 1,4 --iters 3 --threads 8 --grid 256x256x32
   # Alternate Rust / PyTorch runs as separate processes and print a table
   python scripts/bench_train_torch.py --compare --rounds 3 --batch 1,4 --iters 3 --threads 8 \
-      --trainer ./target/release/trainer --grid 256x256x32
+      --grid 256x256x32   # --trainer PATH (default: trainer in cargo's release folder, CARGO_TARGET_DIR included)
 
 --grid is XxYxZ; Z is the input height f (the 2D channel count; 32 for SemanticKITTI). Every
 axis must be divisible by 8. The parameter count is asserted to be 393,128 only for f = 32.
@@ -31,6 +31,8 @@ import time
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from target_dir import release_binary
 
 NUM_CLASSES = 20
 SCALES = (1, 2, 4, 8)  # loss order does not matter: equal-weight mean
@@ -282,7 +284,7 @@ def run_child(cmd, pattern, batch):
 
 
 def run_compare(args):
-    trainer = args.trainer
+    trainer = args.trainer or release_binary("trainer", "--trainer")
     if not (os.path.isfile(trainer) and os.access(trainer, os.X_OK)):
         sys.exit(f"{trainer} not found or not executable: build it first "
                  "(cargo build --release -p trainer) or pass --trainer PATH")
@@ -340,8 +342,8 @@ def main():
                     help="XxYxZ input grid, Z = input height f (default 256x256x32)")
     ap.add_argument("--compare", action="store_true",
                     help="alternate Rust and PyTorch runs as subprocesses and print a table")
-    ap.add_argument("--trainer", default="./target/release/trainer",
-                    help="Rust trainer binary for --compare")
+    ap.add_argument("--trainer", default=None,
+                    help="Rust trainer binary for --compare (default: cargo's release folder)")
     ap.add_argument("--rounds", type=int, default=3, help="--compare rounds (default 3)")
     args = ap.parse_args()
     if args.iters < 1 or args.warmup < 0 or args.rounds < 1:

@@ -6,7 +6,10 @@ same label (all voxels, and those either path calls occupied), plus the IoU / mI
 ground truth is present.
 
 Usage: $LMSC_PYTHON scripts/compare_kernels.py --models models --input data/synth/sequences/03 \
-       [--scales 1_8,1_4,1_2,1_1] [--kernels native,native-int8] [--runtime target/release/lmsc-runtime]
+       [--scales 1_8,1_4,1_2,1_1] [--kernels native,native-int8] [--runtime PATH]
+
+--runtime defaults to lmsc-runtime in cargo's release folder (scripts/target_dir.sh: CARGO_TARGET_DIR
+included); build it first with `cargo build --release -p lmsc-runtime`.
 """
 
 import argparse
@@ -17,6 +20,8 @@ import sys
 import tempfile
 
 import numpy as np
+
+from target_dir import release_binary
 
 
 def run(runtime, models, scale, inp, out, kernels):
@@ -35,8 +40,12 @@ def main():
     ap.add_argument("--input", required=True)
     ap.add_argument("--scales", default="1_8,1_4,1_2,1_1")
     ap.add_argument("--kernels", default="native,native-int8")
-    ap.add_argument("--runtime", default="target/release/lmsc-runtime")
+    ap.add_argument("--runtime", help="lmsc-runtime binary (default: cargo's release folder)")
     a = ap.parse_args()
+    a.runtime = a.runtime or release_binary("lmsc-runtime", "--runtime")
+    if not (os.path.isfile(a.runtime) and os.access(a.runtime, os.X_OK)):
+        sys.exit(f"{a.runtime} not found or not executable: build it first "
+                 "(cargo build --release -p lmsc-runtime) or pass --runtime PATH")
     ka, kb = a.kernels.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         print(f"{'scale':<6}{'agree %':>10}{'agree occ %':>13}  {ka} IoU/mIoU   {kb} IoU/mIoU   frames")

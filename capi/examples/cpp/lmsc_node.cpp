@@ -4,7 +4,8 @@
 // In a real ROS 2 node, `sensor_msgs::PointCloud2` below is the generated message type, `on_cloud` is
 // the subscription callback and `publish` fills a PointCloud2 or MarkerArray; the LMSC calls stay the
 // same. The message borrowing and the scale choice come from lmsc_node.hpp, which ros/lmsc_node uses too.
-// Build: g++ -std=c++17 -I capi/include lmsc_node.cpp -L target/release -llmsc
+// Build (see the README): lib=$(bash scripts/target_dir.sh release); g++ -std=c++17 -I capi/include
+//   capi/examples/cpp/lmsc_node.cpp -L "$lib" -llmsc -Wl,-rpath,"$lib"
 //
 // Usage: lmsc_node MODELS_DIR SCAN.bin DEADLINE_MS FRAMES [LABELS_OUT]
 //   SCAN.bin is a KITTI velodyne scan (float32 x, y, z, intensity), laid out here as a Velodyne-driver
