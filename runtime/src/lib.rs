@@ -8,6 +8,7 @@
 // `unsafe fn`: the fn states a contract for callers, the block says why each use keeps it.
 #![deny(unsafe_op_in_unsafe_fn)]
 
+pub mod anytime;
 pub mod bench;
 pub mod cli;
 pub mod embed;
