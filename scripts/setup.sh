@@ -16,6 +16,10 @@ SAFETENSORS_VERSION=0.8.0
 # The exporter's golden tests and the peer bench read graphs with onnx; every script uses numpy.
 NUMPY_VERSION=2.4.6
 ONNX_VERSION=1.23.2
+# The ROS 2 node's tests talk to it through Eclipse Cyclone DDS (the DDS of rmw_cyclonedds_cpp, its C
+# library inside the wheel); rosbags writes ROS 1 and ROS 2 bags without a ROS install.
+CYCLONEDDS_VERSION=11.0.1
+ROSBAGS_VERSION=0.11.9
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cache="${LMSC_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/lmsc}"
@@ -23,9 +27,10 @@ venv="$cache/venv"
 python="${PYTHON:-python3}"
 
 have_versions() {
-  "$venv/bin/python" - "$TORCH_VERSION" "$ORT_VERSION" "$SAFETENSORS_VERSION" "$NUMPY_VERSION" "$ONNX_VERSION" <<'PY' 2>/dev/null
+  "$venv/bin/python" - "$TORCH_VERSION" "$ORT_VERSION" "$SAFETENSORS_VERSION" "$NUMPY_VERSION" "$ONNX_VERSION" \
+    "$CYCLONEDDS_VERSION" "$ROSBAGS_VERSION" <<'PY' 2>/dev/null
 import sys, importlib.metadata as m
-names = ["torch", "onnxruntime", "safetensors", "numpy", "onnx"]
+names = ["torch", "onnxruntime", "safetensors", "numpy", "onnx", "cyclonedds", "rosbags"]
 want = dict(zip(names, sys.argv[1:]))
 ok = all(m.version(k).split("+")[0] == v for k, v in want.items())
 sys.exit(0 if ok else 1)
@@ -33,7 +38,7 @@ PY
 }
 
 pins=("torch==$TORCH_VERSION" "onnxruntime==$ORT_VERSION" "safetensors==$SAFETENSORS_VERSION"
-  "numpy==$NUMPY_VERSION" "onnx==$ONNX_VERSION")
+  "numpy==$NUMPY_VERSION" "onnx==$ONNX_VERSION" "cyclonedds==$CYCLONEDDS_VERSION" "rosbags==$ROSBAGS_VERSION")
 pip_install() { "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${pins[@]}"; }
 
 mkdir -p "$cache"
