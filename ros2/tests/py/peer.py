@@ -253,8 +253,13 @@ class Peer:
                 if time.time() > end:
                     fail(f"the node offers no {service} service on rq{fqn}/{service}Request")
                 time.sleep(0.05)
-            rq.write(request)
+            # The node's reply writer may learn of this reader a moment after this reader saw it, and a
+            # reply sent before that is lost (volatile): ask again each second until one comes.
+            next_ask = 0.0
             while time.time() < end:
+                if time.time() >= next_ask:
+                    rq.write(request)
+                    next_ask = time.time() + 1.0
                 got = rr.take(N=1)
                 if got:
                     return got[0]
