@@ -53,7 +53,10 @@ fn main() {
         ],
     });
     let out = run_peer(d, &plan);
-    for l in out.lines().filter(|l| l.contains("bench:") || l.contains("sigint:")) {
+    for l in out
+        .lines()
+        .filter(|l| l.contains("bench:") || l.contains("sigint:"))
+    {
         println!("throughput: {l}");
     }
 }

@@ -175,9 +175,7 @@ where
 /// `[NODE:]FROM:=TO` -> (node, from, to).
 fn split_rule(rule: &str, flag: &str) -> Result<(Option<String>, String, String), Error> {
     let (lhs, rhs) = rule.split_once(":=").ok_or_else(|| {
-        Error::Config(format!(
-            "{flag} {rule:?}: expected NAME:=VALUE (with ':=')"
-        ))
+        Error::Config(format!("{flag} {rule:?}: expected NAME:=VALUE (with ':=')"))
     })?;
     let (node, name) = match lhs.split_once(':') {
         Some((n, rest)) => (Some(n.to_string()), rest),
@@ -263,7 +261,10 @@ mod tests {
         assert_eq!(a.fully_qualified_name(), "/lmsc_node");
         assert_eq!(
             a.params,
-            [("models_dir".into(), "models".into()), ("scale".into(), "4".into())]
+            [
+                ("models_dir".into(), "models".into()),
+                ("scale".into(), "4".into())
+            ]
         );
         assert_eq!(a.resolve_topic("input").unwrap(), "/points");
         assert_eq!(a.resolve_topic("~/voxels").unwrap(), "/lmsc_node/voxels");
@@ -275,10 +276,18 @@ mod tests {
         let a = p("--ros-args -r __node:=lmsc -r __ns:=/robot/front --params-file a.yaml -- --ros-args --params-file b.yaml");
         assert_eq!(a.fully_qualified_name(), "/robot/front/lmsc");
         assert_eq!(a.resolve_topic("input").unwrap(), "/robot/front/input");
-        assert_eq!(a.resolve_topic("~/status").unwrap(), "/robot/front/lmsc/status");
-        assert_eq!(a.params_files, [PathBuf::from("a.yaml"), PathBuf::from("b.yaml")]);
+        assert_eq!(
+            a.resolve_topic("~/status").unwrap(),
+            "/robot/front/lmsc/status"
+        );
+        assert_eq!(
+            a.params_files,
+            [PathBuf::from("a.yaml"), PathBuf::from("b.yaml")]
+        );
         // A remap written against the node's own relative name matches after the rename too.
-        let b = p("--ros-args -r __ns:=/r -r input:=points -r lmsc_node:~/voxels:=/v -r other:input:=/x");
+        let b = p(
+            "--ros-args -r __ns:=/r -r input:=points -r lmsc_node:~/voxels:=/v -r other:input:=/x",
+        );
         assert_eq!(b.resolve_topic("input").unwrap(), "/r/points");
         assert_eq!(b.resolve_topic("~/voxels").unwrap(), "/v");
     }
@@ -312,10 +321,15 @@ mod tests {
     #[test]
     fn help_and_log_level_are_read() {
         assert!(p("--help").help);
-        assert_eq!(p("--ros-args --log-level WARN").log_level.as_deref(), Some("warn"));
+        assert_eq!(
+            p("--ros-args --log-level WARN").log_level.as_deref(),
+            Some("warn")
+        );
         assert_eq!(p("--ros-args --log-level other:=debug").log_level, None);
         assert_eq!(
-            p("--ros-args --log-level lmsc_node:=debug").log_level.as_deref(),
+            p("--ros-args --log-level lmsc_node:=debug")
+                .log_level
+                .as_deref(),
             Some("debug")
         );
     }

@@ -34,7 +34,9 @@ pub enum Error {
 impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Error::Config(m) | Error::Engine(m) | Error::Dds(m) | Error::Message(m) => f.write_str(m),
+            Error::Config(m) | Error::Engine(m) | Error::Dds(m) | Error::Message(m) => {
+                f.write_str(m)
+            }
         }
     }
 }

@@ -73,11 +73,20 @@ impl Logger {
     }
 
     /// Writes the line unless a line of the same `kind` was written less than `period` ago.
-    pub fn throttled(&self, kind: &'static str, period: Duration, level: Level, msg: impl FnOnce() -> String) {
+    pub fn throttled(
+        &self,
+        kind: &'static str,
+        period: Duration,
+        level: Level,
+        msg: impl FnOnce() -> String,
+    ) {
         {
             let mut last = self.last.lock().unwrap_or_else(|p| p.into_inner());
             let now = Instant::now();
-            if last.get(kind).is_some_and(|t| now.duration_since(*t) < period) {
+            if last
+                .get(kind)
+                .is_some_and(|t| now.duration_since(*t) < period)
+            {
                 return;
             }
             last.insert(kind, now);

@@ -69,9 +69,14 @@ fn domain_id() -> Result<u16, Error> {
     match std::env::var("ROS_DOMAIN_ID") {
         Err(_) => Ok(0),
         Ok(s) if s.trim().is_empty() => Ok(0),
-        Ok(s) => s.trim().parse::<u16>().ok().filter(|&d| d <= 232).ok_or_else(|| {
-            Error::Config(format!("ROS_DOMAIN_ID={s:?}: expected a domain id 0..=232"))
-        }),
+        Ok(s) => s
+            .trim()
+            .parse::<u16>()
+            .ok()
+            .filter(|&d| d <= 232)
+            .ok_or_else(|| {
+                Error::Config(format!("ROS_DOMAIN_ID={s:?}: expected a domain id 0..=232"))
+            }),
     }
 }
 
@@ -160,7 +165,10 @@ impl Worker {
 
     fn process(&mut self, msg: &PointCloud2) -> Result<(), Error> {
         let (pose, source) = self.pose(&msg.header);
-        let scale = self.anytime.as_ref().map_or(self.params.scale, AnytimeScale::next);
+        let scale = self
+            .anytime
+            .as_ref()
+            .map_or(self.params.scale, AnytimeScale::next);
         let t0 = Instant::now();
         let s = output::with_borrowed(msg, |cloud| {
             complete_cloud(&self.engine, cloud, pose.as_ref(), scale)
@@ -201,8 +209,9 @@ impl Worker {
                 .map_err(|e| e.to_string()),
         ];
         for e in sent.into_iter().filter_map(Result::err) {
-            self.log
-                .throttled("publish", THROTTLE, Level::Warn, || format!("publishing failed: {e}"));
+            self.log.throttled("publish", THROTTLE, Level::Warn, || {
+                format!("publishing failed: {e}")
+            });
         }
         Ok(())
     }
@@ -236,7 +245,8 @@ pub fn run(
     let participant = DomainParticipantBuilder::new(domain_id()?)
         .build()
         .map_err(dds("creating the DDS participant"))?;
-    let context = Context::from_domain_participant(participant).map_err(dds("creating the ROS 2 context"))?;
+    let context =
+        Context::from_domain_participant(participant).map_err(dds("creating the ROS 2 context"))?;
     let name = NodeName::new(&args.namespace, &args.node_name)
         .map_err(|e| Error::Config(format!("node name {}: {e:?}", args.fully_qualified_name())))?;
     let mut options = NodeOptions::new().enable_rosout(false);
@@ -244,9 +254,12 @@ pub fn run(
     for (n, v) in &declared {
         options = options.declare_parameter(n, v.clone());
     }
-    let fixed: Vec<(String, ParameterValue)> =
-        declared.into_iter().map(|(n, v)| (n.to_string(), v)).collect();
-    options = options.parameter_validator(Box::new(move |name, value| read_only(&fixed, name, value)));
+    let fixed: Vec<(String, ParameterValue)> = declared
+        .into_iter()
+        .map(|(n, v)| (n.to_string(), v))
+        .collect();
+    options =
+        options.parameter_validator(Box::new(move |name, value| read_only(&fixed, name, value)));
     let mut node = context
         .new_node(name, options)
         .map_err(dds("creating the node"))?;
@@ -254,7 +267,9 @@ pub fn run(
         node.set_parameter("use_sim_time", ParameterValue::Boolean(true))
             .map_err(|e| Error::Config(format!("use_sim_time: {e}")))?;
     }
-    let spinner = node.spinner().map_err(dds("starting the parameter services"))?;
+    let spinner = node
+        .spinner()
+        .map_err(dds("starting the parameter services"))?;
     let spin = std::thread::Builder::new()
         .name("ros2-spinner".into())
         .spawn(move || futures::executor::block_on(spinner.spin()))
@@ -267,7 +282,12 @@ pub fn run(
     let out = Outputs {
         voxels: publisher(&mut node, args, "~/voxels", &out_qos)?,
         markers: publisher(&mut node, args, "~/markers", &out_qos)?,
-        status: publisher(&mut node, args, "~/status", &reliable.clone().history(History::KeepLast { depth: 10 }))?,
+        status: publisher(
+            &mut node,
+            args,
+            "~/status",
+            &reliable.clone().history(History::KeepLast { depth: 10 }),
+        )?,
     };
     let sensor_qos = QosProfile::subscription_default()
         .reliability(Reliability::BestEffort)
@@ -280,8 +300,9 @@ pub fn run(
         .clone()
         .durability(Durability::TransientLocal)
         .history(History::KeepLast { depth: 100 });
-    let tf_sub: Option<Subscription<TfMessage>> =
-        want_tf.then(|| subscription(&mut node, args, "/tf", &tf_qos)).transpose()?;
+    let tf_sub: Option<Subscription<TfMessage>> = want_tf
+        .then(|| subscription(&mut node, args, "/tf", &tf_qos))
+        .transpose()?;
     let tf_static_sub: Option<Subscription<TfMessage>> = want_tf
         .then(|| subscription(&mut node, args, "/tf_static", &static_qos))
         .transpose()?;
@@ -328,7 +349,16 @@ pub fn run(
         args.fully_qualified_name()
     ));
 
-    receive(&clouds, tf_sub.as_ref(), tf_static_sub.as_ref(), &mailbox, &tf, &rejected, &log, &stop);
+    receive(
+        &clouds,
+        tf_sub.as_ref(),
+        tf_static_sub.as_ref(),
+        &mailbox,
+        &tf,
+        &rejected,
+        &log,
+        &stop,
+    );
 
     mailbox.close();
     let finished = done_rx.recv_timeout(grace).is_ok();
@@ -376,7 +406,8 @@ fn publisher<M: Message + Typed>(
     qos: &QosProfile,
 ) -> Result<Publisher<M>, Error> {
     let topic_name = args.resolve_topic(name)?;
-    let n = Name::parse(&topic_name).map_err(|e| Error::Config(format!("topic {topic_name}: {e:?}")))?;
+    let n = Name::parse(&topic_name)
+        .map_err(|e| Error::Config(format!("topic {topic_name}: {e:?}")))?;
     let topic = node
         .create_topic(&n, msg::type_name::<M>(), qos)
         .map_err(dds("creating a topic"))?;
@@ -391,7 +422,8 @@ fn subscription<M: Message + Typed + 'static>(
     qos: &QosProfile,
 ) -> Result<Subscription<M>, Error> {
     let topic_name = args.resolve_topic(name)?;
-    let n = Name::parse(&topic_name).map_err(|e| Error::Config(format!("topic {topic_name}: {e:?}")))?;
+    let n = Name::parse(&topic_name)
+        .map_err(|e| Error::Config(format!("topic {topic_name}: {e:?}")))?;
     let topic = node
         .create_topic(&n, msg::type_name::<M>(), qos)
         .map_err(dds("creating a topic"))?;
@@ -399,7 +431,10 @@ fn subscription<M: Message + Typed + 'static>(
         .map_err(dds("creating a subscription"))
 }
 
-type TfItem = (ros2_client::ReadResult<(TfMessage, ros2_client::MessageInfo)>, bool);
+type TfItem = (
+    ros2_client::ReadResult<(TfMessage, ros2_client::MessageInfo)>,
+    bool,
+);
 
 /// A tf subscription's messages tagged static or not; nothing when there is no subscription.
 fn tf_stream(

@@ -163,7 +163,11 @@ pub fn build(
         let c = classes.color(class)?;
         let mut m = Marker {
             header: header.clone(),
-            ns: classes.names.get(class as usize).cloned().unwrap_or_default(),
+            ns: classes
+                .names
+                .get(class as usize)
+                .cloned()
+                .unwrap_or_default(),
             id: i32::from(class),
             kind: Marker::CUBE_LIST,
             action: Marker::ADD,
@@ -287,15 +291,24 @@ mod tests {
         };
         let s = scene(&[(3, 1, 0, 9), (0, 0, 1, 1), (1, 0, 0, 9)]);
         let (cloud, markers) = build(&h, &s, None, &classes()).unwrap();
-        assert_eq!((cloud.width, cloud.height, cloud.point_step, cloud.row_step), (3, 1, 20, 60));
+        assert_eq!(
+            (cloud.width, cloud.height, cloud.point_step, cloud.row_step),
+            (3, 1, 20, 60)
+        );
         assert_eq!(cloud.data.len(), 60);
         assert_eq!(cloud.header, h);
         let rec = &cloud.data[0..20];
         assert_eq!(f32::from_le_bytes(rec[0..4].try_into().unwrap()), 0.8);
         assert_eq!(rec[12], 1);
-        assert_eq!(f32::from_le_bytes(rec[16..20].try_into().unwrap()).to_bits(), 0x01_0a_ff);
+        assert_eq!(
+            f32::from_le_bytes(rec[16..20].try_into().unwrap()).to_bits(),
+            0x01_0a_ff
+        );
         assert_eq!(markers.markers[0].action, Marker::DELETEALL);
-        let cubes: Vec<(i32, usize)> = markers.markers[1..].iter().map(|m| (m.id, m.points.len())).collect();
+        let cubes: Vec<(i32, usize)> = markers.markers[1..]
+            .iter()
+            .map(|m| (m.id, m.points.len()))
+            .collect();
         assert_eq!(cubes, [(1, 1), (9, 2)]);
         assert!(markers.markers.iter().all(|m| m.header == h));
         assert_eq!(markers.markers[2].scale.x, f64::from(1.6f32));
@@ -309,7 +322,12 @@ mod tests {
 
     #[test]
     fn hostile_layouts_are_refused_before_the_library_reads_them() {
-        let xyz = |n: &str, o| PointField { name: n.into(), offset: o, datatype: 7, count: 1 };
+        let xyz = |n: &str, o| PointField {
+            name: n.into(),
+            offset: o,
+            datatype: 7,
+            count: 1,
+        };
         let good = PointCloud2 {
             fields: vec![xyz("x", 0), xyz("y", 4), xyz("z", 8)],
             point_step: 16,
@@ -331,7 +349,12 @@ mod tests {
         let mut absurd = good.clone();
         absurd.width = u32::MAX;
         absurd.height = u32::MAX;
-        for (what, m) in [("no x", no_x), ("step", short_step), ("data", short_data), ("absurd", absurd)] {
+        for (what, m) in [
+            ("no x", no_x),
+            ("step", short_step),
+            ("data", short_data),
+            ("absurd", absurd),
+        ] {
             let e = with_borrowed(&m, |_| Ok(())).unwrap_err();
             assert!(matches!(e, Error::Message(_)), "{what}: {e}");
         }

@@ -84,7 +84,10 @@ impl Params {
                 "sensor_to_grid",
                 ParameterValue::DoubleArray(self.sensor_to_grid.map(Vec::from).unwrap_or_default()),
             ),
-            ("grid_frame", ParameterValue::String(self.grid_frame.clone())),
+            (
+                "grid_frame",
+                ParameterValue::String(self.grid_frame.clone()),
+            ),
             (
                 "ort_library",
                 ParameterValue::String(path(&self.ort_library).unwrap_or_default()),
@@ -117,7 +120,10 @@ pub fn load(args: &RosArgs) -> Result<(Params, Vec<String>), Error> {
     let mut ignored = Vec::new();
     for file in &args.params_files {
         let text = std::fs::read_to_string(file).map_err(|e| {
-            Error::Config(format!("--params-file {}: cannot read it: {e}", file.display()))
+            Error::Config(format!(
+                "--params-file {}: cannot read it: {e}",
+                file.display()
+            ))
         })?;
         let origin = format!("--params-file {}", file.display());
         for (name, value, strict) in file_values(&text, &fqn, &origin)? {
@@ -182,7 +188,12 @@ fn file_values(text: &str, fqn: &str, origin: &str) -> Result<Vec<(String, Yaml,
                 path.join("/")
             )));
         };
-        flatten(h, "", &mut |name, v| out.push((name, v.clone(), strict)), origin)?;
+        flatten(
+            h,
+            "",
+            &mut |name, v| out.push((name, v.clone(), strict)),
+            origin,
+        )?;
     }
     Ok(out)
 }
@@ -310,7 +321,11 @@ fn apply(p: &mut Params, name: &str, v: &Yaml, strict: bool, origin: &str) -> Re
                 p.sensor_to_grid = None;
                 return Ok(true);
             }
-            let m: Vec<f64> = a.iter().map(number).collect::<Option<_>>().ok_or_else(|| bad(want))?;
+            let m: Vec<f64> = a
+                .iter()
+                .map(number)
+                .collect::<Option<_>>()
+                .ok_or_else(|| bad(want))?;
             let m: [f64; 16] = m.try_into().map_err(|_| bad(want))?;
             SensorPose::from_matrix(matrix(&m)).map_err(|e| {
                 Error::Config(format!("parameter sensor_to_grid ({origin}): {e:#}"))
@@ -381,7 +396,10 @@ mod tests {
         assert_eq!((p.deadline_ms, p.threads, p.observed), (100.0, 1, false));
         assert_eq!(p.grid_frame, "map");
         let pose = "[1,0,0,0.5,0,1,0,0,0,0,1,-1.0,0,0,0,1]";
-        let q = load_args(&format!("--ros-args -p models_dir:=m -p sensor_to_grid:={pose}")).unwrap();
+        let q = load_args(&format!(
+            "--ros-args -p models_dir:=m -p sensor_to_grid:={pose}"
+        ))
+        .unwrap();
         assert_eq!(q.sensor_to_grid.unwrap()[3], 0.5);
         assert!(q.pose().is_some());
     }
@@ -393,7 +411,14 @@ mod tests {
              lmsc_node:\n  ros__parameters:\n    models_dir: /opt/models\n    scale: 2\n    sensor_to_grid: [1.0, 0.0, 0.0, 0.0,  0.0, 1.0, 0.0, 0.0,  0.0, 0.0, 1.0, 0.3,  0.0, 0.0, 0.0, 1.0]\n\
              other_node:\n  ros__parameters:\n    scale: 9\n",
         );
-        let a = parse(["--ros-args", "--params-file", f.path().to_str().unwrap(), "-p", "scale:=1"]).unwrap();
+        let a = parse([
+            "--ros-args",
+            "--params-file",
+            f.path().to_str().unwrap(),
+            "-p",
+            "scale:=1",
+        ])
+        .unwrap();
         let (p, ignored) = load(&a).unwrap();
         assert_eq!(p.models_dir, PathBuf::from("/opt/models"));
         assert_eq!(p.scale, Scale::S1_1, "-p wins over the file");
@@ -401,35 +426,76 @@ mod tests {
         assert_eq!(ignored, ["frame_prefix"]);
         // Nested namespaces and wildcards, with the node moved by __ns.
         let g = yaml("robot:\n  lmsc_node:\n    ros__parameters:\n      models_dir: m\n/**/lmsc_node:\n  ros__parameters:\n    threads: 1\n/*:\n  ros__parameters:\n    threads: 7\n");
-        let a = parse(["--ros-args", "-r", "__ns:=/robot", "--params-file", g.path().to_str().unwrap()]).unwrap();
+        let a = parse([
+            "--ros-args",
+            "-r",
+            "__ns:=/robot",
+            "--params-file",
+            g.path().to_str().unwrap(),
+        ])
+        .unwrap();
         let (p, _) = load(&a).unwrap();
-        assert_eq!((p.models_dir.to_str(), p.threads), (Some("m"), 1), "/* is one token: not /robot/lmsc_node");
+        assert_eq!(
+            (p.models_dir.to_str(), p.threads),
+            (Some("m"), 1),
+            "/* is one token: not /robot/lmsc_node"
+        );
     }
 
     #[test]
     fn bad_values_name_the_parameter_and_where_it_came_from() {
         let cases = [
             ("--ros-args -p scale:=4", "models_dir is not set"),
-            ("--ros-args -p models_dir:=m -p scale:=3", "parameter scale (-p scale:=3): expected an integer 1, 2, 4 or 8, got 3"),
-            ("--ros-args -p models_dir:=m -p scale:=four", "parameter scale"),
-            ("--ros-args -p models_dir:=m -p deadline_ms:=-1", "deadline_ms"),
+            (
+                "--ros-args -p models_dir:=m -p scale:=3",
+                "parameter scale (-p scale:=3): expected an integer 1, 2, 4 or 8, got 3",
+            ),
+            (
+                "--ros-args -p models_dir:=m -p scale:=four",
+                "parameter scale",
+            ),
+            (
+                "--ros-args -p models_dir:=m -p deadline_ms:=-1",
+                "deadline_ms",
+            ),
             ("--ros-args -p models_dir:=m -p threads:=1.5", "threads"),
-            ("--ros-args -p models_dir:=m -p observed:=maybe", "true or false"),
-            ("--ros-args -p models_dir:=m -p sensor_to_grid:=[1,2,3]", "16 numbers"),
-            ("--ros-args -p models_dir:=m -p scal:=4", "unknown parameter \"scal\""),
-            ("--ros-args -p models_dir:=m -p sensor_to_grid:=[2,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1]", "sensor_to_grid"),
+            (
+                "--ros-args -p models_dir:=m -p observed:=maybe",
+                "true or false",
+            ),
+            (
+                "--ros-args -p models_dir:=m -p sensor_to_grid:=[1,2,3]",
+                "16 numbers",
+            ),
+            (
+                "--ros-args -p models_dir:=m -p scal:=4",
+                "unknown parameter \"scal\"",
+            ),
+            (
+                "--ros-args -p models_dir:=m -p sensor_to_grid:=[2,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1]",
+                "sensor_to_grid",
+            ),
         ];
         for (a, want) in cases {
             let e = load_args(a).unwrap_err().to_string();
             assert!(e.contains(want), "{a}: {e}");
         }
         let f = yaml("lmsc_node:\n  ros__parameters:\n    models_dir: m\n    threads: many\n");
-        let e = load_args(&format!("--ros-args --params-file {}", f.path().display())).unwrap_err().to_string();
-        assert!(e.contains("threads") && e.contains(&f.path().display().to_string()), "{e}");
+        let e = load_args(&format!("--ros-args --params-file {}", f.path().display()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("threads") && e.contains(&f.path().display().to_string()),
+            "{e}"
+        );
         let g = yaml("lmsc_node:\n  models_dir: m\n");
-        let e = load_args(&format!("--ros-args --params-file {}", g.path().display())).unwrap_err().to_string();
+        let e = load_args(&format!("--ros-args --params-file {}", g.path().display()))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("ros__parameters"), "{e}");
-        let e = load_args("--ros-args --params-file /no/such.yaml").unwrap_err().to_string();
+        let e = load_args("--ros-args --params-file /no/such.yaml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("/no/such.yaml"), "{e}");
     }
 

@@ -33,9 +33,21 @@ impl Rigid {
         let (x, y, z, w) = (q.x / n, q.y / n, q.z / n, q.w / n);
         Some(Rigid {
             r: [
-                [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-                [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-                [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+                [
+                    1.0 - 2.0 * (y * y + z * z),
+                    2.0 * (x * y - z * w),
+                    2.0 * (x * z + y * w),
+                ],
+                [
+                    2.0 * (x * y + z * w),
+                    1.0 - 2.0 * (x * x + z * z),
+                    2.0 * (y * z - x * w),
+                ],
+                [
+                    2.0 * (x * z - y * w),
+                    2.0 * (y * z + x * w),
+                    1.0 - 2.0 * (x * x + y * y),
+                ],
             ],
             t: [p.x, p.y, p.z],
         })
@@ -43,40 +55,28 @@ impl Rigid {
 
     /// `self * other`: first `other`, then `self`.
     pub fn then_after(&self, other: &Rigid) -> Rigid {
-        let mut r = [[0.0; 3]; 3];
-        let mut t = self.t;
-        for i in 0..3 {
-            for j in 0..3 {
-                r[i][j] = (0..3).map(|k| self.r[i][k] * other.r[k][j]).sum();
-            }
-            t[i] += (0..3).map(|k| self.r[i][k] * other.t[k]).sum::<f64>();
-        }
+        let row = |i: usize| self.r[i];
+        let r = std::array::from_fn(|i| {
+            std::array::from_fn(|j| (0..3).map(|k| row(i)[k] * other.r[k][j]).sum())
+        });
+        let t = std::array::from_fn(|i| {
+            self.t[i] + (0..3).map(|k| row(i)[k] * other.t[k]).sum::<f64>()
+        });
         Rigid { r, t }
     }
 
     pub fn inverse(&self) -> Rigid {
-        let mut r = [[0.0; 3]; 3];
-        let mut t = [0.0; 3];
-        for i in 0..3 {
-            for j in 0..3 {
-                r[i][j] = self.r[j][i];
-            }
-        }
-        for (i, ti) in t.iter_mut().enumerate() {
-            *ti = -(0..3).map(|k| r[i][k] * self.t[k]).sum::<f64>();
-        }
+        let r: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| self.r[j][i]));
+        let t = std::array::from_fn(|i| -(0..3).map(|k| r[i][k] * self.t[k]).sum::<f64>());
         Rigid { r, t }
     }
 
     /// Row-major 4x4.
     pub fn matrix(&self) -> [[f64; 4]; 4] {
-        let mut m = [[0.0; 4]; 4];
-        for i in 0..3 {
-            m[i][..3].copy_from_slice(&self.r[i]);
-            m[i][3] = self.t[i];
-        }
-        m[3][3] = 1.0;
-        m
+        std::array::from_fn(|i| match i {
+            3 => [0.0, 0.0, 0.0, 1.0],
+            _ => [self.r[i][0], self.r[i][1], self.r[i][2], self.t[i]],
+        })
     }
 }
 
@@ -203,12 +203,27 @@ mod tests {
         a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-9)
     }
 
-    const YAW90: [f64; 4] = [0.0, 0.0, std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2];
+    const YAW90: [f64; 4] = [
+        0.0,
+        0.0,
+        std::f64::consts::FRAC_1_SQRT_2,
+        std::f64::consts::FRAC_1_SQRT_2,
+    ];
 
     #[test]
     fn a_direct_static_edge_maps_sensor_points_into_the_grid() {
         let mut b = TfBuffer::default();
-        b.add(&TfMessage { transforms: vec![tf("/lmsc_grid", "velodyne", [2.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])] }, true);
+        b.add(
+            &TfMessage {
+                transforms: vec![tf(
+                    "/lmsc_grid",
+                    "velodyne",
+                    [2.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                )],
+            },
+            true,
+        );
         let r = b.lookup("lmsc_grid", "/velodyne").unwrap();
         assert!(near(apply(&r, [1.0, 1.0, 1.0]), [3.0, 1.0, 1.0]));
         // The other way round is the inverse.
@@ -221,12 +236,41 @@ mod tests {
     fn chains_through_a_common_ancestor_mix_static_and_latest_dynamic_edges() {
         // base_link <- velodyne: 1 m up, yawed 90 degrees; base_link <- grid: 3 m forward (dynamic).
         let mut b = TfBuffer::default();
-        b.add(&TfMessage { transforms: vec![tf("base_link", "velodyne", [0.0, 0.0, 1.0], YAW90)] }, true);
-        b.add(&TfMessage { transforms: vec![tf("base_link", "grid", [9.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])] }, false);
-        b.add(&TfMessage { transforms: vec![tf("base_link", "grid", [3.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0])] }, false);
+        b.add(
+            &TfMessage {
+                transforms: vec![tf("base_link", "velodyne", [0.0, 0.0, 1.0], YAW90)],
+            },
+            true,
+        );
+        b.add(
+            &TfMessage {
+                transforms: vec![tf(
+                    "base_link",
+                    "grid",
+                    [9.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                )],
+            },
+            false,
+        );
+        b.add(
+            &TfMessage {
+                transforms: vec![tf(
+                    "base_link",
+                    "grid",
+                    [3.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 2.0],
+                )],
+            },
+            false,
+        );
         let r = b.lookup("grid", "velodyne").unwrap();
         // velodyne x (1, 0, 0) -> base_link (0, 1, 1) -> grid (-3, 1, 1)
-        assert!(near(apply(&r, [1.0, 0.0, 0.0]), [-3.0, 1.0, 1.0]), "{:?}", apply(&r, [1.0, 0.0, 0.0]));
+        assert!(
+            near(apply(&r, [1.0, 0.0, 0.0]), [-3.0, 1.0, 1.0]),
+            "{:?}",
+            apply(&r, [1.0, 0.0, 0.0])
+        );
         let m = r.matrix();
         assert_eq!(m[3], [0.0, 0.0, 0.0, 1.0]);
         assert!(lmsc_runtime::voxelize::SensorPose::from_matrix(m).is_ok());

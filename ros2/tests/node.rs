@@ -89,8 +89,15 @@ fn hostile_messages_cost_one_log_line_and_publish_nothing() {
     });
     run_peer(d, &plan);
     let log = std::fs::read_to_string(d.join("node.log")).unwrap();
-    let lines: Vec<&str> = log.lines().filter(|l| l.contains("rejected a PointCloud2")).collect();
-    assert_eq!(lines.len(), 1, "six hostile clouds within 5 s: one throttled line, got:\n{log}");
+    let lines: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("rejected a PointCloud2"))
+        .collect();
+    assert_eq!(
+        lines.len(),
+        1,
+        "six hostile clouds within 5 s: one throttled line, got:\n{log}"
+    );
     assert!(lines[0].starts_with("[WARN]"), "{}", lines[0]);
 }
 
@@ -136,18 +143,41 @@ fn a_params_file_a_namespace_and_the_tf_pose_with_its_fallback() {
     run_peer(d, &plan);
     let log = std::fs::read_to_string(d.join("node.log")).unwrap();
     assert!(log.contains("no tf lmsc_grid <- \"velodyne\""), "{log}");
-    assert!(log.contains("some_other_nodes_param"), "the wildcard section's other names are reported: {log}");
+    assert!(
+        log.contains("some_other_nodes_param"),
+        "the wildcard section's other names are reported: {log}"
+    );
 }
 
 #[test]
 fn bad_parameters_stop_the_node_with_one_line() {
     let m = format!("models_dir:={}", models());
     let cases: [(&[&str], i32, &str); 6] = [
-        (&["--ros-args", "-p", "scale:=4"], 2, "models_dir is not set"),
-        (&["--ros-args", "-p", &m, "-p", "scale:=3"], 2, "parameter scale (-p scale:=3)"),
-        (&["--ros-args", "-p", &m, "-p", "treads:=2"], 2, "unknown parameter \"treads\""),
-        (&["--ros-args", "-p", &m, "-p", "sensor_to_grid:=[1,0,0]"], 2, "16 numbers"),
-        (&["--ros-args", "-p", "models_dir:=/no/such/models"], 1, "cannot open /no/such/models"),
+        (
+            &["--ros-args", "-p", "scale:=4"],
+            2,
+            "models_dir is not set",
+        ),
+        (
+            &["--ros-args", "-p", &m, "-p", "scale:=3"],
+            2,
+            "parameter scale (-p scale:=3)",
+        ),
+        (
+            &["--ros-args", "-p", &m, "-p", "treads:=2"],
+            2,
+            "unknown parameter \"treads\"",
+        ),
+        (
+            &["--ros-args", "-p", &m, "-p", "sensor_to_grid:=[1,0,0]"],
+            2,
+            "16 numbers",
+        ),
+        (
+            &["--ros-args", "-p", "models_dir:=/no/such/models"],
+            1,
+            "cannot open /no/such/models",
+        ),
         (&["--points", "x"], 2, "after --ros-args"),
     ];
     for (args, code, want) in cases {
@@ -156,7 +186,10 @@ fn bad_parameters_stop_the_node_with_one_line() {
         assert_eq!(out.status.code(), Some(code), "{args:?}: {err}");
         let lines: Vec<&str> = err.lines().collect();
         assert_eq!(lines.len(), 1, "{args:?}: one line, got {err}");
-        assert!(lines[0].starts_with("lmsc_node: error: ") && lines[0].contains(want), "{args:?}: {err}");
+        assert!(
+            lines[0].starts_with("lmsc_node: error: ") && lines[0].contains(want),
+            "{args:?}: {err}"
+        );
     }
     let help = Command::new(node_bin()).arg("--help").output().unwrap();
     assert!(help.status.success() && String::from_utf8_lossy(&help.stdout).contains("models_dir"));

@@ -26,13 +26,26 @@ fn scan(seq: &str, frame: &str) -> Vec<u8> {
         return std::fs::read(&plain).unwrap();
     }
     let xz = dir.join(format!("{frame}.bin.xz"));
-    assert!(xz.exists(), "{} and {} are both missing", plain.display(), xz.display());
+    assert!(
+        xz.exists(),
+        "{} and {} are both missing",
+        plain.display(),
+        xz.display()
+    );
     let out = Command::new(python())
-        .args(["-c", "import lzma, sys; sys.stdout.buffer.write(lzma.open(sys.argv[1]).read())"])
+        .args([
+            "-c",
+            "import lzma, sys; sys.stdout.buffer.write(lzma.open(sys.argv[1]).read())",
+        ])
         .arg(&xz)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}: {}", xz.display(), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}: {}",
+        xz.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
     out.stdout
 }
 

@@ -52,7 +52,9 @@ pub fn python() -> PathBuf {
 
 /// A KITTI `.bin` scan of the repository's fixture (sequence 00), unzipped.
 pub fn fixture_scan(frame: &str) -> Vec<u8> {
-    let path = root().join(format!("runtime/tests/fixtures/semantickitti/{frame}.bin.gz"));
+    let path = root().join(format!(
+        "runtime/tests/fixtures/semantickitti/{frame}.bin.gz"
+    ));
     let f = std::fs::File::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut out = Vec::new();
     flate2::read::GzDecoder::new(f)
@@ -79,7 +81,12 @@ pub fn reference(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> Vec<u8> 
         ..params(scale)
     };
     let engine = lmsc_ros2::node::open_engine(&p).expect("open models/");
-    let colors = engine.graphs().next().expect("a graph").class_colors.clone();
+    let colors = engine
+        .graphs()
+        .next()
+        .expect("a graph")
+        .class_colors
+        .clone();
     let f = |name, offset| PointField {
         name,
         offset,
@@ -116,7 +123,10 @@ pub fn reference(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> Vec<u8> 
 /// and the node's output when the peer fails.
 pub fn run_peer(dir: &Path, plan: &serde_json::Value) -> String {
     for (tool, arg) in [("unshare", "--version"), ("ip", "-V")] {
-        let ok = Command::new(tool).arg(arg).output().is_ok_and(|o| o.status.success());
+        let ok = Command::new(tool)
+            .arg(arg)
+            .output()
+            .is_ok_and(|o| o.status.success());
         assert!(
             ok,
             "`{tool}` is needed to give each DDS test a network namespace of its own \

@@ -108,6 +108,7 @@ class Peer:
         self.input_topic = Topic(self.dp, plan["input"], R.PointCloud2)
         self.writers = {}
         self.got = {"voxels": [], "markers": [], "status": []}
+        self.status_times = []  # arrival time of each status sample
         log = open(plan["node_log"], "w")
         self.node = subprocess.Popen(plan["node"], stdout=log, stderr=subprocess.STDOUT)
 
@@ -134,7 +135,10 @@ class Peer:
 
     def drain(self):
         for name, r in (("voxels", self.voxels), ("markers", self.markers), ("status", self.status)):
-            self.got[name].extend(r.take(N=100))
+            got = r.take(N=100)
+            self.got[name].extend(got)
+            if name == "status":
+                self.status_times.extend([time.time()] * len(got))
 
     def wait_outputs(self, n, timeout):
         end = time.time() + timeout
@@ -312,12 +316,15 @@ class Peer:
         before = len(self.got["status"])
         period = 1.0 / s["hz"]
         t_next = time.time()
+        sent = {}
         for k in range(s["count"]):
             m = msgs[k % len(msgs)]
             m.header.stamp = R.Time(sec=1000 + k // 10, nanosec=(k % 10) * 100_000_000)
+            sent[f"{m.header.stamp.sec}.{m.header.stamp.nanosec:09d}"] = None
             while time.time() < t_next:
                 self.drain()
                 time.sleep(0.002)
+            sent[f"{m.header.stamp.sec}.{m.header.stamp.nanosec:09d}"] = time.time()
             w.write(m)
             t_next += period
         end = time.time() + 10
@@ -331,10 +338,13 @@ class Peer:
         if not st:
             fail("bench: no output")
         lat = sorted(float(x["latency_ms"]) for x in st)
-        pct = lambda q: lat[min(len(lat) - 1, int(q * len(lat)))]
+        # Publish (after the peer serialized the cloud) to the status' arrival at the peer.
+        e2e = sorted(1e3 * (t - sent[x["stamp"]]) for x, t in zip(st, self.status_times[before:]))
+        pct = lambda v, q: v[min(len(v) - 1, int(q * len(v)))]
         say(f"bench: {s['hz']} Hz, scale 1:{st[-1]['scale']}: {s['count']} scans sent, {len(st)} completed, "
             f"{st[-1]['dropped']} dropped by the node, {s['count'] - len(st) - int(st[-1]['dropped'])} lost "
-            f"before it; latency p50 {pct(0.5):.1f} ms p95 {pct(0.95):.1f} ms")
+            f"before it; completion latency p50 {pct(lat, 0.5):.1f} ms p95 {pct(lat, 0.95):.1f} ms; "
+            f"publish-to-status p50 {pct(e2e, 0.5):.1f} ms p95 {pct(e2e, 0.95):.1f} ms")
 
     def run(self):
         try:
