@@ -58,7 +58,8 @@ fn scans_from_cyclone_publishers_come_back_as_the_engines_voxels() {
             {"op": "params", "names": ["models_dir", "scale", "deadline_ms", "threads", "observed",
                                        "sensor_to_grid", "grid_frame", "ort_library", "use_sim_time"],
              "values": {"scale": [2, 4], "threads": [2, 2], "observed": [1, true], "deadline_ms": [3, 0.0],
-                        "models_dir": [4, models()], "sensor_to_grid": [8, []], "grid_frame": [4, ""]}},
+                        "models_dir": [4, models()], "sensor_to_grid": [8, []], "grid_frame": [4, ""]},
+             "refuse": ["scale", [2, 8]]},
             {"op": "sigint", "within_s": 1.0},
         ],
     });
@@ -147,6 +148,35 @@ fn a_params_file_a_namespace_and_the_tf_pose_with_its_fallback() {
         log.contains("some_other_nodes_param"),
         "the wildcard section's other names are reported: {log}"
     );
+}
+
+#[test]
+fn the_deadline_mode_walks_from_the_coarsest_scale_to_the_finest_that_fits() {
+    let _one = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let s0 = fixture_scan("000000");
+    let scan = write(d, "000000.bin", &s0);
+    // A deadline no scale misses: 1:8 first, then one finer per scan (lmsc_runtime::anytime).
+    let steps: Vec<_> = [Scale::S1_8, Scale::S1_4, Scale::S1_2, Scale::S1_1]
+        .into_iter()
+        .enumerate()
+        .map(|(k, s)| {
+            json!({"op": "scan", "name": format!("scan {k} at 1:{}", s.factor()), "scan": scan,
+                   "layout": "organized_f32", "reliable": true, "stamp": [k, 0], "timeout": 120,
+                   "expect": write(d, &format!("r{k}.bin"), &reference(&s0, s, KITTI)),
+                   "voxel_size": 0.2 * s.factor() as f64, "status": {"scale": s.factor()}})
+        })
+        .chain([json!({"op": "sigint", "within_s": 1.0})])
+        .collect();
+    let plan = json!({
+        "node": [node_bin(), "--ros-args", "-p", format!("models_dir:={}", models()), "-p", "deadline_ms:=1000000"],
+        "node_log": d.join("node.log"),
+        "input": "rt/input",
+        "node_fqn": "/lmsc_node",
+        "steps": steps,
+    });
+    run_peer(d, &plan);
 }
 
 #[test]

@@ -282,7 +282,16 @@ class Peer:
             have = getattr(v, field[typ]) if v.type == typ else None
             if v.type != typ or (list(have) if typ == 8 else have) != want:
                 fail(f"get_parameters {name}: type {v.type} value {have!r}, expected type {typ} value {want!r}")
-        say(f"params: list_parameters {names}; get_parameters typed as declared")
+        said = f"params: list_parameters {names}; get_parameters typed as declared"
+        if "refuse" in s:
+            name, (typ, value) = s["refuse"]
+            v = R.ParameterValue(type=typ, **{field[typ]: value})
+            res = call("set_parameters", R.SetParametersRequest, R.SetParametersResponse,
+                       R.SetParametersRequest(parameters=[R.Parameter(name=name, value=v)]))
+            if len(res.results) != 1 or res.results[0].successful or "read-only" not in res.results[0].reason:
+                fail(f"set_parameters {name}:={value!r} was not refused as read-only: {res.results}")
+            said += f"; set_parameters {name} refused: {res.results[0].reason}"
+        say(said)
 
     def op_tf_static(self, s):
         qos = Qos(RELIABLE, Policy.Durability.TransientLocal, Policy.History.KeepLast(1), CDR)

@@ -339,6 +339,32 @@ class GetParametersResponse(IdlStruct, typename=_ros("rcl_interfaces", "GetParam
     values: t.sequence[ParameterValue] = field(default_factory=list)
 
 
+@dataclass
+@final
+class Parameter(IdlStruct, typename=_ros("rcl_interfaces", "Parameter")):
+    name: str = ""
+    value: ParameterValue = field(default_factory=ParameterValue)
+
+
+@dataclass
+@final
+class SetParametersRequest(IdlStruct, typename=_ros("rcl_interfaces", "SetParameters_Request", "srv")):
+    parameters: t.sequence[Parameter] = field(default_factory=list)
+
+
+@dataclass
+@final
+class SetParametersResult(IdlStruct, typename=_ros("rcl_interfaces", "SetParametersResult")):
+    successful: bool = False
+    reason: str = ""
+
+
+@dataclass
+@final
+class SetParametersResponse(IdlStruct, typename=_ros("rcl_interfaces", "SetParameters_Response", "srv")):
+    results: t.sequence[SetParametersResult] = field(default_factory=list)
+
+
 # ROS type name -> the struct here, for the comparison with rosbags.
 ROS_TYPES = {
     "builtin_interfaces/msg/Time": Time,
@@ -362,6 +388,8 @@ ROS_TYPES = {
     "tf2_msgs/msg/TFMessage": TFMessage,
     "rcl_interfaces/msg/ListParametersResult": ListParametersResult,
     "rcl_interfaces/msg/ParameterValue": ParameterValue,
+    "rcl_interfaces/msg/Parameter": Parameter,
+    "rcl_interfaces/msg/SetParametersResult": SetParametersResult,
 }
 
 _BASE = {bool: "bool", str: "string"}
