@@ -21,6 +21,7 @@ pub mod labels;
 pub mod manifest;
 pub mod metrics;
 pub mod native;
+pub mod nav;
 pub mod observed;
 pub(crate) mod pool;
 pub mod pooling;
