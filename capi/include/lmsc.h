@@ -76,6 +76,15 @@
 
 #define LMSC_FLOAT64 8
 
+// `LmscOccupancyGrid::data` value of a free cell (as `nav_msgs/OccupancyGrid`).
+#define LMSC_CELL_FREE 0
+
+// `LmscOccupancyGrid::data` value of an occupied cell.
+#define LMSC_CELL_OCCUPIED 100
+
+// `LmscOccupancyGrid::data` value of a cell the completion says nothing about.
+#define LMSC_CELL_UNKNOWN -1
+
 // An open set of LMSC graphs (opaque).
 typedef struct LmscEngine LmscEngine;
 
@@ -168,6 +177,45 @@ typedef struct LmscCompletion {
   // Points that passed the filters and landed in the grid.
   size_t points_kept;
 } LmscCompletion;
+
+// How a completion becomes a 2D grid. Start from `lmsc_occupancy_options_default()`.
+//
+// Per column: the ground level is the top of its lowest ground-class voxel, else `nominal_ground_z`;
+// occupied where an obstacle-class voxel overlaps the band `(band_min, band_max)` metres above it;
+// free where the column has a ground voxel and nothing but ground (or obstacles outside the band) in
+// the band; unknown otherwise (no ground voxel, or a class in neither list inside the band).
+typedef struct LmscOccupancyOptions {
+  // `sizeof(LmscOccupancyOptions)`, set by `lmsc_occupancy_options_default`.
+  uint32_t struct_size;
+  // Class ids (1..) that block; the defaults point to static storage. NULL only with 0 entries.
+  const uint8_t *obstacle_classes;
+  size_t num_obstacle_classes;
+  // Class ids (1..) that are ground. NULL only with 0 entries.
+  const uint8_t *ground_classes;
+  size_t num_ground_classes;
+  // The band, metres above the ground level; band_min < band_max.
+  float band_min;
+  float band_max;
+  // Grid-frame z of the ground where a column has no ground voxel (-1.73 for KITTI's mount); also the
+  // grid's origin z.
+  float nominal_ground_z;
+} LmscOccupancyOptions;
+
+// A 2D occupancy grid. Owned by the library: free with `lmsc_occupancy_grid_free`.
+typedef struct LmscOccupancyGrid {
+  // Cells along x (the completion's dims[0]).
+  uint32_t width;
+  // Cells along y (dims[1]).
+  uint32_t height;
+  // Edge of one cell, metres (the completion's voxel size).
+  float resolution;
+  // Grid-frame position of cell (0, 0)'s minimum corner (z: the nominal ground); no rotation.
+  float origin[3];
+  // `width * height` cells, `LMSC_CELL_*`, cell (i, j) at `j * width + i`: row 0 is the lowest y, as
+  // `nav_msgs/OccupancyGrid::data`.
+  const int8_t *data;
+  size_t num_cells;
+} LmscOccupancyGrid;
 
 #ifdef __cplusplus
 extern "C" {
@@ -264,6 +312,29 @@ int32_t lmsc_complete_grid(const struct LmscEngine *engine,
 // # Safety
 // `completion` is NULL or a pointer from `lmsc_complete_*` not yet freed.
 void lmsc_completion_free(struct LmscCompletion *completion);
+
+// Default options: the SemanticKITTI obstacle classes (vehicles, person, riders, building, fence,
+// vegetation, trunk, pole, traffic-sign), ground classes (road, parking, sidewalk, other-ground,
+// terrain), a band from 0 to 2 m, the nominal ground 1.73 m below the sensor.
+struct LmscOccupancyOptions lmsc_occupancy_options_default(void);
+
+// Projects a completion to a 2D occupancy grid (the rule at `LmscOccupancyOptions`). `options` may be
+// NULL (the defaults). On success `*out` holds the grid (free with `lmsc_occupancy_grid_free`); on
+// failure NULL.
+//
+// # Safety
+// `completion` comes from `lmsc_complete_*` and is not yet freed (or its `labels` points to
+// `num_labels` readable bytes); `options` is NULL or points to an `LmscOccupancyOptions` whose lists
+// hold the counts they claim; `out` points to writable storage for a pointer.
+int32_t lmsc_occupancy_grid(const struct LmscCompletion *completion,
+                            const struct LmscOccupancyOptions *options,
+                            struct LmscOccupancyGrid **out);
+
+// Frees a grid (NULL is ignored).
+//
+// # Safety
+// `grid` is NULL or a pointer from `lmsc_occupancy_grid` not yet freed.
+void lmsc_occupancy_grid_free(struct LmscOccupancyGrid *grid);
 
 #ifdef __cplusplus
 }  // extern "C"

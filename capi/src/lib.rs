@@ -23,6 +23,10 @@ use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 
+// The 2D occupancy grid of a completion (`lmsc_occupancy_grid`), apart from the engine's calls.
+mod occupancy;
+pub use occupancy::*;
+
 /// Version of this library (also returned by `lmsc_version`).
 pub const LMSC_VERSION_MAJOR: u32 = 0;
 pub const LMSC_VERSION_MINOR: u32 = 1;

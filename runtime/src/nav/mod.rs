@@ -156,8 +156,9 @@ impl LabelView<'_> {
     /// Checks that the geometry is usable and the labels fill it.
     pub fn check(&self) -> Result<()> {
         let d = self.dims;
+        // Not `d.is_empty()`: its product may overflow on dims from outside.
         ensure!(
-            !d.is_empty(),
+            d.x > 0 && d.y > 0 && d.z > 0,
             invalid!("the completion's grid {d} has no voxels")
         );
         let n = d.x.checked_mul(d.y).and_then(|n| n.checked_mul(d.z));
