@@ -23,6 +23,12 @@
     <param name="grid_frame" value="$(arg grid_frame)"/>
     <!-- sensor_to_grid: 16 numbers, row-major 4x4 sensor -> grid; absent: mounted like KITTI's HDL-64E
     <rosparam param="sensor_to_grid">[1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]</rosparam> -->
+    <!-- ~occupancy (nav_msgs/OccupancyGrid) follows the library's defaults unless these are set:
+    <param name="band_min" value="0.0"/> <param name="band_max" value="2.0"/> (metres above the ground)
+    <param name="nominal_ground_z" value="-1.73"/> (grid z of the ground where a column shows none)
+    <rosparam param="obstacle_classes">[1, 2, 3, 4, 5, 6, 7, 8, 13, 14, 15, 16, 18, 19]</rosparam>
+    <rosparam param="ground_classes">[9, 10, 11, 12, 17]</rosparam>
+    <param name="occupancy" value="false"/> (no grid) -->
   </node>
 
   <node if="$(arg rviz)" name="rviz" pkg="rviz" type="rviz" args="-d $(dirname)/../rviz/lmsc.rviz"/>

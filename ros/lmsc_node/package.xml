@@ -6,6 +6,7 @@
   <description>LMSCNet semantic scene completion of PointCloud2 scans, on the LMSC C API</description>
   <maintainer email="lmsc@example.invalid">LMSC</maintainer>
   <license>MIT OR Apache-2.0</license>
+  <depend>nav_msgs</depend>
   <depend>roscpp</depend>
   <depend>sensor_msgs</depend>
   <depend>std_msgs</depend>

@@ -2,13 +2,16 @@
 """The end-to-end checker of ros/test/e2e.sh: a rospy node beside lmsc_node.
 
   check.py replay   BAG REF_DIR SCALE   rosbag play BAG; one voxels cloud per scan (or a reported drop), each
-                                        byte for byte the reference's (lmsc_reference) at SCALE, markers too
+                                        byte for byte the reference's (lmsc_reference) at SCALE, markers too;
+                                        ~occupancy cell for cell the Rust library's map (occupancy_reference)
   check.py hostile  BAG REF_DIR SCALE   malformed clouds are rejected without output, then a good one passes
   check.py bench    BAG - -             rosbag play BAG at its stamps; prints outputs, drops, p50/p95 latency
   check.py tf       BAG REF_DIR SCALE [X]  replay with a static tf lmsc_grid <- velodyne (x + X m, default 2)
-                                         on /tf_static
-  check.py rviz     BAG DISPLAY PNG     loop BAG to the node while RViz on DISPLAY draws its markers; screenshot
-                                        to PNG once the road shows
+                                         on /tf_static; ~occupancy's origin X m behind the grid's
+  check.py rviz     BAG DISPLAY PNG [occupancy]  loop BAG to the node while RViz on DISPLAY draws its
+                                        markers over ~occupancy (ros/rviz/lmsc.rviz); screenshot to PNG once
+                                        the road and the map show; "occupancy": the map alone from above
+                                        (ros/rviz/occupancy.rviz), once its free and occupied cells show
   check.py deadline BAG REF_DIR MODE    the same scan 5 times to a deadline-mode node; MODE "fast": scales
                                         8, 4, 2, 1, 1; "slow": always 8; each result equals the reference
 Exit status 0 on success; every failure says what differed.
@@ -24,6 +27,7 @@ import time
 import rosbag
 import rospy
 from sensor_msgs.msg import PointCloud2, PointField
+from nav_msgs.msg import OccupancyGrid
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
@@ -40,10 +44,11 @@ def fail(msg):
 class Outputs:
     def __init__(self):
         self.lock = threading.Lock()
-        self.voxels, self.status, self.markers = [], [], []
+        self.voxels, self.status, self.markers, self.occupancy = [], [], [], []
         rospy.Subscriber(NODE + "/voxels", PointCloud2, self._add(self.voxels), queue_size=100)
         rospy.Subscriber(NODE + "/status", String, self._add(self.status), queue_size=100)
         rospy.Subscriber(NODE + "/markers", MarkerArray, self._add(self.markers), queue_size=100)
+        rospy.Subscriber(NODE + "/occupancy", OccupancyGrid, self._add(self.occupancy), queue_size=100)
 
     def _add(self, into):
         def cb(msg):
@@ -52,11 +57,11 @@ class Outputs:
         return cb
 
     def wait(self, n, timeout):
-        """Waits until n status messages (and their clouds and markers) have arrived."""
+        """Waits until n status messages (and their clouds, markers and occupancy grids) have arrived."""
         end = time.time() + timeout
         while time.time() < end and not rospy.is_shutdown():
             with self.lock:
-                if len(self.status) >= n and len(self.voxels) >= n and len(self.markers) >= n:
+                if min(len(self.status), len(self.voxels), len(self.markers), len(self.occupancy)) >= n:
                     return
             time.sleep(0.05)
 
@@ -131,6 +136,61 @@ def check_markers(m, labels, what):
         fail(f"{what}: markers per class {got} != voxels per class {per_class}")
 
 
+def read_map(ref_dir, scale, frame):
+    """The reference's map_server pair FRAME.yaml + FRAME.pgm: (width, height, resolution, [x, y, yaw],
+    cells in nav_msgs/OccupancyGrid order), decoded with map_server's trinary thresholds."""
+    yaml_path = os.path.join(ref_dir, f"s{scale}", f"{frame:06d}.yaml")
+    keys = dict(line.split(":", 1) for line in open(yaml_path).read().splitlines() if ":" in line)
+    keys = {k.strip(): v.strip() for k, v in keys.items()}
+    if keys.get("mode", "trinary") != "trinary" or keys["negate"] != "0":
+        fail(f"{yaml_path}: not a trinary map: {keys}")
+    origin = [float(x) for x in keys["origin"].strip("[]").split(",")]
+    pgm = open(os.path.join(os.path.dirname(yaml_path), keys["image"].strip('"')), "rb").read()
+    fields, at = [], 2
+    while len(fields) < 3:
+        while pgm[at:at + 1].isspace() or pgm[at:at + 1] == b"#":
+            at = pgm.index(b"\n", at) + 1 if pgm[at:at + 1] == b"#" else at + 1
+        end = at
+        while pgm[end:end + 1].isdigit():
+            end += 1
+        fields.append(int(pgm[at:end]))
+        at = end
+    w, h, maxval = fields
+    pixels = pgm[at + 1:]
+    if not pgm.startswith(b"P5") or maxval != 255 or len(pixels) != w * h:
+        fail(f"{yaml_path}: image is not a {w}x{h} P5 map")
+    occ, free = float(keys["occupied_thresh"]), float(keys["free_thresh"])
+
+    def cell(v):
+        p = (255 - v) / 255.0
+        return 100 if p > occ else 0 if p < free else -1
+    rows = [pixels[r * w:(r + 1) * w] for r in range(h)]
+    data = [cell(v) for row in reversed(rows) for v in row]
+    return w, h, float(keys["resolution"]), origin, data
+
+
+def check_occupancy(g, v, ref_dir, scale, frame, what, shift=0.0):
+    """~occupancy against the reference map: the cloud's header, the map's size and resolution, its origin
+    (moved back by `shift` m along x when the grid frame sits at x + shift), every cell."""
+    if g.header.stamp != v.header.stamp or g.header.frame_id != v.header.frame_id:
+        fail(f"{what}: occupancy stamped {g.header.stamp} / {g.header.frame_id!r}, not like the cloud")
+    w, h, res, origin, want = read_map(ref_dir, scale, frame)
+    i, p, q = g.info, g.info.origin.position, g.info.origin.orientation
+    if (i.width, i.height) != (w, h) or abs(i.resolution - res) > 1e-6:
+        fail(f"{what}: occupancy {i.width}x{i.height} at {i.resolution} m, reference {w}x{h} at {res} m")
+    if abs(p.x - (origin[0] - shift)) > 1e-4 or abs(p.y - origin[1]) > 1e-4 or abs(p.z - (-1.73)) > 1e-4 \
+            or (q.x, q.y, q.z, q.w) != (0, 0, 0, 1) or origin[2] != 0:
+        fail(f"{what}: occupancy origin {p} {q}, reference {origin} (x - {shift}, z -1.73)")
+    got = list(g.data)
+    if got != want:
+        diff = sum(1 for a, b in zip(got, want) if a != b)
+        fail(f"{what}: {diff} of {len(want)} occupancy cells differ from the reference map")
+    counts = {k: got.count(k) for k in (0, 100, -1)}
+    if not counts[0] or not counts[100]:
+        fail(f"{what}: occupancy has no free or no occupied cell: {counts}")
+    return counts
+
+
 def birdseye_png(v, path, px=0.1):
     """A bird's-eye PNG of a published voxels cloud: the grid's 51.2 m x 51.2 m, x up, each voxel a square
     of its class colour (the highest voxel of a column on top), 0.1 m per pixel."""
@@ -156,7 +216,7 @@ def birdseye_png(v, path, px=0.1):
     print(f"check: wrote {path} ({n}x{n}, bird's-eye of the published cloud)", flush=True)
 
 
-def replay(bag_path, ref_dir, scale, out):
+def replay(bag_path, ref_dir, scale, out, shift=0.0):
     msgs = scans(bag_path)
     wait_for_subscriber(INPUT)
     play = subprocess.run(["rosbag", "play", "--quiet", "--wait-for-subscribers", bag_path],
@@ -165,15 +225,16 @@ def replay(bag_path, ref_dir, scale, out):
         fail(f"rosbag play failed: {play.stdout}")
     out.wait(len(msgs), 60)
     with out.lock:
-        status, voxels, markers = list(out.status), list(out.voxels), list(out.markers)
+        status, voxels, markers, grids = list(out.status), list(out.voxels), list(out.markers), list(out.occupancy)
     dropped = int(status_fields(status[-1])["dropped"]) if status else 0
     print(f"check: replay: {len(msgs)} scans played, {len(voxels)} clouds, {len(markers)} marker arrays, "
           f"{len(status)} status, {dropped} dropped", flush=True)
-    if len(voxels) + dropped != len(msgs) or len(status) != len(voxels) or len(markers) != len(voxels):
-        fail("not one output per scan (outputs + dropped != scans)")
+    if len(voxels) + dropped != len(msgs) or len(status) != len(voxels) or len(markers) != len(voxels) \
+            or len(grids) != len(voxels):
+        fail(f"not one output per scan (outputs + dropped != scans; {len(grids)} occupancy grids)")
     first = msgs[0].header.stamp
     stamps = {m.header.stamp for m in msgs}
-    for v, m, s in zip(voxels, markers, status):
+    for v, m, s, g in zip(voxels, markers, status, grids):
         if v.header.stamp not in stamps or v.header.frame_id != msgs[0].header.frame_id:
             fail(f"output stamped {v.header.stamp} / {v.header.frame_id!r}, not an input's header")
         if m.markers[-1].header.stamp != v.header.stamp or status_fields(s)["stamp"] != \
@@ -186,7 +247,10 @@ def replay(bag_path, ref_dir, scale, out):
         fields = status_fields(s)
         if fields["scale"] != str(scale):
             fail(f"{what}: status says {s.data}")
-        print(f"check: {what}: {v.width} voxels == reference byte for byte; {s.data}", flush=True)
+        counts = check_occupancy(g, v, ref_dir, scale, frame, what, shift)
+        print(f"check: {what}: {v.width} voxels == reference byte for byte; occupancy {g.info.width}x"
+              f"{g.info.height} == reference map cell for cell ({counts[0]} free, {counts[100]} occupied, "
+              f"{counts[-1]} unknown); {s.data}", flush=True)
         if os.environ.get("LMSC_ROS_PNG_DIR"):
             birdseye_png(v, os.path.join(os.environ["LMSC_ROS_PNG_DIR"], f"lmsc_node_{frame:06d}_1_{scale}.png"))
 
@@ -284,28 +348,47 @@ def bench(bag_path, out):
           f"{status[-1]['dropped']} dropped, latency p50 {pct(0.5):.1f} ms p95 {pct(0.95):.1f} ms", flush=True)
 
 
-def rviz_shot(bag_path, display, path, timeout=60):
-    """Loops the bag to lmsc_node while RViz (on X display `display`, ros/rviz/lmsc.rviz) draws its
-    markers; saves a screenshot of the display to `path` once the road class colour covers a fair share of
-    it (RViz renders in software here, at a few frames per second)."""
+# Colours of RViz's Map display ("map" scheme, alpha 0.8) over the background (30, 30, 30): a free cell is
+# white, an occupied one black, an unknown one (112, 137, 134), each 80% over the background.
+MAP_FREE, MAP_OCCUPIED, MAP_UNKNOWN = (210, 210, 210), (6, 6, 6), (96, 116, 113)
+
+
+def rviz_shot(bag_path, display, path, kind="voxels", timeout=60):
+    """Loops the bag to lmsc_node while RViz (on X display `display`) draws its outputs; saves a screenshot
+    of the display to `path` once they show (RViz renders in software here, at a few frames per second).
+    kind "voxels" (ros/rviz/lmsc.rviz): the road class colour of the markers covers a fair share, and the
+    map's unknown cells show around them. kind "occupancy" (ros/rviz/occupancy.rviz, no markers): the
+    map's free and occupied cells show."""
     from PIL import ImageGrab
     wait_for_subscriber(INPUT)
-    wait_for_subscriber("/lmsc_node/markers", node="/rviz")
+    topic = "/lmsc_node/markers" if kind == "voxels" else "/lmsc_node/occupancy"
+    wait_for_subscriber(topic, node="/rviz")
+
+    def near(p, c):
+        return all(abs(a - b) <= 3 for a, b in zip(p, c))
     play = subprocess.Popen(["rosbag", "play", "--quiet", "--loop", bag_path],
                             stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:
-        end, road = time.time() + timeout, 0
+        end, seen = time.time() + timeout, {}
         while time.time() < end:
             time.sleep(2.0)
             img = ImageGrab.grab(xdisplay=display).convert("RGB")
-            # road is (255, 0, 255) in the class table; lit faces keep it far from every other class
-            road = sum(1 for r, g, b in img.getdata() if r > 200 and g < 80 and b > 200)
-            if road > 0.01 * img.width * img.height:
+            share = 0.01 * img.width * img.height
+            pixels = list(img.getdata())
+            if kind == "voxels":
+                # road is (255, 0, 255) in the class table; lit faces keep it far from every other class
+                seen = {"road": sum(1 for r, g, b in pixels if r > 200 and g < 80 and b > 200),
+                        "map unknown": sum(1 for p in pixels if near(p, MAP_UNKNOWN))}
+                done = seen["road"] > share and seen["map unknown"] > share
+            else:
+                seen = {"map free": sum(1 for p in pixels if near(p, MAP_FREE)),
+                        "map occupied": sum(1 for p in pixels if near(p, MAP_OCCUPIED))}
+                done = seen["map free"] > share and seen["map occupied"] > 0.1 * share
+            if done:
                 img.save(path)
-                print(f"check: rviz: screenshot {img.width}x{img.height} with {road} road pixels: {path}",
-                      flush=True)
+                print(f"check: rviz: screenshot {img.width}x{img.height}, pixels {seen}: {path}", flush=True)
                 return
-        fail(f"RViz never showed the road of the markers (last screenshot: {road} road pixels)")
+        fail(f"RViz never showed the {kind} view (last screenshot's pixels: {seen})")
     finally:
         play.terminate()
         play.wait()
@@ -337,9 +420,9 @@ def main():
         x = float(sys.argv[5]) if len(sys.argv) > 5 else 2.0
         keep = publish_static_tf(x)  # noqa: F841 (the latched publisher must outlive the replay)
         time.sleep(1.0)
-        replay(bag_path, ref_dir, int(arg), out)
+        replay(bag_path, ref_dir, int(arg), out, shift=x)
     elif mode == "rviz":
-        rviz_shot(bag_path, ref_dir, arg)
+        rviz_shot(bag_path, ref_dir, arg, *sys.argv[5:6])
     elif mode == "bench":
         bench(bag_path, out)
     elif mode == "deadline":

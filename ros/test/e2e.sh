@@ -3,7 +3,8 @@
 #
 # roscore on a free loopback port; lmsc_node (built here with CMake against liblmsc); the fixture scans
 # as a bag (ros/scripts/kitti_to_bag.py) played by `rosbag play`; ros/test/check.py checks one output per
-# scan, each byte for byte equal to lmsc_reference's (the C API without ROS), hostile clouds rejected
+# scan, each byte for byte equal to lmsc_reference's (the C API without ROS) and its ~occupancy grid cell
+# for cell equal to the Rust library's map (occupancy_reference), hostile clouds rejected
 # without output, the deadline mode's scale choice, SIGINT stopping the node within a second, the launch
 # file, and a master killed and restarted under a running node. First, ros/test/kitti_to_bag_times.py
 # checks the converter's --times stamps and point layout (it needs only ROS's Python packages).
@@ -30,11 +31,12 @@ command -v rosbag >/dev/null || missing+=(rosbag)
 [ -f /usr/include/sensor_msgs/PointCloud2.h ] || missing+=(sensor_msgs headers)
 [ -f /usr/include/visualization_msgs/MarkerArray.h ] || missing+=(visualization_msgs headers)
 [ -f /usr/include/tf2_ros/transform_listener.h ] || missing+=(tf2_ros headers)
+[ -f /usr/include/nav_msgs/OccupancyGrid.h ] || missing+=(nav_msgs headers)
 command -v cmake >/dev/null || missing+=(cmake)
-/usr/bin/python3 -c 'import rosbag, rospy, numpy, sensor_msgs.msg, visualization_msgs.msg, tf2_msgs.msg' 2>/dev/null ||
-  missing+=(python3 rosbag/rospy/numpy/sensor_msgs/visualization_msgs/tf2_msgs)
+/usr/bin/python3 -c 'import rosbag, rospy, numpy, sensor_msgs.msg, visualization_msgs.msg, tf2_msgs.msg, nav_msgs.msg' 2>/dev/null ||
+  missing+=(python3 rosbag/rospy/numpy/sensor_msgs/visualization_msgs/tf2_msgs/nav_msgs)
 if [ ${#missing[@]} -gt 0 ]; then
-  echo "ros group: NOT RUN: ROS 1 is not installed here (missing: ${missing[*]}); apt-get install ros-core libroscpp-dev libsensor-msgs-dev libvisualization-msgs-dev librosbag-dev python3-rosbag python3-sensor-msgs python3-visualization-msgs python3-numpy cmake libtf2-ros-dev python3-tf2-msgs"
+  echo "ros group: NOT RUN: ROS 1 is not installed here (missing: ${missing[*]}); apt-get install ros-core libroscpp-dev libsensor-msgs-dev libvisualization-msgs-dev librosbag-dev python3-rosbag python3-sensor-msgs python3-visualization-msgs python3-numpy cmake libtf2-ros-dev python3-tf2-msgs libnav-msgs-dev python3-nav-msgs"
   exit 0
 fi
 echo "ros group: running (roscpp $(pkg-config --modversion roscpp 2>/dev/null || echo '?'))"
@@ -85,6 +87,26 @@ for dx in 2 4; do
   done
 done
 cmp -s "$tmp/ref_tf2/s8/000000.voxels" "$tmp/ref_tf4/s8/000000.voxels" && fail "x + 2 m and x + 4 m give the same 1:8 reference"
+
+# ~occupancy's references: the map_server pairs (FRAME.yaml + FRAME.pgm) the CLI's --occupancy writes,
+# from the Rust library alone (runtime/examples/occupancy_reference.rs), beside the voxel references. The
+# tf phase's node also gets occupancy parameters (a narrower band, vegetation as ground), and its 1:4
+# reference the same options; they must change the map.
+occ_params=(_band_min:=0.2 _band_max:=1.2 _ground_classes:=9,10,11,12,17,15
+  _obstacle_classes:=1,2,3,4,5,6,7,8,13,14,16,18,19)
+occ_flags=(--band 0.2 1.2 --ground 9,10,11,12,17,15 --obstacles 1,2,3,4,5,6,7,8,13,14,16,18,19)
+occ_ref() { cargo run -q -p lmsc-runtime --example occupancy_reference -- models "$@" "$tmp/000000.bin" "$tmp/000005.bin"; }
+for s in 1 2 4 8; do occ_ref $s "$tmp/ref/s$s"; done
+for dx in 2 4; do
+  for s in 4 8; do
+    flags=()
+    [ "$dx$s" = 24 ] && flags=("${occ_flags[@]}")
+    LMSC_POSE="1 0 0 $dx  0 1 0 0  0 0 1 0  0 0 0 1" occ_ref $s "$tmp/ref_tf$dx/s$s" "${flags[@]}"
+  done
+done
+mkdir -p "$tmp/ref_tf2_default/s4"
+LMSC_POSE="1 0 0 2  0 1 0 0  0 0 1 0  0 0 0 1" occ_ref 4 "$tmp/ref_tf2_default/s4"
+cmp -s "$tmp/ref_tf2/s4/000000.pgm" "$tmp/ref_tf2_default/s4/000000.pgm" && fail "the occupancy parameters do not change the 1:4 map"
 
 port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log
@@ -153,15 +175,25 @@ if command -v rviz >/dev/null && command -v Xvfb >/dev/null && /usr/bin/python3 
   pids+=($rviz)
   /usr/bin/python3 ros/test/check.py rviz "$tmp/scans.bag" "$display" "$png_dir/rviz_000000_1_4.png" || fail "RViz screenshot"
   kill -INT -- "-$rviz" 2>/dev/null || true
+  # The map alone, from above (ros/rviz/occupancy.rviz): ~occupancy's free and occupied cells.
+  for _ in $(seq 50); do kill -0 -- "-$rviz" 2>/dev/null || break; sleep 0.1; done
+  DISPLAY=$display LIBGL_ALWAYS_SOFTWARE=1 setsid rviz -d ros/rviz/occupancy.rviz >"$tmp/rviz_occupancy.log" 2>&1 &
+  rviz=$!
+  pids+=($rviz)
+  /usr/bin/python3 ros/test/check.py rviz "$tmp/scans.bag" "$display" "$png_dir/rviz_occupancy_000000_1_4.png" occupancy ||
+    fail "RViz screenshot of ~occupancy"
+  kill -INT -- "-$rviz" 2>/dev/null || true
   stop_node
 else
   echo "ros group: RViz screenshot NOT TAKEN: needs rviz, Xvfb and python3-pil (apt-get install rviz xvfb python3-pil)"
 fi
 # ~grid_frame: the pose from tf2 (a static transform on /tf_static), not the default mount.
-start_node node_tf.log _scale:=4 _grid_frame:=lmsc_grid
+start_node node_tf.log _scale:=4 _grid_frame:=lmsc_grid "${occ_params[@]}"
 /usr/bin/python3 ros/test/check.py tf "$tmp/scans.bag" "$tmp/ref_tf2" 4 || fail "replay with the pose from tf2"
 grep -q "no tf" "$tmp/node_tf.log" && fail "lmsc_node did not find the static transform"
 stop_node
+# _name:= parameters stay on the master: the next node must not inherit the occupancy ones.
+for p in band_min band_max ground_classes obstacle_classes; do rosparam delete /lmsc_node/$p; done
 
 # The master killed and restarted: the node registers again (its /run_id watch), its tf listener too,
 # and completes a replay with the new master's transform (x + 4 m; the old one, x + 2 m, is forgotten).

@@ -27,6 +27,51 @@ struct CompletionGuard {
   ~CompletionGuard() { lmsc_completion_free(p); }
 };
 
+struct GridGuard {
+  LmscOccupancyGrid* p = nullptr;
+  ~GridGuard() { lmsc_occupancy_grid_free(p); }
+};
+
+// The grid of `c` with its origin in the cloud's frame: `pose` (16 row-major doubles, sensor -> grid, or
+// NULL for identity) inverted, p_sensor = R^T (p_grid - t), the grid's axes R^T as a quaternion.
+Occupancy occupancy_of(const LmscCompletion& c, const LmscOccupancyOptions& o, const double* pose) {
+  GridGuard g;
+  check(lmsc_occupancy_grid(&c, &o, &g.p), "lmsc_occupancy_grid");
+  Occupancy out;
+  out.width = g.p->width;
+  out.height = g.p->height;
+  out.resolution = g.p->resolution;
+  out.data.assign(g.p->data, g.p->data + g.p->num_cells);
+  const double p[3] = {g.p->origin[0], g.p->origin[1], g.p->origin[2]};
+  if (!pose) {
+    out.position = {p[0], p[1], p[2]};
+    return out;
+  }
+  auto r = [pose](int i, int j) { return pose[i * 4 + j]; };  // R of sensor -> grid
+  double d[3];
+  for (int i = 0; i < 3; ++i) d[i] = p[i] - pose[i * 4 + 3];
+  for (int i = 0; i < 3; ++i) out.position[i] = r(0, i) * d[0] + r(1, i) * d[1] + r(2, i) * d[2];
+  // m = R^T, then the usual trace-based conversion (largest-diagonal branch for accuracy).
+  auto m = [&](int i, int j) { return r(j, i); };
+  const double tr = m(0, 0) + m(1, 1) + m(2, 2);
+  double x, y, z, w;
+  if (tr > 0) {
+    const double s = 2 * std::sqrt(tr + 1);
+    w = s / 4, x = (m(2, 1) - m(1, 2)) / s, y = (m(0, 2) - m(2, 0)) / s, z = (m(1, 0) - m(0, 1)) / s;
+  } else if (m(0, 0) > m(1, 1) && m(0, 0) > m(2, 2)) {
+    const double s = 2 * std::sqrt(1 + m(0, 0) - m(1, 1) - m(2, 2));
+    w = (m(2, 1) - m(1, 2)) / s, x = s / 4, y = (m(0, 1) + m(1, 0)) / s, z = (m(0, 2) + m(2, 0)) / s;
+  } else if (m(1, 1) > m(2, 2)) {
+    const double s = 2 * std::sqrt(1 + m(1, 1) - m(0, 0) - m(2, 2));
+    w = (m(0, 2) - m(2, 0)) / s, x = (m(0, 1) + m(1, 0)) / s, y = s / 4, z = (m(1, 2) + m(2, 1)) / s;
+  } else {
+    const double s = 2 * std::sqrt(1 + m(2, 2) - m(0, 0) - m(1, 1));
+    w = (m(1, 0) - m(0, 1)) / s, x = (m(0, 2) + m(2, 0)) / s, y = (m(1, 2) + m(2, 1)) / s, z = s / 4;
+  }
+  out.orientation = {x, y, z, w};
+  return out;
+}
+
 }  // namespace
 
 const std::vector<OutField>& out_fields() {
@@ -61,6 +106,34 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
   } else if (!offers(scales_mask, opts.scale)) {
     throw std::runtime_error("the models lack scale 1:" + std::to_string(opts.scale));
   }
+  occupancy_ = lmsc_occupancy_options_default();
+  if (opts.obstacle_classes) {
+    obstacles_ = *opts.obstacle_classes;
+    occupancy_.obstacle_classes = obstacles_.empty() ? nullptr : obstacles_.data();
+    occupancy_.num_obstacle_classes = obstacles_.size();
+  }
+  if (opts.ground_classes) {
+    ground_ = *opts.ground_classes;
+    occupancy_.ground_classes = ground_.empty() ? nullptr : ground_.data();
+    occupancy_.num_ground_classes = ground_.size();
+  }
+  if (opts.band_min) occupancy_.band_min = *opts.band_min;
+  if (opts.band_max) occupancy_.band_max = *opts.band_max;
+  if (opts.nominal_ground_z) occupancy_.nominal_ground_z = *opts.nominal_ground_z;
+  if (opts.occupancy) {
+    // Options the library refuses (class 0, a class in both lists, an empty band) fail here, at start-up,
+    // not on every scan: project a one-voxel completion once.
+    const uint8_t empty = 0;
+    LmscCompletion probe{};
+    probe.scale = 1;
+    probe.dims[0] = probe.dims[1] = probe.dims[2] = 1;
+    probe.voxel_size = 0.2f;
+    probe.labels = &empty;
+    probe.num_labels = 1;
+    GridGuard g;
+    if (lmsc_occupancy_grid(&probe, &occupancy_, &g.p) != LMSC_OK)
+      throw std::invalid_argument(std::string("occupancy options: ") + lmsc_last_error());
+  }
 }
 
 Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid) {
@@ -93,6 +166,7 @@ Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid
     std::memcpy(p + 16, &rgb, 4);
     r.per_class[v.class_id].push_back({v.x, v.y, v.z});
   }
+  if (opts_.occupancy) r.occupancy = occupancy_of(c, occupancy_, pose);
   r.latency_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   if (anytime_) anytime_->record(scale, r.latency_ms);
   return r;

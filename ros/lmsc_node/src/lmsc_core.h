@@ -1,6 +1,7 @@
 // ROS-free core of lmsc_node: owns an LMSC engine, completes a PointCloud2 (borrowed as LmscPointCloud2)
 // at a fixed scale or at the finest scale that fits a per-scan deadline, and turns the result into the
-// bytes the node publishes. A ROS 1 or ROS 2 wrapper only copies message fields in and out.
+// bytes the node publishes (the voxels, and the 2D occupancy grid). A ROS 1 or ROS 2 wrapper only copies
+// message fields in and out.
 #pragma once
 
 #include "lmsc.h"
@@ -26,6 +27,22 @@ struct CoreOptions {
   bool observed = true;            // the observed-voxel rule: no voxel the scan hit is labelled empty
   bool has_pose = false;           // false: the sensor sits like KITTI's HDL-64E
   std::array<double, 16> sensor_to_grid{};  // row-major rigid 4x4, sensor frame -> grid frame
+  // The 2D occupancy grid (lmsc_occupancy_grid; the rule is at LmscOccupancyOptions in lmsc.h). Unset
+  // fields keep the library's defaults.
+  bool occupancy = true;
+  std::optional<std::vector<uint8_t>> obstacle_classes, ground_classes;
+  std::optional<float> band_min, band_max, nominal_ground_z;
+};
+
+// A completion's 2D occupancy grid, laid out as nav_msgs/OccupancyGrid.
+struct Occupancy {
+  uint32_t width = 0, height = 0;
+  float resolution = 0;
+  // Pose of cell (0, 0)'s outer corner in the cloud's frame: the grid frame's origin mapped back through
+  // the inverse of the pose the scan was completed with (identity rotation without one).
+  std::array<double, 3> position{};
+  std::array<double, 4> orientation{0, 0, 0, 1};  // quaternion x, y, z, w
+  std::vector<int8_t> data;  // 0 free, 100 occupied, -1 unknown; row 0 is the lowest y
 };
 
 // One PointField of the output cloud, as ROS spells it.
@@ -46,6 +63,7 @@ struct Result {
   size_t num_points = 0;
   // Centres per class (x, y, z triples), for a CUBE_LIST each.
   std::map<uint8_t, std::vector<std::array<float, 3>>> per_class;
+  std::optional<Occupancy> occupancy;  // when CoreOptions::occupancy
 };
 
 // The output cloud's point_step (x, y, z, class, 3 pad bytes, rgb).
@@ -72,6 +90,8 @@ class Core {
   EngineHandle engine_;
   std::optional<AnytimeScale> anytime_;  // deadline mode only (lmsc_node.hpp, shared with the C++ example)
   std::vector<LmscClass> classes_;
+  LmscOccupancyOptions occupancy_;            // points into the two lists below
+  std::vector<uint8_t> obstacles_, ground_;
 };
 
 }  // namespace lmsc

@@ -5,10 +5,15 @@
 //   ~voxels  (sensor_msgs/PointCloud2: x, y, z float32 voxel centres, class uint8, rgb packed float32)
 //   ~markers (visualization_msgs/MarkerArray: one CUBE_LIST per class)
 //   ~status  (std_msgs/String: "seq=.. stamp=.. scale=.. latency_ms=.. points_in=.. points_kept=.. voxels=.. dropped=..")
+//   ~occupancy (nav_msgs/OccupancyGrid: the completion projected to 2D, 0 free, 100 occupied, -1 unknown;
+//     its origin is the grid's corner in the scan's frame; lmsc_occupancy_grid in lmsc.h has the rule)
 // Parameters: ~models_dir, ~ort_library, ~threads (2), ~scale (4), ~deadline_ms (0: fixed scale),
 //   ~observed (true: no voxel the scan hit is labelled empty; false: the graph's own arg-max),
 //   ~sensor_to_grid (16 doubles, row-major; absent: mounted like KITTI's HDL-64E), ~grid_frame (when set
-//   and tf2 has grid_frame <- the scan's frame at its stamp, that transform is the pose; else the above).
+//   and tf2 has grid_frame <- the scan's frame at its stamp, that transform is the pose; else the above),
+//   ~occupancy (true), ~obstacle_classes and ~ground_classes (lists of class ids), ~band_min and ~band_max
+//   (metres above the ground level), ~nominal_ground_z (grid-frame ground height where a column shows
+//   none); unset ones keep the library's defaults (lmsc_occupancy_options_default).
 //
 // Scans are completed on a worker thread from a one-slot mailbox: a scan arriving while the previous one
 // is still being completed replaces the waiting one, and the replaced scan counts as dropped.
@@ -20,6 +25,7 @@
 #include <ros/ros.h>
 #include <tf2_ros/buffer.h>
 #include <tf2_ros/transform_listener.h>
+#include <nav_msgs/OccupancyGrid.h>
 #include <sensor_msgs/PointCloud2.h>
 #include <std_msgs/String.h>
 #include <visualization_msgs/MarkerArray.h>
@@ -29,7 +35,9 @@
 #include <memory>
 #include <cstdio>
 #include <mutex>
+#include <sstream>
 #include <thread>
+#include <utility>
 
 namespace {
 
@@ -74,6 +82,8 @@ class Ros1Node {
     voxels_.shutdown();
     markers_.shutdown();
     status_.shutdown();
+    occupancy_.shutdown();
+    occupancy_ = pnh_.advertise<nav_msgs::OccupancyGrid>("occupancy", 2);
     voxels_ = pnh_.advertise<sensor_msgs::PointCloud2>("voxels", 2);
     markers_ = pnh_.advertise<visualization_msgs::MarkerArray>("markers", 2);
     status_ = pnh_.advertise<std_msgs::String>("status", 10);
@@ -216,16 +226,35 @@ class Ros1Node {
                   r.points_kept, r.num_points, dropped, rejected_);
     st.data = buf;
 
+    nav_msgs::OccupancyGrid grid;
+    if (r.occupancy) {
+      const lmsc::Occupancy& o = *r.occupancy;
+      grid.header = msg.header;
+      grid.info.map_load_time = msg.header.stamp;
+      grid.info.resolution = o.resolution;
+      grid.info.width = o.width;
+      grid.info.height = o.height;
+      grid.info.origin.position.x = o.position[0];
+      grid.info.origin.position.y = o.position[1];
+      grid.info.origin.position.z = o.position[2];
+      grid.info.origin.orientation.x = o.orientation[0];
+      grid.info.origin.orientation.y = o.orientation[1];
+      grid.info.origin.orientation.z = o.orientation[2];
+      grid.info.origin.orientation.w = o.orientation[3];
+      grid.data = o.data;
+    }
+
     std::lock_guard<std::mutex> l(pub_m_);
     voxels_.publish(out);
     markers_.publish(ma);
+    if (r.occupancy) occupancy_.publish(grid);
     status_.publish(st);
   }
 
   lmsc::Core core_;
   ros::NodeHandle nh_, pnh_;
   std::mutex pub_m_;  // guards the publishers and the subscriber (re-created by watch_master)
-  ros::Publisher voxels_, markers_, status_;
+  ros::Publisher voxels_, markers_, status_, occupancy_;
   ros::Subscriber sub_;
   ros::WallTimer watch_;
   std::string run_id_;
@@ -241,6 +270,39 @@ class Ros1Node {
   std::thread worker_;
 };
 
+// A list of class ids: a YAML list ([9, 10]) from a launch file or rosparam, or the string "9,10" that a
+// command-line _name:=9,10 gives (roscpp keeps such values as strings).
+std::vector<uint8_t> class_list(ros::NodeHandle& pnh, const char* name) {
+  XmlRpc::XmlRpcValue v;
+  pnh.getParam(name, v);
+  std::vector<int> ids;
+  const std::string bad = std::string("~") + name + " must be a list of class ids 1..255, like [9, 10] or \"9,10\"";
+  if (v.getType() == XmlRpc::XmlRpcValue::TypeArray) {
+    for (int i = 0; i < v.size(); ++i) {
+      if (v[i].getType() != XmlRpc::XmlRpcValue::TypeInt) throw std::invalid_argument(bad);
+      ids.push_back(static_cast<int>(v[i]));
+    }
+  } else if (v.getType() == XmlRpc::XmlRpcValue::TypeString) {
+    std::string text = static_cast<std::string>(v);
+    for (char& c : text)
+      if (c == ',' || c == '[' || c == ']') c = ' ';
+    std::istringstream in(text);
+    int id;
+    while (in >> id) ids.push_back(id);
+    if (!in.eof()) throw std::invalid_argument(bad);
+  } else if (v.getType() == XmlRpc::XmlRpcValue::TypeInt) {
+    ids.push_back(static_cast<int>(v));
+  } else {
+    throw std::invalid_argument(bad);
+  }
+  std::vector<uint8_t> out;
+  for (int id : ids) {
+    if (id < 1 || id > 255) throw std::invalid_argument(bad + ", not " + std::to_string(id));
+    out.push_back(static_cast<uint8_t>(id));
+  }
+  return out;
+}
+
 lmsc::CoreOptions read_params(ros::NodeHandle& pnh) {
   lmsc::CoreOptions o;
   if (!pnh.getParam("models_dir", o.models_dir)) throw std::invalid_argument("~models_dir is not set");
@@ -253,6 +315,19 @@ lmsc::CoreOptions read_params(ros::NodeHandle& pnh) {
   if (threads < 0 || scale < 1) throw std::invalid_argument("~threads must be >= 0 and ~scale one of 1, 2, 4, 8");
   o.threads = static_cast<uint32_t>(threads);
   o.scale = static_cast<uint32_t>(scale);
+  pnh.param("occupancy", o.occupancy, true);
+  for (const char* name : {"obstacle_classes", "ground_classes"}) {
+    if (!pnh.hasParam(name)) continue;
+    (std::string(name) == "obstacle_classes" ? o.obstacle_classes : o.ground_classes) = class_list(pnh, name);
+  }
+  const std::pair<const char*, std::optional<float>*> heights[] = {
+      {"band_min", &o.band_min}, {"band_max", &o.band_max}, {"nominal_ground_z", &o.nominal_ground_z}};
+  for (const auto& [name, field] : heights) {
+    if (!pnh.hasParam(name)) continue;
+    double v;
+    if (!pnh.getParam(name, v)) throw std::invalid_argument(std::string("~") + name + " must be a number (metres)");
+    *field = static_cast<float>(v);
+  }
   std::vector<double> pose;
   if (pnh.getParam("sensor_to_grid", pose)) {
     if (pose.size() != 16) throw std::invalid_argument("~sensor_to_grid must hold 16 numbers (row-major 4x4)");
