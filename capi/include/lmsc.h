@@ -203,9 +203,9 @@ typedef struct LmscOccupancyOptions {
 
 // A 2D occupancy grid. Owned by the library: free with `lmsc_occupancy_grid_free`.
 typedef struct LmscOccupancyGrid {
-  // Cells along x (the completion's dims[0]).
+  // Cells along x (the completion's `dims[0]`).
   uint32_t width;
-  // Cells along y (dims[1]).
+  // Cells along y (`dims[1]`).
   uint32_t height;
   // Edge of one cell, metres (the completion's voxel size).
   float resolution;

@@ -48,9 +48,9 @@ pub struct LmscOccupancyOptions {
 #[repr(C)]
 #[derive(Debug)]
 pub struct LmscOccupancyGrid {
-    /// Cells along x (the completion's dims[0]).
+    /// Cells along x (the completion's `dims[0]`).
     pub width: u32,
-    /// Cells along y (dims[1]).
+    /// Cells along y (`dims[1]`).
     pub height: u32,
     /// Edge of one cell, metres (the completion's voxel size).
     pub resolution: f32,

@@ -181,7 +181,7 @@ fn check(
     // liboctomap's own writer, fed every cell centre, writes the same file.
     let r = stats.resolution;
     let mut points = String::new();
-    for (idx, _) in &want {
+    for idx in want.keys() {
         for n in 0..stats.split.pow(3) {
             let s = stats.split;
             let sub = [n % s, (n / s) % s, n / (s * s)];

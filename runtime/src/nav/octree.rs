@@ -124,7 +124,7 @@ mod tests {
         assert_eq!((e.nodes, e.leaves), (17, 1));
         // 15 inner nodes above the parent of the leaf, each with child 0 inner (11), then the leaf's
         // parent with child 0 an occupied leaf (10).
-        let mut want = vec![0b11, 0].repeat(15);
+        let mut want = [0b11, 0].repeat(15);
         want.extend([0b10, 0]);
         assert_eq!(e.bytes, want);
         assert_eq!(encode(Vec::new()).bytes, Vec::<u8>::new());
