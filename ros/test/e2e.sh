@@ -194,6 +194,14 @@ grep -q "no tf" "$tmp/node_tf.log" && fail "lmsc_node did not find the static tr
 stop_node
 # _name:= parameters stay on the master: the next node must not inherit the occupancy ones.
 for p in band_min band_max ground_classes obstacle_classes; do rosparam delete /lmsc_node/$p; done
+# Occupancy parameters the library refuses (car as ground: in both lists) stop the node at start-up.
+start_node node_badocc.log _scale:=8 _ground_classes:=1
+for _ in $(seq 150); do kill -0 "$node" 2>/dev/null || break; sleep 0.1; done
+kill -0 "$node" 2>/dev/null && fail "lmsc_node still runs 15 s after starting with car as a ground class"
+wait "$node" && fail "lmsc_node exited 0 with bad occupancy parameters"
+grep -q "occupancy options: .*class 1 is in both" "$tmp/node_badocc.log" || fail "no start-up error naming the bad class"
+echo "ros group: bad occupancy parameters: $(grep -o 'occupancy options: .*' "$tmp/node_badocc.log" | head -1 | sed 's/\x1b\[[0-9;]*m//g')"
+rosparam delete /lmsc_node/ground_classes
 
 # The master killed and restarted: the node registers again (its /run_id watch), its tf listener too,
 # and completes a replay with the new master's transform (x + 4 m; the old one, x + 2 m, is forgotten).
