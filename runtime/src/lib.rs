@@ -24,6 +24,7 @@ pub mod latency;
 pub mod manifest;
 pub mod metrics;
 pub mod native;
+pub mod nav;
 pub mod observed;
 pub(crate) mod pool;
 pub mod pooling;
