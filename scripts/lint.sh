@@ -10,6 +10,6 @@ cargo clippy --workspace --all-targets -- -D warnings
 # RUSTDOCFLAGS: with RUSTDOCFLAGS set, cargo first probes rustc with those flags on stdin-fed input, and
 # that probe failed intermittently on fresh target directories here ("failed to run `rustc` to learn
 # about target-specific information", garbage read as source), then stays failed in the cache.
-for p in lmsc-runtime lmsc-cli lmsc-datagen trainer lmsc-tests lmsc-capi; do
+for p in lmsc-runtime lmsc-cli lmsc-datagen trainer lmsc-tests lmsc-capi lmsc-ros2; do
   cargo rustdoc -q -p "$p" --lib -- -D warnings
 done

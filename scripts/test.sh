@@ -16,7 +16,7 @@ fi
 cargo test --workspace --no-fail-fast "$@"
 
 shared="${LMSC_SHARED:-../shared}/data/semantickitti-mini"
-group=$(grep -rl 'shared-data group' --include='*.rs' datagen runtime trainer tests | sort | tr '\n' ' ')
+group=$(grep -rl 'shared-data group' --include='*.rs' runtime cli datagen trainer tests capi ros2 | sort | tr '\n' ' ')
 if [ -f "$shared/README.md" ]; then
   echo "shared-data group: $shared is here; running the ignored tests of: $group"
   # --skip liboctomap: the octomap group's ignored tests run below, where liboctomap is.
