@@ -2,9 +2,10 @@
 //! The rule (ground level, height band, obstacle and ground classes) is [`lmsc_runtime::nav`]'s, so C++
 //! gets the cells the Rust library and the CLI compute.
 
-use super::{bytes, deref, guard, null, Failure, LmscCompletion};
-use super::{LMSC_ERROR_INTERNAL, LMSC_ERROR_INVALID_ARGUMENT};
-use anyhow::anyhow;
+use crate::args::{bytes, deref};
+use crate::complete::LmscCompletion;
+use crate::status::{guard, null, Failure};
+use crate::LMSC_ERROR_INTERNAL;
 use lmsc_runtime::grid::GridDims;
 use lmsc_runtime::nav::{
     project, LabelView, OccupancyOptions, DEFAULT_GROUND_CLASSES, DEFAULT_OBSTACLE_CLASSES,
@@ -91,7 +92,7 @@ pub extern "C" fn lmsc_occupancy_options_default() -> LmscOccupancyOptions {
 }
 
 fn invalid(e: impl std::fmt::Display) -> Failure {
-    Failure(LMSC_ERROR_INVALID_ARGUMENT, anyhow!("{e}"))
+    Failure::invalid(e.to_string())
 }
 
 /// # Safety
@@ -161,7 +162,7 @@ pub unsafe extern "C" fn lmsc_occupancy_grid(
         };
         let grid = project(view, &opts).map_err(|e| match e {
             lmsc_runtime::Error::InvalidInput(_) => invalid(e),
-            e => Failure(LMSC_ERROR_INTERNAL, anyhow!("{e}")),
+            e => Failure(LMSC_ERROR_INTERNAL, e.to_string()),
         })?;
         let owned = Box::new(OwnedGrid {
             public: LmscOccupancyGrid {

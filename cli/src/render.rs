@@ -5,7 +5,7 @@
 //! picture matches what the car sees. Both panels are scaled up to the same on-screen size whatever the
 //! output scale, so a 1:8 prediction sits beside its 1:1 input.
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{ensure, Result};
 use embedded_graphics::mono_font::{ascii::FONT_6X10, MonoTextStyle};
 use embedded_graphics::pixelcolor::Rgb888;
 use embedded_graphics::prelude::*;
@@ -73,19 +73,35 @@ impl RgbImage {
 
     /// Writes the image as an 8-bit RGB PNG, atomically.
     pub fn write_png(&self, path: &Path) -> Result<()> {
-        write_atomic_with(path, |out| self.encode_into(out))
+        Ok(write_atomic_with(path, |out| self.encode_into(out))?)
     }
 
-    fn encode_into<W: std::io::Write>(&self, out: W) -> Result<()> {
-        let (w, h) = (u32::try_from(self.width)?, u32::try_from(self.height)?);
+    /// PNG encoding fails only when writing fails (the sizes are checked first), so its errors are
+    /// the library's I/O errors, as `write_atomic_with` wants them.
+    fn encode_into<W: std::io::Write>(&self, out: W) -> lmsc_runtime::Result<()> {
+        let io = |what: &str, e: png::EncodingError| {
+            lmsc_runtime::Error::io(what, std::io::Error::other(e.to_string()))
+        };
+        let too_big = |_| {
+            lmsc_runtime::Error::InvalidInput(format!(
+                "a {} x {} image is too large for a PNG",
+                self.width, self.height
+            ))
+        };
+        let (w, h) = (
+            u32::try_from(self.width).map_err(too_big)?,
+            u32::try_from(self.height).map_err(too_big)?,
+        );
         let mut enc = png::Encoder::new(out, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        let mut writer = enc.write_header().context("writing the PNG header")?;
+        let mut writer = enc
+            .write_header()
+            .map_err(|e| io("writing the PNG header", e))?;
         writer
             .write_image_data(&self.data)
-            .context("writing the PNG pixels")?;
-        writer.finish().context("finishing the PNG")?;
+            .map_err(|e| io("writing the PNG pixels", e))?;
+        writer.finish().map_err(|e| io("finishing the PNG", e))?;
         Ok(())
     }
 }

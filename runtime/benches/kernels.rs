@@ -236,7 +236,7 @@ fn encoder_blocks(
             .map(|(i, &(ci, co, _, _))| {
                 Conv2d::new(&weights(&[co, ci, 3, 3], seed), i + 1 < LAYERS.len(), isa)
             })
-            .collect::<anyhow::Result<Vec<_>>>()?;
+            .collect::<lmsc_runtime::Result<Vec<_>>>()?;
         // planes[i] is layer i's input; the last is the 1:8 output.
         let mut planes: Vec<Plane> = LAYERS
             .iter()

@@ -3,10 +3,10 @@
 //! callers get the same bytes.
 
 use crate::engine::{Engine, Want};
+use crate::error::{ensure, invalid, Context, Result};
 use crate::formats::pointcloud2::{voxelize_cloud, PointCloud2};
 use crate::grid::{GridDims, Scale, GRID_ORIGIN, VOXEL_SIZE};
 use crate::voxelize::{SensorPose, VoxelizeStats};
-use anyhow::{ensure, Context, Result};
 use ndarray::ArrayView3;
 
 /// A completed scene at one scale, in the grid frame.
@@ -79,11 +79,13 @@ pub fn check_point_input(engine: &Engine, scale: Scale) -> Result<()> {
     let info = engine.info(scale)?;
     ensure!(
         info.voxel_size == VOXEL_SIZE && info.grid_origin == GRID_ORIGIN,
-        "{} was trained on voxels of {} m from origin {:?}, but points are voxelized with the \
+        invalid!(
+            "{} was trained on voxels of {} m from origin {:?}, but points are voxelized with the \
          SemanticKITTI geometry ({VOXEL_SIZE} m from {GRID_ORIGIN:?}); pass it grids instead",
-        info.path.display(),
-        info.voxel_size,
-        info.grid_origin
+            info.path.display(),
+            info.voxel_size,
+            info.grid_origin
+        )
     );
     Ok(())
 }
@@ -107,9 +109,11 @@ pub fn complete_grid(engine: &Engine, occupancy: &[u8], scale: Scale) -> Result<
     let grid = engine.grid();
     ensure!(
         occupancy.len() == grid.len(),
-        "occupancy grid has {} voxels but the engine expects {grid} = {}",
-        occupancy.len(),
-        grid.len()
+        invalid!(
+            "occupancy grid has {} voxels but the engine expects {grid} = {}",
+            occupancy.len(),
+            grid.len()
+        )
     );
     let info = engine.info(scale)?;
     let (voxel_size, origin) = (info.voxel_size * scale.factor() as f32, info.grid_origin);
@@ -122,9 +126,11 @@ pub fn complete_grid(engine: &Engine, occupancy: &[u8], scale: Scale) -> Result<
     };
     ensure!(
         labels.len() == c.dims.len(),
-        "the engine returned {} labels for a {} grid",
-        labels.len(),
-        c.dims
+        invalid!(
+            "the engine returned {} labels for a {} grid",
+            labels.len(),
+            c.dims
+        )
     );
     Ok(SceneCompletion {
         scale,

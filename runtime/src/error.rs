@@ -4,7 +4,6 @@
 //! Messages read like the rest of LMSC's: context first, cause last, joined by ": " ("reading
 //! models/manifest.json: expected value at line 1"). [`Error::context`] adds a prefix and keeps the kind,
 //! so a caller matching on `Error::ModelRejected` still sees it after any number of layers.
-#![allow(unused_macros)]
 
 use std::fmt;
 use std::io;
@@ -120,6 +119,47 @@ impl From<ndarray::ShapeError> for Error {
     }
 }
 
+/// Malformed JSON in a file the caller handed over (a tuning file, a shard's scores).
+impl From<serde_json::Error> for Error {
+    fn from(e: serde_json::Error) -> Self {
+        Error::InvalidInput(e.to_string())
+    }
+}
+
+/// A number in a text file or value the caller handed over (poses, a shard, a header) did not parse.
+impl From<std::num::ParseIntError> for Error {
+    fn from(e: std::num::ParseIntError) -> Self {
+        Error::InvalidInput(e.to_string())
+    }
+}
+
+impl From<std::num::ParseFloatError> for Error {
+    fn from(e: std::num::ParseFloatError) -> Self {
+        Error::InvalidInput(e.to_string())
+    }
+}
+
+/// A size from outside data does not fit this machine's integers.
+impl From<std::num::TryFromIntError> for Error {
+    fn from(e: std::num::TryFromIntError) -> Self {
+        Error::InvalidInput(e.to_string())
+    }
+}
+
+/// Only graphs are protobuf here: one that does not parse is a rejected model.
+impl From<protobuf::Error> for Error {
+    fn from(e: protobuf::Error) -> Self {
+        Error::ModelRejected(e.to_string())
+    }
+}
+
+/// Only the graphs' `lmsc.native` weights are base64.
+impl From<base64::DecodeError> for Error {
+    fn from(e: base64::DecodeError) -> Self {
+        Error::ModelRejected(e.to_string())
+    }
+}
+
 /// `anyhow`-style context for the library's results: `.context("reading X")?` keeps the error's kind.
 pub trait Context<T> {
     /// Prefixes an error with `context`.
@@ -171,7 +211,6 @@ macro_rules! bail {
         return Err($err.into())
     };
 }
-#[allow(unused_imports)] // used as the crate moves from anyhow to these
 pub(crate) use {bail, ensure, invalid, not_found, ort_failed, rejected, unsupported};
 
 #[cfg(test)]

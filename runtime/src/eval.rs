@@ -3,6 +3,7 @@
 //! scored where truth is not ignore and not invalid. Lower scales use LMSCNet's `.label_1_X` /
 //! `.invalid_1_X` when present and pool the 1:1 truth otherwise.
 
+use crate::error::{bail, ensure, invalid, Context, Result};
 use crate::formats::voxel::{
     read_labels_raw, read_labels_remapped, read_packed, scaled_name, Release, ReleaseSignature,
 };
@@ -12,7 +13,6 @@ use crate::labels::remap_slice;
 use crate::metrics::{Confusion, Report};
 use crate::pooling::{pool_invalid, pool_labels};
 use crate::shard::Shard;
-use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -134,7 +134,7 @@ pub fn prediction_path(pred_dir: &Path, stem: &str, scale: Scale) -> PathBuf {
 pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
     opts.dims.at(opts.scale)?;
     if opts.sequences.is_empty() {
-        bail!("no sequences to evaluate");
+        bail!(invalid!("no sequences to evaluate"));
     }
     let mut conf = Confusion::new();
     let mut frames = 0;
@@ -145,10 +145,10 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
         let pred_dir = kitti::Sequence::in_root(&opts.predictions, &seq).predictions();
         let stems = list_frames(&voxels_dir)?;
         if stems.is_empty() {
-            bail!(
+            bail!(invalid!(
                 "{}: no ground-truth .label files (test sequences ship only inputs)",
                 voxels_dir.display()
-            );
+            ));
         }
         let coarse = opts.dims.at(opts.scale)?;
         for stem in stems.iter().filter(|s| opts.shard.owns(&seq, s)) {
@@ -163,11 +163,11 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalResult> {
                         opts.scale.name()
                     )
                 };
-                bail!(
+                bail!(invalid!(
                     "missing prediction {}{also} for ground truth {}; every frame needs one",
                     pred_path.display(),
                     voxels_dir.join(format!("{stem}.label")).display()
-                );
+                ));
             }
             let witness = ["bin", "invalid"].map(|e| voxels_dir.join(format!("{stem}.{e}")));
             sig.observe_files(&witness, opts.dims);
@@ -239,9 +239,11 @@ impl Partial {
         })?;
         ensure!(
             p.format == PARTIAL_FORMAT,
-            "{}: format {} (this runtime reads {PARTIAL_FORMAT})",
-            path.display(),
-            p.format
+            invalid!(
+                "{}: format {} (this runtime reads {PARTIAL_FORMAT})",
+                path.display(),
+                p.format
+            )
         );
         Ok(p)
     }
@@ -252,7 +254,7 @@ impl Partial {
 pub fn merge(files: &[PathBuf]) -> Result<(EvalResult, Partial)> {
     ensure!(
         !files.is_empty(),
-        "--merge needs the shards' confusion files"
+        invalid!("--merge needs the shards' confusion files")
     );
     let parts = files
         .iter()
@@ -265,19 +267,20 @@ pub fn merge(files: &[PathBuf]) -> Result<(EvalResult, Partial)> {
     for (p, f) in parts.iter().zip(files) {
         ensure!(
             p.scale == first.scale && p.sequences == first.sequences,
-            "{} scores scale {} of sequences {:?}, but {} scores scale {} of {:?}",
-            f.display(),
-            p.scale,
-            p.sequences,
-            files[0].display(),
-            first.scale,
-            first.sequences
+            invalid!(
+                "{} scores scale {} of sequences {:?}, but {} scores scale {} of {:?}",
+                f.display(),
+                p.scale,
+                p.sequences,
+                files[0].display(),
+                first.scale,
+                first.sequences
+            )
         );
         let shard: Shard = p.shard.parse().with_context(|| f.display().to_string())?;
         ensure!(
             !seen.contains(&shard),
-            "shard {shard} appears twice ({})",
-            f.display()
+            invalid!("shard {shard} appears twice ({})", f.display())
         );
         seen.push(shard);
         ensure!(
@@ -285,9 +288,11 @@ pub fn merge(files: &[PathBuf]) -> Result<(EvalResult, Partial)> {
                 && p.confusion
                     .iter()
                     .all(|r| r.len() == crate::grid::NUM_CLASSES),
-            "{}: the confusion matrix is not {n}x{n}",
-            f.display(),
-            n = crate::grid::NUM_CLASSES
+            invalid!(
+                "{}: the confusion matrix is not {n}x{n}",
+                f.display(),
+                n = crate::grid::NUM_CLASSES
+            )
         );
         let mut c = Confusion::new();
         for (row, src) in c.conf.iter_mut().zip(&p.confusion) {
@@ -306,8 +311,10 @@ pub fn merge(files: &[PathBuf]) -> Result<(EvalResult, Partial)> {
     }
     ensure!(
         missing.is_empty(),
-        "the shards do not cover the dataset: missing {}",
-        missing.join(", ")
+        invalid!(
+            "the shards do not cover the dataset: missing {}",
+            missing.join(", ")
+        )
     );
     let merged = Partial {
         shard: Shard::ALL.to_string(),

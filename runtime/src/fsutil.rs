@@ -4,7 +4,7 @@
 //! directory (same filesystem, so the final `rename` is atomic), is fsynced, and only then renamed over the
 //! destination.
 
-use anyhow::{bail, Context, Result};
+use crate::error::{bail, invalid, Context, Result};
 use std::fs::{self, File, OpenOptions};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -25,11 +25,11 @@ where
 {
     let dir = parent_dir(path);
     if !dir.is_dir() {
-        bail!(
+        bail!(invalid!(
             "cannot write {}: directory {} does not exist (create it first)",
             path.display(),
             dir.display()
-        );
+        ));
     }
     let tmp = temp_path(path, &dir)?;
     let result = write_and_rename(path, &tmp, fill);
@@ -86,7 +86,7 @@ fn temp_path(path: &Path, dir: &Path) -> Result<PathBuf> {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let name = path
         .file_name()
-        .with_context(|| format!("cannot write {}: the path has no file name", path.display()))?;
+        .ok_or_else(|| invalid!("cannot write {}: the path has no file name", path.display()))?;
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     let tmp_name = format!(
         ".{}.tmp.{}.{}",
@@ -120,7 +120,7 @@ mod tests {
         write_atomic(&p, b"old").unwrap();
         let err = write_atomic_with(&p, |w| {
             w.write_all(b"partial")?;
-            bail!("boom")
+            bail!(invalid!("boom"))
         })
         .unwrap_err();
         assert!(format!("{err:#}").contains("boom"));

@@ -3,7 +3,7 @@
 //! Every array in this project is stored in the SemanticKITTI *file layout*: axes (x, y, z), C order,
 //! linear index `x * Y * Z + y * Z + z`. Only the network internally uses other layouts.
 
-use anyhow::{bail, Result};
+use crate::error::{bail, invalid, Result};
 use std::fmt;
 use std::str::FromStr;
 
@@ -58,7 +58,9 @@ impl GridDims {
     pub fn at(&self, scale: Scale) -> Result<GridDims> {
         let f = scale.factor();
         if !self.x.is_multiple_of(f) || !self.y.is_multiple_of(f) || !self.z.is_multiple_of(f) {
-            bail!("grid {self} is not divisible by {f} (scale {scale})");
+            bail!(invalid!(
+                "grid {self} is not divisible by {f} (scale {scale})"
+            ));
         }
         Ok(GridDims::new(self.x / f, self.y / f, self.z / f))
     }
@@ -66,7 +68,7 @@ impl GridDims {
     /// Checks that all four scales exist (every axis divisible by 8).
     pub fn validate(&self) -> Result<()> {
         if self.is_empty() {
-            bail!("grid {self} is empty");
+            bail!(invalid!("grid {self} is empty"));
         }
         self.at(Scale::S1_8).map(|_| ())
     }
@@ -79,7 +81,7 @@ impl fmt::Display for GridDims {
 }
 
 impl FromStr for GridDims {
-    type Err = anyhow::Error;
+    type Err = crate::Error;
     /// Parses "256x256x32" or "256,256,32".
     fn from_str(s: &str) -> Result<Self> {
         let parts: Vec<&str> = s.split(['x', ',']).map(str::trim).collect();
@@ -87,12 +89,12 @@ impl FromStr for GridDims {
             .iter()
             .map(|p| p.parse::<usize>())
             .collect::<Result<_, _>>()
-            .map_err(|_| {
-                anyhow::anyhow!("grid dims {s:?}: expected three integers like 256x256x32")
-            })?;
+            .map_err(|_| invalid!("grid dims {s:?}: expected three integers like 256x256x32"))?;
         match dims[..] {
             [x, y, z] => Ok(GridDims::new(x, y, z)),
-            _ => bail!("grid dims {s:?}: expected three integers like 256x256x32"),
+            _ => bail!(invalid!(
+                "grid dims {s:?}: expected three integers like 256x256x32"
+            )),
         }
     }
 }
@@ -133,7 +135,7 @@ impl Scale {
         Scale::ALL
             .into_iter()
             .find(|s| s.factor() == f)
-            .ok_or_else(|| anyhow::anyhow!("no scale 1:{f}; expected 1, 2, 4 or 8"))
+            .ok_or_else(|| invalid!("no scale 1:{f}; expected 1, 2, 4 or 8"))
     }
 }
 
@@ -144,7 +146,7 @@ impl fmt::Display for Scale {
 }
 
 impl FromStr for Scale {
-    type Err = anyhow::Error;
+    type Err = crate::Error;
     /// Accepts "1_4", "1:4", "4".
     fn from_str(s: &str) -> Result<Self> {
         let t = s.trim();
@@ -154,7 +156,7 @@ impl FromStr for Scale {
             .unwrap_or(t);
         match f.parse::<usize>() {
             Ok(f) => Scale::from_factor(f),
-            Err(_) => bail!("scale {s:?}: expected one of 1_1, 1_2, 1_4, 1_8"),
+            Err(_) => bail!(invalid!("scale {s:?}: expected one of 1_1, 1_2, 1_4, 1_8")),
         }
     }
 }

@@ -4,10 +4,10 @@
 //! Non-finite LiDAR points (NaN/inf coordinates) are skipped and counted, never an error: real drivers
 //! emit them for missing returns.
 
+use crate::error::{bail, ensure, invalid, Context, Result};
 use crate::formats::{npy, pcd, velodyne, voxel};
 use crate::grid::GridDims;
 use crate::{kitti, voxelize};
-use anyhow::{bail, ensure, Context, Result};
 use std::path::{Path, PathBuf};
 
 /// A velodyne scan is ~2 MB; anything this large is not one and is refused before it is read.
@@ -80,10 +80,9 @@ pub fn load_occupancy(
                 .len();
             ensure!(
                 len <= MAX_SCAN_BYTES,
-                "{}: {len} bytes is far more than a LiDAR scan ({} MiB at most); is this the right file?",
+                invalid!("{}: {len} bytes is far more than a LiDAR scan ({} MiB at most); is this the right file?",
                 frame.input.display(),
-                MAX_SCAN_BYTES >> 20
-            );
+                MAX_SCAN_BYTES >> 20));
             let points = velodyne::read_scan(&frame.input)?;
             let v = voxelize::voxelize(&points, None, grid)
                 .with_context(|| format!("voxelizing {}", frame.input.display()))?;
@@ -101,18 +100,17 @@ pub fn load_occupancy(
             let ok = shape == grid.shape() || shape == [1, grid.x, grid.y, grid.z];
             ensure!(
                 ok,
-                "{}: grid of shape {shape:?}, expected [{}, {}, {}] (or with a leading 1) uint8 0/1",
+                invalid!("{}: grid of shape {shape:?}, expected [{}, {}, {}] (or with a leading 1) uint8 0/1",
                 frame.input.display(),
                 grid.x,
                 grid.y,
-                grid.z
-            );
+                grid.z));
             let flat: Vec<u8> = a.iter().copied().collect();
             if let Some(v) = flat.iter().find(|&&v| v > 1) {
-                bail!(
+                bail!(invalid!(
                     "{}: occupancy must be 0 or 1, found {v}",
                     frame.input.display()
-                );
+                ));
             }
             Ok((flat, 0))
         }
@@ -154,10 +152,9 @@ pub fn discover(input: &Path, kind: InputKind) -> Result<Vec<Frame>> {
     };
     ensure!(
         !frames.is_empty(),
-        "{} holds no input frames (expected sequences/NN/voxels/*.bin, sequences/NN/velodyne/*.bin, or \
+        invalid!("{} holds no input frames (expected sequences/NN/voxels/*.bin, sequences/NN/velodyne/*.bin, or \
          .bin/.npy files)",
-        input.display()
-    );
+        input.display()));
     frames.sort_by(|a, b| (&a.sequence, &a.name).cmp(&(&b.sequence, &b.name)));
     Ok(frames)
 }
@@ -280,12 +277,10 @@ fn auto_kind(path: &Path) -> Result<InputKind> {
     } else if len % velodyne::POINT_BYTES as u64 == 0 && len > 0 {
         Ok(InputKind::Velodyne)
     } else {
-        bail!(
-            "{}: {len} bytes is neither a packed voxel grid ({packed} bytes) nor a velodyne scan (a multiple \
+        bail!(invalid!("{}: {len} bytes is neither a packed voxel grid ({packed} bytes) nor a velodyne scan (a multiple \
              of {} bytes); pass --input-kind to say which it is",
             path.display(),
-            velodyne::POINT_BYTES
-        )
+            velodyne::POINT_BYTES))
     }
 }
 

@@ -1,8 +1,8 @@
 //! SemanticKITTI label spaces: raw ids (0..259, in `.label` files and predictions) and the 20 training
 //! classes (0 = empty, 1..19 semantic, 255 = ignore), with the exact LUT the official evaluation uses.
 
+use crate::error::{bail, invalid, Result};
 use crate::grid::{IGNORE_LABEL, NUM_CLASSES};
-use anyhow::{bail, Result};
 
 /// Training class names, indexed by class id (0 = empty).
 pub const CLASS_NAMES: [&str; NUM_CLASSES] = [
@@ -135,11 +135,11 @@ pub fn to_raw(classes: &[u8]) -> Result<Vec<u16>> {
     for (i, &c) in classes.iter().enumerate() {
         match INVERSE_LEARNING_MAP.get(c as usize) {
             Some(&raw) => out.push(raw),
-            None => bail!(
+            None => bail!(invalid!(
                 "voxel {i} holds class {c}, which has no raw SemanticKITTI id (expected 0..{}); \
                  predictions must be argmax class ids",
                 NUM_CLASSES - 1
-            ),
+            )),
         }
     }
     Ok(out)

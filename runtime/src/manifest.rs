@@ -1,8 +1,8 @@
 //! `manifest.json`, the index of a models directory: written by the trainer's exporter, read by the
 //! engine. One definition for both sides, so they cannot drift apart.
 
+use crate::error::{ensure, rejected, Context, Result};
 use crate::fsutil::write_atomic;
-use anyhow::{ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -63,9 +63,8 @@ impl Manifest {
             .len();
         ensure!(
             len <= MAX_MANIFEST_BYTES,
-            "{} is {len} bytes; an LMSC manifest is a few hundred bytes: is this the right directory?",
-            path.display()
-        );
+            rejected!("{} is {len} bytes; an LMSC manifest is a few hundred bytes: is this the right directory?",
+            path.display()));
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("cannot read {}", path.display()))?;
         let m: Manifest = serde_json::from_str(&text).with_context(|| {
@@ -76,15 +75,13 @@ impl Manifest {
         })?;
         ensure!(
             m.format == MANIFEST_FORMAT,
-            "{}: manifest format {} is not supported (this runtime reads format {MANIFEST_FORMAT}); re-export \
+            rejected!("{}: manifest format {} is not supported (this runtime reads format {MANIFEST_FORMAT}); re-export \
              the models or update lmsc-runtime",
             path.display(),
-            m.format
-        );
+            m.format));
         ensure!(
             !m.graphs.is_empty(),
-            "{}: the manifest lists no graphs",
-            path.display()
+            rejected!("{}: the manifest lists no graphs", path.display())
         );
         Ok(m)
     }

@@ -3,9 +3,9 @@
 //! per-class IoU with the reference's +1e-15, mIoU over classes 1..19 (zero-union classes count as 0), and
 //! class-agnostic completion precision / recall / IoU.
 
+use crate::error::{bail, invalid, Result};
 use crate::grid::{IGNORE_LABEL, NUM_CLASSES};
 use crate::labels::CLASS_NAMES;
-use anyhow::{bail, Result};
 use serde::ser::{Serialize, SerializeMap, Serializer};
 use std::fmt;
 
@@ -37,19 +37,19 @@ impl Confusion {
     /// skipped. A scored prediction outside 0..19 is an error (the reference would crash on it).
     pub fn add(&mut self, pred: &[u8], gt: &[u8], invalid: Option<&[u8]>) -> Result<()> {
         if pred.len() != gt.len() {
-            bail!(
+            bail!(invalid!(
                 "prediction has {} voxels, ground truth {}",
                 pred.len(),
                 gt.len()
-            );
+            ));
         }
         if let Some(inv) = invalid {
             if inv.len() != gt.len() {
-                bail!(
+                bail!(invalid!(
                     "invalid mask has {} voxels, ground truth {}",
                     inv.len(),
                     gt.len()
-                );
+                ));
             }
         }
         for (i, (&p, &g)) in pred.iter().zip(gt).enumerate() {
@@ -57,10 +57,10 @@ impl Confusion {
                 continue;
             }
             if p as usize >= NUM_CLASSES || g as usize >= NUM_CLASSES {
-                bail!(
+                bail!(invalid!(
                     "voxel {i}: prediction {p}, truth {g}; scored voxels must hold classes 0..{}",
                     NUM_CLASSES - 1
-                );
+                ));
             }
             self.conf[p as usize][g as usize] += 1;
         }

@@ -8,7 +8,7 @@
 //! trainer's `train::evaluate::observed_labels` is the same rule on tch tensors (README, "Observed
 //! voxels").
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, invalid, Result};
 use ndarray::{ArrayView3, ArrayView4, ArrayViewMut3, Axis};
 
 /// Relabels, in `labels` `[X/s, Y/s, Z/s]`, each empty voxel whose `s x s x s` block of `occupancy`
@@ -23,13 +23,15 @@ pub fn relabel_observed(
     let (c, gx, gy, gz) = logits.dim();
     ensure!(
         (gx, gy, gz) == (lx, ly, lz),
-        "logits {:?} do not match labels {:?}",
-        logits.shape(),
-        labels.shape()
+        invalid!(
+            "logits {:?} do not match labels {:?}",
+            logits.shape(),
+            labels.shape()
+        )
     );
     ensure!(
         c >= 2,
-        "logits hold {c} classes: the rule needs empty and at least one more"
+        invalid!("logits hold {c} classes: the rule needs empty and at least one more")
     );
     // `hit_mask_into` refuses an occupancy grid that is not a whole multiple of the labels.
     let mut hit = Vec::new();
@@ -65,8 +67,10 @@ pub fn hit_mask_into(
     let (ox, oy, oz) = occupancy.dim();
     ensure!(
         lx > 0 && ly > 0 && lz > 0 && ox % lx == 0 && ox / lx * ly == oy && ox / lx * lz == oz,
-        "occupancy {:?} is not a whole multiple of the {dims:?} grid",
-        occupancy.shape()
+        invalid!(
+            "occupancy {:?} is not a whole multiple of the {dims:?} grid",
+            occupancy.shape()
+        )
     );
     let s = ox / lx;
     hit.clear();
@@ -76,7 +80,7 @@ pub fn hit_mask_into(
     let standard = occupancy.as_standard_layout();
     let cells = standard
         .as_slice()
-        .context("occupancy in standard layout is contiguous")?;
+        .ok_or_else(|| invalid!("occupancy in standard layout is contiguous"))?;
     for (col, column) in cells.chunks_exact(oz).enumerate() {
         // A branch-free OR (vectorized), not `all`, whose early exit measured 1-3 ms a frame at 1:8.
         if column.iter().fold(0u8, |a, &v| a | v) == 0 {
@@ -100,9 +104,11 @@ pub fn relabel_observed_batch(
     let n = labels.len_of(Axis(0));
     ensure!(
         logits.len_of(Axis(0)) == n && occupancy.len_of(Axis(0)) == n,
-        "batch sizes differ: labels {n}, logits {}, occupancy {}",
-        logits.len_of(Axis(0)),
-        occupancy.len_of(Axis(0))
+        invalid!(
+            "batch sizes differ: labels {n}, logits {}, occupancy {}",
+            logits.len_of(Axis(0)),
+            occupancy.len_of(Axis(0))
+        )
     );
     let mut changed = 0;
     for i in 0..n {

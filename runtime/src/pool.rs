@@ -1,7 +1,7 @@
 //! A fixed set of exclusive resources (ORT sessions, with or without scratch buffers) shared by threads:
 //! a call takes a free one, else waits on one chosen round robin so waiters spread out.
 
-use anyhow::{anyhow, Context, Result};
+use crate::error::{invalid, Result};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, MutexGuard};
 
@@ -29,8 +29,8 @@ impl<T> Pool<T> {
         let i = self.next.fetch_add(1, Ordering::Relaxed) % n.max(1);
         self.items
             .get(i)
-            .with_context(|| format!("{name} has no sessions"))?
+            .ok_or_else(|| invalid!("{name} has no sessions"))?
             .lock()
-            .map_err(|_| anyhow!("an earlier call on {name} panicked; reopen the engine"))
+            .map_err(|_| invalid!("an earlier call on {name} panicked; reopen the engine"))
     }
 }

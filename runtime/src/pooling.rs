@@ -3,8 +3,8 @@
 //! of the 1:1 grid, ignoring empty and ignore counts; else empty if any voxel is empty; else ignore. Ties go
 //! to the smaller id. The 1:1 grid is pooled directly for every scale (not hierarchically).
 
+use crate::error::{bail, invalid, Result};
 use crate::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
-use anyhow::{bail, Result};
 
 /// Histogram bucket of each label value: 0..19 as is, 255 -> 20, anything else -> 21 (invalid input).
 static BUCKET: [u8; 256] = build_buckets();
@@ -46,11 +46,11 @@ fn block_label(counts: &[u32; NUM_CLASSES + 2]) -> u8 {
 /// `scale`. Returns the coarse grid in file layout.
 pub fn pool_labels(labels: &[u8], dims: GridDims, scale: Scale) -> Result<Vec<u8>> {
     if labels.len() != dims.len() {
-        bail!(
+        bail!(invalid!(
             "cannot pool: a {dims} grid has {} voxels, the label grid has {}",
             dims.len(),
             labels.len()
-        );
+        ));
     }
     let coarse = dims.at(scale)?;
     let s = scale.factor();
@@ -124,11 +124,11 @@ fn check_values(labels: &[u8]) -> Result<()> {
         .enumerate()
         .find(|(_, &v)| BUCKET[v as usize] as usize == BAD_BUCKET)
     {
-        bail!(
+        bail!(invalid!(
             "label grid voxel {i} holds {v}; expected training classes 0..{} or {IGNORE_LABEL} \
              (remap raw ids with labels::remap first)",
             NUM_CLASSES - 1
-        );
+        ));
     }
     Ok(())
 }

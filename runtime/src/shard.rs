@@ -6,7 +6,7 @@
 //! shard depends on its own name only, so adding frames to a sequence (or sequences to a dataset)
 //! moves no existing frame to another shard, and reruns of one shard see the same frames.
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, invalid, Context, Result};
 use std::fmt;
 use std::str::FromStr;
 
@@ -28,10 +28,10 @@ impl Shard {
     pub const ALL: Shard = Shard { index: 0, count: 1 };
 
     pub fn new(index: usize, count: usize) -> Result<Shard> {
-        ensure!(count >= 1, "a shard count must be at least 1");
+        ensure!(count >= 1, invalid!("a shard count must be at least 1"));
         ensure!(
             index < count,
-            "shard {index}/{count}: the index counts from 0, so it must be below {count}"
+            invalid!("shard {index}/{count}: the index counts from 0, so it must be below {count}")
         );
         Ok(Shard { index, count })
     }
@@ -68,24 +68,22 @@ impl Shard {
                 .transpose()
         };
         if let Some(index) = num("JOB_COMPLETION_INDEX")? {
-            let count = num("LMSC_SHARDS")?.context(
-                "JOB_COMPLETION_INDEX is set but LMSC_SHARDS is not: set it to the Job's completions \
-                 (deploy/k8s-*.yaml does), or pass --shard I/N",
-            )?;
+            let count = num("LMSC_SHARDS")?.ok_or_else(|| invalid!("JOB_COMPLETION_INDEX is set but LMSC_SHARDS is not: set it to the Job's completions \
+                 (deploy/k8s-*.yaml does), or pass --shard I/N",))?;
             return Shard::new(index, count).map(Some);
         }
         if let Some(id) = num("SLURM_ARRAY_TASK_ID")? {
-            let count = num("SLURM_ARRAY_TASK_COUNT")?
-                .context("SLURM_ARRAY_TASK_ID is set but SLURM_ARRAY_TASK_COUNT is not")?;
+            let count = num("SLURM_ARRAY_TASK_COUNT")?.ok_or_else(|| {
+                invalid!("SLURM_ARRAY_TASK_ID is set but SLURM_ARRAY_TASK_COUNT is not")
+            })?;
             let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
             ensure!(
                 id >= min,
-                "SLURM_ARRAY_TASK_ID={id} is below SLURM_ARRAY_TASK_MIN={min}"
+                invalid!("SLURM_ARRAY_TASK_ID={id} is below SLURM_ARRAY_TASK_MIN={min}")
             );
             ensure!(
                 num("SLURM_ARRAY_TASK_STEP")?.unwrap_or(1) == 1,
-                "job arrays with a step (--array=0-9:2) leave holes in the shards; use a step of 1"
-            );
+                invalid!("job arrays with a step (--array=0-9:2) leave holes in the shards; use a step of 1"));
             return Shard::new(id - min, count).map(Some);
         }
         Ok(None)
@@ -101,11 +99,13 @@ impl Shard {
 }
 
 impl FromStr for Shard {
-    type Err = anyhow::Error;
+    type Err = crate::Error;
 
     fn from_str(s: &str) -> Result<Shard> {
         let Some((i, n)) = s.split_once('/') else {
-            bail!("--shard {s:?}: expected I/N, e.g. 0/4 for the first of four shards");
+            bail!(invalid!(
+                "--shard {s:?}: expected I/N, e.g. 0/4 for the first of four shards"
+            ));
         };
         let parse = |v: &str| {
             v.trim()

@@ -4,9 +4,9 @@
 //! non-zero" (ties to the smaller id), which reproduces the released files exactly. Without labels any
 //! point makes its voxel occupied. Output is in the v1.1 convention and file layout.
 
+use crate::error::{bail, invalid, Result};
 use crate::formats::velodyne::semantic;
 use crate::grid::{GridDims, GRID_ORIGIN, VOXEL_SIZE};
-use anyhow::{bail, Result};
 
 /// Points closer than this (3D range, sensor frame) are dropped.
 pub const MIN_RANGE: f32 = 2.5;
@@ -291,13 +291,15 @@ impl SensorPose {
     /// enough to map voxel centres back to the sensor frame.
     pub fn from_matrix(m: [[f64; 4]; 4]) -> Result<SensorPose> {
         if m.iter().flatten().any(|v| !v.is_finite()) {
-            bail!("sensor pose: the 4x4 matrix has a non-finite entry");
+            bail!(invalid!(
+                "sensor pose: the 4x4 matrix has a non-finite entry"
+            ));
         }
         if m[3] != [0.0, 0.0, 0.0, 1.0] {
-            bail!(
+            bail!(invalid!(
                 "sensor pose: the last row of the 4x4 matrix must be 0 0 0 1, got {:?}",
                 m[3]
-            );
+            ));
         }
         let r = [
             [m[0][0], m[0][1], m[0][2]],
@@ -309,7 +311,7 @@ impl SensorPose {
                 let dot: f64 = (0..3).map(|k| r[i][k] * r[j][k]).sum();
                 let want = if i == j { 1.0 } else { 0.0 };
                 if (dot - want).abs() > 1e-4 {
-                    bail!("sensor pose: the rotation part is not orthonormal (rows {i} and {j} give {dot:.6}); pass a rigid transform");
+                    bail!(invalid!("sensor pose: the rotation part is not orthonormal (rows {i} and {j} give {dot:.6}); pass a rigid transform"));
                 }
             }
         }
@@ -317,7 +319,7 @@ impl SensorPose {
             - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
             + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
         if det < 0.0 {
-            bail!("sensor pose: the rotation is a reflection (determinant {det:.4}); pass a proper rotation");
+            bail!(invalid!("sensor pose: the rotation is a reflection (determinant {det:.4}); pass a proper rotation"));
         }
         Ok(SensorPose {
             r,
@@ -393,11 +395,11 @@ pub fn voxelize_source<S: PointSource + ?Sized>(
     let n_points = points.num_points();
     if let Some(l) = labels {
         if l.len() != n_points {
-            bail!(
+            bail!(invalid!(
                 "{} point labels for {} points: the label file must match the scan",
                 l.len(),
                 n_points
-            );
+            ));
         }
     }
     let pose = pose.filter(|p| !p.is_identity());
@@ -420,7 +422,9 @@ pub fn voxelize_source<S: PointSource + ?Sized>(
             // Most voxels hold points of a single label, so the grid bytes first track "one label so
             // far" per voxel and only the points of mixed voxels go through the sorting vote.
             if u32::try_from(dims.len()).is_err() {
-                bail!("grid {dims} has more than 2^32 voxels; labelled voxelization needs fewer");
+                bail!(invalid!(
+                    "grid {dims} has more than 2^32 voxels; labelled voxelization needs fewer"
+                ));
             }
             let mut kept: Vec<(u32, u16)> = Vec::with_capacity(n_points);
             let mut touched: Vec<u32> = Vec::with_capacity(n_points / 4);
@@ -450,7 +454,9 @@ pub fn voxelize_source<S: PointSource + ?Sized>(
         }
     };
     if visited != n_points {
-        bail!("the point source declared {n_points} points but visited {visited}");
+        bail!(invalid!(
+            "the point source declared {n_points} points but visited {visited}"
+        ));
     }
     Ok(Voxelized { dims, grid, stats })
 }

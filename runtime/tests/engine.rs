@@ -118,10 +118,9 @@ fn wrong_input_dtype_is_rejected() {
 
 #[test]
 fn missing_path_is_a_clear_error() {
-    let err = format!(
-        "{:#}",
-        Engine::open(fixtures().join("nope.onnx")).unwrap_err()
-    );
+    let e = Engine::open(fixtures().join("nope.onnx")).unwrap_err();
+    assert!(matches!(e, lmsc_runtime::Error::ModelNotFound(_)), "{e:?}");
+    let err = format!("{e:#}");
     assert!(
         err.contains("nope.onnx") && err.contains("no such file"),
         "{err}"

@@ -34,7 +34,7 @@ fn fuzz_file<T>(
     cases: u32,
     name: &str,
     strategy: &impl Strategy<Value = Vec<u8>>,
-    read: impl Fn(&Path) -> anyhow::Result<T>,
+    read: impl Fn(&Path) -> lmsc_runtime::Result<T>,
     check: impl Fn(&[u8], &T) -> Result<(), TestCaseError>,
 ) {
     let dir = tempfile::tempdir().unwrap();

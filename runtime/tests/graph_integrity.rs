@@ -20,14 +20,14 @@ fn golden(scale: &str) -> Vec<u8> {
 }
 
 fn open(path: &Path, kernels: Kernels) -> anyhow::Result<Engine> {
-    Engine::open_with(
+    Ok(Engine::open_with(
         path,
         &EngineOptions {
             threads: Some(1),
             kernels,
             ..Default::default()
         },
-    )
+    )?)
 }
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {

@@ -265,7 +265,7 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
                         Err(e) => {
                             failed.store(true, Ordering::Relaxed);
                             if let Ok(mut errs) = errors.lock() {
-                                errs.push(e);
+                                errs.push(anyhow::Error::from(e));
                             }
                         }
                     }

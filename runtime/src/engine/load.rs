@@ -7,11 +7,11 @@ use super::tuning::{cpu_model, Entry, Tuning};
 use super::{
     display_name, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, MANIFEST_NAME,
 };
+use crate::error::{ensure, not_found, ort_failed, rejected, Context, Result};
 use crate::grid::Scale;
 use crate::native::runner::NativeRunner;
 use crate::native::{quantize, simd::Isa, NativePlan, NativeSpec};
 use crate::pool::Pool;
-use anyhow::{anyhow, ensure, Context, Result};
 use ort::session::Session;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -35,13 +35,12 @@ pub(super) fn verify_checksum(file: &Path, want: &str) -> Result<()> {
     let got = crate::manifest::sha256_hex(&bytes);
     ensure!(
         got.eq_ignore_ascii_case(want),
-        "{} does not match the sha256 in {MANIFEST_NAME} (recorded {}..., file {}...): the file changed \
+        rejected!("{} does not match the sha256 in {MANIFEST_NAME} (recorded {}..., file {}...): the file changed \
          after export (a partial copy, or an edit); restore or re-export it, or pass --no-verify to open \
          a graph you edited on purpose",
         file.display(),
         &want[..want.len().min(12)],
-        &got[..12]
-    );
+        &got[..12]));
     Ok(())
 }
 
@@ -61,9 +60,11 @@ pub(super) fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed
             let file = dir.join(&g.file);
             ensure!(
                 file.is_file(),
-                "{}/{MANIFEST_NAME} lists {} but that file is missing; re-export the models",
-                dir.display(),
-                g.file.display()
+                not_found!(
+                    "{}/{MANIFEST_NAME} lists {} but that file is missing; re-export the models",
+                    dir.display(),
+                    g.file.display()
+                )
             );
             listed.push((Some(scale), file, g.params, g.sha256.clone()));
         }
@@ -78,9 +79,8 @@ pub(super) fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed
     files.sort();
     ensure!(
         !files.is_empty(),
-        "{} holds neither {MANIFEST_NAME} nor any .onnx graph; pass the directory the exporter wrote",
-        dir.display()
-    );
+        not_found!("{} holds neither {MANIFEST_NAME} nor any .onnx graph; pass the directory the exporter wrote",
+        dir.display()));
     Ok((
         None,
         files.into_iter().map(|f| (None, f, None, None)).collect(),
@@ -126,7 +126,7 @@ pub(super) fn load_graph(
     let first = if probe_only {
         configure(path, options, Optimization::Disable)?
             .commit_from_file(path)
-            .map_err(|e| anyhow!("ONNX Runtime cannot load {}: {e}", path.display()))?
+            .map_err(|e| rejected!("ONNX Runtime cannot load {}: {e}", path.display()))?
     } else {
         create_session(path, options)?
     };
@@ -146,10 +146,9 @@ pub(super) fn load_graph(
     };
     ensure!(
         spec.is_some() || options.kernels != Kernels::NativeInt8 || Isa::detect().is_portable(),
-        "{}: the graph carries no lmsc.native description, which the int8 trunk needs; re-export it \
+        rejected!("{}: the graph carries no lmsc.native description, which the int8 trunk needs; re-export it \
          with `trainer export --calibrate DATA`, or use --kernels native",
-        display_name(path)
-    );
+        display_name(path)));
     // A description the kernels cannot serve (another class count, say) is not an error: ORT runs
     // the whole graph, and the notice says why.
     let spec = match spec.map(|s| (NativeSpec::parse(&s).map(|p| p.unsupported()), s)) {
@@ -239,9 +238,8 @@ fn load_native(
     if int8 {
         ensure!(
             !spec.ranges.is_empty(),
-            "{name} was exported without calibration ranges, which the int8 trunk needs: re-export it \
-             with `trainer export --calibrate DATA`, or use --kernels native"
-        );
+            rejected!("{name} was exported without calibration ranges, which the int8 trunk needs: re-export it \
+             with `trainer export --calibrate DATA`, or use --kernels native"));
         let float: Vec<String> = match (&options.int8_float, &spec.int8_float) {
             (Some(f), _) | (None, Some(f)) => f.clone(),
             (None, None) => quantize::DEFAULT_FLOAT.map(String::from).to_vec(),
@@ -249,7 +247,7 @@ fn load_native(
         let whole = plan
             .trunk
             .as_deref()
-            .context("the int8 path needs an ONNX Runtime trunk")?;
+            .ok_or_else(|| rejected!("{name}: the int8 path needs an ONNX Runtime trunk"))?;
         let (trunk, _) = quantize::int8_trunk(whole, &spec.ranges, &float)
             .with_context(|| format!("{name}: cannot build the int8 trunk"))?;
         plan.trunk = Some(trunk);
@@ -265,10 +263,10 @@ fn load_native(
             };
             configure(path, options, options.optimization)?
                 .with_config_entry("session.force_spinning_stop", "1")
-                .map_err(|e| anyhow!("{name}: cannot set ONNX Runtime spinning: {e}"))?
+                .map_err(|e| ort_failed!("{name}: cannot set ONNX Runtime spinning: {e}"))?
                 .commit_from_memory(trunk)
                 .map(Some)
-                .map_err(|e| anyhow!("ONNX Runtime cannot load the trunk of {name}: {e}"))
+                .map_err(|e| rejected!("ONNX Runtime cannot load the trunk of {name}: {e}"))
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(NativeRunner::new(plan, sessions, Arc::clone(pool)))

@@ -1,17 +1,13 @@
 //! What a graph says about itself: the `lmsc.*` metadata, read into [`GraphInfo`] and checked against
 //! the graph's input and outputs, so a wrong file fails at open, not mid-run.
 
-use super::{display_name, GRAPH_FORMAT, INPUT_NAME, LABELS_NAME, LOGITS_NAME};
+use super::display_name;
+use crate::contract::{GraphContract, INPUT_NAME, LABELS_NAME, LOGITS_NAME};
+use crate::error::{bail, ensure, rejected, Result};
 use crate::grid::{GridDims, Scale};
-use anyhow::{anyhow, bail, ensure, Context, Result};
 use ort::session::Session;
 use ort::value::{TensorElementType, ValueType};
 use std::path::{Path, PathBuf};
-
-/// Largest input grid a graph may declare (64 times SemanticKITTI's). Callers allocate grids of the size
-/// the metadata states, and a graph with symbolic axes cannot be checked against its shapes, so the
-/// metadata alone must not be able to ask for gigabytes.
-const MAX_GRID_VOXELS: usize = 1 << 27;
 
 /// What a graph says about itself in its `lmsc.*` metadata, checked against its inputs and outputs.
 #[derive(Clone, Debug)]
@@ -57,8 +53,8 @@ impl GraphInfo {
         self.inverse_learning_map
             .get(class as usize)
             .copied()
-            .with_context(|| {
-                format!(
+            .ok_or_else(|| {
+                rejected!(
                     "{} predicted class {class}, outside its {} classes",
                     self.file_name(),
                     self.num_classes
@@ -72,126 +68,22 @@ pub(super) fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
     let name = display_name(path);
     let meta = session
         .metadata()
-        .map_err(|e| anyhow!("{name}: cannot read the graph metadata: {e}"))?;
-    let get = |key: &str| -> Result<String> {
-        meta.custom(key).with_context(|| {
-            format!(
-                "{name} is not an LMSC graph: metadata key {key} missing (export it with the LMSC trainer, \
-                 which writes the lmsc.* metadata)"
-            )
-        })
-    };
-    let format = get("lmsc.format")?;
-    ensure!(
-        format == GRAPH_FORMAT,
-        "{name}: graph format lmsc.format={format} is not supported (this runtime reads format {GRAPH_FORMAT})"
-    );
-    let bad = |key: &str, value: &str, expected: &str| {
-        anyhow!("{name}: metadata {key}={value:?} is malformed, expected {expected}")
-    };
-    let scale_s = get("lmsc.scale")?;
-    let scale: Scale = scale_s
-        .parse()
-        .map_err(|_| bad("lmsc.scale", &scale_s, "1_1, 1_2, 1_4 or 1_8"))?;
-    let grid_s = get("lmsc.grid_dims")?;
-    let grid: GridDims = grid_s
-        .parse()
-        .ok()
-        .filter(|g: &GridDims| {
-            g.x.checked_mul(g.y)
-                .and_then(|xy| xy.checked_mul(g.z))
-                .is_some_and(|n| (1..=MAX_GRID_VOXELS).contains(&n))
-        })
-        .ok_or_else(|| {
-            bad(
-                "lmsc.grid_dims",
-                &grid_s,
-                &format!("like 256x256x32, at most {MAX_GRID_VOXELS} voxels"),
-            )
-        })?;
-    let output_s = get("lmsc.output_dims")?;
-    let output: GridDims = output_s
-        .parse()
-        .map_err(|_| bad("lmsc.output_dims", &output_s, "like 64x64x8"))?;
-    let expected_out = grid.at(scale).with_context(|| {
-        format!("{name}: lmsc.grid_dims {grid} cannot be divided at scale {scale}")
-    })?;
-    ensure!(
-        output == expected_out,
-        "{name}: lmsc.output_dims {output} does not match grid {grid} at scale {scale} ({expected_out})"
-    );
-    let vs = get("lmsc.voxel_size")?;
-    let voxel_size: f32 = vs
-        .parse()
-        .ok()
-        .filter(|v: &f32| v.is_finite() && *v > 0.0)
-        .ok_or_else(|| bad("lmsc.voxel_size", &vs, "a positive number of metres"))?;
-    let origin_s = get("lmsc.grid_origin")?;
-    let grid_origin: [f32; 3] = serde_json::from_str(&origin_s)
-        .ok()
-        .filter(|o: &[f32; 3]| o.iter().all(|v| v.is_finite()))
-        .ok_or_else(|| {
-            bad(
-                "lmsc.grid_origin",
-                &origin_s,
-                "a JSON array of 3 finite numbers",
-            )
-        })?;
-    let nc_s = get("lmsc.num_classes")?;
-    let num_classes: usize = nc_s
-        .parse()
-        .ok()
-        .filter(|n| (2..=255).contains(n))
-        .ok_or_else(|| bad("lmsc.num_classes", &nc_s, "an integer in 2..=255"))?;
-    let names_s = get("lmsc.class_names")?;
-    let class_names: Vec<String> = serde_json::from_str(&names_s)
-        .map_err(|_| bad("lmsc.class_names", &names_s, "a JSON array of strings"))?;
-    let colors_s = get("lmsc.class_colors")?;
-    let class_colors: Vec<[u8; 3]> = serde_json::from_str(&colors_s).map_err(|_| {
-        bad(
-            "lmsc.class_colors",
-            &colors_s,
-            "a JSON array of [r, g, b] in 0..=255",
-        )
-    })?;
-    let inv_s = get("lmsc.inverse_learning_map")?;
-    let inverse_learning_map: Vec<u16> = serde_json::from_str(&inv_s).map_err(|_| {
-        bad(
-            "lmsc.inverse_learning_map",
-            &inv_s,
-            "a JSON array of raw label ids",
-        )
-    })?;
-    for (key, len) in [
-        ("lmsc.class_names", class_names.len()),
-        ("lmsc.class_colors", class_colors.len()),
-        ("lmsc.inverse_learning_map", inverse_learning_map.len()),
-    ] {
-        ensure!(
-            len == num_classes,
-            "{name}: {key} has {len} entries but lmsc.num_classes is {num_classes}"
-        );
-    }
-    let model = get("lmsc.model")?;
-    let training_run = meta
-        .custom("lmsc.training_run")
-        .map(|s| serde_json::from_str(&s).unwrap_or(serde_json::Value::String(s)))
-        .unwrap_or(serde_json::Value::Null);
-
-    check_signature(session, &name, grid, output, num_classes)?;
+        .map_err(|e| rejected!("{name}: cannot read the graph metadata: {e}"))?;
+    let c = GraphContract::parse(&name, |key| meta.custom(key))?;
+    check_signature(session, &name, c.grid, c.output, c.num_classes)?;
     Ok(GraphInfo {
         path: path.to_path_buf(),
-        model,
-        scale,
-        grid,
-        output,
-        voxel_size,
-        grid_origin,
-        num_classes,
-        class_names,
-        class_colors,
-        inverse_learning_map,
-        training_run,
+        model: c.model,
+        scale: c.scale,
+        grid: c.grid,
+        output: c.output,
+        voxel_size: c.voxel_size,
+        grid_origin: c.grid_origin,
+        num_classes: c.num_classes,
+        class_names: c.class_names,
+        class_colors: c.class_colors,
+        inverse_learning_map: c.inverse_learning_map,
+        training_run: c.training_run,
         params: None,
         file_bytes: 0,
         native_isa: None,
@@ -212,12 +104,14 @@ fn check_signature(
     let inputs = session.inputs();
     ensure!(
         inputs.len() == 1 && inputs[0].name() == INPUT_NAME,
-        "{name}: expected one input named `{INPUT_NAME}`, found [{}]",
-        inputs
-            .iter()
-            .map(|i| i.name())
-            .collect::<Vec<_>>()
-            .join(", ")
+        rejected!(
+            "{name}: expected one input named `{INPUT_NAME}`, found [{}]",
+            inputs
+                .iter()
+                .map(|i| i.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
     );
     expect_tensor(
         name,
@@ -242,8 +136,8 @@ fn check_signature(
             .outputs()
             .iter()
             .find(|o| o.name() == output)
-            .with_context(|| {
-                format!(
+            .ok_or_else(|| {
+                rejected!(
                     "{name}: no output named `{output}` (found [{}])",
                     session
                         .outputs()
@@ -267,11 +161,11 @@ fn expect_tensor(
     dims: &[usize],
 ) -> Result<()> {
     let ValueType::Tensor { ty: got, shape, .. } = t else {
-        bail!("{name}: `{what}` is not a tensor ({t})");
+        bail!(rejected!("{name}: `{what}` is not a tensor ({t})"));
     };
     ensure!(
         *got == ty,
-        "{name}: `{what}` has element type {got}, expected {ty}"
+        rejected!("{name}: `{what}` has element type {got}, expected {ty}")
     );
     let rank_ok = shape.len() == dims.len() + 1;
     let dims_ok = rank_ok
@@ -281,11 +175,13 @@ fn expect_tensor(
             .all(|(&s, &d)| s < 0 || s as usize == d);
     ensure!(
         dims_ok,
-        "{name}: `{what}` has shape {shape}, expected [N, {}]",
-        dims.iter()
-            .map(|d| d.to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
+        rejected!(
+            "{name}: `{what}` has shape {shape}, expected [N, {}]",
+            dims.iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
     );
     Ok(())
 }

@@ -24,8 +24,10 @@ pub use metadata::GraphInfo;
 pub use options::{EngineOptions, Kernels, Optimization, Want};
 pub use ort_library::{environment, find_ort_library, loaded_ort_library};
 
+use crate::error::{
+    bail, ensure, invalid, not_found, ort_failed, rejected, unsupported, Context, Result,
+};
 use crate::grid::{GridDims, Scale};
-use anyhow::{anyhow, bail, ensure, Context, Result};
 use load::{list_directory, load_graph, verify_checksum, Graph};
 use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4, Ix5, Zip};
 use ort::session::{OutputSelector, RunOptions};
@@ -36,12 +38,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 /// Input and output names fixed by the graph contract.
-pub const INPUT_NAME: &str = "occupancy";
-pub const LOGITS_NAME: &str = "logits";
-pub const LABELS_NAME: &str = "labels";
+pub use crate::contract::{GRAPH_FORMAT, INPUT_NAME, LABELS_NAME, LOGITS_NAME};
 pub use crate::manifest::{Manifest, ManifestGraph, MANIFEST_NAME};
-/// The only graph-contract version this runtime understands.
-pub const GRAPH_FORMAT: &str = "1";
 
 /// The result of [`Engine::complete`] for a batch of N grids.
 #[derive(Clone, Debug)]
@@ -70,8 +68,7 @@ impl Completion {
     pub fn labels_of(&self, i: usize) -> Result<ArrayView3<'_, u8>> {
         ensure!(
             i < self.len(),
-            "sample {i} out of range: the batch holds {}",
-            self.len()
+            invalid!("sample {i} out of range: the batch holds {}", self.len())
         );
         Ok(self.labels.index_axis(Axis(0), i))
     }
@@ -110,15 +107,21 @@ impl Engine {
         let path = path.as_ref();
         ensure!(
             options.sessions_per_graph >= 1,
-            "sessions_per_graph must be at least 1"
+            invalid!("sessions_per_graph must be at least 1")
         );
         if let Some(0) = options.threads {
-            bail!("threads must be at least 1 (or unset to let ONNX Runtime choose)");
+            bail!(invalid!(
+                "threads must be at least 1 (or unset to let ONNX Runtime choose)"
+            ));
         }
-        let meta = std::fs::metadata(path).with_context(|| {
-            format!(
-                "cannot open model {}: no such file or directory (expected an lmsc_*.onnx file or a models \
-                 directory with {MANIFEST_NAME})",
+        let meta = std::fs::metadata(path).map_err(|e| {
+            let why = match e.kind() {
+                std::io::ErrorKind::NotFound => "no such file or directory".to_string(),
+                _ => e.to_string(),
+            };
+            not_found!(
+                "cannot open model {}: {why} (expected an lmsc_*.onnx file or a models directory \
+                 with {MANIFEST_NAME})",
                 path.display()
             )
         })?;
@@ -138,7 +141,9 @@ impl Engine {
                 .thread_name(|i| format!("lmsc-kernel-{i}"))
                 .start_handler(|_| crate::native::simd::flush_denormals())
                 .build()
-                .context("cannot start the native kernels' worker threads")?,
+                .map_err(|e| {
+                    unsupported!("cannot start the native kernels' worker threads: {e}")
+                })?,
         );
 
         let mut graphs = Vec::new();
@@ -157,12 +162,11 @@ impl Engine {
             if let Some(s) = claimed {
                 ensure!(
                     s == graph.info.scale,
-                    "{}: the manifest lists {} as scale {s} but its metadata says lmsc.scale={}; re-export \
+                    rejected!("{}: the manifest lists {} as scale {s} but its metadata says lmsc.scale={}; re-export \
                      the models",
                     path.display(),
                     graph.info.file_name(),
-                    graph.info.scale
-                );
+                    graph.info.scale));
             }
             if let Some(filter) = &options.scales {
                 if !filter.contains(&graph.info.scale) {
@@ -173,8 +177,8 @@ impl Engine {
             offered.push(graph.info.scale);
             graphs.push(graph);
         }
-        let first = graphs.first().with_context(|| {
-            format!(
+        let first = graphs.first().ok_or_else(|| {
+            not_found!(
                 "{}: none of the requested scales {} is offered (available: {})",
                 path.display(),
                 scale_list(options.scales.as_deref().unwrap_or_default()),
@@ -185,28 +189,31 @@ impl Engine {
         for g in &graphs {
             ensure!(
                 g.info.grid == grid,
-                "{} expects input grid {} but {} expects {}: mixed exports in one directory",
-                g.info.file_name(),
-                g.info.grid,
-                first.info.file_name(),
-                grid
+                rejected!(
+                    "{} expects input grid {} but {} expects {}: mixed exports in one directory",
+                    g.info.file_name(),
+                    g.info.grid,
+                    first.info.file_name(),
+                    grid
+                )
             );
         }
         if let Some(m) = &manifest {
             let mg = GridDims::new(m.grid_dims[0], m.grid_dims[1], m.grid_dims[2]);
             ensure!(
                 mg == grid,
-                "{}: manifest grid_dims {mg} but the graphs expect {grid}; re-export the models",
-                path.display()
-            );
+                rejected!("{}: manifest grid_dims {mg} but the graphs expect {grid}; re-export the models",
+                path.display()));
             for g in &graphs {
                 ensure!(
                     g.info.num_classes == m.num_classes,
-                    "{}: manifest num_classes {} but {} has {}; re-export the models",
-                    path.display(),
-                    m.num_classes,
-                    g.info.file_name(),
-                    g.info.num_classes
+                    rejected!(
+                        "{}: manifest num_classes {} but {} has {}; re-export the models",
+                        path.display(),
+                        m.num_classes,
+                        g.info.file_name(),
+                        g.info.num_classes
+                    )
                 );
             }
         }
@@ -272,16 +279,12 @@ impl Engine {
             .min_by_key(|g| (g.info.params.unwrap_or(u64::MAX), g.info.file_bytes));
         match best {
             Some(g) => Ok(g),
-            None if self.offered.contains(&scale) => bail!(
-                "scale {scale} is in {} but was not loaded (loaded: {}); include it in EngineOptions::scales",
+            None if self.offered.contains(&scale) => bail!(not_found!("scale {scale} is in {} but was not loaded (loaded: {}); include it in EngineOptions::scales",
                 self.source.display(),
-                scale_list(&self.scales())
-            ),
-            None => bail!(
-                "{} has no graph for scale {scale}; available scales: {}",
+                scale_list(&self.scales()))),
+            None => bail!(not_found!("{} has no graph for scale {scale}; available scales: {}",
                 self.source.display(),
-                scale_list(&self.offered)
-            ),
+                scale_list(&self.offered))),
         }
     }
 
@@ -313,18 +316,23 @@ impl Engine {
         let got = GridDims::new(shape[1], shape[2], shape[3]);
         ensure!(
             got == info.grid,
-            "input grid {got} but {} expects {}",
-            info.file_name(),
-            info.grid
+            invalid!(
+                "input grid {got} but {} expects {}",
+                info.file_name(),
+                info.grid
+            )
         );
-        ensure!(n >= 1, "empty batch: the occupancy tensor holds no grid");
+        ensure!(
+            n >= 1,
+            invalid!("empty batch: the occupancy tensor holds no grid")
+        );
         // A max-fold vectorizes; a short-circuiting search over 2 M voxels costs milliseconds.
         let max = match occupancy.as_slice() {
             Some(s) => s.iter().fold(0u8, |m, &v| m.max(v)),
             None => occupancy.iter().fold(0u8, |m, &v| m.max(v)),
         };
         if max > 1 {
-            bail!("occupancy values must be 0 or 1, found {max}: pass a binary grid (unpacked, not bit-packed)");
+            bail!(invalid!("occupancy values must be 0 or 1, found {max}: pass a binary grid (unpacked, not bit-packed)"));
         }
         if let Some(native) = &graph.native {
             let (labels, logits) = native.run(
@@ -349,7 +357,7 @@ impl Engine {
         }
         let input = occupancy.as_standard_layout();
         let tensor = TensorRef::from_array_view(&input)
-            .map_err(|e| anyhow!("cannot pass the occupancy grid to ONNX Runtime: {e}"))?;
+            .map_err(|e| ort_failed!("cannot pass the occupancy grid to ONNX Runtime: {e}"))?;
 
         // The observed-voxel rule needs the logits here; the native head fuses it into its arg-max.
         let logits_needed = want.needs_logits() || self.observed;
@@ -358,66 +366,70 @@ impl Engine {
             selector = selector.with(LOGITS_NAME);
         }
         let run_options = RunOptions::new()
-            .map_err(|e| anyhow!("cannot create ONNX Runtime run options: {e}"))?
+            .map_err(|e| ort_failed!("cannot create ONNX Runtime run options: {e}"))?
             .with_outputs(selector);
 
         let mut session = graph.sessions.acquire(&info.file_name())?;
         let outputs = session
             .run_with_options(ort::inputs![INPUT_NAME => tensor], &run_options)
-            .map_err(|e| anyhow!("{} failed on a {n}x{got} batch: {e}", info.file_name()))?;
+            .map_err(|e| ort_failed!("{} failed on a {n}x{got} batch: {e}", info.file_name()))?;
 
         let out = info.output;
         let labels_value = outputs
             .get(LABELS_NAME)
-            .with_context(|| format!("{} returned no `{LABELS_NAME}` output", info.file_name()))?;
+            .ok_or_else(|| rejected!("{} returned no `{LABELS_NAME}` output", info.file_name()))?;
         let labels = labels_value
             .try_extract_array::<u8>()
             .map_err(|e| {
-                anyhow!(
+                rejected!(
                     "{}: `{LABELS_NAME}` is not a uint8 tensor: {e}",
                     info.file_name()
                 )
             })?
             .into_dimensionality::<Ix4>()
-            .map_err(|_| anyhow!("{}: `{LABELS_NAME}` is not 4-dimensional", info.file_name()))?;
+            .map_err(|_| rejected!("{}: `{LABELS_NAME}` is not 4-dimensional", info.file_name()))?;
         let expected = [n, out.x, out.y, out.z];
         ensure!(
             labels.shape() == expected,
-            "{}: `{LABELS_NAME}` has shape {:?}, expected {expected:?}",
-            info.file_name(),
-            labels.shape()
+            rejected!(
+                "{}: `{LABELS_NAME}` has shape {:?}, expected {expected:?}",
+                info.file_name(),
+                labels.shape()
+            )
         );
         if let Some(bad) = labels.iter().find(|&&c| c as usize >= info.num_classes) {
-            bail!(
+            bail!(rejected!(
                 "{} predicted class {bad}, outside its {} classes: the graph is broken",
                 info.file_name(),
                 info.num_classes
-            );
+            ));
         }
         let mut labels = labels.to_owned();
 
         let (logits, probabilities) = if logits_needed {
-            let value = outputs.get(LOGITS_NAME).with_context(|| {
-                format!("{} returned no `{LOGITS_NAME}` output", info.file_name())
+            let value = outputs.get(LOGITS_NAME).ok_or_else(|| {
+                rejected!("{} returned no `{LOGITS_NAME}` output", info.file_name())
             })?;
             let view = value
                 .try_extract_array::<f32>()
                 .map_err(|e| {
-                    anyhow!(
+                    rejected!(
                         "{}: `{LOGITS_NAME}` is not a float32 tensor: {e}",
                         info.file_name()
                     )
                 })?
                 .into_dimensionality::<Ix5>()
                 .map_err(|_| {
-                    anyhow!("{}: `{LOGITS_NAME}` is not 5-dimensional", info.file_name())
+                    rejected!("{}: `{LOGITS_NAME}` is not 5-dimensional", info.file_name())
                 })?;
             let expected = [n, info.num_classes, out.x, out.y, out.z];
             ensure!(
                 view.shape() == expected,
-                "{}: `{LOGITS_NAME}` has shape {:?}, expected {expected:?}",
-                info.file_name(),
-                view.shape()
+                rejected!(
+                    "{}: `{LOGITS_NAME}` has shape {:?}, expected {expected:?}",
+                    info.file_name(),
+                    view.shape()
+                )
             );
             if self.observed {
                 crate::observed::relabel_observed_batch(labels.view_mut(), view.view(), occupancy)

@@ -1,8 +1,8 @@
 //! What a caller chooses: how sessions are made ([`EngineOptions`], [`Optimization`], [`Kernels`]) and which
 //! outputs one call returns ([`Want`]).
 
+use crate::error::{bail, invalid, Result};
 use crate::grid::Scale;
-use anyhow::{anyhow, bail, Result};
 use ort::session::builder::GraphOptimizationLevel;
 use std::fmt;
 use std::path::PathBuf;
@@ -56,13 +56,13 @@ impl fmt::Display for Optimization {
 }
 
 impl FromStr for Optimization {
-    type Err = anyhow::Error;
+    type Err = crate::Error;
     fn from_str(s: &str) -> Result<Self> {
         Optimization::ALL_LEVELS
             .into_iter()
             .find(|o| o.name().eq_ignore_ascii_case(s.trim()))
             .ok_or_else(|| {
-                anyhow!("optimization level {s:?}: expected disable, basic, extended or all")
+                invalid!("optimization level {s:?}: expected disable, basic, extended or all")
             })
     }
 }
@@ -116,14 +116,16 @@ impl fmt::Display for Kernels {
 }
 
 impl FromStr for Kernels {
-    type Err = anyhow::Error;
+    type Err = crate::Error;
     fn from_str(s: &str) -> Result<Self> {
         match s.trim().to_ascii_lowercase().as_str() {
             "native" => Ok(Kernels::Native),
             "native-int8" | "int8" => Ok(Kernels::NativeInt8),
             "onnx" | "ort" => Ok(Kernels::Onnx),
             "auto" => Ok(Kernels::Auto),
-            _ => bail!("kernels {s:?}: expected native, native-int8, onnx or auto"),
+            _ => bail!(invalid!(
+                "kernels {s:?}: expected native, native-int8, onnx or auto"
+            )),
         }
     }
 }

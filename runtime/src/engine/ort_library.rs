@@ -1,6 +1,6 @@
 //! Finding and loading `libonnxruntime.so`, once per process.
 
-use anyhow::{anyhow, bail, ensure, Result};
+use crate::error::{bail, ensure, ort_failed, Result};
 use ort::environment::Environment;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
@@ -16,21 +16,21 @@ pub fn environment(explicit: Option<&Path>) -> Result<&'static Environment> {
         return Ok(env);
     }
     let _guard = ENVIRONMENT_INIT.lock().map_err(|_| {
-        anyhow!("a previous ONNX Runtime initialisation panicked; restart the process")
+        ort_failed!("a previous ONNX Runtime initialisation panicked; restart the process")
     })?;
     if let Some((env, _)) = ENVIRONMENT.get() {
         return Ok(env);
     }
     let lib = find_ort_library(explicit)?;
     let builder = ort::init_from(&lib).map_err(|e| {
-        anyhow!(
+        ort_failed!(
             "cannot load ONNX Runtime from {}: {e}. Run `bash scripts/setup.sh` in the LMSC workspace or set \
              ORT_DYLIB_PATH to a libonnxruntime.so of version 1.31",
             lib.display()
         )
     })?;
     let env = builder.with_name("lmsc").build().map_err(|e| {
-        anyhow!(
+        ort_failed!(
             "cannot create the ONNX Runtime environment ({}): {e}",
             lib.display()
         )
@@ -54,8 +54,7 @@ pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
     if let Some(p) = explicit {
         ensure!(
             p.is_file(),
-            "ONNX Runtime library {} does not exist; {FIX}",
-            p.display()
+            ort_failed!("ONNX Runtime library {} does not exist; {FIX}", p.display())
         );
         return Ok(p.to_path_buf());
     }
@@ -63,8 +62,10 @@ pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
         let p = PathBuf::from(v);
         ensure!(
             p.is_file(),
-            "ORT_DYLIB_PATH={} does not exist (a dangling .lmsc link?); {FIX}",
-            p.display()
+            ort_failed!(
+                "ORT_DYLIB_PATH={} does not exist (a dangling .lmsc link?); {FIX}",
+                p.display()
+            )
         );
         return Ok(p);
     }
@@ -98,10 +99,10 @@ pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
             lib.display()
         ));
     }
-    bail!(
+    bail!(ort_failed!(
         "ONNX Runtime shared library not found (ORT_DYLIB_PATH is not set; looked in {}); {FIX}",
         looked.join(", ")
-    )
+    ))
 }
 
 fn venv_ort_library(lib: &Path) -> Option<PathBuf> {

@@ -3,7 +3,7 @@
 
 use super::ort_library::environment;
 use super::{display_name, EngineOptions, Optimization};
-use anyhow::{anyhow, Context, Result};
+use crate::error::{ort_failed, rejected, Context, Result};
 use ort::session::builder::SessionBuilder;
 use ort::session::Session;
 use std::path::Path;
@@ -16,7 +16,7 @@ pub(super) fn configure(
     let env = environment(options.ort_library.as_deref())?;
     let name = display_name(path);
     let fail = |what: &str, e: String| {
-        anyhow!("{name}: cannot set {what} on the ONNX Runtime session: {e}")
+        ort_failed!("{name}: cannot set {what} on the ONNX Runtime session: {e}")
     };
     let mut b = Session::builder(env).map_err(|e| fail("up a builder", e.to_string()))?;
     b = b
@@ -40,7 +40,7 @@ pub(super) fn create_session(path: &Path, options: &EngineOptions) -> Result<Ses
     let name = display_name(path);
     let commit = |mut b: SessionBuilder, file: &Path| {
         b.commit_from_file(file)
-            .map_err(|e| anyhow!("ONNX Runtime cannot load {}: {e}", file.display()))
+            .map_err(|e| rejected!("ONNX Runtime cannot load {}: {e}", file.display()))
     };
     let Some(dir) = &options.optimized_cache_dir else {
         return commit(configure(path, options, options.optimization)?, path);
@@ -63,7 +63,7 @@ pub(super) fn create_session(path: &Path, options: &EngineOptions) -> Result<Ses
     ));
     let b = configure(path, options, options.optimization)?
         .with_optimized_model_path(&tmp)
-        .map_err(|e| anyhow!("{name}: cannot set the optimized model path: {e}"))?;
+        .map_err(|e| ort_failed!("{name}: cannot set the optimized model path: {e}"))?;
     let session = commit(b, path);
     if session.is_ok() && tmp.is_file() {
         std::fs::rename(&tmp, &cached)

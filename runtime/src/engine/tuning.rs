@@ -7,9 +7,9 @@
 //! measured float layers cover most of the trunk. So it is measured where it runs, keyed by the CPU model,
 //! ISA and the graph's sha256; with no entry, `auto` runs float, which is never the wrong answer.
 
+use crate::error::{ensure, invalid, Context, Result};
 use crate::fsutil::write_atomic;
 use crate::grid::Scale;
-use anyhow::{ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -136,9 +136,11 @@ impl Tuning {
         })?;
         ensure!(
             t.format == FORMAT,
-            "{} has format {}, this runtime reads {FORMAT}; rerun `lmsc-runtime bench --tune`",
-            path.display(),
-            t.format
+            invalid!(
+                "{} has format {}, this runtime reads {FORMAT}; rerun `lmsc-runtime bench --tune`",
+                path.display(),
+                t.format
+            )
         );
         Ok(t)
     }

@@ -9,7 +9,7 @@ pub mod poses;
 pub mod velodyne;
 pub mod voxel;
 
-use anyhow::{bail, Context, Result};
+use crate::error::{bail, invalid, Context, Result};
 use std::fmt::Display;
 use std::fs::File;
 use std::io::Read;
@@ -20,7 +20,7 @@ pub(crate) fn file_len(path: &Path) -> Result<u64> {
     let meta = std::fs::metadata(path)
         .with_context(|| format!("cannot open {}: does the file exist?", path.display()))?;
     if !meta.is_file() {
-        bail!("{} is not a regular file", path.display());
+        bail!(invalid!("{} is not a regular file", path.display()));
     }
     Ok(meta.len())
 }
@@ -29,10 +29,10 @@ pub(crate) fn file_len(path: &Path) -> Result<u64> {
 pub(crate) fn read_exact_size(path: &Path, expected: usize, what: impl Display) -> Result<Vec<u8>> {
     let found = file_len(path)?;
     if found != expected as u64 {
-        bail!(
+        bail!(invalid!(
             "{}: expected {expected} bytes for {what}, found {found}",
             path.display()
-        );
+        ));
     }
     read_all(path, expected)
 }
@@ -44,11 +44,11 @@ pub(crate) fn read_all(path: &Path, len: usize) -> Result<Vec<u8>> {
     f.read_to_end(&mut buf)
         .with_context(|| format!("reading {}", path.display()))?;
     if buf.len() != len {
-        bail!(
+        bail!(invalid!(
             "{}: file changed while reading (expected {len} bytes, read {})",
             path.display(),
             buf.len()
-        );
+        ));
     }
     Ok(buf)
 }

@@ -4,8 +4,8 @@
 //! arrays are accepted, so a hostile or mistaken header cannot make us allocate more than the file holds.
 
 use super::file_len;
+use crate::error::{bail, ensure, invalid, Context, Result};
 use crate::fsutil::write_atomic_with;
-use anyhow::{bail, ensure, Context, Result};
 use ndarray::{ArrayD, IxDyn};
 use npyz::WriterBuilder;
 use std::fs::File;
@@ -54,8 +54,8 @@ pub fn read_npy_vec<T: NpyElem>(path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
                 npy.shape()
             )
         })?;
-    let elem = npy.dtype().num_bytes().with_context(|| {
-        format!(
+    let elem = npy.dtype().num_bytes().ok_or_else(|| {
+        invalid!(
             "{}: unsupported dtype {:?}, expected {}",
             path.display(),
             npy.dtype(),
@@ -66,17 +66,17 @@ pub fn read_npy_vec<T: NpyElem>(path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
         .iter()
         .try_fold(elem, |acc, &d| acc.checked_mul(d))
         .filter(|&b| b as u64 <= len)
-        .with_context(|| {
-            format!(
+        .ok_or_else(|| {
+            invalid!(
                 "{}: header declares shape {shape:?} of {elem}-byte elements, more than the file's {len} bytes",
                 path.display()
             )
         })?;
     if shape.len() > 1 && npy.order() == npyz::Order::Fortran {
-        bail!(
+        bail!(invalid!(
             "{}: Fortran-order array; save it with np.ascontiguousarray(...) first",
             path.display()
-        );
+        ));
     }
     let data = npy.into_vec::<T>().with_context(|| {
         format!(
@@ -99,7 +99,7 @@ const MAX_HEADER_NESTING: usize = 8;
 /// a wrapped count in release), so it must only ever see a header we have bounded.
 fn check_header(path: &Path, file_len: u64) -> Result<()> {
     let not_npy = || {
-        format!(
+        invalid!(
             "{}: not a .npy file (it should start with \\x93NUMPY and a version); save it with numpy.save",
             path.display()
         )
@@ -117,25 +117,24 @@ fn check_header(path: &Path, file_len: u64) -> Result<()> {
             12,
             u32::from_le_bytes([pre[8], pre[9], pre[10], pre[11]]) as u64,
         ),
-        (v, _) => bail!(
+        (v, _) => bail!(invalid!(
             "{}: .npy format version {v}.{} is not supported (expected 1.0, 2.0 or 3.0)",
             path.display(),
             pre[7]
-        ),
+        )),
     };
     ensure!(
         header_len <= MAX_HEADER_BYTES && start + header_len <= file_len,
-        "{}: the header declares {header_len} bytes but the file holds {file_len} (at most {MAX_HEADER_BYTES} \
+        invalid!("{}: the header declares {header_len} bytes but the file holds {file_len} (at most {MAX_HEADER_BYTES} \
          are accepted); the file is truncated or not a .npy array",
-        path.display()
-    );
+        path.display()));
     let mut raw = vec![0u8; header_len as usize];
     f.seek(SeekFrom::Start(start))
         .and_then(|_| f.read_exact(&mut raw))
         .with_context(|| format!("reading the header of {}", path.display()))?;
     let text = std::str::from_utf8(&raw)
         .ok()
-        .with_context(|| format!("{}: the header is not text", path.display()))?;
+        .ok_or_else(|| invalid!("{}: the header is not text", path.display()))?;
     let mut depth = 0usize;
     for c in text.chars() {
         match c {
@@ -145,18 +144,13 @@ fn check_header(path: &Path, file_len: u64) -> Result<()> {
         }
         ensure!(
             depth <= MAX_HEADER_NESTING,
-            "{}: the header nests brackets deeper than {MAX_HEADER_NESTING}; not a plain numeric array",
-            path.display()
-        );
+            invalid!("{}: the header nests brackets deeper than {MAX_HEADER_NESTING}; not a plain numeric array",
+            path.display()));
     }
-    let shape = declared_shape(text).with_context(|| {
-        format!(
-            "{}: the header has no readable 'shape': (d0, d1, ...) entry of non-negative integers; it \
+    let shape = declared_shape(text).ok_or_else(|| invalid!("{}: the header has no readable 'shape': (d0, d1, ...) entry of non-negative integers; it \
              begins {:?}",
             path.display(),
-            text.chars().take(120).collect::<String>()
-        )
-    })?;
+            text.chars().take(120).collect::<String>()))?;
     // Zero-sized axes count as 1 here: npyz also multiplies the other axes (for strides).
     let fits = shape
         .iter()
@@ -164,9 +158,8 @@ fn check_header(path: &Path, file_len: u64) -> Result<()> {
         .is_some_and(|n| n <= file_len);
     ensure!(
         fits,
-        "{}: the header declares shape {shape:?}, more elements than the file's {file_len} bytes can hold",
-        path.display()
-    );
+        invalid!("{}: the header declares shape {shape:?}, more elements than the file's {file_len} bytes can hold",
+        path.display()));
     Ok(())
 }
 
@@ -204,11 +197,11 @@ pub fn read_npy<T: NpyElem>(path: &Path) -> Result<ArrayD<T>> {
 pub fn read_npy_shaped<T: NpyElem>(path: &Path, expected: &[usize]) -> Result<ArrayD<T>> {
     let a = read_npy::<T>(path)?;
     if a.shape() != expected {
-        bail!(
+        bail!(invalid!(
             "{}: expected shape {expected:?}, found {:?}",
             path.display(),
             a.shape()
-        );
+        ));
     }
     Ok(a)
 }
@@ -217,11 +210,11 @@ pub fn read_npy_shaped<T: NpyElem>(path: &Path, expected: &[usize]) -> Result<Ar
 pub fn write_npy<T: NpyElem>(path: &Path, data: &[T], shape: &[usize]) -> Result<()> {
     let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
     if n != Some(data.len()) {
-        bail!(
+        bail!(invalid!(
             "cannot write {}: shape {shape:?} does not hold {} elements",
             path.display(),
             data.len()
-        );
+        ));
     }
     let shape64: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
     write_atomic_with(path, |w| {

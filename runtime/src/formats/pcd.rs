@@ -8,7 +8,7 @@
 //! giant allocation.
 
 use super::file_len;
-use anyhow::{anyhow, ensure, Context, Result};
+use crate::error::{ensure, invalid, Context, Result};
 use pcd_rs::{DataKind, DynReader, DynRecord, Field, PcdMeta};
 use std::io::{Cursor, Read};
 use std::path::Path;
@@ -23,9 +23,11 @@ pub fn read_pcd(path: &Path) -> Result<Vec<[f32; 4]>> {
     let len = file_len(path)?;
     ensure!(
         len <= MAX_PCD_BYTES,
-        "{}: {len} bytes is far more than a LiDAR scan ({} MiB at most)",
-        path.display(),
-        MAX_PCD_BYTES >> 20
+        invalid!(
+            "{}: {len} bytes is far more than a LiDAR scan ({} MiB at most)",
+            path.display(),
+            MAX_PCD_BYTES >> 20
+        )
     );
     let mut bytes = Vec::with_capacity(len as usize);
     std::fs::File::open(path)
@@ -37,17 +39,17 @@ pub fn read_pcd(path: &Path) -> Result<Vec<[f32; 4]>> {
 /// [`read_pcd`] on the bytes of a file.
 pub fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
     let mut cursor = Cursor::new(bytes);
-    let meta = guarded(|| PcdMeta::from_reader(&mut cursor).map_err(|e| anyhow!("{e}")))
+    let meta = guarded(|| PcdMeta::from_reader(&mut cursor).map_err(|e| invalid!("{e}")))
         .context("PCD header")?;
     let data_at = cursor.position() as usize;
     let points = check_sizes(&meta, bytes.get(data_at..).unwrap_or_default())?;
     let layout = Layout::of(&meta)?;
     guarded(|| {
         let reader: DynReader<_> =
-            DynReader::from_bytes(bytes).map_err(|e| anyhow!("PCD data: {e}"))?;
+            DynReader::from_bytes(bytes).map_err(|e| invalid!("PCD data: {e}"))?;
         let mut out = Vec::with_capacity(points);
         for (n, record) in reader.enumerate() {
-            let record = record.map_err(|e| anyhow!("PCD point {n}: {e}"))?;
+            let record = record.map_err(|e| invalid!("PCD point {n}: {e}"))?;
             out.push(
                 layout
                     .point(&record)
@@ -56,8 +58,7 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
         }
         ensure!(
             out.len() == points,
-            "PCD declares {points} points but holds {}",
-            out.len()
+            invalid!("PCD declares {points} points but holds {}", out.len())
         );
         Ok(out)
     })
@@ -71,7 +72,7 @@ fn guarded<T>(f: impl FnOnce() -> Result<T>) -> Result<T> {
             .map(|s| s.to_string())
             .or_else(|| p.downcast_ref::<String>().cloned())
             .unwrap_or_default();
-        Err(anyhow!("the PCD reader failed on malformed data ({what})"))
+        Err(invalid!("the PCD reader failed on malformed data ({what})"))
     })
 }
 
@@ -84,10 +85,11 @@ fn check_sizes(meta: &PcdMeta, data: &[u8]) -> Result<usize> {
         let bytes = (f.kind.byte_size() as u64)
             .checked_mul(f.count)
             .filter(|&b| meta.num_points == 0 || b <= available)
-            .with_context(|| {
-                format!(
+            .ok_or_else(|| {
+                invalid!(
                     "PCD field {:?}: COUNT {} is more than the file holds",
-                    f.name, f.count
+                    f.name,
+                    f.count
                 )
             })?;
         record += bytes;
@@ -101,33 +103,32 @@ fn check_sizes(meta: &PcdMeta, data: &[u8]) -> Result<usize> {
         DataKind::BinaryCompressed => {
             let head = data
                 .get(..8)
-                .context("binary_compressed PCD without its size header")?;
+                .ok_or_else(|| invalid!("binary_compressed PCD without its size header"))?;
             let compressed = u32::from_le_bytes([head[0], head[1], head[2], head[3]]) as u64;
             let raw = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as u64;
             ensure!(
                 compressed <= available - 8,
-                "binary_compressed PCD declares {compressed} compressed bytes but {} follow",
-                available - 8
+                invalid!(
+                    "binary_compressed PCD declares {compressed} compressed bytes but {} follow",
+                    available - 8
+                )
             );
             let want = record
                 .checked_mul(points)
-                .context("PCD POINTS x record size overflows")?;
+                .ok_or_else(|| invalid!("PCD POINTS x record size overflows"))?;
             ensure!(
                 raw == want,
-                "binary_compressed PCD unpacks to {raw} bytes but {points} points of {record} bytes need {want}"
-            );
+                invalid!("binary_compressed PCD unpacks to {raw} bytes but {points} points of {record} bytes need {want}"));
             ensure!(
                 raw <= compressed.saturating_mul(LZF_MAX_EXPANSION) + 64,
-                "binary_compressed PCD claims {raw} bytes from {compressed}: more than LZF can expand"
-            );
+                invalid!("binary_compressed PCD claims {raw} bytes from {compressed}: more than LZF can expand"));
             return usize::try_from(points).context("PCD POINTS");
         }
     };
     let need = per_point.checked_mul(points);
     ensure!(
         need.is_some_and(|n| n <= available),
-        "PCD declares {points} points of {per_point} bytes or more ({what}) but only {available} bytes of data follow"
-    );
+        invalid!("PCD declares {points} points of {per_point} bytes or more ({what}) but only {available} bytes of data follow"));
     usize::try_from(points).context("PCD POINTS")
 }
 
@@ -149,15 +150,17 @@ impl Layout {
         };
         let mut xyz = [0; 3];
         for (axis, name) in ["x", "y", "z"].into_iter().enumerate() {
-            let i = find(&[name]).with_context(|| {
+            let i = find(&[name]).ok_or_else(|| {
                 let names: Vec<&str> = meta.field_defs.iter().map(|f| f.name.as_str()).collect();
-                format!("PCD has no field {name:?} (fields: {names:?})")
+                invalid!("PCD has no field {name:?} (fields: {names:?})")
             })?;
             let f = fields[i];
             ensure!(
                 f.count == 1,
-                "PCD field {name:?} has COUNT {}; x, y and z must be scalars",
-                f.count
+                invalid!(
+                    "PCD field {name:?} has COUNT {}; x, y and z must be scalars",
+                    f.count
+                )
             );
             xyz[axis] = i;
         }
@@ -168,8 +171,10 @@ impl Layout {
 
     fn point(&self, r: &DynRecord) -> Result<[f32; 4]> {
         let get = |i: usize| -> Result<f32> {
-            let f = r.0.get(i).context("record shorter than its header")?;
-            scalar(f).with_context(|| format!("field {i} is not one number"))
+            let f =
+                r.0.get(i)
+                    .ok_or_else(|| invalid!("record shorter than its header"))?;
+            scalar(f).ok_or_else(|| invalid!("field {i} is not one number"))
         };
         let i = match self.intensity {
             Some(i) => get(i)?,

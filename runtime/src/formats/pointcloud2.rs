@@ -9,9 +9,9 @@
 //!
 //! This module needs no ROS: callers fill [`PointCloud2`] from their message (the C API does the same).
 
+use crate::error::{bail, invalid, Result};
 use crate::grid::GridDims;
 use crate::voxelize::{voxelize_source, PointSource, SensorPose, Voxelized};
-use anyhow::{bail, Context, Result};
 
 /// `sensor_msgs/PointField` datatypes.
 pub mod datatype {
@@ -102,8 +102,8 @@ impl<'a> PointCloud2<'a> {
         let mut xyz: [Option<(usize, Coord)>; 3] = [None; 3];
         for (i, f) in self.fields.iter().enumerate() {
             let what = || format!("PointCloud2 field {i} ({:?})", f.name);
-            let size = datatype_size(f.datatype).with_context(|| {
-                format!(
+            let size = datatype_size(f.datatype).ok_or_else(|| {
+                invalid!(
                     "{}: datatype {} is not a PointField type (1..=8)",
                     what(),
                     f.datatype
@@ -111,13 +111,11 @@ impl<'a> PointCloud2<'a> {
             })?;
             let end = (f.offset as u64) + size as u64 * f.count as u64;
             if end > point_step as u64 {
-                bail!(
-                    "{}: offset {} + {} x {} bytes ends at byte {end}, past point_step {point_step}",
+                bail!(invalid!("{}: offset {} + {} x {} bytes ends at byte {end}, past point_step {point_step}",
                     what(),
                     f.offset,
                     f.count,
-                    size
-                );
+                    size));
             }
             let axis = match f.name {
                 "x" => 0,
@@ -126,22 +124,26 @@ impl<'a> PointCloud2<'a> {
                 _ => continue,
             };
             if xyz[axis].is_some() {
-                bail!("{}: the cloud declares {:?} twice", what(), f.name);
+                bail!(invalid!(
+                    "{}: the cloud declares {:?} twice",
+                    what(),
+                    f.name
+                ));
             }
             let coord = match f.datatype {
                 datatype::FLOAT32 => Coord::F32,
                 datatype::FLOAT64 => Coord::F64,
-                d => bail!(
+                d => bail!(invalid!(
                     "{}: datatype {d}; x, y and z must be float32 (7) or float64 (8)",
                     what()
-                ),
+                )),
             };
             if f.count != 1 {
-                bail!(
+                bail!(invalid!(
                     "{}: count {}; x, y and z must be scalars (count 1)",
                     what(),
                     f.count
-                );
+                ));
             }
             xyz[axis] = Some((f.offset as usize, coord));
         }
@@ -149,9 +151,9 @@ impl<'a> PointCloud2<'a> {
         let mut types = [Coord::F32; 3];
         for (axis, slot) in xyz.iter().enumerate() {
             let name = ["x", "y", "z"][axis];
-            let (o, t) = slot.with_context(|| {
+            let (o, t) = slot.ok_or_else(|| {
                 let names: Vec<&str> = self.fields.iter().map(|f| f.name).collect();
-                format!("PointCloud2 has no field {name:?} (fields: {names:?})")
+                invalid!("PointCloud2 has no field {name:?} (fields: {names:?})")
             })?;
             offsets[axis] = o;
             types[axis] = t;
@@ -160,18 +162,14 @@ impl<'a> PointCloud2<'a> {
         let height = self.height as usize;
         let row_bytes = (width as u64) * point_step as u64;
         if (self.row_step as u64) < row_bytes {
-            bail!(
-                "PointCloud2 row_step {} is smaller than width {width} x point_step {point_step} = {row_bytes}",
-                self.row_step
-            );
+            bail!(invalid!("PointCloud2 row_step {} is smaller than width {width} x point_step {point_step} = {row_bytes}",
+                self.row_step));
         }
         let declared = self.row_step as u64 * height as u64;
         if self.data.len() as u64 != declared {
-            bail!(
-                "PointCloud2 data is {} bytes but row_step {} x height {height} declares {declared}",
+            bail!(invalid!("PointCloud2 data is {} bytes but row_step {} x height {height} declares {declared}",
                 self.data.len(),
-                self.row_step
-            );
+                self.row_step));
         }
         Ok(CloudLayout {
             offsets,

@@ -2,8 +2,8 @@
 //! of which only `Tr`, velodyne -> cam0, is used here).
 
 use super::file_len;
+use crate::error::{bail, invalid, Context, Result};
 use crate::fsutil::write_atomic_with;
-use anyhow::{bail, Context, Result};
 use std::io::Write;
 use std::path::Path;
 
@@ -23,10 +23,10 @@ pub struct Calib {
 fn read_text(path: &Path) -> Result<String> {
     let len = file_len(path)?;
     if len > MAX_TEXT_BYTES {
-        bail!(
+        bail!(invalid!(
             "{}: {len} bytes is far too large for a KITTI text file (limit {MAX_TEXT_BYTES})",
             path.display()
-        );
+        ));
     }
     std::fs::read_to_string(path)
         .with_context(|| format!("reading {} (expected UTF-8 text)", path.display()))
@@ -38,28 +38,28 @@ fn parse_3x4(text: &str, path: &Path, line_no: usize) -> Result<Mat4> {
     let mut n = 0;
     for tok in text.split_whitespace() {
         if n == 12 {
-            bail!(
+            bail!(invalid!(
                 "{} line {line_no}: expected 12 numbers (a row-major 3x4 matrix), found more",
                 path.display()
-            );
+            ));
         }
         let v: f64 = tok.parse().with_context(|| {
             format!("{} line {line_no}: {tok:?} is not a number", path.display())
         })?;
         if !v.is_finite() {
-            bail!(
+            bail!(invalid!(
                 "{} line {line_no}: {tok:?} is not a finite number",
                 path.display()
-            );
+            ));
         }
         vals[n] = v;
         n += 1;
     }
     if n != 12 {
-        bail!(
+        bail!(invalid!(
             "{} line {line_no}: expected 12 numbers (a row-major 3x4 matrix), found {n}",
             path.display()
-        );
+        ));
     }
     let mut m = [[0f64; 4]; 4];
     for (r, row) in m.iter_mut().take(3).enumerate() {
@@ -115,26 +115,30 @@ pub fn read_calib(path: &Path) -> Result<Calib> {
             if line.trim().is_empty() {
                 continue;
             }
-            bail!(
+            bail!(invalid!(
                 "{} line {}: expected `NAME: v1 ... v12`, found {line:?}",
                 path.display(),
                 i + 1
-            );
+            ));
         };
         if name.trim() == "Tr" {
             if tr.is_some() {
-                bail!("{} line {}: a second `Tr:` line", path.display(), i + 1);
+                bail!(invalid!(
+                    "{} line {}: a second `Tr:` line",
+                    path.display(),
+                    i + 1
+                ));
             }
             tr = Some(parse_3x4(values, path, i + 1)?);
         }
     }
     match tr {
         Some(tr) => Ok(Calib { tr }),
-        None => bail!(
+        None => bail!(invalid!(
             "{}: no `Tr:` line (the velodyne-to-camera transform); add the official `Tr` of this \
              sequence (KITTI odometry calib.txt) or pass it explicitly",
             path.display()
-        ),
+        )),
     }
 }
 

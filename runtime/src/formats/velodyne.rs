@@ -2,8 +2,8 @@
 //! (`labels/*.label`: u32 LE, semantic id in the low 16 bits, instance id in the high 16).
 
 use super::{file_len, read_all, read_exact_size};
+use crate::error::{bail, invalid, Result};
 use crate::fsutil::write_atomic_with;
-use anyhow::{bail, Result};
 use std::io::Write;
 use std::path::Path;
 
@@ -14,11 +14,11 @@ pub const POINT_BYTES: usize = 16;
 pub fn read_scan(path: &Path) -> Result<Vec<[f32; 4]>> {
     let len = file_len(path)?;
     if len % POINT_BYTES as u64 != 0 {
-        bail!(
+        bail!(invalid!(
             "{}: {len} bytes is not a multiple of {POINT_BYTES} (x, y, z, intensity as f32); \
              is this a KITTI velodyne .bin file?",
             path.display()
-        );
+        ));
     }
     let bytes = read_all(path, len as usize)?;
     Ok(bytes

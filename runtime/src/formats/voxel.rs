@@ -5,9 +5,9 @@
 //! the original v1.0 release, whose writer stored voxel `n` at position `n + 1`.
 
 use super::read_exact_size;
+use crate::error::{bail, invalid, Result};
 use crate::fsutil::{write_atomic, write_atomic_with};
 use crate::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
-use anyhow::{bail, Result};
 use std::fmt;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -97,12 +97,12 @@ impl fmt::Display for Release {
 }
 
 impl FromStr for Release {
-    type Err = anyhow::Error;
+    type Err = crate::Error;
     fn from_str(s: &str) -> Result<Self> {
         match s.trim().trim_start_matches(['v', 'V']) {
             "1.0" | "1" => Ok(Release::V1_0),
             "1.1" => Ok(Release::V1_1),
-            _ => bail!("release {s:?}: expected v1.0 or v1.1"),
+            _ => bail!(invalid!("release {s:?}: expected v1.0 or v1.1")),
         }
     }
 }
@@ -238,12 +238,10 @@ pub fn read_labels_remapped(path: &Path, dims: GridDims) -> Result<Vec<u8>> {
         if (v as usize) < NUM_CLASSES || v == IGNORE_LABEL as u16 {
             out.push(v as u8);
         } else {
-            bail!(
-                "{}: voxel {i} holds {v}, but a remapped label file holds only 0..{} or {IGNORE_LABEL} \
+            bail!(invalid!("{}: voxel {i} holds {v}, but a remapped label file holds only 0..{} or {IGNORE_LABEL} \
                  (is this a raw .label file?)",
                 path.display(),
-                NUM_CLASSES - 1
-            );
+                NUM_CLASSES - 1));
         }
     }
     Ok(out)
@@ -257,11 +255,11 @@ pub fn write_labels_remapped(path: &Path, labels: &[u8], dims: GridDims) -> Resu
 
 fn check_len(path: &Path, found: usize, dims: GridDims) -> Result<()> {
     if found != dims.len() {
-        bail!(
+        bail!(invalid!(
             "cannot write {}: a {dims} grid needs {} voxels, got {found}",
             path.display(),
             dims.len()
-        );
+        ));
     }
     Ok(())
 }

@@ -11,7 +11,7 @@ use super::plane::Plane;
 use super::quantize::floats;
 use super::simd::Isa;
 use super::ConvWeights;
-use anyhow::{ensure, Context, Result};
+use crate::error::{bail, ensure, rejected, Context, Result};
 use onnx_protobuf::{GraphProto, NodeProto, TensorProto};
 use std::collections::{HashMap, HashSet};
 
@@ -222,13 +222,15 @@ impl Chain {
         let (c0, [nx, ny]) = self.input;
         ensure!(
             bufs.full.len() == self.steps.len() && bufs.pooled.len() == self.steps.len(),
-            "chain buffers made for another chain"
+            rejected!("chain buffers made for another chain")
         );
         ensure!(
             input.dims() == [c0, nx, ny] && occupied.len() == nx * ny,
-            "chain: input plane {:?} with {} column flags, expected [{c0}, {nx}, {ny}]",
-            input.dims(),
-            occupied.len()
+            rejected!(
+                "chain: input plane {:?} with {} column flags, expected [{c0}, {nx}, {ny}]",
+                input.dims(),
+                occupied.len()
+            )
         );
         let start = input;
         for (i, s) in self.steps.iter().enumerate() {
@@ -239,7 +241,7 @@ impl Chain {
                 Input::Full(p) => full_done[p].as_ref(),
                 Input::Pooled(p) => pooled_done[p].as_ref(),
             }
-            .context("chain buffers lack a step's input")?;
+            .ok_or_else(|| rejected!("chain buffers lack a step's input"))?;
             let out = Outputs {
                 full: full_rest[0].as_mut(),
                 pooled: pooled_rest[0].as_mut(),
@@ -265,18 +267,20 @@ impl Chain {
             } else {
                 continue;
             };
-            let plane = plane.with_context(|| format!("the chain did not keep {name:?}"))?;
+            let plane = plane.ok_or_else(|| rejected!("the chain did not keep {name:?}"))?;
             let [_, nx, ny] = plane.dims();
             let c = s.conv.channels();
             ensure!(
                 out.len() == c * nx * ny,
-                "{name:?}: a buffer of {} floats for [{c}, {nx}, {ny}]",
-                out.len()
+                rejected!(
+                    "{name:?}: a buffer of {} floats for [{c}, {nx}, {ny}]",
+                    out.len()
+                )
             );
             plane.channels_to_channel_major(c, out);
             return Ok(());
         }
-        anyhow::bail!("the chain does not produce {name:?}")
+        bail!(rejected!("the chain does not produce {name:?}"))
     }
 
     /// The step and whether it is the pool, for tensor `name`.
@@ -368,11 +372,11 @@ pub(super) fn conv3x3(
         };
         ensure!(
             weight.len() == cout * c * 9 && bias.len() == cout,
-            "initializer sizes do not match their dims"
+            rejected!("initializer sizes do not match their dims")
         );
         ensure!(
             weight.iter().chain(&bias).all(|x| x.is_finite()),
-            "a weight is not finite"
+            rejected!("a weight is not finite")
         );
         Ok(ConvWeights {
             shape: vec![cout, c, 3, 3],

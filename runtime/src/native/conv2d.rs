@@ -14,7 +14,7 @@ use super::plane::Plane;
 use super::simd::{Avx2, Avx512};
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
-use anyhow::{ensure, Result};
+use crate::error::{ensure, rejected, Result};
 use rayon::prelude::*;
 
 /// Tiles per register block of the matrix products.
@@ -81,9 +81,8 @@ impl Conv2d {
     pub fn new(w: &ConvWeights, relu: bool, isa: Isa) -> Result<Conv2d> {
         ensure!(
             w.shape.len() == 4 && w.shape[2] == 3 && w.shape[3] == 3 && w.bias.len() == w.shape[0],
-            "2D convolution weights of shape {:?} are not [C_out, C_in, 3, 3] with C_out biases",
-            w.shape
-        );
+            rejected!("2D convolution weights of shape {:?} are not [C_out, C_in, 3, 3] with C_out biases",
+            w.shape));
         let (cout, cin) = (w.shape[0], w.shape[1]);
         let l = lanes(isa);
         let (cinp, coutp) = (padded(cin, l), padded(cout, l));
@@ -135,9 +134,11 @@ impl Conv2d {
     pub fn with_input_constant(mut self, input: &[f32]) -> Result<Conv2d> {
         ensure!(
             input.len() == self.cin,
-            "an input constant of {} channels for a convolution over {}",
-            input.len(),
-            self.cin
+            rejected!(
+                "an input constant of {} channels for a convolution over {}",
+                input.len(),
+                self.cin
+            )
         );
         let mut c = vec![0.0f32; self.coutp];
         for (co, out) in c.iter_mut().enumerate().take(self.cout) {
@@ -183,12 +184,14 @@ impl Conv2d {
         let [_, nx, ny] = input.dims();
         ensure!(
             self.constant.is_some(),
-            "2D convolution: a masked run needs the input constant"
+            rejected!("2D convolution: a masked run needs the input constant")
         );
         ensure!(
             active.len() == (nx / 2) * (ny / 2),
-            "2D convolution: {} tile flags for a {nx}x{ny} map",
-            active.len()
+            rejected!(
+                "2D convolution: {} tile flags for a {nx}x{ny} map",
+                active.len()
+            )
         );
         self.run_inner(input, Some(active), out)
     }
@@ -197,29 +200,32 @@ impl Conv2d {
         let [c, nx, ny] = input.dims();
         ensure!(
             c == self.cinp && nx > 0 && ny > 0 && nx % 2 == 0 && ny % 2 == 0,
-            "2D convolution: input plane {:?} does not hold {} channels over an even, non-empty map",
+            rejected!("2D convolution: input plane {:?} does not hold {} channels over an even, non-empty map",
             input.dims(),
-            self.cinp
-        );
+            self.cinp));
         let Outputs { full, pooled } = out;
         ensure!(
             full.is_some() || pooled.is_some(),
-            "2D convolution: no output asked for"
+            rejected!("2D convolution: no output asked for")
         );
         if let Some(f) = &full {
             ensure!(
                 f.dims() == [self.coutp, nx, ny],
-                "2D convolution: output plane {:?}, expected {:?}",
-                f.dims(),
-                [self.coutp, nx, ny]
+                rejected!(
+                    "2D convolution: output plane {:?}, expected {:?}",
+                    f.dims(),
+                    [self.coutp, nx, ny]
+                )
             );
         }
         if let Some(p) = &pooled {
             ensure!(
                 p.dims() == [self.coutp, nx / 2, ny / 2],
-                "2D convolution: pooled plane {:?}, expected {:?}",
-                p.dims(),
-                [self.coutp, nx / 2, ny / 2]
+                rejected!(
+                    "2D convolution: pooled plane {:?}, expected {:?}",
+                    p.dims(),
+                    [self.coutp, nx / 2, ny / 2]
+                )
             );
         }
         let tiles = ny / 2;

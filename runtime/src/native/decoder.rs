@@ -9,7 +9,7 @@ use super::deconv::Deconv;
 use super::plane::Plane;
 use super::quantize::floats;
 use super::simd::Isa;
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, rejected, Context, Result};
 use onnx_protobuf::{ModelProto, NodeProto, TensorProto};
 use protobuf::Message as _;
 use std::collections::HashMap;
@@ -75,7 +75,7 @@ impl Decoder {
         let graph = model
             .graph
             .as_ref()
-            .context("the ORT part holds no graph")?;
+            .ok_or_else(|| rejected!("the ORT part holds no graph"))?;
         let inits: HashMap<&str, &TensorProto> = graph
             .initializer
             .iter()
@@ -103,7 +103,7 @@ impl Decoder {
             );
         }
         let outputs: Vec<String> = graph.output.iter().map(|o| o.name.clone()).collect();
-        ensure!(!outputs.is_empty(), "the ORT part has no output");
+        ensure!(!outputs.is_empty(), rejected!("the ORT part has no output"));
         let mut nodes: Vec<Node> = Vec::new();
         // Outputs of the Relus fused into the Conv before them.
         let mut fused: Vec<&str> = Vec::new();
@@ -272,13 +272,15 @@ impl Decoder {
     ) -> Result<()> {
         ensure!(
             heads_in.len() == self.outputs.len(),
-            "the decoder has {} outputs, {} buffers were given",
-            self.outputs.len(),
-            heads_in.len()
+            rejected!(
+                "the decoder has {} outputs, {} buffers were given",
+                self.outputs.len(),
+                heads_in.len()
+            )
         );
         ensure!(
             bufs.planes.len() == self.nodes.len(),
-            "decoder buffers made for another decoder"
+            rejected!("decoder buffers made for another decoder")
         );
         for (i, n) in self.nodes.iter().enumerate() {
             let (done, rest) = bufs.planes.split_at_mut(i);
@@ -287,8 +289,10 @@ impl Decoder {
                 match s {
                     Src::Chain(name) => chain
                         .plane(chain_bufs, name)
-                        .with_context(|| format!("the chain did not keep {name:?}")),
-                    Src::Local(j) => done.get(*j).context("decoder node reads a later one"),
+                        .ok_or_else(|| rejected!("the chain did not keep {name:?}")),
+                    Src::Local(j) => done
+                        .get(*j)
+                        .ok_or_else(|| rejected!("decoder node reads a later one")),
                 }
             };
             match &n.op {
@@ -308,7 +312,7 @@ impl Decoder {
                                 plane(s)?,
                                 chain
                                     .channels_of(name)
-                                    .with_context(|| format!("unknown chain tensor {name:?}"))?,
+                                    .ok_or_else(|| rejected!("unknown chain tensor {name:?}"))?,
                             ),
                             Src::Local(j) => (plane(s)?, self.nodes[*j].channels),
                         };
@@ -322,7 +326,7 @@ impl Decoder {
             let (node, p) = (&self.nodes[i], &bufs.planes[i]);
             ensure!(
                 head_in.len() == node.channels * node.dims[0] * node.dims[1],
-                "a head's input buffer does not match the decoder's output"
+                rejected!("a head's input buffer does not match the decoder's output")
             );
             p.channels_to_channel_major(node.channels, head_in);
         }

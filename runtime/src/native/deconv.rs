@@ -7,7 +7,7 @@ use super::plane::Plane;
 #[cfg(target_arch = "x86_64")]
 use super::simd::{Avx2, Avx512};
 use super::simd::{Isa, IsaKind, Portable, Simd};
-use anyhow::{ensure, Result};
+use crate::error::{ensure, rejected, Result};
 use rayon::prelude::*;
 
 pub struct Deconv {
@@ -35,14 +35,15 @@ impl Deconv {
     ) -> Result<Deconv> {
         ensure!(
             weight.len() == cin * cout * k * k && bias.len() == cout && k > 0 && stride > 0,
-            "transposed convolution: {} weights and {} biases for [{cin}, {cout}, {k}, {k}]",
-            weight.len(),
-            bias.len()
+            rejected!(
+                "transposed convolution: {} weights and {} biases for [{cin}, {cout}, {k}, {k}]",
+                weight.len(),
+                bias.len()
+            )
         );
         ensure!(
             2 * pad < k + stride,
-            "transposed convolution: padding {pad} with kernel {k} and stride {stride} is not supported"
-        );
+            rejected!("transposed convolution: padding {pad} with kernel {k} and stride {stride} is not supported"));
         let coutp = padded(cout, lanes(isa));
         let mut w = vec![0.0f32; k * k * cin * coutp];
         for ci in 0..cin {
@@ -89,11 +90,13 @@ impl Deconv {
         let (ox, oy) = (self.out_len(nx), self.out_len(ny));
         ensure!(
             ci >= self.cin && nx > 0 && ny > 0 && out.dims() == [self.coutp, ox, oy],
-            "transposed convolution: input {:?} and output {:?} for {} -> {} channels",
-            input.dims(),
-            out.dims(),
-            self.cin,
-            self.coutp
+            rejected!(
+                "transposed convolution: input {:?} and output {:?} for {} -> {} channels",
+                input.dims(),
+                out.dims(),
+                self.cin,
+                self.coutp
+            )
         );
         let rs = (oy + 2) * self.coutp;
         let rows = &mut out.data_mut()[rs..(ox + 1) * rs];

@@ -9,7 +9,7 @@
 use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
-use anyhow::{ensure, Result};
+use crate::error::{ensure, rejected, Result};
 use rayon::prelude::*;
 
 /// Output channels per weight chunk: two vectors of the widest ISA.
@@ -41,8 +41,10 @@ impl Conv3x3 {
         let (cout, cin) = (w.shape.first().copied().unwrap_or(0), input_constant.len());
         ensure!(
             w.shape == [cout, cin, 3, 3] && w.bias.len() == cout && cout > 0,
-            "encoder convolution has weight shape {:?}, expected [C, {cin}, 3, 3]",
-            w.shape
+            rejected!(
+                "encoder convolution has weight shape {:?}, expected [C, {cin}, 3, 3]",
+                w.shape
+            )
         );
         let coutp = cout.div_ceil(CHUNK) * CHUNK;
         let mut packed = vec![0.0; coutp * 9 * cin];
@@ -97,12 +99,11 @@ impl Conv3x3 {
                 && occupied.len() == nx * ny
                 && out.full.as_ref().is_none_or(|f| f.len() == self.cout * nx * ny)
                 && out.pooled.as_ref().is_none_or(|p| p.len() == self.cout * px * py),
-            "encoder convolution: input {:?} with {} column flags does not match {} input channels \
+            rejected!("encoder convolution: input {:?} with {} column flags does not match {} input channels \
              and the output buffers",
             input.dims(),
             occupied.len(),
-            self.cin
-        );
+            self.cin));
         let active = active_pixels(occupied, nx, ny);
         let job = PairJob {
             conv: self,

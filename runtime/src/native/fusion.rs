@@ -6,7 +6,7 @@
 //! coarser sum), so the native path and ONNX Runtime agree to rounding.
 
 use super::head::{Head, Prior, Scratch};
-use anyhow::{ensure, Result};
+use crate::error::{ensure, rejected, Result};
 use rayon::prelude::*;
 
 /// One fused coarse head.
@@ -37,9 +37,7 @@ pub fn prior<'b>(
 ) -> Result<Option<Prior<'b>>> {
     ensure!(
         heads.len() == maps.len(),
-        "{} fused heads but {} inputs",
-        heads.len(),
-        maps.len()
+        rejected!("{} fused heads but {} inputs", heads.len(), maps.len())
     );
     if heads.is_empty() {
         return Ok(None);
@@ -53,7 +51,7 @@ pub fn prior<'b>(
         ensure!(
             j == 0
                 || (heads[j - 1].factor.is_multiple_of(h.factor) && heads[j - 1].factor > h.factor),
-            "fused heads must come coarsest first, each a multiple of the next"
+            rejected!("fused heads must come coarsest first, each a multiple of the next")
         );
         let [z, x, y] = h.head.dims();
         let n = x * y * z;

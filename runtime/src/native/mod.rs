@@ -33,7 +33,7 @@ pub mod split;
 pub mod stem;
 pub mod verify;
 
-use anyhow::{ensure, Context, Result};
+use crate::error::{ensure, rejected, Context, Result};
 use base64::Engine as _;
 use protobuf::Message as _;
 use serde::{Deserialize, Serialize};
@@ -156,8 +156,10 @@ impl Blob {
                 .with_context(|| format!("{what}.{part} is not base64"))?;
             ensure!(
                 bytes.len() % 4 == 0,
-                "{what}.{part}: {} bytes is not a whole number of f32",
-                bytes.len()
+                rejected!(
+                    "{what}.{part}: {} bytes is not a whole number of f32",
+                    bytes.len()
+                )
             );
             let v: Vec<f32> = bytes
                 .chunks_exact(4)
@@ -165,7 +167,7 @@ impl Blob {
                 .collect();
             ensure!(
                 v.iter().all(|x| x.is_finite()),
-                "{what}.{part} holds a non-finite weight"
+                rejected!("{what}.{part} holds a non-finite weight")
             );
             Ok(v)
         };
@@ -176,14 +178,16 @@ impl Blob {
             .iter()
             .try_fold(1usize, |a, &d| a.checked_mul(d))
             .filter(|&n| n > 0)
-            .with_context(|| format!("{what}: bad shape {:?}", self.shape))?;
+            .ok_or_else(|| rejected!("{what}: bad shape {:?}", self.shape))?;
         ensure!(
             weight.len() == count && bias.len() == self.shape[0],
-            "{what}: shape {:?} needs {count} weights and {} biases, found {} and {}",
-            self.shape,
-            self.shape[0],
-            weight.len(),
-            bias.len()
+            rejected!(
+                "{what}: shape {:?} needs {count} weights and {} biases, found {} and {}",
+                self.shape,
+                self.shape[0],
+                weight.len(),
+                bias.len()
+            )
         );
         Ok(ConvWeights {
             shape: self.shape.clone(),
@@ -219,12 +223,14 @@ impl NativeSpec {
             .context("the lmsc.native metadata is not a valid kernel description")?;
         ensure!(
             (1..=SPEC_VERSION).contains(&spec.version),
-            "lmsc.native version {} is not supported (this runtime reads 1 to {SPEC_VERSION})",
-            spec.version
+            rejected!(
+                "lmsc.native version {} is not supported (this runtime reads 1 to {SPEC_VERSION})",
+                spec.version
+            )
         );
         ensure!(
             spec.version >= 2 || spec.fused.is_empty(),
-            "lmsc.native version 1 cannot carry fused heads"
+            rejected!("lmsc.native version 1 cannot carry fused heads")
         );
         Ok(spec)
     }
@@ -335,7 +341,7 @@ impl NativePlan {
         let graph = model
             .graph
             .as_ref()
-            .context("the ONNX model holds no graph")?;
+            .ok_or_else(|| rejected!("the ONNX model holds no graph"))?;
         verify::against_graph(graph, spec)?;
         let h = &spec.head;
         let decode_all = |blobs: &[Blob], what: &str| -> Result<Vec<ConvWeights>> {
@@ -359,13 +365,14 @@ impl NativePlan {
             let r = f.factor;
             ensure!(
                 r >= 2 && out.iter().all(|&d| d % r == 0) && f.weight.is_finite(),
-                "lmsc.native fused head {i}: factor {r} and weight {} do not fit a {out:?} output",
-                f.weight
-            );
+                rejected!("lmsc.native fused head {i}: factor {r} and weight {} do not fit a {out:?} output",
+                f.weight));
             ensure!(
                 i == 0
                     || (spec.fused[i - 1].factor > r && spec.fused[i - 1].factor.is_multiple_of(r)),
-                "lmsc.native fused heads must come coarsest first, each a multiple of the next"
+                rejected!(
+                    "lmsc.native fused heads must come coarsest first, each a multiple of the next"
+                )
             );
             let fh = &f.head;
             let what = |part: &str| format!("fused.{i}.{part}");
@@ -492,7 +499,9 @@ impl NativePlan {
         let trunk_inputs = if decoder.is_some() {
             Vec::new()
         } else if trunk.is_some() && starts.is_empty() {
-            vec![TrunkInput::Occupancy(crate::engine::INPUT_NAME.to_string())]
+            vec![TrunkInput::Occupancy(
+                crate::contract::INPUT_NAME.to_string(),
+            )]
         } else {
             used.iter()
                 .filter_map(|u| {

@@ -1,5 +1,7 @@
 //! The pixel-major bird's-eye map the native 2D kernels pass between them.
 
+use crate::error::{ensure, rejected};
+
 /// `[X + 2][Y + 2][C]` floats: channels contiguous per pixel, with a one-pixel zero margin so a 3x3
 /// convolution reads its padding like any other pixel. The margin is written once, at allocation.
 /// The fields are private so the buffer always holds `(X + 2) * (Y + 2) * C` floats: the kernels
@@ -95,12 +97,14 @@ impl Plane {
 
     /// Copies the first `k` channels of `src` (same `[X, Y]`) into channels `at..at + k` of this
     /// plane's interior: a channel concatenation.
-    pub fn copy_channels(&mut self, at: usize, src: &Plane, k: usize) -> anyhow::Result<()> {
-        anyhow::ensure!(
+    pub fn copy_channels(&mut self, at: usize, src: &Plane, k: usize) -> crate::Result<()> {
+        ensure!(
             src.nx == self.nx && src.ny == self.ny && k <= src.c && at + k <= self.c,
-            "channel copy of {k} channels from {:?} to channel {at} of {:?}",
-            src.dims(),
-            self.dims()
+            rejected!(
+                "channel copy of {k} channels from {:?} to channel {at} of {:?}",
+                src.dims(),
+                self.dims()
+            )
         );
         for x in 0..self.nx {
             let (d0, s0) = (self.at(x, 0), src.at(x, 0));

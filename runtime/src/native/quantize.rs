@@ -9,7 +9,7 @@
 //! float ONNX at every edge, so unfused ops just run in float between the pairs.
 
 use super::Range;
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, rejected, Context, Result};
 use onnx_protobuf::attribute_proto::AttributeType;
 use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::{AttributeProto, ModelProto, NodeProto, TensorProto};
@@ -72,7 +72,7 @@ pub fn int8_trunk(
     let graph = model
         .graph
         .as_mut()
-        .context("the ONNX trunk holds no graph")?;
+        .ok_or_else(|| rejected!("the ONNX trunk holds no graph"))?;
     let range: HashMap<&str, &Range> = ranges.iter().map(|r| (r.tensor.as_str(), r)).collect();
     let float: HashSet<&str> = float.iter().map(|l| l.as_ref()).collect();
     let mut consumers: HashMap<String, Vec<String>> = HashMap::new();
@@ -97,9 +97,8 @@ pub fn int8_trunk(
         .collect();
     ensure!(
         ranges.iter().any(|r| known.contains(r.tensor.as_str())),
-        "no tensor of the ORT trunk has a calibrated range: the graph's lmsc.native ranges do not match \
-         it; re-export with --calibrate"
-    );
+        rejected!("no tensor of the ORT trunk has a calibrated range: the graph's lmsc.native ranges do not match \
+         it; re-export with --calibrate"));
     let mut inits: HashMap<String, TensorProto> = std::mem::take(&mut graph.initializer)
         .into_iter()
         .map(|t| (t.name.clone(), t))
@@ -237,16 +236,18 @@ fn quantize_conv(
         .input
         .get(1)
         .cloned()
-        .context("a Conv without a weight")?;
+        .ok_or_else(|| rejected!("a Conv without a weight"))?;
     let w = inits
         .get(&w_name)
-        .with_context(|| format!("Conv weight {w_name:?} is not an initializer"))?;
+        .ok_or_else(|| rejected!("Conv weight {w_name:?} is not an initializer"))?;
     let dims = w.dims.clone();
     let wv = floats(w)?;
-    let m = *dims.first().context("a Conv weight without dimensions")? as usize;
+    let m = *dims
+        .first()
+        .ok_or_else(|| rejected!("a Conv weight without dimensions"))? as usize;
     ensure!(
         m > 0 && wv.len() % m == 0,
-        "Conv weight {w_name:?} has a bad shape {dims:?}"
+        rejected!("Conv weight {w_name:?} has a bad shape {dims:?}")
     );
     let per = wv.len() / m;
     let mut w_scale = vec![0f32; m];
@@ -272,12 +273,14 @@ fn quantize_conv(
     if let Some(b_name) = conv.input.get(2).cloned().filter(|b| !b.is_empty()) {
         let b = inits
             .get(&b_name)
-            .with_context(|| format!("Conv bias {b_name:?} is not an initializer"))?;
+            .ok_or_else(|| rejected!("Conv bias {b_name:?} is not an initializer"))?;
         let bv = floats(b)?;
         ensure!(
             bv.len() == m,
-            "Conv bias {b_name:?} has {} values for {m} channels",
-            bv.len()
+            rejected!(
+                "Conv bias {b_name:?} has {} values for {m} channels",
+                bv.len()
+            )
         );
         let b_scale: Vec<f32> = w_scale.iter().map(|s| s * x_scale).collect();
         let bq: Vec<u8> = bv
@@ -329,16 +332,18 @@ fn raw_tensor(name: &str, dims: &[i64], elem: DataType, raw: Vec<u8>) -> TensorP
 
 pub(crate) fn floats(t: &TensorProto) -> Result<Vec<f32>> {
     if t.data_type != DataType::FLOAT as i32 {
-        bail!("initializer {:?} is not float", t.name);
+        bail!(rejected!("initializer {:?} is not float", t.name));
     }
     if !t.float_data.is_empty() {
         return Ok(t.float_data.clone());
     }
     ensure!(
         t.raw_data.len().is_multiple_of(4),
-        "initializer {:?} holds {} bytes, not whole floats",
-        t.name,
-        t.raw_data.len()
+        rejected!(
+            "initializer {:?} holds {} bytes, not whole floats",
+            t.name,
+            t.raw_data.len()
+        )
     );
     Ok(t.raw_data
         .chunks_exact(4)

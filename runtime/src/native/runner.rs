@@ -5,8 +5,8 @@ use super::encoder::Outputs;
 use super::head::Scratch;
 use super::plane::Plane;
 use super::{chain, decoder, fusion, HeadInput, NativePlan, TrunkInput};
+use crate::error::{bail, ensure, rejected, Context, Result};
 use crate::pool::Pool;
-use anyhow::{anyhow, bail, ensure, Context, Result};
 use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4};
 use ort::session::Session;
 use ort::value::TensorRef;
@@ -82,7 +82,7 @@ impl NativeRunner {
                 let mut item = buf.index_axis_mut(Axis(0), i);
                 let item = item
                     .as_slice_mut()
-                    .context("trunk input buffer is not contiguous")?;
+                    .ok_or_else(|| rejected!("trunk input buffer is not contiguous"))?;
                 c.export(b, &t.name, item)?;
             }
         }
@@ -91,7 +91,7 @@ impl NativeRunner {
                 let mut item = buf.index_axis_mut(Axis(0), i);
                 let item = item
                     .as_slice_mut()
-                    .context("head input buffer is not contiguous")?;
+                    .ok_or_else(|| rejected!("head input buffer is not contiguous"))?;
                 c.export(b, h, item)?;
             }
         }
@@ -147,7 +147,7 @@ impl NativeRunner {
                             let conv = plan
                                 .next
                                 .as_ref()
-                                .context("trunk input without its kernel")?;
+                                .ok_or_else(|| rejected!("trunk input without its kernel"))?;
                             let div = if matches!(input, TrunkInput::Pooled(_)) {
                                 2
                             } else {
@@ -157,7 +157,7 @@ impl NativeRunner {
                         }
                         TrunkInput::Chain(t) => (n, t.channels, t.dims[0], t.dims[1]),
                         TrunkInput::Occupancy(_) => {
-                            bail!("{name}: the trunk reads the grid after a stem")
+                            bail!(rejected!("{name}: the trunk reads the grid after a stem"))
                         }
                     };
                     // Every element is overwritten, so a reused buffer needs no clearing.
@@ -178,7 +178,7 @@ impl NativeRunner {
                         let item = buf
                             .index_axis_mut(Axis(0), i)
                             .into_slice()
-                            .context("trunk input buffer is not contiguous")?;
+                            .ok_or_else(|| rejected!("trunk input buffer is not contiguous"))?;
                         match input {
                             TrunkInput::Stem(_) => plane.to_channel_major(item),
                             TrunkInput::Next(_) => outs.full = Some(item),
@@ -190,7 +190,7 @@ impl NativeRunner {
                         let conv = plan
                             .next
                             .as_ref()
-                            .context("trunk input without its kernel")?;
+                            .ok_or_else(|| rejected!("trunk input without its kernel"))?;
                         self.pool.install(|| conv.run(plane, occupied, outs))?;
                     }
                     if let (Some(c), Some(b)) = (chain, bufs.as_deref_mut()) {
@@ -202,9 +202,9 @@ impl NativeRunner {
                             for (buf, input) in heads_in.iter_mut().zip(&plan.head_inputs) {
                                 if let HeadInput::Trunk(_) = input {
                                     items.push(
-                                        buf.index_axis_mut(Axis(0), i)
-                                            .into_slice()
-                                            .context("head input buffer is not contiguous")?,
+                                        buf.index_axis_mut(Axis(0), i).into_slice().ok_or_else(
+                                            || rejected!("head input buffer is not contiguous"),
+                                        )?,
                                     );
                                 }
                             }
@@ -218,7 +218,7 @@ impl NativeRunner {
                         let mut inputs = Vec::with_capacity(trunk_in.len());
                         for (buf, input) in trunk_in.iter().zip(&plan.trunk_inputs) {
                             let t = TensorRef::from_array_view(buf).map_err(|e| {
-                                anyhow!("cannot pass {} to ONNX Runtime: {e}", input.name())
+                                rejected!("cannot pass {} to ONNX Runtime: {e}", input.name())
                             })?;
                             inputs.push((input.name().to_string(), t));
                         }
@@ -228,20 +228,21 @@ impl NativeRunner {
             }
             None => {
                 let input = occupancy.as_standard_layout();
-                let t = TensorRef::from_array_view(&input)
-                    .map_err(|e| anyhow!("cannot pass the occupancy grid to ONNX Runtime: {e}"))?;
+                let t = TensorRef::from_array_view(&input).map_err(|e| {
+                    rejected!("cannot pass the occupancy grid to ONNX Runtime: {e}")
+                })?;
                 let first = plan
                     .trunk_inputs
                     .first()
-                    .context("the trunk has no input")?;
+                    .ok_or_else(|| rejected!("the trunk has no input"))?;
                 let session = session
                     .as_mut()
-                    .context("the plan has no ONNX Runtime part")?;
+                    .ok_or_else(|| rejected!("the plan has no ONNX Runtime part"))?;
                 Some(session.run(ort::inputs![first.name() => t]))
             }
         }
         .transpose()
-        .map_err(|e| anyhow!("{name}: the ONNX Runtime part failed on a batch of {n}: {e}"))?;
+        .map_err(|e| rejected!("{name}: the ONNX Runtime part failed on a batch of {n}: {e}"))?;
         resize_heads_in(heads_in, n, &self.head_dims());
         if let Some(outputs) = &outputs {
             for (j, (buf, input)) in heads_in.iter_mut().zip(&plan.head_inputs).enumerate() {
@@ -250,19 +251,20 @@ impl NativeRunner {
                 };
                 ensure!(
                     k < outputs.len(),
-                    "{name}: the ONNX Runtime part returned {} outputs, head input {j} is its output {k}",
-                    outputs.len()
-                );
+                    rejected!("{name}: the ONNX Runtime part returned {} outputs, head input {j} is its output {k}",
+                    outputs.len()));
                 let out = outputs[k]
                     .try_extract_array::<f32>()
-                    .map_err(|e| anyhow!("{name}: head input {j} is not a float tensor: {e}"))?
+                    .map_err(|e| rejected!("{name}: head input {j} is not a float tensor: {e}"))?
                     .into_dimensionality::<Ix4>()
-                    .map_err(|_| anyhow!("{name}: head input {j} is not 4-dimensional"))?;
+                    .map_err(|_| rejected!("{name}: head input {j} is not 4-dimensional"))?;
                 ensure!(
                     out.dim() == buf.dim(),
-                    "{name}: head input {j} has shape {:?}, expected {:?}",
-                    out.shape(),
-                    buf.shape()
+                    rejected!(
+                        "{name}: head input {j} has shape {:?}, expected {:?}",
+                        out.shape(),
+                        buf.shape()
+                    )
                 );
                 buf.assign(&out);
             }
@@ -273,16 +275,22 @@ impl NativeRunner {
         let mut all_logits = logits.then(|| Array5::<f32>::zeros((n, classes, x, y, z)));
         let scratch = scratch.get_or_insert_with(|| self.plan.head.scratch());
         for i in 0..n {
-            let (main_in, fused_in) = heads_in.split_first().context("no head input")?;
+            let (main_in, fused_in) = heads_in
+                .split_first()
+                .ok_or_else(|| rejected!("no head input"))?;
             let m = main_in.index_axis(Axis(0), i);
-            let m = m.as_slice().context("head input is not contiguous")?;
+            let m = m
+                .as_slice()
+                .ok_or_else(|| rejected!("head input is not contiguous"))?;
             let mut l = labels.index_axis_mut(Axis(0), i);
-            let l = l.as_slice_mut().context("label buffer is not contiguous")?;
+            let l = l
+                .as_slice_mut()
+                .ok_or_else(|| rejected!("label buffer is not contiguous"))?;
             let mut lg = all_logits.as_mut().map(|a| a.index_axis_mut(Axis(0), i));
             let lg = match lg.as_mut() {
                 Some(v) => Some(
                     v.as_slice_mut()
-                        .context("logits buffer is not contiguous")?,
+                        .ok_or_else(|| rejected!("logits buffer is not contiguous"))?,
                 ),
                 None => None,
             };
@@ -302,7 +310,10 @@ impl NativeRunner {
                 fused_in.iter().map(|b| b.index_axis(Axis(0), i)).collect();
             let maps: Vec<&[f32]> = maps
                 .iter()
-                .map(|m| m.as_slice().context("fused head input is not contiguous"))
+                .map(|m| {
+                    m.as_slice()
+                        .ok_or_else(|| rejected!("fused head input is not contiguous"))
+                })
                 .collect::<Result<_>>()?;
             let fused = &self.plan.fused;
             let prior = self

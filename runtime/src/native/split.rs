@@ -1,7 +1,7 @@
 //! Cuts the part ONNX Runtime still runs out of an exported graph: the nodes between the native stem's
 //! output and the native head's input. The result is an ordinary ONNX model held in memory.
 
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, rejected, Context, Result};
 use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::tensor_shape_proto::{dimension, Dimension};
 use onnx_protobuf::{type_proto, ModelProto, TensorShapeProto, TypeProto, ValueInfoProto};
@@ -22,7 +22,7 @@ pub fn subgraph(
     let graph = model
         .graph
         .as_mut()
-        .context("the ONNX model holds no graph")?;
+        .ok_or_else(|| rejected!("the ONNX model holds no graph"))?;
     let producer: HashMap<&str, usize> = graph
         .node
         .iter()
@@ -31,17 +31,22 @@ pub fn subgraph(
         .collect();
     let initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
     let inputs: HashSet<&str> = graph.input.iter().map(|v| v.name.as_str()).collect();
-    ensure!(!stops.is_empty(), "a trunk needs at least one output");
+    ensure!(
+        !stops.is_empty(),
+        rejected!("a trunk needs at least one output")
+    );
     for &stop in stops {
         ensure!(
             producer.contains_key(stop),
-            "no node produces tensor {stop:?} named by lmsc.native; re-export the models"
+            rejected!(
+                "no node produces tensor {stop:?} named by lmsc.native; re-export the models"
+            )
         );
     }
     for &(s, _) in starts {
         ensure!(
             producer.contains_key(s),
-            "no node produces tensor {s:?} named by lmsc.native; re-export the models"
+            rejected!("no node produces tensor {s:?} named by lmsc.native; re-export the models")
         );
     }
 
@@ -71,14 +76,14 @@ pub fn subgraph(
         } else if inputs.contains(t) {
             if !starts.is_empty() {
                 let names: Vec<&str> = starts.iter().map(|&(s, _)| s).collect();
-                bail!(
-                    "tensors {stops:?} depend on graph input {t:?} other than through {names:?}: the \
-                     lmsc.native cut does not separate the graph; re-export the models"
-                );
+                bail!(rejected!("tensors {stops:?} depend on graph input {t:?} other than through {names:?}: the \
+                     lmsc.native cut does not separate the graph; re-export the models"));
             }
             used_inputs.insert(t.to_string());
         } else {
-            bail!("tensor {t:?} has no producer: the graph is malformed");
+            bail!(rejected!(
+                "tensor {t:?} has no producer: the graph is malformed"
+            ));
         }
     }
 

@@ -7,7 +7,7 @@
 use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
-use anyhow::{ensure, Result};
+use crate::error::{bail, ensure, rejected, Result};
 use ndarray::ArrayView3;
 use rayon::prelude::*;
 
@@ -27,8 +27,10 @@ impl Stem {
         let c = w.shape.first().copied().unwrap_or(0);
         ensure!(
             w.shape == [c, grid_z, 3, 3] && w.bias.len() == c,
-            "stem convolution has weight shape {:?}, expected [C, {grid_z}, 3, 3]",
-            w.shape
+            rejected!(
+                "stem convolution has weight shape {:?}, expected [C, {grid_z}, 3, 3]",
+                w.shape
+            )
         );
         let mut packed = vec![0.0; grid_z * 9 * c];
         for o in 0..c {
@@ -61,16 +63,17 @@ impl Stem {
         let (nx, ny, nz) = occ.dim();
         ensure!(
             nz == self.z && out.dims() == [self.c, nx, ny] && occupied.len() == nx * ny,
-            "stem: grid {nx}x{ny}x{nz} with an output of {:?} and {} column flags, expected height {} \
+            rejected!("stem: grid {nx}x{ny}x{nz} with an output of {:?} and {} column flags, expected height {} \
              and [{}, {nx}, {ny}]",
             out.dims(),
             occupied.len(),
             self.z,
-            self.c
-        );
+            self.c));
         let occ = occ.as_standard_layout();
         let Some(cells) = occ.as_slice() else {
-            anyhow::bail!("stem: the occupancy grid is not contiguous after copying");
+            bail!(rejected!(
+                "stem: the occupancy grid is not contiguous after copying"
+            ));
         };
         const BAND: usize = 8;
         let shared = Shared {

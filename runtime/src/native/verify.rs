@@ -11,7 +11,7 @@
 
 use super::quantize::floats;
 use super::{Blob, NativeSpec};
-use anyhow::{bail, ensure, Context, Result};
+use crate::error::{bail, ensure, rejected, Result};
 use onnx_protobuf::{GraphProto, NodeProto, TensorProto};
 use std::collections::{HashMap, HashSet};
 
@@ -33,7 +33,7 @@ pub fn against_graph(graph: &GraphProto, spec: &NativeSpec) -> Result<()> {
     for t in named {
         ensure!(
             g.producer.contains_key(t.as_str()),
-            "no node produces tensor {t:?} named by lmsc.native; re-export the models"
+            rejected!("no node produces tensor {t:?} named by lmsc.native; re-export the models")
         );
     }
     if let Some(stem) = &spec.stem {
@@ -55,14 +55,18 @@ pub fn against_graph(graph: &GraphProto, spec: &NativeSpec) -> Result<()> {
 fn same_head(g: &Index<'_>, h: &super::HeadSpec, what: &str) -> Result<()> {
     ensure!(
         g.producer.contains_key(h.input.as_str()),
-        "no node produces tensor {:?} named by lmsc.native; re-export the models",
-        h.input
+        rejected!(
+            "no node produces tensor {:?} named by lmsc.native; re-export the models",
+            h.input
+        )
     );
     let convs = g.convs_after(&h.input);
     let mut expected: Vec<(&Blob, usize, String)> = vec![(&h.conv0, 1, format!("{what}.conv0"))];
     for (i, &d) in h.dilations.iter().enumerate() {
         let (Some(c1), Some(c2)) = (h.conv1.get(i), h.conv2.get(i)) else {
-            bail!("lmsc.native: {what} branch {i} lacks conv1 or conv2");
+            bail!(rejected!(
+                "lmsc.native: {what} branch {i} lacks conv1 or conv2"
+            ));
         };
         expected.push((c1, d, format!("{what}.conv1.{i}")));
         expected.push((c2, d, format!("{what}.conv2.{i}")));
@@ -70,10 +74,12 @@ fn same_head(g: &Index<'_>, h: &super::HeadSpec, what: &str) -> Result<()> {
     expected.push((&h.conv_classes, 1, format!("{what}.conv_classes")));
     ensure!(
         convs.len() == expected.len(),
-        "lmsc.native describes a head of {} convolutions, but the graph has {} after {:?}",
-        expected.len(),
-        convs.len(),
-        h.input
+        rejected!(
+            "lmsc.native describes a head of {} convolutions, but the graph has {} after {:?}",
+            expected.len(),
+            convs.len(),
+            h.input
+        )
     );
     for (conv, (blob, d, what)) in convs.into_iter().zip(expected) {
         g.same_folded_conv3d(conv, blob, d, &what)?;
@@ -120,16 +126,18 @@ impl<'a> Index<'a> {
                 .producer
                 .get(t)
                 .map(|&i| &self.nodes[i])
-                .with_context(|| format!("no node produces {t:?}, which lmsc.native names"))?;
+                .ok_or_else(|| rejected!("no node produces {t:?}, which lmsc.native names"))?;
             match node.op_type.as_str() {
                 "Conv" => return Ok(node),
                 "Relu" | "Identity" => t = node.input.first().map_or("", |s| s.as_str()),
                 op => {
-                    bail!("{tensor:?} comes from a {op}, not the convolution lmsc.native describes")
+                    bail!(rejected!(
+                        "{tensor:?} comes from a {op}, not the convolution lmsc.native describes"
+                    ))
                 }
             }
         }
-        bail!("no convolution found before {tensor:?}")
+        bail!(rejected!("no convolution found before {tensor:?}"))
     }
 
     /// Every `Conv` computed from `tensor`, in graph (topological) order.
@@ -155,11 +163,11 @@ impl<'a> Index<'a> {
         let name = node
             .input
             .get(k)
-            .with_context(|| format!("convolution {:?} has no input {k}", node.name))?;
+            .ok_or_else(|| rejected!("convolution {:?} has no input {k}", node.name))?;
         let t = self
             .inits
             .get(name.as_str())
-            .with_context(|| format!("{name:?} is not an initializer of the graph"))?;
+            .ok_or_else(|| rejected!("{name:?} is not an initializer of the graph"))?;
         Ok(Weights {
             name: name.clone(),
             dims: t.dims.iter().map(|&d| d.max(0) as usize).collect(),
@@ -172,10 +180,12 @@ impl<'a> Index<'a> {
         let (w, bias) = (self.weights(conv, 1)?, self.weights(conv, 2)?);
         ensure!(
             w.dims == b.shape,
-            "lmsc.native {what} is {:?}, the graph's {} is {:?}",
-            b.shape,
-            w.name,
-            w.dims
+            rejected!(
+                "lmsc.native {what} is {:?}, the graph's {} is {:?}",
+                b.shape,
+                w.name,
+                w.dims
+            )
         );
         compare(&b.weight, &w.values, what, &w.name)?;
         compare(&b.bias, &bias.values, &format!("{what} bias"), &bias.name)
@@ -191,10 +201,10 @@ impl<'a> Index<'a> {
         let b = blob.decode(what)?;
         let (w, bias) = (self.weights(conv, 1)?, self.weights(conv, 2)?);
         let &[cout, cin, 3, 3, 3] = &b.shape[..] else {
-            bail!(
+            bail!(rejected!(
                 "lmsc.native {what} is {:?}, not a 3x3x3 convolution",
                 b.shape
-            );
+            ));
         };
         if w.dims == b.shape {
             // Exported as a plain Conv3d (no z-folding).
@@ -202,18 +212,20 @@ impl<'a> Index<'a> {
             return compare(&b.bias, &bias.values, &format!("{what} bias"), &bias.name);
         }
         let &[rows, cols, 3, 3] = &w.dims[..] else {
-            bail!(
+            bail!(rejected!(
                 "the graph's {} is {:?}, not the 2D form of {what}",
                 w.name,
                 w.dims
-            );
+            ));
         };
         ensure!(
             rows % cout == 0 && cols % cin == 0 && bias.values.len() == rows,
-            "the graph's {} ({:?}) cannot hold {what} ({:?}) z-folded",
-            w.name,
-            w.dims,
-            b.shape
+            rejected!(
+                "the graph's {} ({:?}) cannot hold {what} ({:?}) z-folded",
+                w.name,
+                w.dims,
+                b.shape
+            )
         );
         let (groups, inputs) = (rows / cout, cols / cin);
         for r in 0..groups {
@@ -242,11 +254,11 @@ impl<'a> Index<'a> {
                 }
             }
         }
-        bail!(
+        bail!(rejected!(
             "lmsc.native {what} differs from the graph's {}: the two copies of the model disagree \
              (one of them was edited); re-export the graph, or open it with --kernels onnx",
             w.name
-        )
+        ))
     }
 }
 
@@ -305,18 +317,18 @@ fn close(a: f32, b: f32) -> bool {
 fn compare(native: &[f32], graph: &[f32], what: &str, init: &str) -> Result<()> {
     ensure!(
         native.len() == graph.len(),
-        "lmsc.native {what} holds {} values, the graph's {init} {}",
-        native.len(),
-        graph.len()
+        rejected!(
+            "lmsc.native {what} holds {} values, the graph's {init} {}",
+            native.len(),
+            graph.len()
+        )
     );
     if let Some(i) = (0..native.len()).find(|&i| !close(native[i], graph[i])) {
-        bail!(
-            "lmsc.native {what} differs from the graph's {init} at [{i}] ({} against {}): the two \
+        bail!(rejected!("lmsc.native {what} differs from the graph's {init} at [{i}] ({} against {}): the two \
              copies of the model disagree (one of them was edited); re-export the graph, or open it \
              with --kernels onnx",
             native[i],
-            graph[i]
-        );
+            graph[i]));
     }
     Ok(())
 }

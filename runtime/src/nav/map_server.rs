@@ -19,7 +19,7 @@
 //! the same rule, so it decodes any trinary map, not only ours. The format has no height: the grid's
 //! origin z is not stored and reads back as 0.
 
-use super::{io_result, occupancy_grid, OccupancyGrid, OccupancyOptions, FREE, OCCUPIED, UNKNOWN};
+use super::{occupancy_grid, OccupancyGrid, OccupancyOptions, FREE, OCCUPIED, UNKNOWN};
 use crate::embed::SceneCompletion;
 use crate::error::{bail, ensure, invalid, unsupported};
 use crate::fsutil::write_atomic;
@@ -56,8 +56,8 @@ pub fn write_occupancy(c: &SceneCompletion, options: &OccupancyOptions, yaml: &P
 pub fn write(grid: &OccupancyGrid, yaml: &Path) -> Result<()> {
     let (yaml, pgm) = paths(yaml)?;
     let (image, text) = encode(grid, &pgm)?;
-    io_result(write_atomic(&pgm, &image))?;
-    io_result(write_atomic(&yaml, text.as_bytes()))
+    write_atomic(&pgm, &image)?;
+    write_atomic(&yaml, text.as_bytes())
 }
 
 /// The image bytes and the YAML text of `grid`, whose image will be at `pgm`.

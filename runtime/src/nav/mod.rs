@@ -301,12 +301,6 @@ impl Band {
     }
 }
 
-/// `fsutil` writes atomically but still reports `anyhow` errors (issue 38 converts it): this keeps the
-/// message as an I/O error of the library's type, and compiles before and after that change.
-fn io_result<E: std::fmt::Display>(r: std::result::Result<(), E>) -> Result<()> {
-    r.map_err(|e| crate::Error::io(String::new(), std::io::Error::other(format!("{e:#}"))))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

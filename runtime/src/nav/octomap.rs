@@ -24,7 +24,7 @@
 //! 1:8), each voxel then filling `(2^n)^3` cells. The tree is in the grid frame.
 
 use super::octree::{self, morton};
-use super::{io_result, LabelView};
+use super::LabelView;
 use crate::embed::SceneCompletion;
 use crate::error::{ensure, invalid, unsupported};
 use crate::fsutil::write_atomic;
@@ -72,7 +72,7 @@ pub fn write_octomap(
     path: &Path,
 ) -> Result<OctomapStats> {
     let (bytes, stats) = encode(LabelView::from(c), options)?;
-    io_result(write_atomic(path, &bytes))?;
+    write_atomic(path, &bytes)?;
     Ok(stats)
 }
 

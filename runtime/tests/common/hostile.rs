@@ -101,7 +101,7 @@ pub struct Tally {
 
 impl Tally {
     /// Counts one outcome; an error must carry a message (a clean, explained rejection).
-    pub fn record<T>(&self, r: &anyhow::Result<T>) -> Result<(), TestCaseError> {
+    pub fn record<T>(&self, r: &lmsc_runtime::Result<T>) -> Result<(), TestCaseError> {
         match r {
             Ok(_) => {
                 self.accepted.fetch_add(1, Ordering::Relaxed);

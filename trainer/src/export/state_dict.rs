@@ -57,5 +57,5 @@ pub fn write(net: &Net, path: &Path, batches: i64) -> Result<()> {
     );
     let bytes = safetensors::tensor::serialize(views, Some(info))
         .map_err(|e| anyhow!("serializing the state dict for {}: {e}", path.display()))?;
-    write_atomic(path, &bytes)
+    Ok(write_atomic(path, &bytes)?)
 }

@@ -283,7 +283,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                  statistics. For real use, train on SemanticKITTI (`trainer train --data ROOT`) or convert the published\n\
                  reference weights with `scripts/convert_reference_checkpoint.py`, then `trainer export`.\n",
     };
-    write_atomic(path, s.as_bytes())
+    Ok(write_atomic(path, s.as_bytes())?)
 }
 
 /// The fine-tuning schedule as flags of `trainer pipeline`: the recipe, and any part of it overridden.

@@ -53,7 +53,7 @@ pub fn save(
     std::fs::rename(&tmp, weights)
         .with_context(|| format!("renaming {} into place", tmp.display()))?;
     let json = serde_json::to_vec_pretty(meta)?;
-    write_atomic(&meta_path(weights), &json)
+    Ok(write_atomic(&meta_path(weights), &json)?)
 }
 
 pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {

@@ -148,5 +148,5 @@ pub fn render_curve(records: &[EpochRecord]) -> Result<Vec<u8>> {
 }
 
 pub fn write_curve(path: &Path, records: &[EpochRecord]) -> Result<()> {
-    write_atomic(path, &render_curve(records)?)
+    Ok(write_atomic(path, &render_curve(records)?)?)
 }

@@ -384,10 +384,10 @@ impl ProtocolReport {
     /// Writes `report.md` and `report.json` into `dir`.
     pub fn write(&self, dir: &Path) -> Result<()> {
         write_atomic(&dir.join("report.md"), self.markdown().as_bytes())?;
-        write_atomic(
+        Ok(write_atomic(
             &dir.join("report.json"),
             &serde_json::to_vec_pretty(self).context("serializing the protocol report")?,
-        )
+        )?)
     }
 }
 

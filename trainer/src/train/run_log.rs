@@ -66,7 +66,7 @@ pub(crate) fn write_log(path: &Path, records: &[EpochRecord]) -> Result<()> {
         s += &serde_json::to_string(r)?;
         s.push('\n');
     }
-    write_atomic(path, s.as_bytes())
+    Ok(write_atomic(path, s.as_bytes())?)
 }
 
 pub struct RunPaths {

@@ -6,9 +6,9 @@
 
 use super::volume::{Volume, PAD, TAPS};
 use super::{Ptr, Store, PLANES};
+use crate::error::{ensure, rejected, Result};
 use crate::native::simd::{Isa, IsaKind, Portable, Simd};
 use crate::native::ConvWeights;
-use anyhow::{ensure, Result};
 use rayon::prelude::*;
 
 /// One convolution, its weights repacked `[ic][tap][oc]` so the inner loop reads the output channels of
@@ -24,13 +24,12 @@ impl Conv {
     fn new(w: &ConvWeights, dilation: usize, ic: usize, oc: usize) -> Result<Conv> {
         ensure!(
             w.shape == [oc, ic, 3, 3, 3] && w.bias.len() == oc,
-            "head convolution has weight shape {:?} and {} biases, expected [{oc}, {ic}, 3, 3, 3] and {oc}",
+            rejected!("head convolution has weight shape {:?} and {} biases, expected [{oc}, {ic}, 3, 3, 3] and {oc}",
             w.shape,
-            w.bias.len()
-        );
+            w.bias.len()));
         ensure!(
             (1..=PAD).contains(&dilation),
-            "head dilation {dilation} outside 1..={PAD}"
+            rejected!("head dilation {dilation} outside 1..={PAD}")
         );
         let mut packed = vec![0.0; ic * TAPS * oc];
         for o in 0..oc {
@@ -121,7 +120,7 @@ impl Direct {
             [&*x0, &*t, &*sum]
                 .iter()
                 .all(|v| v.dims == dims && v.c == PLANES),
-            "scratch buffers were made for another head"
+            rejected!("scratch buffers were made for another head")
         );
         let x0_ptr = Ptr(x0.data.as_mut_ptr());
         let t_ptr = Ptr(t.data.as_mut_ptr());

@@ -12,7 +12,7 @@ pub mod winograd;
 
 use super::simd::{Isa, IsaKind};
 use super::ConvWeights;
-use anyhow::{ensure, Result};
+use crate::error::{bail, ensure, rejected, Result};
 use volume::Volume;
 
 /// Channels between the head's convolutions.
@@ -55,7 +55,9 @@ impl HeadAlgo {
                 "direct" => Ok(HeadAlgo::Direct),
                 "winograd" => Ok(HeadAlgo::Winograd),
                 "" | "default" => Ok(HeadAlgo::default_for(isa)),
-                _ => anyhow::bail!("LMSC_HEAD={v:?}: expected direct, winograd or default"),
+                _ => bail!(rejected!(
+                    "LMSC_HEAD={v:?}: expected direct, winograd or default"
+                )),
             },
         }
     }
@@ -177,16 +179,20 @@ impl Head {
             conv1.len() == dilations.len()
                 && conv2.len() == dilations.len()
                 && !dilations.is_empty(),
-            "head: {} conv1, {} conv2 and {} dilations; expected one of each per branch",
-            conv1.len(),
-            conv2.len(),
-            dilations.len()
+            rejected!(
+                "head: {} conv1, {} conv2 and {} dilations; expected one of each per branch",
+                conv1.len(),
+                conv2.len(),
+                dilations.len()
+            )
         );
         let nc = classes.shape.first().copied().unwrap_or(0);
         ensure!(
             nc == crate::grid::NUM_CLASSES,
-            "head predicts {nc} classes; the native kernels are built for {}",
-            crate::grid::NUM_CLASSES
+            rejected!(
+                "head predicts {nc} classes; the native kernels are built for {}",
+                crate::grid::NUM_CLASSES
+            )
         );
         Ok(Head {
             dims,
@@ -241,26 +247,32 @@ impl Head {
         let n = z * x * y;
         ensure!(
             map.len() == n && labels.len() == n,
-            "head input holds {} values and the label buffer {}, expected {n} ({z}x{x}x{y})",
-            map.len(),
-            labels.len()
+            rejected!(
+                "head input holds {} values and the label buffer {}, expected {n} ({z}x{x}x{y})",
+                map.len(),
+                labels.len()
+            )
         );
         ensure!(
             hit.is_none_or(|h| h.len() == n),
-            "the hit mask holds {} voxels, expected {n} ({x}x{y}x{z})",
-            hit.map_or(0, <[u8]>::len)
+            rejected!(
+                "the hit mask holds {} voxels, expected {n} ({x}x{y}x{z})",
+                hit.map_or(0, <[u8]>::len)
+            )
         );
         if let Some(l) = &logits {
             ensure!(
                 l.len() == n * self.classes,
-                "logits buffer holds {} values, expected {}",
-                l.len(),
-                n * self.classes
+                rejected!(
+                    "logits buffer holds {} values, expected {}",
+                    l.len(),
+                    n * self.classes
+                )
             );
         }
         ensure!(
             scratch.input.dims == self.dims && scratch.input.c == 1,
-            "scratch buffers were made for another head"
+            rejected!("scratch buffers were made for another head")
         );
         let prior = match prior {
             None => None,
@@ -268,14 +280,16 @@ impl Head {
                 let f = p.factor;
                 ensure!(
                     f >= 1 && x % f == 0 && y % f == 0 && z % f == 0,
-                    "a prior at 1:{f} of the head's {x}x{y}x{z} grid does not divide it"
+                    rejected!("a prior at 1:{f} of the head's {x}x{y}x{z} grid does not divide it")
                 );
                 let dims = [x / f, y / f, z / f];
                 ensure!(
                     p.values.len() == self.classes * dims.iter().product::<usize>(),
-                    "the prior holds {} values, expected {} classes of {dims:?}",
-                    p.values.len(),
-                    self.classes
+                    rejected!(
+                        "the prior holds {} values, expected {} classes of {dims:?}",
+                        p.values.len(),
+                        self.classes
+                    )
                 );
                 Some(PriorPtr {
                     // Only read.
@@ -296,7 +310,9 @@ impl Head {
                 self.wino
                     .run(self.isa, &scratch.input, b, labels, logits, hit, prior)
             }
-            _ => anyhow::bail!("scratch buffers were made for the other head algorithm"),
+            _ => bail!(rejected!(
+                "scratch buffers were made for the other head algorithm"
+            )),
         }
     }
 }

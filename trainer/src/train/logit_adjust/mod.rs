@@ -224,10 +224,10 @@ pub(crate) fn write_report(
     value: &impl serde::Serialize,
 ) -> Result<()> {
     write_atomic(&dir.join(format!("{name}.md")), md.as_bytes())?;
-    write_atomic(
+    Ok(write_atomic(
         &dir.join(format!("{name}.json")),
         &serde_json::to_vec_pretty(value).with_context(|| format!("serializing {name}.json"))?,
-    )
+    )?)
 }
 
 /// Sweeps [`Setting::grid`] over every fold of a finished protocol (each fold's last checkpoint on its held-out

@@ -21,9 +21,9 @@ mod kernel;
 
 use super::volume::{advise_huge_pages, Volume};
 use super::{PriorPtr, Ptr, Store, PLANES};
+use crate::error::{ensure, rejected, Result};
 use crate::native::simd::{Isa, IsaKind, Portable};
 use crate::native::ConvWeights;
-use anyhow::{ensure, Result};
 use kernel::{avx2_conv0, conv0_generic, conv_rows};
 use rayon::prelude::*;
 
@@ -125,13 +125,12 @@ impl WConv {
         let oc = cw.shape.first().copied().unwrap_or(0);
         ensure!(
             cw.shape == [oc, PLANES, 3, 3, 3] && (1..=ocp).contains(&oc) && cw.bias.len() == oc,
-            "head convolution has weight shape {:?} and {} biases, expected [1..={ocp}, {PLANES}, 3, 3, 3]",
+            rejected!("head convolution has weight shape {:?} and {} biases, expected [1..={ocp}, {PLANES}, 3, 3, 3]",
             cw.shape,
-            cw.bias.len()
-        );
+            cw.bias.len()));
         ensure!(
             (1..=PAD).contains(&dilation),
-            "head dilation {dilation} outside 1..={PAD}"
+            rejected!("head dilation {dilation} outside 1..={PAD}")
         );
         let mut w = vec![0.0f32; POINTS * 9 * PLANES * ocp];
         for (p, g) in G.iter().enumerate() {
@@ -170,10 +169,12 @@ impl Plan {
     ) -> Result<Plan> {
         ensure!(
             conv1.len() == dilations.len() && conv2.len() == dilations.len(),
-            "head: {} conv1, {} conv2 and {} dilations; expected one of each per branch",
-            conv1.len(),
-            conv2.len(),
-            dilations.len()
+            rejected!(
+                "head: {} conv1, {} conv2 and {} dilations; expected one of each per branch",
+                conv1.len(),
+                conv2.len(),
+                dilations.len()
+            )
         );
         for c in std::iter::once(conv0)
             .chain(conv1)
@@ -182,15 +183,19 @@ impl Plan {
         {
             ensure!(
                 c.weight.len() == c.shape.iter().product::<usize>(),
-                "head convolution holds {} weights for shape {:?}",
-                c.weight.len(),
-                c.shape
+                rejected!(
+                    "head convolution holds {} weights for shape {:?}",
+                    c.weight.len(),
+                    c.shape
+                )
             );
         }
         ensure!(
             conv0.shape == [PLANES, 1, 3, 3, 3] && conv0.bias.len() == PLANES,
-            "head conv0 has weight shape {:?}, expected [{PLANES}, 1, 3, 3, 3]",
-            conv0.shape
+            rejected!(
+                "head conv0 has weight shape {:?}, expected [{PLANES}, 1, 3, 3, 3]",
+                conv0.shape
+            )
         );
         let mut w = vec![0.0; 27 * PLANES];
         for o in 0..PLANES {
@@ -204,7 +209,10 @@ impl Plan {
             .zip(dilations)
             .map(|((a, b), &d)| Ok((WConv::new(a, d, PLANES)?, WConv::new(b, d, PLANES)?)))
             .collect::<Result<Vec<_>>>()?;
-        ensure!(!branches.is_empty(), "head without ASPP branches");
+        ensure!(
+            !branches.is_empty(),
+            rejected!("head without ASPP branches")
+        );
         Ok(Plan {
             dims,
             conv0: Conv0 {
@@ -247,12 +255,14 @@ impl Plan {
                 && labels.len() == n
                 && logits.as_ref().is_none_or(|l| l.len() == n * classes)
                 && hit.is_none_or(|h| h.len() == n),
-            "Winograd head buffers do not match its {:?} grid",
-            self.dims
+            rejected!(
+                "Winograd head buffers do not match its {:?} grid",
+                self.dims
+            )
         );
         ensure!(
             self.classes.bias.len() >= classes,
-            "Winograd head has fewer than {classes} classes"
+            rejected!("Winograd head has fewer than {classes} classes")
         );
         let Buffers { x0, t, sum } = bufs;
         let [x0p, tp, sump] = [x0, t, sum].map(|v| Ptr(v.data.as_mut_ptr()));
