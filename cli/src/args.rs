@@ -6,10 +6,11 @@ use crate::choice::choice;
 use crate::run::{Extras, ModelSource, PlyFormat, RunConfig};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use lmsc_runtime::engine::{EngineOptions, Kernels, Optimization};
+use lmsc_runtime::engine::{EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels};
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::input::InputKind;
+use lmsc_runtime::native::head::HeadAlgo;
 use lmsc_runtime::shard::Shard;
 use std::path::PathBuf;
 
@@ -213,6 +214,7 @@ impl RunArgs {
                 kernels: self.kernels,
                 verify_checksums: !self.no_verify,
                 observed: !self.no_observed,
+                overrides: kernel_overrides_from_env()?,
                 ..Default::default()
             },
             progress: !self.quiet,
@@ -220,6 +222,46 @@ impl RunArgs {
             ..RunConfig::new(model, input, output)
         })
     }
+}
+
+/// The kernel overrides the environment asks for, for measuring one path against another (the bench's
+/// child processes set them): `LMSC_HEAD=direct|winograd`, `LMSC_ENCODER=native|winograd|ort`,
+/// `LMSC_DECODER=native|ort`; unset, empty or `default` leaves the engine's choice.
+pub fn kernel_overrides_from_env() -> Result<KernelOverrides> {
+    kernel_overrides_from(|k| std::env::var(k).ok())
+}
+
+/// [`kernel_overrides_from_env`] over any variable lookup (tests pass a map).
+pub fn kernel_overrides_from(var: impl Fn(&str) -> Option<String>) -> Result<KernelOverrides> {
+    let get = |k: &str| {
+        var(k)
+            .map(|v| v.trim().to_ascii_lowercase())
+            .filter(|v| !v.is_empty() && v != "default")
+    };
+    let head = match get("LMSC_HEAD").as_deref() {
+        None => None,
+        Some(v) => Some(
+            HeadAlgo::ALL
+                .into_iter()
+                .find(|a| a.name() == v)
+                .with_context(|| {
+                    format!("LMSC_HEAD={v:?}: expected direct, winograd or default")
+                })?,
+        ),
+    };
+    let stage = |k: &str| -> Result<StageKernels> {
+        Ok(match get(k).as_deref() {
+            None => StageKernels::Auto,
+            Some("native" | "winograd") => StageKernels::Native,
+            Some("ort" | "onnx") => StageKernels::Ort,
+            Some(v) => bail!("{k}={v:?}: expected native, ort or default"),
+        })
+    };
+    Ok(KernelOverrides {
+        head,
+        encoder: stage("LMSC_ENCODER")?,
+        decoder: stage("LMSC_DECODER")?,
+    })
 }
 
 /// Every argument of `cmd` and its subcommands, at any depth, that `--help` would show without a
@@ -280,6 +322,31 @@ mod tests {
         write_man(Cli::command(), &mut man).unwrap();
         let man = String::from_utf8(man).unwrap();
         assert!(man.contains(".TH lmsc-runtime") && man.contains("lmsc-runtime-eval"));
+    }
+
+    /// The measurement switches of the environment become engine options; a typo is an error.
+    #[test]
+    fn kernel_overrides_come_from_the_environment() {
+        let env = |pairs: &'static [(&'static str, &'static str)]| {
+            move |k: &str| pairs.iter().find(|p| p.0 == k).map(|p| p.1.to_string())
+        };
+        assert_eq!(
+            kernel_overrides_from(env(&[])).unwrap(),
+            KernelOverrides::default()
+        );
+        let o = kernel_overrides_from(env(&[
+            ("LMSC_HEAD", "Direct"),
+            ("LMSC_ENCODER", "winograd"),
+            ("LMSC_DECODER", "ort"),
+        ]))
+        .unwrap();
+        assert_eq!(o.head, Some(HeadAlgo::Direct));
+        assert_eq!(
+            (o.encoder, o.decoder),
+            (StageKernels::Native, StageKernels::Ort)
+        );
+        assert!(kernel_overrides_from(env(&[("LMSC_HEAD", "fast")])).is_err());
+        assert!(kernel_overrides_from(env(&[("LMSC_DECODER", "gpu")])).is_err());
     }
 
     /// Typed values list their choices in `--help`.

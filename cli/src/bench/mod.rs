@@ -5,6 +5,7 @@
 //! Each scale is measured in a fresh child process of this executable, so its peak RSS (VmHWM) is that
 //! scale's alone rather than the high-water mark of everything measured before it.
 
+use crate::args::kernel_overrides_from_env;
 use crate::choice::choice;
 use anyhow::{bail, ensure, Context, Result};
 use lmsc_runtime::engine::{
@@ -163,8 +164,14 @@ pub fn host() -> Record {
     Record::Host {
         cpu: cpu_model(),
         isa: isa.name().to_string(),
-        head: lmsc_runtime::native::head::HeadAlgo::from_env(isa)
-            .map_or_else(|e| e.to_string(), |h| h.name().to_string()),
+        head: match kernel_overrides_from_env() {
+            Ok(o) => o
+                .head
+                .unwrap_or(lmsc_runtime::native::head::HeadAlgo::default_for(isa))
+                .name()
+                .to_string(),
+            Err(e) => e.to_string(),
+        },
         logical_cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
     }
 }
@@ -229,15 +236,16 @@ fn resolved_threads(args: &BenchArgs) -> usize {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
-fn options(args: &BenchArgs, scale: Scale, kernels: Kernels) -> EngineOptions {
-    EngineOptions {
+fn options(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<EngineOptions> {
+    Ok(EngineOptions {
         ort_library: args.ort_library.clone(),
         threads: Some(resolved_threads(args)),
         scales: Some(vec![scale]),
         kernels,
         observed: !args.no_observed,
+        overrides: kernel_overrides_from_env()?,
         ..Default::default()
-    }
+    })
 }
 
 /// How records name a path timed without the observed-voxel rule (a prefix, so no other path's
@@ -261,7 +269,7 @@ fn open_timed(args: &BenchArgs, opts: &EngineOptions, scale: Scale) -> Result<(E
 /// Measures one scale in this process: the default configuration, then (with `--study`) the ORT options.
 fn measure_scale(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<Vec<Record>> {
     let threads = resolved_threads(args);
-    let (engine, start) = open_timed(args, &options(args, scale, kernels), scale)?;
+    let (engine, start) = open_timed(args, &options(args, scale, kernels)?, scale)?;
     let info = engine.info(scale)?.clone();
     let occ = bench_input(args, engine.grid())?;
     let occupied = occ.iter().filter(|&&v| v != 0).count();
@@ -328,7 +336,7 @@ fn setting(
 
 /// The ORT options study at one scale.
 fn study(args: &BenchArgs, scale: Scale, occ: &Array4<u8>) -> Result<Vec<Record>> {
-    let base = options(args, scale, Kernels::Onnx);
+    let base = options(args, scale, Kernels::Onnx)?;
     let mut out = Vec::new();
     for level in Optimization::ALL_LEVELS {
         let opts = EngineOptions {

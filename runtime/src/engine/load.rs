@@ -5,12 +5,13 @@ use super::metadata::read_info;
 use super::session::{configure, create_session};
 use super::tuning::{cpu_model, Entry, Tuning};
 use super::{
-    display_name, EngineOptions, GraphInfo, Kernels, Manifest, Optimization, MANIFEST_NAME,
+    display_name, options::StageKernels, EngineOptions, GraphInfo, Kernels, Manifest, Optimization,
+    MANIFEST_NAME,
 };
 use crate::error::{ensure, not_found, ort_failed, rejected, Context, Result};
 use crate::grid::Scale;
 use crate::native::runner::NativeRunner;
-use crate::native::{quantize, simd::Isa, NativePlan, NativeSpec};
+use crate::native::{quantize, simd::Isa, NativePlan, NativeSpec, PlanChoice};
 use crate::pool::Pool;
 use ort::session::Session;
 use std::path::{Path, PathBuf};
@@ -218,12 +219,12 @@ fn load_native(
     };
     // The int8 trunk's float layers were measured over the whole trunk, so int8 keeps the encoder
     // blocks in ORT. Float runs them as Winograd convolutions unless `bench --tune` measured ORT
-    // faster on this host; `LMSC_ENCODER=ort|winograd` overrides (to compare).
+    // faster on this host; `EngineOptions::overrides` decides otherwise (to compare).
     let use_chain = !int8
-        && match std::env::var("LMSC_ENCODER").as_deref() {
-            Ok("ort") => false,
-            Ok("winograd") => true,
-            _ => !tuned.as_ref().is_some_and(|t| t.encoder_ort),
+        && match options.overrides.encoder {
+            StageKernels::Ort => false,
+            StageKernels::Native => true,
+            StageKernels::Auto => !tuned.as_ref().is_some_and(|t| t.encoder_ort),
         };
     let mut plan = NativePlan::new(
         &bytes,
@@ -231,8 +232,11 @@ fn load_native(
         [g.x, g.y, g.z],
         [o.x, o.y, o.z],
         Isa::detect(),
-        use_chain,
-        use_chain && std::env::var("LMSC_DECODER").as_deref() != Ok("ort"),
+        PlanChoice {
+            use_chain,
+            use_decoder: use_chain && options.overrides.decoder != StageKernels::Ort,
+            head: options.overrides.head,
+        },
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
     if int8 {

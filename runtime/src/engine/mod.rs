@@ -21,7 +21,7 @@ mod session;
 pub mod tuning;
 
 pub use metadata::GraphInfo;
-pub use options::{EngineOptions, Kernels, Optimization, Want};
+pub use options::{EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Want};
 pub use ort_library::{environment, find_ort_library, loaded_ort_library};
 
 use crate::error::{

@@ -3,6 +3,7 @@
 
 use crate::error::{bail, invalid, Result};
 use crate::grid::Scale;
+use crate::native::head::HeadAlgo;
 use ort::session::builder::GraphOptimizationLevel;
 use std::fmt;
 use std::path::PathBuf;
@@ -130,6 +131,31 @@ impl FromStr for Kernels {
     }
 }
 
+/// Who runs one stage of the graph where the engine has a choice, for measuring one path against
+/// another (the CLI reads `LMSC_ENCODER` / `LMSC_DECODER=ort|native` into these).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum StageKernels {
+    /// The engine's choice: native, unless `tuning.json` measured ORT faster here (encoder).
+    #[default]
+    Auto,
+    /// The native kernels.
+    Native,
+    /// ONNX Runtime.
+    Ort,
+}
+
+/// Overrides of the engine's per-CPU kernel choices; `Default` overrides nothing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct KernelOverrides {
+    /// The 3D head's algorithm (`LMSC_HEAD=direct|winograd`); `None`: Winograd on AVX2, direct
+    /// elsewhere ([`HeadAlgo::default_for`]).
+    pub head: Option<HeadAlgo>,
+    /// The float path's encoder blocks after the stem.
+    pub encoder: StageKernels,
+    /// The decoder, when the encoder runs natively.
+    pub decoder: StageKernels,
+}
+
 /// How to create sessions. `Default` gives ORT's defaults (one intra-op thread per physical core, all
 /// optimizations), one session per graph, every graph loaded.
 #[derive(Clone, Debug)]
@@ -161,6 +187,8 @@ pub struct EngineOptions {
     /// "Observed voxels"). The native head applies it inside its arg-max; on the ONNX Runtime path it
     /// costs the float logits. Off gives the graph's own arg-max.
     pub observed: bool,
+    /// Which native kernel runs where the engine would choose itself; for measurements.
+    pub overrides: KernelOverrides,
 }
 
 impl Default for EngineOptions {
@@ -177,6 +205,7 @@ impl Default for EngineOptions {
             verify_checksums: true,
             int8_float: None,
             observed: true,
+            overrides: KernelOverrides::default(),
         }
     }
 }

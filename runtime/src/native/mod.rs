@@ -236,6 +236,18 @@ impl NativeSpec {
     }
 }
 
+/// Which native kernels a [`NativePlan`] uses where there is a choice (the engine decides from the
+/// CPU, `tuning.json` and [`crate::engine::KernelOverrides`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PlanChoice {
+    /// The encoder blocks after the stem as native Winograd convolutions (else ORT runs them).
+    pub use_chain: bool,
+    /// The decoder natively too (needs `use_chain`).
+    pub use_decoder: bool,
+    /// The 3D head's algorithm; `None`: [`head::HeadAlgo::default_for`] the ISA.
+    pub head: Option<head::HeadAlgo>,
+}
+
 /// Everything needed to run one graph with the native kernels: the kernels with their weights, and the
 /// ONNX model of the part in between for ORT.
 pub struct NativePlan {
@@ -333,9 +345,13 @@ impl NativePlan {
         grid: [usize; 3],
         out: [usize; 3],
         isa: simd::Isa,
-        use_chain: bool,
-        use_decoder: bool,
+        choice: PlanChoice,
     ) -> Result<NativePlan> {
+        let PlanChoice {
+            use_chain,
+            use_decoder,
+            head: head_algo,
+        } = choice;
         let model = onnx_protobuf::ModelProto::parse_from_bytes(model_bytes)
             .context("the graph is not a valid ONNX protobuf")?;
         let graph = model
@@ -360,6 +376,10 @@ impl NativePlan {
             &h.dilations,
             isa,
         )?;
+        let head = match head_algo {
+            Some(a) => head.with_algo(a),
+            None => head,
+        };
         let mut fused = Vec::with_capacity(spec.fused.len());
         for (i, f) in spec.fused.iter().enumerate() {
             let r = f.factor;
@@ -392,7 +412,11 @@ impl NativePlan {
                     &fh.conv_classes.decode(&what("conv_classes"))?,
                     &fh.dilations,
                     isa,
-                )?,
+                )
+                .map(|h| match head_algo {
+                    Some(a) => h.with_algo(a),
+                    None => h,
+                })?,
                 factor: r,
                 weight: f.weight,
             });

@@ -28,6 +28,8 @@ pub enum HeadAlgo {
 }
 
 impl HeadAlgo {
+    pub const ALL: [HeadAlgo; 2] = [HeadAlgo::Direct, HeadAlgo::Winograd];
+
     pub fn name(self) -> &'static str {
         match self {
             HeadAlgo::Direct => "direct",
@@ -35,7 +37,7 @@ impl HeadAlgo {
         }
     }
 
-    /// What runs unless `LMSC_HEAD` says otherwise, from measurement (runtime/benches/kernels.rs, the
+    /// What runs unless [`crate::engine::KernelOverrides::head`] says otherwise, from measurement (runtime/benches/kernels.rs, the
     /// two alternated in one process): on AVX2 (Zen 3) Winograd took 0.71-0.75x the direct head's time
     /// at 1:1 and 1:2 and tied at 1:8, so it runs at every scale. AVX-512 keeps its 16-lane direct
     /// kernel (Winograd runs as AVX2 there, not yet measured against it); portable code keeps direct
@@ -44,21 +46,6 @@ impl HeadAlgo {
         match isa.kind() {
             IsaKind::Avx2 => HeadAlgo::Winograd,
             IsaKind::Avx512 | IsaKind::Portable => HeadAlgo::Direct,
-        }
-    }
-
-    /// `LMSC_HEAD=direct|winograd` when set (for before/after measurements), else [`Self::default_for`].
-    pub fn from_env(isa: Isa) -> Result<HeadAlgo> {
-        match std::env::var("LMSC_HEAD") {
-            Err(_) => Ok(HeadAlgo::default_for(isa)),
-            Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
-                "direct" => Ok(HeadAlgo::Direct),
-                "winograd" => Ok(HeadAlgo::Winograd),
-                "" | "default" => Ok(HeadAlgo::default_for(isa)),
-                _ => bail!(rejected!(
-                    "LMSC_HEAD={v:?}: expected direct, winograd or default"
-                )),
-            },
         }
     }
 }
@@ -200,7 +187,7 @@ impl Head {
             isa,
             direct: direct::Direct::new(conv0, conv1, conv2, classes, dilations)?,
             wino: winograd::Plan::new(dims, conv0, conv1, conv2, classes, dilations)?,
-            algo: HeadAlgo::from_env(isa)?,
+            algo: HeadAlgo::default_for(isa),
         })
     }
 
@@ -208,7 +195,7 @@ impl Head {
         self.dims
     }
 
-    /// Which algorithm [`Head::run`] uses: [`HeadAlgo::from_env`] unless set with [`Head::with_algo`].
+    /// Which algorithm [`Head::run`] uses: [`HeadAlgo::default_for`] the ISA unless set with [`Head::with_algo`].
     pub fn algo(&self) -> HeadAlgo {
         self.algo
     }

@@ -36,9 +36,9 @@ use std::fmt;
 use std::str::FromStr;
 
 /// Contract names (see `lmsc_runtime::engine`).
-pub const INPUT: &str = "occupancy";
-pub const LOGITS: &str = "logits";
-pub const LABELS: &str = "labels";
+pub use lmsc_runtime::contract::{
+    INPUT_NAME as INPUT, LABELS_NAME as LABELS, LOGITS_NAME as LOGITS,
+};
 /// The dynamic batch axis.
 pub const BATCH: &str = "N";
 
