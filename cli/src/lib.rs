@@ -6,6 +6,7 @@
 //! module ([`run`], [`eval`], [`voxelize`], [`mod@bench`]) and the binary only calls [`dispatch`].
 
 pub mod args;
+pub mod bag;
 pub mod bench;
 pub mod choice;
 pub mod eval;
