@@ -93,10 +93,16 @@ pub struct RunArgs {
     /// Output scale [default: the model's only scale, or the finest in --models].
     #[arg(long, value_parser = choice::<Scale>())]
     pub scale: Option<Scale>,
-    /// A voxel .bin, a velodyne .bin, a .pcd point cloud, a .npy grid, or a SemanticKITTI-layout directory
-    /// (ROOT/sequences/NN/{voxels,velodyne}/*.bin, a single sequence folder, or a folder of files).
+    /// A voxel .bin, a velodyne .bin, a .pcd point cloud, a .npy grid, a SemanticKITTI-layout directory
+    /// (ROOT/sequences/NN/{voxels,velodyne}/*.bin, a single sequence folder, or a folder of files), or a
+    /// recorded bag: ROS 1 FILE.bag or ROS 2 FILE.mcap, one frame per sensor_msgs/PointCloud2 message in
+    /// bag order, written as DIR/sequences/FILE/predictions/NNNNNN.label beside a times.txt of the
+    /// header stamps (--eval looks for ground truth in sequences/FILE/voxels/ beside the bag).
     #[arg(long, value_name = "PATH")]
     pub input: Option<PathBuf>,
+    /// The PointCloud2 topic of a bag input [default: the bag's only PointCloud2 topic].
+    #[arg(long, value_name = "NAME")]
+    pub topic: Option<String>,
     /// Where predictions go: DIR/sequences/NN/predictions/ for SemanticKITTI inputs, else DIR/.
     #[arg(long = "out", alias = "output", value_name = "DIR")]
     pub output: Option<PathBuf>,
@@ -174,7 +180,7 @@ impl RunArgs {
     /// The run these flags ask for.
     pub fn config(&self) -> Result<RunConfig> {
         let input = self.input.clone().context(
-            "no --input given: pass a voxel/velodyne .bin, a .pcd cloud, a .npy grid or a SemanticKITTI directory",
+            "no --input given: pass a voxel/velodyne .bin, a .pcd cloud, a .npy grid, a SemanticKITTI directory or a .bag/.mcap",
         )?;
         let output = self
             .output
@@ -195,6 +201,7 @@ impl RunArgs {
         Ok(RunConfig {
             scale: self.scale,
             input_kind: self.input_kind,
+            topic: self.topic.clone(),
             release: self.release,
             extras: Extras {
                 npy: self.npy,

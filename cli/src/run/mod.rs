@@ -1,24 +1,29 @@
-//! The `lmsc-runtime` run mode: complete every frame of an input (one file or a SemanticKITTI tree) and
-//! write the predictions, optionally scoring them against the ground truth beside the inputs.
+//! The `lmsc-runtime` run mode: complete every frame of an input (one file, a SemanticKITTI tree, or
+//! the clouds of a recorded bag, [`crate::bag`]) and write the predictions, optionally scoring them
+//! against the ground truth beside the inputs.
 //!
 //! Restartable by design: every file is written atomically and a frame whose outputs all exist is skipped,
 //! so a killed run is finished by running the same command again (`--overwrite` redoes everything).
 //! Non-finite LiDAR points are skipped and counted ([`lmsc_runtime::input`]); the summary prints the count.
 
+mod job;
 mod outputs;
 mod summary;
 
 pub use outputs::{Extras, PlyFormat};
 pub use summary::RunSummary;
+use summary::Tally;
 
 use crate::progress;
 use anyhow::{bail, ensure, Context, Result};
+use job::Job;
 use lmsc_runtime::embed::check_point_input;
 use lmsc_runtime::engine::{Engine, EngineOptions, GraphInfo, Manifest, Want, MANIFEST_NAME};
 use lmsc_runtime::eval::load_ground_truth;
+use lmsc_runtime::formats::pointcloud2::voxelize_cloud;
 use lmsc_runtime::formats::voxel::{self, Release};
 use lmsc_runtime::grid::{GridDims, Scale};
-use lmsc_runtime::input::{discover, load_occupancy, Frame, InputKind};
+use lmsc_runtime::input::{load_occupancy, Frame, InputKind};
 use lmsc_runtime::metrics::Confusion;
 use lmsc_runtime::shard::Shard;
 use ndarray::ArrayView3;
@@ -43,6 +48,8 @@ pub struct RunConfig {
     pub scale: Option<Scale>,
     pub input: PathBuf,
     pub input_kind: InputKind,
+    /// The PointCloud2 topic of a bag input; `None`: the bag's only one.
+    pub topic: Option<String>,
     /// Predictions go to `output/sequences/NN/predictions/` for SemanticKITTI inputs, else `output/`.
     pub output: PathBuf,
     /// Release of voxel inputs and ground truth.
@@ -72,6 +79,7 @@ impl RunConfig {
             scale: None,
             input: input.into(),
             input_kind: InputKind::Auto,
+            topic: None,
             output: output.into(),
             release: Release::V1_1,
             extras: Extras::default(),
@@ -97,8 +105,8 @@ pub fn run(cfg: &RunConfig) -> Result<RunSummary> {
         );
     }
     let shard = Shard::resolve(cfg.shard)?;
-    let mut frames = discover(&cfg.input, cfg.input_kind)?;
-    frames.retain(|f| shard.owns(f.sequence.as_deref().unwrap_or(""), &f.name));
+    let job = Job::plan(cfg, shard)?;
+    let frames = job.frames();
     if cfg.submission {
         if let Some(f) = frames.iter().find(|f| f.sequence.is_none()) {
             bail!(
@@ -118,11 +126,11 @@ pub fn run(cfg: &RunConfig) -> Result<RunSummary> {
         );
     }
     let info = engine.info(scale)?.clone();
-    if frames
-        .iter()
-        .any(|f| matches!(f.kind, InputKind::Velodyne | InputKind::Pcd))
-    {
+    if job.has_points() {
         check_point_input(&engine, scale)?;
+    }
+    if let Job::Bag(bag, _) = &job {
+        outputs::write_times(&cfg.output, bag, cfg.overwrite)?;
     }
     let ctx = RunContext {
         cfg,
@@ -131,50 +139,80 @@ pub fn run(cfg: &RunConfig) -> Result<RunSummary> {
         scale,
     };
 
-    let bar = progress::frames(frames.len(), !cfg.progress);
-    let mut summary = RunSummary {
-        scale: Some(scale),
-        frames: frames.len(),
-        graph_notices: info.notice.iter().cloned().collect(),
-        ..Default::default()
+    let mut tally = Tally {
+        summary: RunSummary {
+            scale: Some(scale),
+            frames: frames.len(),
+            graph_notices: info.notice.iter().cloned().collect(),
+            ..Default::default()
+        },
+        bar: progress::frames(frames.len(), !cfg.progress),
+        keep_going: cfg.keep_going,
     };
     let mut confusion = cfg.eval.then(Confusion::new);
     let started = Instant::now();
-    for frame in &frames {
-        match process(&ctx, frame, confusion.as_mut()) {
-            Ok(Outcome::Skipped) => summary.skipped += 1,
-            Ok(Outcome::Done(stats)) => {
-                summary.processed += 1;
-                summary.inference.push(stats.inference);
-                summary.per_frame.push(stats.total);
-                summary.non_finite_points += stats.non_finite;
-                match stats.evaluated {
-                    Some(true) => summary.evaluated += 1,
-                    Some(false) => summary.eval_missing += 1,
-                    None => {}
-                }
-            }
-            Err(e) => {
-                let e = e.context(format!("frame {}", frame.input.display()));
-                if !cfg.keep_going {
-                    bar.finish_and_clear();
-                    return Err(e);
-                }
-                summary.failed += 1;
-                bar.suspend(|| eprintln!("error: {e:#}"));
+    let grid = info.grid;
+    match &job {
+        Job::Files(frames) => {
+            for frame in frames {
+                let load = || load_occupancy(frame, grid, cfg.release);
+                let outcome = process(&ctx, frame, load, confusion.as_mut());
+                tally.record(|| format!("frame {}", frame.input.display()), outcome)?;
             }
         }
-        bar.inc(1);
+        Job::Bag(bag, frames) => {
+            // Finished frames are skipped before the bag is read again, so a complete rerun reads
+            // nothing but the first pass.
+            let mut todo = Vec::new();
+            for (i, frame) in frames {
+                if confusion.is_none() && is_done(&ctx, frame) {
+                    tally.record(String::new, Ok(Outcome::Skipped))?;
+                } else {
+                    todo.push(*i);
+                }
+            }
+            let mut pending = frames.iter().filter(|(i, _)| todo.binary_search(i).is_ok());
+            bag.clouds(&todo, |i, cloud| {
+                let Some((_, frame)) = pending.next().filter(|(j, _)| *j == i) else {
+                    bail!("{}: cloud {i} came out of order", bag.path().display());
+                };
+                let load = || {
+                    let v = voxelize_cloud(cloud?, None, grid)?;
+                    Ok((v.grid, v.stats.dropped_non_finite))
+                };
+                let outcome = process(&ctx, frame, load, confusion.as_mut());
+                let what = || {
+                    format!(
+                        "frame {} of {} (cloud {i} on {})",
+                        frame.name,
+                        bag.path().display(),
+                        bag.topic()
+                    )
+                };
+                tally.record(what, outcome)
+            })?;
+        }
     }
+    let Tally {
+        mut summary, bar, ..
+    } = tally;
     bar.finish_and_clear();
     summary.wall = started.elapsed();
-    summary.notice = release_notice(&frames, ctx.info.grid, cfg.release);
+    if let Job::Files(frames) = &job {
+        summary.notice = release_notice(frames, ctx.info.grid, cfg.release);
+    }
     if let Some(c) = confusion {
         if summary.evaluated == 0 && summary.processed > 0 {
-            bail!(
-                "--eval: no ground truth found for any processed frame (expected FRAME.label and \
-                 FRAME.invalid in the sequence's voxels/ folder)"
-            );
+            let expected = match &job {
+                Job::Bag(bag, _) => format!(
+                    "FRAME.label and FRAME.invalid in {}, beside the bag",
+                    bag.truth_dir().display()
+                ),
+                Job::Files(_) => {
+                    "FRAME.label and FRAME.invalid in the sequence's voxels/ folder".into()
+                }
+            };
+            bail!("--eval: no ground truth found for any processed frame (expected {expected})");
         }
         if summary.evaluated > 0 {
             summary.report = Some(c.report());
@@ -222,15 +260,15 @@ struct RunContext<'a> {
     scale: Scale,
 }
 
-struct FrameStats {
-    inference: Duration,
-    total: Duration,
-    non_finite: usize,
+pub(super) struct FrameStats {
+    pub(super) inference: Duration,
+    pub(super) total: Duration,
+    pub(super) non_finite: usize,
     /// `Some(found)` when evaluating.
-    evaluated: Option<bool>,
+    pub(super) evaluated: Option<bool>,
 }
 
-enum Outcome {
+pub(super) enum Outcome {
     Skipped,
     Done(FrameStats),
 }
@@ -266,19 +304,27 @@ fn open_engine(cfg: &RunConfig) -> Result<(Engine, Scale)> {
     Ok((engine, scale))
 }
 
+/// Whether the frame's outputs all exist (and `--overwrite` is off), so it need not be inferred.
+fn is_done(ctx: &RunContext<'_>, frame: &Frame) -> bool {
+    !ctx.cfg.overwrite
+        && outputs::is_complete(&outputs::planned(ctx.cfg, ctx.info, ctx.scale, frame))
+}
+
+/// One frame: skipped when done (and not scored), else `load`ed (the 0/1 grid and its non-finite
+/// point count), completed, scored and written.
 fn process(
     ctx: &RunContext<'_>,
     frame: &Frame,
+    load: impl FnOnce() -> Result<(Vec<u8>, usize)>,
     confusion: Option<&mut Confusion>,
 ) -> Result<Outcome> {
-    let planned = outputs::planned(ctx.cfg, ctx.info, ctx.scale, frame);
-    let complete = !ctx.cfg.overwrite && outputs::is_complete(&planned);
+    let complete = is_done(ctx, frame);
     if complete && confusion.is_none() {
         return Ok(Outcome::Skipped);
     }
     let started = Instant::now();
     let grid = ctx.info.grid;
-    let (occupancy, non_finite) = load_occupancy(frame, grid, ctx.cfg.release)?;
+    let (occupancy, non_finite) = load()?;
     let occ = ArrayView3::from_shape(grid.shape(), &occupancy)
         .with_context(|| format!("occupancy of {} does not fit {grid}", frame.input.display()))?;
 

@@ -2,8 +2,9 @@
 //! frame), and writing them, each atomically.
 
 use super::RunConfig;
+use crate::bag::Bag;
 use crate::render::{self, VoxelGeometry};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use lmsc_runtime::engine::GraphInfo;
 use lmsc_runtime::formats::{npy, voxel};
 use lmsc_runtime::fsutil::write_atomic;
@@ -88,6 +89,28 @@ pub(super) fn planned(
         }
     }
     out
+}
+
+/// Writes a bag's `times.txt` (every cloud's stamp, all shards alike) beside its predictions, once
+/// and atomically, before any frame. One already there must hold the same stamps: other stamps mean
+/// the tree came from another bag of the same name, whose finished frames a rerun would wrongly skip.
+pub(super) fn write_times(root: &Path, bag: &Bag, overwrite: bool) -> Result<()> {
+    let seq = kitti::Sequence::in_root(root, &bag.stem());
+    let path = seq.times();
+    let text = bag.times_txt();
+    match std::fs::read(&path) {
+        Ok(old) if old == text.as_bytes() => return Ok(()),
+        Ok(_) if !overwrite => bail!(
+            "{} holds other stamps than the clouds of {}: this output tree came from another bag of \
+             that name; pass another --out, or --overwrite to redo every frame",
+            path.display(),
+            bag.path().display()
+        ),
+        _ => {}
+    }
+    std::fs::create_dir_all(seq.dir())
+        .with_context(|| format!("cannot create output directory {}", seq.dir().display()))?;
+    write_atomic(&path, text.as_bytes())
 }
 
 pub(super) fn is_complete(outputs: &[(PathBuf, Option<u64>)]) -> bool {

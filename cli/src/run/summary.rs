@@ -1,5 +1,8 @@
-//! What a finished run did, and the lines `lmsc-runtime` prints about it.
+//! What a finished run did, the lines `lmsc-runtime` prints about it, and the tally that counts it
+//! frame by frame.
 
+use super::Outcome;
+use anyhow::Result;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::latency::percentile_ms;
 use lmsc_runtime::metrics::Report;
@@ -73,6 +76,49 @@ impl fmt::Display for RunSummary {
                 self.eval_missing
             )?;
         }
+        Ok(())
+    }
+}
+
+/// Counts each frame's outcome into the summary and moves the bar; ends the run on an error unless
+/// `keep_going`.
+pub(super) struct Tally {
+    pub(super) summary: RunSummary,
+    pub(super) bar: indicatif::ProgressBar,
+    pub(super) keep_going: bool,
+}
+
+impl Tally {
+    pub(super) fn record(
+        &mut self,
+        what: impl FnOnce() -> String,
+        outcome: Result<Outcome>,
+    ) -> Result<()> {
+        let summary = &mut self.summary;
+        match outcome {
+            Ok(Outcome::Skipped) => summary.skipped += 1,
+            Ok(Outcome::Done(stats)) => {
+                summary.processed += 1;
+                summary.inference.push(stats.inference);
+                summary.per_frame.push(stats.total);
+                summary.non_finite_points += stats.non_finite;
+                match stats.evaluated {
+                    Some(true) => summary.evaluated += 1,
+                    Some(false) => summary.eval_missing += 1,
+                    None => {}
+                }
+            }
+            Err(e) => {
+                let e = e.context(what());
+                if !self.keep_going {
+                    self.bar.finish_and_clear();
+                    return Err(e);
+                }
+                summary.failed += 1;
+                self.bar.suspend(|| eprintln!("error: {e:#}"));
+            }
+        }
+        self.bar.inc(1);
         Ok(())
     }
 }
