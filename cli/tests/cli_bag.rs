@@ -46,20 +46,18 @@ fn python() -> PathBuf {
     p
 }
 
-/// A scratch folder that lives as long as the test binary (several tests share the bags).
-fn scratch(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("cli_bag-{}-{name}", std::process::id()));
-    let _ = fs::remove_dir_all(&dir);
-    fs::create_dir_all(&dir).unwrap();
-    dir
+/// A test's scratch folder, removed when the test ends.
+fn scratch() -> tempfile::TempDir {
+    tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap()
 }
 
 /// The bags of make_bags.py, written once per test binary.
 fn bags() -> &'static Path {
     static BAGS: OnceLock<PathBuf> = OnceLock::new();
     BAGS.get_or_init(|| {
-        let dir = scratch("bags");
+        // Made anew by every run of this binary, in one place, so runs do not pile up copies.
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli_bag-bags");
+        let _ = fs::remove_dir_all(&dir);
         let scans: Vec<PathBuf> = SCANS
             .iter()
             .map(|s| common::fixture_dir().join(format!("{s}.bin.gz")))
@@ -153,7 +151,8 @@ fn predictions(out: &Path, seq: &str) -> BTreeMap<String, Vec<u8>> {
 
 #[test]
 fn bags_label_like_their_scans() {
-    let dir = scratch("same");
+    let tmp = scratch();
+    let dir = tmp.path();
     scan_tree(&dir.join("data"), "ref");
     let want = dir.join("want");
     ok(&["--input", s(&dir.join("data")), "--out", s(&want), "--png"]);
@@ -243,7 +242,8 @@ fn evaluation(stdout: &str) -> String {
 
 #[test]
 fn eval_scores_a_bag_like_its_tree() {
-    let dir = scratch("eval");
+    let tmp = scratch();
+    let dir = tmp.path();
     let data = dir.join("data");
     scan_tree(&data, "ref");
     write_truth(&data.join("sequences/ref/voxels"));
@@ -273,7 +273,8 @@ fn eval_scores_a_bag_like_its_tree() {
 
 #[test]
 fn shards_and_reruns_work_as_for_a_tree() {
-    let dir = scratch("shards");
+    let tmp = scratch();
+    let dir = tmp.path();
     let bag = bags().join("scans/scans.mcap");
     let whole = dir.join("whole");
     ok(&["--input", s(&bag), "--out", s(&whole)]);
@@ -308,7 +309,8 @@ fn shards_and_reruns_work_as_for_a_tree() {
 
 #[test]
 fn topic_picks_the_cloud() {
-    let dir = scratch("topic");
+    let tmp = scratch();
+    let dir = tmp.path();
     let bag = bags().join("two_clouds.bag");
     let err = refused(&["--input", s(&bag), "--out", s(&dir.join("none"))]);
     assert!(
@@ -353,7 +355,8 @@ fn topic_picks_the_cloud() {
 
 #[test]
 fn unusable_bags_leave_no_output() {
-    let dir = scratch("refused");
+    let tmp = scratch();
+    let dir = tmp.path();
     let cut = |from: &str, to: &str, keep: f64| {
         let bytes = fs::read(bags().join(from)).unwrap();
         let n = (bytes.len() as f64 * keep) as usize;
