@@ -155,7 +155,7 @@ pub fn run(cfg: &RunConfig) -> Result<RunSummary> {
     match &job {
         Job::Files(frames) => {
             for frame in frames {
-                let load = || load_occupancy(frame, grid, cfg.release);
+                let load = || Ok(load_occupancy(frame, grid, cfg.release)?);
                 let outcome = process(&ctx, frame, load, confusion.as_mut());
                 tally.record(|| format!("frame {}", frame.input.display()), outcome)?;
             }

@@ -110,7 +110,7 @@ pub(super) fn write_times(root: &Path, bag: &Bag, overwrite: bool) -> Result<()>
     }
     std::fs::create_dir_all(seq.dir())
         .with_context(|| format!("cannot create output directory {}", seq.dir().display()))?;
-    write_atomic(&path, text.as_bytes())
+    Ok(write_atomic(&path, text.as_bytes())?)
 }
 
 pub(super) fn is_complete(outputs: &[(PathBuf, Option<u64>)]) -> bool {
