@@ -2,7 +2,8 @@
 //! first-hit returns up to `max_range`, Gaussian range noise, random drop-outs and a plausible remission.
 //! Keeping every k-th beam simulates the paper's lower-resolution sensors (32/16/8 beams).
 
-use super::scene::SensorPose;
+use super::pose::EgoPose;
+use super::random::normal;
 use super::world::{CastScratch, World};
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
@@ -74,15 +75,8 @@ pub struct Scan {
     pub labels: Vec<u32>,
 }
 
-/// Standard normal draw (Box-Muller; `rand_distr` is not worth a dependency for this).
-pub(super) fn normal(rng: &mut ChaCha8Rng) -> f64 {
-    let u1: f64 = rng.random::<f64>().max(1e-300);
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-}
-
 /// Sweeps one revolution from `pose` at time `t`. `seed` fixes noise, drop-outs and foliage draws.
-pub fn scan(world: &World, pose: &SensorPose, t: f64, cfg: &LidarConfig, seed: u64) -> Scan {
+pub fn scan(world: &World, pose: &EgoPose, t: f64, cfg: &LidarConfig, seed: u64) -> Scan {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut scratch = CastScratch::new(world);
     let o = pose.position;
@@ -134,7 +128,8 @@ pub fn scan(world: &World, pose: &SensorPose, t: f64, cfg: &LidarConfig, seed: u
 
 #[cfg(test)]
 mod tests {
-    use super::super::scene::{self, Layout, Tilt};
+    use super::super::pose::Tilt;
+    use super::super::scene::{self, Layout};
     use super::*;
 
     /// Least-squares plane `z = a x + b y + c` through the points.
@@ -181,7 +176,7 @@ mod tests {
             let mut rng = ChaCha8Rng::seed_from_u64(7);
             let mut sc = scene::generate(&mut rng, Layout::for_grid_half_width(25.6), 2.0);
             sc.tilt = Tilt::fixed(pitch.to_radians(), roll.to_radians(), height);
-            let s = scan(&sc.world, &sc.sensor_at(0.0), 0.0, &cfg, 1);
+            let s = scan(&sc.world, &sc.ego_pose_at(0.0), 0.0, &cfg, 1);
             let road: Vec<[f32; 4]> = s
                 .points
                 .iter()

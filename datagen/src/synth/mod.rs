@@ -7,6 +7,8 @@
 
 pub mod geom;
 pub mod lidar;
+pub mod pose;
+pub mod random;
 pub mod scene;
 pub mod world;
 
@@ -18,6 +20,7 @@ use lmsc_runtime::formats::poses::{write_calib, write_poses, Calib, Mat4};
 use lmsc_runtime::formats::velodyne::{write_point_labels, write_scan};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, VOXEL_SIZE};
+use lmsc_runtime::voxelize::SensorPose;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -114,51 +117,19 @@ fn scan_seed(seed: u64, seq: usize, frame: usize) -> u64 {
     z ^ (z >> 29)
 }
 
-fn mat_mul(a: &Mat4, b: &Mat4) -> Mat4 {
-    let mut r = [[0.0; 4]; 4];
-    for (i, row) in r.iter_mut().enumerate() {
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = (0..4).map(|k| a[i][k] * b[k][j]).sum();
-        }
-    }
-    r
-}
-
-/// Inverse of a rigid transform `[R | t]`.
-fn rigid_inverse(m: &Mat4) -> Mat4 {
-    let mut r = [[0.0; 4]; 4];
-    for i in 0..3 {
-        for j in 0..3 {
-            r[i][j] = m[j][i];
-        }
-        r[i][3] = -(0..3).map(|k| m[k][i] * m[k][3]).sum::<f64>();
-    }
-    r[3][3] = 1.0;
-    r
-}
-
-fn sensor_matrix(p: &scene::SensorPose) -> Mat4 {
-    let r = p.rotation();
-    let mut m = [[0.0; 4]; 4];
-    for i in 0..3 {
-        m[i][..3].copy_from_slice(&r[i]);
-        m[i][3] = p.position[i];
-    }
-    m[3][3] = 1.0;
-    m
-}
-
-/// Camera-frame poses `P_t = Tr V_t Tr^-1` from the sensor's world poses (`V_t = L_0^-1 L_t`).
-fn camera_poses(sensor: &[Mat4]) -> Vec<Mat4> {
+/// Camera-frame poses `P_t = Tr V_t Tr^-1` from the sensor's world poses `L_t` (`V_t = L_0^-1 L_t`),
+/// composed as the runtime's rigid transforms.
+fn camera_poses(sensor: &[SensorPose]) -> Result<Vec<Mat4>> {
     let Some(first) = sensor.first() else {
-        return Vec::new();
+        return Ok(Vec::new());
     };
-    let l0_inv = rigid_inverse(first);
-    let tr_inv = rigid_inverse(&KITTI_TR);
-    sensor
+    let l0_inv = first.inverse();
+    let tr = SensorPose::from_matrix(KITTI_TR).context("KITTI_TR is not a rigid transform")?;
+    let tr_inv = tr.inverse();
+    Ok(sensor
         .iter()
-        .map(|l| mat_mul(&mat_mul(&KITTI_TR, &mat_mul(&l0_inv, l)), &tr_inv))
-        .collect()
+        .map(|l| tr.compose(&l0_inv.compose(l)).compose(&tr_inv).matrix())
+        .collect())
 }
 
 fn progress_bar(len: usize, show: bool, msg: String) -> ProgressBar {
@@ -220,8 +191,8 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
         let duration = (opts.frames_per_sequence + 10) as f64 * SCAN_PERIOD;
         let scene = scene::generate(&mut rng, layout, duration);
         let n = opts.frames_per_sequence;
-        let poses: Vec<scene::SensorPose> = (0..n)
-            .map(|f| scene.sensor_at(f as f64 * SCAN_PERIOD))
+        let poses: Vec<pose::EgoPose> = (0..n)
+            .map(|f| scene.ego_pose_at(f as f64 * SCAN_PERIOD))
             .collect();
 
         let bar = progress_bar(n, progress, format!("synth {}", dir.display()));
@@ -280,8 +251,11 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
         {
             return Err(e.context(format!("writing sequence {}", dir.display())));
         }
-        let sensor: Vec<Mat4> = poses.iter().map(sensor_matrix).collect();
-        write_poses(&dir.join("poses.txt"), &camera_poses(&sensor))?;
+        let sensor = poses
+            .iter()
+            .map(pose::EgoPose::sensor_to_world)
+            .collect::<lmsc_runtime::Result<Vec<_>>>()?;
+        write_poses(&dir.join("poses.txt"), &camera_poses(&sensor)?)?;
         write_calib(&dir.join("calib.txt"), &Calib { tr: KITTI_TR })?;
         let times: String = (0..n)
             .map(|f| format!("{:e}\n", f as f64 * SCAN_PERIOD))
@@ -331,22 +305,23 @@ mod tests {
     /// The label builder's conversion recovers the sensor motion: LiDAR t in LiDAR 0's frame.
     #[test]
     fn camera_poses_round_trip_through_tr() {
-        let a = scene::SensorPose {
+        let a = pose::EgoPose {
             position: [10.0, 5.0, 1.73],
             yaw: 0.3,
             pitch: 0.01,
             roll: -0.02,
         };
-        let b = scene::SensorPose {
+        let b = pose::EgoPose {
             position: [12.0, 6.0, 1.8],
             yaw: 0.35,
             pitch: 0.015,
             roll: 0.01,
         };
-        let cam = camera_poses(&[sensor_matrix(&a), sensor_matrix(&b)]);
+        let (la, lb) = (a.sensor_to_world().unwrap(), b.sensor_to_world().unwrap());
+        let cam = camera_poses(&[la, lb]).unwrap();
         let v = ssc_labels::pose::velodyne_poses(&cam, &KITTI_TR).unwrap();
         // Expected: L_a^-1 L_b.
-        let want = mat_mul(&rigid_inverse(&sensor_matrix(&a)), &sensor_matrix(&b));
+        let want = la.inverse().compose(&lb).matrix();
         for i in 0..3 {
             for j in 0..4 {
                 assert!(
@@ -357,5 +332,12 @@ mod tests {
             }
         }
         assert!((cam[0][0][0] - 1.0).abs() < 1e-6 && cam[0][0][3].abs() < 1e-6);
+        // The world pose's rotation and position are what the rigid transform holds.
+        let m = la.matrix();
+        let r = a.rotation();
+        for i in 0..3 {
+            assert_eq!(&m[i][..3], &r[i][..]);
+            assert_eq!(m[i][3], a.position[i]);
+        }
     }
 }

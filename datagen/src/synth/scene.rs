@@ -6,11 +6,12 @@
 //! shrink with the grid (`Layout`), so small test grids still see every class; object sizes do not.
 
 use super::geom::{Shape, V3};
-use super::lidar::normal;
+use super::pose::{EgoPose, Tilt};
+use super::random::{chance, uniform};
 use super::world::{ids, Material, Mover, Prim, Road, Section, World, Zone};
-use rand::{Rng, RngCore};
+use rand::RngCore;
 use rand_chacha::ChaCha8Rng;
-use std::f64::consts::{PI, TAU};
+use std::f64::consts::PI;
 
 /// Lateral scale of the street cross-section: 1 for the official 51.2 m wide grid, down to 0.25.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -30,75 +31,6 @@ impl Layout {
     }
 }
 
-/// The LiDAR's nominal height above the road (KITTI's HDL-64E mount).
-pub const MOUNT_HEIGHT: f64 = 1.73;
-
-/// How the road plane sits in the sensor frame: the mean and spread over sequences of the ground
-/// plane's slope along x and y (degrees) and of the sensor's height (m), measured by fitting a plane
-/// to the road points (4-35 m) of the 100 real SemanticKITTI scans of sequences 00-07, 09, 10: pitch
-/// 0.59 +- 0.36, roll -0.27 +- 1.41, height 1.77 +- 0.05; within a sequence the slopes vary by ~0.12.
-/// A level sensor over a flat world (as before) put every road voxel in one z layer, where real roads
-/// spread over 2-4.
-const GROUND_PITCH_DEG: (f64, f64) = (0.59, 0.36);
-const GROUND_ROLL_DEG: (f64, f64) = (-0.27, 1.41);
-const GROUND_HEIGHT_M: (f64, f64) = (1.77, 0.05);
-const GROUND_WOBBLE_DEG: f64 = 0.15;
-
-/// The sensor's tilt over a sequence: per-sequence ground slopes and height, plus a slow wobble
-/// (suspension, road grade).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Tilt {
-    /// Ground slope along the sensor's x and y, radians.
-    pub pitch: f64,
-    pub roll: f64,
-    pub height: f64,
-    /// Amplitude of the slow wobble of both slopes, radians.
-    wobble: f64,
-    phase: [f64; 2],
-}
-
-impl Tilt {
-    /// The old level mount: a flat road at [`MOUNT_HEIGHT`] below the sensor.
-    pub const LEVEL: Tilt = Tilt::fixed(0.0, 0.0, MOUNT_HEIGHT);
-
-    /// Constant slopes (radians) and height, no wobble.
-    pub const fn fixed(pitch: f64, roll: f64, height: f64) -> Tilt {
-        Tilt {
-            pitch,
-            roll,
-            height,
-            wobble: 0.0,
-            phase: [0.0; 2],
-        }
-    }
-
-    fn draw(rng: &mut ChaCha8Rng) -> Tilt {
-        let mut gauss = |(mean, sd): (f64, f64), limit: f64| {
-            (mean + sd * normal(rng)).clamp(mean - limit * sd, mean + limit * sd)
-        };
-        let pitch = gauss(GROUND_PITCH_DEG, 2.5).to_radians();
-        let roll = gauss(GROUND_ROLL_DEG, 2.0).to_radians();
-        let height = gauss(GROUND_HEIGHT_M, 2.5);
-        let phase = [uniform(rng, 0.0, TAU), uniform(rng, 0.0, TAU)];
-        Tilt {
-            pitch,
-            roll,
-            height,
-            wobble: GROUND_WOBBLE_DEG.to_radians(),
-            phase,
-        }
-    }
-
-    /// Ground slope angles (along x, along y) at time `t`.
-    fn slopes_at(&self, t: f64) -> (f64, f64) {
-        let w = self.wobble;
-        (
-            self.pitch + w * (0.31 * t + self.phase[0]).sin(),
-            self.roll + w * (0.23 * t + self.phase[1]).sin(),
-        )
-    }
-}
-
 /// A generated sequence: the world and the ego LiDAR's track.
 pub struct Scene {
     pub world: World,
@@ -110,34 +42,9 @@ pub struct Scene {
     pub tilt: Tilt,
 }
 
-/// Ego LiDAR pose in the world: position, heading and tilt. The world's ground is flat, so the
-/// tilt is what makes the road slope in the sensor frame as real roads do.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SensorPose {
-    pub position: V3,
-    pub yaw: f64,
-    /// Rotation about the sensor's y axis (positive: the ground rises ahead in the sensor frame).
-    pub pitch: f64,
-    /// Rotation about the sensor's x axis (positive: the ground falls to the left).
-    pub roll: f64,
-}
-
-impl SensorPose {
-    /// Sensor-to-world rotation `Rz(yaw) Ry(pitch) Rx(roll)`.
-    pub fn rotation(&self) -> [[f64; 3]; 3] {
-        let (sy, cy) = self.yaw.sin_cos();
-        let (sp, cp) = self.pitch.sin_cos();
-        let (sr, cr) = self.roll.sin_cos();
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    }
-}
-
 impl Scene {
-    pub fn sensor_at(&self, t: f64) -> SensorPose {
+    /// The ego's pose at time `t` (s) along its lane.
+    pub fn ego_pose_at(&self, t: f64) -> EgoPose {
         let s = self.ego_s0 + self.ego_speed * t;
         // A gentle lane wobble, so poses are not perfectly aligned with the road.
         let wobble = 0.12 * (0.37 * t).sin();
@@ -148,21 +55,13 @@ impl Scene {
         let (slope_x, slope_y) = self.tilt.slopes_at(t);
         // With `rotation`'s convention the flat ground reads z = tan(pitch) x - tan(roll) y - h/cos
         // in the sensor frame.
-        SensorPose {
+        EgoPose {
             position: [p[0], p[1], self.tilt.height],
             yaw,
             pitch: slope_x,
             roll: -slope_y,
         }
     }
-}
-
-fn uniform(rng: &mut ChaCha8Rng, a: f64, b: f64) -> f64 {
-    a + (b - a) * rng.random::<f64>()
-}
-
-fn chance(rng: &mut ChaCha8Rng, p: f64) -> bool {
-    rng.random::<f64>() < p
 }
 
 /// The centreline: alternating straights and arcs of bounded curvature, sampled every `Road::SPACING`.
