@@ -5,6 +5,7 @@
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::formats::voxel::{read_labels_raw, read_packed};
 use lmsc_runtime::grid::{GridDims, NUM_CLASSES};
+use lmsc_runtime::kitti;
 use lmsc_runtime::labels::{class_name, remap};
 use serde::Serialize;
 use std::fmt::Write;
@@ -65,35 +66,43 @@ pub struct DatasetStats {
     pub road_top_layer: f64,
 }
 
-/// Every `sequences/*/voxels/*.bin` under `root` with its `.label` and `.invalid`, sorted.
-fn frames(root: &Path) -> Result<Vec<PathBuf>> {
-    let seqs = root.join("sequences");
-    let mut out = Vec::new();
-    let entries = std::fs::read_dir(&seqs).with_context(|| {
+/// Every frame with voxel files under `root` (`sequences/*/voxels/FRAME.bin`, with its `.label` and
+/// `.invalid`), sorted by sequence, then frame.
+fn frames(root: &Path) -> Result<Vec<(kitti::Sequence, String)>> {
+    let seqs = kitti::sequences(root).with_context(|| {
         format!(
-            "cannot list {}: expected a dataset root holding sequences/NN/voxels/",
-            seqs.display()
+            "expected a dataset root holding sequences/NN/voxels/ at {}",
+            root.display()
         )
     })?;
-    for e in entries {
-        let vox = e?.path().join("voxels");
+    let mut out = Vec::new();
+    for seq in seqs {
+        let vox = seq.voxels();
         if !vox.is_dir() {
             continue;
         }
+        let mut names = Vec::new();
         for f in
             std::fs::read_dir(&vox).with_context(|| format!("cannot list {}", vox.display()))?
         {
             let p = f?.path();
             if p.extension().is_some_and(|x| x == "bin") {
-                out.push(p);
+                let Some(name) = p.file_stem().and_then(|s| s.to_str()) else {
+                    bail!(
+                        "{}: the file name is not UTF-8; name frames like 000000.bin",
+                        p.display()
+                    );
+                };
+                names.push(name.to_string());
             }
         }
+        names.sort();
+        out.extend(names.into_iter().map(|n| (seq.clone(), n)));
     }
-    out.sort();
     if out.is_empty() {
         bail!(
             "no voxel frames under {} (expected sequences/NN/voxels/NNNNNN.bin with .label and .invalid)",
-            seqs.display()
+            root.join(kitti::SEQUENCES).display()
         );
     }
     Ok(out)
@@ -108,10 +117,10 @@ pub fn dataset_stats(root: &Path, dims: GridDims) -> Result<DatasetStats> {
     let mut ignored = 0u64;
     let mut road_layers = vec![0u64; dims.z];
     let files = frames(root)?;
-    for bin in &files {
-        let input = read_packed(bin, dims)?;
-        let invalid = read_packed(&bin.with_extension("invalid"), dims)?;
-        let labels = read_labels_raw(&bin.with_extension("label"), dims)?;
+    for (seq, frame) in &files {
+        let input = read_packed(&seq.voxel_file(frame, "bin"), dims)?;
+        let invalid = read_packed(&seq.voxel_file(frame, "invalid"), dims)?;
+        let labels = read_labels_raw(&seq.voxel_file(frame, "label"), dims)?;
         occupancy.push(input.iter().filter(|&&v| v != 0).count() as f64 / n);
         known.push(invalid.iter().filter(|&&v| v == 0).count() as f64 / n);
         for (i, (&raw, &inv)) in labels.iter().zip(&invalid).enumerate() {
@@ -252,8 +261,8 @@ mod tests {
         use lmsc_runtime::formats::voxel::{write_labels_raw, write_packed};
         let dims = GridDims::new(8, 8, 4);
         let dir = tempfile::tempdir().unwrap();
-        let vox = dir.path().join("sequences/00/voxels");
-        std::fs::create_dir_all(&vox).unwrap();
+        let seq = kitti::Sequence::in_root(dir.path(), "00");
+        std::fs::create_dir_all(seq.voxels()).unwrap();
         let at = |x: usize, y: usize, z: usize| (x * 8 + y) * 4 + z;
         let mut labels = vec![0u16; dims.len()];
         let mut invalid = vec![0u8; dims.len()];
@@ -261,9 +270,10 @@ mod tests {
             labels[at(x, y, z)] = 40;
         }
         invalid[at(4, 0, 3)] = 1;
-        write_packed(&vox.join("000000.bin"), &vec![0u8; dims.len()], dims).unwrap();
-        write_packed(&vox.join("000000.invalid"), &invalid, dims).unwrap();
-        write_labels_raw(&vox.join("000000.label"), &labels, dims).unwrap();
+        let file = |ext| seq.voxel_file("000000", ext);
+        write_packed(&file("bin"), &vec![0u8; dims.len()], dims).unwrap();
+        write_packed(&file("invalid"), &invalid, dims).unwrap();
+        write_labels_raw(&file("label"), &labels, dims).unwrap();
         let s = dataset_stats(dir.path(), dims).unwrap();
         assert!(
             (s.road_top_layer - 0.75).abs() < 1e-12,

@@ -9,6 +9,7 @@
 use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use lmsc_runtime::formats::voxel::{read_packed, Release};
 use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::kitti;
 use std::path::{Path, PathBuf};
 
 fn shared() -> PathBuf {
@@ -17,19 +18,27 @@ fn shared() -> PathBuf {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared"))
 }
 
+/// The shared fixture's sequence 00.
+fn seq00() -> kitti::Sequence {
+    kitti::Sequence::in_root(&shared().join("data/semantickitti-mini"), "00")
+}
+
 /// Copies the 10 labelled scans, calib and the first 10 poses into a fresh sequence dir.
-fn copy_inputs(src: &Path, dst: &Path) {
-    for sub in ["velodyne", "labels"] {
-        std::fs::create_dir_all(dst.join(sub)).unwrap();
-        for e in std::fs::read_dir(src.join(sub)).unwrap() {
+fn copy_inputs(src: &kitti::Sequence, dst: &kitti::Sequence) {
+    for (from, to) in [
+        (src.velodyne(), dst.velodyne()),
+        (src.labels(), dst.labels()),
+    ] {
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(&from).unwrap() {
             let p = e.unwrap().path();
-            std::fs::copy(&p, dst.join(sub).join(p.file_name().unwrap())).unwrap();
+            std::fs::copy(&p, to.join(p.file_name().unwrap())).unwrap();
         }
     }
-    std::fs::copy(src.join("calib.txt"), dst.join("calib.txt")).unwrap();
-    let poses = std::fs::read_to_string(src.join("poses.txt")).unwrap();
+    std::fs::copy(src.calib(), dst.calib()).unwrap();
+    let poses = std::fs::read_to_string(src.poses()).unwrap();
     let first: Vec<&str> = poses.lines().take(10).collect();
-    std::fs::write(dst.join("poses.txt"), first.join("\n") + "\n").unwrap();
+    std::fs::write(dst.poses(), first.join("\n") + "\n").unwrap();
 }
 
 struct Cmp {
@@ -62,15 +71,15 @@ fn compare(ours: &[u8], official: &[u8]) -> Cmp {
 #[test]
 #[ignore = "shared-data group: needs ../shared/data/semantickitti-mini (scripts/test.sh runs it when present)"]
 fn seq00_matches_official_files() {
-    let src = shared().join("data/semantickitti-mini/sequences/00");
+    let src = seq00();
     assert!(
-        src.join("velodyne/000000.bin").is_file(),
+        src.scan("000000").is_file(),
         "missing fixture {}",
-        src.display()
+        src.dir().display()
     );
     let tmp = tempfile::tempdir().unwrap();
     let seq = tmp.path().join("00");
-    copy_inputs(&src, &seq);
+    copy_inputs(&src, &kitti::Sequence::at(&seq));
 
     // v1.0 output carries the same one-voxel shift as the official files, so they compare as stored.
     let opts = SscOptions {
@@ -92,9 +101,9 @@ fn seq00_matches_official_files() {
     let dims = GridDims::SEMANTIC_KITTI;
     for frame in ["000000", "000005"] {
         let get =
-            |dir: &Path, ext: &str| read_packed(&dir.join(format!("{frame}.{ext}")), dims).unwrap();
+            |dir: &Path, ext: &str| read_packed(&kitti::frame_file(dir, frame, ext), dims).unwrap();
         let out = summary.out_dir.as_path();
-        let official = src.join("voxels");
+        let official = src.voxels();
         let bin = compare(&get(out, "bin"), &get(&official, "bin"));
         let occ = compare(&get(out, "occluded"), &get(&official, "occluded"));
         let inv = compare(&get(out, "invalid"), &get(&official, "invalid"));
@@ -141,9 +150,9 @@ fn seq00_single_scan_shell_pass() {
     use lmsc_datagen::ssc_labels::sequence::LabelledScan;
     use lmsc_datagen::ssc_labels::{pose, FrameBuilder, InputRule, WindowScan};
     use lmsc_runtime::formats::velodyne::{read_point_labels, read_scan};
-    let src = shared().join("data/semantickitti-mini/sequences/00");
-    let pts = read_scan(&src.join("velodyne/000000.bin")).unwrap();
-    let labels = read_point_labels(&src.join("labels/000000.label"), pts.len()).unwrap();
+    let src = seq00();
+    let pts = read_scan(&src.scan("000000")).unwrap();
+    let labels = read_point_labels(&src.point_labels("000000"), pts.len()).unwrap();
     let scan = LabelledScan::new(&pts, &labels).unwrap();
     let dims = GridDims::SEMANTIC_KITTI;
     let mut b = FrameBuilder::new(dims, InputRule::MajorityLabelled).unwrap();
@@ -153,7 +162,7 @@ fn seq00_single_scan_shell_pass() {
     };
     let v = b.build(&anchor, &[]);
     let official = lmsc_runtime::formats::voxel::read_occupancy(
-        &src.join("voxels/000000.occluded"),
+        &src.voxel_file("000000", "occluded"),
         dims,
         Release::V1_0,
     )

@@ -5,6 +5,7 @@ use lmsc_runtime::formats::poses::{write_calib, write_poses, Calib, Mat4};
 use lmsc_runtime::formats::velodyne::{write_point_labels, write_scan};
 use lmsc_runtime::formats::voxel::{read_labels_raw, read_packed};
 use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::kitti;
 use std::path::Path;
 
 const DIMS: GridDims = GridDims::new(64, 64, 16);
@@ -17,9 +18,10 @@ const IDENTITY: Mat4 = [
 
 /// A 5 m x 3 m wall 6 m ahead (building, 50) and a patch of road below the sensor (40), seen by
 /// `scans` identical scans from the same place (the sequence's poses are all identity).
-fn wall_sequence(dir: &Path, scans: usize) {
-    std::fs::create_dir_all(dir.join("velodyne")).unwrap();
-    std::fs::create_dir_all(dir.join("labels")).unwrap();
+fn wall_sequence(dir: &Path, scans: usize) -> kitti::Sequence {
+    let tree = kitti::Sequence::at(dir);
+    std::fs::create_dir_all(tree.velodyne()).unwrap();
+    std::fs::create_dir_all(tree.labels()).unwrap();
     let mut pts = Vec::new();
     let mut labels = Vec::new();
     for iy in 0..50 {
@@ -35,11 +37,13 @@ fn wall_sequence(dir: &Path, scans: usize) {
         }
     }
     for t in 0..scans {
-        write_scan(&dir.join(format!("velodyne/{t:06}.bin")), &pts).unwrap();
-        write_point_labels(&dir.join(format!("labels/{t:06}.label")), &labels).unwrap();
+        let frame = kitti::frame_name(t);
+        write_scan(&tree.scan(&frame), &pts).unwrap();
+        write_point_labels(&tree.point_labels(&frame), &labels).unwrap();
     }
-    write_poses(&dir.join("poses.txt"), &vec![IDENTITY; scans]).unwrap();
-    write_calib(&dir.join("calib.txt"), &Calib { tr: IDENTITY }).unwrap();
+    write_poses(&tree.poses(), &vec![IDENTITY; scans]).unwrap();
+    write_calib(&tree.calib(), &Calib { tr: IDENTITY }).unwrap();
+    tree
 }
 
 fn opts() -> SscOptions {
@@ -54,14 +58,14 @@ fn opts() -> SscOptions {
 fn wall_occludes_what_is_behind_it() {
     let tmp = tempfile::tempdir().unwrap();
     let seq = tmp.path().join("00");
-    wall_sequence(&seq, 2);
+    let tree = wall_sequence(&seq, 2);
     let s = build_sequence(&seq, &opts(), false).unwrap();
     assert_eq!(s.frames, vec![0]);
-    let vox = seq.join("voxels");
-    let bin = read_packed(&vox.join("000000.bin"), DIMS).unwrap();
-    let label = read_labels_raw(&vox.join("000000.label"), DIMS).unwrap();
-    let occ = read_packed(&vox.join("000000.occluded"), DIMS).unwrap();
-    let inv = read_packed(&vox.join("000000.invalid"), DIMS).unwrap();
+    let file = |ext| tree.voxel_file("000000", ext);
+    let bin = read_packed(&file("bin"), DIMS).unwrap();
+    let label = read_labels_raw(&file("label"), DIMS).unwrap();
+    let occ = read_packed(&file("occluded"), DIMS).unwrap();
+    let inv = read_packed(&file("invalid"), DIMS).unwrap();
     // Grid: x from 0, y from -6.4, z from -2; 0.2 m voxels. The wall is at x index 30.
     let at = |x: f32, y: f32, z: f32| {
         DIMS.index(
@@ -124,8 +128,8 @@ fn walk(dir: &Path) -> Vec<String> {
 fn missing_poses_is_a_clear_error_and_writes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let seq = tmp.path().join("00");
-    wall_sequence(&seq, 2);
-    std::fs::remove_file(seq.join("poses.txt")).unwrap();
+    let tree = wall_sequence(&seq, 2);
+    std::fs::remove_file(tree.poses()).unwrap();
     let before = listing(&seq);
     let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
     assert!(
@@ -133,46 +137,42 @@ fn missing_poses_is_a_clear_error_and_writes_nothing() {
         "{e}"
     );
     assert_eq!(listing(&seq), before);
-    assert!(!seq.join("voxels").exists());
+    assert!(!tree.voxels().exists());
 }
 
 #[test]
 fn label_count_mismatch_names_the_file_and_writes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let seq = tmp.path().join("00");
-    wall_sequence(&seq, 7);
+    let tree = wall_sequence(&seq, 7);
     // The last scan's labels lose a point: found before any frame is written.
-    let bad = seq.join("labels/000006.label");
+    let bad = tree.point_labels("000006");
     let bytes = std::fs::read(&bad).unwrap();
     std::fs::write(&bad, &bytes[..bytes.len() - 4]).unwrap();
     let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
     assert!(e.contains("000006.label") && e.contains("points"), "{e}");
-    assert!(!seq.join("voxels").exists(), "no output may be written");
+    assert!(!tree.voxels().exists(), "no output may be written");
 
     // Fewer poses than scans.
     std::fs::write(&bad, &bytes).unwrap();
-    write_poses(&seq.join("poses.txt"), &vec![IDENTITY; 6]).unwrap();
+    write_poses(&tree.poses(), &vec![IDENTITY; 6]).unwrap();
     let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
     assert!(e.contains("6 poses") && e.contains("7 scans"), "{e}");
-    assert!(!seq.join("voxels").exists());
+    assert!(!tree.voxels().exists());
 
     // More poses than scans is a partial copy (the first scans, numbered from 000000) and is accepted;
     // with the numbering broken it is an error again.
-    write_poses(&seq.join("poses.txt"), &vec![IDENTITY; 8]).unwrap();
+    write_poses(&tree.poses(), &vec![IDENTITY; 8]).unwrap();
     assert_eq!(
         build_sequence(&seq, &opts(), false).unwrap().frames,
         vec![0, 5]
     );
-    std::fs::remove_dir_all(seq.join("voxels")).unwrap();
-    std::fs::rename(
-        seq.join("velodyne/000006.bin"),
-        seq.join("velodyne/000009.bin"),
-    )
-    .unwrap();
-    std::fs::rename(&bad, seq.join("labels/000009.label")).unwrap();
+    std::fs::remove_dir_all(tree.voxels()).unwrap();
+    std::fs::rename(tree.scan("000006"), tree.scan("000009")).unwrap();
+    std::fs::rename(&bad, tree.point_labels("000009")).unwrap();
     let e = format!("{:#}", build_sequence(&seq, &opts(), false).unwrap_err());
     assert!(e.contains("8 poses") && e.contains("7 scans"), "{e}");
-    assert!(!seq.join("voxels").exists());
+    assert!(!tree.voxels().exists());
 }
 
 /// A post (pole, 80) 3 m ahead that only the first of three scans sees (it was removed, or the later
@@ -181,17 +181,17 @@ fn label_count_mismatch_names_the_file_and_writes_nothing() {
 fn a_voxel_seen_only_in_a_past_scan_is_labelled() {
     let tmp = tempfile::tempdir().unwrap();
     let seq = tmp.path().join("00");
-    wall_sequence(&seq, 3);
+    let tree = wall_sequence(&seq, 3);
     let post = [3.05f32, 3.05, 0.05];
-    let first = seq.join("velodyne/000000.bin");
+    let first = tree.scan("000000");
     let mut pts = lmsc_runtime::formats::velodyne::read_scan(&first).unwrap();
-    let mut labels = std::fs::read(seq.join("labels/000000.label")).unwrap();
+    let mut labels = std::fs::read(tree.point_labels("000000")).unwrap();
     for k in 0..5 {
         pts.push([post[0], post[1], post[2] + 0.01 * k as f32, 0.3]);
         labels.extend_from_slice(&80u32.to_le_bytes());
     }
     write_scan(&first, &pts).unwrap();
-    std::fs::write(seq.join("labels/000000.label"), labels).unwrap();
+    std::fs::write(tree.point_labels("000000"), labels).unwrap();
     let v = DIMS.index(
         (post[0] / 0.2) as usize,
         ((post[1] + 6.4) / 0.2) as usize,
@@ -207,8 +207,8 @@ fn a_voxel_seen_only_in_a_past_scan_is_labelled() {
         let s = build_sequence(&seq, &o, false).unwrap();
         assert_eq!(s.frames, vec![0, 1, 2]);
         let dir = tmp.path().join(out);
-        let l = |f: &str| read_labels_raw(&dir.join(format!("{f}.label")), DIMS).unwrap()[v];
-        let bin = read_packed(&dir.join("000002.bin"), DIMS).unwrap()[v];
+        let l = |f: &str| read_labels_raw(&kitti::frame_file(&dir, f, "label"), DIMS).unwrap()[v];
+        let bin = read_packed(&kitti::frame_file(&dir, "000002", "bin"), DIMS).unwrap()[v];
         (l("000000"), l("000002"), bin)
     };
     // Future only (SemanticKITTI): frame 0 sees its own post, frame 2 (anchor-only window) does not.

@@ -80,16 +80,22 @@ impl Sequence {
 
     /// `velodyne/FRAME.bin`.
     pub fn scan(&self, frame: &str) -> PathBuf {
-        self.velodyne().join(format!("{frame}.bin"))
+        frame_file(&self.velodyne(), frame, "bin")
     }
     /// `labels/FRAME.label`.
     pub fn point_labels(&self, frame: &str) -> PathBuf {
-        self.labels().join(format!("{frame}.label"))
+        frame_file(&self.labels(), frame, "label")
     }
     /// `voxels/FRAME.EXT` (`bin`, `label`, `invalid`, `occluded`).
     pub fn voxel_file(&self, frame: &str, ext: &str) -> PathBuf {
-        self.voxels().join(format!("{frame}.{ext}"))
+        frame_file(&self.voxels(), frame, ext)
     }
+}
+
+/// `DIR/FRAME.EXT`: a frame's file in one of a sequence's folders, or in an output folder a caller
+/// chose outside the tree (the label builder's `--out`).
+pub fn frame_file(dir: &Path, frame: &str, ext: &str) -> PathBuf {
+    dir.join(format!("{frame}.{ext}"))
 }
 
 /// Whether `root` holds a `sequences/` folder.
@@ -114,6 +120,11 @@ pub fn sequences(root: &Path) -> Result<Vec<Sequence>> {
 /// The six-digit frame name of index `i` ("000042").
 pub fn frame_name(i: usize) -> String {
     format!("{i:06}")
+}
+
+/// The two-digit folder name of sequence index `i` ("08"), as a writer of a new tree numbers them.
+pub fn sequence_folder(i: usize) -> String {
+    format!("{i:02}")
 }
 
 /// Accepts "8" or "08" and returns the folder name "08".
@@ -158,6 +169,12 @@ mod tests {
         assert_eq!(s.poses(), Path::new("/d/sequences/05/poses.txt"));
         assert!(!Sequence::at("/d/05").in_tree());
         assert_eq!(frame_name(42), "000042");
+        assert_eq!(sequence_folder(3), "03");
+        assert_eq!(Sequence::in_root(Path::new("/d"), &sequence_folder(5)), s);
+        assert_eq!(
+            frame_file(Path::new("/out"), "000005", "occluded"),
+            Path::new("/out/000005.occluded")
+        );
     }
 
     #[test]

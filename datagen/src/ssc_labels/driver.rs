@@ -6,6 +6,7 @@ use super::sequence::{LabelledScan, Sequence};
 use super::{pose, raycast, scan_window, GridFrame, SscOptions};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use lmsc_runtime::kitti;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -71,19 +72,14 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
     raycast::check_dims(opts.grid)?;
     let seq = Sequence::open(seq_dir, opts.tr.as_ref())?;
     let n = seq.len();
-    let seq_name = seq_dir
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let tree = kitti::Sequence::at(seq_dir);
+    let seq_name = tree.name();
     let anchors: Vec<usize> = (0..n)
         .step_by(opts.stride)
         .take(opts.max_frames.unwrap_or(usize::MAX))
-        .filter(|a| opts.shard.owns(&seq_name, &format!("{a:06}")))
+        .filter(|&a| opts.shard.owns(&seq_name, &kitti::frame_name(a)))
         .collect();
-    let out_dir = opts
-        .out_dir
-        .clone()
-        .unwrap_or_else(|| seq_dir.join("voxels"));
+    let out_dir = opts.out_dir.clone().unwrap_or_else(|| tree.voxels());
     std::fs::create_dir_all(&out_dir)
         .with_context(|| format!("cannot create the output directory {}", out_dir.display()))?;
 
@@ -154,9 +150,11 @@ pub fn build_sequence(seq_dir: &Path, opts: &SscOptions, progress: bool) -> Resu
                         Err(e) => {
                             failed.store(true, Ordering::Relaxed);
                             if let Ok(mut errs) = errors.lock() {
-                                errs.push(
-                                    e.context(format!("frame {a:06} of {}", seq_dir.display())),
-                                );
+                                errs.push(e.context(format!(
+                                    "frame {} of {}",
+                                    kitti::frame_name(a),
+                                    seq_dir.display()
+                                )));
                             }
                             break;
                         }
@@ -238,6 +236,12 @@ fn run_frame(
         })
         .collect();
     let voxels = builder.build(&anchor, &future);
-    write_frame(out_dir, &format!("{a:06}"), voxels, opts.grid, opts.release)?;
+    write_frame(
+        out_dir,
+        &kitti::frame_name(a),
+        voxels,
+        opts.grid,
+        opts.release,
+    )?;
     Ok(Some(voxels.stats))
 }

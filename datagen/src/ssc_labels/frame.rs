@@ -10,6 +10,7 @@ use super::{GridFrame, InputRule};
 use anyhow::Result;
 use lmsc_runtime::formats::voxel::{write_labels_raw, write_packed, Release};
 use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::kitti;
 use lmsc_runtime::voxelize::LabelVotes;
 use serde::Serialize;
 use std::borrow::Cow;
@@ -151,10 +152,11 @@ impl FrameBuilder {
     }
 }
 
-/// Writes a frame's four files (`<stem>.bin/.label/.invalid/.occluded`), each atomically.
+/// Writes a frame's four files (`FRAME.bin/.label/.invalid/.occluded`) into `dir` (a sequence's
+/// `voxels/` or an output folder), each atomically.
 pub fn write_frame(
     dir: &Path,
-    stem: &str,
+    frame: &str,
     v: &FrameVoxels,
     dims: GridDims,
     release: Release,
@@ -171,17 +173,10 @@ pub fn write_frame(
     }
     let shifted = |g| in_release(g, release);
     let labels = in_release(&v.labels, release);
-    write_packed(&dir.join(format!("{stem}.bin")), &shifted(&v.input), dims)?;
-    write_labels_raw(&dir.join(format!("{stem}.label")), &labels, dims)?;
-    write_packed(
-        &dir.join(format!("{stem}.invalid")),
-        &shifted(&v.invalid),
-        dims,
-    )?;
-    write_packed(
-        &dir.join(format!("{stem}.occluded")),
-        &shifted(&v.occluded),
-        dims,
-    )?;
+    let file = |ext| kitti::frame_file(dir, frame, ext);
+    write_packed(&file("bin"), &shifted(&v.input), dims)?;
+    write_labels_raw(&file("label"), &labels, dims)?;
+    write_packed(&file("invalid"), &shifted(&v.invalid), dims)?;
+    write_packed(&file("occluded"), &shifted(&v.occluded), dims)?;
     Ok(())
 }

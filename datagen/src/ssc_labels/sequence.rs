@@ -8,6 +8,7 @@ use super::pose::{self, M4};
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::formats::poses::{read_calib, read_poses, Mat4};
 use lmsc_runtime::formats::velodyne::{read_point_labels, read_scan, semantic, POINT_BYTES};
+use lmsc_runtime::kitti;
 use lmsc_runtime::voxelize::filter_reason;
 use std::path::{Path, PathBuf};
 
@@ -68,8 +69,9 @@ impl Sequence {
         if !dir.is_dir() {
             bail!("sequence directory {} does not exist", dir.display());
         }
-        let vel_dir = dir.join("velodyne");
-        let lab_dir = dir.join("labels");
+        let tree = kitti::Sequence::at(dir);
+        let vel_dir = tree.velodyne();
+        let lab_dir = tree.labels();
         let mut scans: Vec<PathBuf> = std::fs::read_dir(&vel_dir)
             .with_context(|| {
                 format!(
@@ -92,8 +94,13 @@ impl Sequence {
         }
         let mut labels = Vec::with_capacity(scans.len());
         for scan in &scans {
-            let stem = scan.file_stem().unwrap_or_default();
-            let label = lab_dir.join(stem).with_extension("label");
+            let Some(frame) = scan.file_stem().and_then(|s| s.to_str()) else {
+                bail!(
+                    "{}: the scan's file name is not UTF-8; name scans like 000000.bin",
+                    scan.display()
+                );
+            };
+            let label = tree.point_labels(frame);
             let scan_len = std::fs::metadata(scan)
                 .with_context(|| format!("cannot read {}", scan.display()))?
                 .len();
@@ -124,7 +131,7 @@ impl Sequence {
             }
             labels.push(label);
         }
-        let poses_path = dir.join("poses.txt");
+        let poses_path = tree.poses();
         if !poses_path.is_file() {
             bail!(
                 "{} does not exist: the label builder needs one pose per scan (KITTI poses.txt, camera frame)",
@@ -155,7 +162,7 @@ impl Sequence {
         }
         let tr = match tr {
             Some(tr) => *tr,
-            None => read_calib(&dir.join("calib.txt"))?.tr,
+            None => read_calib(&tree.calib())?.tr,
         };
         let poses = pose::velodyne_poses(&cam_poses, &tr)?;
         Ok(Sequence {

@@ -2,8 +2,9 @@
 //! HDL-64E ([`lidar`]), written in KITTI-odometry layout and then labelled by the same SSC label builder
 //! as real data ([`crate::ssc_labels`]).
 //!
-//! Layout written per sequence `out_root/sequences/NN/`: `velodyne/*.bin`, `labels/*.label`, `poses.txt`
-//! (camera frame, like KITTI), `calib.txt` (`Tr`, KITTI sequence 00's value), `times.txt`, `voxels/`.
+//! Written per sequence in the SemanticKITTI tree ([`lmsc_runtime::kitti`]): scans, per-point labels,
+//! `poses.txt` (camera frame, like KITTI), `calib.txt` (`Tr`, KITTI sequence 00's value), `times.txt`
+//! and the SSC voxel files.
 
 pub mod geom;
 pub mod lidar;
@@ -20,6 +21,7 @@ use lmsc_runtime::formats::poses::{write_calib, write_poses, Calib, Mat4};
 use lmsc_runtime::formats::velodyne::{write_point_labels, write_scan};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, VOXEL_SIZE};
+use lmsc_runtime::kitti;
 use lmsc_runtime::voxelize::SensorPose;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -180,10 +182,12 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
     let mut scan_time = 0.0;
     let mut scans = 0usize;
     for seq in 0..opts.sequences {
-        let dir = out_root.join("sequences").join(format!("{seq:02}"));
-        for sub in ["velodyne", "labels"] {
-            std::fs::create_dir_all(dir.join(sub))
-                .with_context(|| format!("cannot create {}", dir.join(sub).display()))?;
+        let name = kitti::sequence_folder(seq);
+        let tree = kitti::Sequence::in_root(out_root, &name);
+        let dir = tree.dir().to_path_buf();
+        for sub in [tree.velodyne(), tree.labels()] {
+            std::fs::create_dir_all(&sub)
+                .with_context(|| format!("cannot create {}", sub.display()))?;
         }
         let t0 = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
@@ -207,7 +211,8 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
                     if f >= n || failed.load(Ordering::Relaxed) {
                         break;
                     }
-                    if !opts.shard.owns(&format!("{seq:02}"), &format!("{f:06}")) {
+                    let frame = kitti::frame_name(f);
+                    if !opts.shard.owns(&name, &frame) {
                         bar.inc(1);
                         continue;
                     }
@@ -219,13 +224,8 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
                         &lidar,
                         scan_seed(opts.seed, seq, f),
                     );
-                    let res = write_scan(&dir.join(format!("velodyne/{f:06}.bin")), &sc.points)
-                        .and_then(|_| {
-                            write_point_labels(
-                                &dir.join(format!("labels/{f:06}.label")),
-                                &sc.labels,
-                            )
-                        });
+                    let res = write_scan(&tree.scan(&frame), &sc.points)
+                        .and_then(|_| write_point_labels(&tree.point_labels(&frame), &sc.labels));
                     match res {
                         Ok(()) => {
                             if let Ok(mut p) = points.lock() {
@@ -255,12 +255,12 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
             .iter()
             .map(pose::EgoPose::sensor_to_world)
             .collect::<lmsc_runtime::Result<Vec<_>>>()?;
-        write_poses(&dir.join("poses.txt"), &camera_poses(&sensor)?)?;
-        write_calib(&dir.join("calib.txt"), &Calib { tr: KITTI_TR })?;
+        write_poses(&tree.poses(), &camera_poses(&sensor)?)?;
+        write_calib(&tree.calib(), &Calib { tr: KITTI_TR })?;
         let times: String = (0..n)
             .map(|f| format!("{:e}\n", f as f64 * SCAN_PERIOD))
             .collect();
-        write_atomic(&dir.join("times.txt"), times.as_bytes())?;
+        write_atomic(&tree.times(), times.as_bytes())?;
         let scan_seconds = t0.elapsed().as_secs_f64();
         scan_time += scan_seconds;
         scans += n;
@@ -283,7 +283,7 @@ pub fn generate(out_root: &Path, opts: &SynthOptions, progress: bool) -> Result<
             frames: n,
             mean_points: total_points as f64
                 / (0..n)
-                    .filter(|f| opts.shard.owns(&format!("{seq:02}"), &format!("{f:06}")))
+                    .filter(|&f| opts.shard.owns(&name, &kitti::frame_name(f)))
                     .count()
                     .max(1) as f64,
             scan_seconds,
