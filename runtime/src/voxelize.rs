@@ -275,10 +275,11 @@ impl PointSource for [[f32; 4]] {
     }
 }
 
-/// A rigid transform, the project's one (composed, inverted, read from and written to a 4x4); as the
-/// voxelizer's pose, sensor to grid. The grid is SemanticKITTI's, defined in the HDL-64E frame of the
-/// KITTI car (x forward, z up, the sensor 1.73 m above the road); a LiDAR mounted at another height or
-/// orientation passes its pose in that frame so the network sees the geometry it was trained on.
+/// A rigid transform (composed, inverted, read from and written to a 4x4: the simulator's poses use
+/// it too); as the voxelizer's pose, sensor to grid. The grid is SemanticKITTI's, defined in the
+/// HDL-64E frame of the KITTI car (x forward, z up, the sensor 1.73 m above the road); a LiDAR mounted
+/// at another height or orientation passes its pose in that frame so the network sees the geometry it
+/// was trained on.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SensorPose {
     /// Row-major rotation.
