@@ -13,3 +13,5 @@ cargo clippy --workspace --all-targets -- -D warnings
 for p in lmsc-runtime lmsc-cli lmsc-datagen trainer lmsc-tests lmsc-capi lmsc-ros2; do
   cargo rustdoc -q -p "$p" --lib -- -D warnings
 done
+# No import cycles between source files (a newcomer reads a file without its whole cycle).
+python3 scripts/import_cycles.py
