@@ -38,7 +38,7 @@ pub struct NativePlan {
     /// The trunk's inputs, in the order it declares them.
     pub trunk_inputs: Vec<TrunkInput>,
     pub isa: simd::Isa,
-    /// Whether `trunk` has been rewritten to int8 ([`quantize::int8_trunk`]).
+    /// Whether `trunk` has been rewritten to int8 ([`super::quantize::int8_trunk`]).
     pub int8: bool,
     /// The layers the int8 trunk kept in float.
     pub int8_float: Vec<String>,

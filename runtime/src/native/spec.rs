@@ -25,12 +25,12 @@ pub struct NativeSpec {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub fused: Vec<FusedHeadSpec>,
     /// Activation ranges of the graph's 2D tensors on calibration frames, for an int8 trunk
-    /// ([`quantize`]); empty when the exporter had no calibration data.
+    /// ([`super::quantize`]); empty when the exporter had no calibration data.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ranges: Vec<Range>,
-    /// The layers ([`quantize::layer_of`]) the int8 trunk keeps in float, chosen by the exporter from
+    /// The layers ([`super::quantize::layer_of`]) the int8 trunk keeps in float, chosen by the exporter from
     /// measured agreement with float; `None` for graphs exported before it measured
-    /// ([`quantize::DEFAULT_FLOAT`] applies).
+    /// ([`super::quantize::DEFAULT_FLOAT`] applies).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub int8_float: Option<Vec<String>>,
 }

@@ -1,6 +1,6 @@
 //! LiDAR scan -> input occupancy grid, reproducing how the SemanticKITTI `.bin` inputs were made
 //! (`voxelizer.md` §5, §6, §8): 3D range 2.5..=70 m, ego-car box removed, f32 voxel indexing from
-//! [`GRID_ORIGIN`], and, when per-point labels exist, "occupied iff the voxel's majority raw label is
+//! [`GRID_ORIGIN`](crate::grid::GRID_ORIGIN), and, when per-point labels exist, "occupied iff the voxel's majority raw label is
 //! non-zero" (ties to the smaller id), which reproduces the released files exactly. Without labels any
 //! point makes its voxel occupied. Output is in the v1.1 convention and file layout.
 //!
