@@ -90,6 +90,10 @@ impl Sequence {
     pub fn voxel_file(&self, frame: &str, ext: &str) -> PathBuf {
         self.voxels().join(format!("{frame}.{ext}"))
     }
+    /// `predictions/FRAME.label`.
+    pub fn prediction(&self, frame: &str) -> PathBuf {
+        self.predictions().join(format!("{frame}.label"))
+    }
 }
 
 /// Whether `root` holds a `sequences/` folder.
@@ -114,6 +118,11 @@ pub fn sequences(root: &Path) -> Result<Vec<Sequence>> {
 /// The six-digit frame name of index `i` ("000042").
 pub fn frame_name(i: usize) -> String {
     format!("{i:06}")
+}
+
+/// The folder name of sequence number `i` ("08"), as [`sequence_name`] gives for "8".
+pub fn sequence_name_of(i: usize) -> String {
+    format!("{i:02}")
 }
 
 /// Accepts "8" or "08" and returns the folder name "08".
@@ -155,6 +164,10 @@ mod tests {
             Path::new("/d/sequences/05/voxels/000001.invalid")
         );
         assert_eq!(s.predictions(), Path::new("/d/sequences/05/predictions"));
+        assert_eq!(
+            s.prediction("000001"),
+            Path::new("/d/sequences/05/predictions/000001.label")
+        );
         assert_eq!(s.poses(), Path::new("/d/sequences/05/poses.txt"));
         assert!(!Sequence::at("/d/05").in_tree());
         assert_eq!(frame_name(42), "000042");
@@ -165,6 +178,8 @@ mod tests {
         assert_eq!(sequence_name("8").unwrap(), "08");
         assert_eq!(sequence_name("08").unwrap(), "08");
         assert_eq!(sequence_name("21").unwrap(), "21");
+        assert_eq!(sequence_name_of(8), "08");
+        assert_eq!(sequence_name_of(21), "21");
         assert!(sequence_name("x").is_err());
         assert!(sequence_name("-1").is_err());
     }

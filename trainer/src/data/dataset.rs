@@ -4,6 +4,7 @@
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::formats::voxel::{self, Release};
 use lmsc_runtime::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
+use lmsc_runtime::kitti::{self, Sequence};
 use lmsc_runtime::{labels, pooling};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,17 +18,21 @@ pub const VAL_SEQUENCES: [&str; 1] = ["08"];
 pub struct Frame {
     pub sequence: String,
     pub id: String,
-    /// The `voxels/` directory holding the frame's files.
-    pub dir: PathBuf,
+    /// The sequence folder whose `voxels/` holds the frame's files.
+    pub folder: Sequence,
 }
 
 impl Frame {
+    /// `voxels/ID.EXT` (`bin`, `label`, `invalid`).
     pub fn path(&self, ext: &str) -> PathBuf {
-        self.dir.join(format!("{}.{ext}", self.id))
+        self.folder.voxel_file(&self.id, ext)
     }
 
+    /// The coarse ground truth beside it, `voxels/ID.EXT_1_X`.
     fn scaled(&self, ext: &str, scale: Scale) -> PathBuf {
-        self.dir.join(voxel::scaled_name(&self.id, ext, scale))
+        self.folder
+            .voxels()
+            .join(voxel::scaled_name(&self.id, ext, scale))
     }
 }
 
@@ -64,8 +69,7 @@ impl Dataset {
         dims: GridDims,
         release: Release,
     ) -> Result<Dataset> {
-        let seq_root = root.join("sequences");
-        if !seq_root.is_dir() {
+        if !kitti::is_tree(root) {
             bail!(
                 "{} has no sequences/ directory: expected a SemanticKITTI layout ROOT/sequences/NN/voxels/ \
                  (make one with `trainer synth --out ROOT`)",
@@ -74,7 +78,8 @@ impl Dataset {
         }
         let mut frames = Vec::new();
         for seq in sequences {
-            let dir = seq_root.join(seq).join("voxels");
+            let folder = Sequence::in_root(root, seq);
+            let dir = folder.voxels();
             let entries = std::fs::read_dir(&dir)
                 .with_context(|| format!("sequence {seq}: cannot read {}", dir.display()))?;
             let mut names: Vec<String> = Vec::new();
@@ -105,7 +110,7 @@ impl Dataset {
                 frames.push(Frame {
                     sequence: seq.clone(),
                     id: id.clone(),
-                    dir: dir.clone(),
+                    folder: folder.clone(),
                 });
             }
             if ids.len() != labelled {
@@ -119,7 +124,7 @@ impl Dataset {
         if frames.is_empty() {
             bail!(
                 "no frames in {} for sequences {sequences:?}",
-                seq_root.display()
+                root.join(kitti::SEQUENCES).display()
             );
         }
         // The release signature on the first frames of every sequence (`.bin` and `.invalid`).

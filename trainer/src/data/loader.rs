@@ -33,6 +33,26 @@ pub struct LoaderOptions {
     pub limit: Option<usize>,
 }
 
+impl Default for LoaderOptions {
+    /// Full-size frames in dataset order, unaugmented, one per batch, on two loader threads: what an
+    /// evaluation reads; training sets every field from its run's options
+    /// ([`crate::train::options::TrainOptions::loader`]).
+    fn default() -> Self {
+        LoaderOptions {
+            batch: 1,
+            shuffle: false,
+            flips: false,
+            crop: None,
+            crop_candidates: 1,
+            crop_scores: None,
+            sensor: super::sensor::SensorAugment::default(),
+            seed: 0,
+            workers: 2,
+            limit: None,
+        }
+    }
+}
+
 /// The sample order of one epoch.
 pub fn epoch_order(len: usize, opts: &LoaderOptions, epoch: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..len).collect();

@@ -15,6 +15,7 @@ use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use lmsc_runtime::formats::voxel::{read_occupancy, read_packed, Release};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::GridDims;
+use lmsc_runtime::kitti::Sequence;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -73,17 +74,15 @@ fn labelled_sequences(root: &Path) -> Vec<String> {
     TRAIN_SEQUENCES
         .iter()
         .filter(|s| {
-            let d = root.join("sequences").join(s);
-            d.join("poses.txt").is_file()
-                && d.join("velodyne").is_dir()
-                && d.join("labels").is_dir()
+            let q = Sequence::in_root(root, s);
+            q.poses().is_file() && q.velodyne().is_dir() && q.labels().is_dir()
         })
         .map(|s| s.to_string())
         .collect()
 }
 
 fn has_plain_scans(root: &Path, seq: &str) -> bool {
-    let dir = root.join("sequences").join(seq).join("velodyne");
+    let dir = Sequence::in_root(root, seq).velodyne();
     std::fs::read_dir(dir)
         .map(|mut it| it.any(|e| e.is_ok_and(|e| e.path().extension().is_some_and(|x| x == "bin"))))
         .unwrap_or(false)
@@ -135,12 +134,12 @@ pub fn prepare(source: &Path, work: &Path, opts: &RealOptions, progress: bool) -
     let sequences = labelled_sequences(&src);
     let (train_root, eval_root) = (work.join("train"), work.join("eval"));
     for seq in &sequences {
-        let dir = src.join("sequences").join(seq);
+        let scans = Sequence::in_root(&src, seq);
         for (root, past, stride) in [
             (&train_root, opts.past_scans, 1),
             (&eval_root, 0, opts.eval_stride),
         ] {
-            let out = root.join("sequences").join(seq).join("voxels");
+            let out = Sequence::in_root(root, seq).voxels();
             let marker = out.join(".complete");
             if marker.is_file() {
                 continue;
@@ -152,8 +151,8 @@ pub fn prepare(source: &Path, work: &Path, opts: &RealOptions, progress: bool) -
                 out_dir: Some(out.clone()),
                 ..SscOptions::default()
             };
-            build_sequence(&dir, &o, progress)
-                .with_context(|| format!("building SSC labels for {}", dir.display()))?;
+            build_sequence(scans.dir(), &o, progress)
+                .with_context(|| format!("building SSC labels for {}", scans.dir().display()))?;
             write_atomic(&marker, b"complete\n")?;
         }
     }
@@ -197,29 +196,27 @@ fn measure_density(
     };
     let mut out = Vec::new();
     for seq in sequences {
-        let eval_dir = eval_root.join("sequences").join(seq).join("voxels");
-        let train_dir = train_root.join("sequences").join(seq).join("voxels");
-        for frame in lmsc_runtime::eval::list_frames(&eval_dir)? {
-            let official_path = src
-                .join("sequences")
-                .join(seq)
-                .join("voxels")
-                .join(format!("{frame}.invalid"));
+        let (eval, train) = (
+            Sequence::in_root(eval_root, seq),
+            Sequence::in_root(train_root, seq),
+        );
+        for frame in lmsc_runtime::eval::list_frames(&eval.voxels())? {
+            let official_path = Sequence::in_root(src, seq).voxel_file(&frame, "invalid");
             // The shared mini set's official files are the v1.0 release (one voxel higher).
             let official = official_path
                 .is_file()
                 .then(|| read_occupancy(&official_path, dims, Release::V1_0))
                 .transpose()?
                 .map(|g| known(&g));
-            let inv = |dir: &Path| read_packed(&dir.join(format!("{frame}.invalid")), dims);
+            let inv = |s: &Sequence| read_packed(&s.voxel_file(&frame, "invalid"), dims);
             out.push(Density {
                 sequence: seq.clone(),
                 frame: frame.clone(),
                 official,
-                future_only: known(&inv(&eval_dir)?),
-                past_and_future: known(&inv(&train_dir)?),
-                occupied_future_only: occupied(&eval_dir.join(format!("{frame}.label")))?,
-                occupied_past_and_future: occupied(&train_dir.join(format!("{frame}.label")))?,
+                future_only: known(&inv(&eval)?),
+                past_and_future: known(&inv(&train)?),
+                occupied_future_only: occupied(&eval.voxel_file(&frame, "label"))?,
+                occupied_past_and_future: occupied(&train.voxel_file(&frame, "label"))?,
             });
         }
     }

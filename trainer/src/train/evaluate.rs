@@ -5,10 +5,10 @@ use super::loss::class_weight_tensor;
 use super::run_log::ScaleMetrics;
 use crate::data::dataset::{Dataset, Sample};
 use crate::data::loader::{EpochLoader, LoaderOptions};
-use crate::data::sensor::SensorAugment;
 use crate::model::{Net, Variant};
 use anyhow::{ensure, Context, Result};
 use lmsc_runtime::grid::Scale;
+use lmsc_runtime::kitti::Sequence;
 use lmsc_runtime::metrics::{Confusion, Report};
 use std::path::Path;
 use std::sync::Arc;
@@ -146,12 +146,13 @@ pub fn evaluate_into(
                 let per = pred.len() / b.len();
                 for (k, p) in pred.chunks(per).enumerate() {
                     let f = &ds.frames[n + k];
-                    let dir = root.join("sequences").join(&f.sequence).join("predictions");
+                    let seq = Sequence::in_root(root, &f.sequence);
+                    let dir = seq.predictions();
                     std::fs::create_dir_all(&dir)
                         .with_context(|| format!("creating {}", dir.display()))?;
                     let raw = lmsc_runtime::labels::to_raw(p)?;
                     lmsc_runtime::formats::voxel::write_labels_raw(
-                        &dir.join(format!("{}.label", f.id)),
+                        &seq.prediction(&f.id),
                         &raw,
                         ds.dims,
                     )?;
@@ -224,15 +225,8 @@ pub fn observed_labels(logits: &Tensor, occupancy: &Tensor, scale: Scale) -> Res
 pub fn eval_loader(ds: &Dataset, limit: Option<usize>, batch: usize) -> EpochLoader {
     let opts = LoaderOptions {
         batch,
-        shuffle: false,
-        flips: false,
-        crop: None,
-        crop_candidates: 1,
-        crop_scores: None,
-        sensor: SensorAugment::default(),
-        seed: 0,
-        workers: 2,
         limit,
+        ..LoaderOptions::default()
     };
     EpochLoader::new(Arc::new(ds.clone()), opts, 0)
 }
