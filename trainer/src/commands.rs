@@ -6,7 +6,8 @@ use crate::data::dataset::Dataset;
 use crate::model::info::{default_variants, model_info};
 use crate::model::{ModelConfig, Variant};
 use crate::train::checkpoint;
-use crate::train::fit::{self, parse_device, TrainOptions};
+use crate::train::fit;
+use crate::train::options::{parse_device, MixData, TrainOptions};
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::grid::NUM_CLASSES;
 
@@ -83,7 +84,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             init: a.init.clone(),
             val_data: a.val_data.clone(),
             repeat: a.repeat,
-            mix: a.mix_data.clone().map(|data| fit::MixData {
+            mix: a.mix_data.clone().map(|data| MixData {
                 data,
                 sequences: a.mix_sequences.clone(),
                 per_epoch: a.mix_per_epoch,

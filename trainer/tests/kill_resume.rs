@@ -8,7 +8,7 @@ mod common;
 
 use common::{write_dataset, DIMS};
 use lmsc_trainer::train::checkpoint;
-use lmsc_trainer::train::fit::TrainOptions;
+use lmsc_trainer::train::options::TrainOptions;
 use lmsc_trainer::train::run_log::EpochRecord;
 use std::fs::{self, File};
 use std::os::unix::process::ExitStatusExt;

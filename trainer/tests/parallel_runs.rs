@@ -5,7 +5,8 @@
 mod common;
 
 use common::write_dataset;
-use lmsc_trainer::train::fit::{self, TrainOptions};
+use lmsc_trainer::train::fit;
+use lmsc_trainer::train::options::TrainOptions;
 use lmsc_trainer::train::parallel::{child_log, train_all, Workers};
 use lmsc_trainer::train::run_log::read_log;
 use std::path::{Path, PathBuf};

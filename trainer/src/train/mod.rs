@@ -1,5 +1,5 @@
-//! Training: loss, optimizer, the epoch loop with validation, checkpoints, the training curve, and the
-//! real-data protocol (folds by sequence), and independent runs trained side by side.
+//! Training: a run's options, loss, optimizer, the epoch loop with validation, checkpoints, the training
+//! curve, and the real-data protocol (folds by sequence), and independent runs trained side by side.
 
 pub mod checkpoint;
 pub mod curve;
@@ -9,9 +9,11 @@ pub mod fusion_choice;
 pub mod logit_adjust;
 pub mod loss;
 pub mod optim;
+pub mod options;
 pub mod parallel;
 pub mod protocol;
 pub mod run_log;
+mod step;
 
 use indicatif::{ProgressBar, ProgressStyle};
 

@@ -7,7 +7,7 @@
 //! run trains exactly as it would alone on that many threads, and a crash stays in its own log.
 
 use super::checkpoint;
-use super::fit::TrainOptions;
+use super::options::TrainOptions;
 use super::protocol::train_or_reuse;
 use super::run_log::{read_log, RunPaths};
 use anyhow::{bail, Context, Result};

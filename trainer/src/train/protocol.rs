@@ -7,11 +7,11 @@
 
 use super::checkpoint;
 use super::evaluate::evaluate_into;
-use super::fit::{self, MixData, TrainOptions};
+use super::fit;
+use super::options::{MixData, TrainOptions};
 use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
 use crate::data::real::RealData;
-use crate::model::Variant;
 use anyhow::{ensure, Context, Result};
 use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, Scale};
@@ -63,10 +63,10 @@ pub struct FineTune {
     pub coarse_epochs: usize,
     pub batch: usize,
     pub crop: usize,
-    /// [`crate::train::fit::TrainOptions::observed_loss`].
+    /// [`TrainOptions::observed_loss`].
     #[serde(default)]
     pub observed_loss: bool,
-    /// [`crate::train::fit::TrainOptions::head_window`].
+    /// [`TrainOptions::head_window`].
     #[serde(default)]
     pub head_window: Option<usize>,
     /// Random crops drawn per sample, the most labelled kept.
@@ -101,8 +101,6 @@ impl FineTune {
         max_val: Option<usize>,
     ) -> TrainOptions {
         TrainOptions {
-            data: real.train_root.clone(),
-            out: out.to_path_buf(),
             epochs: self.epochs,
             batch: self.batch,
             crop: Some(self.crop),
@@ -113,17 +111,10 @@ impl FineTune {
             lr: self.lr,
             lr_decay: self.lr_decay,
             seed: self.seed,
-            variant: Variant::Multiscale,
-            grid: GridDims::SEMANTIC_KITTI,
-            release: "v1.1".into(),
             train_sequences: train.to_vec(),
             val_sequences: val.to_vec(),
-            flips: true,
-            workers: 2,
-            max_train: None,
             max_val,
             threads: self.threads,
-            device: "auto".into(),
             init: Some(self.init.clone()),
             val_data: Some(val_root.to_path_buf()),
             repeat: self.repeat,
@@ -131,8 +122,8 @@ impl FineTune {
             coarse_epochs: self.coarse_epochs,
             observed_loss: self.observed_loss,
             head_window: self.head_window,
-            val_every: 1,
             progress: self.progress,
+            ..TrainOptions::new(real.train_root.clone(), out)
         }
     }
 }

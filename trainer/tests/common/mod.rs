@@ -4,7 +4,7 @@
 use lmsc_runtime::formats::voxel::{write_labels_raw, write_packed};
 use lmsc_runtime::grid::GridDims;
 use lmsc_runtime::labels::INVERSE_LEARNING_MAP;
-use lmsc_trainer::train::fit::TrainOptions;
+use lmsc_trainer::train::options::TrainOptions;
 use std::path::Path;
 
 pub const DIMS: GridDims = GridDims::new(32, 32, 16);
@@ -58,37 +58,15 @@ pub fn write_dataset(root: &Path, sequences: &[&str], frames: usize) {
 #[allow(dead_code)] // not every test binary that includes this module trains
 pub fn options(data: &Path, out: &Path, epochs: usize) -> TrainOptions {
     TrainOptions {
-        data: data.to_path_buf(),
-        out: out.to_path_buf(),
         epochs,
         batch: 2,
-        crop: None,
-        crop_candidates: 1,
-        crop_focus: Default::default(),
-        sensor: Default::default(),
-        class_weights: Default::default(),
         lr: 5e-3,
-        lr_decay: 0.98,
-        seed: 0,
-        variant: lmsc_trainer::model::Variant::Multiscale,
         grid: DIMS,
-        release: "v1.1".into(),
         train_sequences: vec!["00".into()],
         val_sequences: vec!["00".into()],
         flips: false,
-        workers: 2,
-        max_train: None,
-        max_val: None,
         threads: Some(2),
         device: "cpu".into(),
-        init: None,
-        val_data: None,
-        repeat: 1,
-        mix: None,
-        coarse_epochs: 0,
-        observed_loss: false,
-        head_window: None,
-        val_every: 1,
-        progress: false,
+        ..TrainOptions::new(data, out)
     }
 }
