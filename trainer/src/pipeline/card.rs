@@ -1,12 +1,13 @@
 //! `MODEL_CARD.md`, written by the job that trained the model: data (with the real data's licence),
 //! schedule, the real-data protocol table, simulated validation, stage times.
 
-use super::{Outcome, PipelineArgs};
+use super::{Outcome, PipelineArgs, RealOutcome};
 use crate::train::run_log::ScaleMetrics;
 use anyhow::Result;
 use lmsc_runtime::fsutil::write_atomic;
 use std::path::Path;
 
+/// Validation scores per scale, as a Markdown table.
 fn val_table(val: &[ScaleMetrics]) -> String {
     let mut s = String::from("| scale | IoU % | mIoU % |\n|---|---|---|\n");
     for m in val {
@@ -20,7 +21,23 @@ fn val_table(val: &[ScaleMetrics]) -> String {
     s
 }
 
+/// The card, section by section, written atomically to `path`.
 pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
+    let s = [
+        header(o),
+        int8(o),
+        data(a, o),
+        schedule(a, o),
+        real_data(a, o),
+        sim_validation(a, o),
+        closing(o),
+    ]
+    .concat();
+    Ok(write_atomic(path, s.as_bytes())?)
+}
+
+/// What the model is, its graphs and their input and outputs.
+fn header(o: &Outcome) -> String {
     let mut s = String::from("# Model card: the default LMSC model\n\n");
     s += match &o.real {
         Some(_) => "LMSCNet (multiscale, 4 heads), pre-trained on the project's **simulated** data and fine-tuned on\n\
@@ -47,7 +64,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
          (`trainer export --calibrate`), so `--kernels native-int8` works on them.\n",
         o.manifest.grid_dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
     );
+    s
+}
 
+/// The int8 path's agreement with float, or why it was not measured.
+fn int8(o: &Outcome) -> String {
+    let mut s = String::new();
     s += "\n## int8 (`lmsc-runtime --kernels native-int8`)\n\n";
     match &o.int8 {
         Ok(rows) => {
@@ -67,6 +89,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
         }
         Err(e) => s += &format!("Not measured: {e}\n"),
     }
+    s
+}
+
+/// The simulated and the real data (with the real data's licence and density tables).
+fn data(a: &PipelineArgs, o: &Outcome) -> String {
+    let mut s = String::new();
     s += "\n## Data\n\n";
     s += &format!(
         "- **Simulated**: `trainer synth` with seed {}: {} sequences of {} simulated HDL-64E scans (every 5th\n  labelled, as SemanticKITTI); sequences 00..{:02} train, {:02} validates ({} frames per validation pass).\n",
@@ -94,7 +122,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
         s += "\nSimulated against real training frames (`trainer synth-stats` of both):\n\n";
         s += &r.sim_vs_real;
     }
+    s
+}
 
+/// How the pre-trained weights were made and, with real scans, the fine-tuning.
+fn schedule(a: &PipelineArgs, o: &Outcome) -> String {
+    let mut s = String::new();
     s += "\n## Schedule\n\n";
     match &o.pretrained {
         Some(p) => {
@@ -138,110 +171,129 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
         }
     }
     if let Some(r) = &o.real {
-        let f = &r.schedule;
+        s += &fine_tuning(a, r);
+    }
+    s
+}
+
+/// The real fine-tuning's schedule, shared by the folds and the shipped model.
+fn fine_tuning(a: &PipelineArgs, r: &RealOutcome) -> String {
+    let mut s = String::new();
+    let f = &r.schedule;
+    s += &format!(
+        "- Real fine-tuning (each protocol fold and the shipped model alike; `{11}`): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
+        f.epochs,
+        f.batch,
+        f.crop,
+        f.repeat,
+        f.mix
+            .as_ref()
+            .map(|m| format!(" plus {} random simulated frames", m.per_epoch))
+            .unwrap_or_default(),
+        f.lr,
+        f.lr_decay,
+        f.seed,
+        match f.crop_focus {
+            crate::data::augment::CropFocus::Labelled =>
+                format!("the most labelled of {} random ones", f.crop_candidates),
+            crate::data::augment::CropFocus::Rare => format!(
+                "the best of {} random ones, labelled voxels weighted towards rare classes",
+                f.crop_candidates
+            ),
+        },
+        f.class_weights,
+        if f.coarse_epochs > 0 {
+            format!(
+                " (the first {} train the 1:2-1:8 heads only, without the costly 1:1 branch)",
+                f.coarse_epochs
+            )
+        } else {
+            String::new()
+        },
+        recipe_flags(a),
+    );
+    if let Some(w) = f.head_window {
+        s += &format!("  In full epochs the 1:1 head trains on a random {w}x{w} window of each crop (`--real-head-window`).\n");
+    }
+    if f.observed_loss {
+        s += "  Observed-voxel loss (`--real-observed-loss`): where the scan hit a voxel, empty is left out of the loss.\n";
+    }
+    if !r.shipped_bias.is_empty() {
+        s += "  Its heads then carry the logit adjustment chosen on the protocol's folds (see \"Logit adjustment\").\n";
+    }
+    if let Some(fc) = r.fusion.as_ref().filter(|f| !f.fusion().is_identity()) {
         s += &format!(
-            "- Real fine-tuning (each protocol fold and the shipped model alike; `{11}`): from the pre-trained weights,\n  {} epochs{10}, batch {}, {2}x{2} crops ({8}) with flips, each real frame {3}x per\n  epoch{4}, {9:?} class weights, Adam lr {5:.0e} x {6} per epoch (fresh optimizer), seed {7}. The shipped\n  model is the last epoch of the run on all real sequences.\n",
-            f.epochs,
-            f.batch,
-            f.crop,
-            f.repeat,
-            f.mix
-                .as_ref()
-                .map(|m| format!(" plus {} random simulated frames", m.per_epoch))
-                .unwrap_or_default(),
-            f.lr,
-            f.lr_decay,
-            f.seed,
-            match f.crop_focus {
-                crate::data::augment::CropFocus::Labelled =>
-                    format!("the most labelled of {} random ones", f.crop_candidates),
-                crate::data::augment::CropFocus::Rare => format!(
-                    "the best of {} random ones, labelled voxels weighted towards rare classes",
-                    f.crop_candidates
-                ),
-            },
-            f.class_weights,
-            if f.coarse_epochs > 0 {
-                format!(
-                    " (the first {} train the 1:2-1:8 heads only, without the costly 1:1 branch)",
-                    f.coarse_epochs
-                )
-            } else {
-                String::new()
-            },
-            recipe_flags(a),
+            "  Its 1:1 output adds the coarse heads' log-probabilities, {} (see \"Fusion\").\n",
+            fc.fusion().describe()
         );
-        if let Some(w) = f.head_window {
-            s += &format!("  In full epochs the 1:1 head trains on a random {w}x{w} window of each crop (`--real-head-window`).\n");
-        }
-        if f.observed_loss {
-            s += "  Observed-voxel loss (`--real-observed-loss`): where the scan hit a voxel, empty is left out of the loss.\n";
-        }
-        if !r.shipped_bias.is_empty() {
-            s += "  Its heads then carry the logit adjustment chosen on the protocol's folds (see \"Logit adjustment\").\n";
-        }
-        if let Some(fc) = r.fusion.as_ref().filter(|f| !f.fusion().is_identity()) {
-            s += &format!(
-                "  Its 1:1 output adds the coarse heads' log-probabilities, {} (see \"Fusion\").\n",
-                fc.fusion().describe()
-            );
-        }
-        if f.sensor != Default::default() {
-            s += &format!(
-                "  Sensor augmentation: yaw drawn from +-{} degrees, pitch from +-{} degrees, every other beam dropped with probability {}.\n",
-                f.sensor.yaw_deg, f.sensor.pitch_deg, f.sensor.beam_drop
-            );
-        }
     }
+    if f.sensor != Default::default() {
+        s += &format!(
+            "  Sensor augmentation: yaw drawn from +-{} degrees, pitch from +-{} degrees, every other beam dropped with probability {}.\n",
+            f.sensor.yaw_deg, f.sensor.pitch_deg, f.sensor.beam_drop
+        );
+    }
+    s
+}
 
-    if let Some(r) = &o.real {
-        s += "\n## Real data (by-sequence protocol)\n\n";
-        match (&r.protocol, &r.baseline) {
-            (Some(p), base) => {
-                s += &format!(
-                    "Scored like `evaluate_completion.py` (the runtime's metrics) on held-out sequences. Each fold fine-tunes\n\
-                     from the same pre-trained weights on the other sequences only; the shipped model saw all ten.\n\
-                     Reproduce: `cargo run --release -p trainer -- pipeline --real ROOT {}{}` (the tables are\n\
-                     `RUN/real/report.md` and `RUN/real/baseline/report.md`).\n\n### Fine-tuned\n\n",
-                    recipe_flags(a),
-                    o.pretrained
-                        .as_ref()
-                        .filter(|p| p.as_path() != std::path::Path::new(super::COMMITTED_PRETRAINED))
-                        .map(|p| format!(" --pretrained {}", p.display()))
-                        .unwrap_or_default()
-                );
-                s += &p.markdown();
-                if let Some(adj) = &r.adjust {
-                    s += "\n### Logit adjustment\n\n\
-                          Each head's class logits shifted by `-tau * ln max(q_c, floor)` (`q_c`: the class's\n\
-                          share of the labelled voxels of the fold's training frames, centred; a class rarer\n\
-                          than the floor gets the floor's boost) and its empty logit by the empty shift\n\
-                          (negative completes more of the space the scan missed), see\n\
-                          `trainer/src/train/logit_adjust/`. 1:s IoU / mIoU %, mean over folds, per setting;\n\
-                          the nested figure scores each fold with the setting the other folds chose. The shipped\n\
-                          heads carry the setting all folds chose, over the class shares of all ten sequences:\n\n";
-                    s += &adj.markdown();
-                }
-                if let Some(fc) = &r.fusion {
-                    s += "\n### Fusion of the coarse heads into 1:1\n\n\
-                          The shipped 1:1 output is `l_1:1 + up(w_1:2 lp_1:2 + up(w_1:4 lp_1:4))`: the 1:2 and 1:4\n\
-                          heads' log-probabilities (after their logit adjustment) added to the 1:1 logits of the\n\
-                          fine voxels each coarse voxel covers (`trainer/src/model/fusion.rs`; the 1:1 graph runs\n\
-                          the two small heads too). The weights and the 1:1 head's adjustment (chosen again on the\n\
-                          fused scores; the shipped 1:1 head carries this one, not the table above's) are chosen\n\
-                          after the adjustment, nested the same way: a fold is scored with the coarse heads' nested\n\
-                          adjustment and the candidate the other folds chose under it.\n\n";
-                    s += &fc.markdown();
-                }
-                if let Some(b) = base {
-                    s += "\n### Before: the simulation-only pre-trained weights on the same frames\n\n";
-                    s += &b.markdown();
-                }
+/// The by-sequence protocol's tables, the logit adjustment and the fusion chosen on them, and the
+/// pre-trained baseline (empty without real scans).
+fn real_data(a: &PipelineArgs, o: &Outcome) -> String {
+    let mut s = String::new();
+    let Some(r) = &o.real else {
+        return String::new();
+    };
+    s += "\n## Real data (by-sequence protocol)\n\n";
+    match (&r.protocol, &r.baseline) {
+        (Some(p), base) => {
+            s += &format!(
+                "Scored like `evaluate_completion.py` (the runtime's metrics) on held-out sequences. Each fold fine-tunes\n\
+                 from the same pre-trained weights on the other sequences only; the shipped model saw all ten.\n\
+                 Reproduce: `cargo run --release -p trainer -- pipeline --real ROOT {}{}` (the tables are\n\
+                 `RUN/real/report.md` and `RUN/real/baseline/report.md`).\n\n### Fine-tuned\n\n",
+                recipe_flags(a),
+                o.pretrained
+                    .as_ref()
+                    .filter(|p| p.as_path() != std::path::Path::new(super::COMMITTED_PRETRAINED))
+                    .map(|p| format!(" --pretrained {}", p.display()))
+                    .unwrap_or_default()
+            );
+            s += &p.markdown();
+            if let Some(adj) = &r.adjust {
+                s += "\n### Logit adjustment\n\n\
+                      Each head's class logits shifted by `-tau * ln max(q_c, floor)` (`q_c`: the class's\n\
+                      share of the labelled voxels of the fold's training frames, centred; a class rarer\n\
+                      than the floor gets the floor's boost) and its empty logit by the empty shift\n\
+                      (negative completes more of the space the scan missed), see\n\
+                      `trainer/src/train/logit_adjust/`. 1:s IoU / mIoU %, mean over folds, per setting;\n\
+                      the nested figure scores each fold with the setting the other folds chose. The shipped\n\
+                      heads carry the setting all folds chose, over the class shares of all ten sequences:\n\n";
+                s += &adj.markdown();
             }
-            (None, _) => s += "The protocol was not run (`--folds 0`).\n",
+            if let Some(fc) = &r.fusion {
+                s += "\n### Fusion of the coarse heads into 1:1\n\n\
+                      The shipped 1:1 output is `l_1:1 + up(w_1:2 lp_1:2 + up(w_1:4 lp_1:4))`: the 1:2 and 1:4\n\
+                      heads' log-probabilities (after their logit adjustment) added to the 1:1 logits of the\n\
+                      fine voxels each coarse voxel covers (`trainer/src/model/fusion.rs`; the 1:1 graph runs\n\
+                      the two small heads too). The weights and the 1:1 head's adjustment (chosen again on the\n\
+                      fused scores; the shipped 1:1 head carries this one, not the table above's) are chosen\n\
+                      after the adjustment, nested the same way: a fold is scored with the coarse heads' nested\n\
+                      adjustment and the candidate the other folds chose under it.\n\n";
+                s += &fc.markdown();
+            }
+            if let Some(b) = base {
+                s += "\n### Before: the simulation-only pre-trained weights on the same frames\n\n";
+                s += &b.markdown();
+            }
         }
+        (None, _) => s += "The protocol was not run (`--folds 0`).\n",
     }
+    s
+}
 
+/// The simulated validation scores of the pre-trained, the fine-tuned and the shipped weights.
+fn sim_validation(a: &PipelineArgs, o: &Outcome) -> String {
+    let mut s = String::new();
     s += "\n## Simulated validation\n\n";
     let last_final = o.real.as_ref().and_then(|r| r.final_records.last());
     if let Some(val) = &o.sim_val {
@@ -271,7 +323,12 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
             val_table(v)
         );
     }
+    s
+}
 
+/// Stage times and what the model is not.
+fn closing(o: &Outcome) -> String {
+    let mut s = String::new();
     s += &format!("\n## Time (this run, 2 cores unless said)\n\n{}", o.stages);
     s += "\n## What it is not\n\n";
     s += match &o.real {
@@ -283,7 +340,7 @@ pub fn write(a: &PipelineArgs, o: &Outcome, path: &Path) -> Result<()> {
                  statistics. For real use, train on SemanticKITTI (`trainer train --data ROOT`) or convert the published\n\
                  reference weights with `scripts/convert_reference_checkpoint.py`, then `trainer export`.\n",
     };
-    Ok(write_atomic(path, s.as_bytes())?)
+    s
 }
 
 /// The fine-tuning schedule as flags of `trainer pipeline`: the recipe, and any part of it overridden.
