@@ -90,6 +90,10 @@ impl Sequence {
     pub fn voxel_file(&self, frame: &str, ext: &str) -> PathBuf {
         frame_file(&self.voxels(), frame, ext)
     }
+    /// `predictions/FRAME.label`.
+    pub fn prediction(&self, frame: &str) -> PathBuf {
+        frame_file(&self.predictions(), frame, "label")
+    }
 }
 
 /// `DIR/FRAME.EXT`: a frame's file in one of a sequence's folders, or in an output folder a caller
@@ -166,6 +170,10 @@ mod tests {
             Path::new("/d/sequences/05/voxels/000001.invalid")
         );
         assert_eq!(s.predictions(), Path::new("/d/sequences/05/predictions"));
+        assert_eq!(
+            s.prediction("000001"),
+            Path::new("/d/sequences/05/predictions/000001.label")
+        );
         assert_eq!(s.poses(), Path::new("/d/sequences/05/poses.txt"));
         assert!(!Sequence::at("/d/05").in_tree());
         assert_eq!(frame_name(42), "000042");
@@ -182,6 +190,8 @@ mod tests {
         assert_eq!(sequence_name("8").unwrap(), "08");
         assert_eq!(sequence_name("08").unwrap(), "08");
         assert_eq!(sequence_name("21").unwrap(), "21");
+        assert_eq!(sequence_folder(8), "08");
+        assert_eq!(sequence_folder(21), "21");
         assert!(sequence_name("x").is_err());
         assert!(sequence_name("-1").is_err());
     }
