@@ -259,12 +259,7 @@ pub unsafe extern "C" fn lmsc_complete_grid(
                 want.len()
             )));
         }
-        if let Some(bad) = grid.iter().fold(0u8, |m, &v| m.max(v)).checked_sub(2) {
-            return Err(Failure::invalid(format!(
-                "occupancy values must be 0 or 1, found {}: pass one byte per voxel, not bit-packed",
-                bad + 2
-            )));
-        }
+        lmsc_runtime::grid::ensure_binary(grid).map_err(bad_argument)?;
         let s = complete_grid(&e.engine, grid, scale).map_err(at_run)?;
         publish(s, None, out);
         Ok(())

@@ -74,6 +74,19 @@ impl GridDims {
     }
 }
 
+/// Checks that an occupancy grid holds only 0 and 1: a bit-packed or 0/255 grid would otherwise run and
+/// come out as nonsense. One home for the check the engine, the file loaders and the C API make.
+pub fn ensure_binary(values: &[u8]) -> Result<()> {
+    // A max-fold vectorizes; a short-circuiting search over 2 M voxels costs milliseconds.
+    let max = values.iter().fold(0u8, |m, &v| m.max(v));
+    if max > 1 {
+        bail!(invalid!(
+            "occupancy values must be 0 or 1, found {max}: pass one byte per voxel (unpacked, not bit-packed)"
+        ));
+    }
+    Ok(())
+}
+
 impl fmt::Display for GridDims {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}x{}x{}", self.x, self.y, self.z)

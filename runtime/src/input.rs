@@ -106,12 +106,7 @@ pub fn load_occupancy(
                 grid.y,
                 grid.z));
             let flat: Vec<u8> = a.iter().copied().collect();
-            if let Some(v) = flat.iter().find(|&&v| v > 1) {
-                bail!(invalid!(
-                    "{}: occupancy must be 0 or 1, found {v}",
-                    frame.input.display()
-                ));
-            }
+            crate::grid::ensure_binary(&flat).with_context(|| frame.input.display().to_string())?;
             Ok((flat, 0))
         }
     }

@@ -326,13 +326,9 @@ impl Engine {
             n >= 1,
             invalid!("empty batch: the occupancy tensor holds no grid")
         );
-        // A max-fold vectorizes; a short-circuiting search over 2 M voxels costs milliseconds.
-        let max = match occupancy.as_slice() {
-            Some(s) => s.iter().fold(0u8, |m, &v| m.max(v)),
-            None => occupancy.iter().fold(0u8, |m, &v| m.max(v)),
-        };
-        if max > 1 {
-            bail!(invalid!("occupancy values must be 0 or 1, found {max}: pass a binary grid (unpacked, not bit-packed)"));
+        match occupancy.as_slice() {
+            Some(s) => crate::grid::ensure_binary(s)?,
+            None => crate::grid::ensure_binary(&occupancy.iter().copied().collect::<Vec<u8>>())?,
         }
         if let Some(native) = &graph.native {
             let (labels, logits) = native.run(
