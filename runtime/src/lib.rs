@@ -9,6 +9,7 @@
 #![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod anytime;
+pub mod beams;
 pub mod contract;
 pub mod embed;
 pub mod engine;

@@ -20,6 +20,15 @@ const LZF_MAX_EXPANSION: u64 = 132;
 
 /// Reads a `.pcd` file as KITTI-style points (x, y, z, intensity; 0 without an intensity field).
 pub fn read_pcd(path: &Path) -> Result<Vec<[f32; 4]>> {
+    Ok(read_pcd_with_rings(path)?.0)
+}
+
+/// A cloud's points and, when it has a `ring` field, each point's ring.
+pub type PointsAndRings = (Vec<[f32; 4]>, Option<Vec<u32>>);
+
+/// [`read_pcd`], and each point's `ring` field when the cloud has one (Velodyne, Ouster and Hesai
+/// drivers write it), for [`crate::beams`].
+pub fn read_pcd_with_rings(path: &Path) -> Result<PointsAndRings> {
     let len = file_len(path)?;
     ensure!(
         len <= MAX_PCD_BYTES,
@@ -33,11 +42,17 @@ pub fn read_pcd(path: &Path) -> Result<Vec<[f32; 4]>> {
     std::fs::File::open(path)
         .and_then(|f| f.take(MAX_PCD_BYTES + 1).read_to_end(&mut bytes))
         .with_context(|| format!("cannot read {}", path.display()))?;
-    parse_pcd(&bytes).with_context(|| format!("{}: not a readable PCD point cloud", path.display()))
+    parse_pcd_with_rings(&bytes)
+        .with_context(|| format!("{}: not a readable PCD point cloud", path.display()))
 }
 
 /// [`read_pcd`] on the bytes of a file.
 pub fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
+    Ok(parse_pcd_with_rings(bytes)?.0)
+}
+
+/// [`read_pcd_with_rings`] on the bytes of a file.
+pub fn parse_pcd_with_rings(bytes: &[u8]) -> Result<PointsAndRings> {
     let mut cursor = Cursor::new(bytes);
     let meta = guarded(|| PcdMeta::from_reader(&mut cursor).map_err(|e| invalid!("{e}")))
         .context("PCD header")?;
@@ -48,6 +63,7 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
         let reader: DynReader<_> =
             DynReader::from_bytes(bytes).map_err(|e| invalid!("PCD data: {e}"))?;
         let mut out = Vec::with_capacity(points);
+        let mut rings = layout.ring.map(|_| Vec::with_capacity(points));
         for (n, record) in reader.enumerate() {
             let record = record.map_err(|e| invalid!("PCD point {n}: {e}"))?;
             out.push(
@@ -55,12 +71,23 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f32; 4]>> {
                     .point(&record)
                     .with_context(|| format!("PCD point {n}"))?,
             );
+            if let (Some(i), Some(rings)) = (layout.ring, rings.as_mut()) {
+                let r = record.0.get(i).and_then(scalar).filter(|r| {
+                    r.fract() == 0.0 && (0.0..=crate::beams::MAX_RINGS as f32).contains(r)
+                });
+                rings.push(r.ok_or_else(|| {
+                    invalid!(
+                        "PCD point {n}: its ring field is not a ring number (0..{})",
+                        crate::beams::MAX_RINGS
+                    )
+                })? as u32);
+            }
         }
         ensure!(
             out.len() == points,
             invalid!("PCD declares {points} points but holds {}", out.len())
         );
-        Ok(out)
+        Ok((out, rings))
     })
 }
 
@@ -132,10 +159,11 @@ fn check_sizes(meta: &PcdMeta, data: &[u8]) -> Result<usize> {
     usize::try_from(points).context("PCD POINTS")
 }
 
-/// Where x, y, z and the intensity sit in a record.
+/// Where x, y, z, the intensity and the ring sit in a record.
 struct Layout {
     xyz: [usize; 3],
     intensity: Option<usize>,
+    ring: Option<usize>,
 }
 
 impl Layout {
@@ -166,7 +194,12 @@ impl Layout {
         }
         let intensity =
             find(&["intensity", "remission", "reflectance", "i"]).filter(|&i| fields[i].count == 1);
-        Ok(Layout { xyz, intensity })
+        let ring = find(&["ring"]).filter(|&i| fields[i].count == 1);
+        Ok(Layout {
+            xyz,
+            intensity,
+            ring,
+        })
     }
 
     fn point(&self, r: &DynRecord) -> Result<[f32; 4]> {
@@ -224,6 +257,14 @@ mod tests {
             + "1.5 -2 0.25 7\n10 20 30 1\n";
         let pts = parse_pcd(text.as_bytes()).unwrap();
         assert_eq!(pts, vec![[1.5, -2.0, 0.25, 0.0], [10.0, 20.0, 30.0, 0.0]]);
+        let (_, rings) = parse_pcd_with_rings(text.as_bytes()).unwrap();
+        assert_eq!(rings, Some(vec![7, 1]));
+        let no_ring = header("x y z", "F F F", "4 4 4", "1 1 1", 1, "ascii") + "1 2 3\n";
+        assert_eq!(parse_pcd_with_rings(no_ring.as_bytes()).unwrap().1, None);
+        let bad = header("x y z ring", "F F F F", "4 4 4 4", "1 1 1 1", 1, "ascii") + "1 2 3 0.5\n";
+        assert!(
+            format!("{:#}", parse_pcd_with_rings(bad.as_bytes()).unwrap_err()).contains("ring")
+        );
     }
 
     #[test]

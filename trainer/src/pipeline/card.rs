@@ -326,10 +326,14 @@ fn sim_validation(a: &PipelineArgs, o: &Outcome) -> String {
     s
 }
 
-/// Stage times and what the model is not.
+/// Stage times, where the fewer-layer figures come from, and what the model is not.
 fn closing(o: &Outcome) -> String {
     let mut s = String::new();
     s += &format!("\n## Time (this run, 2 cores unless said)\n\n{}", o.stages);
+    s += "\n## Fewer LiDAR layers\n\n\
+          Not measured by the job: `MODELS=DIR bash scripts/beams_study.sh` scores these graphs on the\n\
+          real scans cut to 32, 16 and 8 layers (every 2nd, 4th and 8th ring, as the LMSCNet paper's\n\
+          ablation cut KITTI's 64), ground truth unchanged, and prints the table.\n";
     s += "\n## What it is not\n\n";
     s += match &o.real {
         Some(_) => "Trained on 100 real scans from ten places, not on SemanticKITTI's ~3,800 labelled training\n\
