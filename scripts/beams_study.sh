@@ -8,7 +8,9 @@
 #
 # Frames: scans 0 and 5 of the ten shared sequences (00-07, 09, 10; never 08), ground truth built the
 # SemanticKITTI way from the scans after them (future scans only, `ssc_labels`, the job's eval/
-# frames). Writes OUT/beams.md (the table) and OUT/beams.json; ~2-3 min on 2 cores after the build.
+# frames). The shipped models/ trained on every scan of these sequences, so for it the figures are
+# not held out. Writes OUT/beams.md (the table) and OUT/beams.json; ~7 min on a loaded 2-core host
+# after the build.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
