@@ -6,7 +6,9 @@ use crate::choice::choice;
 use crate::run::{Extras, ModelSource, PlyFormat, RunConfig};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use lmsc_runtime::engine::{EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels};
+use lmsc_runtime::engine::{
+    locate_ort_library, EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Verify,
+};
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::input::InputKind;
@@ -14,10 +16,24 @@ use lmsc_runtime::native::head::HeadAlgo;
 use lmsc_runtime::shard::Shard;
 use std::path::PathBuf;
 
+/// `--version`'s text: this version and the ONNX Runtime library a run loads, found and checked as
+/// opening an engine does (printing it loads nothing).
+fn long_version() -> &'static str {
+    static TEXT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    TEXT.get_or_init(|| {
+        let ort = match locate_ort_library(None) {
+            Ok((p, source)) => format!("{} (from {})", p.display(), source.describe()),
+            Err(e) => format!("none usable: {e}"),
+        };
+        format!("{}\nonnxruntime: {ort}", env!("CARGO_PKG_VERSION"))
+    })
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "lmsc-runtime",
     version,
+    long_version = long_version(),
     about = "LMSCNet semantic scene completion runtime",
     long_about = "LMSCNet semantic scene completion runtime.\n\nWithout a subcommand it completes frames: \
                   lmsc-runtime --model models/lmsc_1_4.onnx --input PATH --out DIR",
@@ -159,6 +175,10 @@ pub struct RunArgs {
     /// Skip checking each graph against the sha256 in manifest.json (for a graph edited on purpose).
     #[arg(long)]
     pub no_verify: bool,
+    /// A graph no manifest digest vouches for (a lone .onnx, no sha256): open it with a notice (warn)
+    /// or refuse it (strict).
+    #[arg(long, default_value = "warn", value_parser = choice::<Verify>())]
+    pub verify: Verify,
     /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
     #[arg(long, value_name = "FILE")]
     pub ort_library: Option<PathBuf>,
@@ -220,6 +240,7 @@ impl RunArgs {
                 optimized_cache_dir: self.optimized_cache.clone(),
                 kernels: self.kernels,
                 verify_checksums: !self.no_verify,
+                verify: self.verify,
                 observed: !self.no_observed,
                 overrides: kernel_overrides_from_env()?,
                 ..Default::default()

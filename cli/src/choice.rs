@@ -3,7 +3,7 @@
 //! matching spelling back into the value.
 
 use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
-use lmsc_runtime::engine::{Kernels, Optimization};
+use lmsc_runtime::engine::{Kernels, Optimization, Verify};
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::input::InputKind;
@@ -106,6 +106,21 @@ impl Choice for Kernels {
             Kernels::Auto => p.help(
                 "per scale, native-int8 where `bench --tune` measured it faster on this CPU (tuning.json), else native",
             ),
+        }
+    }
+}
+
+impl Choice for Verify {
+    fn choices() -> &'static [Self] {
+        &Verify::ALL
+    }
+    fn possible_value(self) -> PossibleValue {
+        let p = PossibleValue::new(self.name());
+        match self {
+            Verify::Warn => p.help("open an unverified graph with a notice on stderr"),
+            Verify::Strict => {
+                p.help("refuse a graph whose sha256 no manifest.json records (and --no-verify)")
+            }
         }
     }
 }

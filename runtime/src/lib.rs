@@ -22,6 +22,7 @@ pub mod input;
 pub mod kitti;
 pub mod labels;
 pub mod latency;
+pub mod limits;
 pub mod manifest;
 pub mod metrics;
 pub mod native;

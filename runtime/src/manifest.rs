@@ -1,7 +1,7 @@
 //! `manifest.json`, the index of a models directory: written by the trainer's exporter, read by the
 //! engine. One definition for both sides, so they cannot drift apart.
 
-use crate::error::{ensure, rejected, Context, Result};
+use crate::error::{bail, ensure, rejected, Context, Result};
 use crate::fsutil::write_atomic;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -45,6 +45,11 @@ pub struct ManifestGraph {
     pub sha256: Option<String>,
 }
 
+/// Whether `s` is a sha256 digest as hex: 64 ASCII hex digits (either case).
+pub fn is_sha256_hex(s: &str) -> bool {
+    s.len() == 64 && s.bytes().all(|b| b.is_ascii_hexdigit())
+}
+
 /// The digest `manifest.json` records per graph, lower-case hex.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::{Digest, Sha256};
@@ -83,6 +88,19 @@ impl Manifest {
             !m.graphs.is_empty(),
             rejected!("{}: the manifest lists no graphs", path.display())
         );
+        // Checked before any use, so a digest is only ever compared or printed as 64 ASCII hex digits.
+        for g in &m.graphs {
+            if let Some(d) = g.sha256.as_deref().filter(|d| !is_sha256_hex(d)) {
+                let shown: String = d.chars().take(16).collect();
+                let more = if d.chars().count() > 16 { "..." } else { "" };
+                bail!(rejected!(
+                    "{}: the sha256 of {} ({shown:?}{more}) is not 64 hexadecimal digits: the manifest \
+                     was edited or damaged; restore it or re-export the models",
+                    path.display(),
+                    g.file.display()
+                ));
+            }
+        }
         Ok(m)
     }
 

@@ -291,15 +291,14 @@ fn optimization_levels_agree_and_the_cache_is_reused() {
             assert!(max_diff < 1e-4, "{level}: logits differ by {max_diff}");
         }
     }
-    // One cache file per level, no temporary files left.
+    // One cache file and its digest per level, no temporary files left.
     let names: Vec<String> = std::fs::read_dir(cache.path())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(names.len(), 4, "{names:?}");
-    assert!(names
-        .iter()
-        .all(|n| n.starts_with("lmsc_1_1.") && n.ends_with(".opt.onnx")));
+    assert_eq!(names.len(), 8, "{names:?}");
+    assert!(names.iter().all(|n| n.starts_with("lmsc_1_1.")
+        && (n.ends_with(".opt.onnx") || n.ends_with(".opt.onnx.sha256"))));
 }
 
 #[test]

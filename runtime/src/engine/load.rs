@@ -1,6 +1,7 @@
 //! From files to ready graphs: the list a models directory offers (manifest or `*.onnx`), the checksum
 //! check, and one [`Graph`] per file with its sessions, or its native kernels around an ORT trunk.
 
+use super::graph_bytes::GraphBytes;
 use super::metadata::read_info;
 use super::session::{configure, create_session};
 use super::tuning::{cpu_model, Entry, Tuning};
@@ -30,18 +31,18 @@ pub(super) struct Graph {
 /// A graph to load: its scale and parameter count per the manifest, its file, the sha256 it records.
 pub(super) type Listed = (Option<Scale>, PathBuf, Option<u64>, Option<String>);
 
-/// Refuses a graph whose bytes are not the ones the exporter recorded.
-pub(super) fn verify_checksum(file: &Path, want: &str) -> Result<()> {
-    let bytes = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
-    let got = crate::manifest::sha256_hex(&bytes);
+/// Refuses a graph whose bytes are not the ones the exporter recorded (`want` is 64 hex digits,
+/// as `Manifest::read` checked).
+pub(super) fn verify_checksum(file: &Path, graph: &GraphBytes, want: &str) -> Result<()> {
+    let got = &graph.sha256;
     ensure!(
         got.eq_ignore_ascii_case(want),
         rejected!("{} does not match the sha256 in {MANIFEST_NAME} (recorded {}..., file {}...): the file changed \
          after export (a partial copy, or an edit); restore or re-export it, or pass --no-verify to open \
          a graph you edited on purpose",
         file.display(),
-        &want[..want.len().min(12)],
-        &got[..12]));
+        want.get(..12).unwrap_or(want),
+        got.get(..12).unwrap_or(got)));
     Ok(())
 }
 
@@ -90,7 +91,7 @@ pub(super) fn list_directory(dir: &Path) -> Result<(Option<Manifest>, Vec<Listed
 
 /// Whether `tuning.json` beside `path` says the int8 trunk is faster for this graph on this host.
 /// What `bench --tune` measured for this graph on this host, if it did.
-fn tuned(path: &Path, bytes: &[u8], options: &EngineOptions) -> Result<Option<Entry>> {
+fn tuned(path: &Path, sha256: &str, options: &EngineOptions) -> Result<Option<Entry>> {
     let Some(dir) = path.parent() else {
         return Ok(None);
     };
@@ -102,34 +103,28 @@ fn tuned(path: &Path, bytes: &[u8], options: &EngineOptions) -> Result<Option<En
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     Ok(tuning
-        .entry_for(
-            &cpu_model(),
-            Isa::detect().name(),
-            threads,
-            &crate::manifest::sha256_hex(bytes),
-        )
+        .entry_for(&cpu_model(), Isa::detect().name(), threads, sha256)
         .cloned())
 }
 
 pub(super) fn load_graph(
     path: &Path,
+    graph: &GraphBytes,
     params: Option<u64>,
     options: &EngineOptions,
     pool: &Arc<rayon::ThreadPool>,
 ) -> Result<Graph> {
-    let file_bytes = std::fs::metadata(path)
-        .with_context(|| format!("cannot open {}", path.display()))?
-        .len();
+    let file_bytes = graph.bytes.len() as u64;
     let started = Instant::now();
     // When the native kernels are wanted, the first session only reads the metadata and signature (the
     // runner builds its own trunk session), so it skips graph optimization: 30-80 ms less start-up.
     let probe_only = options.kernels != Kernels::Onnx && !Isa::detect().is_portable();
     let first = if probe_only {
         configure(path, options, Optimization::Disable)?
-            .commit_from_file(path)
+            .commit_from_memory(&graph.bytes)
             .map_err(|e| rejected!("ONNX Runtime cannot load {}: {e}", path.display()))?
     } else {
-        create_session(path, options)?
+        create_session(path, graph, options)?
     };
     let mut info = read_info(&first, path)?;
     info.params = params;
@@ -165,7 +160,7 @@ pub(super) fn load_graph(
     };
     if let Some(spec) = spec {
         drop(first);
-        let native = load_native(path, &info, &spec, options, pool)?;
+        let native = load_native(path, graph, &info, &spec, options, pool)?;
         info.native_isa = Some(native.plan().isa.name());
         info.native_kernels = native.plan().kernel_names();
         info.int8_float = native.plan().int8.then(|| native.plan().int8_float.clone());
@@ -179,13 +174,13 @@ pub(super) fn load_graph(
     // No lmsc.native: ORT runs the whole graph, in properly optimized sessions.
     let mut sessions = vec![if probe_only {
         drop(first);
-        create_session(path, options)?
+        create_session(path, graph, options)?
     } else {
         first
     }];
     let start_time = started.elapsed();
     while sessions.len() < options.sessions_per_graph {
-        sessions.push(create_session(path, options)?);
+        sessions.push(create_session(path, graph, options)?);
     }
     Ok(Graph {
         info,
@@ -198,19 +193,20 @@ pub(super) fn load_graph(
 /// The native plan and trunk sessions of a graph that carries `lmsc.native`.
 fn load_native(
     path: &Path,
+    graph: &GraphBytes,
     info: &GraphInfo,
     spec: &str,
     options: &EngineOptions,
     pool: &Arc<rayon::ThreadPool>,
 ) -> Result<NativeRunner> {
     let name = display_name(path);
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let bytes = &graph.bytes;
     let spec = NativeSpec::parse(spec).with_context(|| {
         format!("{name}: bad native kernel description (open it with Kernels::Onnx to bypass)")
     })?;
     let g = info.grid;
     let o = info.output;
-    let tuned = tuned(path, &bytes, options)?;
+    let tuned = tuned(path, &graph.sha256, options)?;
     let int8 = match options.kernels {
         Kernels::NativeInt8 => true,
         // Where `bench --tune` measured int8 faster on this CPU, and only with the ranges it needs.
@@ -227,7 +223,7 @@ fn load_native(
             StageKernels::Auto => !tuned.as_ref().is_some_and(|t| t.encoder_ort),
         };
     let mut plan = NativePlan::new(
-        &bytes,
+        bytes,
         &spec,
         [g.x, g.y, g.z],
         [o.x, o.y, o.z],

@@ -39,8 +39,12 @@ pub struct GraphInfo {
     /// With an int8 trunk, the layers it kept in float (the graph's measured choice, or the override).
     pub int8_float: Option<Vec<String>>,
     /// Something the user should hear about how this graph runs (native kernels asked for but not
-    /// usable on it, say); the CLI prints it once.
+    /// usable on it, say, or that no digest vouched for it); the CLI prints it once.
     pub notice: Option<String>,
+    /// Lower-case hex sha256 of the bytes that were loaded (and hashed: ONNX Runtime gets those bytes).
+    pub sha256: String,
+    /// Whether `sha256` matched the one `manifest.json` records ([`super::Verify`]).
+    pub verified: bool,
 }
 
 impl GraphInfo {
@@ -90,6 +94,8 @@ pub(super) fn read_info(session: &Session, path: &Path) -> Result<GraphInfo> {
         native_kernels: Vec::new(),
         int8_float: None,
         notice: None,
+        sha256: String::new(),
+        verified: false,
     })
 }
 

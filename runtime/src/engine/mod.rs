@@ -13,21 +13,29 @@
 //! and loading `libonnxruntime.so`), `load` (files -> graphs with sessions or native kernels), `session`
 //! (ORT session settings and the optimized-model cache), `metadata` (the `lmsc.*` contract, [`GraphInfo`]).
 
+mod graph_bytes;
 mod load;
 mod metadata;
 mod options;
 mod ort_library;
 mod session;
+mod trust;
 pub mod tuning;
 
 pub use metadata::GraphInfo;
-pub use options::{EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Want};
-pub use ort_library::{environment, find_ort_library, loaded_ort_library};
+pub use options::{
+    EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Verify, Want,
+};
+pub use ort_library::{
+    environment, find_ort_library, loaded_ort_library, locate_ort_library, OrtSource,
+};
+pub use trust::ALLOW_UNSAFE_ENV;
 
 use crate::error::{
     bail, ensure, invalid, not_found, ort_failed, rejected, unsupported, Context, Result,
 };
 use crate::grid::{GridDims, Scale};
+use graph_bytes::GraphBytes;
 use load::{list_directory, load_graph, verify_checksum, Graph};
 use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4, Ix5, Zip};
 use ort::session::{OutputSelector, RunOptions};
@@ -105,9 +113,24 @@ impl Engine {
     /// Opens a single `.onnx` graph or a models directory (`manifest.json`, else every `*.onnx` in it).
     pub fn open_with(path: impl AsRef<Path>, options: &EngineOptions) -> Result<Engine> {
         let path = path.as_ref();
+        let caps = crate::limits::limits()?;
         ensure!(
-            options.sessions_per_graph >= 1,
-            invalid!("sessions_per_graph must be at least 1")
+            (1..=caps.max_sessions).contains(&options.sessions_per_graph),
+            invalid!(
+                "sessions_per_graph is {}: it must be 1 to {} (LMSC_MAX_SESSIONS raises the cap)",
+                options.sessions_per_graph,
+                caps.max_sessions
+            )
+        );
+        if let Some(t) = options.threads.filter(|&t| t > caps.max_threads) {
+            bail!(invalid!(
+                "threads is {t}, more than the cap of {} (LMSC_MAX_THREADS raises it)",
+                caps.max_threads
+            ));
+        }
+        ensure!(
+            options.verify_checksums || options.verify != Verify::Strict,
+            invalid!("verify=strict refuses every graph when checksum checks are off (--no-verify): drop one of the two")
         );
         if let Some(0) = options.threads {
             bail!(invalid!(
@@ -155,10 +178,39 @@ impl Engine {
                     continue;
                 }
             }
-            if let (Some(want), true) = (&sha256, options.verify_checksums) {
-                verify_checksum(&file, want)?;
+            let bytes = GraphBytes::read(&file)?;
+            let unverified = match (&sha256, options.verify_checksums) {
+                (Some(want), true) => {
+                    verify_checksum(&file, &bytes, want)?;
+                    None
+                }
+                (_, false) => Some("checks were turned off (--no-verify)"),
+                (None, true) if manifest.is_some() => {
+                    Some("manifest.json records no sha256 for it")
+                }
+                (None, true) => Some("no manifest.json records its sha256"),
+            };
+            if let (Some(why), Verify::Strict) = (unverified, options.verify) {
+                bail!(rejected!(
+                    "{}: refusing an unverified graph under verify=strict ({why}): open a models \
+                     directory whose manifest.json records each graph's sha256 (as `trainer export` \
+                     writes it), or use verify=warn",
+                    file.display()
+                ));
             }
-            let graph = load_graph(&file, params, options, &pool)?;
+            let mut graph = load_graph(&file, &bytes, params, options, &pool)?;
+            graph.info.sha256 = bytes.sha256;
+            graph.info.verified = unverified.is_none();
+            if let Some(why) = unverified {
+                let warn = format!(
+                    "notice: {} is not verified ({why}); it runs as it is (verify=strict refuses it)",
+                    graph.info.file_name()
+                );
+                graph.info.notice = Some(match graph.info.notice.take() {
+                    Some(n) => format!("{n}\n{warn}"),
+                    None => warn,
+                });
+            }
             if let Some(s) = claimed {
                 ensure!(
                     s == graph.info.scale,

@@ -131,6 +131,46 @@ impl FromStr for Kernels {
     }
 }
 
+/// What opening does with a graph that no digest vouches for: no `sha256` for it in `manifest.json`, a
+/// lone `.onnx`, or checks skipped ([`EngineOptions::verify_checksums`] off). A graph whose digest is
+/// recorded and does not match is refused under both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Verify {
+    /// Open it, with a notice in [`GraphInfo::notice`](super::GraphInfo) (the CLI prints it): the
+    /// library's and the CLI's default, where graphs under development are opened by hand.
+    #[default]
+    Warn,
+    /// Refuse it (`Error::ModelRejected`): the C API's default, for software that runs unattended.
+    Strict,
+}
+
+impl Verify {
+    pub const ALL: [Verify; 2] = [Verify::Warn, Verify::Strict];
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            Verify::Warn => "warn",
+            Verify::Strict => "strict",
+        }
+    }
+}
+
+impl fmt::Display for Verify {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Verify {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Verify::ALL
+            .into_iter()
+            .find(|v| v.name().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| invalid!("verify {s:?}: expected warn or strict"))
+    }
+}
+
 /// Who runs one stage of the graph where the engine has a choice, for measuring one path against
 /// another (the CLI reads `LMSC_ENCODER` / `LMSC_DECODER=ort|native` into these).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -178,6 +218,8 @@ pub struct EngineOptions {
     /// Check each graph against the sha256 its `manifest.json` records (a copy cut short or a flipped
     /// byte is refused at open). Off only for a graph edited on purpose.
     pub verify_checksums: bool,
+    /// Whether a graph no digest vouches for opens (with a notice) or is refused ([`Verify`]).
+    pub verify: Verify,
     /// The layers the int8 trunk keeps in float, instead of the set each graph records (for measuring
     /// another choice; see `native::quantize::layer_of`).
     pub int8_float: Option<Vec<String>>,
@@ -203,6 +245,7 @@ impl Default for EngineOptions {
             scales: None,
             kernels: Kernels::default(),
             verify_checksums: true,
+            verify: Verify::Warn,
             int8_float: None,
             observed: true,
             overrides: KernelOverrides::default(),

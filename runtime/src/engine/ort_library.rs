@@ -1,5 +1,6 @@
 //! Finding and loading `libonnxruntime.so`, once per process.
 
+use super::trust::check_trusted;
 use crate::error::{bail, ensure, ort_failed, Result};
 use ort::environment::Environment;
 use std::path::{Path, PathBuf};
@@ -44,10 +45,48 @@ pub fn loaded_ort_library() -> Option<&'static Path> {
     ENVIRONMENT.get().map(|(_, p)| p.as_path())
 }
 
-/// Finds `libonnxruntime.so`: the explicit path, else `ORT_DYLIB_PATH`, else `.lmsc/libonnxruntime.so` in a
-/// directory above the executable or the working directory (what `scripts/setup.sh` creates), else the
-/// cached venv (`$LMSC_CACHE`, `$XDG_CACHE_HOME/lmsc` or `~/.cache/lmsc`).
+/// Where [`locate_ort_library`] found the library.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OrtSource {
+    /// `EngineOptions::ort_library` (`--ort-library`, the C option, the nodes' parameter).
+    Explicit,
+    /// The `ORT_DYLIB_PATH` environment variable.
+    Env,
+    /// `.lmsc/libonnxruntime.so` in a directory above the running executable (a checkout's build).
+    BesideExecutable,
+    /// The set-up cache's venv (`$LMSC_CACHE`, `$XDG_CACHE_HOME/lmsc` or `~/.cache/lmsc`).
+    Cache,
+}
+
+impl OrtSource {
+    pub const fn describe(self) -> &'static str {
+        match self {
+            OrtSource::Explicit => "the ort_library option",
+            OrtSource::Env => "ORT_DYLIB_PATH",
+            OrtSource::BesideExecutable => ".lmsc/ above the executable",
+            OrtSource::Cache => "the LMSC set-up cache",
+        }
+    }
+}
+
+/// Finds `libonnxruntime.so` (see [`locate_ort_library`]), refusing one that others could have written.
 pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
+    locate_ort_library(explicit).map(|(p, _)| p)
+}
+
+/// Finds `libonnxruntime.so` in explicit places only: the explicit path, else `ORT_DYLIB_PATH`, else
+/// `.lmsc/libonnxruntime.so` in a directory above the executable (what `scripts/setup.sh` creates in a
+/// checkout), else the cached venv (`$LMSC_CACHE`, `$XDG_CACHE_HOME/lmsc` or `~/.cache/lmsc`). Never the
+/// working directory or its parents: whoever can write there would choose the code this process runs.
+/// The first place found is checked like ssh checks its keys (`trust`): a library, or a directory on its
+/// path, that group or others may write is refused, unless `LMSC_ALLOW_UNSAFE_ORT=1`.
+pub fn locate_ort_library(explicit: Option<&Path>) -> Result<(PathBuf, OrtSource)> {
+    let (p, source) = search(explicit)?;
+    check_trusted(&p)?;
+    Ok((p, source))
+}
+
+fn search(explicit: Option<&Path>) -> Result<(PathBuf, OrtSource)> {
     const FIX: &str =
         "run `bash scripts/setup.sh` in the LMSC workspace (it installs onnxruntime and links \
                        .lmsc/libonnxruntime.so) or set ORT_DYLIB_PATH=/path/to/libonnxruntime.so";
@@ -56,7 +95,7 @@ pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
             p.is_file(),
             ort_failed!("ONNX Runtime library {} does not exist; {FIX}", p.display())
         );
-        return Ok(p.to_path_buf());
+        return Ok((p.to_path_buf(), OrtSource::Explicit));
     }
     if let Some(v) = std::env::var_os("ORT_DYLIB_PATH").filter(|v| !v.is_empty()) {
         let p = PathBuf::from(v);
@@ -67,20 +106,17 @@ pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
                 p.display()
             )
         );
-        return Ok(p);
+        return Ok((p, OrtSource::Env));
     }
     let mut looked = Vec::new();
-    let starts = [
-        std::env::current_exe()
-            .ok()
-            .and_then(|e| e.parent().map(Path::to_path_buf)),
-        std::env::current_dir().ok(),
-    ];
-    for start in starts.into_iter().flatten() {
+    if let Some(start) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
         for dir in start.ancestors() {
             let p = dir.join(".lmsc").join("libonnxruntime.so");
             if p.is_file() {
-                return Ok(p);
+                return Ok((p, OrtSource::BesideExecutable));
             }
         }
         looked.push(format!("{}/**/.lmsc/libonnxruntime.so", start.display()));
@@ -92,7 +128,7 @@ pub fn find_ort_library(explicit: Option<&Path>) -> Result<PathBuf> {
     if let Some(cache) = cache {
         let lib = cache.join("venv").join("lib");
         if let Some(found) = venv_ort_library(&lib) {
-            return Ok(found);
+            return Ok((found, OrtSource::Cache));
         }
         looked.push(format!(
             "{}/python*/site-packages/onnxruntime/capi",

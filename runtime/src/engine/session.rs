@@ -1,12 +1,15 @@
 //! Creating ONNX Runtime sessions: the builder settings from [`EngineOptions`], and the optimized-model
-//! cache ([`EngineOptions::optimized_cache_dir`]) that lets later runs skip graph optimization.
+//! cache ([`EngineOptions::optimized_cache_dir`]) that lets later runs skip graph optimization, keyed by
+//! the source graph's sha256 and checked against the digest stored beside each entry.
 
+use super::graph_bytes::GraphBytes;
 use super::ort_library::environment;
 use super::{display_name, EngineOptions, Optimization};
 use crate::error::{ort_failed, rejected, Context, Result};
+use crate::fsutil::write_atomic;
 use ort::session::builder::SessionBuilder;
 use ort::session::Session;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub(super) fn configure(
     path: &Path,
@@ -35,24 +38,38 @@ pub(super) fn configure(
     Ok(b)
 }
 
-/// Creates one session, through the optimized-model cache when one is configured.
-pub(super) fn create_session(path: &Path, options: &EngineOptions) -> Result<Session> {
+/// Creates one session from the verified bytes, through the optimized-model cache when one is
+/// configured.
+pub(super) fn create_session(
+    path: &Path,
+    graph: &GraphBytes,
+    options: &EngineOptions,
+) -> Result<Session> {
     let name = display_name(path);
-    let commit = |mut b: SessionBuilder, file: &Path| {
-        b.commit_from_file(file)
-            .map_err(|e| rejected!("ONNX Runtime cannot load {}: {e}", file.display()))
+    let commit = |mut b: SessionBuilder, bytes: &[u8], what: &Path| {
+        b.commit_from_memory(bytes)
+            .map_err(|e| rejected!("ONNX Runtime cannot load {}: {e}", what.display()))
     };
     let Some(dir) = &options.optimized_cache_dir else {
-        return commit(configure(path, options, options.optimization)?, path);
+        return commit(
+            configure(path, options, options.optimization)?,
+            &graph.bytes,
+            path,
+        );
     };
     std::fs::create_dir_all(dir)
         .with_context(|| format!("cannot create the optimized-model cache {}", dir.display()))?;
-    let cached = dir.join(cache_name(path, options.optimization)?);
-    if cached.is_file() {
+    let cached = dir.join(cache_name(path, &graph.sha256, options.optimization));
+    if let Some(bytes) = read_cached(&cached) {
         // Already optimized offline: optimizing again would only cost start-up time.
-        return commit(configure(path, options, Optimization::Disable)?, &cached);
+        return commit(
+            configure(path, options, Optimization::Disable)?,
+            &bytes,
+            &cached,
+        );
     }
-    // ORT writes the optimized file itself, non-atomically; give it a private name and rename when done.
+    // ORT writes the optimized file itself, non-atomically; give it a private name, then store it and
+    // its digest through `fsutil` (fsynced, renamed).
     let tmp = dir.join(format!(
         ".{}.tmp.{}",
         cached
@@ -64,34 +81,45 @@ pub(super) fn create_session(path: &Path, options: &EngineOptions) -> Result<Ses
     let b = configure(path, options, options.optimization)?
         .with_optimized_model_path(&tmp)
         .map_err(|e| ort_failed!("{name}: cannot set the optimized model path: {e}"))?;
-    let session = commit(b, path);
-    if session.is_ok() && tmp.is_file() {
-        std::fs::rename(&tmp, &cached)
-            .with_context(|| format!("cannot store the optimized graph as {}", cached.display()))?;
-    } else {
-        let _ = std::fs::remove_file(&tmp);
-    }
+    let session = commit(b, &graph.bytes, path);
+    let stored = match (&session, std::fs::read(&tmp)) {
+        (Ok(_), Ok(optimized)) => store_cached(&cached, &optimized),
+        _ => Ok(()),
+    };
+    let _ = std::fs::remove_file(&tmp);
+    stored?;
     session
 }
 
-/// Names a cached optimized graph after its source file, size, modification time and optimization level, so
-/// re-exported graphs never pick up a stale cache entry.
-fn cache_name(path: &Path, level: Optimization) -> Result<String> {
-    let meta =
-        std::fs::metadata(path).with_context(|| format!("cannot stat {}", path.display()))?;
-    let mtime = meta
-        .modified()
-        .ok()
-        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
+/// The digest file beside a cached graph.
+fn digest_path(cached: &Path) -> PathBuf {
+    let mut name = cached.as_os_str().to_os_string();
+    name.push(".sha256");
+    PathBuf::from(name)
+}
+
+/// A cached optimized graph whose bytes match the digest stored beside it; anything else (missing,
+/// cut short, edited, no digest) is a miss and is rebuilt.
+fn read_cached(cached: &Path) -> Option<Vec<u8>> {
+    let bytes = std::fs::read(cached).ok()?;
+    let want = std::fs::read_to_string(digest_path(cached)).ok()?;
+    (crate::manifest::sha256_hex(&bytes) == want.trim()).then_some(bytes)
+}
+
+fn store_cached(cached: &Path, optimized: &[u8]) -> Result<()> {
+    let digest = crate::manifest::sha256_hex(optimized);
+    write_atomic(cached, optimized)
+        .with_context(|| format!("cannot store the optimized graph as {}", cached.display()))?;
+    write_atomic(&digest_path(cached), format!("{digest}\n").as_bytes())
+        .with_context(|| format!("cannot store the digest of {}", cached.display()))
+}
+
+/// Names a cached optimized graph after its source's stem, its optimization level and the sha256 of the
+/// source's bytes, so a re-exported or swapped graph never picks up another graph's entry.
+fn cache_name(path: &Path, sha256: &str, level: Optimization) -> String {
     let stem = path
         .file_stem()
         .map(|s| s.to_string_lossy())
         .unwrap_or_default();
-    Ok(format!(
-        "{stem}.{}.{}-{mtime}.opt.onnx",
-        level.name(),
-        meta.len()
-    ))
+    format!("{stem}.{}.{sha256}.opt.onnx", level.name())
 }

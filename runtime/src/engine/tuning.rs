@@ -123,6 +123,18 @@ impl Tuning {
     /// The tuning of the models directory `dir`; empty when it has none.
     pub fn read(dir: &Path) -> Result<Tuning> {
         let path = dir.join(TUNING_NAME);
+        let max = crate::limits::limits()?.max_tuning_bytes;
+        match std::fs::metadata(&path) {
+            Ok(m) if m.len() > max => {
+                return Err(invalid!(
+                    "{} is {} bytes, more than the {max} a tuning file may take (LMSC_MAX_TUNING_BYTES); \
+                     delete it or rerun `lmsc-runtime bench --tune`",
+                    path.display(),
+                    m.len()
+                ))
+            }
+            _ => {}
+        }
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Tuning::default()),

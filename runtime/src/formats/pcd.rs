@@ -96,6 +96,8 @@ fn check_sizes(meta: &PcdMeta, data: &[u8]) -> Result<usize> {
         values += f.count;
     }
     let points = meta.num_points;
+    // Before any size below is trusted: a small compressed section may declare tens of millions.
+    crate::limits::check_points(points, "PCD POINTS")?;
     let (per_point, what) = match meta.data {
         // Every ASCII value takes at least one character and one separator.
         DataKind::Ascii => (values.saturating_mul(2), "ASCII values"),

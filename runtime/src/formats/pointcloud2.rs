@@ -160,6 +160,7 @@ impl<'a> PointCloud2<'a> {
         }
         let width = self.width as usize;
         let height = self.height as usize;
+        crate::limits::check_points(self.width as u64 * self.height as u64, "PointCloud2")?;
         let row_bytes = (width as u64) * point_step as u64;
         if (self.row_step as u64) < row_bytes {
             bail!(invalid!("PointCloud2 row_step {} is smaller than width {width} x point_step {point_step} = {row_bytes}",

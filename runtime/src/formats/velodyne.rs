@@ -20,6 +20,7 @@ pub fn read_scan(path: &Path) -> Result<Vec<[f32; 4]>> {
             path.display()
         ));
     }
+    crate::limits::check_points(len / POINT_BYTES as u64, path.display())?;
     let bytes = read_all(path, len as usize)?;
     Ok(bytes
         .chunks_exact(POINT_BYTES)
