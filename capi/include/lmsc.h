@@ -24,7 +24,8 @@
 
 // Bumped whenever a struct layout or a function signature in this header changes incompatibly;
 // compare with `lmsc_abi_version()` at start-up to catch a header/library mismatch.
-#define LMSC_ABI_VERSION 2
+// 3: `LmscEngineOptions` gained `abi_version` (second) and `verify`; `lmsc_ort_library`.
+#define LMSC_ABI_VERSION 3
 
 // Success.
 #define LMSC_OK 0
@@ -58,6 +59,12 @@
 // `LmscEngineOptions::kernels`: per scale, the int8 trunk where `lmsc-runtime bench --tune` measured it
 // faster on this CPU (`tuning.json` in the models directory), else the float native path.
 #define LMSC_KERNELS_AUTO 3
+
+// `LmscEngineOptions::verify`: refuse a graph whose sha256 no `manifest.json` records (the default).
+#define LMSC_VERIFY_STRICT 0
+
+// `LmscEngineOptions::verify`: open such a graph all the same.
+#define LMSC_VERIFY_WARN 1
 
 // `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.
 #define LMSC_INT8 1
@@ -149,10 +156,16 @@ typedef struct LmscCompletion {
 } LmscCompletion;
 
 // How to open an engine. Start from `lmsc_engine_options_default()` and change what you need.
+//
+// ABI 3 (40 bytes): `struct_size` and `abi_version` are read first, and only when both say this
+// layout is any other field read. The 32-byte layouts of ABI 1 and 2 (identical sizes, different
+// fields) cannot be told apart and are refused with a message (capi/README.md, "ABI versions").
 typedef struct LmscEngineOptions {
-  // `sizeof(LmscEngineOptions)`, set by `lmsc_engine_options_default`; guards against a header of
-  // another ABI version.
+  // `sizeof(LmscEngineOptions)`, set by `lmsc_engine_options_default`.
   uint32_t struct_size;
+  // `LMSC_ABI_VERSION` of the header the caller built against, set by `lmsc_engine_options_default`;
+  // every later layout keeps these two fields first.
+  uint32_t abi_version;
   // Intra-op threads per session; 0 lets ONNX Runtime choose (one per physical core).
   uint32_t threads;
   // Sessions per graph: how many calls on the same scale may run at once; 0 means 1.
@@ -164,7 +177,13 @@ typedef struct LmscEngineOptions {
   // 1 (the default): the observed-voxel rule, no voxel the scan hit is labelled empty (the ground
   // truth labels every such voxel; README, "Observed voxels"). 0: the graph's own arg-max.
   uint32_t observed;
-  // Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, then the usual places).
+  // `LMSC_VERIFY_STRICT` (the default): refuse a graph whose sha256 no `manifest.json` records (a
+  // lone `.onnx`, a manifest without digests); `LMSC_VERIFY_WARN` opens it. A recorded digest that
+  // does not match is refused under both.
+  uint32_t verify;
+  // Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, `.lmsc/` above the executable, the
+  // set-up cache; never the working directory). A library that group or others can write is
+  // refused unless `LMSC_ALLOW_UNSAFE_ORT=1`.
   const char *ort_library;
 } LmscEngineOptions;
 
@@ -185,7 +204,8 @@ typedef struct LmscClass {
 // free where the column has a ground voxel and nothing but ground (or obstacles outside the band) in
 // the band; unknown otherwise (no ground voxel, or a class in neither list inside the band).
 typedef struct LmscOccupancyOptions {
-  // `sizeof(LmscOccupancyOptions)`, set by `lmsc_occupancy_options_default`.
+  // `sizeof(LmscOccupancyOptions)`, set by `lmsc_occupancy_options_default`, read before any other
+  // field. This struct has had one layout; a later one will differ in size.
   uint32_t struct_size;
   // Class ids (1..) that block; the defaults point to static storage. NULL only with 0 entries.
   const uint8_t *obstacle_classes;
@@ -227,6 +247,10 @@ uint32_t lmsc_abi_version(void);
 // The library version as "MAJOR.MINOR.PATCH" (static storage).
 const char *lmsc_version(void);
 
+// The path of the ONNX Runtime library this process loaded (static storage), or NULL while no engine
+// has been opened yet. One library serves the whole process: the first engine opened chose it.
+const char *lmsc_ort_library(void);
+
 // Voxelizes a PointCloud2 (the SemanticKITTI filters: 2.5-70 m, the ego-car box, NaN points) and
 // completes it at `scale` (1, 2, 4 or 8). `sensor_to_grid` is NULL (the sensor is mounted like KITTI's
 // HDL-64E) or 16 doubles, a row-major rigid 4x4 transform from the sensor frame into the grid frame.
@@ -261,7 +285,7 @@ int32_t lmsc_complete_grid(const struct LmscEngine *engine,
 void lmsc_completion_free(struct LmscCompletion *completion);
 
 // Default options: ONNX Runtime's threads, one session per graph, native kernels, every scale, the
-// observed-voxel rule on.
+// observed-voxel rule on, unverified graphs refused.
 struct LmscEngineOptions lmsc_engine_options_default(void);
 
 // Opens a models directory (`manifest.json` and `lmsc_1_*.onnx`) or a single `.onnx` graph.

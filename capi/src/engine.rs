@@ -2,8 +2,9 @@
 
 use crate::args::{deref, text};
 use crate::status::{at_open, guard, null, Failure};
+use crate::{LMSC_ABI_VERSION, LMSC_VERIFY_STRICT, LMSC_VERIFY_WARN};
 use crate::{LMSC_KERNELS_AUTO, LMSC_KERNELS_NATIVE, LMSC_KERNELS_NATIVE_INT8, LMSC_KERNELS_ONNX};
-use lmsc_runtime::engine::{Engine, EngineOptions, Kernels};
+use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Verify};
 use lmsc_runtime::grid::Scale;
 use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -16,12 +17,18 @@ pub struct LmscEngine {
 }
 
 /// How to open an engine. Start from `lmsc_engine_options_default()` and change what you need.
+///
+/// ABI 3 (40 bytes): `struct_size` and `abi_version` are read first, and only when both say this
+/// layout is any other field read. The 32-byte layouts of ABI 1 and 2 (identical sizes, different
+/// fields) cannot be told apart and are refused with a message (capi/README.md, "ABI versions").
 #[repr(C)]
 #[derive(Clone, Copy, Debug)]
 pub struct LmscEngineOptions {
-    /// `sizeof(LmscEngineOptions)`, set by `lmsc_engine_options_default`; guards against a header of
-    /// another ABI version.
+    /// `sizeof(LmscEngineOptions)`, set by `lmsc_engine_options_default`.
     pub struct_size: u32,
+    /// `LMSC_ABI_VERSION` of the header the caller built against, set by `lmsc_engine_options_default`;
+    /// every later layout keeps these two fields first.
+    pub abi_version: u32,
     /// Intra-op threads per session; 0 lets ONNX Runtime choose (one per physical core).
     pub threads: u32,
     /// Sessions per graph: how many calls on the same scale may run at once; 0 means 1.
@@ -33,7 +40,13 @@ pub struct LmscEngineOptions {
     /// 1 (the default): the observed-voxel rule, no voxel the scan hit is labelled empty (the ground
     /// truth labels every such voxel; README, "Observed voxels"). 0: the graph's own arg-max.
     pub observed: u32,
-    /// Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, then the usual places).
+    /// `LMSC_VERIFY_STRICT` (the default): refuse a graph whose sha256 no `manifest.json` records (a
+    /// lone `.onnx`, a manifest without digests); `LMSC_VERIFY_WARN` opens it. A recorded digest that
+    /// does not match is refused under both.
+    pub verify: u32,
+    /// Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, `.lmsc/` above the executable, the
+    /// set-up cache; never the working directory). A library that group or others can write is
+    /// refused unless `LMSC_ALLOW_UNSAFE_ORT=1`.
     pub ort_library: *const c_char,
 }
 
@@ -50,30 +63,62 @@ pub struct LmscClass {
 }
 
 /// Default options: ONNX Runtime's threads, one session per graph, native kernels, every scale, the
-/// observed-voxel rule on.
+/// observed-voxel rule on, unverified graphs refused.
 #[no_mangle]
 pub extern "C" fn lmsc_engine_options_default() -> LmscEngineOptions {
     LmscEngineOptions {
         struct_size: std::mem::size_of::<LmscEngineOptions>() as u32,
+        abi_version: LMSC_ABI_VERSION,
         threads: 0,
         sessions_per_graph: 1,
         kernels: LMSC_KERNELS_NATIVE,
         scales_mask: 0,
         observed: 1,
+        verify: LMSC_VERIFY_STRICT,
         ort_library: std::ptr::null(),
     }
 }
 
-fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
-    let bad = Failure::invalid;
-    if o.struct_size as usize != std::mem::size_of::<LmscEngineOptions>() {
-        return Err(bad(format!(
-            "options.struct_size is {} but this library's LmscEngineOptions is {} bytes: start from \
-             lmsc_engine_options_default() and build against the header of the library you link",
-            o.struct_size,
-            std::mem::size_of::<LmscEngineOptions>()
+/// The options at `p`, read only after the leading `struct_size` and `abi_version` say they have this
+/// library's layout (reading a shorter, older struct whole would read past the caller's memory).
+///
+/// # Safety
+/// `p` is NULL or points to at least 8 readable bytes, and to a whole `LmscEngineOptions` when those
+/// bytes say so.
+unsafe fn read_options(p: *const LmscEngineOptions) -> Result<LmscEngineOptions, Failure> {
+    if p.is_null() {
+        return Err(null("options"));
+    }
+    if !p.is_aligned() {
+        return Err(Failure::invalid("options is not aligned for its type"));
+    }
+    let want = std::mem::size_of::<LmscEngineOptions>();
+    // SAFETY: every layout starts with `uint32_t struct_size`; `p` is non-null and aligned.
+    let size = unsafe { p.cast::<u32>().read() } as usize;
+    if size != want {
+        let why = match size {
+            32 => "the 32-byte layout of ABI 1 and 2, which this library cannot tell apart and no longer reads".into(),
+            s => format!("{s} bytes, a layout this library does not know"),
+        };
+        return Err(Failure::invalid(format!(
+            "options.struct_size is {why}; this library (ABI {LMSC_ABI_VERSION}) reads {want}-byte \
+             LmscEngineOptions: rebuild against its lmsc.h and start from lmsc_engine_options_default()"
         )));
     }
+    // SAFETY: `struct_size` says the caller's struct has this layout, so its second field is there.
+    let abi = unsafe { p.cast::<u32>().add(1).read() };
+    if abi != LMSC_ABI_VERSION {
+        return Err(Failure::invalid(format!(
+            "options.abi_version is {abi} but this library is ABI {LMSC_ABI_VERSION}: rebuild against \
+             its lmsc.h and start from lmsc_engine_options_default()"
+        )));
+    }
+    // SAFETY: size and version say this is a whole `LmscEngineOptions`.
+    Ok(unsafe { p.read() })
+}
+
+fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
+    let bad = Failure::invalid;
     let kernels = match o.kernels {
         LMSC_KERNELS_NATIVE => Kernels::Native,
         LMSC_KERNELS_ONNX => Kernels::Onnx,
@@ -91,6 +136,15 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
             o.scales_mask
         )));
     }
+    let verify = match o.verify {
+        LMSC_VERIFY_STRICT => Verify::Strict,
+        LMSC_VERIFY_WARN => Verify::Warn,
+        v => {
+            return Err(bad(format!(
+                "options.verify {v}: expected LMSC_VERIFY_STRICT (0) or LMSC_VERIFY_WARN (1)"
+            )))
+        }
+    };
     let observed = match o.observed {
         0 => false,
         1 => true,
@@ -122,6 +176,7 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
         scales,
         kernels,
         observed,
+        verify,
         ..EngineOptions::default()
     })
 }
@@ -146,9 +201,12 @@ pub unsafe extern "C" fn lmsc_engine_open(
         unsafe { out.write_unaligned(std::ptr::null_mut()) };
         let dir = unsafe { text(models_dir, "models_dir") }?;
         let opts = if options.is_null() {
-            EngineOptions::default()
+            EngineOptions {
+                verify: Verify::Strict,
+                ..EngineOptions::default()
+            }
         } else {
-            engine_options(unsafe { deref(options, "options") }?)?
+            engine_options(&unsafe { read_options(options) }?)?
         };
         let engine = Engine::open_with(dir, &opts)
             .map_err(|e| at_open(e.context(format!("cannot open {dir:?} as LMSC models"))))?;

@@ -37,7 +37,8 @@ pub const LMSC_VERSION_MINOR: u32 = 1;
 pub const LMSC_VERSION_PATCH: u32 = 0;
 /// Bumped whenever a struct layout or a function signature in this header changes incompatibly;
 /// compare with `lmsc_abi_version()` at start-up to catch a header/library mismatch.
-pub const LMSC_ABI_VERSION: u32 = 2;
+/// 3: `LmscEngineOptions` gained `abi_version` (second) and `verify`; `lmsc_ort_library`.
+pub const LMSC_ABI_VERSION: u32 = 3;
 
 /// Success.
 pub const LMSC_OK: i32 = 0;
@@ -64,6 +65,11 @@ pub const LMSC_KERNELS_NATIVE_INT8: u32 = 2;
 /// faster on this CPU (`tuning.json` in the models directory), else the float native path.
 pub const LMSC_KERNELS_AUTO: u32 = 3;
 
+/// `LmscEngineOptions::verify`: refuse a graph whose sha256 no `manifest.json` records (the default).
+pub const LMSC_VERIFY_STRICT: u32 = 0;
+/// `LmscEngineOptions::verify`: open such a graph all the same.
+pub const LMSC_VERIFY_WARN: u32 = 1;
+
 /// `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.
 pub const LMSC_INT8: u8 = 1;
 pub const LMSC_UINT8: u8 = 2;
@@ -85,6 +91,24 @@ pub extern "C" fn lmsc_abi_version() -> u32 {
 pub extern "C" fn lmsc_version() -> *const c_char {
     static VERSION: &CStr = c"0.1.0";
     VERSION.as_ptr()
+}
+
+/// The path of the ONNX Runtime library this process loaded (static storage), or NULL while no engine
+/// has been opened yet. One library serves the whole process: the first engine opened chose it.
+#[no_mangle]
+pub extern "C" fn lmsc_ort_library() -> *const c_char {
+    static PATH: std::sync::OnceLock<std::ffi::CString> = std::sync::OnceLock::new();
+    std::panic::catch_unwind(|| {
+        let loaded = lmsc_runtime::engine::loaded_ort_library()?;
+        let c = PATH.get_or_init(|| {
+            let s = loaded.to_string_lossy().replace('\0', " ");
+            std::ffi::CString::new(s).unwrap_or_default()
+        });
+        Some(c.as_ptr())
+    })
+    .ok()
+    .flatten()
+    .unwrap_or(std::ptr::null())
 }
 
 #[cfg(test)]

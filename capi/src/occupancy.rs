@@ -29,7 +29,8 @@ pub const LMSC_CELL_UNKNOWN: i8 = -1;
 #[repr(C)]
 #[derive(Clone, Copy, Debug)]
 pub struct LmscOccupancyOptions {
-    /// `sizeof(LmscOccupancyOptions)`, set by `lmsc_occupancy_options_default`.
+    /// `sizeof(LmscOccupancyOptions)`, set by `lmsc_occupancy_options_default`, read before any other
+    /// field. This struct has had one layout; a later one will differ in size.
     pub struct_size: u32,
     /// Class ids (1..) that block; the defaults point to static storage. NULL only with 0 entries.
     pub obstacle_classes: *const u8,
@@ -97,15 +98,22 @@ fn invalid(e: impl std::fmt::Display) -> Failure {
 
 /// # Safety
 /// As `lmsc_occupancy_grid`.
-unsafe fn options(o: &LmscOccupancyOptions) -> Result<OccupancyOptions, Failure> {
-    if o.struct_size as usize != std::mem::size_of::<LmscOccupancyOptions>() {
+unsafe fn options(p: *const LmscOccupancyOptions) -> Result<OccupancyOptions, Failure> {
+    let want = std::mem::size_of::<LmscOccupancyOptions>();
+    if !p.is_aligned() {
+        return Err(invalid("options is not aligned for its type"));
+    }
+    // SAFETY: non-null (the caller checked) and aligned; every layout starts with `uint32_t
+    // struct_size`, the only field read before it says the struct is whole.
+    let size = unsafe { p.cast::<u32>().read() } as usize;
+    if size != want {
         return Err(invalid(format!(
-            "options.struct_size is {} but this library's LmscOccupancyOptions is {} bytes: start from \
-             lmsc_occupancy_options_default()",
-            o.struct_size,
-            std::mem::size_of::<LmscOccupancyOptions>()
+            "options.struct_size is {size} but this library's LmscOccupancyOptions is {want} bytes: start from \
+             lmsc_occupancy_options_default()"
         )));
     }
+    // SAFETY: `struct_size` says the caller's struct has this layout.
+    let o = unsafe { p.read() };
     let list = |p: *const u8, n: usize, name: &str| -> Result<Vec<u8>, Failure> {
         if n > MAX_CLASSES {
             return Err(invalid(format!(
@@ -150,7 +158,7 @@ pub unsafe extern "C" fn lmsc_occupancy_grid(
         let opts = if options.is_null() {
             OccupancyOptions::default()
         } else {
-            unsafe { self::options(deref(options, "options")?) }?
+            unsafe { self::options(options) }?
         };
         let [x, y, z] = c.dims.map(|d| d as usize);
         let labels = unsafe { bytes(c.labels, c.num_labels, "completion->labels") }?;

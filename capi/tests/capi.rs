@@ -549,7 +549,14 @@ fn points_for_a_graph_of_another_geometry_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("lmsc_1_8.onnx");
     std::fs::write(&path, model).unwrap();
-    let e = open(&path, 0);
+    // An edited graph has no recorded digest: opened under verify=warn.
+    let c_path = CString::new(path.to_str().unwrap()).unwrap();
+    let mut opts = lmsc_engine_options_default();
+    opts.verify = LMSC_VERIFY_WARN;
+    let mut raw = null_mut();
+    let code = unsafe { lmsc_engine_open(c_path.as_ptr(), &opts, &mut raw) };
+    assert_eq!(code, LMSC_OK, "{}", last_error());
+    let e = Engine_(raw);
     let scan = common::scan("000000");
     let data = common::padded_cloud(&scan[..100]);
     let cloud = Cloud::padded();
