@@ -8,6 +8,8 @@
   check.py bench    BAG - -             rosbag play BAG at its stamps; prints outputs, drops, p50/p95 latency
   check.py tf       BAG REF_DIR SCALE [X]  replay with a static tf lmsc_grid <- velodyne (x + X m, default 2)
                                          on /tf_static; ~occupancy's origin X m behind the grid's
+  check.py notf     BAG REF_DIR SCALE   replay to a node whose ~grid_frame tf2 never has: the parameter pose
+                                        places every scan (REF_DIR's results) and the status says pose=param_tf_failed
   check.py rviz     BAG DISPLAY PNG [occupancy]  loop BAG to the node while RViz on DISPLAY draws its
                                         markers over ~occupancy (ros/rviz/lmsc.rviz); screenshot to PNG once
                                         the road and the map show; "occupancy": the map alone from above
@@ -216,7 +218,9 @@ def birdseye_png(v, path, px=0.1):
     print(f"check: wrote {path} ({n}x{n}, bird's-eye of the published cloud)", flush=True)
 
 
-def replay(bag_path, ref_dir, scale, out, shift=0.0):
+def replay(bag_path, ref_dir, scale, out, shift=0.0, pose=None):
+    # The status names the pose that placed each scan: tf2's with a shift, else the parameter's.
+    pose = pose or ("tf" if shift else "param")
     msgs = scans(bag_path)
     wait_for_subscriber(INPUT)
     play = subprocess.run(["rosbag", "play", "--quiet", "--wait-for-subscribers", bag_path],
@@ -245,8 +249,8 @@ def replay(bag_path, ref_dir, scale, out, shift=0.0):
         labels = check_cloud(v, reference(ref_dir, scale, frame), what)
         check_markers(m, labels, what)
         fields = status_fields(s)
-        if fields["scale"] != str(scale):
-            fail(f"{what}: status says {s.data}")
+        if fields["scale"] != str(scale) or fields.get("pose") != pose:
+            fail(f"{what}: status says {s.data} (want scale={scale} pose={pose})")
         counts = check_occupancy(g, v, ref_dir, scale, frame, what, shift)
         print(f"check: {what}: {v.width} voxels == reference byte for byte; occupancy {g.info.width}x"
               f"{g.info.height} == reference map cell for cell ({counts[0]} free, {counts[100]} occupied, "
@@ -421,6 +425,8 @@ def main():
         keep = publish_static_tf(x)  # noqa: F841 (the latched publisher must outlive the replay)
         time.sleep(1.0)
         replay(bag_path, ref_dir, int(arg), out, shift=x)
+    elif mode == "notf":
+        replay(bag_path, ref_dir, int(arg), out, pose="param_tf_failed")
     elif mode == "rviz":
         rviz_shot(bag_path, ref_dir, arg, *sys.argv[5:6])
     elif mode == "bench":

@@ -204,6 +204,10 @@ wait "$node" && fail "lmsc_node exited 0 with bad occupancy parameters"
 grep -q "occupancy options: .*class 1 is in both" "$tmp/node_badocc.log" || fail "no start-up error naming the bad class"
 echo "ros group: bad occupancy parameters: $(grep -o 'occupancy options: .*' "$tmp/node_badocc.log" | head -1 | sed 's/\x1b\[[0-9;]*m//g')"
 rosparam delete /lmsc_node/ground_classes
+# ~grid_frame that tf2 never has: the parameter pose places the scans, and every status line says so.
+start_node node_notf.log _scale:=8 _grid_frame:=lmsc_nowhere
+/usr/bin/python3 ros/test/check.py notf "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay with tf failing (parameter pose, status pose=param_tf_failed)"
+stop_node
 
 # The master killed and restarted: the node registers again (its /run_id watch), its tf listener too,
 # and completes a replay with the new master's transform (x + 4 m; the old one, x + 2 m, is forgotten).

@@ -4,7 +4,9 @@
 // Publishes, stamped with the input header:
 //   ~voxels  (sensor_msgs/PointCloud2: x, y, z float32 voxel centres, class uint8, rgb packed float32)
 //   ~markers (visualization_msgs/MarkerArray: one CUBE_LIST per class)
-//   ~status  (std_msgs/String: "seq=.. stamp=.. scale=.. latency_ms=.. points_in=.. points_kept=.. voxels=.. dropped=..")
+//   ~status  (std_msgs/String: "seq=.. stamp=.. scale=.. latency_ms=.. points_in=.. points_kept=.. voxels=.. dropped=..
+//     rejected=.. pose=tf|param|param_tf_failed tf_failed=.."; param_tf_failed: ~grid_frame is set but tf2
+//     had no transform, so ~sensor_to_grid placed the scan)
 //   ~occupancy (nav_msgs/OccupancyGrid: the completion projected to 2D, 0 free, 100 occupied, -1 unknown;
 //     its origin is the grid's corner in the scan's frame; lmsc_occupancy_grid in lmsc.h has the rule)
 // Parameters: ~models_dir, ~ort_library, ~threads (2), ~scale (4), ~deadline_ms (0: fixed scale),
@@ -150,6 +152,10 @@ class Ros1Node {
 
     std::array<double, 16> pose;
     const bool from_tf = !grid_frame_.empty() && lookup_pose(msg.header, pose);
+    // The status says which pose placed this scan: tf2's, the parameter's, or the parameter's because tf2
+    // had none (a robot whose tf tree broke must not look like one that runs fine).
+    const char* pose_source = from_tf ? "tf" : grid_frame_.empty() ? "param" : "param_tf_failed";
+    if (!grid_frame_.empty() && !from_tf) ++tf_failed_;
     lmsc::Result r;
     try {
       r = core_.complete(cloud, from_tf ? pose.data() : nullptr);
@@ -213,7 +219,7 @@ class Ros1Node {
     }
 
     std_msgs::String st;
-    char buf[320];
+    char buf[384];
     size_t dropped;
     {
       std::lock_guard<std::mutex> l(m_);
@@ -221,9 +227,9 @@ class Ros1Node {
     }
     std::snprintf(buf, sizeof buf,
                   "seq=%u stamp=%u.%09u scale=%u latency_ms=%.2f points_in=%zu points_kept=%zu voxels=%zu "
-                  "dropped=%zu rejected=%zu",
+                  "dropped=%zu rejected=%zu pose=%s tf_failed=%zu",
                   msg.header.seq, msg.header.stamp.sec, msg.header.stamp.nsec, r.scale, r.latency_ms, r.points_in,
-                  r.points_kept, r.num_points, dropped, rejected_);
+                  r.points_kept, r.num_points, dropped, rejected_, pose_source, tf_failed_);
     st.data = buf;
 
     nav_msgs::OccupancyGrid grid;
@@ -267,6 +273,7 @@ class Ros1Node {
   bool stop_ = false;
   size_t dropped_ = 0;
   size_t rejected_ = 0;  // worker thread only
+  size_t tf_failed_ = 0;  // worker thread only: scans placed by ~sensor_to_grid because tf2 had no pose
   std::thread worker_;
 };
 
@@ -346,7 +353,8 @@ int main(int argc, char** argv) {
     const lmsc::CoreOptions opts = read_params(pnh);
     {
       Ros1Node node(nh, pnh, opts);
-      ROS_INFO("lmsc_node: lmsc %s, models %s, %s", lmsc_version(), opts.models_dir.c_str(),
+      ROS_INFO("lmsc_node: lmsc %s, onnxruntime %s, models %s, %s", lmsc_version(),
+               lmsc_ort_library() ? lmsc_ort_library() : "(not loaded)", opts.models_dir.c_str(),
                opts.deadline_ms > 0 ? ("deadline " + std::to_string(opts.deadline_ms) + " ms").c_str()
                                     : ("scale 1:" + std::to_string(opts.scale)).c_str());
       ros::AsyncSpinner spinner(1);
