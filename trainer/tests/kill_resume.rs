@@ -260,6 +260,14 @@ fn killed_training_resumes_after_its_last_completed_epoch() {
             "{when}: the resume did not continue after epoch {resumed_from}: {stderr}"
         );
         assert!(landed && state.logged > resumed_from, "{when}: no progress");
+        // At most one epoch lost: the log may be one epoch ahead of the checkpoint (a kill between the
+        // two writes), never more, so the next resume redoes at most that one.
+        let kept = state.checkpoint.unwrap_or(0);
+        assert!(
+            kept + 1 >= state.logged,
+            "{when}: {} epochs logged but the checkpoint holds {kept}: more than one epoch lost",
+            state.logged
+        );
         faults.push(format!(
             "kill {k} {}: resumed after epoch {resumed_from}, left {} logged epochs, checkpoint {:?}",
             match (killed, mid_write) {

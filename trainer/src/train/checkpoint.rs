@@ -1,10 +1,11 @@
 //! Checkpoints: `NAME.safetensors` (every parameter and buffer under its reference state-dict key)
-//! plus `NAME.json` beside it (model config and training state). Both are written atomically, the
-//! weights first, so a reader that finds the JSON always finds complete weights.
+//! plus `NAME.json` beside it (model config and training state). Both are written atomically through
+//! `lmsc_runtime::fsutil` (unique temporary, fsync of file and directory), the weights first, so a
+//! reader that finds the JSON always finds complete weights.
 
 use crate::model::{Fusion, ModelConfig, Net};
 use anyhow::{anyhow, bail, Context, Result};
-use lmsc_runtime::fsutil::write_atomic;
+use lmsc_runtime::fsutil::{write_atomic, write_atomic_via};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -44,14 +45,15 @@ pub fn save(
     meta: &CheckpointMeta,
     extra: &[(String, Tensor)],
 ) -> Result<()> {
-    let tmp = weights.with_extension("safetensors.tmp");
     let mut named: Vec<(String, Tensor)> = net.vs.variables().into_iter().collect();
     named.sort_by(|a, b| a.0.cmp(&b.0));
     named.extend(extra.iter().map(|(n, t)| (n.clone(), t.shallow_clone())));
-    Tensor::write_safetensors(&named, &tmp)
-        .with_context(|| format!("writing checkpoint weights {}", tmp.display()))?;
-    std::fs::rename(&tmp, weights)
-        .with_context(|| format!("renaming {} into place", tmp.display()))?;
+    // A temporary name of its own (two runs in one directory never share one), fsynced, renamed, the
+    // directory fsynced: after a kill or a power cut the weights are the old ones or the new ones.
+    write_atomic_via(weights, |tmp| {
+        Tensor::write_safetensors(&named, tmp)
+            .with_context(|| format!("writing checkpoint weights {}", tmp.display()))
+    })?;
     let json = serde_json::to_vec_pretty(meta)?;
     Ok(write_atomic(&meta_path(weights), &json)?)
 }
