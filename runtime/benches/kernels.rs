@@ -109,7 +109,7 @@ fn main() -> anyhow::Result<()> {
                     {
                         let head =
                             Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)?.with_algo(algo);
-                        let mut scratch = head.scratch();
+                        let mut scratch = head.scratch()?;
                         let ms = median_ms(runs, || {
                             pool.install(|| {
                                 head.run(&map, &mut scratch, &mut labels, None, None, None)
@@ -149,7 +149,7 @@ fn main() -> anyhow::Result<()> {
     let occ = Array3::from_shape_vec((256, 256, 32), unpack_bits(&packed, 256 * 256 * 32))?;
     let stem_w = weights(&[32, 32, 3, 3], &mut seed);
     let conv = weights(&[32, 32, 3, 3], &mut seed);
-    let mut plane = Plane::zeros(32, 256, 256);
+    let mut plane = Plane::zeros(32, 256, 256)?;
     let mut occupied = vec![0u8; 256 * 256];
     let mut full = vec![0.0; 32 * 256 * 256];
     let mut pooled = vec![0.0; 32 * 128 * 128];
@@ -241,14 +241,14 @@ fn encoder_blocks(
         let mut planes: Vec<Plane> = LAYERS
             .iter()
             .map(|&(ci, _, n, _)| Plane::zeros(conv2d::padded(ci, l), n, n))
-            .collect();
-        planes.push(Plane::zeros(conv2d::padded(4, l), 32, 32));
+            .collect::<lmsc_runtime::Result<_>>()?;
+        planes.push(Plane::zeros(conv2d::padded(4, l), 32, 32)?);
         let input = &mut planes[0];
         let (ci, _, n, _) = LAYERS[0];
         let map: Vec<f32> = (0..ci * n * n)
             .map(|i| ((i * 7919 % 13) as f32) / 13.0)
             .collect();
-        input.fill_from_channel_major(ci, &map);
+        input.fill_from_channel_major(ci, &map)?;
         for threads in [1, cores] {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)

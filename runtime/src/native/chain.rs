@@ -197,23 +197,24 @@ impl Chain {
         self.input
     }
 
-    pub fn buffers(&self) -> Buffers {
+    /// The planes a run writes; an error when memory cannot be had.
+    pub fn buffers(&self) -> Result<Buffers> {
         let plane = |s: &Step, pooled: bool| {
             let div = if pooled { 2 } else { 1 };
             Plane::zeros(s.conv.padded_channels(), s.dims[0] / div, s.dims[1] / div)
         };
-        Buffers {
+        Ok(Buffers {
             full: self
                 .steps
                 .iter()
-                .map(|s| s.write_full.then(|| plane(s, false)))
-                .collect(),
+                .map(|s| s.write_full.then(|| plane(s, false)).transpose())
+                .collect::<Result<_>>()?,
             pooled: self
                 .steps
                 .iter()
-                .map(|s| s.write_pooled.then(|| plane(s, true)))
-                .collect(),
-        }
+                .map(|s| s.write_pooled.then(|| plane(s, true)).transpose())
+                .collect::<Result<_>>()?,
+        })
     }
 
     /// Runs every step on `input` (the stem's plane; `occupied` its `[X * Y]` column flags), on the
@@ -277,7 +278,7 @@ impl Chain {
                     out.len()
                 )
             );
-            plane.channels_to_channel_major(c, out);
+            plane.channels_to_channel_major(c, out)?;
             return Ok(());
         }
         bail!(rejected!("the chain does not produce {name:?}"))

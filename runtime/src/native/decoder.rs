@@ -162,7 +162,7 @@ impl Decoder {
                     let Some(d) = deconv(n, &inits, x.channels, isa)? else {
                         return Ok(None);
                     };
-                    let dims = [d.out_len(x.dims[0]), d.out_len(x.dims[1])];
+                    let dims = [d.out_len(x.dims[0])?, d.out_len(x.dims[1])?];
                     (
                         Node {
                             channels: d.channels(),
@@ -246,14 +246,15 @@ impl Decoder {
         &self.reads
     }
 
-    pub fn buffers(&self) -> Buffers {
-        Buffers {
+    /// The planes a run writes; an error when memory cannot be had.
+    pub fn buffers(&self) -> Result<Buffers> {
+        Ok(Buffers {
             planes: self
                 .nodes
                 .iter()
                 .map(|n| Plane::zeros(n.padded, n.dims[0], n.dims[1]))
-                .collect(),
-        }
+                .collect::<Result<_>>()?,
+        })
     }
 
     /// How many outputs [`Decoder::run`] fills (the trunk's outputs).
@@ -328,7 +329,7 @@ impl Decoder {
                 head_in.len() == node.channels * node.dims[0] * node.dims[1],
                 rejected!("a head's input buffer does not match the decoder's output")
             );
-            p.channels_to_channel_major(node.channels, head_in);
+            p.channels_to_channel_major(node.channels, head_in)?;
         }
         Ok(())
     }
@@ -363,7 +364,9 @@ fn deconv(
     if k <= 0 || s <= 0 || p < 0 || w.dims.len() != 4 || w.dims[0] != cin as i64 {
         return Ok(None);
     }
-    let cout = w.dims[1] as usize;
+    let Ok(cout) = usize::try_from(w.dims[1]) else {
+        return Ok(None);
+    };
     if w.dims[2] != k || w.dims[3] != k {
         return Ok(None);
     }
@@ -373,18 +376,22 @@ fn deconv(
             Some(t) => floats(t)?,
             None => return Ok(None),
         },
-        None => vec![0.0; cout],
+        None if cout <= weight.len() => vec![0.0; cout],
+        None => return Ok(None),
     };
     if weight.iter().chain(&bias).any(|x| !x.is_finite()) || bias.len() != cout {
         return Ok(None);
     }
-    Deconv::new(
+    // A shape the kernel does not hold stays in ORT.
+    match Deconv::new(
         &weight,
         &bias,
         [cin, cout, k as usize],
         s as usize,
         p as usize,
         isa,
-    )
-    .map(Some)
+    ) {
+        Err(crate::Error::Unsupported(_)) => Ok(None),
+        r => r.map(Some),
+    }
 }

@@ -2,13 +2,17 @@
 //! groups or dilation) over pixel-major [`Plane`]s: the decoder's upsampling. Each output pixel
 //! gathers the `ceil(k / s)^2` taps that reach it, vectorised over the output channels.
 
+use super::alloc;
 use super::conv2d::{lanes, padded};
 use super::plane::Plane;
 #[cfg(target_arch = "x86_64")]
 use super::simd::{Avx2, Avx512};
 use super::simd::{Isa, IsaKind, Portable, Simd};
-use crate::error::{ensure, rejected, Result};
+use crate::error::{ensure, invalid, rejected, unsupported, Result};
 use rayon::prelude::*;
+
+/// Output-channel vectors one output pixel keeps in registers.
+const MAXV: usize = 4;
 
 pub struct Deconv {
     cin: usize,
@@ -33,8 +37,10 @@ impl Deconv {
         pad: usize,
         isa: Isa,
     ) -> Result<Deconv> {
+        let what = "transposed convolution";
+        let n = alloc::product(what, &[cin, cout, k, k])?;
         ensure!(
-            weight.len() == cin * cout * k * k && bias.len() == cout && k > 0 && stride > 0,
+            weight.len() == n && bias.len() == cout && k > 0 && stride > 0,
             rejected!(
                 "transposed convolution: {} weights and {} biases for [{cin}, {cout}, {k}, {k}]",
                 weight.len(),
@@ -45,7 +51,14 @@ impl Deconv {
             2 * pad < k + stride,
             rejected!("transposed convolution: padding {pad} with kernel {k} and stride {stride} is not supported"));
         let coutp = padded(cout, lanes(isa));
-        let mut w = vec![0.0f32; k * k * cin * coutp];
+        ensure!(
+            coutp / lanes(isa) <= MAXV,
+            unsupported!(
+                "transposed convolution: {cout} output channels; the kernel holds at most {}",
+                MAXV * lanes(isa)
+            )
+        );
+        let mut w = alloc::zeroed(alloc::product(what, &[k, k, cin, coutp])?, what)?;
         for ci in 0..cin {
             for co in 0..cout {
                 for kx in 0..k {
@@ -79,17 +92,29 @@ impl Deconv {
         self.coutp
     }
 
-    /// The output size along one axis for an input of `n`.
-    pub fn out_len(&self, n: usize) -> usize {
-        ((n - 1) * self.s + self.k).saturating_sub(2 * self.p)
+    /// The output size along one axis for an input of `n` (`n >= 1`; an error where it overflows).
+    pub fn out_len(&self, n: usize) -> Result<usize> {
+        let len = n
+            .checked_sub(1)
+            .and_then(|m| m.checked_mul(self.s))
+            .and_then(|m| m.checked_add(self.k))
+            .ok_or_else(|| {
+                invalid!(
+                    "transposed convolution: no output size for an input of {n} with stride {} \
+                     and kernel {}",
+                    self.s,
+                    self.k
+                )
+            })?;
+        Ok(len.saturating_sub(2 * self.p))
     }
 
     /// `input` holds at least `C_in` channels; `out` must be `[coutp, out_len(X), out_len(Y)]`.
     pub fn run(&self, input: &Plane, out: &mut Plane) -> Result<()> {
         let [ci, nx, ny] = input.dims();
-        let (ox, oy) = (self.out_len(nx), self.out_len(ny));
+        let (ox, oy) = (self.out_len(nx)?, self.out_len(ny)?);
         ensure!(
-            ci >= self.cin && nx > 0 && ny > 0 && out.dims() == [self.coutp, ox, oy],
+            ci >= self.cin && out.dims() == [self.coutp, ox, oy],
             rejected!(
                 "transposed convolution: input {:?} and output {:?} for {} -> {} channels",
                 input.dims(),
@@ -135,12 +160,13 @@ impl Deconv {
     /// Output row `x` into `row` (one padded row of the output plane).
     ///
     /// # Safety
-    /// The CPU runs `S`; `x < out_len(X)`, `row` holds `(out_len(Y) + 2) * coutp` floats.
+    /// The CPU runs `S`; `x < out_len(X)`, `row` holds `(out_len(Y) + 2) * coutp` floats, and
+    /// `out_len(Y)` exists (checked by [`Deconv::run`]).
     #[inline(always)]
     unsafe fn row<S: Simd>(&self, input: &Plane, x: usize, row: &mut [f32]) {
         let [cip, nx, ny] = input.dims();
         let (k, s, p, cp, l) = (self.k, self.s, self.p, self.coutp, S::LANES);
-        let oy = self.out_len(ny);
+        let oy = self.out_len(ny).unwrap_or(0);
         debug_assert!(row.len() == (oy + 2) * cp && l == lanes(self.isa));
         // The taps along one axis that reach output `o`: (kernel index, input index).
         let taps = |o: usize, n: usize| {
@@ -151,16 +177,11 @@ impl Deconv {
             })
         };
         let src = input.data();
-        const MAXV: usize = 4;
         // SAFETY (whole body): every input index comes from `taps`, so it is < nx (< ny), and the
         // pixel's channels `cip >= cin` lie inside `src`; weight offsets are below k * k * cin * cp;
         // the output pixel y + 1 <= oy and its `cp` floats lie inside `row`; vectors start at
-        // multiples of `l` below `cp`, and `cp / l <= MAXV` (checked below).
+        // multiples of `l` below `cp`, and `cp / l <= MAXV` (checked by `Deconv::new`).
         unsafe {
-            assert!(
-                cp / l <= MAXV,
-                "transposed convolution: too many output channels"
-            );
             for y in 0..oy {
                 let mut acc = [S::zero(); MAXV];
                 for (v, a) in acc.iter_mut().enumerate().take(cp / l) {
@@ -213,7 +234,7 @@ mod tests {
                 let b: Vec<f32> = (0..cout).map(|_| next()).collect();
                 let input: Vec<f32> = (0..cin * n * n).map(|_| next()).collect();
                 let d = Deconv::new(&w, &b, [cin, cout, k], s, p, isa).unwrap();
-                let on = d.out_len(n);
+                let on = d.out_len(n).unwrap();
                 let mut want = vec![0.0f64; cout * on * on];
                 for co in 0..cout {
                     for v in want[co * on * on..][..on * on].iter_mut() {
@@ -242,12 +263,12 @@ mod tests {
                         }
                     }
                 }
-                let mut plane = Plane::zeros(padded(cin, lanes(isa)), n, n);
-                plane.fill_from_channel_major(cin, &input);
-                let mut out = Plane::zeros(d.padded_channels(), on, on);
+                let mut plane = Plane::zeros(padded(cin, lanes(isa)), n, n).unwrap();
+                plane.fill_from_channel_major(cin, &input).unwrap();
+                let mut out = Plane::zeros(d.padded_channels(), on, on).unwrap();
                 d.run(&plane, &mut out).unwrap();
                 let mut got = vec![0.0; cout * on * on];
-                out.channels_to_channel_major(cout, &mut got);
+                out.channels_to_channel_major(cout, &mut got).unwrap();
                 for (g, e) in got.iter().zip(&want) {
                     assert!(
                         (*g as f64 - e).abs() < 1e-4,

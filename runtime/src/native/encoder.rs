@@ -6,6 +6,7 @@
 //! zero padding enters). On a single scan that leaves ~30-40% of the plane to compute: this layer is
 //! 0.6 GMAC dense at 256x256, the largest 2D convolution of the network.
 
+use super::alloc;
 use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
@@ -40,7 +41,10 @@ impl Conv3x3 {
     pub fn new(w: &ConvWeights, input_constant: &[f32], isa: Isa) -> Result<Conv3x3> {
         let (cout, cin) = (w.shape.first().copied().unwrap_or(0), input_constant.len());
         ensure!(
-            w.shape == [cout, cin, 3, 3] && w.bias.len() == cout && cout > 0,
+            w.shape == [cout, cin, 3, 3]
+                && w.bias.len() == cout
+                && cout > 0
+                && Some(w.weight.len()) == cout.checked_mul(cin).and_then(|n| n.checked_mul(9)),
             rejected!(
                 "encoder convolution has weight shape {:?}, expected [C, {cin}, 3, 3]",
                 w.shape
@@ -94,11 +98,17 @@ impl Conv3x3 {
     pub fn run(&self, input: &Plane, occupied: &[u8], out: Outputs<'_>) -> Result<()> {
         let [c, nx, ny] = input.dims();
         let (px, py) = (nx / 2, ny / 2);
+        // `nx * ny` fits (a plane's dims do); the products with the channel count are checked.
+        let (full_len, pooled_len) = (
+            self.cout.checked_mul(nx * ny),
+            self.cout.checked_mul(px * py),
+        );
+        let row_len = alloc::product("encoder convolution rows", &[3, ny, self.coutp])?;
         ensure!(
             nx > 0 && ny > 0 && c == self.cin
                 && occupied.len() == nx * ny
-                && out.full.as_ref().is_none_or(|f| f.len() == self.cout * nx * ny)
-                && out.pooled.as_ref().is_none_or(|p| p.len() == self.cout * px * py),
+                && out.full.as_ref().is_none_or(|f| Some(f.len()) == full_len)
+                && out.pooled.as_ref().is_none_or(|p| Some(p.len()) == pooled_len),
             rejected!("encoder convolution: input {:?} with {} column flags does not match {} input channels \
              and the output buffers",
             input.dims(),
@@ -113,7 +123,7 @@ impl Conv3x3 {
             pooled: out.pooled.map(|p| SendPtr(p.as_mut_ptr())),
         };
         (0..nx.div_ceil(2)).into_par_iter().for_each_init(
-            || vec![0.0f32; 3 * ny * self.coutp],
+            || vec![0.0f32; row_len],
             // SAFETY: reads within `input` (checked above); pair i owns rows 2i, 2i+1 of `full` and
             // row i of `pooled`.
             |rows, pair| unsafe { job.pair(pair, rows) },
@@ -467,11 +477,11 @@ mod tests {
                 u8::from(x % 7 < 2 && y % 9 < 3 && (h % 100) < density as usize)
             });
             let stem = Stem::new(&stem_w, nz, Isa::detect()).unwrap();
-            let mut plane = Plane::zeros(c1, nx, ny);
+            let mut plane = Plane::zeros(c1, nx, ny).unwrap();
             let mut occupied = vec![0; nx * ny];
             stem.run(occ.view(), &mut plane, &mut occupied).unwrap();
             let mut stem_out = vec![0.0; c1 * nx * ny];
-            plane.to_channel_major(&mut stem_out);
+            plane.to_channel_major(&mut stem_out).unwrap();
             let want = conv2d_relu(&stem_out, &conv_w, [c1, nx, ny]);
             let (px, py) = (nx / 2, ny / 2);
             let want_pooled: Vec<f32> = (0..c1 * px * py)
@@ -528,7 +538,7 @@ mod tests {
         let mut seed = 1;
         let conv =
             Conv3x3::new(&weights([4, 3, 3, 3], &mut seed), &[0.0; 3], Isa::PORTABLE).unwrap();
-        let plane = Plane::zeros(3, 4, 4);
+        let plane = Plane::zeros(3, 4, 4).unwrap();
         let mut small = vec![0.0; 5];
         let err = conv
             .run(

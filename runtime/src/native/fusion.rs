@@ -44,7 +44,10 @@ pub fn prior<'b>(
     }
     let classes = crate::grid::NUM_CLASSES;
     if bufs.scratch.len() != heads.len() {
-        bufs.scratch = heads.iter().map(|h| h.head.scratch()).collect();
+        bufs.scratch = heads
+            .iter()
+            .map(|h| h.head.scratch())
+            .collect::<Result<_>>()?;
         bufs.scores = heads.iter().map(|_| Vec::new()).collect();
     }
     for (j, (h, map)) in heads.iter().zip(maps).enumerate() {

@@ -18,6 +18,7 @@
 //! ONNX that any runtime can execute end to end; this is the same math, bit-for-bit modulo float
 //! summation order, and the golden tests check it against libtorch and against the pure-ORT path.
 
+pub(crate) mod alloc;
 pub mod chain;
 pub mod conv2d;
 pub mod decoder;
@@ -25,6 +26,8 @@ pub mod deconv;
 pub mod encoder;
 pub mod fusion;
 pub mod head;
+#[cfg(test)]
+mod hostile_dims;
 pub mod plan;
 pub mod plane;
 pub mod quantize;

@@ -1,11 +1,13 @@
 //! The pixel-major bird's-eye map the native 2D kernels pass between them.
 
-use crate::error::{ensure, rejected};
+use super::alloc;
+use crate::error::{ensure, invalid, rejected, Result};
 
 /// `[X + 2][Y + 2][C]` floats: channels contiguous per pixel, with a one-pixel zero margin so a 3x3
 /// convolution reads its padding like any other pixel. The margin is written once, at allocation.
-/// The fields are private so the buffer always holds `(X + 2) * (Y + 2) * C` floats: the kernels
-/// index it unchecked on the strength of `dims()`.
+/// The fields are private and [`Plane::zeros`] checks the size, so the buffer always holds exactly
+/// `(X + 2) * (Y + 2) * C` floats and that product fits in `usize`: the kernels index it unchecked
+/// on the strength of `dims()`, and no index they compute from the dims can overflow.
 pub struct Plane {
     c: usize,
     nx: usize,
@@ -14,13 +16,20 @@ pub struct Plane {
 }
 
 impl Plane {
-    pub fn zeros(c: usize, nx: usize, ny: usize) -> Plane {
-        Plane {
+    /// A zeroed `[X + 2][Y + 2][C]` plane; dims whose size overflows `usize`, or memory that cannot
+    /// be had, are an error (so no plane's buffer is shorter than its dims say).
+    pub fn zeros(c: usize, nx: usize, ny: usize) -> Result<Plane> {
+        let what = "pixel-major plane";
+        let len = alloc::product(
+            what,
+            &[alloc::sum(what, nx, 2)?, alloc::sum(what, ny, 2)?, c],
+        )?;
+        Ok(Plane {
             c,
             nx,
             ny,
-            data: vec![0.0; (nx + 2) * (ny + 2) * c],
-        }
+            data: alloc::zeroed(len, what)?,
+        })
     }
 
     /// The floats, margin included, `[X + 2][Y + 2][C]`.
@@ -48,20 +57,15 @@ impl Plane {
     }
 
     /// Copies the interior out channel-major, `[C][X][Y]`, as ONNX Runtime takes it.
-    pub fn to_channel_major(&self, out: &mut [f32]) {
+    pub fn to_channel_major(&self, out: &mut [f32]) -> Result<()> {
         self.channels_to_channel_major(self.c, out)
     }
 
     /// Copies the first `k` channels of the interior out channel-major, `[k][X][Y]` (planes whose
     /// channel count is padded to a vector width hold zeros beyond the real ones).
-    pub fn channels_to_channel_major(&self, k: usize, out: &mut [f32]) {
+    pub fn channels_to_channel_major(&self, k: usize, out: &mut [f32]) -> Result<()> {
         let (nx, ny, c) = (self.nx, self.ny, self.c);
-        assert!(k <= c, "{k} channels asked of a plane of {c}");
-        assert_eq!(
-            out.len(),
-            k * nx * ny,
-            "channel-major buffer of the wrong size"
-        );
+        self.check_channel_major(k, out.len())?;
         for x in 0..nx {
             let row = &self.data[self.at(x, 0)..][..ny * c];
             for o in 0..k {
@@ -71,18 +75,28 @@ impl Plane {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// `k <= C` and `len == k * X * Y` (no overflow: `k * X * Y <= C * (X + 2) * (Y + 2)`).
+    fn check_channel_major(&self, k: usize, len: usize) -> Result<()> {
+        let (nx, ny, c) = (self.nx, self.ny, self.c);
+        ensure!(
+            k <= c && len == k * nx * ny,
+            invalid!(
+                "a channel-major buffer of {len} floats for {k} channels of a {c}-channel \
+                 {nx}x{ny} plane; expected at most {c} channels of {} floats",
+                nx * ny
+            )
+        );
+        Ok(())
     }
 
     /// Writes a channel-major `[k][X][Y]` map into the first `k` channels of the interior; the other
     /// channels and the margin keep what they hold (zeros, for a plane only this fills).
-    pub fn fill_from_channel_major(&mut self, k: usize, src: &[f32]) {
+    pub fn fill_from_channel_major(&mut self, k: usize, src: &[f32]) -> Result<()> {
         let (nx, ny, c) = (self.nx, self.ny, self.c);
-        assert!(k <= c, "{k} channels written to a plane of {c}");
-        assert_eq!(
-            src.len(),
-            k * nx * ny,
-            "channel-major buffer of the wrong size"
-        );
+        self.check_channel_major(k, src.len())?;
         for x in 0..nx {
             let at = self.at(x, 0);
             let row = &mut self.data[at..][..ny * c];
@@ -93,13 +107,17 @@ impl Plane {
                 }
             }
         }
+        Ok(())
     }
 
     /// Copies the first `k` channels of `src` (same `[X, Y]`) into channels `at..at + k` of this
     /// plane's interior: a channel concatenation.
-    pub fn copy_channels(&mut self, at: usize, src: &Plane, k: usize) -> crate::Result<()> {
+    pub fn copy_channels(&mut self, at: usize, src: &Plane, k: usize) -> Result<()> {
         ensure!(
-            src.nx == self.nx && src.ny == self.ny && k <= src.c && at + k <= self.c,
+            src.nx == self.nx
+                && src.ny == self.ny
+                && k <= src.c
+                && at.checked_add(k).is_some_and(|end| end <= self.c),
             rejected!(
                 "channel copy of {k} channels from {:?} to channel {at} of {:?}",
                 src.dims(),

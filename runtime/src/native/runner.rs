@@ -136,7 +136,7 @@ impl NativeRunner {
                 let plane = match plane {
                     Some(p) if p.dims() == [c, gx, gy] => p,
                     // The margin must stay zero, so a plane is only ever reused at the same size.
-                    _ => plane.insert(Plane::zeros(c, gx, gy)),
+                    _ => plane.insert(Plane::zeros(c, gx, gy)?),
                 };
                 occupied.resize(gx * gy, 0);
                 trunk_in.resize_with(plan.trunk_inputs.len(), || Array4::zeros((0, 0, 0, 0)));
@@ -167,7 +167,11 @@ impl NativeRunner {
                 }
                 resize_heads_in(heads_in, n, &self.head_dims());
                 let chain = plan.chain.as_ref();
-                let mut bufs = chain.map(|c| &mut *chain_bufs.get_or_insert_with(|| c.buffers()));
+                let mut bufs = match chain {
+                    Some(c) if chain_bufs.is_none() => Some(chain_bufs.insert(c.buffers()?)),
+                    Some(_) => chain_bufs.as_mut(),
+                    None => None,
+                };
                 for (i, occ) in occupancy.outer_iter().enumerate() {
                     self.pool.install(|| stem.run(occ, plane, occupied))?;
                     let mut outs = Outputs {
@@ -180,7 +184,7 @@ impl NativeRunner {
                             .into_slice()
                             .ok_or_else(|| rejected!("trunk input buffer is not contiguous"))?;
                         match input {
-                            TrunkInput::Stem(_) => plane.to_channel_major(item),
+                            TrunkInput::Stem(_) => plane.to_channel_major(item)?,
                             TrunkInput::Next(_) => outs.full = Some(item),
                             TrunkInput::Pooled(_) => outs.pooled = Some(item),
                             TrunkInput::Occupancy(_) | TrunkInput::Chain(_) => {}
@@ -196,7 +200,10 @@ impl NativeRunner {
                     if let (Some(c), Some(b)) = (chain, bufs.as_deref_mut()) {
                         self.run_chain(c, b, plane, occupied, trunk_in, heads_in, i)?;
                         if let Some(d) = &plan.decoder {
-                            let db = decoder_bufs.get_or_insert_with(|| d.buffers());
+                            let db = match decoder_bufs {
+                                Some(b) => b,
+                                None => decoder_bufs.insert(d.buffers()?),
+                            };
                             // The trunk's outputs, in order, are the heads' inputs it produces.
                             let mut items = Vec::with_capacity(d.outputs());
                             for (buf, input) in heads_in.iter_mut().zip(&plan.head_inputs) {
@@ -273,7 +280,10 @@ impl NativeRunner {
 
         let mut labels = Array4::<u8>::zeros((n, x, y, z));
         let mut all_logits = logits.then(|| Array5::<f32>::zeros((n, classes, x, y, z)));
-        let scratch = scratch.get_or_insert_with(|| self.plan.head.scratch());
+        let scratch = match scratch {
+            Some(s) => s,
+            None => scratch.insert(self.plan.head.scratch()?),
+        };
         for i in 0..n {
             let (main_in, fused_in) = heads_in
                 .split_first()

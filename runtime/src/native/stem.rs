@@ -26,7 +26,9 @@ impl Stem {
     pub fn new(w: &ConvWeights, grid_z: usize, isa: Isa) -> Result<Stem> {
         let c = w.shape.first().copied().unwrap_or(0);
         ensure!(
-            w.shape == [c, grid_z, 3, 3] && w.bias.len() == c,
+            w.shape == [c, grid_z, 3, 3]
+                && w.bias.len() == c
+                && Some(w.weight.len()) == c.checked_mul(grid_z).and_then(|n| n.checked_mul(9)),
             rejected!(
                 "stem convolution has weight shape {:?}, expected [C, {grid_z}, 3, 3]",
                 w.shape
@@ -324,14 +326,14 @@ mod tests {
         eprintln!("{}", crate::native::simd::coverage_line());
         for isa in Isa::available() {
             let stem = Stem::new(&w, nz, isa).unwrap();
-            let mut plane = Plane::zeros(c, nx, ny);
+            let mut plane = Plane::zeros(c, nx, ny).unwrap();
             let mut occupied = vec![9; nx * ny];
             // A full grid first: the second run must leave nothing of it behind.
             let full = Array3::from_elem((nx, ny, nz), 1u8);
             stem.run(full.view(), &mut plane, &mut occupied).unwrap();
             stem.run(occ.view(), &mut plane, &mut occupied).unwrap();
             let mut out = vec![0.0; c * nx * ny];
-            plane.to_channel_major(&mut out);
+            plane.to_channel_major(&mut out).unwrap();
             for x in 0..nx {
                 for y in 0..ny {
                     let any = (0..nz).any(|z| occ[[x, y, z]] != 0);

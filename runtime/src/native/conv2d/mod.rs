@@ -11,6 +11,7 @@
 
 mod kernel;
 
+use super::alloc;
 use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable};
 use super::ConvWeights;
@@ -81,7 +82,11 @@ impl Conv2d {
     #[allow(clippy::needless_range_loop)] // the transform reads as its formula
     pub fn new(w: &ConvWeights, relu: bool, isa: Isa) -> Result<Conv2d> {
         ensure!(
-            w.shape.len() == 4 && w.shape[2] == 3 && w.shape[3] == 3 && w.bias.len() == w.shape[0],
+            w.shape.len() == 4
+                && w.shape[2] == 3
+                && w.shape[3] == 3
+                && w.bias.len() == w.shape[0]
+                && Some(w.weight.len()) == w.shape[0].checked_mul(w.shape[1]).and_then(|n| n.checked_mul(9)),
             rejected!("2D convolution weights of shape {:?} are not [C_out, C_in, 3, 3] with C_out biases",
             w.shape));
         let (cout, cin) = (w.shape[0], w.shape[1]);
@@ -94,7 +99,10 @@ impl Conv2d {
             [0.5, -0.5, 0.5],
             [0.0, 0.0, 1.0],
         ];
-        let mut u = vec![0.0f32; 16 * cinp * coutp];
+        let mut u = alloc::zeroed(
+            alloc::product("2D convolution weights", &[16, cinp, coutp])?,
+            "2D convolution weights",
+        )?;
         for co in 0..cout {
             for ci in 0..cin {
                 let g = |p: usize, q: usize| w.weight[((co * cin + ci) * 3 + p) * 3 + q] as f64;
@@ -378,10 +386,10 @@ mod tests {
         what: &str,
     ) -> (Plane, Plane, Vec<f32>) {
         let cout = w.shape[0];
-        let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny);
-        plane.fill_from_channel_major(cin, input);
-        let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
-        let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2);
+        let mut plane = Plane::zeros(conv.padded_inputs(), nx, ny).unwrap();
+        plane.fill_from_channel_major(cin, input).unwrap();
+        let mut full = Plane::zeros(conv.padded_channels(), nx, ny).unwrap();
+        let mut pooled = Plane::zeros(conv.padded_channels(), nx / 2, ny / 2).unwrap();
         let out = Outputs {
             full: Some(&mut full),
             pooled: Some(&mut pooled),
@@ -393,7 +401,7 @@ mod tests {
         .unwrap();
         let want = reference::conv2d_relu(input, w, [cin, nx, ny]);
         let mut got = vec![0.0; cout * nx * ny];
-        full.channels_to_channel_major(cout, &mut got);
+        full.channels_to_channel_major(cout, &mut got).unwrap();
         for (k, (g, e)) in got.iter().zip(&want).enumerate() {
             assert!(
                 (g - e).abs() < 1e-4,
@@ -427,7 +435,7 @@ mod tests {
                 let (full, pooled, want) =
                     run_against_reference(&conv, &w, &input, [cin, nx, ny], None, isa.name());
                 let mut gp = vec![0.0; cout * (nx / 2) * (ny / 2)];
-                pooled.channels_to_channel_major(cout, &mut gp);
+                pooled.channels_to_channel_major(cout, &mut gp).unwrap();
                 for o in 0..cout {
                     for x in 0..nx / 2 {
                         for y in 0..ny / 2 {
@@ -493,8 +501,8 @@ mod tests {
         }
         // Without the constant a masked run is refused rather than guessed.
         let conv = Conv2d::new(&w, true, Isa::PORTABLE).unwrap();
-        let plane = Plane::zeros(conv.padded_inputs(), nx, ny);
-        let mut full = Plane::zeros(conv.padded_channels(), nx, ny);
+        let plane = Plane::zeros(conv.padded_inputs(), nx, ny).unwrap();
+        let mut full = Plane::zeros(conv.padded_channels(), nx, ny).unwrap();
         assert!(conv
             .run_masked(
                 &plane,
@@ -510,8 +518,8 @@ mod tests {
     #[test]
     fn bad_planes_are_refused() {
         let conv = Conv2d::new(&weights(8, 8, 1), false, Isa::PORTABLE).unwrap();
-        let input = Plane::zeros(8, 4, 4);
-        let mut wrong = Plane::zeros(8, 2, 2);
+        let input = Plane::zeros(8, 4, 4).unwrap();
+        let mut wrong = Plane::zeros(8, 2, 2).unwrap();
         assert!(conv
             .run(
                 &input,
@@ -521,8 +529,8 @@ mod tests {
                 }
             )
             .is_err());
-        let odd = Plane::zeros(8, 3, 4);
-        let mut out = Plane::zeros(8, 3, 4);
+        let odd = Plane::zeros(8, 3, 4).unwrap();
+        let mut out = Plane::zeros(8, 3, 4).unwrap();
         assert!(conv
             .run(
                 &odd,

@@ -23,9 +23,12 @@ struct Conv {
 impl Conv {
     fn new(w: &ConvWeights, dilation: usize, ic: usize, oc: usize) -> Result<Conv> {
         ensure!(
-            w.shape == [oc, ic, 3, 3, 3] && w.bias.len() == oc,
-            rejected!("head convolution has weight shape {:?} and {} biases, expected [{oc}, {ic}, 3, 3, 3] and {oc}",
+            w.shape == [oc, ic, 3, 3, 3]
+                && w.bias.len() == oc
+                && Some(w.weight.len()) == oc.checked_mul(ic * TAPS),
+            rejected!("head convolution has weight shape {:?}, {} weights and {} biases, expected [{oc}, {ic}, 3, 3, 3] and {oc}",
             w.shape,
+            w.weight.len(),
             w.bias.len()));
         ensure!(
             (1..=PAD).contains(&dilation),
@@ -93,12 +96,12 @@ impl Direct {
         })
     }
 
-    pub(super) fn buffers(dims: [usize; 3]) -> Buffers {
-        Buffers {
-            x0: Volume::zeros(PLANES, dims),
-            t: Volume::zeros(PLANES, dims),
-            sum: Volume::zeros(PLANES, dims),
-        }
+    pub(super) fn buffers(dims: [usize; 3]) -> Result<Buffers> {
+        Ok(Buffers {
+            x0: Volume::zeros(PLANES, dims)?,
+            t: Volume::zeros(PLANES, dims)?,
+            sum: Volume::zeros(PLANES, dims)?,
+        })
     }
 
     /// The head on `input` (channel 0 filled), `labels` and `logits` of the sizes [`super::Head::run`]

@@ -130,9 +130,13 @@ unsafe impl<T> Send for Ptr<T> {}
 // SAFETY: as for `Send`.
 unsafe impl<T> Sync for Ptr<T> {}
 
-/// The whole head with its weights, for one output grid `[Z][X][Y]`.
+/// The whole head with its weights, for one output grid `[Z][X][Y]`. [`Head::new`] checks that the
+/// grid's voxels, logits and every working volume fit in memory sizes, so [`Head::run`] and the
+/// kernels need no overflow checks.
 pub struct Head {
     dims: [usize; 3],
+    /// Voxels, `Z * X * Y` (checked; `voxels * classes` fits too).
+    voxels: usize,
     classes: usize,
     isa: Isa,
     direct: direct::Direct,
@@ -181,8 +185,13 @@ impl Head {
                 crate::grid::NUM_CLASSES
             )
         );
+        let voxels = crate::native::alloc::product("head grid", &dims)?;
+        crate::native::alloc::product("head logits", &[voxels, nc])?;
+        // The direct head's volumes (the Winograd plan checks its own).
+        Volume::sizes(PLANES, dims)?;
         Ok(Head {
             dims,
+            voxels,
             classes: nc,
             isa,
             direct: direct::Direct::new(conv0, conv1, conv2, classes, dilations)?,
@@ -206,15 +215,16 @@ impl Head {
         self
     }
 
-    pub fn scratch(&self) -> Scratch {
+    /// The working buffers for [`Head::run`]; an error when memory cannot be had.
+    pub fn scratch(&self) -> Result<Scratch> {
         let bufs = match self.algo {
-            HeadAlgo::Direct => Buffers::Direct(direct::Direct::buffers(self.dims)),
-            HeadAlgo::Winograd => Buffers::Winograd(self.wino.buffers()),
+            HeadAlgo::Direct => Buffers::Direct(direct::Direct::buffers(self.dims)?),
+            HeadAlgo::Winograd => Buffers::Winograd(self.wino.buffers()?),
         };
-        Scratch {
-            input: Volume::zeros(1, self.dims),
+        Ok(Scratch {
+            input: Volume::zeros(1, self.dims)?,
             bufs,
-        }
+        })
     }
 
     /// Runs the head on one `[Z][X][Y]` map: labels `[X][Y][Z]`, and logits `[C][X][Y][Z]` when given.
@@ -231,7 +241,7 @@ impl Head {
         prior: Option<Prior<'_>>,
     ) -> Result<()> {
         let [z, x, y] = self.dims;
-        let n = z * x * y;
+        let n = self.voxels;
         ensure!(
             map.len() == n && labels.len() == n,
             rejected!(
@@ -419,7 +429,7 @@ pub(crate) mod tests {
         let head = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)
             .unwrap()
             .with_algo(algo);
-        let mut scratch = head.scratch();
+        let mut scratch = head.scratch().unwrap();
         let mut labels = vec![0u8; n];
         let mut logits = vec![0.0f32; 20 * n];
         // Twice: the second call reuses the scratch and must not see the first call's values.

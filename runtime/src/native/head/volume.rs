@@ -1,6 +1,9 @@
 //! The channel-major volumes the direct head reads and writes, and the huge-page hint for every head
 //! buffer.
 
+use crate::error::{ensure, invalid, Result};
+use crate::native::alloc;
+
 /// Every buffer keeps this zero margin on each side of z, x and y: the largest dilation (3).
 pub(super) const PAD: usize = 3;
 /// Rows are padded to whole blocks of this many voxels, the widest block any ISA computes at once.
@@ -10,7 +13,9 @@ pub(super) const TAPS: usize = 27;
 
 /// A channel-major volume `[C][Z][X][Y]` with a zero margin of `PAD` voxels around z, x and y.
 /// Kernels read neighbours without bounds checks; only the interior is ever written, so the margin
-/// (and the row tail past `y`) stays zero across calls and the buffer can be reused.
+/// (and the row tail past `y`) stays zero across calls and the buffer can be reused. The fields
+/// cannot be set from outside the head and [`Volume::zeros`] checks every size, so `data` always
+/// holds exactly `c * chan` floats and every offset computed from the dims fits in `usize`.
 pub struct Volume {
     pub(super) c: usize,
     pub(super) dims: [usize; 3],
@@ -21,20 +26,38 @@ pub struct Volume {
 }
 
 impl Volume {
-    pub fn zeros(c: usize, [z, x, y]: [usize; 3]) -> Volume {
-        let row = y.div_ceil(BLOCK) * BLOCK + 2 * PAD;
-        let plane = row * (x + 2 * PAD);
-        let chan = plane * (z + 2 * PAD);
-        let data = vec![0.0; c * chan];
+    /// A zeroed volume; dims whose size overflows `usize`, or memory that cannot be had, are an
+    /// error.
+    pub fn zeros(c: usize, [z, x, y]: [usize; 3]) -> Result<Volume> {
+        let [row, plane, chan, len] = Self::sizes(c, [z, x, y])?;
+        let data = alloc::zeroed(len, "head volume")?;
         advise_huge_pages(&data);
-        Volume {
+        Ok(Volume {
             c,
             dims: [z, x, y],
             row,
             plane,
             chan,
             data,
-        }
+        })
+    }
+
+    /// Floats per row, plane, channel and in all, checked: what [`Volume::zeros`] allocates. A
+    /// channel is also kept within `isize::MAX` bytes, so the signed tap offsets cannot overflow.
+    pub(super) fn sizes(c: usize, [z, x, y]: [usize; 3]) -> Result<[usize; 4]> {
+        let what = "head volume";
+        let row = alloc::sum(
+            what,
+            alloc::product(what, &[y.div_ceil(BLOCK), BLOCK])?,
+            2 * PAD,
+        )?;
+        let plane = alloc::product(what, &[row, alloc::sum(what, x, 2 * PAD)?])?;
+        let chan = alloc::product(what, &[plane, alloc::sum(what, z, 2 * PAD)?])?;
+        ensure!(
+            chan <= isize::MAX as usize / std::mem::size_of::<f32>(),
+            invalid!("{what}: {z}x{x}x{y} voxels exceed the largest possible allocation")
+        );
+        Ok([row, plane, chan, alloc::product(what, &[c, chan])?])
     }
 
     pub(super) fn dims(&self) -> [usize; 3] {

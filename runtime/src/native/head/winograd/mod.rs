@@ -21,7 +21,8 @@ mod kernel;
 
 use super::volume::{advise_huge_pages, Volume};
 use super::{PriorPtr, Ptr, Store, PLANES};
-use crate::error::{ensure, rejected, Result};
+use crate::error::{ensure, invalid, rejected, Result};
+use crate::native::alloc;
 use crate::native::simd::{Isa, IsaKind, Portable};
 use crate::native::ConvWeights;
 use kernel::{avx2_conv0, conv0_generic, conv_rows};
@@ -63,16 +64,22 @@ struct Geom {
 }
 
 impl Geom {
-    fn new(dims: [usize; 3]) -> Geom {
-        let [_, x, y] = dims;
-        let row = (PAD + y + TAIL) * PLANES;
-        Geom {
-            dims,
-            row,
-            plane: row * (x + 2 * PAD),
-        }
+    /// The geometry of `dims`, every size checked: `len()` and every offset `at` computes fit in
+    /// `usize`, and the whole volume within `isize::MAX` bytes.
+    fn new(dims: [usize; 3]) -> Result<Geom> {
+        let what = "Winograd head volume";
+        let [z, x, y] = dims;
+        let row = alloc::product(what, &[alloc::sum(what, y, PAD + TAIL)?, PLANES])?;
+        let plane = alloc::product(what, &[row, alloc::sum(what, x, 2 * PAD)?])?;
+        let len = alloc::product(what, &[plane, alloc::sum(what, z, 2 * PAD)?])?;
+        ensure!(
+            len <= isize::MAX as usize / std::mem::size_of::<f32>(),
+            invalid!("{what}: {z}x{x}x{y} voxels exceed the largest possible allocation")
+        );
+        Ok(Geom { dims, row, plane })
     }
 
+    /// Floats in the volume (fits: checked by [`Geom::new`]).
     fn len(&self) -> usize {
         self.plane * (self.dims[0] + 2 * PAD)
     }
@@ -91,11 +98,10 @@ struct ClVolume {
 }
 
 impl ClVolume {
-    fn zeros(dims: [usize; 3]) -> ClVolume {
-        let geom = Geom::new(dims);
-        let data = vec![0.0; geom.len()];
+    fn zeros(geom: Geom) -> Result<ClVolume> {
+        let data = alloc::zeroed(geom.len(), "Winograd head volume")?;
         advise_huge_pages(&data);
-        ClVolume { geom, data }
+        Ok(ClVolume { geom, data })
     }
 }
 
@@ -153,6 +159,8 @@ impl WConv {
 /// The head's weights in the forms this module computes with.
 pub struct Plan {
     dims: [usize; 3],
+    /// The volumes' geometry, checked once here.
+    geom: Geom,
     conv0: Conv0,
     branches: Vec<(WConv, WConv)>,
     classes: WConv,
@@ -176,13 +184,14 @@ impl Plan {
                 dilations.len()
             )
         );
+        let geom = Geom::new(dims)?;
         for c in std::iter::once(conv0)
             .chain(conv1)
             .chain(conv2)
             .chain([classes])
         {
             ensure!(
-                c.weight.len() == c.shape.iter().product::<usize>(),
+                Some(c.weight.len()) == c.shape.iter().try_fold(1usize, |p, &d| p.checked_mul(d)),
                 rejected!(
                     "head convolution holds {} weights for shape {:?}",
                     c.weight.len(),
@@ -215,6 +224,7 @@ impl Plan {
         );
         Ok(Plan {
             dims,
+            geom,
             conv0: Conv0 {
                 w,
                 bias: conv0.bias.clone(),
@@ -224,12 +234,12 @@ impl Plan {
         })
     }
 
-    pub fn buffers(&self) -> Buffers {
-        Buffers {
-            x0: ClVolume::zeros(self.dims),
-            t: ClVolume::zeros(self.dims),
-            sum: ClVolume::zeros(self.dims),
-        }
+    pub fn buffers(&self) -> Result<Buffers> {
+        Ok(Buffers {
+            x0: ClVolume::zeros(self.geom)?,
+            t: ClVolume::zeros(self.geom)?,
+            sum: ClVolume::zeros(self.geom)?,
+        })
     }
 
     /// The head on `input` (channel 0 holds the map; its geometry is the direct head's): labels
@@ -270,7 +280,7 @@ impl Plan {
         // SAFETY (all calls below): the volumes and outputs have this plan's geometry (checked above);
         // each call reads one volume and writes another (or, for the residual sum, the voxel it read).
         unsafe {
-            let geom = &Geom::new(self.dims);
+            let geom = &self.geom;
             self.each_x(|x| self.conv0_rows(isa, input, x0p, geom, x));
             for (b, (c1, c2)) in self.branches.iter().enumerate() {
                 let store = Store::Volume {
@@ -339,7 +349,7 @@ mod tests {
         let [nz, nx, ny] = dims;
         let n = nz * nx * ny;
         let conv = WConv::new(cw, d, PLANES).unwrap();
-        let mut inp = ClVolume::zeros(dims);
+        let mut inp = ClVolume::zeros(Geom::new(dims).unwrap()).unwrap();
         let g = inp.geom;
         for c in 0..PLANES {
             for z in 0..nz {
@@ -350,7 +360,7 @@ mod tests {
                 }
             }
         }
-        let mut out = ClVolume::zeros(dims);
+        let mut out = ClVolume::zeros(Geom::new(dims).unwrap()).unwrap();
         let store = Store::Volume {
             out: Ptr(out.data.as_mut_ptr()),
             addend: None,
