@@ -10,6 +10,8 @@ pub mod bag;
 pub mod bench;
 pub mod choice;
 pub mod eval;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod progress;
 pub mod render;
 pub mod run;

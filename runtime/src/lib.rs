@@ -16,6 +16,8 @@ pub mod error;
 pub mod eval;
 pub mod formats;
 pub mod fsutil;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod grid;
 pub mod host;
 pub mod input;

@@ -1,0 +1,5 @@
+#![no_main]
+//! `lmsc_cli::fuzzing::bag_ros1`: see cli/src/fuzzing.rs.
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    lmsc_cli::fuzzing::bag_ros1(data).expect("the fuzz scratch folder");
+});

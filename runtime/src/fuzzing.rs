@@ -1,0 +1,246 @@
+//! Entry points for the fuzz targets (`fuzz/`, `cargo +nightly fuzz`) and for the stable replay of
+//! their committed corpus (`runtime/tests/fuzz_corpus.rs`): one function per reader of outside data,
+//! so the fuzzer and CI exercise the very same calls. Not an API: each takes arbitrary bytes, calls
+//! the reader, and accepts `Ok` and `Err` alike; a panic, an abort or UB is the finding. Readers that
+//! take a path get the bytes through a per-thread scratch file.
+//!
+//! The `lmsc.*` metadata is fuzzed through its two parsers, [`crate::contract::GraphContract::parse`]
+//! and [`crate::native::NativeSpec::parse`]; `engine::metadata` only checks their results against an
+//! ONNX Runtime session, which a fuzzer cannot make per input.
+
+use crate::contract::GraphContract;
+use crate::engine::tuning::Tuning;
+use crate::formats::pointcloud2::{voxelize_cloud, PointCloud2, PointField};
+use crate::formats::{npy, pcd, poses, velodyne, voxel};
+use crate::grid::GridDims;
+use crate::manifest::Manifest;
+use crate::native::conv2d::Conv2d;
+use crate::native::encoder::Conv3x3;
+use crate::native::head::Head;
+use crate::native::simd::Isa;
+use crate::native::stem::Stem;
+use crate::native::NativeSpec;
+use std::cell::RefCell;
+use std::io;
+use std::path::{Path, PathBuf};
+
+/// One entry: arbitrary bytes in, `Err` only when the scratch file cannot be written.
+pub type Entry = fn(&[u8]) -> io::Result<()>;
+
+/// Every target, by name: the fuzz crate's binaries and the corpus folders are named so.
+pub const TARGETS: &[(&str, Entry)] = &[
+    ("velodyne", velodyne),
+    ("pcd", pcd),
+    ("pointcloud2", pointcloud2),
+    ("npy", npy),
+    ("voxel", voxel),
+    ("poses", poses),
+    ("manifest", manifest),
+    ("tuning", tuning),
+    ("contract", contract),
+    ("native_spec", native_spec),
+];
+
+thread_local! {
+    static SCRATCH: RefCell<Option<PathBuf>> = const { RefCell::new(None) };
+}
+
+/// Writes `data` to `name` in this thread's scratch folder (made once, under the temp dir).
+pub fn scratch_file(name: &str, data: &[u8]) -> io::Result<PathBuf> {
+    let dir = SCRATCH.with(|s| -> io::Result<PathBuf> {
+        let mut s = s.borrow_mut();
+        if let Some(d) = s.as_ref() {
+            return Ok(d.clone());
+        }
+        let d = std::env::temp_dir().join(format!(
+            "lmsc-fuzz-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
+        std::fs::create_dir_all(&d)?;
+        *s = Some(d.clone());
+        Ok(d)
+    })?;
+    let path = dir.join(name);
+    std::fs::write(&path, data)?;
+    Ok(path)
+}
+
+fn folder_of(path: &Path) -> &Path {
+    path.parent().unwrap_or(Path::new("."))
+}
+
+/// A velodyne `.bin` scan, and the same bytes as per-point `.label`s.
+pub fn velodyne(data: &[u8]) -> io::Result<()> {
+    let path = scratch_file("scan.bin", data)?;
+    if let Ok(points) = velodyne::read_scan(&path) {
+        assert_eq!(points.len() * 16, data.len(), "read_scan: points for bytes");
+    }
+    let path = scratch_file("scan.label", data)?;
+    for n in [data.len() / 4, data.len() / 16, 1] {
+        let _ = velodyne::read_point_labels(&path, n);
+    }
+    Ok(())
+}
+
+/// A `.pcd` file, any of its encodings (ascii, binary, binary_compressed).
+pub fn pcd(data: &[u8]) -> io::Result<()> {
+    let _ = pcd::parse_pcd(data);
+    Ok(())
+}
+
+fn u32_at(data: &[u8], at: usize) -> u32 {
+    let mut b = [0u8; 4];
+    for (i, v) in b.iter_mut().enumerate() {
+        *v = data.get(at + i).copied().unwrap_or(0);
+    }
+    u32::from_le_bytes(b)
+}
+
+/// A `sensor_msgs/PointCloud2` as the C API and the nodes hand it over: byte 0 the field count
+/// (mod 6), 10 bytes per field (name, offset, datatype, count), then point_step, row_step, width,
+/// height and a flags byte (bit 0: big-endian), the rest the data. Validated, then voxelized.
+pub fn pointcloud2(data: &[u8]) -> io::Result<()> {
+    const NAMES: [&str; 6] = ["x", "y", "z", "intensity", "rgb", ""];
+    let nfields = usize::from(data.first().copied().unwrap_or(0) % 6);
+    let fields: Vec<PointField<'_>> = (0..nfields)
+        .map(|i| {
+            let at = 1 + 10 * i;
+            PointField {
+                name: NAMES[usize::from(data.get(at).copied().unwrap_or(0) % 6)],
+                offset: u32_at(data, at + 1),
+                datatype: data.get(at + 5).copied().unwrap_or(0),
+                count: u32_at(data, at + 6),
+            }
+        })
+        .collect();
+    let at = 1 + 10 * nfields;
+    let flags = data.get(at + 16).copied().unwrap_or(0);
+    let cloud = PointCloud2 {
+        fields: &fields,
+        point_step: u32_at(data, at),
+        row_step: u32_at(data, at + 4),
+        width: u32_at(data, at + 8),
+        height: u32_at(data, at + 12),
+        is_bigendian: flags & 1 != 0,
+        is_dense: flags & 2 != 0,
+        data: data.get(at + 17..).unwrap_or(&[]),
+    };
+    if cloud.layout().is_ok() {
+        let dims = GridDims { x: 32, y: 32, z: 4 };
+        let _ = voxelize_cloud(&cloud, None, dims);
+    }
+    Ok(())
+}
+
+/// A `.npy` array read as each element type the project reads.
+pub fn npy(data: &[u8]) -> io::Result<()> {
+    let path = scratch_file("array.npy", data)?;
+    let _ = npy::read_npy::<u8>(&path);
+    let _ = npy::read_npy::<u16>(&path);
+    let _ = npy::read_npy::<f32>(&path);
+    let _ = npy::read_npy_shaped::<f32>(&path, &[2, 3]);
+    Ok(())
+}
+
+/// Voxel files (`.bin/.invalid/.occluded` bit-packed, `.label` uint16): bytes 0..3 choose small
+/// dims (1..=16 each), the rest is the file; also read at the SemanticKITTI dims.
+pub fn voxel(data: &[u8]) -> io::Result<()> {
+    let dim = |i: usize| usize::from(data.get(i).copied().unwrap_or(0) % 16) + 1;
+    let small = GridDims {
+        x: dim(0),
+        y: dim(1),
+        z: dim(2),
+    };
+    let path = scratch_file("000000.bin", data.get(3..).unwrap_or(&[]))?;
+    for dims in [small, GridDims::SEMANTIC_KITTI] {
+        let _ = voxel::read_packed(&path, dims);
+        let _ = voxel::read_occupancy(&path, dims, voxel::Release::V1_0);
+        let _ = voxel::read_labels_raw(&path, dims);
+        let _ = voxel::read_labels_remapped(&path, dims);
+    }
+    Ok(())
+}
+
+/// `poses.txt` and `calib.txt`.
+pub fn poses(data: &[u8]) -> io::Result<()> {
+    let path = scratch_file("poses.txt", data)?;
+    let _ = poses::read_poses(&path);
+    let path = scratch_file("calib.txt", data)?;
+    let _ = poses::read_calib(&path);
+    Ok(())
+}
+
+/// A models folder's `manifest.json`.
+pub fn manifest(data: &[u8]) -> io::Result<()> {
+    let path = scratch_file(crate::manifest::MANIFEST_NAME, data)?;
+    if let Ok(m) = Manifest::read(folder_of(&path)) {
+        let _ = m.checkpoint_in(folder_of(&path));
+    }
+    Ok(())
+}
+
+/// A models folder's `tuning.json`.
+pub fn tuning(data: &[u8]) -> io::Result<()> {
+    let path = scratch_file(crate::engine::tuning::TUNING_NAME, data)?;
+    let _ = Tuning::read(folder_of(&path));
+    Ok(())
+}
+
+/// A graph's `lmsc.*` metadata as `key=value` lines (the graph contract).
+pub fn contract(data: &[u8]) -> io::Result<()> {
+    let text = String::from_utf8_lossy(data);
+    let pairs: Vec<(&str, &str)> = text.lines().filter_map(|l| l.split_once('=')).collect();
+    let get = |k: &str| {
+        pairs
+            .iter()
+            .find(|(key, _)| *key == k)
+            .map(|(_, v)| v.replace("\\n", "\n"))
+    };
+    if let Ok(c) = GraphContract::parse("fuzz.onnx", get) {
+        let _ = c.to_pairs();
+    }
+    Ok(())
+}
+
+/// A graph's `lmsc.native` metadata (JSON with base64 weights): parsed, every blob decoded, and the
+/// kernels it describes built on a tiny grid, the head run once.
+pub fn native_spec(data: &[u8]) -> io::Result<()> {
+    let text = String::from_utf8_lossy(data);
+    let Ok(spec) = NativeSpec::parse(&text) else {
+        return Ok(());
+    };
+    let _ = spec.unsupported();
+    let isa = Isa::detect();
+    if let Some(stem) = &spec.stem {
+        if let Ok(w) = stem.conv.decode("stem") {
+            let _ = Stem::new(&w, 4, isa);
+            let _ = Conv2d::new(&w, true, isa);
+        }
+        if let Some(Ok(w)) = stem.next.as_ref().map(|n| n.conv.decode("next")) {
+            let _ = Conv3x3::new(&w, &[0.5; 8], isa);
+        }
+    }
+    let h = &spec.head;
+    let blobs = |v: &[crate::native::Blob]| -> crate::Result<Vec<_>> {
+        v.iter().map(|b| b.decode("head")).collect()
+    };
+    let (Ok(c0), Ok(c1), Ok(c2), Ok(cc)) = (
+        h.conv0.decode("head"),
+        blobs(&h.conv1),
+        blobs(&h.conv2),
+        h.conv_classes.decode("head"),
+    ) else {
+        return Ok(());
+    };
+    let dims = [2, 3, 4];
+    if let Ok(head) = Head::new(dims, &c0, &c1, &c2, &cc, &h.dilations, isa) {
+        let n = 24;
+        let map: Vec<f32> = (0..n).map(|i| i as f32 / 8.0).collect();
+        let mut labels = vec![0u8; n];
+        if let Ok(mut scratch) = head.scratch() {
+            let _ = head.run(&map, &mut scratch, &mut labels, None, None, None);
+        }
+    }
+    Ok(())
+}
