@@ -11,6 +11,10 @@ use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::input::InputKind;
 use lmsc_runtime::native::head::HeadAlgo;
+use lmsc_runtime::nav::octomap::OctomapOptions;
+use lmsc_runtime::nav::{
+    OccupancyOptions, DEFAULT_GROUND_CLASSES, DEFAULT_OBSTACLE_CLASSES, KITTI_GROUND_Z,
+};
 use lmsc_runtime::shard::Shard;
 use std::path::PathBuf;
 
@@ -125,6 +129,40 @@ pub struct RunArgs {
     /// Write the PLY as ASCII instead of binary.
     #[arg(long, requires = "ply")]
     pub ply_ascii: bool,
+    /// Also write the completion's 2D occupancy grid as map_server's FRAME.pgm + FRAME.yaml: occupied
+    /// where an obstacle class has a voxel in the height band above the column's ground, free over ground
+    /// only, unknown elsewhere (docs/navigation.md).
+    #[arg(long)]
+    pub occupancy: bool,
+    /// Classes that block in --occupancy (training ids, comma-separated).
+    #[arg(long, value_name = "IDS", value_delimiter = ',', requires = "occupancy",
+          default_values_t = DEFAULT_OBSTACLE_CLASSES)]
+    pub obstacle_classes: Vec<u8>,
+    /// Classes --occupancy treats as ground: they set a column's ground level and never block.
+    #[arg(long, value_name = "IDS", value_delimiter = ',', requires = "occupancy",
+          default_values_t = DEFAULT_GROUND_CLASSES)]
+    pub ground_classes: Vec<u8>,
+    /// Lower edge of --occupancy's height band, metres above each column's ground level.
+    #[arg(long, value_name = "M", requires = "occupancy", allow_negative_numbers = true,
+          default_value_t = OccupancyOptions::default().band_min)]
+    pub band_min: f32,
+    /// Upper edge of --occupancy's height band, metres above the ground level (what the robot clears).
+    #[arg(long, value_name = "M", requires = "occupancy", allow_negative_numbers = true,
+          default_value_t = OccupancyOptions::default().band_max)]
+    pub band_max: f32,
+    /// Grid-frame z of the ground where a column has no ground voxel, and the map's plane (KITTI's
+    /// HDL-64E sits 1.73 m above the road).
+    #[arg(long, value_name = "M", requires = "occupancy", allow_negative_numbers = true,
+          default_value_t = KITTI_GROUND_Z)]
+    pub nominal_ground_z: f32,
+    /// Also write the completion's voxels as an OctoMap FRAME.bt (what liboctomap's writeBinary
+    /// writes; octovis and octomap_server read it).
+    #[arg(long)]
+    pub octomap: bool,
+    /// Classes --octomap writes as occupied (training ids, comma-separated) [default: every non-empty
+    /// class].
+    #[arg(long, value_name = "IDS", value_delimiter = ',', requires = "octomap")]
+    pub octomap_classes: Option<Vec<u8>>,
     /// SemanticKITTI benchmark layout: 1:1 .label files only, in sequences/NN/predictions/.
     #[arg(long)]
     pub submission: bool,
@@ -208,6 +246,16 @@ impl RunArgs {
                 npy: self.npy,
                 png: self.png,
                 ply: self.ply.then_some(ply_format),
+                occupancy: self.occupancy.then(|| OccupancyOptions {
+                    obstacle_classes: self.obstacle_classes.clone(),
+                    ground_classes: self.ground_classes.clone(),
+                    band_min: self.band_min,
+                    band_max: self.band_max,
+                    nominal_ground_z: self.nominal_ground_z,
+                }),
+                octomap: self.octomap.then(|| OctomapOptions {
+                    classes: self.octomap_classes.clone(),
+                }),
             },
             submission: self.submission,
             eval: self.eval,
@@ -354,6 +402,53 @@ mod tests {
         );
         assert!(kernel_overrides_from(env(&[("LMSC_HEAD", "fast")])).is_err());
         assert!(kernel_overrides_from(env(&[("LMSC_DECODER", "gpu")])).is_err());
+    }
+
+    /// The navigation flags' defaults are the library's, so `--occupancy` alone is
+    /// `OccupancyOptions::default()`; the options need the output they shape.
+    #[test]
+    fn navigation_flags_default_to_the_library() {
+        let parse = |extra: &[&str]| {
+            let args = [
+                "lmsc-runtime",
+                "--models",
+                "m",
+                "--input",
+                "a",
+                "--out",
+                "o",
+            ];
+            Cli::try_parse_from(args.iter().chain(extra)).map(|c| c.run.config().unwrap().extras)
+        };
+        let e = parse(&["--occupancy", "--octomap"]).unwrap();
+        assert_eq!(e.occupancy, Some(OccupancyOptions::default()));
+        assert_eq!(e.octomap, Some(OctomapOptions::default()));
+        assert_eq!(parse(&[]).unwrap().occupancy, None);
+        let e = parse(&[
+            "--occupancy",
+            "--ground-classes",
+            "9,15",
+            "--band-min",
+            "-0.2",
+            "--band-max",
+            "1.2",
+            "--nominal-ground-z",
+            "-1.5",
+            "--octomap",
+            "--octomap-classes",
+            "1,13",
+        ])
+        .unwrap();
+        let o = e.occupancy.unwrap();
+        assert_eq!(o.ground_classes, vec![9, 15]);
+        assert_eq!(
+            (o.band_min, o.band_max, o.nominal_ground_z),
+            (-0.2, 1.2, -1.5)
+        );
+        assert_eq!(o.obstacle_classes, DEFAULT_OBSTACLE_CLASSES.to_vec());
+        assert_eq!(e.octomap.unwrap().classes, Some(vec![1, 13]));
+        assert!(parse(&["--band-max", "1.0"]).is_err());
+        assert!(parse(&["--octomap-classes", "1"]).is_err());
     }
 
     /// Typed values list their choices in `--help`.

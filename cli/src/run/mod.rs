@@ -97,11 +97,12 @@ impl RunConfig {
 /// Runs the whole job: opens the model, finds the frames, processes them and returns the summary.
 /// With `keep_going` a bad frame is reported and counted instead of ending the run.
 pub fn run(cfg: &RunConfig) -> Result<RunSummary> {
+    cfg.extras.check()?;
     if cfg.submission {
         ensure!(
             cfg.extras.is_empty(),
-            "--submission writes only the .label files the benchmark accepts; drop --npy/--png/--ply or \
-             write them in a separate run"
+            "--submission writes only the .label files the benchmark accepts; drop --npy/--png/--ply/\
+             --occupancy/--octomap or write them in a separate run"
         );
     }
     let shard = Shard::resolve(cfg.shard)?;

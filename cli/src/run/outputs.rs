@@ -11,13 +11,15 @@ use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::input::Frame;
 use lmsc_runtime::kitti;
+use lmsc_runtime::nav::octomap::{self, OctomapOptions};
+use lmsc_runtime::nav::{map_server, project, LabelView, OccupancyOptions};
 use ndarray::ArrayView3;
 use std::path::{Path, PathBuf};
 
 pub use crate::render::PlyFormat;
 
 /// Files written beside each `.label`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Extras {
     /// The predicted classes (0..19) as `FRAME.npy`, uint8 `[X, Y, Z]`.
     pub npy: bool,
@@ -25,11 +27,28 @@ pub struct Extras {
     pub png: bool,
     /// The predicted voxels as a coloured point cloud `FRAME.ply`.
     pub ply: Option<PlyFormat>,
+    /// The 2D occupancy grid ([`lmsc_runtime::nav`]) as map_server's `FRAME.pgm` + `FRAME.yaml`.
+    pub occupancy: Option<OccupancyOptions>,
+    /// The occupied voxels as an OctoMap `FRAME.bt`.
+    pub octomap: Option<OctomapOptions>,
 }
 
 impl Extras {
     pub fn is_empty(&self) -> bool {
         *self == Extras::default()
+    }
+
+    /// Refuses navigation options the library would refuse at the first frame, before any work.
+    pub(super) fn check(&self) -> Result<()> {
+        if let Some(options) = &self.occupancy {
+            options.check().context("--occupancy")?;
+        }
+        if let Some(list) = self.octomap.as_ref().and_then(|o| o.classes.as_ref()) {
+            if let Some(c) = list.iter().find(|&&c| c == 0) {
+                bail!("--octomap-classes lists class {c}, empty space: list classes 1..");
+            }
+        }
+        Ok(())
     }
 }
 
@@ -83,6 +102,9 @@ pub(super) fn planned(
         (extras.npy, "npy"),
         (extras.png, "png"),
         (extras.ply.is_some(), "ply"),
+        (extras.occupancy.is_some(), "pgm"),
+        (extras.occupancy.is_some(), "yaml"),
+        (extras.octomap.is_some(), "bt"),
     ] {
         if wanted {
             out.push((dir.join(format!("{stem}.{ext}")), None));
@@ -162,6 +184,20 @@ pub(super) fn write(
             &info.class_colors,
             format,
         )?;
+    }
+    let view = LabelView {
+        dims: out,
+        voxel_size: info.voxel_size * scale.factor() as f32,
+        origin: info.grid_origin,
+        labels: pred_flat,
+    };
+    if let Some(options) = &cfg.extras.occupancy {
+        // The image first, then the YAML that names it (map_server::write).
+        map_server::write(&project(view, options)?, &dir.join(format!("{stem}.yaml")))?;
+    }
+    if let Some(options) = &cfg.extras.octomap {
+        let (bytes, _) = octomap::encode(view, options)?;
+        write_atomic(&dir.join(format!("{stem}.bt")), &bytes)?;
     }
     let raw: Vec<u16> = pred_flat
         .iter()

@@ -90,6 +90,12 @@ enum Kind {
 }
 
 impl OccupancyOptions {
+    /// Checks the options as [`occupancy_grid`] would, so a command line or a node's parameters can be
+    /// refused at start rather than at the first scan.
+    pub fn check(&self) -> Result<()> {
+        self.kinds().map(|_| ())
+    }
+
     /// The class table, after checking the options a caller (or a C or ROS parameter) filled in.
     fn kinds(&self) -> Result<[Kind; 256]> {
         ensure!(
@@ -450,6 +456,8 @@ mod tests {
             ..Default::default()
         };
         assert!(err(&bad).contains("nominal ground"), "{}", err(&bad));
+        assert_eq!(bad.check().unwrap_err().to_string(), err(&bad));
+        assert!(OccupancyOptions::default().check().is_ok());
     }
 
     #[test]
