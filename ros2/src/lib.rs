@@ -5,16 +5,18 @@
 //! The node's behaviour is the ROS 1 node's (`ros/lmsc_node`): a one-slot mailbox keeps the newest scan
 //! for a worker thread, outputs carry the input's header, hostile messages cost one throttled log line
 //! and publish nothing. [`args`] and [`params`] read the command line as rcl does, [`tf`] finds the
-//! sensor pose, [`output`] builds the messages, [`node`] wires it to DDS.
+//! sensor pose, [`output`] builds the messages ([`occupancy`] the 2D grid), [`node`] wires it to DDS.
 
 pub mod args;
 pub mod log;
 pub mod mailbox;
 pub mod msg;
 pub mod node;
+pub mod occupancy;
 pub mod output;
 pub mod params;
 pub mod tf;
+pub mod yaml;
 
 use std::fmt;
 

@@ -179,7 +179,26 @@ pub struct TfMessage {
     pub transforms: Vec<TransformStamped>,
 }
 
+/// `nav_msgs/msg/MapMetaData`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MapMetaData {
+    pub map_load_time: Time,
+    pub resolution: f32,
+    pub width: u32,
+    pub height: u32,
+    pub origin: Pose,
+}
+
+/// `nav_msgs/msg/OccupancyGrid`: row-major cells from the origin, 0 free, 100 occupied, -1 unknown.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct OccupancyGrid {
+    pub header: Header,
+    pub info: MapMetaData,
+    pub data: Vec<i8>,
+}
+
 impl Message for PointCloud2 {}
+impl Message for OccupancyGrid {}
 impl Message for MarkerArray {}
 impl Message for StringMsg {}
 impl Message for TfMessage {}
@@ -206,6 +225,10 @@ impl Typed for MarkerArray {
 impl Typed for StringMsg {
     const PACKAGE: &'static str = "std_msgs";
     const NAME: &'static str = "String";
+}
+impl Typed for OccupancyGrid {
+    const PACKAGE: &'static str = "nav_msgs";
+    const NAME: &'static str = "OccupancyGrid";
 }
 impl Typed for TfMessage {
     const PACKAGE: &'static str = "tf2_msgs";

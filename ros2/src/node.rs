@@ -10,7 +10,10 @@
 use crate::args::RosArgs;
 use crate::log::{Level, Logger};
 use crate::mailbox::Mailbox;
-use crate::msg::{self, Header, MarkerArray, PointCloud2, StringMsg, TfMessage, Typed};
+use crate::msg::{
+    self, Header, MarkerArray, OccupancyGrid, PointCloud2, StringMsg, TfMessage, Typed,
+};
+use crate::occupancy;
 use crate::output::{self, ClassTable, PoseSource, Status};
 use crate::params::{self, Params};
 use crate::tf::TfBuffer;
@@ -89,6 +92,8 @@ struct Outputs {
     voxels: Publisher<PointCloud2>,
     markers: Publisher<MarkerArray>,
     status: Publisher<StringMsg>,
+    /// `None` with `occupancy:=false`.
+    occupancy: Option<Publisher<OccupancyGrid>>,
 }
 
 /// What the worker needs besides its mailbox.
@@ -182,6 +187,13 @@ impl Worker {
             )));
         }
         let (cloud, markers) = output::build(&msg.header, &s, pose.as_ref(), &self.classes)?;
+        let options = &self.params.occupancy.options;
+        let grid = self
+            .out
+            .occupancy
+            .as_ref()
+            .map(|_| occupancy::build(&msg.header, &s, pose.as_ref(), options))
+            .transpose()?;
         let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
         if let Some(a) = self.anytime.as_mut() {
             a.record(scale, latency_ms);
@@ -200,9 +212,14 @@ impl Worker {
         };
         let text = status.to_string();
         self.log.log(Level::Debug, &text);
+        let grid_sent = match (&self.out.occupancy, grid) {
+            (Some(p), Some(g)) => p.publish(g).map_err(|e| e.to_string()),
+            _ => Ok(()),
+        };
         let sent = [
             self.out.voxels.publish(cloud).map_err(|e| e.to_string()),
             self.out.markers.publish(markers).map_err(|e| e.to_string()),
+            grid_sent,
             self.out
                 .status
                 .publish(StringMsg { data: text })
@@ -288,6 +305,11 @@ pub fn run(
             "~/status",
             &reliable.clone().history(History::KeepLast { depth: 10 }),
         )?,
+        occupancy: p
+            .occupancy
+            .enabled
+            .then(|| publisher(&mut node, args, "~/occupancy", &out_qos))
+            .transpose()?,
     };
     let sensor_qos = QosProfile::subscription_default()
         .reliability(Reliability::BestEffort)
@@ -331,7 +353,7 @@ pub fn run(
         })
         .map_err(|e| Error::Engine(format!("cannot start the worker thread: {e}")))?;
     log.info(&format!(
-        "lmsc {} on {input_topic}, models {}, {}, pose {}; outputs {}/{{voxels,markers,status}}",
+        "lmsc {} on {input_topic}, models {}, {}, pose {}; outputs {}/{{voxels,markers,status{}}}",
         env!("CARGO_PKG_VERSION"),
         p.models_dir.display(),
         if p.deadline_ms > 0.0 {
@@ -346,7 +368,12 @@ pub fn run(
         } else {
             "KITTI mount".into()
         },
-        args.fully_qualified_name()
+        args.fully_qualified_name(),
+        if p.occupancy.enabled {
+            ",occupancy"
+        } else {
+            ""
+        }
     ));
 
     receive(

@@ -8,6 +8,8 @@
 //! for it, and are passed over in a wildcard section (it is shared by every node of a launch).
 
 use crate::args::RosArgs;
+use crate::occupancy::{self, OccupancyParams};
+use crate::yaml::{number, show, string};
 use crate::Error;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::voxelize::SensorPose;
@@ -37,6 +39,8 @@ pub struct Params {
     pub grid_frame: String,
     /// The built-in ROS 2 parameter; the node stamps outputs with the input's header either way.
     pub use_sim_time: bool,
+    /// `~/occupancy` and the projection's options.
+    pub occupancy: OccupancyParams,
 }
 
 impl Default for Params {
@@ -51,12 +55,14 @@ impl Default for Params {
             sensor_to_grid: None,
             grid_frame: String::new(),
             use_sim_time: false,
+            occupancy: OccupancyParams::default(),
         }
     }
 }
 
-/// The names this node declares, in the order `--help` lists them.
-pub const NAMES: [&str; 8] = [
+/// The names this node declares, in the order `--help` lists them: its own, then the occupancy
+/// grid's ([`occupancy::NAMES`]).
+pub const NAMES: [&str; 14] = [
     "models_dir",
     "scale",
     "deadline_ms",
@@ -65,13 +71,19 @@ pub const NAMES: [&str; 8] = [
     "sensor_to_grid",
     "grid_frame",
     "ort_library",
+    occupancy::NAMES[0],
+    occupancy::NAMES[1],
+    occupancy::NAMES[2],
+    occupancy::NAMES[3],
+    occupancy::NAMES[4],
+    occupancy::NAMES[5],
 ];
 
 impl Params {
     /// The parameters as ROS 2 declares them (name, typed value), for the parameter services.
     pub fn declared(&self) -> Vec<(&'static str, ParameterValue)> {
         let path = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
-        vec![
+        let mut d = vec![
             (
                 "models_dir",
                 ParameterValue::String(self.models_dir.display().to_string()),
@@ -92,7 +104,9 @@ impl Params {
                 "ort_library",
                 ParameterValue::String(path(&self.ort_library).unwrap_or_default()),
             ),
-        ]
+        ];
+        d.extend(self.occupancy.declared());
+        d
     }
 
     /// The parameter pose, checked rigid at load.
@@ -140,6 +154,7 @@ pub fn load(args: &RosArgs) -> Result<(Params, Vec<String>), Error> {
         apply(&mut p, name, &value, true, &origin)?;
         models_dir_set |= name == "models_dir";
     }
+    p.occupancy.check()?;
     if !models_dir_set || p.models_dir.as_os_str().is_empty() {
         return Err(Error::Config(
             "parameter models_dir is not set: pass -p models_dir:=DIR (the folder of manifest.json \
@@ -332,6 +347,7 @@ fn apply(p: &mut Params, name: &str, v: &Yaml, strict: bool, origin: &str) -> Re
             })?;
             p.sensor_to_grid = Some(m);
         }
+        _ if p.occupancy.apply(name, v, origin)? => {}
         _ if strict => {
             return Err(Error::Config(format!(
                 "unknown parameter {name:?} ({origin}): this node declares {}",
@@ -341,35 +357,6 @@ fn apply(p: &mut Params, name: &str, v: &Yaml, strict: bool, origin: &str) -> Re
         _ => return Ok(false),
     }
     Ok(true)
-}
-
-fn string(v: &Yaml) -> Option<String> {
-    match v {
-        Yaml::String(s) => Some(s.clone()),
-        Yaml::Null => Some(String::new()),
-        _ => None,
-    }
-}
-
-/// A double parameter also takes an integer (`-p deadline_ms:=100`).
-fn number(v: &Yaml) -> Option<f64> {
-    match v {
-        Yaml::Integer(i) => Some(*i as f64),
-        Yaml::Real(_) => v.as_f64(),
-        _ => None,
-    }
-}
-
-fn show(v: &Yaml) -> String {
-    match v {
-        Yaml::Real(s) | Yaml::String(s) => format!("{s:?}"),
-        Yaml::Integer(i) => i.to_string(),
-        Yaml::Boolean(b) => b.to_string(),
-        Yaml::Array(a) => format!("a list of {}", a.len()),
-        Yaml::Hash(_) => "a map".into(),
-        Yaml::Null => "nothing".into(),
-        _ => format!("{v:?}"),
-    }
 }
 
 #[cfg(test)]

@@ -6,6 +6,9 @@ mod common;
 
 use common::*;
 use lmsc_runtime::grid::Scale;
+use lmsc_runtime::nav::{
+    OccupancyOptions, DEFAULT_GROUND_CLASSES, DEFAULT_OBSTACLE_CLASSES, KITTI_GROUND_Z,
+};
 use serde_json::json;
 use std::process::Command;
 
@@ -30,6 +33,9 @@ fn scans_from_cyclone_publishers_come_back_as_the_engines_voxels() {
     let r0 = reference(&s0, Scale::S1_4, KITTI);
     let r5 = reference(&s5, Scale::S1_4, KITTI);
     assert_ne!(r0, r5);
+    let defaults = OccupancyOptions::default();
+    let g0 = occupancy_reference(d, "g0.bin", &s0, Scale::S1_4, KITTI, &defaults);
+    let g5 = occupancy_reference(d, "g5.bin", &s5, Scale::S1_4, KITTI, &defaults);
     let node = vec![
         node_bin().display().to_string(),
         "--ros-args".into(),
@@ -50,15 +56,20 @@ fn scans_from_cyclone_publishers_come_back_as_the_engines_voxels() {
             {"op": "scan", "name": "000000 best effort", "scan": write(d, "000000.bin", &s0),
              "layout": "organized_f32", "reliable": false, "stamp": [1_700_000_000, 123_456_789],
              "frame_id": "velodyne", "expect": write(d, "r0.bin", &r0), "voxel_size": 0.8,
-             "status": {"scale": 4, "pose": "kitti", "rejected": 0, "dropped": 0}},
+             "occupancy": g0, "status": {"scale": 4, "pose": "kitti", "rejected": 0, "dropped": 0}},
             {"op": "scan", "name": "000005 reliable", "scan": write(d, "000005.bin", &s5),
              "layout": "f64", "reliable": true, "stamp": [1_700_000_001, 5],
              "frame_id": "os_sensor", "expect": write(d, "r5.bin", &r5), "voxel_size": 0.8,
-             "status": {"scale": 4, "pose": "kitti", "seq": 2}},
+             "occupancy": g5, "status": {"scale": 4, "pose": "kitti", "seq": 2}},
             {"op": "params", "names": ["models_dir", "scale", "deadline_ms", "threads", "observed",
-                                       "sensor_to_grid", "grid_frame", "ort_library", "use_sim_time"],
+                                       "sensor_to_grid", "grid_frame", "ort_library", "use_sim_time",
+                                       "occupancy", "obstacle_classes", "ground_classes", "band_min",
+                                       "band_max", "nominal_ground_z"],
              "values": {"scale": [2, 4], "threads": [2, 2], "observed": [1, true], "deadline_ms": [3, 0.0],
-                        "models_dir": [4, models()], "sensor_to_grid": [8, []], "grid_frame": [4, ""]},
+                        "models_dir": [4, models()], "sensor_to_grid": [8, []], "grid_frame": [4, ""],
+                        "occupancy": [1, true], "ground_classes": [7, DEFAULT_GROUND_CLASSES],
+                        "obstacle_classes": [7, DEFAULT_OBSTACLE_CLASSES], "band_min": [3, 0.0],
+                        "band_max": [3, 2.0], "nominal_ground_z": [3, f64::from(KITTI_GROUND_Z)]},
              "refuse": ["scale", [2, 8]]},
             {"op": "sigint", "within_s": 1.0},
         ],
@@ -113,10 +124,35 @@ fn a_params_file_a_namespace_and_the_tf_pose_with_its_fallback() {
     let by_tf = reference(&s0, Scale::S1_8, x_shift(2.0));
     assert_ne!(by_param, by_tf);
     assert_ne!(by_param, reference(&s0, Scale::S1_8, KITTI));
+    // Occupancy parameters from the file (a list, a comma-separated string, a number) shape ~/occupancy:
+    // a lower band, vegetation as ground.
+    let options = OccupancyOptions {
+        ground_classes: vec![9, 10, 11, 12, 17, 15],
+        obstacle_classes: vec![1, 2, 3, 4, 5, 6, 7, 8, 13, 14, 16, 18, 19],
+        band_max: 1.2,
+        ..OccupancyOptions::default()
+    };
+    let g_param = occupancy_reference(d, "g_param.bin", &s0, Scale::S1_8, x_shift(1.0), &options);
+    let g_tf = occupancy_reference(d, "g_tf.bin", &s0, Scale::S1_8, x_shift(2.0), &options);
+    let g_default = occupancy_reference(
+        d,
+        "g_default.bin",
+        &s0,
+        Scale::S1_8,
+        x_shift(2.0),
+        &OccupancyOptions::default(),
+    );
+    assert_ne!(
+        std::fs::read(g_tf["expect"].as_str().unwrap()).unwrap(),
+        std::fs::read(g_default["expect"].as_str().unwrap()).unwrap(),
+        "the occupancy parameters must change the map, or the test shows nothing"
+    );
     let yaml = format!(
         "/**:\n  ros__parameters:\n    use_sim_time: false\n    some_other_nodes_param: 3\n\
          /robot/lmsc_node:\n  ros__parameters:\n    models_dir: {}\n    scale: 8\n    threads: 1\n\
-         \x20   grid_frame: lmsc_grid\n    sensor_to_grid: [1, 0, 0, 1.0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]\n",
+         \x20   grid_frame: lmsc_grid\n    sensor_to_grid: [1, 0, 0, 1.0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]\n\
+         \x20   ground_classes: [9, 10, 11, 12, 17, 15]\n    obstacle_classes: \"1,2,3,4,5,6,7,8,13,14,16,18,19\"\n\
+         \x20   band_max: 1.2\n",
         models()
     );
     let params_file = write(d, "lmsc.yaml", yaml.as_bytes());
@@ -129,14 +165,16 @@ fn a_params_file_a_namespace_and_the_tf_pose_with_its_fallback() {
         "steps": [
             {"op": "scan", "name": "before tf", "scan": scan, "layout": "organized_f32", "reliable": false,
              "stamp": [10, 0], "expect": write(d, "param.bin", &by_param), "voxel_size": 1.6,
-             "status": {"scale": 8, "pose": "fallback:sensor_to_grid"}},
+             "occupancy": g_param, "status": {"scale": 8, "pose": "fallback:sensor_to_grid"}},
             {"op": "tf_static", "parent": "lmsc_grid", "child": "velodyne", "xyz": [2.0, 0.0, 0.0],
              "quat": [0.0, 0.0, 0.0, 1.0]},
             {"op": "scan", "name": "with tf", "scan": scan, "layout": "f64", "reliable": false,
              "stamp": [11, 0], "expect": write(d, "tf.bin", &by_tf), "voxel_size": 1.6,
-             "status": {"scale": 8, "pose": "tf"}},
+             "occupancy": g_tf, "status": {"scale": 8, "pose": "tf"}},
             {"op": "params", "names": ["scale", "grid_frame", "sensor_to_grid", "threads"],
              "values": {"scale": [2, 8], "threads": [2, 1], "grid_frame": [4, "lmsc_grid"],
+                        "ground_classes": [7, [9, 10, 11, 12, 17, 15]], "band_max": [3, f64::from(1.2f32)],
+                        "obstacle_classes": [7, [1, 2, 3, 4, 5, 6, 7, 8, 13, 14, 16, 18, 19]],
                         "sensor_to_grid": [8, [1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]]}},
             {"op": "sigint", "within_s": 1.0},
         ],
@@ -182,7 +220,7 @@ fn the_deadline_mode_walks_from_the_coarsest_scale_to_the_finest_that_fits() {
 #[test]
 fn bad_parameters_stop_the_node_with_one_line() {
     let m = format!("models_dir:={}", models());
-    let cases: [(&[&str], i32, &str); 6] = [
+    let cases: [(&[&str], i32, &str); 8] = [
         (
             &["--ros-args", "-p", "scale:=4"],
             2,
@@ -209,6 +247,16 @@ fn bad_parameters_stop_the_node_with_one_line() {
             "cannot open /no/such/models",
         ),
         (&["--points", "x"], 2, "after --ros-args"),
+        (
+            &["--ros-args", "-p", &m, "-p", "ground_classes:=1"],
+            2,
+            "occupancy parameters: class 1 is in both",
+        ),
+        (
+            &["--ros-args", "-p", &m, "-p", "band_max:=high"],
+            2,
+            "parameter band_max (-p band_max:=high)",
+        ),
     ];
     for (args, code, want) in cases {
         let out = Command::new(node_bin()).args(args).output().unwrap();

@@ -4,9 +4,10 @@
 #![allow(dead_code)]
 
 use lmsc_ros2::params::Params;
-use lmsc_runtime::embed::complete_cloud;
+use lmsc_runtime::embed::{complete_cloud, SceneCompletion};
 use lmsc_runtime::formats::pointcloud2::{datatype, PointCloud2, PointField};
 use lmsc_runtime::grid::Scale;
+use lmsc_runtime::nav::{occupancy_grid, OccupancyOptions};
 use lmsc_runtime::voxelize::SensorPose;
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -72,10 +73,9 @@ pub fn params(scale: Scale) -> Params {
     }
 }
 
-/// What the node must publish for `scan` at `scale` with `pose`: one 16-byte record per voxel
-/// (x, y, z f32 in the sensor frame, class u8, r, g, b u8), in the library's order, from
-/// `complete_cloud` on the scan's own (x, y, z, intensity) layout.
-pub fn reference(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> Vec<u8> {
+/// The library's completion of `scan` (x, y, z, intensity float32) at `scale` with `pose`, and the
+/// class colours.
+fn complete(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> (SceneCompletion, Vec<[u8; 3]>) {
     let p = Params {
         sensor_to_grid: pose,
         ..params(scale)
@@ -107,6 +107,15 @@ pub fn reference(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> Vec<u8> 
     };
     let pose = pose.map(|m| SensorPose::from_matrix(lmsc_ros2::params::matrix(&m)).expect("rigid"));
     let s = complete_cloud(&engine, &cloud, pose.as_ref(), scale).expect("complete");
+    (s, colors)
+}
+
+/// What the node must publish for `scan` at `scale` with `pose`: one 16-byte record per voxel
+/// (x, y, z f32 in the sensor frame, class u8, r, g, b u8), in the library's order, from
+/// `complete_cloud` on the scan's own (x, y, z, intensity) layout.
+pub fn reference(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> Vec<u8> {
+    let (s, colors) = complete(scan, scale, pose);
+    let pose = pose.map(|m| SensorPose::from_matrix(lmsc_ros2::params::matrix(&m)).expect("rigid"));
     let mut out = Vec::new();
     for c in s.voxel_centres(pose.as_ref()) {
         for v in c.xyz {
@@ -117,6 +126,35 @@ pub fn reference(scan: &[u8], scale: Scale, pose: Option<[f64; 16]>) -> Vec<u8> 
     }
     assert!(!out.is_empty(), "the engine found nothing in the scan");
     out
+}
+
+/// What `~/occupancy` must hold for `scan` at `scale` with `pose`, as the peer's "occupancy"
+/// expectation: the library's grid (`nav::occupancy_grid` with `options`) of the same completion, its
+/// cells written to `dir/name`, and the map origin worked out here: the grid's corner moved back by the
+/// pose's translation (the poses of these tests only translate), axes unrotated.
+pub fn occupancy_reference(
+    dir: &Path,
+    name: &str,
+    scan: &[u8],
+    scale: Scale,
+    pose: Option<[f64; 16]>,
+    options: &OccupancyOptions,
+) -> serde_json::Value {
+    let (s, _) = complete(scan, scale, pose);
+    let g = occupancy_grid(&s, options).expect("project");
+    let t = pose.map_or([0.0; 3], |m| [m[3], m[7], m[11]]);
+    if let Some(m) = pose {
+        assert_eq!([m[0], m[5], m[10]], [1.0; 3], "a translation only");
+    }
+    let cells: Vec<u8> = g.data.iter().map(|&v| v as u8).collect();
+    serde_json::json!({
+        "expect": write(dir, name, &cells),
+        "width": g.width,
+        "height": g.height,
+        "resolution": g.resolution,
+        "origin": [f64::from(g.origin[0]) - t[0], f64::from(g.origin[1]) - t[1],
+                   f64::from(g.origin[2]) - t[2], 0.0, 0.0, 0.0, 1.0],
+    })
 }
 
 /// Runs the peer with `plan` in a fresh network namespace; returns its output. Panics with the peer's

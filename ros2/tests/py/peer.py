@@ -105,9 +105,10 @@ class Peer:
         self.voxels = DataReader(self.dp, Topic(self.dp, prefix + "/voxels", R.PointCloud2), qos=qos_out)
         self.markers = DataReader(self.dp, Topic(self.dp, prefix + "/markers", R.MarkerArray), qos=qos_out)
         self.status = DataReader(self.dp, Topic(self.dp, prefix + "/status", R.String), qos=qos_out)
+        self.occupancy = DataReader(self.dp, Topic(self.dp, prefix + "/occupancy", R.OccupancyGrid), qos=qos_out)
         self.input_topic = Topic(self.dp, plan["input"], R.PointCloud2)
         self.writers = {}
-        self.got = {"voxels": [], "markers": [], "status": []}
+        self.got = {"voxels": [], "markers": [], "status": [], "occupancy": []}
         self.status_times = []  # arrival time of each status sample
         log = open(plan["node_log"], "w")
         self.node = subprocess.Popen(plan["node"], stdout=log, stderr=subprocess.STDOUT)
@@ -125,7 +126,7 @@ class Peer:
                          f"on {self.plan['input']}")
                 time.sleep(0.05)
             # Its output readers must be matched too, or the first output is lost.
-            for r in (self.voxels, self.markers, self.status):
+            for r in (self.voxels, self.markers, self.status, self.occupancy):
                 while r.get_subscription_matched_status().current_count < 1:
                     if time.time() > end:
                         fail("the node's outputs never matched the peer's readers")
@@ -134,7 +135,8 @@ class Peer:
         return self.writers[reliable]
 
     def drain(self):
-        for name, r in (("voxels", self.voxels), ("markers", self.markers), ("status", self.status)):
+        for name, r in (("voxels", self.voxels), ("markers", self.markers), ("status", self.status),
+                        ("occupancy", self.occupancy)):
             got = r.take(N=100)
             self.got[name].extend(got)
             if name == "status":
@@ -169,8 +171,39 @@ class Peer:
                  f"{'reliable' if s['reliable'] else 'best-effort'} cloud (got {len(self.got['status']) - before})")
         v, m, st = self.got["voxels"][before], self.got["markers"][before], self.got["status"][before]
         self.check_output(s, v, m, st)
+        grid = self.check_occupancy(s, self.got["occupancy"][before])
         say(f"{s['name']}: {size / 1e6:.1f} MB {s['layout']} cloud ({'reliable' if s['reliable'] else 'best effort'}) "
-            f"-> {v.width} voxels == reference in {time.time() - t0:.2f} s; {st.data}")
+            f"-> {v.width} voxels == reference{grid} in {time.time() - t0:.2f} s; {st.data}")
+
+    def check_occupancy(self, s, g):
+        """~/occupancy: the input's header; with an "occupancy" expectation, the map's geometry and every
+        cell equal to the library's grid of the same scan."""
+        name, want_stamp = s["name"], (s["stamp"][0], s["stamp"][1])
+        h = g.header
+        if (h.stamp.sec, h.stamp.nanosec) != want_stamp or h.frame_id != s.get("frame_id", "velodyne"):
+            fail(f"{name}: occupancy header {h} is not the input's")
+        if (g.info.map_load_time.sec, g.info.map_load_time.nanosec) != want_stamp:
+            fail(f"{name}: occupancy map_load_time {g.info.map_load_time} is not the input's stamp")
+        want = s.get("occupancy")
+        if want is None:
+            return ""
+        i, p, q = g.info, g.info.origin.position, g.info.origin.orientation
+        if (i.width, i.height) != (want["width"], want["height"]) or abs(i.resolution - want["resolution"]) > 1e-6:
+            fail(f"{name}: occupancy {i.width}x{i.height} at {i.resolution} m, expected "
+                 f"{want['width']}x{want['height']} at {want['resolution']} m")
+        got_pose = [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
+        if any(abs(a - b) > 1e-5 for a, b in zip(got_pose, want["origin"])):
+            fail(f"{name}: occupancy origin {got_pose}, expected {want['origin']}")
+        raw = open(want["expect"], "rb").read()
+        cells = list(struct.unpack(f"{len(raw)}b", raw))
+        got = list(g.data)
+        if got != cells:
+            diff = sum(1 for a, b in zip(got, cells) if a != b) + abs(len(got) - len(cells))
+            fail(f"{name}: {diff} of {len(cells)} occupancy cells differ from the library's grid")
+        counts = {k: got.count(k) for k in (0, 100, -1)}
+        if not counts[0] or not counts[100]:
+            fail(f"{name}: occupancy has no free or no occupied cell: {counts}")
+        return f"; occupancy {i.width}x{i.height} == library cell for cell ({counts[0]} free, {counts[100]} occupied)"
 
     def check_output(self, s, v, m, st):
         name = s["name"]
@@ -238,7 +271,7 @@ class Peer:
             fail(f"the node died on the hostile clouds (exit {self.node.returncode})")
         n = [len(v) - before for v in self.got.values()]
         if any(n):
-            fail(f"hostile clouds produced outputs (voxels, markers, status): {n}")
+            fail(f"hostile clouds produced outputs (voxels, markers, status, occupancy): {n}")
         say(f"hostile: {len(bad)} malformed clouds, no output, node running")
         good = dict(s["then"], name="after the hostile clouds")
         good.setdefault("status", {})["rejected"] = len(bad)
@@ -277,10 +310,11 @@ class Peer:
             fail(f"list_parameters: {names}, expected at least {s['names']}")
         got = call("get_parameters", R.GetParametersRequest, R.GetParametersResponse,
                    R.GetParametersRequest(names=list(s["values"])))
-        field = {1: "bool_value", 2: "integer_value", 3: "double_value", 4: "string_value", 8: "double_array_value"}
+        field = {1: "bool_value", 2: "integer_value", 3: "double_value", 4: "string_value",
+                 7: "integer_array_value", 8: "double_array_value"}
         for (name, (typ, want)), v in zip(s["values"].items(), got.values):
             have = getattr(v, field[typ]) if v.type == typ else None
-            if v.type != typ or (list(have) if typ == 8 else have) != want:
+            if v.type != typ or (list(have) if typ in (7, 8) else have) != want:
                 fail(f"get_parameters {name}: type {v.type} value {have!r}, expected type {typ} value {want!r}")
         said = f"params: list_parameters {names}; get_parameters typed as declared"
         if "refuse" in s:

@@ -194,6 +194,24 @@ class TFMessage(IdlStruct, typename=_ros("tf2_msgs", "TFMessage")):
     transforms: t.sequence[TransformStamped] = field(default_factory=list)
 
 
+@dataclass
+@final
+class MapMetaData(IdlStruct, typename=_ros("nav_msgs", "MapMetaData")):
+    map_load_time: Time = field(default_factory=Time)
+    resolution: t.float32 = 0.0
+    width: t.uint32 = 0
+    height: t.uint32 = 0
+    origin: Pose = field(default_factory=Pose)
+
+
+@dataclass
+@final
+class OccupancyGrid(IdlStruct, typename=_ros("nav_msgs", "OccupancyGrid")):
+    header: Header = field(default_factory=Header)
+    info: MapMetaData = field(default_factory=MapMetaData)
+    data: t.sequence[t.int8] = field(default_factory=list)
+
+
 class _Out:
     """XCDR1 little-endian writer; alignment counts from the end of the 4-byte encapsulation header."""
 
@@ -386,6 +404,8 @@ ROS_TYPES = {
     "geometry_msgs/msg/Transform": Transform,
     "geometry_msgs/msg/TransformStamped": TransformStamped,
     "tf2_msgs/msg/TFMessage": TFMessage,
+    "nav_msgs/msg/MapMetaData": MapMetaData,
+    "nav_msgs/msg/OccupancyGrid": OccupancyGrid,
     "rcl_interfaces/msg/ListParametersResult": ListParametersResult,
     "rcl_interfaces/msg/ParameterValue": ParameterValue,
     "rcl_interfaces/msg/Parameter": Parameter,
