@@ -3,7 +3,8 @@
 
   check.py replay   BAG REF_DIR SCALE   rosbag play BAG; one voxels cloud per scan (or a reported drop), each
                                         byte for byte the reference's (lmsc_reference) at SCALE, markers too;
-                                        ~occupancy cell for cell the Rust library's map (occupancy_reference)
+                                        ~occupancy cell for cell REF_DIR's map_server pair (the CLI's
+                                        --occupancy output; occupancy_reference's where tf sets the pose)
   check.py hostile  BAG REF_DIR SCALE   malformed clouds are rejected without output, then a good one passes
   check.py bench    BAG - -             rosbag play BAG at its stamps; prints outputs, drops, p50/p95 latency
   check.py tf       BAG REF_DIR SCALE [X]  replay with a static tf lmsc_grid <- velodyne (x + X m, default 2)
@@ -13,7 +14,8 @@
                                         the road and the map show; "occupancy": the map alone from above
                                         (ros/rviz/occupancy.rviz), once its free and occupied cells show
   check.py deadline BAG REF_DIR MODE    the same scan 5 times to a deadline-mode node; MODE "fast": scales
-                                        8, 4, 2, 1, 1; "slow": always 8; each result equals the reference
+                                        8, 4, 2, 1, 1; "slow": always 8; each result (voxels and
+                                        ~occupancy) equals the reference
 Exit status 0 on success; every failure says what differed.
 """
 import os
@@ -139,7 +141,8 @@ def check_markers(m, labels, what):
 def read_map(ref_dir, scale, frame):
     """The reference's map_server pair FRAME.yaml + FRAME.pgm: (width, height, resolution, [x, y, yaw],
     cells in nav_msgs/OccupancyGrid order), decoded with map_server's trinary thresholds."""
-    yaml_path = os.path.join(ref_dir, f"s{scale}", f"{frame:06d}.yaml")
+    stem = f"{frame:06d}" if scale == 1 else f"{frame:06d}_1_{scale}"  # the CLI's output names
+    yaml_path = os.path.join(ref_dir, f"s{scale}", f"{stem}.yaml")
     keys = dict(line.split(":", 1) for line in open(yaml_path).read().splitlines() if ":" in line)
     keys = {k.strip(): v.strip() for k, v in keys.items()}
     if keys.get("mode", "trinary") != "trinary" or keys["negate"] != "0":
@@ -315,12 +318,15 @@ def deadline(bag_path, ref_dir, mode, out):
         with out.lock:
             if len(out.voxels) != i + 1:
                 fail(f"deadline {mode}: no output for scan {i}")
-            v, s = out.voxels[-1], out.status[-1]
+            v, s, g = out.voxels[-1], out.status[-1], out.occupancy[-1]
         f = status_fields(s)
         scale = int(f["scale"])
         got.append(scale)
-        check_cloud(v, reference(ref_dir, scale, 0), f"deadline {mode}, scan {i} at 1:{scale}")
-        print(f"check: deadline {mode}: scan {i}: {s.data}", flush=True)
+        what = f"deadline {mode}, scan {i} at 1:{scale}"
+        check_cloud(v, reference(ref_dir, scale, 0), what)
+        counts = check_occupancy(g, v, ref_dir, scale, 0, what)
+        print(f"check: deadline {mode}: scan {i}: occupancy == reference map ({counts[0]} free, {counts[100]} "
+              f"occupied); {s.data}", flush=True)
     if got != want:
         fail(f"deadline {mode}: scales {got}, expected {want}")
     print(f"check: deadline {mode}: scales {got} as expected, each == reference", flush=True)

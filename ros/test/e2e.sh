@@ -4,7 +4,8 @@
 # roscore on a free loopback port; lmsc_node (built here with CMake against liblmsc); the fixture scans
 # as a bag (ros/scripts/kitti_to_bag.py) played by `rosbag play`; ros/test/check.py checks one output per
 # scan, each byte for byte equal to lmsc_reference's (the C API without ROS) and its ~occupancy grid cell
-# for cell equal to the Rust library's map (occupancy_reference), hostile clouds rejected
+# for cell equal to the map the CLI writes for the same scan (`lmsc-runtime --occupancy`; with a tf pose,
+# which the CLI cannot take, the Rust library's map from occupancy_reference), hostile clouds rejected
 # without output, the deadline mode's scale choice, SIGINT stopping the node within a second, the launch
 # file, and a master killed and restarted under a running node. First, ros/test/kitti_to_bag_times.py
 # checks the converter's --times stamps and point layout (it needs only ROS's Python packages).
@@ -90,15 +91,32 @@ for dx in 2 4; do
 done
 cmp -s "$tmp/ref_tf2/s8/000000.voxels" "$tmp/ref_tf4/s8/000000.voxels" && fail "x + 2 m and x + 4 m give the same 1:8 reference"
 
-# ~occupancy's references: the map_server pairs (FRAME.yaml + FRAME.pgm) the CLI's --occupancy writes,
-# from the Rust library alone (runtime/examples/occupancy_reference.rs), beside the voxel references. The
-# tf phase's node also gets occupancy parameters (a narrower band, vegetation as ground), and its 1:4
+# ~occupancy's references: the map_server pairs (FRAME.yaml + FRAME.pgm, FRAME_1_S.* below 1:1) beside
+# the voxel references. At the default mount they are the CLI's own output (`lmsc-runtime --occupancy`
+# on the two scans, the node's 2 threads); with a tf pose, which the CLI cannot take, the Rust library's
+# (runtime/examples/occupancy_reference.rs), which must write the CLI's bytes where both apply. The tf
+# phase's node also gets occupancy parameters (a narrower band, vegetation as ground), and its 1:4
 # reference the same options; they must change the map.
 occ_params=(_band_min:=0.2 _band_max:=1.2 _ground_classes:=9,10,11,12,17,15
   _obstacle_classes:=1,2,3,4,5,6,7,8,13,14,16,18,19)
 occ_flags=(--band 0.2 1.2 --ground 9,10,11,12,17,15 --obstacles 1,2,3,4,5,6,7,8,13,14,16,18,19)
 occ_ref() { cargo run -q -p lmsc-runtime --example occupancy_reference -- models "$@" "$tmp/000000.bin" "$tmp/000005.bin"; }
-for s in 1 2 4 8; do occ_ref $s "$tmp/ref/s$s"; done
+cargo build -q -p lmsc-cli
+cli=$(bash scripts/target_dir.sh debug)/lmsc-runtime
+mkdir -p "$tmp/scans"
+cp "$tmp/000000.bin" "$tmp/000005.bin" "$tmp/scans/"
+for s in 1 2 4 8; do
+  "$cli" --models models --scale 1_$s --input "$tmp/scans" --out "$tmp/ref/s$s" --occupancy --threads 2 --quiet ||
+    fail "lmsc-runtime --occupancy at 1:$s"
+  stem=000000; [ $s = 1 ] || stem=000000_1_$s
+  [ -s "$tmp/ref/s$s/$stem.pgm" ] && [ -s "$tmp/ref/s$s/$stem.yaml" ] || fail "no $stem.pgm + .yaml from the CLI at 1:$s"
+done
+mkdir -p "$tmp/lib/s4"
+occ_ref 4 "$tmp/lib/s4"
+for f in 000000_1_4 000005_1_4; do
+  cmp "$tmp/ref/s4/$f.pgm" "$tmp/lib/s4/$f.pgm" && cmp "$tmp/ref/s4/$f.yaml" "$tmp/lib/s4/$f.yaml" ||
+    fail "the CLI's and the library's 1:4 maps of $f differ"
+done
 for dx in 2 4; do
   for s in 4 8; do
     flags=()
@@ -108,7 +126,7 @@ for dx in 2 4; do
 done
 mkdir -p "$tmp/ref_tf2_default/s4"
 LMSC_POSE="1 0 0 2  0 1 0 0  0 0 1 0  0 0 0 1" occ_ref 4 "$tmp/ref_tf2_default/s4"
-cmp -s "$tmp/ref_tf2/s4/000000.pgm" "$tmp/ref_tf2_default/s4/000000.pgm" && fail "the occupancy parameters do not change the 1:4 map"
+cmp -s "$tmp/ref_tf2/s4/000000_1_4.pgm" "$tmp/ref_tf2_default/s4/000000_1_4.pgm" && fail "the occupancy parameters do not change the 1:4 map"
 
 port=$(/usr/bin/python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 export ROS_MASTER_URI=http://127.0.0.1:$port ROS_IP=127.0.0.1 ROS_HOME=$tmp/ros_home ROS_LOG_DIR=$tmp/ros_log

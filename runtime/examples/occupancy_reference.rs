@@ -1,7 +1,8 @@
-//! The occupancy grid the CLI's `--occupancy` will write, from the Rust library alone: each KITTI scan is
+//! The occupancy grid the CLI's `--occupancy` writes, from the Rust library alone: each KITTI scan is
 //! voxelized as a PointCloud2 (`embed::complete_cloud`, the C API's path), completed at SCALE and
-//! projected with `nav`; `OUT_DIR/FRAME.yaml` + `FRAME.pgm` are map_server's pair. ros/test/e2e.sh
-//! compares lmsc_node's `~occupancy` with these cell for cell.
+//! projected with `nav`; `OUT_DIR/FRAME.yaml` + `FRAME.pgm` (`FRAME_1_S.*` below 1:1, as the CLI names
+//! them) are map_server's pair. ros/test/e2e.sh compares them with the CLI's own `--occupancy` files
+//! and, where the pose comes from tf (which the CLI cannot take), with lmsc_node's `~occupancy`.
 //!
 //! ```text
 //! cargo run -p lmsc-runtime --example occupancy_reference -- MODELS_DIR SCALE OUT_DIR SCAN.bin... \
@@ -126,6 +127,11 @@ fn main() -> Result<()> {
             .and_then(|n| n.to_str())
             .and_then(|n| n.split('.').next())
             .context("scan name")?;
+        // Named as the CLI names its outputs: the scale appended below 1:1.
+        let stem = match scale {
+            Scale::S1_1 => stem.to_string(),
+            s => format!("{stem}_{}", s.name()),
+        };
         let yaml = PathBuf::from(out).join(format!("{stem}.yaml"));
         write_occupancy(&c, &options, &yaml)?;
         let [free, occupied, unknown] = occupancy_grid(&c, &options)?.counts();
