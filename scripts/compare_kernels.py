@@ -9,7 +9,7 @@ Usage: $LMSC_PYTHON scripts/compare_kernels.py --models models --input data/synt
        [--scales 1_8,1_4,1_2,1_1] [--kernels native,native-int8] [--runtime PATH]
 
 --runtime defaults to lmsc-runtime in cargo's release folder (scripts/target_dir.sh: CARGO_TARGET_DIR
-included); build it first with `cargo build --release -p lmsc-runtime`.
+included); build it first with `cargo build --release -p lmsc-cli` (the package that holds the binary).
 """
 
 import argparse
@@ -45,7 +45,7 @@ def main():
     a.runtime = a.runtime or release_binary("lmsc-runtime", "--runtime")
     if not (os.path.isfile(a.runtime) and os.access(a.runtime, os.X_OK)):
         sys.exit(f"{a.runtime} not found or not executable: build it first "
-                 "(cargo build --release -p lmsc-runtime) or pass --runtime PATH")
+                 "(cargo build --release -p lmsc-cli) or pass --runtime PATH")
     ka, kb = a.kernels.split(",")
     with tempfile.TemporaryDirectory() as tmp:
         print(f"{'scale':<6}{'agree %':>10}{'agree occ %':>13}  {ka} IoU/mIoU   {kb} IoU/mIoU   frames")

@@ -43,10 +43,9 @@ impl Extras {
         if let Some(options) = &self.occupancy {
             options.check().context("--occupancy")?;
         }
-        if let Some(list) = self.octomap.as_ref().and_then(|o| o.classes.as_ref()) {
-            if let Some(c) = list.iter().find(|&&c| c == 0) {
-                bail!("--octomap-classes lists class {c}, empty space: list classes 1..");
-            }
+        let classes = self.octomap.as_ref().and_then(|o| o.classes.as_ref());
+        if classes.is_some_and(|list| list.contains(&0)) {
+            bail!("--octomap-classes lists class 0, empty space: list classes 1..");
         }
         Ok(())
     }
