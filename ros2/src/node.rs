@@ -21,7 +21,7 @@ use crate::Error;
 use futures::{pin_mut, FutureExt, StreamExt};
 use lmsc_runtime::anytime::AnytimeScale;
 use lmsc_runtime::embed::{check_point_input, complete_cloud};
-use lmsc_runtime::engine::{Engine, EngineOptions};
+use lmsc_runtime::engine::{Engine, EngineOptions, Verify};
 use lmsc_runtime::voxelize::SensorPose;
 use ros2_client::dds::rustdds::DomainParticipantBuilder;
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
@@ -46,6 +46,8 @@ pub fn open_engine(p: &Params) -> Result<Engine, Error> {
         spinning: Some(false),
         scales: (p.deadline_ms <= 0.0).then(|| vec![p.scale]),
         observed: p.observed,
+        // Unattended, as the C API: a graph without a manifest digest is refused, not run.
+        verify: Verify::Strict,
         ..EngineOptions::default()
     };
     let engine = Engine::open_with(&p.models_dir, &options).map_err(|e| {
