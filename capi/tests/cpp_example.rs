@@ -77,7 +77,12 @@ fn header_is_strict_c99() {
         .arg(format!("-Wl,-rpath,{}", lib.display()))
         .arg("-o")
         .arg(dir.path().join("use")));
-    let status = Command::new(dir.path().join("use")).status().unwrap();
+    // LD_LIBRARY_PATH at this build's library: cargo's own names target/PROFILE first, where a reused
+    // checkout may keep an older liblmsc.so (a RUNPATH loses to it).
+    let status = Command::new(dir.path().join("use"))
+        .env("LD_LIBRARY_PATH", &lib)
+        .status()
+        .unwrap();
     assert!(status.success(), "the C program found an ABI mismatch");
 }
 
