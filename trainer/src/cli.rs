@@ -59,6 +59,9 @@ pub enum Command {
     SynthStats(lmsc_datagen::cli::SynthStatsArgs),
     /// The default job with its knobs: simulated data -> train -> export -> run.
     Pipeline(crate::pipeline::PipelineArgs),
+    /// A finished job's real-data protocol with the scans cut to 32, 16 and 8 layers (the LMSCNet
+    /// paper's ablation): nested IoU / mIoU per scale and layer count.
+    Beams(crate::pipeline::beams::BeamsArgs),
     /// Print a shell completion script (e.g. `trainer completions zsh > _trainer`).
     #[command(hide = true)]
     Completions(lmsc_cli::args::CompletionsArgs),
@@ -113,6 +116,10 @@ pub struct TrainArgs {
     /// Chance per training sample of dropping every other beam, as a 32-beam sensor sees (0 = off).
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub beam_drop: f32,
+    /// Chance per training sample of reading its input at 32, 16 or 8 LiDAR layers instead, where the
+    /// frames have those inputs (`pipeline` prepares them for the real frames) (0 = off).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub layer_drop: f32,
     /// Pitch each training sample by an angle drawn from +-DEG about the sensor's lateral axis, as
     /// when the road climbs or falls (0 = off).
     #[arg(long, value_name = "DEG", default_value_t = 0.0)]

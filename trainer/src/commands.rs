@@ -65,6 +65,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
                 yaw_deg: a.yaw,
                 beam_drop: a.beam_drop,
                 pitch_deg: a.pitch,
+                layer_drop: a.layer_drop,
             },
             class_weights: a.class_weights,
             lr: a.lr,

@@ -34,6 +34,7 @@ fn main() {
         Some(Command::Synth(a)) => lmsc_datagen::cli::run_synth(&a),
         Some(Command::SynthStats(a)) => lmsc_datagen::cli::run_synth_stats(&a),
         Some(Command::Pipeline(a)) => lmsc_trainer::pipeline::run_pipeline(&a),
+        Some(Command::Beams(a)) => lmsc_trainer::pipeline::beams::run(&a).map(|_| ()),
         Some(Command::Completions(a)) => {
             lmsc_cli::args::write_completions(Cli::command(), a.shell, &mut std::io::stdout());
             Ok(())

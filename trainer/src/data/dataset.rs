@@ -200,6 +200,15 @@ impl Dataset {
         })
     }
 
+    /// A frame's input at `layers` LiDAR layers ([`super::layers`]), when the dataset has it.
+    pub fn load_layers(&self, index: usize, layers: usize) -> Result<Option<Vec<u8>>> {
+        let p = self.frames[index].path(&super::layers::variant_ext(layers));
+        if !p.is_file() {
+            return Ok(None);
+        }
+        Ok(Some(voxel::read_occupancy(&p, self.dims, self.release)?))
+    }
+
     fn coarse(&self, frame: &Frame, fine: &[u8], scale: Scale) -> Result<Vec<u8>> {
         let cdims = self.dims.at(scale)?;
         let lp = frame.scaled("label", scale);

@@ -7,6 +7,7 @@ use super::augment::{flip_sample, informed_crop, Flip};
 use super::dataset::{Dataset, Sample};
 use anyhow::{Context, Result};
 use rand::seq::SliceRandom;
+use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
@@ -71,6 +72,14 @@ pub fn epoch_order(len: usize, opts: &LoaderOptions, epoch: usize) -> Vec<usize>
 fn prepare(ds: &Dataset, index: usize, opts: &LoaderOptions, seed: u64) -> Result<Sample> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut s = ds.load(index)?;
+    // Drawn only when asked, so runs without it keep their random streams.
+    if opts.sensor.layer_drop > 0.0 && rng.random::<f32>() < opts.sensor.layer_drop {
+        let layers =
+            super::layers::LAYER_COUNTS[rng.random_range(0..super::layers::LAYER_COUNTS.len())];
+        if let Some(g) = ds.load_layers(index, layers)? {
+            s.occupancy = g;
+        }
+    }
     opts.sensor.apply(&mut s, &mut rng)?;
     if let Some(side) = opts.crop {
         s = informed_crop(

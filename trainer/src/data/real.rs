@@ -10,6 +10,7 @@
 //! never read, 11-21 have no labels.
 
 use crate::data::dataset::TRAIN_SEQUENCES;
+use crate::data::layers;
 use anyhow::{bail, Context, Result};
 use lmsc_datagen::ssc_labels::{build_sequence, SscOptions};
 use lmsc_runtime::formats::voxel::{read_occupancy, read_packed, Release};
@@ -154,6 +155,18 @@ pub fn prepare(source: &Path, work: &Path, opts: &RealOptions, progress: bool) -
             build_sequence(scans.dir(), &o, progress)
                 .with_context(|| format!("building SSC labels for {}", scans.dir().display()))?;
             write_atomic(&marker, b"complete\n")?;
+        }
+        for root in [&train_root, &eval_root] {
+            let out = Sequence::in_root(root, seq).voxels();
+            let n = layers::write_variants(&scans, &out, GridDims::SEMANTIC_KITTI)
+                .with_context(|| format!("fewer-layer inputs of sequence {seq}"))?;
+            if progress && n > 0 {
+                eprintln!(
+                    "sequence {seq}: {n} frames at {:?} layers in {}",
+                    layers::LAYER_COUNTS,
+                    out.display()
+                );
+            }
         }
     }
     let density = measure_density(&src, &train_root, &eval_root, &sequences)?;

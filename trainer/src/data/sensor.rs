@@ -26,6 +26,10 @@ pub struct SensorAugment {
     /// Pitch drawn uniformly from +-this many degrees per sample, about the sensor's lateral axis.
     #[serde(default)]
     pub pitch_deg: f32,
+    /// Chance per sample of reading its input at 32, 16 or 8 layers instead (one drawn uniformly),
+    /// where the dataset has those inputs ([`super::layers`]: the real frames); others keep theirs.
+    #[serde(default)]
+    pub layer_drop: f32,
 }
 
 impl SensorAugment {
@@ -45,6 +49,11 @@ impl SensorAugment {
             (0.0..=30.0).contains(&self.pitch_deg),
             "--pitch {}: must be degrees in 0..=30",
             self.pitch_deg
+        );
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.layer_drop),
+            "--layer-drop {}: must be a probability in 0..=1",
+            self.layer_drop
         );
         Ok(())
     }
@@ -298,9 +307,18 @@ mod tests {
                 yaw_deg,
                 beam_drop,
                 pitch_deg,
+                layer_drop: 0.0,
             };
             let err = aug.validate().unwrap_err();
             assert!(err.to_string().contains("must be"), "{err}");
+        }
+        for layer_drop in [-0.5, 1.01, f32::NAN] {
+            let aug = SensorAugment {
+                layer_drop,
+                ..SensorAugment::default()
+            };
+            let err = aug.validate().unwrap_err();
+            assert!(err.to_string().contains("--layer-drop"), "{err}");
         }
     }
 

@@ -105,6 +105,10 @@ pub struct PipelineArgs {
     /// Fine-tuning chance per sample of dropping every other beam (0 = off).
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub real_beam_drop: f32,
+    /// Fine-tuning chance per real sample of its input at 32, 16 or 8 layers instead (every 2nd, 4th
+    /// or 8th ring of the scan, as the LMSCNet paper's ablation; 0 = off) (docs/training.md, "Fewer beams").
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub real_layer_drop: f32,
     /// Fine-tuning pitch about the sensor's lateral axis, +-DEG per sample (0 = off). Real roads climb
     /// and fall (sequence 09 climbs ~4 degrees, 10 falls below the grid). +-1.5 (`runs/r14`, shipped)
     /// mends fold 09+10 (1:1 IoU 31.1 -> 49.7) and keeps the mIoU; +-3 (`runs/r13`) lifts IoU further

@@ -9,9 +9,11 @@
 //! This file is the story, in stage order; each stage is in its own module: [`args`] (the knobs),
 //! `sim` (simulated data, pre-training), `real` (real frames, fine-tuning), `choices` (protocol,
 //! adjustment, fusion), `ship` (the shipped model's export), `checks` (the runtime on the graphs),
-//! [`stages`] (stage times), `card` and `summary` (what is written and printed at the end).
+//! [`stages`] (stage times), `card` and `summary` (what is written and printed at the end); [`beams`]
+//! scores a finished job's folds at fewer LiDAR layers (`trainer beams`).
 
 pub mod args;
+pub mod beams;
 mod card;
 mod checks;
 mod choices;

@@ -98,6 +98,7 @@ pub(super) fn schedule(a: &PipelineArgs, sim_ckpt: &Path) -> FineTune {
             yaw_deg: a.real_yaw,
             beam_drop: a.real_beam_drop,
             pitch_deg: a.real_pitch,
+            layer_drop: a.real_layer_drop,
         },
         class_weights: a.real_class_weights,
         lr: a.real_lr,
