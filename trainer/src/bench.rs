@@ -127,7 +127,7 @@ pub fn bench_train(batch: usize, iters: usize, grid: GridDims) -> Result<TrainSt
     for k in 0..=iters.max(1) {
         let t = Instant::now();
         let outs = net.forward(&x, &scales, true)?;
-        let (loss, _) = total_loss(&outs, &targets, &w)?;
+        let (loss, _) = total_loss(&outs, &targets, &w, 0.0)?;
         adam.zero_grad();
         loss.backward();
         adam.step();

@@ -140,6 +140,10 @@ pub struct TrainArgs {
     /// the loss leaves empty out (the heads learn its class, never whether it is empty).
     #[arg(long)]
     pub observed_loss: bool,
+    /// Weight of a Lovász-softmax term beside each scale's cross-entropy: an IoU surrogate that
+    /// weighs every class alike (0 = the reference loss).
+    #[arg(long, value_name = "W", default_value_t = 0.0)]
+    pub lovasz: f64,
     /// In full epochs the 1:1 head runs on a random N x N window of each crop only (the rest of the
     /// network sees the whole crop): about (N / crop)^2 of its cost.
     #[arg(long, value_name = "N")]

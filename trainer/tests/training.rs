@@ -64,7 +64,8 @@ fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
         w,
     } = fixed_batch();
     let mut adam = Adam::new(net.trainable_named(), 1e-3);
-    let loss = |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w).unwrap();
+    let loss =
+        |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w, 0.0).unwrap();
     let (l0, _) = loss(&net);
     adam.zero_grad();
     l0.backward();
@@ -94,7 +95,7 @@ fn adam_overfits_two_tiny_samples_to_train_miou_above_0_9() {
     let mut miou = 0.0;
     for step in 1..=steps {
         let outs = net.forward(&x, &scales, true).unwrap();
-        let (loss, _) = total_loss(&outs, &t, &w).unwrap();
+        let (loss, _) = total_loss(&outs, &t, &w, 0.0).unwrap();
         adam.zero_grad();
         loss.backward();
         adam.step();

@@ -122,6 +122,10 @@ pub struct PipelineArgs {
     /// (`trainer train --observed-loss`).
     #[arg(long)]
     pub real_observed_loss: bool,
+    /// Fine-tuning weight of a Lovász-softmax term beside each scale's cross-entropy (0 = off;
+    /// `trainer train --lovasz`).
+    #[arg(long, value_name = "W", default_value_t = 0.0)]
+    pub real_lovasz: f64,
     /// Fine-tuning's full epochs run the 1:1 head on a random N x N window of each crop
     /// (`trainer train --head-window`; 0: on the whole crop). A 32 window of the 64 crop costs a
     /// third of the time, so the schedule's 34 full epochs take what 12 took without it.

@@ -215,6 +215,12 @@ fn fine_tuning(a: &PipelineArgs, r: &RealOutcome) -> String {
     if let Some(w) = f.head_window {
         s += &format!("  In full epochs the 1:1 head trains on a random {w}x{w} window of each crop (`--real-head-window`).\n");
     }
+    if f.lovasz > 0.0 {
+        s += &format!(
+            "  Loss: each scale's weighted cross-entropy plus {} x its Lovász-softmax (`--real-lovasz`).\n",
+            f.lovasz
+        );
+    }
     if f.observed_loss {
         s += "  Observed-voxel loss (`--real-observed-loss`): where the scan hit a voxel, empty is left out of the loss.\n";
     }

@@ -1,5 +1,6 @@
 //! The reference loss: per scale a class-weighted cross-entropy (ignore 255, weighted mean over the
-//! batch's valid voxels); the total is the mean over the trained scales.
+//! batch's valid voxels); the total is the mean over the trained scales. Optionally, per scale, a
+//! Lovász-softmax term beside it ([`lovasz_softmax`]).
 
 use anyhow::{ensure, Result};
 use lmsc_runtime::grid::IGNORE_LABEL;
@@ -94,11 +95,60 @@ pub fn scale_loss(logits: &Tensor, target: &Tensor, weights: &Tensor) -> Tensor 
     )
 }
 
-/// Mean of the per-scale losses; also returns each scale's value for logging.
+/// Lovász-softmax (Berman, Rannen Triki and Blaschko, CVPR 2018) of logits `[B, K, ...]` against int64
+/// targets `[B, ...]`: per class present in the batch, the Lovász extension of its Jaccard loss at the
+/// voxels' errors `|[t = c] - p_c|`, averaged over those classes; 255 is ignored. It is a convex
+/// surrogate of `1 - IoU_c` (exact on hard predictions), so it scores what the benchmark scores,
+/// every class alike, where the cross-entropy rewards accuracy and so the large classes.
+pub fn lovasz_softmax(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let k = logits.size()[1];
+    let probs = logits
+        .f_softmax(1, Kind::Float)?
+        .f_movedim([1i64], [-1i64])?
+        .f_reshape([-1, k])?;
+    let t = target.f_reshape([-1])?;
+    let keep = t.f_ne(IGNORE_LABEL as i64)?.f_nonzero()?.f_squeeze_dim(1)?;
+    let (probs, t) = (probs.f_index_select(0, &keep)?, t.f_index_select(0, &keep)?);
+    let mut parts = Vec::new();
+    for c in 0..k {
+        let fg = t.f_eq(c)?.to_kind(Kind::Float);
+        if fg.f_sum(Kind::Float)?.double_value(&[]) == 0.0 {
+            continue;
+        }
+        let errors = (&fg - probs.f_select(1, c)?).f_abs()?;
+        let (sorted, order) = errors.f_sort(0, true)?;
+        let grad = lovasz_grad(&fg.f_index_select(0, &order)?)?;
+        parts.push(sorted.f_dot(&grad)?);
+    }
+    Ok(match parts.is_empty() {
+        // Nothing labelled: no term, but keep the graph so backward still runs.
+        true => logits.f_sum(Kind::Float)? * 0.0,
+        false => Tensor::stack(&parts, 0).f_mean(Kind::Float)?,
+    })
+}
+
+/// The Lovász extension's weights for ground truth sorted by decreasing error: the increments of the
+/// Jaccard loss as the sorted voxels are added to the mispredicted set one by one.
+fn lovasz_grad(fg_sorted: &Tensor) -> Result<Tensor> {
+    let gts = fg_sorted.f_sum(Kind::Float)?;
+    let intersection = &gts - fg_sorted.f_cumsum(0, Kind::Float)?;
+    let union = &gts + (fg_sorted.f_ones_like()? - fg_sorted).f_cumsum(0, Kind::Float)?;
+    let jaccard = intersection.f_div(&union)?.f_neg()? + 1.0;
+    let n = jaccard.size()[0];
+    if n < 2 {
+        return Ok(jaccard);
+    }
+    let steps = jaccard.f_narrow(0, 1, n - 1)? - jaccard.f_narrow(0, 0, n - 1)?;
+    Ok(Tensor::f_cat(&[jaccard.f_narrow(0, 0, 1)?, steps], 0)?)
+}
+
+/// Mean of the per-scale losses (each the weighted cross-entropy, plus `lovasz` times the
+/// Lovász-softmax when positive); also returns each scale's value for logging.
 pub fn total_loss(
     logits: &[Tensor],
     targets: &[Tensor],
     weights: &Tensor,
+    lovasz: f64,
 ) -> Result<(Tensor, Vec<f64>)> {
     ensure!(
         !logits.is_empty() && logits.len() == targets.len(),
@@ -107,8 +157,14 @@ pub fn total_loss(
     let parts: Vec<Tensor> = logits
         .iter()
         .zip(targets)
-        .map(|(l, t)| scale_loss(l, t, weights))
-        .collect();
+        .map(|(l, t)| -> Result<Tensor> {
+            let ce = scale_loss(l, t, weights);
+            Ok(match lovasz > 0.0 {
+                true => ce + lovasz_softmax(l, t)? * lovasz,
+                false => ce,
+            })
+        })
+        .collect::<Result<_>>()?;
     let values = parts.iter().map(|p| p.double_value(&[])).collect();
     let total = Tensor::stack(&parts, 0).mean(Kind::Float);
     Ok((total, values))
@@ -177,8 +233,82 @@ mod tests {
             &[logits.shallow_clone(), logits],
             &[target.shallow_clone(), target],
             &w,
+            0.0,
         )
         .unwrap();
         assert!((total.double_value(&[]) - want).abs() < 1e-5 && parts.len() == 2);
+    }
+
+    /// On hard predictions the Lovász extension is the Jaccard loss itself: the mean over the
+    /// classes present of `1 - IoU_c`.
+    #[test]
+    fn lovasz_on_hard_predictions_is_one_minus_the_mean_iou_of_present_classes() {
+        let (k, n) = (20i64, 64usize);
+        let mut seed = 7u64;
+        let mut draw = |m: u64| {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) % m
+        };
+        let target: Vec<i64> = (0..n)
+            .map(|i| match i % 9 {
+                8 => 255,
+                _ => [0, 1, 9, 15][draw(4) as usize],
+            })
+            .collect();
+        let pred: Vec<i64> = target
+            .iter()
+            .map(|&t| match draw(3) {
+                0 => [0, 1, 9, 11][draw(4) as usize],
+                _ if t == 255 => 3,
+                _ => t,
+            })
+            .collect();
+        let mut logits = vec![-30f32; k as usize * n];
+        for (i, &p) in pred.iter().enumerate() {
+            logits[p as usize * n + i] = 30.0;
+        }
+        let logits = Tensor::from_slice(&logits).view([1, k, n as i64]);
+        let t = Tensor::from_slice(&target).view([1, n as i64]);
+        let got = lovasz_softmax(&logits, &t).unwrap().double_value(&[]);
+        let mut ious = Vec::new();
+        for c in 0..k {
+            let (mut tp, mut fp, mut fneg) = (0, 0, 0);
+            for (&tc, &pc) in target.iter().zip(&pred) {
+                if tc == 255 {
+                    continue;
+                }
+                match (tc == c, pc == c) {
+                    (true, true) => tp += 1,
+                    (false, true) => fp += 1,
+                    (true, false) => fneg += 1,
+                    _ => {}
+                }
+            }
+            if tp + fneg > 0 {
+                ious.push(tp as f64 / (tp + fp + fneg) as f64);
+            }
+        }
+        let want = 1.0 - ious.iter().sum::<f64>() / ious.len() as f64;
+        assert!(
+            ious.len() == 4 && (got - want).abs() < 1e-5,
+            "{got} vs {want} ({ious:?})"
+        );
+        // A perfect prediction costs nothing, and soft logits carry a gradient.
+        let mut perfect = vec![-30f32; k as usize * n];
+        for (i, &t) in target.iter().enumerate() {
+            perfect[(if t == 255 { 0 } else { t }) as usize * n + i] = 30.0;
+        }
+        let perfect = Tensor::from_slice(&perfect).view([1, k, n as i64]);
+        assert!(lovasz_softmax(&perfect, &t).unwrap().double_value(&[]) < 1e-6);
+        let soft =
+            Tensor::randn([1, k, n as i64], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        lovasz_softmax(&soft, &t).unwrap().backward();
+        assert!(soft.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
+        // All ignored: zero, still differentiable.
+        let none = Tensor::from_slice(&[255i64; 64]).view([1, 64]);
+        let z = lovasz_softmax(&soft, &none).unwrap();
+        assert_eq!(z.double_value(&[]), 0.0);
     }
 }

@@ -78,6 +78,10 @@ pub struct TrainOptions {
     /// heads learn only which class a hit voxel is, never whether it is empty.
     #[serde(default)]
     pub observed_loss: bool,
+    /// Weight of a Lovász-softmax term beside each scale's cross-entropy (0 = the reference loss):
+    /// an IoU surrogate, every class alike ([`super::loss::lovasz_softmax`]).
+    #[serde(default)]
+    pub lovasz: f64,
     /// In epochs that train it, the 1:1 head runs on a random window of this side of each batch's
     /// crop ([`crate::model::HeadWindow`]), at about (side / crop)^2 of its cost; the rest of the network, and
     /// every coarser head, still sees the whole crop.
@@ -141,6 +145,7 @@ impl TrainOptions {
             mix: None,
             coarse_epochs: 0,
             observed_loss: false,
+            lovasz: 0.0,
             head_window: None,
             val_every: 1,
             progress: false,
@@ -157,6 +162,11 @@ impl TrainOptions {
             );
         }
         self.sensor.validate()?;
+        ensure!(
+            self.lovasz >= 0.0 && self.lovasz.is_finite(),
+            "--lovasz {}: must be a weight >= 0 (0: cross-entropy only)",
+            self.lovasz
+        );
         ensure!(
             self.val_every >= 1,
             "--val-every {}: must be at least 1",

@@ -66,6 +66,9 @@ pub struct FineTune {
     /// [`TrainOptions::observed_loss`].
     #[serde(default)]
     pub observed_loss: bool,
+    /// [`TrainOptions::lovasz`].
+    #[serde(default)]
+    pub lovasz: f64,
     /// [`TrainOptions::head_window`].
     #[serde(default)]
     pub head_window: Option<usize>,
@@ -121,6 +124,7 @@ impl FineTune {
             mix: self.mix.clone(),
             coarse_epochs: self.coarse_epochs,
             observed_loss: self.observed_loss,
+            lovasz: self.lovasz,
             head_window: self.head_window,
             progress: self.progress,
             ..TrainOptions::new(real.train_root.clone(), out)
@@ -452,6 +456,7 @@ mod tests {
                 batch: 1,
                 crop: 8,
                 observed_loss: false,
+                lovasz: 0.0,
                 head_window: None,
                 crop_candidates: 1,
                 crop_focus: Default::default(),

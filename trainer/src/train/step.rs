@@ -52,9 +52,9 @@ pub(super) fn step(
     let (loss, _) = match opts.observed_loss {
         true => {
             let (outs, targets) = observed_targets(&outs, &targets, &x, scales)?;
-            total_loss(&outs, &targets, weights)?
+            total_loss(&outs, &targets, weights, opts.lovasz)?
         }
-        false => total_loss(&outs, &targets, weights)?,
+        false => total_loss(&outs, &targets, weights, opts.lovasz)?,
     };
     adam.zero_grad();
     loss.backward();
