@@ -191,6 +191,11 @@ pub struct RunArgs {
     /// arg-max (README, "Observed voxels").
     #[arg(long)]
     pub no_observed: bool,
+    /// Test-time flip average, for offline runs: each frame also runs mirrored left-right and the
+    /// two passes' logits are averaged (about twice the inference time; the summary's latency says
+    /// it). Off by default.
+    #[arg(long)]
+    pub tta: bool,
     /// Recompute frames whose outputs already exist.
     #[arg(long)]
     pub overwrite: bool,
@@ -295,6 +300,7 @@ impl RunArgs {
             },
             progress: !self.quiet,
             shard: self.shard,
+            tta: self.tta,
             ..RunConfig::new(model, input, output)
         })
     }

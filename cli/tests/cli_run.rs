@@ -664,3 +664,47 @@ fn hit_voxels_are_never_empty_unless_no_observed() {
         "without the rule the model calls no hit voxel empty: this test cannot see the rule"
     );
 }
+
+/// `--tta` runs each frame flip-averaged: the summary says so, the observed rule still holds, and on a
+/// real scan the labels are not the single pass's (the shipped model is not mirror-symmetric).
+#[test]
+fn tta_averages_with_the_mirror_and_says_so() {
+    let t = tempfile::tempdir().unwrap();
+    let scan = common::fixture_file(t.path(), "000005.bin");
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let run = |extra: &[&str]| {
+        let out = t.path().join(format!("out{}", extra.len()));
+        let mut args = vec![
+            "--models",
+            s(&models),
+            "--scale",
+            "1_8",
+            "--input",
+            s(&scan),
+            "--input-kind",
+            "velodyne",
+            "--threads",
+            "2",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        let o = lmsc(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        (
+            read_u16(&out.join("000005_1_8.label")),
+            stdout(&o) + &stderr(&o),
+        )
+    };
+    let (plain, said) = run(&[]);
+    assert!(!said.contains("--tta"), "{said}");
+    let (tta, said) = run(&["--tta"]);
+    assert!(said.contains("--tta: two passes"), "{said}");
+    assert_eq!(plain.len(), tta.len());
+    let differ = plain.iter().zip(&tta).filter(|(a, b)| a != b).count();
+    assert!(
+        differ > 0 && differ < plain.len() / 10,
+        "{differ} of {} voxels differ from the single pass",
+        plain.len()
+    );
+}

@@ -353,3 +353,65 @@ fn missing_ort_library_says_how_to_fix_it() {
         "{err}"
     );
 }
+
+/// The flip average is the arg-max of the mean of a pass on the grid and the mirrored-back pass on
+/// its y mirror, and so is itself mirror-equivariant; with the observed rule, no hit voxel is empty.
+#[test]
+fn flip_average_is_the_mean_of_both_passes_and_mirror_equivariant() {
+    use ndarray::{s, Zip};
+    let raw = EngineOptions {
+        observed: false,
+        ..Default::default()
+    };
+    let e = Engine::open_with(contract(), &raw).unwrap();
+    let occ = occupancy(1, 11).index_axis(Axis(0), 0).to_owned();
+    let mirror = occ.slice(s![.., ..;-1, ..]).to_owned();
+    for scale in [Scale::S1_1, Scale::S1_4] {
+        let a = e.complete_one(occ.view(), scale, Want::LOGITS).unwrap();
+        let b = e.complete_one(mirror.view(), scale, Want::LOGITS).unwrap();
+        let (la, lb) = (a.logits.unwrap(), b.logits.unwrap());
+        let mut mean = la.clone();
+        Zip::from(&mut mean)
+            .and(&lb.slice(s![.., .., .., ..;-1, ..]))
+            .for_each(|m, &v| *m = 0.5 * (*m + v));
+        let t = e
+            .complete_flip_averaged(occ.view(), scale, Want::LOGITS)
+            .unwrap();
+        assert_eq!(t.logits.as_ref().unwrap(), &mean, "{scale}");
+        let dims = t.labels.shape().to_vec();
+        for x in 0..dims[1] {
+            for y in 0..dims[2] {
+                for z in 0..dims[3] {
+                    let l: Vec<f32> = (0..mean.shape()[1])
+                        .map(|c| mean[[0, c, x, y, z]])
+                        .collect();
+                    let best = (0..l.len()).fold(0, |b, c| if l[c] > l[b] { c } else { b });
+                    assert_eq!(
+                        t.labels[[0, x, y, z]] as usize,
+                        best,
+                        "{scale} ({x},{y},{z})"
+                    );
+                }
+            }
+        }
+        let tm = e
+            .complete_flip_averaged(mirror.view(), scale, Want::LABELS)
+            .unwrap();
+        assert!(tm.logits.is_none());
+        assert_eq!(tm.labels, t.labels.slice(s![.., .., ..;-1, ..]), "{scale}");
+    }
+    // The observed rule on the averaged logits: a 1:1 voxel the scan hit is never empty.
+    let e = Engine::open(contract()).unwrap();
+    let t = e
+        .complete_flip_averaged(occ.view(), Scale::S1_1, Want::LABELS)
+        .unwrap();
+    for ((x, y, z), &o) in occ.indexed_iter() {
+        if o != 0 {
+            assert_ne!(
+                t.labels[[0, x, y, z]],
+                0,
+                "hit voxel ({x},{y},{z}) came out empty"
+            );
+        }
+    }
+}

@@ -69,6 +69,9 @@ pub struct RunConfig {
     pub progress: bool,
     /// Only this shard's frames; `None`: from the scheduler's variables ([`Shard::resolve`]).
     pub shard: Option<Shard>,
+    /// Average each frame with its left-right mirror ([`lmsc_runtime::engine::Engine::complete_flip_averaged`]):
+    /// two passes per frame, for offline runs.
+    pub tta: bool,
 }
 
 impl RunConfig {
@@ -90,6 +93,7 @@ impl RunConfig {
             engine: EngineOptions::default(),
             progress: true,
             shard: None,
+            tta: false,
         }
     }
 }
@@ -145,6 +149,7 @@ pub fn run(cfg: &RunConfig) -> Result<RunSummary> {
             scale: Some(scale),
             frames: frames.len(),
             graph_notices: info.notice.iter().cloned().collect(),
+            tta: cfg.tta,
             ..Default::default()
         },
         bar: progress::frames(frames.len(), !cfg.progress),
@@ -330,7 +335,12 @@ fn process(
         .with_context(|| format!("occupancy of {} does not fit {grid}", frame.input.display()))?;
 
     let t = Instant::now();
-    let completion = ctx.engine.complete_one(occ, ctx.scale, Want::LABELS)?;
+    let completion = match ctx.cfg.tta {
+        true => ctx
+            .engine
+            .complete_flip_averaged(occ, ctx.scale, Want::LABELS)?,
+        false => ctx.engine.complete_one(occ, ctx.scale, Want::LABELS)?,
+    };
     let inference = t.elapsed();
     let pred = completion.labels_of(0)?;
     let pred_flat: Vec<u8> = pred.iter().copied().collect();

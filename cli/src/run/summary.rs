@@ -30,6 +30,8 @@ pub struct RunSummary {
     pub notice: Option<String>,
     /// How the graph runs, when it is not as asked ([`GraphInfo::notice`](lmsc_runtime::engine::GraphInfo)).
     pub graph_notices: Vec<String>,
+    /// Every frame ran flip-averaged (`--tta`): its inference time is two passes and the averaging.
+    pub tta: bool,
 }
 
 impl fmt::Display for RunSummary {
@@ -48,7 +50,12 @@ impl fmt::Display for RunSummary {
         )?;
         writeln!(
             f,
-            "latency (inference): p50 {}, p95 {}; per frame incl. I/O: p50 {}, p95 {}",
+            "latency (inference{}): p50 {}, p95 {}; per frame incl. I/O: p50 {}, p95 {}",
+            if self.tta {
+                ", --tta: two passes and the averaging"
+            } else {
+                ""
+            },
             ms(&self.inference, 50.0),
             ms(&self.inference, 95.0),
             ms(&self.per_frame, 50.0),

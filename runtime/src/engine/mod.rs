@@ -20,6 +20,7 @@ mod options;
 mod ort_library;
 mod session;
 mod trust;
+mod tta;
 pub mod tuning;
 
 pub use metadata::GraphInfo;
