@@ -235,6 +235,10 @@ fn load_native(
         },
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
+    if !plan.fused.is_empty() && options.gate.enabled(plan.isa) {
+        plan.head
+            .set_gate(Some(options.gate_rule.unwrap_or_default()));
+    }
     if int8 {
         ensure!(
             !spec.ranges.is_empty(),

@@ -24,7 +24,7 @@ pub mod tuning;
 
 pub use metadata::GraphInfo;
 pub use options::{
-    EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Verify, Want,
+    EngineOptions, Gate, KernelOverrides, Kernels, Optimization, StageKernels, Verify, Want,
 };
 pub use ort_library::{
     environment, find_ort_library, loaded_ort_library, locate_ort_library, OrtSource,

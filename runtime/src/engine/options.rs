@@ -171,6 +171,61 @@ impl FromStr for Verify {
     }
 }
 
+/// Coarse-to-fine gating of the fused 1:1 head ([`crate::native::head::gate`]): compute it only
+/// near what the fused coarse heads or the scan see, every other voxel empty. Only graphs with fused
+/// coarse heads (the shipped 1:1) and the native head are gated.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Gate {
+    /// Today's exact path: every voxel computed.
+    Off,
+    /// Gated, with the default [`crate::native::head::gate::GateRule`].
+    On,
+    /// On where the bench measured it faster (docs/performance.md, "Gated 1:1 head"): on every ISA
+    /// the native head runs on.
+    #[default]
+    Auto,
+}
+
+impl Gate {
+    pub const ALL: [Gate; 3] = [Gate::Off, Gate::On, Gate::Auto];
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            Gate::Off => "off",
+            Gate::On => "on",
+            Gate::Auto => "auto",
+        }
+    }
+
+    /// Whether the head is gated on `isa`.
+    pub fn enabled(self, isa: crate::native::simd::Isa) -> bool {
+        match self {
+            Gate::Off => false,
+            Gate::On => true,
+            Gate::Auto => matches!(
+                isa.kind(),
+                crate::native::simd::IsaKind::Avx2 | crate::native::simd::IsaKind::Avx512
+            ),
+        }
+    }
+}
+
+impl fmt::Display for Gate {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Gate {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Gate::ALL
+            .into_iter()
+            .find(|v| v.name().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| invalid!("gate {s:?}: expected on, off or auto"))
+    }
+}
+
 /// Who runs one stage of the graph where the engine has a choice, for measuring one path against
 /// another (the CLI reads `LMSC_ENCODER` / `LMSC_DECODER=ort|native` into these).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -231,6 +286,10 @@ pub struct EngineOptions {
     pub observed: bool,
     /// Which native kernel runs where the engine would choose itself; for measurements.
     pub overrides: KernelOverrides,
+    /// Coarse-to-fine gating of the fused 1:1 head ([`Gate`]); `Off` is the ungated path.
+    pub gate: Gate,
+    /// The gate's margin and threshold, instead of the measured default (for measuring another).
+    pub gate_rule: Option<crate::native::head::gate::GateRule>,
 }
 
 impl Default for EngineOptions {
@@ -249,6 +308,8 @@ impl Default for EngineOptions {
             int8_float: None,
             observed: true,
             overrides: KernelOverrides::default(),
+            gate: Gate::default(),
+            gate_rule: None,
         }
     }
 }

@@ -4,6 +4,7 @@
 //! stay in registers for all 8 output channels while the 216 input taps stream past, so the only
 //! memory traffic is the input rows (L1/L2 resident) and one write per output.
 
+use super::gate::{any, Sets};
 use super::volume::{Volume, PAD, TAPS};
 use super::{Ptr, Store, PLANES};
 use crate::error::{ensure, rejected, Result};
@@ -116,6 +117,7 @@ impl Direct {
         logits: Option<&mut [f32]>,
         hit: Option<&[u8]>,
         prior: Option<super::PriorPtr>,
+        gate: Option<&Sets>,
     ) -> Result<()> {
         let dims = input.dims;
         let Buffers { x0, t, sum } = bufs;
@@ -128,12 +130,23 @@ impl Direct {
         let x0_ptr = Ptr(x0.data.as_mut_ptr());
         let t_ptr = Ptr(t.data.as_mut_ptr());
         let sum_ptr = Ptr(sum.data.as_mut_ptr());
-        let conv = |c: &Conv, input: &Volume, store: Store| {
+        let [nz, nx, _] = dims;
+        ensure!(
+            gate.is_none_or(|g| g.nz == nz
+                && g.nx == nx
+                && [&g.x0, &g.sum, &g.classes]
+                    .into_iter()
+                    .chain(&g.t)
+                    .all(|s| s.len() == nz * nx)
+                && g.t.len() == self.branches.len()),
+            rejected!("the gate's sets were made for another head")
+        );
+        let conv = |c: &Conv, input: &Volume, store: Store, rows: Option<&[u64]>| {
             // SAFETY: every volume has the input's geometry (checked above), so tap offsets computed on
             // the input address the margin-padded interior of each; each call reads one buffer and
             // writes another (or the same voxel it read, for the in-place residual sum); the label and
-            // logit buffers hold what `Head::run` checked.
-            unsafe { convolve(isa, dims, c, input, store) }
+            // logit buffers hold what `Head::run` checked; the gate's rows hold `nz * nx` masks.
+            unsafe { convolve(isa, dims, c, input, store, rows) }
         };
         conv(
             &self.conv0,
@@ -143,6 +156,7 @@ impl Direct {
                 addend: None,
                 relu: true,
             },
+            gate.map(|g| &g.x0[..]),
         );
         let last = self.branches.len() - 1;
         for (b, (c1, c2)) in self.branches.iter().enumerate() {
@@ -154,6 +168,7 @@ impl Direct {
                     addend: None,
                     relu: true,
                 },
+                gate.map(|g| &g.t[b][..]),
             );
             let addend = if b == 0 { x0_ptr } else { sum_ptr };
             conv(
@@ -164,6 +179,7 @@ impl Direct {
                     addend: Some(addend),
                     relu: b == last,
                 },
+                gate.map(|g| &g.sum[..]),
             );
         }
         conv(
@@ -176,6 +192,7 @@ impl Direct {
                 hit: hit.map(|h| Ptr(h.as_ptr().cast_mut())),
                 prior,
             },
+            gate.map(|g| &g.classes[..]),
         );
         Ok(())
     }
@@ -185,8 +202,16 @@ impl Direct {
 ///
 /// # Safety
 /// `input` and the store's buffers have the geometry of `dims` (volumes: `Volume::zeros(_, dims)`;
-/// labels `X*Y*Z` bytes, logits `classes` times as many floats).
-unsafe fn convolve(isa: Isa, dims: [usize; 3], conv: &Conv, input: &Volume, store: Store) {
+/// labels `X*Y*Z` bytes, logits `classes` times as many floats); `gate`, when given, holds one row
+/// mask per (x, z) (`[X][Z]`): only blocks with an active voxel are computed.
+unsafe fn convolve(
+    isa: Isa,
+    dims: [usize; 3],
+    conv: &Conv,
+    input: &Volume,
+    store: Store,
+    gate: Option<&[u64]>,
+) {
     let [_, nx, _] = dims;
     let taps = input.taps(conv.dilation);
     let job = RowJob {
@@ -196,6 +221,7 @@ unsafe fn convolve(isa: Isa, dims: [usize; 3], conv: &Conv, input: &Volume, stor
         input,
         taps: &taps,
         store,
+        gate,
     };
     (0..nx).into_par_iter().for_each(|x| {
         // SAFETY: the caller's contract; `x < nx`, and x rows are disjoint between workers.
@@ -210,6 +236,8 @@ struct RowJob<'a> {
     input: &'a Volume,
     taps: &'a [isize; TAPS],
     store: Store,
+    /// Row masks `[X][Z]` of the voxels to compute ([`Sets`]); `None`: all.
+    gate: Option<&'a [u64]>,
 }
 
 // SAFETY: shared read-only but for the store pointers, which each worker uses for its own x row.
@@ -256,9 +284,17 @@ impl RowJob<'_> {
             let [nz, _, ny] = self.dims;
             let step = NV * S::LANES;
             for z in 0..nz {
+                let mask = self.gate.map(|g| g[x * nz + z]);
+                if mask == Some(0) {
+                    continue;
+                }
                 let mut y0 = 0;
                 while y0 < ny {
                     let valid = (ny - y0).min(step);
+                    if mask.is_some_and(|m| !any(m, y0, y0 + valid)) {
+                        y0 += step;
+                        continue;
+                    }
                     match self.store {
                         Store::Volume { .. } => self.block8::<S, NV>(z, x, y0, valid),
                         // 20 accumulators per vector: one vector per block keeps them all in registers.
@@ -266,7 +302,9 @@ impl RowJob<'_> {
                             let mut y1 = y0;
                             while y1 < y0 + valid {
                                 let v = (y0 + valid - y1).min(S::LANES);
-                                self.block_classes::<S>(z, x, y1, v);
+                                if mask.is_none_or(|m| any(m, y1, y1 + v)) {
+                                    self.block_classes::<S>(z, x, y1, v);
+                                }
                                 y1 += S::LANES;
                             }
                         }

@@ -7,6 +7,7 @@
 //! arg-max are fused into the convolutions' stores, so the 20-class logits never exist unless asked for.
 
 mod direct;
+pub mod gate;
 mod volume;
 pub mod winograd;
 
@@ -142,12 +143,25 @@ pub struct Head {
     direct: direct::Direct,
     wino: winograd::Plan,
     algo: HeadAlgo,
+    dilations: Vec<usize>,
+    /// Coarse-to-fine gating ([`gate`]), applied when a call brings a [`Prior`].
+    gate: Option<gate::GateRule>,
 }
 
 /// The head's working buffers (~4 x 83 MB at 1:1), kept between calls.
 pub struct Scratch {
     input: Volume,
     bufs: Buffers,
+    /// The last call's gate, when it was gated.
+    gate: gate::Sets,
+    gated: bool,
+}
+
+impl Scratch {
+    /// The sets the last [`Head::run`] computed, when it was gated.
+    pub fn last_gate(&self) -> Option<&gate::Sets> {
+        self.gated.then_some(&self.gate)
+    }
 }
 
 /// The volumes between the convolutions, in the layout of the algorithm they were made for.
@@ -197,6 +211,8 @@ impl Head {
             direct: direct::Direct::new(conv0, conv1, conv2, classes, dilations)?,
             wino: winograd::Plan::new(dims, conv0, conv1, conv2, classes, dilations)?,
             algo: HeadAlgo::default_for(isa),
+            dilations: dilations.to_vec(),
+            gate: None,
         })
     }
 
@@ -215,6 +231,17 @@ impl Head {
         self
     }
 
+    /// This head gated by `rule` ([`gate`]) on calls that bring a [`Prior`], or never (`None`). A grid
+    /// wider than [`gate::MAX_Y`] along y runs ungated.
+    pub fn set_gate(&mut self, rule: Option<gate::GateRule>) {
+        self.gate = rule.filter(|_| self.dims[2] <= gate::MAX_Y);
+    }
+
+    /// The gate [`Head::run`] applies with a prior.
+    pub fn gate(&self) -> Option<gate::GateRule> {
+        self.gate
+    }
+
     /// The working buffers for [`Head::run`]; an error when memory cannot be had.
     pub fn scratch(&self) -> Result<Scratch> {
         let bufs = match self.algo {
@@ -224,13 +251,16 @@ impl Head {
         Ok(Scratch {
             input: Volume::zeros(1, self.dims)?,
             bufs,
+            gate: gate::Sets::default(),
+            gated: false,
         })
     }
 
     /// Runs the head on one `[Z][X][Y]` map: labels `[X][Y][Z]`, and logits `[C][X][Y][Z]` when given.
     /// With `hit` (`[X][Y][Z]`, from [`crate::observed::hit_mask_into`]) a voxel marked there takes its
     /// best non-empty class: the observed-voxel rule, fused into the arg-max. A `prior` is added to
-    /// the logits first.
+    /// the logits first; with a prior and [`Head::with_gate`], only the gate's voxels are computed and
+    /// the others are empty (logits 0 for empty, [`gate::SKIPPED_LOGIT`] for the other classes).
     pub fn run(
         &self,
         map: &[f32],
@@ -271,6 +301,12 @@ impl Head {
             scratch.input.dims == self.dims && scratch.input.c == 1,
             rejected!("scratch buffers were made for another head")
         );
+        let gate_seed = match (self.gate, &prior) {
+            (Some(rule), Some(p)) if p.factor >= 1 && x % p.factor == 0 => {
+                Some((rule, p.values, p.factor))
+            }
+            _ => None,
+        };
         let prior = match prior {
             None => None,
             Some(p) => {
@@ -298,19 +334,46 @@ impl Head {
             }
         };
         scratch.input.fill_channel0(map);
+        // The prior's size was checked above, so the seed reads it in bounds.
+        scratch.gated = false;
+        if let Some((rule, values, factor)) = gate_seed {
+            let seed = gate::seed(self.dims, values, factor, self.classes, hit, rule.threshold);
+            scratch
+                .gate
+                .build(&seed, self.dims, rule, &self.dilations, self.algo);
+            scratch.gated = true;
+        }
+        let sets = scratch.gated.then_some(&scratch.gate);
+        let mut logits = logits;
         match (&mut scratch.bufs, self.algo) {
-            (Buffers::Direct(b), HeadAlgo::Direct) => {
-                self.direct
-                    .run(self.isa, &scratch.input, b, labels, logits, hit, prior)
-            }
-            (Buffers::Winograd(b), HeadAlgo::Winograd) => {
-                self.wino
-                    .run(self.isa, &scratch.input, b, labels, logits, hit, prior)
-            }
+            (Buffers::Direct(b), HeadAlgo::Direct) => self.direct.run(
+                self.isa,
+                &scratch.input,
+                b,
+                labels,
+                logits.as_deref_mut(),
+                hit,
+                prior,
+                sets,
+            )?,
+            (Buffers::Winograd(b), HeadAlgo::Winograd) => self.wino.run(
+                self.isa,
+                &scratch.input,
+                b,
+                labels,
+                logits.as_deref_mut(),
+                hit,
+                prior,
+                sets,
+            )?,
             _ => bail!(rejected!(
                 "scratch buffers were made for the other head algorithm"
             )),
         }
+        if let Some(sets) = sets {
+            gate::clear_skipped(sets, self.dims, labels, logits);
+        }
+        Ok(())
     }
 }
 

@@ -2,6 +2,7 @@
 //! its fused stores, for one x row at a time.
 
 use super::{Geom, Plan, WConv, LANES, MAX_TILES, M_LEN, OUTS, POINTS, U_LEN};
+use crate::native::head::gate::any;
 use crate::native::head::volume::Volume;
 use crate::native::head::{arg_max_from, Ptr, Store, PLANES};
 use crate::native::simd::{Isa, IsaKind, Portable, Simd};
@@ -17,6 +18,7 @@ pub(super) unsafe fn conv_rows(
     input: Ptr<f32>,
     geom: &Geom,
     store: Store,
+    gate: Option<&[u64]>,
     x: usize,
 ) {
     let job = Job {
@@ -24,6 +26,7 @@ pub(super) unsafe fn conv_rows(
         input: input.0,
         geom,
         store,
+        gate,
     };
     // SAFETY: as for `conv0_rows`.
     unsafe {
@@ -40,10 +43,17 @@ pub(super) unsafe fn conv_rows(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn avx2_conv0(plan: &Plan, input: &Volume, out: Ptr<f32>, geom: &Geom, x: usize) {
+pub(super) unsafe fn avx2_conv0(
+    plan: &Plan,
+    input: &Volume,
+    out: Ptr<f32>,
+    geom: &Geom,
+    gate: Option<&[u64]>,
+    x: usize,
+) {
     // SAFETY: this function enables the features `Avx2` is written for (an AVX-512 token implies
     // them, see `Isa::available`); the caller's contract carries over.
-    unsafe { conv0_generic::<crate::native::simd::Avx2>(plan, input, out, geom, x) }
+    unsafe { conv0_generic::<crate::native::simd::Avx2>(plan, input, out, geom, gate, x) }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -60,6 +70,7 @@ pub(super) unsafe fn conv0_generic<S: Simd>(
     input: &Volume,
     out: Ptr<f32>,
     geom: &Geom,
+    gate: Option<&[u64]>,
     x: usize,
 ) {
     let [nz, _, ny] = plan.dims;
@@ -72,7 +83,11 @@ pub(super) unsafe fn conv0_generic<S: Simd>(
         let w = plan.conv0.w.as_ptr();
         let bias = S::load(plan.conv0.bias.as_ptr());
         for z in 0..nz {
+            let mask = gate.map(|g| g[x * nz + z]);
             for y0 in (0..ny).step_by(8) {
+                if mask.is_some_and(|m| !any(m, y0, (y0 + 8).min(ny))) {
+                    continue;
+                }
                 let base = src.add(input.at(0, z, x, y0));
                 let mut acc = [bias; 8];
                 for (t, &off) in taps.iter().enumerate() {
@@ -96,6 +111,8 @@ struct Job<'a> {
     input: *const f32,
     geom: &'a Geom,
     store: Store,
+    /// Row masks `[X][Z]` of the outputs to compute (`gate::Sets`); `None`: all.
+    gate: Option<&'a [u64]>,
 }
 
 /// Tiles of one row for dilation `d`: blocks of `4d` outputs, `d` interleaved tiles each.
@@ -170,6 +187,8 @@ impl Job<'_> {
         }
         let mut u = [0.0f32; U_LEN];
         let mut m = [0.0f32; M_LEN];
+        // The gated tiles of one z row, or `None` for all of them.
+        let mut active: Vec<usize> = Vec::new();
         // SAFETY: every load is at an interior voxel's (z, x) row shifted by at most `d <= PAD` rows and
         // planes, and at a y in `[y0 - d, y0 + 4d]` with `y0 < 4d * ceil(ny / 4d)`, i.e. within
         // `[-PAD, ny + 5d - 2] ⊂ [-PAD, ny + TAIL)`: inside the margins. `u` and `m` are indexed below
@@ -179,12 +198,25 @@ impl Job<'_> {
             let w0 = self.conv.w.as_ptr();
             for z in 0..nz {
                 let src = self.input.add(self.geom.at(z, x, 0));
-                for g in (0..nt).step_by(NT) {
-                    let cnt = (nt - g).min(NT);
+                let gated = self.gate.map(|g| g[x * nz + z]);
+                if let Some(mask) = gated {
+                    if mask == 0 {
+                        continue;
+                    }
+                    active.clear();
+                    active.extend((0..nt).filter(|&i| {
+                        let y0 = tile_y0(i, d);
+                        y0 < ny && any(mask, y0, (y0 + (OUTS - 1) * d + 1).min(ny))
+                    }));
+                }
+                let count = if gated.is_some() { active.len() } else { nt };
+                let tile = |k: usize| if gated.is_some() { active[k] } else { k };
+                for g in (0..count).step_by(NT) {
+                    let cnt = (count - g).min(NT);
                     // Tiles past `cnt` keep the last group's (finite) transforms; their sums are dropped.
                     for (tap, &off) in offs.iter().enumerate() {
                         for t in 0..cnt {
-                            let y0 = tile_y0(g + t, d) as isize;
+                            let y0 = tile_y0(tile(g + t), d) as isize;
                             let q = src.offset(off + (y0 - d as isize) * PLANES as isize);
                             let dv: [S::V; POINTS] =
                                 std::array::from_fn(|j| S::load(q.add(j * d * PLANES)));
@@ -219,7 +251,7 @@ impl Job<'_> {
                         }
                     }
                     for t in 0..cnt {
-                        let y0 = tile_y0(g + t, d);
+                        let y0 = tile_y0(tile(g + t), d);
                         let mut outv = [[S::zero(); OV]; OUTS];
                         for o in 0..OV {
                             let mp: [S::V; POINTS] = std::array::from_fn(|p| {

@@ -19,6 +19,7 @@
 
 mod kernel;
 
+use super::gate::Sets;
 use super::volume::{advise_huge_pages, Volume};
 use super::{PriorPtr, Ptr, Store, PLANES};
 use crate::error::{ensure, invalid, rejected, Result};
@@ -254,6 +255,7 @@ impl Plan {
         logits: Option<&mut [f32]>,
         hit: Option<&[u8]>,
         prior: Option<PriorPtr>,
+        gate: Option<&Sets>,
     ) -> Result<()> {
         let n: usize = self.dims.iter().product();
         let classes = crate::grid::NUM_CLASSES;
@@ -274,6 +276,17 @@ impl Plan {
             self.classes.bias.len() >= classes,
             rejected!("Winograd head has fewer than {classes} classes")
         );
+        let [nz, nx, _] = self.dims;
+        ensure!(
+            gate.is_none_or(|g| g.nz == nz
+                && g.nx == nx
+                && [&g.x0, &g.sum, &g.classes]
+                    .into_iter()
+                    .chain(&g.t)
+                    .all(|s| s.len() == nz * nx)
+                && g.t.len() == self.branches.len()),
+            rejected!("the gate's sets were made for another head")
+        );
         let Buffers { x0, t, sum } = bufs;
         let [x0p, tp, sump] = [x0, t, sum].map(|v| Ptr(v.data.as_mut_ptr()));
         let last = self.branches.len() - 1;
@@ -281,20 +294,23 @@ impl Plan {
         // each call reads one volume and writes another (or, for the residual sum, the voxel it read).
         unsafe {
             let geom = &self.geom;
-            self.each_x(|x| self.conv0_rows(isa, input, x0p, geom, x));
+            let x0_set = gate.map(|g| &g.x0[..]);
+            self.each_x(|x| self.conv0_rows(isa, input, x0p, geom, x0_set, x));
             for (b, (c1, c2)) in self.branches.iter().enumerate() {
                 let store = Store::Volume {
                     out: tp,
                     addend: None,
                     relu: true,
                 };
-                self.each_x(|x| conv_rows(isa, c1, x0p, geom, store, x));
+                let set = gate.map(|g| &g.t[b][..]);
+                self.each_x(|x| conv_rows(isa, c1, x0p, geom, store, set, x));
                 let store = Store::Volume {
                     out: sump,
                     addend: Some(if b == 0 { x0p } else { sump }),
                     relu: b == last,
                 };
-                self.each_x(|x| conv_rows(isa, c2, tp, geom, store, x));
+                let set = gate.map(|g| &g.sum[..]);
+                self.each_x(|x| conv_rows(isa, c2, tp, geom, store, set, x));
             }
             let store = Store::Classes {
                 labels: Ptr(labels.as_mut_ptr()),
@@ -303,7 +319,8 @@ impl Plan {
                 hit: hit.map(|h| Ptr(h.as_ptr().cast_mut())),
                 prior,
             };
-            self.each_x(|x| conv_rows(isa, &self.classes, sump, geom, store, x));
+            let set = gate.map(|g| &g.classes[..]);
+            self.each_x(|x| conv_rows(isa, &self.classes, sump, geom, store, set, x));
         }
         Ok(())
     }
@@ -317,15 +334,23 @@ impl Plan {
     ///
     /// # Safety
     /// `input` has this plan's dims (its margins cover the taps); `out` points at a buffer of geometry
-    /// `geom`; `x < nx`, and no other thread writes row `x`.
-    unsafe fn conv0_rows(&self, isa: Isa, input: &Volume, out: Ptr<f32>, geom: &Geom, x: usize) {
+    /// `geom`; `x < nx`, and no other thread writes row `x`; `gate` holds `nz * nx` row masks.
+    unsafe fn conv0_rows(
+        &self,
+        isa: Isa,
+        input: &Volume,
+        out: Ptr<f32>,
+        geom: &Geom,
+        gate: Option<&[u64]>,
+        x: usize,
+    ) {
         // SAFETY: `isa` came from CPU detection, so the CPU runs the code this dispatches to; the
         // caller's contract carries over.
         unsafe {
             match isa.kind() {
                 #[cfg(target_arch = "x86_64")]
-                IsaKind::Avx512 | IsaKind::Avx2 => avx2_conv0(self, input, out, geom, x),
-                _ => conv0_generic::<Portable>(self, input, out, geom, x),
+                IsaKind::Avx512 | IsaKind::Avx2 => avx2_conv0(self, input, out, geom, gate, x),
+                _ => conv0_generic::<Portable>(self, input, out, geom, gate, x),
             }
         }
     }
@@ -368,7 +393,7 @@ mod tests {
         };
         for x in 0..nx {
             // SAFETY: both volumes have geometry `g`; one thread.
-            unsafe { conv_rows(isa, &conv, Ptr(inp.data.as_mut_ptr()), &g, store, x) };
+            unsafe { conv_rows(isa, &conv, Ptr(inp.data.as_mut_ptr()), &g, store, None, x) };
         }
         let mut dense = vec![0.0; PLANES * n];
         for c in 0..PLANES {

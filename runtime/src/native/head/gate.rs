@@ -1,0 +1,465 @@
+//! Coarse-to-fine gating of the fused 1:1 head: which voxels each of its convolutions must compute.
+//!
+//! Why: at 1:1 about 6% of the grid comes out occupied, and the fused coarse heads ([`super::Prior`])
+//! already say where. A block of [`BLOCK`] voxels along y in one (z, x) row is *seeded* when a voxel
+//! of it was hit by the scan (so the observed-voxel rule never loses one) or lies in a coarse voxel
+//! whose best non-empty class scores within [`GateRule::threshold`] of empty. The seeds grown by
+//! [`GateRule::margin`] voxels are the class convolution's set; each earlier convolution's set is the
+//! set of every later one that reads it, grown by the reading convolution's radius (for the Winograd
+//! kernels, by the whole F(4,3) tile a read reaches, `4d` along y). Every value a computed voxel
+//! reads is then one this call wrote, never a previous frame's scratch, so on the final set the
+//! labels equal the ungated head's bit for bit. Voxels outside it are labelled empty.
+//!
+//! Sets are bit rows: one `u64` per (x, z) row, bit `b` for y in `[b * BLOCK, (b + 1) * BLOCK)`, so a
+//! row holds at most 64 blocks ([`MAX_Y`] voxels); a wider grid runs ungated.
+
+use super::HeadAlgo;
+use rayon::prelude::*;
+
+/// Voxels along y per block: one AVX2 vector, two Winograd F(4,3) tiles at dilation 1.
+pub const BLOCK: usize = 8;
+/// The widest y row a gate covers.
+pub const MAX_Y: usize = 64 * BLOCK;
+
+/// What the gate keeps, from measurement on real frames (docs/performance.md, "Gated 1:1 head").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GateRule {
+    /// Voxels the seeds grow by in z, x and y before the class convolution's set.
+    pub margin: usize,
+    /// A coarse voxel seeds when `max(non-empty) - empty > -threshold` in its prior (log-probabilities).
+    pub threshold: f32,
+}
+
+impl Default for GateRule {
+    fn default() -> Self {
+        GateRule {
+            margin: 2,
+            threshold: 4.0,
+        }
+    }
+}
+
+/// Logit written for every class but empty (which gets 0) at a voxel the gate skipped: empty wins
+/// an arg-max or a softmax there.
+pub const SKIPPED_LOGIT: f32 = -1.0e4;
+
+/// The per-convolution sets of one call, `[X][Z]` bit rows each.
+#[derive(Default, Clone, Debug)]
+pub struct Sets {
+    pub(crate) nz: usize,
+    pub(crate) nx: usize,
+    pub(crate) nyb: usize,
+    /// conv0's output.
+    pub(crate) x0: Vec<u64>,
+    /// Each branch's first convolution's output.
+    pub(crate) t: Vec<Vec<u64>>,
+    /// Every branch's second convolution's output (the residual sum).
+    pub(crate) sum: Vec<u64>,
+    /// The class convolution's (the labels computed).
+    pub(crate) classes: Vec<u64>,
+}
+
+/// Whether row mask `m` has a block holding a voxel of `[y0, y1)` (`y0 < y1`).
+#[inline(always)]
+pub(crate) fn any(m: u64, y0: usize, y1: usize) -> bool {
+    let (a, b) = (y0 / BLOCK, (y1 - 1) / BLOCK);
+    let width = b - a + 1;
+    let bits = if width >= 64 {
+        u64::MAX
+    } else {
+        ((1u64 << width) - 1) << a
+    };
+    m & bits != 0
+}
+
+/// y radius, in voxels, of the inputs a convolution of dilation `d` reads for one output.
+fn reach_y(algo: HeadAlgo, d: usize) -> usize {
+    match algo {
+        HeadAlgo::Direct => d,
+        // A tile's outputs y0 + k d (k < 4) read y0 - d ..= y0 + 4d.
+        HeadAlgo::Winograd => 4 * d,
+    }
+}
+
+impl Sets {
+    /// Fraction of the grid's blocks in the class convolution's set.
+    pub fn active_fraction(&self) -> f64 {
+        fraction(&self.classes, self.nz * self.nx * self.nyb)
+    }
+
+    /// Fraction of the grid's blocks conv0 computes (the largest set).
+    pub fn x0_fraction(&self) -> f64 {
+        fraction(&self.x0, self.nz * self.nx * self.nyb)
+    }
+
+    /// Whether voxel (z, x, y) is in the class convolution's set.
+    pub fn is_active(&self, z: usize, x: usize, y: usize) -> bool {
+        self.classes[x * self.nz + z] >> (y / BLOCK) & 1 == 1
+    }
+
+    /// Builds every set from the seed rows (`[X][Z]`) of a `[Z][X][Y]` head.
+    pub(crate) fn build(
+        &mut self,
+        seed: &[u64],
+        dims: [usize; 3],
+        rule: GateRule,
+        dilations: &[usize],
+        algo: HeadAlgo,
+    ) {
+        let [nz, nx, ny] = dims;
+        self.nz = nz;
+        self.nx = nx;
+        self.nyb = ny.div_ceil(BLOCK);
+        let m = rule.margin;
+        self.classes = self.dilate(seed, m, m.div_ceil(BLOCK));
+        self.sum = self.dilate(&self.classes, 1, reach_y(algo, 1).div_ceil(BLOCK));
+        self.t = dilations
+            .iter()
+            .map(|&d| self.dilate(&self.sum, d, reach_y(algo, d).div_ceil(BLOCK)))
+            .collect();
+        let mut x0 = self.sum.clone();
+        for (t, &d) in self.t.iter().zip(dilations) {
+            for (a, b) in x0
+                .iter_mut()
+                .zip(self.dilate(t, d, reach_y(algo, d).div_ceil(BLOCK)))
+            {
+                *a |= b;
+            }
+        }
+        self.x0 = x0;
+    }
+
+    /// `set` grown by `r` voxels in z and x and `ryb` blocks in y (a box: covers every tap offset).
+    pub(crate) fn dilate(&self, set: &[u64], r: usize, ryb: usize) -> Vec<u64> {
+        let (nz, nx) = (self.nz, self.nx);
+        let valid = if self.nyb >= 64 {
+            u64::MAX
+        } else {
+            (1u64 << self.nyb) - 1
+        };
+        let grown_y: Vec<u64> = set
+            .iter()
+            .map(|&w| {
+                let mut o = w;
+                for k in 1..=ryb.min(63) {
+                    o |= (w << k) | (w >> k);
+                }
+                o & valid
+            })
+            .collect();
+        let mut grown_z = vec![0u64; nz * nx];
+        for x in 0..nx {
+            for z in 0..nz {
+                let (a, b) = (z.saturating_sub(r), (z + r).min(nz - 1));
+                grown_z[x * nz + z] = grown_y[x * nz + a..=x * nz + b]
+                    .iter()
+                    .fold(0, |o, &w| o | w);
+            }
+        }
+        let mut out = vec![0u64; nz * nx];
+        for x in 0..nx {
+            let (a, b) = (x.saturating_sub(r), (x + r).min(nx - 1));
+            for z in 0..nz {
+                out[x * nz + z] = (a..=b).fold(0, |o, xx| o | grown_z[xx * nz + z]);
+            }
+        }
+        out
+    }
+}
+
+fn fraction(set: &[u64], blocks: usize) -> f64 {
+    let on: u64 = set.iter().map(|w| u64::from(w.count_ones())).sum();
+    on as f64 / blocks.max(1) as f64
+}
+
+/// The seed rows `[X][Z]` of a `[Z][X][Y]` head: blocks holding a hit voxel (`hit` `[X][Y][Z]`) or a
+/// voxel whose coarse prior (`values` `[X/f][Y/f][Z/f][C]`) is within `threshold` of non-empty.
+/// Sizes were checked by [`super::Head::run`].
+pub(crate) fn seed(
+    dims: [usize; 3],
+    values: &[f32],
+    factor: usize,
+    classes: usize,
+    hit: Option<&[u8]>,
+    threshold: f32,
+) -> Vec<u64> {
+    let [nz, nx, ny] = dims;
+    let f = factor.max(1);
+    let (cy, cz) = (ny / f, nz / f);
+    let occupied: Vec<bool> = values
+        .chunks(classes)
+        .map(|v| {
+            let best = v.iter().skip(1).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            best - v.first().copied().unwrap_or(0.0) > -threshold
+        })
+        .collect();
+    let mut seed = vec![0u64; nz * nx];
+    seed.par_chunks_mut(nz).enumerate().for_each(|(x, rows)| {
+        for y in 0..ny {
+            let bit = 1u64 << (y / BLOCK);
+            let c_row = ((x / f) * cy + y / f) * cz;
+            let h_row = (x * ny + y) * nz;
+            for (z, r) in rows.iter_mut().enumerate() {
+                let coarse = occupied.get(c_row + z / f).copied().unwrap_or(true);
+                let h = hit.is_some_and(|h| h.get(h_row + z).is_some_and(|&v| v != 0));
+                if coarse || h {
+                    *r |= bit;
+                }
+            }
+        }
+    });
+    seed
+}
+
+/// Labels (`[X][Y][Z]`) and logits (`[C][X][Y][Z]`) of the voxels outside the class set: empty.
+pub(crate) fn clear_skipped(
+    sets: &Sets,
+    dims: [usize; 3],
+    labels: &mut [u8],
+    logits: Option<&mut [f32]>,
+) {
+    let [nz, _, ny] = dims;
+    let row = ny * nz;
+    if row == 0 {
+        return;
+    }
+    labels.par_chunks_mut(row).enumerate().for_each(|(x, l)| {
+        for y in 0..ny {
+            for z in 0..nz {
+                if !sets.is_active(z, x, y) {
+                    l[y * nz + z] = 0;
+                }
+            }
+        }
+    });
+    if let Some(lg) = logits {
+        let per_class = labels.len();
+        for (c, plane) in lg.chunks_mut(per_class.max(1)).enumerate() {
+            let v = if c == 0 { 0.0 } else { SKIPPED_LOGIT };
+            plane.par_chunks_mut(row).enumerate().for_each(|(x, l)| {
+                for y in 0..ny {
+                    for z in 0..nz {
+                        if !sets.is_active(z, x, y) {
+                            l[y * nz + z] = v;
+                        }
+                    }
+                }
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A set as a dense voxel predicate.
+    fn has(s: &Sets, set: &[u64], z: isize, x: isize, y: isize) -> bool {
+        if z < 0 || x < 0 || y < 0 {
+            return false;
+        }
+        let (z, x, y) = (z as usize, x as usize, y as usize);
+        z < s.nz && x < s.nx && y < s.nyb * BLOCK && set[x * s.nz + z] >> (y / BLOCK) & 1 == 1
+    }
+
+    /// Every voxel a set needs read, within the reading convolution's reach, is in the set below it.
+    fn contains_dilation(s: &Sets, outer: &[u64], inner: &[u64], r: usize, ry: usize, what: &str) {
+        let (r, ry) = (r as isize, ry as isize);
+        for x in 0..s.nx as isize {
+            for z in 0..s.nz as isize {
+                for y in 0..(s.nyb * BLOCK) as isize {
+                    if !has(s, inner, z, x, y) {
+                        continue;
+                    }
+                    for dz in -r..=r {
+                        for dx in -r..=r {
+                            for dy in -ry..=ry {
+                                let (zz, xx, yy) = (z + dz, x + dx, y + dy);
+                                let inside = zz >= 0
+                                    && xx >= 0
+                                    && yy >= 0
+                                    && (zz as usize) < s.nz
+                                    && (xx as usize) < s.nx
+                                    && (yy as usize) < s.nyb * BLOCK;
+                                assert!(
+                                    !inside || has(s, outer, zz, xx, yy),
+                                    "{what}: ({z},{x},{y}) reads ({zz},{xx},{yy}) outside its set"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_set_contains_its_readers_dilated() {
+        let mut state = 99u64;
+        for (dims, algo) in [
+            ([6usize, 9, 40], HeadAlgo::Winograd),
+            ([7, 5, 17], HeadAlgo::Direct),
+            ([4, 12, 64], HeadAlgo::Direct),
+        ] {
+            for margin in [0, 1, 3] {
+                let [nz, nx, _] = dims;
+                let nyb = dims[2].div_ceil(BLOCK);
+                let seed: Vec<u64> = (0..nz * nx)
+                    .map(|_| {
+                        state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
+                        let w = state >> 7;
+                        // Sparse: about one block in 16.
+                        let sparse = w & (w >> 1) & (w >> 2) & (w >> 3);
+                        sparse & ((1u64 << nyb) - 1)
+                    })
+                    .collect();
+                let mut s = Sets::default();
+                let rule = GateRule {
+                    margin,
+                    threshold: 0.0,
+                };
+                s.build(&seed, dims, rule, &[1, 2, 3], algo);
+                contains_dilation(&s, &s.classes, &seed, margin, margin, "classes");
+                contains_dilation(&s, &s.sum, &s.classes, 1, reach_y(algo, 1), "sum");
+                for (t, d) in s.t.iter().zip([1, 2, 3]) {
+                    contains_dilation(&s, t, &s.sum, d, reach_y(algo, d), "t");
+                    contains_dilation(&s, &s.x0, t, d, reach_y(algo, d), "x0");
+                }
+                contains_dilation(&s, &s.x0, &s.sum, 0, 0, "x0 (residual)");
+                assert!(s.active_fraction() < 1.0 || margin > 0);
+            }
+        }
+    }
+
+    /// The gated head against the ungated one, both algorithms, every ISA: on the active set labels
+    /// and logits are bit-identical (the scratch first holds another frame's values), outside it
+    /// empty; every hit voxel is active; and something is skipped.
+    #[test]
+    fn gated_head_equals_ungated_on_active_voxels() {
+        use crate::native::head::tests::weights;
+        use crate::native::head::{Head, Prior};
+        use crate::native::simd::Isa;
+        let dims = [8usize, 12, 48];
+        let [nz, nx, ny] = dims;
+        let n = nz * nx * ny;
+        let mut seed = 11u64;
+        let c0 = weights(8, 1, &mut seed);
+        let c1: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
+        let c2: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
+        let cc = weights(20, 8, &mut seed);
+        let map: Vec<f32> = (0..n).map(|i| f32::from(i % 29 == 0)).collect();
+        let stale: Vec<f32> = (0..n).map(|i| ((i * 31 % 7) as f32) - 3.0).collect();
+        // A 1:2 prior: empty everywhere but one coarse voxel; everything occupied for the stale call.
+        let f = 2;
+        let pn = n / (f * f * f);
+        let (cy, cz) = (ny / f, nz / f);
+        let mut values = vec![0.0f32; pn * 20];
+        for (i, v) in values.iter_mut().enumerate() {
+            *v = if i % 20 == 0 { 0.0 } else { -20.0 };
+        }
+        let hot = ((2 * cy) + 3) * cz + 1;
+        values[hot * 20 + 5] = 3.0;
+        let all: Vec<f32> = vec![0.0; pn * 20];
+        // Two hit voxels far from the hot coarse voxel.
+        let mut hit = vec![0u8; n];
+        let far = [(11usize, 40usize, 6usize), (0, 0, 0)];
+        for &(x, y, z) in &far {
+            hit[(x * ny + y) * nz + z] = 1;
+        }
+        let rule = GateRule::default();
+        for isa in Isa::available() {
+            for algo in HeadAlgo::ALL {
+                let plain = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)
+                    .unwrap()
+                    .with_algo(algo);
+                let mut gated = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)
+                    .unwrap()
+                    .with_algo(algo);
+                gated.set_gate(Some(rule));
+                let prior = Prior {
+                    values: &values,
+                    factor: f,
+                };
+                let (mut lu, mut gu) = (vec![0u8; n], vec![0.0f32; 20 * n]);
+                let mut s = plain.scratch().unwrap();
+                plain
+                    .run(
+                        &map,
+                        &mut s,
+                        &mut lu,
+                        Some(&mut gu),
+                        Some(&hit),
+                        Some(prior),
+                    )
+                    .unwrap();
+                assert!(s.last_gate().is_none(), "an ungated head reported a gate");
+                let mut s = gated.scratch().unwrap();
+                let (mut lg, mut gg) = (vec![7u8; n], vec![1.0f32; 20 * n]);
+                let stale_prior = Prior {
+                    values: &all,
+                    factor: f,
+                };
+                gated
+                    .run(
+                        &stale,
+                        &mut s,
+                        &mut lg,
+                        Some(&mut gg),
+                        None,
+                        Some(stale_prior),
+                    )
+                    .unwrap();
+                gated
+                    .run(
+                        &map,
+                        &mut s,
+                        &mut lg,
+                        Some(&mut gg),
+                        Some(&hit),
+                        Some(prior),
+                    )
+                    .unwrap();
+                let sets = s.last_gate().unwrap();
+                let frac = sets.active_fraction();
+                assert!(frac > 0.0 && frac < 0.9, "{isa:?} {algo:?}: active {frac}");
+                let mut active = 0;
+                for x in 0..nx {
+                    for y in 0..ny {
+                        for z in 0..nz {
+                            let at = (x * ny + y) * nz + z;
+                            let on = sets.is_active(z, x, y);
+                            assert!(hit[at] == 0 || on, "hit voxel {at} gated out");
+                            if on {
+                                active += 1;
+                                assert_eq!(lg[at], lu[at], "{isa:?} {algo:?} label at {at}");
+                            } else {
+                                assert_eq!(lg[at], 0, "skipped voxel {at} not empty");
+                            }
+                            for c in 0..20 {
+                                let want = match (on, c) {
+                                    (true, _) => gu[c * n + at],
+                                    (false, 0) => 0.0,
+                                    (false, _) => SKIPPED_LOGIT,
+                                };
+                                assert_eq!(
+                                    gg[c * n + at].to_bits(),
+                                    want.to_bits(),
+                                    "{isa:?} {algo:?} logit {c} at {at}"
+                                );
+                            }
+                        }
+                    }
+                }
+                assert!(active > 0 && lu.iter().any(|&l| l != 0));
+            }
+        }
+    }
+
+    #[test]
+    fn any_covers_exactly_the_blocks_of_a_range() {
+        let m = 1u64 << 3; // y in 24..32
+        assert!(any(m, 24, 25) && any(m, 20, 25) && any(m, 31, 40));
+        assert!(!any(m, 16, 24) && !any(m, 32, 40));
+        assert!(any(u64::MAX, 0, 512));
+    }
+}
