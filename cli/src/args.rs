@@ -7,7 +7,8 @@ use crate::run::{Extras, ModelSource, PlyFormat, RunConfig};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use lmsc_runtime::engine::{
-    locate_ort_library, EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Verify,
+    locate_ort_library, EngineOptions, Gate, KernelOverrides, Kernels, Optimization, StageKernels,
+    Verify,
 };
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::grid::Scale;
@@ -217,6 +218,10 @@ pub struct RunArgs {
     /// or refuse it (strict).
     #[arg(long, default_value = "warn", value_parser = choice::<Verify>())]
     pub verify: Verify,
+    /// Coarse-to-fine gating of the fused 1:1 head: compute it only near what the coarse heads or
+    /// the scan see, the rest empty (docs/performance.md, "Gated 1:1 head"); off is the exact path.
+    #[arg(long, default_value = "auto", value_parser = choice::<Gate>())]
+    pub gate: Gate,
     /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
     #[arg(long, value_name = "FILE")]
     pub ort_library: Option<PathBuf>,
@@ -290,6 +295,7 @@ impl RunArgs {
                 verify_checksums: !self.no_verify,
                 verify: self.verify,
                 observed: !self.no_observed,
+                gate: self.gate,
                 overrides: kernel_overrides_from_env()?,
                 ..Default::default()
             },

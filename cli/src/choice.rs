@@ -3,7 +3,7 @@
 //! matching spelling back into the value.
 
 use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
-use lmsc_runtime::engine::{Kernels, Optimization, Verify};
+use lmsc_runtime::engine::{Gate, Kernels, Optimization, Verify};
 use lmsc_runtime::formats::voxel::Release;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::input::InputKind;
@@ -121,6 +121,22 @@ impl Choice for Verify {
             Verify::Strict => {
                 p.help("refuse a graph whose sha256 no manifest.json records (and --no-verify)")
             }
+        }
+    }
+}
+
+impl Choice for Gate {
+    fn choices() -> &'static [Self] {
+        &Gate::ALL
+    }
+    fn possible_value(self) -> PossibleValue {
+        let p = PossibleValue::new(self.name());
+        match self {
+            Gate::Off => p.help("compute every voxel of the 1:1 head (the exact path)"),
+            Gate::On => {
+                p.help("compute the 1:1 head only near what the coarse heads or the scan see")
+            }
+            Gate::Auto => p.help("on where the bench measured it faster (every native ISA so far)"),
         }
     }
 }

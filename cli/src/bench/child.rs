@@ -51,6 +51,7 @@ pub(super) fn measure_in_child(
     if args.no_observed {
         cmd.arg("--no-observed");
     }
+    cmd.arg("--gate").arg(args.gate.name());
     let out = cmd
         .output()
         .with_context(|| format!("cannot start {} for scale {scale}", exe.display()))?;

@@ -70,6 +70,7 @@ fn options(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<EngineOpt
         scales: Some(vec![scale]),
         kernels,
         observed: !args.no_observed,
+        gate: args.gate,
         overrides: kernel_overrides_from_env()?,
         ..Default::default()
     })
@@ -78,6 +79,8 @@ fn options(args: &BenchArgs, scale: Scale, kernels: Kernels) -> Result<EngineOpt
 /// How records name a path timed without the observed-voxel rule (a prefix, so no other path's
 /// name starts with it).
 pub(crate) const NO_RULE: &str = "no rule: ";
+/// How records name the ungated 1:1 path `--gate-cost` times beside the gated one.
+pub(crate) const GATE_OFF: &str = "gate off: ";
 
 fn open_timed(args: &BenchArgs, opts: &EngineOptions, scale: Scale) -> Result<(Engine, f64)> {
     let engine = Engine::open_with(&args.models, opts)?;
@@ -114,6 +117,11 @@ pub(super) fn measure_scale(
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
         kernels: (if args.no_observed { NO_RULE } else { "" }).to_string()
+            + match engine.last_gate(scale) {
+                Some(_) => "",
+                None if args.gate_cost && scale == Scale::S1_1 => GATE_OFF,
+                None => "",
+            }
             + &match info.native_isa {
                 Some(isa) if info.native_kernels.contains(&"int8-trunk") => {
                     format!("native-int8 ({isa})")
@@ -140,6 +148,15 @@ pub(super) fn measure_scale(
         peak_rss_mib: peak_rss_mib(),
         round: 0,
     }];
+    if let Some([active, conv0]) = engine.last_gate(scale) {
+        records.push(Record::Note {
+            text: format!(
+                "{scale}: gated head labels {:.1}% of the grid, its first convolution computes {:.1}%",
+                100.0 * active,
+                100.0 * conv0
+            ),
+        });
+    }
     drop(engine);
     if args.study && kernels == Kernels::Onnx {
         records.extend(study(args, scale, &occ)?);

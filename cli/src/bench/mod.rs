@@ -95,6 +95,13 @@ pub struct BenchArgs {
     /// Also measure every path without the observed-voxel rule in each round, to price the rule.
     #[arg(long, conflicts_with = "no_observed")]
     pub observed_cost: bool,
+    /// Coarse-to-fine gating of the fused 1:1 head (the other scales have no prior to gate on).
+    #[arg(long, default_value = "auto", value_parser = crate::choice::choice::<lmsc_runtime::engine::Gate>())]
+    pub gate: lmsc_runtime::engine::Gate,
+    /// Also measure every path with `--gate off` in each round, right after the gated one: the gate's
+    /// speed-up on the same frame, alternated (and a note of the active fraction).
+    #[arg(long)]
+    pub gate_cost: bool,
     /// Measure in this process instead of one child per scale (peak RSS is then cumulative).
     #[arg(long)]
     pub in_process: bool,
@@ -233,6 +240,17 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
                     measure_in_child(args, s, k, env)?
                 };
                 all.extend(records.into_iter().map(|r| in_round(r, round)));
+                if args.gate_cost {
+                    let off = BenchArgs {
+                        gate: lmsc_runtime::engine::Gate::Off,
+                        ..args.clone()
+                    };
+                    let records = match args.in_process {
+                        true => measure_scale(&off, s, k)?,
+                        false => measure_in_child(&off, s, k, &[])?,
+                    };
+                    all.extend(records.into_iter().map(|r| in_round(r, round)));
+                }
                 if args.observed_cost {
                     let off = BenchArgs {
                         no_observed: true,

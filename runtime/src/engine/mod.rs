@@ -340,6 +340,12 @@ impl Engine {
         }
     }
 
+    /// Fractions of the grid the last gated call at `scale` labelled and ran its first head
+    /// convolution on ([`Gate`]); `None` when that scale is not gated or ran no call yet.
+    pub fn last_gate(&self, scale: Scale) -> Option<[f64; 2]> {
+        self.graph(scale).ok()?.native.as_ref()?.last_gate()
+    }
+
     /// Completes one grid [X, Y, Z]; see [`Engine::complete`].
     pub fn complete_one(
         &self,

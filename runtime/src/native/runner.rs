@@ -35,6 +35,8 @@ pub struct NativeRunner {
     plan: NativePlan,
     slots: Pool<Slot>,
     pool: Arc<rayon::ThreadPool>,
+    /// The last gated call's class-set and conv0-set fractions ([`NativeRunner::last_gate`]).
+    last_gate: std::sync::Mutex<Option<[f64; 2]>>,
 }
 
 impl NativeRunner {
@@ -56,11 +58,22 @@ impl NativeRunner {
             hit: Vec::new(),
             trunk_in: Vec::new(),
         }));
-        NativeRunner { plan, slots, pool }
+        NativeRunner {
+            plan,
+            slots,
+            pool,
+            last_gate: std::sync::Mutex::new(None),
+        }
     }
 
     pub fn plan(&self) -> &NativePlan {
         &self.plan
+    }
+
+    /// Fractions of the 1:1 grid the last gated call labelled and computed conv0 on (the largest
+    /// set); `None` when no call was gated yet.
+    pub fn last_gate(&self) -> Option<[f64; 2]> {
+        self.last_gate.lock().ok().and_then(|g| *g)
     }
 
     /// The chain on item `i`'s stem plane, its outputs copied to the trunk's inputs and to the heads'
@@ -333,6 +346,9 @@ impl NativeRunner {
             let head = &self.plan.head;
             self.pool
                 .install(|| head.run(m, scratch, l, lg, hit, prior))?;
+            if let (Some(g), Ok(mut last)) = (scratch.last_gate(), self.last_gate.lock()) {
+                *last = Some([g.active_fraction(), g.x0_fraction()]);
+            }
         }
         Ok((labels, all_logits))
     }

@@ -32,9 +32,11 @@ pub struct GateRule {
 
 impl Default for GateRule {
     fn default() -> Self {
+        // Measured on sequence 00's ten frames: margin 1, threshold 0 kept 99.998% of the labels
+        // with 16% of the grid labelled (margin 2, threshold 4: 100%, but 51% and no speed-up).
         GateRule {
-            margin: 2,
-            threshold: 4.0,
+            margin: 1,
+            threshold: 0.0,
         }
     }
 }

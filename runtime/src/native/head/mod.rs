@@ -259,7 +259,7 @@ impl Head {
     /// Runs the head on one `[Z][X][Y]` map: labels `[X][Y][Z]`, and logits `[C][X][Y][Z]` when given.
     /// With `hit` (`[X][Y][Z]`, from [`crate::observed::hit_mask_into`]) a voxel marked there takes its
     /// best non-empty class: the observed-voxel rule, fused into the arg-max. A `prior` is added to
-    /// the logits first; with a prior and [`Head::with_gate`], only the gate's voxels are computed and
+    /// the logits first; with a prior and [`Head::set_gate`], only the gate's voxels are computed and
     /// the others are empty (logits 0 for empty, [`gate::SKIPPED_LOGIT`] for the other classes).
     pub fn run(
         &self,

@@ -1,0 +1,130 @@
+//! Gated vs ungated 1:1 head on real frames (issue 41): label agreement, the IoU of the gated labels
+//! against the ungated ones, the active fraction, and the 1:1 time of both, alternated frame by frame.
+//!
+//! ```text
+//! cargo run --release -p lmsc-runtime --example gate_study -- models ROUNDS VOXELS.bin...
+//! ```
+//! `LMSC_GATE_MARGIN` / `LMSC_GATE_THRESHOLD` try another rule; `THREADS` (default 2).
+
+use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Want};
+use lmsc_runtime::formats::voxel::{read_occupancy, Release};
+use lmsc_runtime::grid::{GridDims, Scale};
+use lmsc_runtime::native::head::gate::GateRule;
+use ndarray::ArrayView3;
+use std::time::Instant;
+
+fn main() -> lmsc_runtime::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let (models, rounds, files) = match args.as_slice() {
+        [m, r, f @ ..] if !f.is_empty() => (m, r.parse::<usize>().unwrap_or(3), f),
+        _ => {
+            eprintln!("usage: gate_study MODELS ROUNDS VOXELS.bin...");
+            std::process::exit(2);
+        }
+    };
+    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    let mut rule = GateRule::default();
+    if let Some(m) = env("LMSC_GATE_MARGIN") {
+        rule.margin = m as usize;
+    }
+    if let Some(t) = env("LMSC_GATE_THRESHOLD") {
+        rule.threshold = t as f32;
+    }
+    let threads = env("THREADS").map_or(2, |t| t as usize);
+    println!(
+        "cpu: {} ({} cores visible), {}",
+        lmsc_runtime::host::cpu_model(),
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        lmsc_runtime::native::simd::coverage_line()
+    );
+    println!(
+        "rule: margin {} threshold {}, {threads} threads",
+        rule.margin, rule.threshold
+    );
+    let open = |gate| {
+        Engine::open_with(
+            models,
+            &EngineOptions {
+                threads: Some(threads),
+                scales: Some(vec![Scale::S1_1]),
+                gate,
+                gate_rule: Some(rule),
+                ..EngineOptions::default()
+            },
+        )
+    };
+    let (off, on) = (open(Gate::Off)?, open(Gate::On)?);
+    let dims = GridDims::new(256, 256, 32);
+    let frames: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| read_occupancy(f.as_ref(), dims, Release::V1_0))
+        .collect::<lmsc_runtime::Result<_>>()?;
+    let (mut t_off, mut t_on) = (Vec::new(), Vec::new());
+    let (mut same, mut total, mut inter, mut union) = (0u64, 0u64, 0u64, 0u64);
+    let mut worst = 1.0f64;
+    for round in 0..rounds {
+        for (i, occ) in frames.iter().enumerate() {
+            let view = ArrayView3::from_shape((256, 256, 32), occ.as_slice())
+                .map_err(|e| lmsc_runtime::Error::InvalidInput(e.to_string()))?;
+            // Alternated, and the order swapped every other frame.
+            let run = |e: &Engine| -> lmsc_runtime::Result<(Vec<u8>, f64)> {
+                let t = Instant::now();
+                let c = e.complete_one(view, Scale::S1_1, Want::LABELS)?;
+                Ok((
+                    c.labels.iter().copied().collect(),
+                    t.elapsed().as_secs_f64() * 1e3,
+                ))
+            };
+            let ((a, ta), (b, tb)) = if (round + i) % 2 == 0 {
+                let a = run(&off)?;
+                (a, run(&on)?)
+            } else {
+                let b = run(&on)?;
+                (run(&off)?, b)
+            };
+            if round > 0 || rounds == 1 {
+                t_off.push(ta);
+                t_on.push(tb);
+            }
+            if round == 0 {
+                let agree = a.iter().zip(&b).filter(|(x, y)| x == y).count() as u64;
+                let n = a.len() as u64;
+                let i_ = a
+                    .iter()
+                    .zip(&b)
+                    .filter(|(x, y)| **x != 0 && **y != 0)
+                    .count() as u64;
+                let u_ = a
+                    .iter()
+                    .zip(&b)
+                    .filter(|(x, y)| **x != 0 || **y != 0)
+                    .count() as u64;
+                let [act, x0] = on.last_gate(Scale::S1_1).unwrap_or([f64::NAN; 2]);
+                println!(
+                    "{}: agreement {:.4}%  occupied IoU gated vs ungated {:.4}  active {:.1}% (conv0 {:.1}%)  {ta:.0} vs {tb:.0} ms",
+                    files[i],
+                    100.0 * agree as f64 / n as f64,
+                    i_ as f64 / u_.max(1) as f64,
+                    100.0 * act,
+                    100.0 * x0
+                );
+                worst = worst.min(agree as f64 / n as f64);
+                (same, total, inter, union) = (same + agree, total + n, inter + i_, union + u_);
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mo, mg) = (median(&mut t_off), median(&mut t_on));
+    println!(
+        "all {} frames: agreement {:.4}% (worst frame {:.4}%), occupied IoU {:.4}; 1:1 median ungated {mo:.0} ms, gated {mg:.0} ms: {:.2}x",
+        frames.len(),
+        100.0 * same as f64 / total as f64,
+        100.0 * worst,
+        inter as f64 / union.max(1) as f64,
+        mg / mo
+    );
+    Ok(())
+}
