@@ -117,10 +117,14 @@ pub(super) fn measure_scale(
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
         kernels: (if args.no_observed { NO_RULE } else { "" }).to_string()
-            + match engine.last_gate(scale) {
-                Some(_) => "",
-                None if args.gate_cost && scale == Scale::S1_1 => GATE_OFF,
-                None => "",
+            + match args.gate {
+                // Named apart so `--gate-cost`'s ungated rows differ from the gated ones.
+                lmsc_runtime::engine::Gate::Off
+                    if scale == Scale::S1_1 && info.native_isa.is_some() =>
+                {
+                    GATE_OFF
+                }
+                _ => "",
             }
             + &match info.native_isa {
                 Some(isa) if info.native_kernels.contains(&"int8-trunk") => {

@@ -240,7 +240,8 @@ pub fn bench(args: &BenchArgs) -> Result<()> {
                     measure_in_child(args, s, k, env)?
                 };
                 all.extend(records.into_iter().map(|r| in_round(r, round)));
-                if args.gate_cost {
+                // ORT end to end is never gated.
+                if args.gate_cost && k != Kernels::Onnx {
                     let off = BenchArgs {
                         gate: lmsc_runtime::engine::Gate::Off,
                         ..args.clone()
