@@ -136,7 +136,7 @@ impl Choice for Gate {
             Gate::On => {
                 p.help("compute the 1:1 head only near what the coarse heads or the scan see")
             }
-            Gate::Auto => p.help("on where the bench measured it faster (every native ISA so far)"),
+            Gate::Auto => p.help("on where the bench measured it faster (AVX2 so far)"),
         }
     }
 }

@@ -180,8 +180,7 @@ pub enum Gate {
     Off,
     /// Gated, with the default [`crate::native::head::gate::GateRule`].
     On,
-    /// On where the bench measured it faster (docs/performance.md, "Gated 1:1 head"): on every ISA
-    /// the native head runs on.
+    /// On where the bench measured it faster (docs/performance.md, "Gated 1:1 head"): AVX2.
     #[default]
     Auto,
 }
@@ -202,10 +201,8 @@ impl Gate {
         match self {
             Gate::Off => false,
             Gate::On => true,
-            Gate::Auto => matches!(
-                isa.kind(),
-                crate::native::simd::IsaKind::Avx2 | crate::native::simd::IsaKind::Avx512
-            ),
+            // Measured faster on AVX2 (Zen 3); AVX-512 not measured yet, so it keeps the exact path.
+            Gate::Auto => isa.kind() == crate::native::simd::IsaKind::Avx2,
         }
     }
 }
