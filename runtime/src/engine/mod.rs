@@ -25,7 +25,7 @@ pub mod tuning;
 
 pub use metadata::GraphInfo;
 pub use options::{
-    EngineOptions, KernelOverrides, Kernels, Optimization, StageKernels, Verify, Want,
+    EngineOptions, Gate, KernelOverrides, Kernels, Optimization, StageKernels, Verify, Want,
 };
 pub use ort_library::{
     environment, find_ort_library, loaded_ort_library, locate_ort_library, OrtSource,
@@ -339,6 +339,12 @@ impl Engine {
                 self.source.display(),
                 scale_list(&self.offered))),
         }
+    }
+
+    /// Fractions of the grid the last gated call at `scale` labelled and ran its first head
+    /// convolution on ([`Gate`]); `None` when that scale is not gated or ran no call yet.
+    pub fn last_gate(&self, scale: Scale) -> Option<[f64; 2]> {
+        self.graph(scale).ok()?.native.as_ref()?.last_gate()
     }
 
     /// Completes one grid [X, Y, Z]; see [`Engine::complete`].
