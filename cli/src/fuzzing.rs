@@ -6,6 +6,8 @@ use crate::bag::cloud::{Cloud, Encoding};
 use crate::bag::Bag;
 use lmsc_runtime::fuzzing::{scratch_file, Entry};
 use std::io;
+use std::path::Path;
+use std::sync::Arc;
 
 /// Every target, by name (the fuzz binaries and corpus folders).
 pub const TARGETS: &[(&str, Entry)] = &[
@@ -14,11 +16,10 @@ pub const TARGETS: &[(&str, Entry)] = &[
     ("bag_cloud", bag_cloud),
 ];
 
-/// Opens `name` as a bag (both passes: the scan, then every cloud) and validates each cloud.
-fn bag_file(name: &str, data: &[u8]) -> io::Result<()> {
-    let path = scratch_file(name, data)?;
+/// Opens a bag (both passes: the scan, then every cloud) and validates each cloud.
+fn bag(open: impl Fn(bool) -> anyhow::Result<Bag>) {
     for strict in [false, true] {
-        let Ok(bag) = Bag::open(&path, None, strict) else {
+        let Ok(bag) = open(strict) else {
             continue;
         };
         let all: Vec<usize> = (0..bag.len()).collect();
@@ -29,17 +30,20 @@ fn bag_file(name: &str, data: &[u8]) -> io::Result<()> {
             Ok(())
         });
     }
+}
+
+/// A ROS 1 `.bag`, through a scratch file: the `rosbag` crate maps its file.
+pub fn bag_ros1(data: &[u8]) -> io::Result<()> {
+    let path = scratch_file("fuzz.bag", data)?;
+    bag(|strict| Bag::open(&path, None, strict));
     Ok(())
 }
 
-/// A ROS 1 `.bag`.
-pub fn bag_ros1(data: &[u8]) -> io::Result<()> {
-    bag_file("fuzz.bag", data)
-}
-
-/// An `.mcap` file.
+/// An `.mcap` file, in memory.
 pub fn bag_mcap(data: &[u8]) -> io::Result<()> {
-    bag_file("fuzz.mcap", data)
+    let bytes: Arc<[u8]> = data.into();
+    bag(|strict| Bag::from_bytes(Path::new("fuzz.mcap"), bytes.clone(), None, strict));
+    Ok(())
 }
 
 /// One serialized `sensor_msgs/PointCloud2` message, as ROS 1 and as CDR.

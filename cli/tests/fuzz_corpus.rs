@@ -46,3 +46,18 @@ fn every_fuzz_target_has_an_entry_and_a_corpus() {
     }
     assert_eq!(found, names.len(), "an entry without its fuzz target");
 }
+
+/// The `bag_mcap` fuzz target's first finding: a 5 KB file whose schema or channel record declares a
+/// string of ~2.2 GB, which `mcap::parse_record` reserved before reading. The reader now slices
+/// those records itself and refuses the short string in its own words.
+#[test]
+fn mcap_string_longer_than_its_record_is_refused_unallocated() {
+    let file = fuzz_dir().join("corpus/bag_mcap/oom_string_length.mcap");
+    let data: std::sync::Arc<[u8]> = std::fs::read(&file).unwrap().into();
+    let err = lmsc_cli::bag::Bag::from_bytes(Path::new("oom.mcap"), data, None, false).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("oom.mcap is damaged or cut short") && msg.contains("cut short)"),
+        "{msg}"
+    );
+}

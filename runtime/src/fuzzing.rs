@@ -1,8 +1,10 @@
 //! Entry points for the fuzz targets (`fuzz/`, `cargo +nightly fuzz`) and for the stable replay of
 //! their committed corpus (`runtime/tests/fuzz_corpus.rs`): one function per reader of outside data,
 //! so the fuzzer and CI exercise the very same calls. Not an API: each takes arbitrary bytes, calls
-//! the reader, and accepts `Ok` and `Err` alike; a panic, an abort or UB is the finding. Readers that
-//! take a path get the bytes through a per-thread scratch file.
+//! the reader, and accepts `Ok` and `Err` alike; a panic, an abort or UB is the finding. Each reader
+//! is called in its in-memory `parse_*` form, the very parser its `read_*` file form calls, so a
+//! target runs thousands of inputs a second; [`scratch_file`] remains for readers that only take a
+//! path (the ROS 1 bag reader maps its file).
 //!
 //! The `lmsc.*` metadata is fuzzed through its two parsers, [`crate::contract::GraphContract::parse`]
 //! and [`crate::native::NativeSpec::parse`]; `engine::metadata` only checks their results against an
@@ -66,19 +68,17 @@ pub fn scratch_file(name: &str, data: &[u8]) -> io::Result<PathBuf> {
     Ok(path)
 }
 
-fn folder_of(path: &Path) -> &Path {
-    path.parent().unwrap_or(Path::new("."))
-}
-
 /// A velodyne `.bin` scan, and the same bytes as per-point `.label`s.
 pub fn velodyne(data: &[u8]) -> io::Result<()> {
-    let path = scratch_file("scan.bin", data)?;
-    if let Ok(points) = velodyne::read_scan(&path) {
-        assert_eq!(points.len() * 16, data.len(), "read_scan: points for bytes");
+    if let Ok(points) = velodyne::parse_scan(data, Path::new("scan.bin")) {
+        assert_eq!(
+            points.len() * 16,
+            data.len(),
+            "parse_scan: points for bytes"
+        );
     }
-    let path = scratch_file("scan.label", data)?;
     for n in [data.len() / 4, data.len() / 16, 1] {
-        let _ = velodyne::read_point_labels(&path, n);
+        let _ = velodyne::parse_point_labels(data, n, Path::new("scan.label"));
     }
     Ok(())
 }
@@ -133,13 +133,16 @@ pub fn pointcloud2(data: &[u8]) -> io::Result<()> {
     Ok(())
 }
 
-/// A `.npy` array read as each element type the project reads.
+/// A `.npy` array read as one of the element types the project reads, chosen by the length (each
+/// read parses the header afresh, most of an input's time, so one read per input runs 4x as many).
 pub fn npy(data: &[u8]) -> io::Result<()> {
-    let path = scratch_file("array.npy", data)?;
-    let _ = npy::read_npy::<u8>(&path);
-    let _ = npy::read_npy::<u16>(&path);
-    let _ = npy::read_npy::<f32>(&path);
-    let _ = npy::read_npy_shaped::<f32>(&path, &[2, 3]);
+    let name = Path::new("array.npy");
+    let _ = match data.len() % 4 {
+        0 => npy::parse_npy::<u8>(data, name).map(drop),
+        1 => npy::parse_npy::<u16>(data, name).map(drop),
+        2 => npy::parse_npy::<f32>(data, name).map(drop),
+        _ => npy::parse_npy_shaped::<f32>(data, &[2, 3], name).map(drop),
+    };
     Ok(())
 }
 
@@ -152,38 +155,39 @@ pub fn voxel(data: &[u8]) -> io::Result<()> {
         y: dim(1),
         z: dim(2),
     };
-    let path = scratch_file("000000.bin", data.get(3..).unwrap_or(&[]))?;
+    let file = data.get(3..).unwrap_or(&[]);
+    let name = Path::new("000000.bin");
     for dims in [small, GridDims::SEMANTIC_KITTI] {
-        let _ = voxel::read_packed(&path, dims);
-        let _ = voxel::read_occupancy(&path, dims, voxel::Release::V1_0);
-        let _ = voxel::read_labels_raw(&path, dims);
-        let _ = voxel::read_labels_remapped(&path, dims);
+        let _ = voxel::parse_packed(file, dims, name);
+        let _ = voxel::parse_occupancy(file, dims, voxel::Release::V1_0, name);
+        let _ = voxel::parse_labels_raw(file, dims, name);
+        let _ = voxel::parse_labels_remapped(file, dims, name);
     }
     Ok(())
 }
 
 /// `poses.txt` and `calib.txt`.
 pub fn poses(data: &[u8]) -> io::Result<()> {
-    let path = scratch_file("poses.txt", data)?;
-    let _ = poses::read_poses(&path);
-    let path = scratch_file("calib.txt", data)?;
-    let _ = poses::read_calib(&path);
+    let _ = poses::parse_poses(data, Path::new("poses.txt"));
+    let _ = poses::parse_calib(data, Path::new("calib.txt"));
     Ok(())
 }
 
 /// A models folder's `manifest.json`.
 pub fn manifest(data: &[u8]) -> io::Result<()> {
-    let path = scratch_file(crate::manifest::MANIFEST_NAME, data)?;
-    if let Ok(m) = Manifest::read(folder_of(&path)) {
-        let _ = m.checkpoint_in(folder_of(&path));
+    let dir = Path::new("models");
+    if let Ok(m) = Manifest::parse(data, &dir.join(crate::manifest::MANIFEST_NAME)) {
+        let _ = m.checkpoint_in(dir);
     }
     Ok(())
 }
 
 /// A models folder's `tuning.json`.
 pub fn tuning(data: &[u8]) -> io::Result<()> {
-    let path = scratch_file(crate::engine::tuning::TUNING_NAME, data)?;
-    let _ = Tuning::read(folder_of(&path));
+    let _ = Tuning::parse(
+        data,
+        &Path::new("models").join(crate::engine::tuning::TUNING_NAME),
+    );
     Ok(())
 }
 

@@ -59,6 +59,15 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
+/// Refuses a manifest far larger than ours before it is read or parsed.
+fn check_len(len: u64, path: &Path) -> Result<()> {
+    ensure!(
+        len <= MAX_MANIFEST_BYTES,
+        rejected!("{} is {len} bytes; an LMSC manifest is a few hundred bytes: is this the right directory?",
+        path.display()));
+    Ok(())
+}
+
 impl Manifest {
     /// Reads and checks `dir/manifest.json`.
     pub fn read(dir: &Path) -> Result<Manifest> {
@@ -66,13 +75,16 @@ impl Manifest {
         let len = std::fs::metadata(&path)
             .with_context(|| format!("cannot read {}", path.display()))?
             .len();
-        ensure!(
-            len <= MAX_MANIFEST_BYTES,
-            rejected!("{} is {len} bytes; an LMSC manifest is a few hundred bytes: is this the right directory?",
-            path.display()));
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        let m: Manifest = serde_json::from_str(&text).with_context(|| {
+        check_len(len, &path)?;
+        let bytes =
+            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        Manifest::parse(&bytes, &path)
+    }
+
+    /// [`Manifest::read`] on the file's bytes in memory; `path` labels them in errors.
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<Manifest> {
+        check_len(bytes.len() as u64, path)?;
+        let m: Manifest = serde_json::from_slice(bytes).with_context(|| {
             format!(
                 "{} is not an LMSC manifest (expected {{\"format\": 1, \"grid_dims\": [..], \"graphs\": [..]}})",
                 path.display()

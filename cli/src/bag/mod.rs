@@ -20,6 +20,7 @@ use lmsc_runtime::kitti;
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The two bag containers, told apart by extension.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -59,14 +60,21 @@ fn is_cloud(msg_type: &str) -> bool {
     )
 }
 
+/// Hands every message of the bag at `path` (or of its bytes in `memory`) to `f`, in file order.
 fn visit(
     path: &Path,
+    memory: Option<&[u8]>,
     format: Format,
     f: &mut dyn FnMut(Message<'_>) -> Result<ControlFlow<()>>,
 ) -> Result<()> {
-    match format {
-        Format::Ros1 => ros1::visit(path, f),
-        Format::Mcap => mcap::visit(path, f),
+    match (format, memory) {
+        (Format::Ros1, None) => ros1::visit(path, f),
+        (Format::Ros1, Some(_)) => bail!(
+            "{}: a ROS 1 bag is read from its file (the rosbag crate maps it), not from memory",
+            path.display()
+        ),
+        (Format::Mcap, None) => mcap::visit(path, f),
+        (Format::Mcap, Some(bytes)) => mcap::visit_reader(bytes, bytes.len() as u64, path, f),
     }
 }
 
@@ -91,6 +99,8 @@ struct TopicScan {
 #[derive(Debug)]
 pub struct Bag {
     path: PathBuf,
+    /// The bag's bytes when it was opened from memory ([`Bag::from_bytes`]), not from `path`.
+    memory: Option<Arc<[u8]>>,
     format: Format,
     topic: String,
     stamps: Vec<Stamp>,
@@ -102,10 +112,30 @@ impl Bag {
     /// that do not add up) becomes a frame that fails when it is voxelized (`--keep-going`) instead of
     /// refusing the bag; a message whose bytes do not decode always refuses it (its stamp is unknown).
     pub fn open(path: &Path, topic: Option<&str>, bad_layouts_are_frames: bool) -> Result<Bag> {
+        Bag::scan(path, None, topic, bad_layouts_are_frames)
+    }
+
+    /// [`Bag::open`] on an `.mcap` file's bytes in memory (a fuzzer's input); `name` stands for
+    /// its path (extension, errors, [`Bag::stem`]).
+    pub fn from_bytes(
+        name: &Path,
+        bytes: Arc<[u8]>,
+        topic: Option<&str>,
+        bad_layouts_are_frames: bool,
+    ) -> Result<Bag> {
+        Bag::scan(name, Some(bytes), topic, bad_layouts_are_frames)
+    }
+
+    fn scan(
+        path: &Path,
+        memory: Option<Arc<[u8]>>,
+        topic: Option<&str>,
+        bad_layouts_are_frames: bool,
+    ) -> Result<Bag> {
         let format = Format::of(path)
             .with_context(|| format!("{} is not a .bag or .mcap file", path.display()))?;
         let mut topics: BTreeMap<String, TopicScan> = BTreeMap::new();
-        visit(path, format, &mut |m| {
+        visit(path, memory.as_deref(), format, &mut |m| {
             if !topics.contains_key(m.topic) {
                 let scan = TopicScan {
                     msg_type: m.msg_type.to_string(),
@@ -158,6 +188,7 @@ impl Bag {
         }
         Ok(Bag {
             path: path.to_path_buf(),
+            memory,
             format,
             topic: chosen,
             stamps: scan.stamps,
@@ -214,7 +245,7 @@ impl Bag {
         if wanted.is_empty() {
             return Ok(());
         }
-        visit(&self.path, self.format, &mut |m| {
+        visit(&self.path, self.memory.as_deref(), self.format, &mut |m| {
             if m.topic != self.topic || !is_cloud(m.msg_type) {
                 return Ok(ControlFlow::Continue(()));
             }

@@ -119,28 +119,41 @@ impl Entry {
     }
 }
 
+/// Refuses a tuning file above the configured cap before it is read or parsed.
+fn check_len(len: u64, path: &Path) -> Result<()> {
+    let max = crate::limits::limits()?.max_tuning_bytes;
+    ensure!(
+        len <= max,
+        invalid!(
+            "{} is {len} bytes, more than the {max} a tuning file may take (LMSC_MAX_TUNING_BYTES); \
+             delete it or rerun `lmsc-runtime bench --tune`",
+            path.display()
+        )
+    );
+    Ok(())
+}
+
 impl Tuning {
     /// The tuning of the models directory `dir`; empty when it has none.
     pub fn read(dir: &Path) -> Result<Tuning> {
         let path = dir.join(TUNING_NAME);
-        let max = crate::limits::limits()?.max_tuning_bytes;
         match std::fs::metadata(&path) {
-            Ok(m) if m.len() > max => {
-                return Err(invalid!(
-                    "{} is {} bytes, more than the {max} a tuning file may take (LMSC_MAX_TUNING_BYTES); \
-                     delete it or rerun `lmsc-runtime bench --tune`",
-                    path.display(),
-                    m.len()
-                ))
-            }
-            _ => {}
+            Ok(m) => check_len(m.len(), &path)?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Tuning::default()),
+            Err(_) => {}
         }
-        let text = match std::fs::read_to_string(&path) {
+        let bytes = match std::fs::read(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Tuning::default()),
             Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
         };
-        let t: Tuning = serde_json::from_str(&text).with_context(|| {
+        Tuning::parse(&bytes, &path)
+    }
+
+    /// [`Tuning::read`] on the file's bytes in memory; `path` labels them in errors.
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<Tuning> {
+        check_len(bytes.len() as u64, path)?;
+        let t: Tuning = serde_json::from_slice(bytes).with_context(|| {
             format!(
                 "{} is not a tuning file; delete it or rerun `lmsc-runtime bench --tune`",
                 path.display()

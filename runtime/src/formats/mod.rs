@@ -1,6 +1,10 @@
 //! Readers and writers for the SemanticKITTI files this project touches. Every reader checks the file size
 //! against what the caller expects *before* allocating, so a wrong or hostile file gives a clear error
 //! instead of garbage or an out-of-memory abort; every writer goes through [`crate::fsutil`].
+//!
+//! Each reader is a `parse_*` function on bytes in memory (a message, a fuzzer's input) with a
+//! `read_*` beside it that checks the file's size, reads it and calls the same parser; `name`
+//! arguments only label the bytes in error messages.
 
 pub mod npy;
 pub mod pcd;
@@ -25,15 +29,26 @@ pub(crate) fn file_len(path: &Path) -> Result<u64> {
     Ok(meta.len())
 }
 
-/// Reads a whole file that must be exactly `expected` bytes; `what` completes "expected N bytes for ...".
-pub(crate) fn read_exact_size(path: &Path, expected: usize, what: impl Display) -> Result<Vec<u8>> {
-    let found = file_len(path)?;
+/// Checks that `found` bytes (of a file, or of bytes in memory named `name`) are the `expected`;
+/// `what` completes "expected N bytes for ...".
+pub(crate) fn check_size(
+    name: &Path,
+    found: u64,
+    expected: usize,
+    what: impl Display,
+) -> Result<()> {
     if found != expected as u64 {
         bail!(invalid!(
             "{}: expected {expected} bytes for {what}, found {found}",
-            path.display()
+            name.display()
         ));
     }
+    Ok(())
+}
+
+/// Reads a whole file that must be exactly `expected` bytes; `what` completes "expected N bytes for ...".
+pub(crate) fn read_exact_size(path: &Path, expected: usize, what: impl Display) -> Result<Vec<u8>> {
+    check_size(path, file_len(path)?, expected, what)?;
     read_all(path, expected)
 }
 

@@ -3,13 +3,11 @@
 //! The declared shape is checked against the file length before anything is allocated, and only C-order
 //! arrays are accepted, so a hostile or mistaken header cannot make us allocate more than the file holds.
 
-use super::file_len;
+use super::{file_len, read_all};
 use crate::error::{bail, ensure, invalid, Context, Result};
 use crate::fsutil::write_atomic_with;
 use ndarray::{ArrayD, IxDyn};
 use npyz::WriterBuilder;
-use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
 
 /// Element types this project stores in `.npy` files.
@@ -38,9 +36,14 @@ impl NpyElem for f32 {
 /// Reads an array as a flat C-order `Vec` and its shape.
 pub fn read_npy_vec<T: NpyElem>(path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
     let len = file_len(path)?;
-    check_header(path, len)?;
-    let f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let npy = npyz::NpyFile::new(BufReader::new(f))
+    parse_npy_vec(&read_all(path, len as usize)?, path)
+}
+
+/// [`read_npy_vec`] on the file's bytes in memory; `path` labels them in errors.
+pub fn parse_npy_vec<T: NpyElem>(bytes: &[u8], path: &Path) -> Result<(Vec<T>, Vec<usize>)> {
+    let len = bytes.len() as u64;
+    check_header(bytes, path)?;
+    let npy = npyz::NpyFile::new(bytes)
         .with_context(|| format!("{}: not a valid .npy file", path.display()))?;
     let shape: Vec<usize> = npy
         .shape()
@@ -97,19 +100,15 @@ const MAX_HEADER_NESTING: usize = 8;
 /// header length the preamble declares (a 12-byte file can ask for 4 GiB), its parser backtracks for
 /// minutes on deeply nested brackets, and it multiplies the dimensions unchecked (a panic in debug builds,
 /// a wrapped count in release), so it must only ever see a header we have bounded.
-fn check_header(path: &Path, file_len: u64) -> Result<()> {
+fn check_header(bytes: &[u8], path: &Path) -> Result<()> {
+    let file_len = bytes.len() as u64;
     let not_npy = || {
         invalid!(
             "{}: not a .npy file (it should start with \\x93NUMPY and a version); save it with numpy.save",
             path.display()
         )
     };
-    let mut f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let mut pre = Vec::with_capacity(12);
-    (&mut f)
-        .take(12)
-        .read_to_end(&mut pre)
-        .with_context(|| format!("reading {}", path.display()))?;
+    let pre = &bytes[..bytes.len().min(12)];
     ensure!(pre.len() >= 10 && pre.starts_with(b"\x93NUMPY"), not_npy());
     let (start, header_len) = match (pre[6], pre.len()) {
         (1, _) => (10u64, u16::from_le_bytes([pre[8], pre[9]]) as u64),
@@ -128,11 +127,8 @@ fn check_header(path: &Path, file_len: u64) -> Result<()> {
         invalid!("{}: the header declares {header_len} bytes but the file holds {file_len} (at most {MAX_HEADER_BYTES} \
          are accepted); the file is truncated or not a .npy array",
         path.display()));
-    let mut raw = vec![0u8; header_len as usize];
-    f.seek(SeekFrom::Start(start))
-        .and_then(|_| f.read_exact(&mut raw))
-        .with_context(|| format!("reading the header of {}", path.display()))?;
-    let text = std::str::from_utf8(&raw)
+    let raw = &bytes[start as usize..(start + header_len) as usize];
+    let text = std::str::from_utf8(raw)
         .ok()
         .ok_or_else(|| invalid!("{}: the header is not text", path.display()))?;
     let mut depth = 0usize;
@@ -188,14 +184,30 @@ fn declared_shape(text: &str) -> Option<Vec<u64>> {
 
 /// Reads an array as an `ndarray::ArrayD`.
 pub fn read_npy<T: NpyElem>(path: &Path) -> Result<ArrayD<T>> {
-    let (data, shape) = read_npy_vec::<T>(path)?;
+    let len = file_len(path)?;
+    parse_npy(&read_all(path, len as usize)?, path)
+}
+
+/// [`read_npy`] on the file's bytes in memory; `path` labels them in errors.
+pub fn parse_npy<T: NpyElem>(bytes: &[u8], path: &Path) -> Result<ArrayD<T>> {
+    let (data, shape) = parse_npy_vec::<T>(bytes, path)?;
     ArrayD::from_shape_vec(IxDyn(&shape), data)
         .with_context(|| format!("{}: data does not match shape {shape:?}", path.display()))
 }
 
 /// Reads an array and checks it has exactly `expected` shape.
 pub fn read_npy_shaped<T: NpyElem>(path: &Path, expected: &[usize]) -> Result<ArrayD<T>> {
-    let a = read_npy::<T>(path)?;
+    let len = file_len(path)?;
+    parse_npy_shaped(&read_all(path, len as usize)?, expected, path)
+}
+
+/// [`read_npy_shaped`] on the file's bytes in memory; `path` labels them in errors.
+pub fn parse_npy_shaped<T: NpyElem>(
+    bytes: &[u8],
+    expected: &[usize],
+    path: &Path,
+) -> Result<ArrayD<T>> {
+    let a = parse_npy::<T>(bytes, path)?;
     if a.shape() != expected {
         bail!(invalid!(
             "{}: expected shape {expected:?}, found {:?}",

@@ -20,16 +20,27 @@ pub struct Calib {
     pub tr: Mat4,
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    let len = file_len(path)?;
+/// A KITTI text file's bytes, read after its size was checked against [`MAX_TEXT_BYTES`].
+fn read_text(path: &Path) -> Result<Vec<u8>> {
+    check_text_len(file_len(path)?, path)?;
+    std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+fn check_text_len(len: u64, name: &Path) -> Result<()> {
     if len > MAX_TEXT_BYTES {
         bail!(invalid!(
             "{}: {len} bytes is far too large for a KITTI text file (limit {MAX_TEXT_BYTES})",
-            path.display()
+            name.display()
         ));
     }
-    std::fs::read_to_string(path)
-        .with_context(|| format!("reading {} (expected UTF-8 text)", path.display()))
+    Ok(())
+}
+
+/// The bytes as text, when they are UTF-8 of at most [`MAX_TEXT_BYTES`].
+fn text_of<'a>(bytes: &'a [u8], name: &Path) -> Result<&'a str> {
+    check_text_len(bytes.len() as u64, name)?;
+    std::str::from_utf8(bytes)
+        .map_err(|e| invalid!("reading {}: {e} (expected UTF-8 text)", name.display()))
 }
 
 /// Parses 12 finite numbers into a 4x4 matrix with bottom row (0, 0, 0, 1).
@@ -85,7 +96,12 @@ fn format_3x4(m: &Mat4) -> String {
 
 /// Reads `poses.txt`; blank lines are skipped, anything else must be 12 finite numbers.
 pub fn read_poses(path: &Path) -> Result<Vec<Mat4>> {
-    let text = read_text(path)?;
+    parse_poses(&read_text(path)?, path)
+}
+
+/// [`read_poses`] on the file's bytes in memory; `path` labels them in errors.
+pub fn parse_poses(bytes: &[u8], path: &Path) -> Result<Vec<Mat4>> {
+    let text = text_of(bytes, path)?;
     let mut poses = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
@@ -108,7 +124,12 @@ pub fn write_poses(path: &Path, poses: &[Mat4]) -> Result<()> {
 
 /// Reads `calib.txt` and returns its `Tr` line; other entries (`P0`..`P3`) are not interpreted.
 pub fn read_calib(path: &Path) -> Result<Calib> {
-    let text = read_text(path)?;
+    parse_calib(&read_text(path)?, path)
+}
+
+/// [`read_calib`] on the file's bytes in memory; `path` labels them in errors.
+pub fn parse_calib(bytes: &[u8], path: &Path) -> Result<Calib> {
+    let text = text_of(bytes, path)?;
     let mut tr = None;
     for (i, line) in text.lines().enumerate() {
         let Some((name, values)) = line.split_once(':') else {

@@ -1,7 +1,7 @@
 //! KITTI LiDAR scans (`velodyne/*.bin`: f32 LE x, y, z, remission) and SemanticKITTI per-point labels
 //! (`labels/*.label`: u32 LE, semantic id in the low 16 bits, instance id in the high 16).
 
-use super::{file_len, read_all, read_exact_size};
+use super::{check_size, file_len, read_all, read_exact_size};
 use crate::error::{bail, invalid, Result};
 use crate::fsutil::write_atomic_with;
 use std::io::Write;
@@ -10,18 +10,28 @@ use std::path::Path;
 /// Bytes per point record in a scan file.
 pub const POINT_BYTES: usize = 16;
 
-/// Reads a scan as `[x, y, z, intensity]` per point.
-pub fn read_scan(path: &Path) -> Result<Vec<[f32; 4]>> {
-    let len = file_len(path)?;
+/// Refuses a scan length that is not whole points or more points than the configured cap.
+fn check_scan_len(len: u64, name: &Path) -> Result<()> {
     if len % POINT_BYTES as u64 != 0 {
         bail!(invalid!(
             "{}: {len} bytes is not a multiple of {POINT_BYTES} (x, y, z, intensity as f32); \
              is this a KITTI velodyne .bin file?",
-            path.display()
+            name.display()
         ));
     }
-    crate::limits::check_points(len / POINT_BYTES as u64, path.display())?;
-    let bytes = read_all(path, len as usize)?;
+    crate::limits::check_points(len / POINT_BYTES as u64, name.display())
+}
+
+/// Reads a scan as `[x, y, z, intensity]` per point.
+pub fn read_scan(path: &Path) -> Result<Vec<[f32; 4]>> {
+    let len = file_len(path)?;
+    check_scan_len(len, path)?;
+    parse_scan(&read_all(path, len as usize)?, path)
+}
+
+/// [`read_scan`] on the file's bytes in memory; `name` labels them in errors.
+pub fn parse_scan(bytes: &[u8], name: &Path) -> Result<Vec<[f32; 4]>> {
+    check_scan_len(bytes.len() as u64, name)?;
     Ok(bytes
         .chunks_exact(POINT_BYTES)
         .map(|c| {
@@ -43,12 +53,31 @@ pub fn write_scan(path: &Path, points: &[[f32; 4]]) -> Result<()> {
     })
 }
 
+/// Bytes of `points` labels (u32 each), or an error when that does not fit in memory.
+fn label_bytes(points: usize, name: &Path) -> Result<usize> {
+    points.checked_mul(4).ok_or_else(|| {
+        invalid!(
+            "{}: {points} point labels do not fit in memory",
+            name.display()
+        )
+    })
+}
+
 /// Reads per-point labels; the file must hold exactly one u32 per point of the matching scan.
 pub fn read_point_labels(path: &Path, expected_points: usize) -> Result<Vec<u32>> {
-    let bytes = read_exact_size(
-        path,
-        expected_points * 4,
-        format_args!("{expected_points} point labels (u32 each, one per scan point)"),
+    let what = format_args!("{expected_points} point labels (u32 each, one per scan point)");
+    let bytes = read_exact_size(path, label_bytes(expected_points, path)?, what)?;
+    parse_point_labels(&bytes, expected_points, path)
+}
+
+/// [`read_point_labels`] on the file's bytes in memory; `name` labels them in errors.
+pub fn parse_point_labels(bytes: &[u8], expected_points: usize, name: &Path) -> Result<Vec<u32>> {
+    let what = format_args!("{expected_points} point labels (u32 each, one per scan point)");
+    check_size(
+        name,
+        bytes.len() as u64,
+        label_bytes(expected_points, name)?,
+        what,
     )?;
     Ok(bytes
         .chunks_exact(4)

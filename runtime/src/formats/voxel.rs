@@ -4,7 +4,7 @@
 //! Grids in memory are always in the v1.1 convention; [`Release`] converts grids read from, or written for,
 //! the original v1.0 release, whose writer stored voxel `n` at position `n + 1`.
 
-use super::read_exact_size;
+use super::{check_size, read_exact_size};
 use crate::error::{bail, invalid, Result};
 use crate::fsutil::{write_atomic, write_atomic_with};
 use crate::grid::{GridDims, Scale, IGNORE_LABEL, NUM_CLASSES};
@@ -188,8 +188,36 @@ fn grid_desc(dims: GridDims) -> String {
 
 /// Reads a bit-packed grid as one 0/1 byte per voxel, exactly as stored (no release conversion).
 pub fn read_packed(path: &Path, dims: GridDims) -> Result<Vec<u8>> {
-    let bytes = read_exact_size(path, dims.len().div_ceil(8), grid_desc(dims))?;
-    Ok(unpack_bits(&bytes, dims.len()))
+    parse_packed(
+        &read_exact_size(path, packed_bytes(dims), grid_desc(dims))?,
+        dims,
+        path,
+    )
+}
+
+/// [`read_packed`] on the file's bytes in memory; `name` labels them in errors.
+pub fn parse_packed(bytes: &[u8], dims: GridDims, name: &Path) -> Result<Vec<u8>> {
+    check_size(
+        name,
+        bytes.len() as u64,
+        packed_bytes(dims),
+        grid_desc(dims),
+    )?;
+    Ok(unpack_bits(bytes, dims.len()))
+}
+
+fn packed_bytes(dims: GridDims) -> usize {
+    dims.len().div_ceil(8)
+}
+
+/// Bytes of a uint16 label grid, or an error when that does not fit in memory.
+fn label_bytes(dims: GridDims, name: &Path) -> Result<usize> {
+    dims.len().checked_mul(2).ok_or_else(|| {
+        invalid!(
+            "{}: a {dims} label grid does not fit in memory",
+            name.display()
+        )
+    })
 }
 
 /// Writes one value per voxel (non-zero = set) bit-packed.
@@ -205,9 +233,32 @@ pub fn read_occupancy(path: &Path, dims: GridDims, release: Release) -> Result<V
     Ok(grid)
 }
 
+/// [`read_occupancy`] on the file's bytes in memory; `name` labels them in errors.
+pub fn parse_occupancy(
+    bytes: &[u8],
+    dims: GridDims,
+    release: Release,
+    name: &Path,
+) -> Result<Vec<u8>> {
+    let mut grid = parse_packed(bytes, dims, name)?;
+    release.to_v11(&mut grid);
+    Ok(grid)
+}
+
 /// Reads a raw uint16 little-endian label grid (`.label`: raw SemanticKITTI ids), exactly as stored.
 pub fn read_labels_raw(path: &Path, dims: GridDims) -> Result<Vec<u16>> {
-    let bytes = read_exact_size(path, dims.len() * 2, grid_desc(dims))?;
+    let bytes = read_exact_size(path, label_bytes(dims, path)?, grid_desc(dims))?;
+    parse_labels_raw(&bytes, dims, path)
+}
+
+/// [`read_labels_raw`] on the file's bytes in memory; `name` labels them in errors.
+pub fn parse_labels_raw(bytes: &[u8], dims: GridDims, name: &Path) -> Result<Vec<u16>> {
+    check_size(
+        name,
+        bytes.len() as u64,
+        label_bytes(dims, name)?,
+        grid_desc(dims),
+    )?;
     Ok(bytes
         .chunks_exact(2)
         .map(|c| u16::from_le_bytes([c[0], c[1]]))
@@ -232,7 +283,13 @@ pub fn write_labels_raw(path: &Path, labels: &[u16], dims: GridDims) -> Result<(
 
 /// Reads an LMSCNet downscaled label grid (`.label_1_X`): uint16 already holding classes 0..19 or 255.
 pub fn read_labels_remapped(path: &Path, dims: GridDims) -> Result<Vec<u8>> {
-    let raw = read_labels_raw(path, dims)?;
+    let bytes = read_exact_size(path, label_bytes(dims, path)?, grid_desc(dims))?;
+    parse_labels_remapped(&bytes, dims, path)
+}
+
+/// [`read_labels_remapped`] on the file's bytes in memory; `name` labels them in errors.
+pub fn parse_labels_remapped(bytes: &[u8], dims: GridDims, name: &Path) -> Result<Vec<u8>> {
+    let raw = parse_labels_raw(bytes, dims, name)?;
     let mut out = Vec::with_capacity(raw.len());
     for (i, &v) in raw.iter().enumerate() {
         if (v as usize) < NUM_CLASSES || v == IGNORE_LABEL as u16 {
@@ -240,7 +297,7 @@ pub fn read_labels_remapped(path: &Path, dims: GridDims) -> Result<Vec<u8>> {
         } else {
             bail!(invalid!("{}: voxel {i} holds {v}, but a remapped label file holds only 0..{} or {IGNORE_LABEL} \
                  (is this a raw .label file?)",
-                path.display(),
+                name.display(),
                 NUM_CLASSES - 1));
         }
     }
