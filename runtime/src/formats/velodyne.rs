@@ -12,7 +12,7 @@ pub const POINT_BYTES: usize = 16;
 
 /// Refuses a scan length that is not whole points or more points than the configured cap.
 fn check_scan_len(len: u64, name: &Path) -> Result<()> {
-    if len % POINT_BYTES as u64 != 0 {
+    if !len.is_multiple_of(POINT_BYTES as u64) {
         bail!(invalid!(
             "{}: {len} bytes is not a multiple of {POINT_BYTES} (x, y, z, intensity as f32); \
              is this a KITTI velodyne .bin file?",
