@@ -50,7 +50,7 @@ pub fn briefly_train(net: &Net, steps: usize, batch: usize, seed: i64) -> Result
             })
             .collect::<Result<Vec<_>>>()?;
         let outs = net.forward(&x, &scales, true)?;
-        let (loss, _) = total_loss(&outs, &targets, &weights)?;
+        let (loss, _) = total_loss(&outs, &targets, &weights, 0.0)?;
         adam.zero_grad();
         loss.backward();
         adam.step();
