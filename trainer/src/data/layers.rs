@@ -24,7 +24,7 @@ pub const LAYER_COUNTS: [usize; 3] = [32, 16, 8];
 /// wrote (or 0.1% of its occupied voxels, if more): the two agree on the shared frames but for one
 /// voxel of one scan (sequence 01, scan 8, not yet traced), and the check is
 /// there to catch a folder built from another scan, which differs in thousands.
-const MAX_DIFFERING: usize = 8;
+pub const MAX_DIFFERING: usize = 8;
 
 /// The extension of a frame's input at `layers` layers, beside its `.bin`: `ID.bin_l32`.
 pub fn variant_ext(layers: usize) -> String {
