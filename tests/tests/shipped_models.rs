@@ -4,7 +4,7 @@
 //! exactly the path it says it chose. The golden
 //! tests check the same paths on a tiny network; this is what a user runs.
 
-use lmsc_runtime::engine::{Completion, Engine, EngineOptions, Kernels, Want};
+use lmsc_runtime::engine::{Completion, Engine, EngineOptions, Gate, Kernels, Want};
 use lmsc_runtime::formats::velodyne::read_scan;
 use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_runtime::native::simd::Isa;
@@ -17,15 +17,22 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn open(kernels: Kernels) -> Engine {
+/// The shipped models with `kernels`; the 1:1 head ungated (the exact path every kernel must agree on)
+/// unless `gate` says otherwise.
+fn open_gated(kernels: Kernels, gate: Gate) -> Engine {
     Engine::open_with(
         root().join("models"),
         &EngineOptions {
             kernels,
+            gate,
             ..Default::default()
         },
     )
-    .unwrap_or_else(|e| panic!("models/ with --kernels {kernels}: {e:#}"))
+    .unwrap_or_else(|e| panic!("models/ with --kernels {kernels} --gate {gate:?}: {e:#}"))
+}
+
+fn open(kernels: Kernels) -> Engine {
+    open_gated(kernels, Gate::Off)
 }
 
 fn grid_of(points: &[[f32; 4]]) -> Array3<u8> {
@@ -83,11 +90,12 @@ fn shipped_models_agree_across_kernels_at_full_size() {
         ("real 00/000005", grid_of(&real_scan("000005"))),
         ("simulated", grid_of(&simulated_scan(sim.path()))),
     ];
-    let (native, onnx, int8, auto) = (
+    let (native, onnx, int8, auto, gated) = (
         open(Kernels::Native),
         open(Kernels::Onnx),
         open(Kernels::NativeInt8),
         open(Kernels::Auto),
+        open_gated(Kernels::Native, Gate::On),
     );
     let mut failures = Vec::new();
     // The encoder blocks after the first run natively (Winograd) on the float path except where
@@ -150,6 +158,21 @@ fn shipped_models_agree_across_kernels_at_full_size() {
             }
             if int8_equal < 0.998 {
                 failures.push(format!("{name} {scale}: int8 vs float labels {int8_equal}"));
+            }
+            // The gated 1:1 head (issue 41) against the exact one; coarser scales are never gated.
+            let g = gated
+                .complete_one(grid.view(), scale, Want::LABELS)
+                .unwrap();
+            let gated_equal = share_equal(&g, &a);
+            eprintln!(
+                "{name} {scale}: gated vs ungated labels {:.4}%",
+                100.0 * gated_equal
+            );
+            let floor = if scale == Scale::S1_1 { 0.9995 } else { 1.0 };
+            if gated_equal < floor {
+                failures.push(format!(
+                    "{name} {scale}: gated vs ungated labels {gated_equal}"
+                ));
             }
             // --kernels auto: exactly the path models/tuning.json records for this CPU (float without one).
             let chosen = auto.complete_one(grid.view(), scale, Want::LABELS).unwrap();
