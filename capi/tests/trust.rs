@@ -7,7 +7,7 @@ mod common;
 use lmsc::*;
 use std::ffi::{CStr, CString};
 use std::path::Path;
-use std::process::Command;
+use std::process::{Command, Output};
 use std::ptr::{null, null_mut};
 
 fn last_error() -> String {
@@ -158,7 +158,7 @@ fn a_library_planted_above_the_working_directory_is_not_loaded() {
         if let Some(lib) = env {
             c.env("ORT_DYLIB_PATH", lib);
         }
-        c.output().unwrap()
+        output_of(&mut c)
     };
     let o = child(None);
     let out = String::from_utf8_lossy(&o.stdout);
@@ -176,4 +176,19 @@ fn a_library_planted_above_the_working_directory_is_not_loaded() {
     );
     // The control: named explicitly, the same file runs (so the check above can fail).
     assert_eq!(child(Some(&planted)).status.code(), Some(42));
+}
+
+/// Runs `c`, retrying while the kernel calls the copied executable busy (ETXTBSY): another test thread
+/// may fork between the copy's write and this exec, and its child holds the file open for writing
+/// until it execs in turn.
+fn output_of(c: &mut Command) -> Output {
+    for _ in 0..100 {
+        match c.output() {
+            Err(e) if e.kind() == std::io::ErrorKind::ExecutableFileBusy => {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            r => return r.unwrap(),
+        }
+    }
+    panic!("{c:?}: the executable stayed busy (ETXTBSY) for 2 s");
 }

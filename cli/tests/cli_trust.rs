@@ -65,9 +65,23 @@ fn run_args(c: &mut Command, t: &Path) -> Output {
     let input = t.join("in.bin");
     std::fs::write(&input, vec![0u8; 256 * 256 * 32 / 8]).unwrap();
     c.args(["--models", s(&repo().join("models")), "--scale", "1_8"])
-        .args(["--input", s(&input), "--out", s(&t.join("out")), "--quiet"])
-        .output()
-        .unwrap()
+        .args(["--input", s(&input), "--out", s(&t.join("out")), "--quiet"]);
+    output_of(c)
+}
+
+/// Runs `c`, retrying while the kernel calls the copied executable busy (ETXTBSY): another test thread
+/// may fork between the copy's write and this exec, and its child holds the file open for writing
+/// until it execs in turn.
+fn output_of(c: &mut Command) -> Output {
+    for _ in 0..100 {
+        match c.output() {
+            Err(e) if e.kind() == std::io::ErrorKind::ExecutableFileBusy => {
+                std::thread::sleep(std::time::Duration::from_millis(20))
+            }
+            r => return r.unwrap(),
+        }
+    }
+    panic!("{c:?}: the executable stayed busy (ETXTBSY) for 2 s");
 }
 
 /// Failed with exactly one `error:` line containing every needle, and no panic.
