@@ -606,6 +606,33 @@ fn bad_inputs_fail_cleanly_without_partial_files() {
     assert_clean_failure(&o, "no model given");
 }
 
+/// The shipped models at 1:8 on the velodyne scan `scan` (its stem `000005`) into `out`, with `extra`
+/// flags: the labels it wrote and everything it printed.
+fn shipped_1_8(scan: &Path, out: &Path, extra: &[&str]) -> (Vec<u16>, String) {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let mut args = vec![
+        "--models",
+        s(&models),
+        "--scale",
+        "1_8",
+        "--input",
+        s(scan),
+        "--input-kind",
+        "velodyne",
+        "--threads",
+        "2",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    let o = lmsc(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    (
+        read_u16(&out.join("000005_1_8.label")),
+        stdout(&o) + &stderr(&o),
+    )
+}
+
 /// The observed-voxel rule is the default: no voxel the scan hit comes out empty; `--no-observed`
 /// gives the graph's own arg-max, which the shipped model at 1:8 on a real scan does leave empty in
 /// places (so this test sees the rule missing). The tiny contract graphs never call a hit voxel empty.
@@ -630,27 +657,8 @@ fn hit_voxels_are_never_empty_unless_no_observed() {
         &mut hit,
     )
     .unwrap();
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let hit_empty = |extra: &[&str]| {
-        let out = t.path().join(format!("out{}", extra.len()));
-        let mut args = vec![
-            "--models",
-            s(&models),
-            "--scale",
-            "1_8",
-            "--input",
-            s(&scan),
-            "--input-kind",
-            "velodyne",
-            "--threads",
-            "2",
-            "--out",
-            s(&out),
-        ];
-        args.extend_from_slice(extra);
-        let o = lmsc(&args);
-        assert!(o.status.success(), "{}", stderr(&o));
-        let labels = read_u16(&out.join("000005_1_8.label"));
+        let (labels, _) = shipped_1_8(&scan, &t.path().join(format!("out{}", extra.len())), extra);
         assert_eq!(labels.len(), hit.len());
         hit.iter()
             .zip(&labels)
@@ -671,31 +679,8 @@ fn hit_voxels_are_never_empty_unless_no_observed() {
 fn tta_averages_with_the_mirror_and_says_so() {
     let t = tempfile::tempdir().unwrap();
     let scan = common::fixture_file(t.path(), "000005.bin");
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
-    let run = |extra: &[&str]| {
-        let out = t.path().join(format!("out{}", extra.len()));
-        let mut args = vec![
-            "--models",
-            s(&models),
-            "--scale",
-            "1_8",
-            "--input",
-            s(&scan),
-            "--input-kind",
-            "velodyne",
-            "--threads",
-            "2",
-            "--out",
-            s(&out),
-        ];
-        args.extend_from_slice(extra);
-        let o = lmsc(&args);
-        assert!(o.status.success(), "{}", stderr(&o));
-        (
-            read_u16(&out.join("000005_1_8.label")),
-            stdout(&o) + &stderr(&o),
-        )
-    };
+    let run =
+        |extra: &[&str]| shipped_1_8(&scan, &t.path().join(format!("out{}", extra.len())), extra);
     let (plain, said) = run(&[]);
     assert!(!said.contains("--tta"), "{said}");
     let (tta, said) = run(&["--tta"]);
