@@ -9,7 +9,7 @@ use super::plane::Plane;
 use super::simd::{Avx2, Avx512};
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use crate::error::{ensure, invalid, rejected, unsupported, Result};
-use rayon::prelude::*;
+use crate::native::par::*;
 
 /// Output-channel vectors one output pixel keeps in registers.
 const MAXV: usize = 4;

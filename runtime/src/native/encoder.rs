@@ -11,7 +11,7 @@ use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
 use crate::error::{ensure, rejected, Result};
-use rayon::prelude::*;
+use crate::native::par::*;
 
 /// Output channels per weight chunk: two vectors of the widest ISA.
 const CHUNK: usize = 32;

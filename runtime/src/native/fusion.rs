@@ -7,7 +7,7 @@
 
 use super::head::{Head, Prior, Scratch};
 use crate::error::{ensure, rejected, Result};
-use rayon::prelude::*;
+use crate::native::par::*;
 
 /// One fused coarse head.
 pub struct FusedHead {

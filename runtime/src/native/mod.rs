@@ -28,6 +28,7 @@ pub mod fusion;
 pub mod head;
 #[cfg(test)]
 mod hostile_dims;
+pub(crate) mod par;
 pub mod plan;
 pub mod plane;
 pub mod quantize;

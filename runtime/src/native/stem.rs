@@ -8,8 +8,8 @@ use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable, Simd};
 use super::ConvWeights;
 use crate::error::{bail, ensure, rejected, Result};
+use crate::native::par::*;
 use ndarray::ArrayView3;
-use rayon::prelude::*;
 
 pub struct Stem {
     /// Output channels.

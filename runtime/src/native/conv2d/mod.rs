@@ -16,8 +16,8 @@ use super::plane::Plane;
 use super::simd::{Isa, IsaKind, Portable};
 use super::ConvWeights;
 use crate::error::{ensure, rejected, Result};
+use crate::native::par::*;
 use kernel::{Row, Scratch};
-use rayon::prelude::*;
 
 /// Tiles per register block of the matrix products.
 pub(super) const MR: usize = 6;

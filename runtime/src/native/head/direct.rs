@@ -8,9 +8,9 @@ use super::gate::{any, Sets};
 use super::volume::{Volume, PAD, TAPS};
 use super::{Ptr, Store, PLANES};
 use crate::error::{ensure, rejected, Result};
+use crate::native::par::*;
 use crate::native::simd::{Isa, IsaKind, Portable, Simd};
 use crate::native::ConvWeights;
-use rayon::prelude::*;
 
 /// One convolution, its weights repacked `[ic][tap][oc]` so the inner loop reads the output channels of
 /// one tap contiguously.

@@ -14,7 +14,7 @@
 //! row holds at most 64 blocks ([`MAX_Y`] voxels); a wider grid runs ungated.
 
 use super::HeadAlgo;
-use rayon::prelude::*;
+use crate::native::par::*;
 
 /// Voxels along y per block: one AVX2 vector, two Winograd F(4,3) tiles at dilation 1.
 pub const BLOCK: usize = 8;

@@ -24,10 +24,10 @@ use super::volume::{advise_huge_pages, Volume};
 use super::{PriorPtr, Ptr, Store, PLANES};
 use crate::error::{ensure, invalid, rejected, Result};
 use crate::native::alloc;
+use crate::native::par::*;
 use crate::native::simd::{Isa, IsaKind, Portable};
 use crate::native::ConvWeights;
 use kernel::{avx2_conv0, conv0_generic, conv_rows};
-use rayon::prelude::*;
 
 /// Zero margin before z, x and y: the largest dilation.
 const PAD: usize = 3;
