@@ -8,6 +8,7 @@ cli/tests/make_bags.py. Run once with the venv of scripts/setup.sh:
 The corpus is committed (under 2 MB); runtime/tests/fuzz_corpus.rs and cli/tests/fuzz_corpus.rs replay it.
 """
 import gzip
+import json
 import struct
 import subprocess
 import sys
@@ -56,8 +57,58 @@ def pointcloud2_seed(points, fields, point_step, flags=0):
     b = bytearray([len(fields)])
     for name, off, dt in fields:
         b += struct.pack("<BIBI", names[name], off, dt, 1)
-    b += struct.pack("<IIIIB", point_step, point_step * len(points), len(points), 1, flags)
+    n = len(points) // point_step
+    b += struct.pack("<IIIIB", point_step, point_step * n, n, 1, flags)
     return bytes(b) + points
+
+
+def pointcloud2_seeds(points):
+    put("pointcloud2", "xyzi_f32.bin", pointcloud2_seed(
+        points.tobytes(), [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)], 16))
+    f64 = np.zeros(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+    f64["x"], f64["y"], f64["z"] = points[:, 0], points[:, 1], points[:, 2]
+    put("pointcloud2", "xyz_f64.bin", pointcloud2_seed(f64.tobytes(), [("x", 0, 8), ("y", 8, 8), ("z", 16, 8)], 24))
+    be = points[:, :3].astype(">f4")
+    put("pointcloud2", "xyz_be.bin", pointcloud2_seed(be.tobytes(), [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], 12, 1))
+
+
+def capi_pointcloud2_seed(points, fields, point_step, flags=0, pose=None):
+    """capi/src/fuzzing.rs's layout: field count, per field a name length (< 16), the name, offset,
+    datatype, count; steps, dims, flags (bit 2: 16 doubles of pose follow), data."""
+    b = bytearray([len(fields)])
+    for name, off, dt in fields:
+        b += bytes([len(name)]) + name.encode() + struct.pack("<IBI", off, dt, 1)
+    if pose is not None:
+        flags |= 4
+    n = len(points) // point_step
+    b += struct.pack("<IIIIB", point_step, point_step * n, n, 1, flags)
+    if pose is not None:
+        b += np.asarray(pose, dtype="<f8").tobytes()
+    return bytes(b) + points
+
+
+def capi_seeds(points):
+    xyzi = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)]
+    put("capi_pointcloud2", "xyzi_f32.bin", capi_pointcloud2_seed(points.tobytes(), xyzi, 16))
+    # A yaw of 90 degrees and a lift: the pose path.
+    pose = [0, -1, 0, 1.5, 1, 0, 0, 0, 0, 0, 1, 1.73, 0, 0, 0, 1]
+    put("capi_pointcloud2", "xyzi_posed.bin", capi_pointcloud2_seed(points.tobytes(), xyzi, 16, pose=pose))
+    be = points[:, :3].astype(">f4")
+    put("capi_pointcloud2", "xyz_be.bin",
+        capi_pointcloud2_seed(be.tobytes(), [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], 12, 1))
+
+
+def one_branch(native, extra=None):
+    """A `lmsc.native` with its head cut to the first ASPP branch (and `extra`'s keys added): every
+    kind of record the parser reads, smaller, so the fuzzer runs more inputs. Still a spec the
+    kernels accept."""
+    spec = json.loads(native)
+    spec.update(extra or {})
+    head = spec["head"]
+    head["dilations"] = head["dilations"][:1]
+    head["conv1"] = head["conv1"][:1]
+    head["conv2"] = head["conv2"][:1]
+    return json.dumps(spec, separators=(",", ":")).encode()
 
 
 def main(mini):
@@ -70,13 +121,13 @@ def main(mini):
     labels = np.fromfile(seq / "labels" / "000000.label", dtype="<u4")[:: len(scan) // 64][:64]
     put("velodyne", "labels64.label", labels.tobytes())
     pcd_files(points[:16])
-    put("pointcloud2", "xyzi_f32.bin", pointcloud2_seed(
-        points.tobytes(), [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)], 16))
-    f64 = np.zeros(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
-    f64["x"], f64["y"], f64["z"] = points[:, 0], points[:, 1], points[:, 2]
-    put("pointcloud2", "xyz_f64.bin", pointcloud2_seed(f64.tobytes(), [("x", 0, 8), ("y", 8, 8), ("z", 16, 8)], 24))
-    be = points[:, :3].astype(">f4")
-    put("pointcloud2", "xyz_be.bin", pointcloud2_seed(be.tobytes(), [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], 12, 1))
+    # The cloud entries voxelize into a 32 x 256 x 8 grid (6.4 m ahead, the ground near the car):
+    # half the points from there, so the seeds reach the voxel votes, half spread out.
+    near = scan[(scan[:, 0] > 2.8) & (scan[:, 0] < 6.2) & (np.abs(scan[:, 1]) < 3.0)
+                & (scan[:, 2] > -1.9) & (scan[:, 2] < -1.3)]
+    cloud = np.concatenate([near[:: max(1, len(near) // 16)][:16], points[:16]])
+    capi_seeds(cloud)
+    pointcloud2_seeds(cloud)
     for f in ["input.npy", "expected_logits_1_8.npy"]:
         put("npy", f, (ROOT / "tests/fixtures/golden" / f).read_bytes())
     with tempfile.TemporaryDirectory() as t:
@@ -89,9 +140,18 @@ def main(mini):
     occ[::3] = 1
     put("voxel", "small.bin", dims + np.packbits(occ).tobytes())
     put("voxel", "small.label", dims + (np.arange(256) % 260).astype("<u2").tobytes())
-    real = seq / "voxels" / "000000.bin"
-    if real.exists():
-        put("voxel", "kitti.bin", dims + real.read_bytes())
+    # 16 x 16 x 16 crops of a real input grid and its invalid mask, where the scan hit most (a
+    # full-size seed would make every input a 262 KB parse; the KITTI dims stay covered by the
+    # ordinary tests, which read the real files).
+    vox = seq / "voxels"
+    occ = np.unpackbits(np.fromfile(vox / "000000.bin", dtype=np.uint8)).reshape(256, 256, 32)
+    inv = np.unpackbits(np.fromfile(vox / "000000.invalid", dtype=np.uint8)).reshape(256, 256, 32)
+    counts = occ.reshape(16, 16, 16, 16, 2, 16).sum(axis=(1, 3, 5))
+    bx, by, bz = np.unravel_index(np.argmax(counts), counts.shape)
+    crop = np.s_[bx * 16:(bx + 1) * 16, by * 16:(by + 1) * 16, bz * 16:(bz + 1) * 16]
+    dims16 = bytes([15, 15, 15])
+    put("voxel", "real_crop.bin", dims16 + np.packbits(occ[crop].ravel()).tobytes())
+    put("voxel", "real_crop.invalid", dims16 + np.packbits(inv[crop].ravel()).tobytes())
     put("poses", "poses.txt", b"".join((seq / "poses.txt").read_bytes().splitlines(True)[:4]))
     put("poses", "calib.txt", (seq / "calib.txt").read_bytes())
     put("manifest", "manifest.json", (ROOT / "models/manifest.json").read_bytes())
@@ -101,7 +161,13 @@ def main(mini):
     lines = "".join(f"{k}={v.replace(chr(10), chr(92) + 'n')}\n" for k, v in meta.items()
                     if k.startswith("lmsc.") and k != "lmsc.native")
     put("contract", "lmsc_1_8.txt", lines.encode())
-    put("native_spec", "lmsc_1_8.json", meta["lmsc.native"].encode())
+    # The golden tiny-grid model's spec (its stem is 15x smaller than the shipped one's) with the
+    # shipped graph's int8 ranges: 50 KB instead of the shipped 180 KB.
+    golden = onnx.load(str(ROOT / "tests/fixtures/golden/lmsc_1_8.onnx"))
+    tiny = {p.key: p.value for p in golden.metadata_props}["lmsc.native"]
+    shipped = json.loads(meta["lmsc.native"])
+    put("native_spec", "golden_one_branch.json",
+        one_branch(tiny, {k: shipped[k] for k in ("ranges", "int8_float") if k in shipped}))
     bags(points)
 
 

@@ -6,8 +6,9 @@ use crate::size_t;
 use crate::status::{at_run, bad_argument, guard, null, Failure};
 use lmsc_runtime::embed::{check_point_input, complete_grid, SceneCompletion};
 use lmsc_runtime::formats::pointcloud2::{voxelize_cloud, PointCloud2, PointField};
+use lmsc_runtime::grid::GridDims;
 use lmsc_runtime::grid::Scale;
-use lmsc_runtime::voxelize::SensorPose;
+use lmsc_runtime::voxelize::{SensorPose, Voxelized};
 use std::ffi::c_char;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
@@ -175,6 +176,38 @@ fn loaded(e: &LmscEngine, scale: Scale) -> Result<(), Failure> {
     e.engine.info(scale).map(|_| ()).map_err(bad_argument)
 }
 
+/// `sensor_to_grid` as a rigid pose: NULL is none.
+///
+/// # Safety
+/// `sensor_to_grid` is NULL or points to 16 readable doubles.
+pub(crate) unsafe fn read_pose(sensor_to_grid: *const f64) -> Result<Option<SensorPose>, Failure> {
+    if sensor_to_grid.is_null() {
+        return Ok(None);
+    }
+    let mut m = [[0f64; 4]; 4];
+    for (i, v) in m.iter_mut().flatten().enumerate() {
+        *v = unsafe { sensor_to_grid.add(i).read_unaligned() };
+    }
+    SensorPose::from_matrix(m).map(Some).map_err(bad_argument)
+}
+
+/// The borrowed cloud, checked and voxelized into `grid`: all of `lmsc_complete_points` before the
+/// model runs (the fuzz target `capi_pointcloud2` drives it).
+///
+/// # Safety
+/// As `lmsc_complete_points` for `cloud`.
+pub(crate) unsafe fn voxelize(
+    cloud: &LmscPointCloud2,
+    pose: Option<&SensorPose>,
+    grid: GridDims,
+) -> Result<Voxelized, Failure> {
+    unsafe {
+        with_cloud(cloud, |c| {
+            voxelize_cloud(c, pose, grid).map_err(bad_argument)
+        })
+    }
+}
+
 /// Voxelizes a PointCloud2 (the SemanticKITTI filters: 2.5-70 m, the ego-car box, NaN points) and
 /// completes it at `scale` (1, 2, 4 or 8). `sensor_to_grid` is NULL (the sensor is mounted like KITTI's
 /// HDL-64E) or 16 doubles, a row-major rigid 4x4 transform from the sensor frame into the grid frame.
@@ -200,23 +233,10 @@ pub unsafe extern "C" fn lmsc_complete_points(
         let e = unsafe { deref(engine, "engine") }?;
         let c = unsafe { deref(cloud, "cloud") }?;
         let scale = scale_of(scale)?;
-        let pose = if sensor_to_grid.is_null() {
-            None
-        } else {
-            let mut m = [[0f64; 4]; 4];
-            for (i, v) in m.iter_mut().flatten().enumerate() {
-                *v = unsafe { sensor_to_grid.add(i).read_unaligned() };
-            }
-            Some(SensorPose::from_matrix(m).map_err(bad_argument)?)
-        };
+        let pose = unsafe { read_pose(sensor_to_grid) }?;
         loaded(e, scale)?;
         check_point_input(&e.engine, scale).map_err(bad_argument)?;
-        let grid = e.engine.grid();
-        let v = unsafe {
-            with_cloud(c, |cloud| {
-                voxelize_cloud(cloud, pose.as_ref(), grid).map_err(bad_argument)
-            })
-        }?;
+        let v = unsafe { voxelize(c, pose.as_ref(), e.engine.grid()) }?;
         // What is left to fail is the model run: the grid is valid by construction.
         let mut s = complete_grid(&e.engine, &v.grid, scale).map_err(at_run)?;
         s.input = Some(v.stats);

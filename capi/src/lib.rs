@@ -17,6 +17,9 @@
 mod args;
 mod complete;
 mod engine;
+// The fuzz target's entry (fuzz/fuzz_targets/capi_pointcloud2.rs); no C symbol.
+#[doc(hidden)]
+pub mod fuzzing;
 // The 2D occupancy grid of a completion (`lmsc_occupancy_grid`), apart from the engine's calls.
 mod occupancy;
 mod status;

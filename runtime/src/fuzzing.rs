@@ -127,7 +127,11 @@ pub fn pointcloud2(data: &[u8]) -> io::Result<()> {
         data: data.get(at + 17..).unwrap_or(&[]),
     };
     if cloud.layout().is_ok() {
-        let dims = GridDims { x: 32, y: 32, z: 4 };
+        let dims = GridDims {
+            x: 32,
+            y: 256,
+            z: 8,
+        };
         let _ = voxelize_cloud(&cloud, None, dims);
     }
     Ok(())

@@ -55,7 +55,7 @@ fn real_seeds_parse() {
         points,
         lmsc_runtime::formats::pcd::parse_pcd(&read("pcd", "binary.pcd")).unwrap()
     );
-    let spec = read("native_spec", "lmsc_1_8.json");
+    let spec = read("native_spec", "golden_one_branch.json");
     let spec =
         lmsc_runtime::native::NativeSpec::parse(std::str::from_utf8(&spec).unwrap()).unwrap();
     assert!(spec.unsupported().is_none());
