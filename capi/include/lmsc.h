@@ -25,7 +25,8 @@
 // Bumped whenever a struct layout or a function signature in this header changes incompatibly;
 // compare with `lmsc_abi_version()` at start-up to catch a header/library mismatch.
 // 3: `LmscEngineOptions` gained `abi_version` (second) and `verify`; `lmsc_ort_library`.
-#define LMSC_ABI_VERSION 3
+// 4: `LmscEngineOptions` gained `gate` (48 bytes); a 40-byte ABI 3 struct is still read, gate auto.
+#define LMSC_ABI_VERSION 4
 
 // Success.
 #define LMSC_OK 0
@@ -65,6 +66,16 @@
 
 // `LmscEngineOptions::verify`: open such a graph all the same.
 #define LMSC_VERIFY_WARN 1
+
+// `LmscEngineOptions::gate`: every voxel of the 1:1 head computed (the exact path).
+#define LMSC_GATE_OFF 0
+
+// `LmscEngineOptions::gate`: the 1:1 head computed only near what the coarse heads or the scan see;
+// labels agree with the exact path on >= 99.95% of voxels (docs/performance.md, "Gated 1:1 head").
+#define LMSC_GATE_ON 1
+
+// `LmscEngineOptions::gate`: on where it was measured faster (AVX2), else off (the default).
+#define LMSC_GATE_AUTO 2
 
 // `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.
 #define LMSC_INT8 1
@@ -157,9 +168,10 @@ typedef struct LmscCompletion {
 
 // How to open an engine. Start from `lmsc_engine_options_default()` and change what you need.
 //
-// ABI 3 (40 bytes): `struct_size` and `abi_version` are read first, and only when both say this
-// layout is any other field read. The 32-byte layouts of ABI 1 and 2 (identical sizes, different
-// fields) cannot be told apart and are refused with a message (capi/README.md, "ABI versions").
+// ABI 4 (48 bytes): `struct_size` and `abi_version` are read first, and only when both name a
+// layout this library knows is any other field read. ABI 3's 40-byte layout is still read (`gate`
+// then auto); the 32-byte layouts of ABI 1 and 2 (identical sizes, different fields) cannot be told
+// apart and are refused with a message (capi/README.md, "ABI versions").
 typedef struct LmscEngineOptions {
   // `sizeof(LmscEngineOptions)`, set by `lmsc_engine_options_default`.
   uint32_t struct_size;
@@ -181,6 +193,9 @@ typedef struct LmscEngineOptions {
   // lone `.onnx`, a manifest without digests); `LMSC_VERIFY_WARN` opens it. A recorded digest that
   // does not match is refused under both.
   uint32_t verify;
+  // One of `LMSC_GATE_*`: whether the 1:1 head is computed only near what the coarse heads and the
+  // scan see (`LMSC_GATE_AUTO`, the default: where measured faster).
+  uint32_t gate;
   // Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, `.lmsc/` above the executable, the
   // set-up cache; never the working directory). A library that group or others can write is
   // refused unless `LMSC_ALLOW_UNSAFE_ORT=1`.

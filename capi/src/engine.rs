@@ -3,8 +3,9 @@
 use crate::args::{deref, text};
 use crate::status::{at_open, guard, null, Failure};
 use crate::{LMSC_ABI_VERSION, LMSC_VERIFY_STRICT, LMSC_VERIFY_WARN};
+use crate::{LMSC_GATE_AUTO, LMSC_GATE_OFF, LMSC_GATE_ON};
 use crate::{LMSC_KERNELS_AUTO, LMSC_KERNELS_NATIVE, LMSC_KERNELS_NATIVE_INT8, LMSC_KERNELS_ONNX};
-use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Verify};
+use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Kernels, Verify};
 use lmsc_runtime::grid::Scale;
 use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -18,9 +19,10 @@ pub struct LmscEngine {
 
 /// How to open an engine. Start from `lmsc_engine_options_default()` and change what you need.
 ///
-/// ABI 3 (40 bytes): `struct_size` and `abi_version` are read first, and only when both say this
-/// layout is any other field read. The 32-byte layouts of ABI 1 and 2 (identical sizes, different
-/// fields) cannot be told apart and are refused with a message (capi/README.md, "ABI versions").
+/// ABI 4 (48 bytes): `struct_size` and `abi_version` are read first, and only when both name a
+/// layout this library knows is any other field read. ABI 3's 40-byte layout is still read (`gate`
+/// then auto); the 32-byte layouts of ABI 1 and 2 (identical sizes, different fields) cannot be told
+/// apart and are refused with a message (capi/README.md, "ABI versions").
 #[repr(C)]
 #[derive(Clone, Copy, Debug)]
 pub struct LmscEngineOptions {
@@ -44,6 +46,9 @@ pub struct LmscEngineOptions {
     /// lone `.onnx`, a manifest without digests); `LMSC_VERIFY_WARN` opens it. A recorded digest that
     /// does not match is refused under both.
     pub verify: u32,
+    /// One of `LMSC_GATE_*`: whether the 1:1 head is computed only near what the coarse heads and the
+    /// scan see (`LMSC_GATE_AUTO`, the default: where measured faster).
+    pub gate: u32,
     /// Path of `libonnxruntime.so`; NULL searches (`ORT_DYLIB_PATH`, `.lmsc/` above the executable, the
     /// set-up cache; never the working directory). A library that group or others can write is
     /// refused unless `LMSC_ALLOW_UNSAFE_ORT=1`.
@@ -75,7 +80,41 @@ pub extern "C" fn lmsc_engine_options_default() -> LmscEngineOptions {
         scales_mask: 0,
         observed: 1,
         verify: LMSC_VERIFY_STRICT,
+        gate: LMSC_GATE_AUTO,
         ort_library: std::ptr::null(),
+    }
+}
+
+/// ABI 3's `LmscEngineOptions` (40 bytes): ABI 4 without `gate`. Callers built against an ABI 3
+/// `lmsc.h` keep working unchanged.
+#[repr(C)]
+#[derive(Clone, Copy)]
+struct LmscEngineOptionsV3 {
+    struct_size: u32,
+    abi_version: u32,
+    threads: u32,
+    sessions_per_graph: u32,
+    kernels: u32,
+    scales_mask: u32,
+    observed: u32,
+    verify: u32,
+    ort_library: *const c_char,
+}
+
+impl From<LmscEngineOptionsV3> for LmscEngineOptions {
+    fn from(o: LmscEngineOptionsV3) -> Self {
+        LmscEngineOptions {
+            struct_size: o.struct_size,
+            abi_version: o.abi_version,
+            threads: o.threads,
+            sessions_per_graph: o.sessions_per_graph,
+            kernels: o.kernels,
+            scales_mask: o.scales_mask,
+            observed: o.observed,
+            verify: o.verify,
+            gate: LMSC_GATE_AUTO,
+            ort_library: o.ort_library,
+        }
     }
 }
 
@@ -93,28 +132,34 @@ unsafe fn read_options(p: *const LmscEngineOptions) -> Result<LmscEngineOptions,
         return Err(Failure::invalid("options is not aligned for its type"));
     }
     let want = std::mem::size_of::<LmscEngineOptions>();
+    let v3 = std::mem::size_of::<LmscEngineOptionsV3>();
     // SAFETY: every layout starts with `uint32_t struct_size`; `p` is non-null and aligned.
     let size = unsafe { p.cast::<u32>().read() } as usize;
-    if size != want {
+    if size != want && size != v3 {
         let why = match size {
             32 => "the 32-byte layout of ABI 1 and 2, which this library cannot tell apart and no longer reads".into(),
             s => format!("{s} bytes, a layout this library does not know"),
         };
         return Err(Failure::invalid(format!(
             "options.struct_size is {why}; this library (ABI {LMSC_ABI_VERSION}) reads {want}-byte \
-             LmscEngineOptions: rebuild against its lmsc.h and start from lmsc_engine_options_default()"
+             LmscEngineOptions (and ABI 3's {v3}-byte ones): rebuild against its lmsc.h and start \
+             from lmsc_engine_options_default()"
         )));
     }
-    // SAFETY: `struct_size` says the caller's struct has this layout, so its second field is there.
+    // SAFETY: `struct_size` says the caller's struct is one of the two layouts, so its second field
+    // is there.
     let abi = unsafe { p.cast::<u32>().add(1).read() };
-    if abi != LMSC_ABI_VERSION {
-        return Err(Failure::invalid(format!(
-            "options.abi_version is {abi} but this library is ABI {LMSC_ABI_VERSION}: rebuild against \
-             its lmsc.h and start from lmsc_engine_options_default()"
-        )));
+    match (size, abi) {
+        // SAFETY: size and version say this is a whole `LmscEngineOptions`.
+        (s, LMSC_ABI_VERSION) if s == want => Ok(unsafe { p.read() }),
+        // SAFETY: size and version say this is a whole ABI 3 struct (which is no larger).
+        (s, 3) if s == v3 => Ok(unsafe { p.cast::<LmscEngineOptionsV3>().read() }.into()),
+        _ => Err(Failure::invalid(format!(
+            "options.abi_version is {abi} with struct_size {size}, but this library reads ABI \
+             {LMSC_ABI_VERSION} ({want} bytes) or ABI 3 ({v3} bytes): rebuild against its lmsc.h \
+             and start from lmsc_engine_options_default()"
+        ))),
     }
-    // SAFETY: size and version say this is a whole `LmscEngineOptions`.
-    Ok(unsafe { p.read() })
 }
 
 fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
@@ -154,6 +199,16 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
             )))
         }
     };
+    let gate = match o.gate {
+        LMSC_GATE_OFF => Gate::Off,
+        LMSC_GATE_ON => Gate::On,
+        LMSC_GATE_AUTO => Gate::Auto,
+        g => {
+            return Err(bad(format!(
+                "options.gate {g}: expected LMSC_GATE_OFF (0), _ON (1) or _AUTO (2)"
+            )))
+        }
+    };
     let scales = (o.scales_mask != 0).then(|| {
         Scale::ALL
             .iter()
@@ -177,6 +232,7 @@ fn engine_options(o: &LmscEngineOptions) -> Result<EngineOptions, Failure> {
         kernels,
         observed,
         verify,
+        gate,
         ..EngineOptions::default()
     })
 }

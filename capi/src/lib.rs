@@ -41,7 +41,8 @@ pub const LMSC_VERSION_PATCH: u32 = 0;
 /// Bumped whenever a struct layout or a function signature in this header changes incompatibly;
 /// compare with `lmsc_abi_version()` at start-up to catch a header/library mismatch.
 /// 3: `LmscEngineOptions` gained `abi_version` (second) and `verify`; `lmsc_ort_library`.
-pub const LMSC_ABI_VERSION: u32 = 3;
+/// 4: `LmscEngineOptions` gained `gate` (48 bytes); a 40-byte ABI 3 struct is still read, gate auto.
+pub const LMSC_ABI_VERSION: u32 = 4;
 
 /// Success.
 pub const LMSC_OK: i32 = 0;
@@ -72,6 +73,14 @@ pub const LMSC_KERNELS_AUTO: u32 = 3;
 pub const LMSC_VERIFY_STRICT: u32 = 0;
 /// `LmscEngineOptions::verify`: open such a graph all the same.
 pub const LMSC_VERIFY_WARN: u32 = 1;
+
+/// `LmscEngineOptions::gate`: every voxel of the 1:1 head computed (the exact path).
+pub const LMSC_GATE_OFF: u32 = 0;
+/// `LmscEngineOptions::gate`: the 1:1 head computed only near what the coarse heads or the scan see;
+/// labels agree with the exact path on >= 99.95% of voxels (docs/performance.md, "Gated 1:1 head").
+pub const LMSC_GATE_ON: u32 = 1;
+/// `LmscEngineOptions::gate`: on where it was measured faster (AVX2), else off (the default).
+pub const LMSC_GATE_AUTO: u32 = 2;
 
 /// `sensor_msgs/PointField` datatypes, for `LmscPointField::datatype`.
 pub const LMSC_INT8: u8 = 1;

@@ -5,7 +5,7 @@
 mod common;
 
 use lmsc::*;
-use lmsc_runtime::engine::{Engine, EngineOptions, Want};
+use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Kernels, Want};
 use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_runtime::voxelize::voxelize;
 use ndarray::ArrayView3;
@@ -535,6 +535,51 @@ fn hostile_calls_give_a_code_and_a_message() {
     unsafe {
         lmsc_engine_free(null_mut());
         lmsc_completion_free(null_mut());
+    }
+}
+
+/// `LmscEngineOptions::gate` reaches the engine: at 1:1 the C labels under `LMSC_GATE_OFF` / `_ON`
+/// equal the Rust engine's under `Gate::Off` / `On`, which differ on this frame (so an option that
+/// was ignored would fail one of the two).
+#[test]
+fn the_gate_option_selects_the_gated_1_1_head() {
+    let scan = common::scan("000000");
+    let input = voxelize(&scan, None, GridDims::SEMANTIC_KITTI).unwrap();
+    let rust = |gate| {
+        let opts = EngineOptions {
+            threads: Some(2),
+            scales: Some(vec![Scale::S1_1]),
+            kernels: Kernels::Native,
+            gate,
+            ..EngineOptions::default()
+        };
+        let e = Engine::open_with(common::models(), &opts).unwrap();
+        let grid = ArrayView3::from_shape(e.grid().shape(), &input.grid).unwrap();
+        let c = e.complete_one(grid, Scale::S1_1, Want::LABELS).unwrap();
+        c.labels.iter().copied().collect::<Vec<u8>>()
+    };
+    let (off, on) = (rust(Gate::Off), rust(Gate::On));
+    assert_ne!(
+        off, on,
+        "the gated and exact 1:1 labels agree on this frame: pick a frame where they do not"
+    );
+    let dir = CString::new(common::models().to_str().unwrap()).unwrap();
+    for (gate, want) in [(LMSC_GATE_OFF, &off), (LMSC_GATE_ON, &on)] {
+        let mut opts = lmsc_engine_options_default();
+        opts.scales_mask = 1;
+        opts.threads = 2;
+        opts.kernels = LMSC_KERNELS_NATIVE;
+        opts.gate = gate;
+        let mut raw = null_mut();
+        let code = unsafe { lmsc_engine_open(dir.as_ptr(), &opts, &mut raw) };
+        assert_eq!(code, LMSC_OK, "{}", last_error());
+        let e = Engine_(raw);
+        let (code, c) = grid(&e, &input.grid, 1);
+        assert_eq!(code, LMSC_OK, "{}", last_error());
+        assert!(
+            c.labels() == &want[..],
+            "gate {gate}: C labels differ from the Rust engine's"
+        );
     }
 }
 

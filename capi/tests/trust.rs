@@ -57,6 +57,74 @@ fn options_of_another_abi_are_refused_before_their_fields_are_read() {
     let (code, msg) = open(&dir, &o);
     assert_eq!(code, LMSC_ERROR_INVALID_ARGUMENT, "{msg}");
     assert!(msg.contains("options.verify 7"), "{msg}");
+
+    let mut o = lmsc_engine_options_default();
+    assert_eq!(o.gate, LMSC_GATE_AUTO);
+    o.gate = 3;
+    let (code, msg) = open(&dir, &o);
+    assert_eq!(code, LMSC_ERROR_INVALID_ARGUMENT, "{msg}");
+    assert!(msg.contains("options.gate 3"), "{msg}");
+}
+
+/// ABI 3's 40-byte struct, laid out as an ABI 3 `lmsc.h` declared it (no `gate`).
+#[repr(C)]
+struct OptionsV3 {
+    struct_size: u32,
+    abi_version: u32,
+    threads: u32,
+    sessions_per_graph: u32,
+    kernels: u32,
+    scales_mask: u32,
+    observed: u32,
+    verify: u32,
+    ort_library: *const std::ffi::c_char,
+}
+
+fn v3(abi_version: u32, verify: u32) -> OptionsV3 {
+    OptionsV3 {
+        struct_size: std::mem::size_of::<OptionsV3>() as u32,
+        abi_version,
+        threads: 1,
+        sessions_per_graph: 1,
+        kernels: LMSC_KERNELS_ONNX,
+        scales_mask: 0,
+        observed: 1,
+        verify,
+        ort_library: null(),
+    }
+}
+
+#[test]
+fn an_abi_3_caller_still_opens_and_mixed_size_and_version_are_refused() {
+    assert_eq!(std::mem::size_of::<OptionsV3>(), 40);
+    assert_eq!(std::mem::size_of::<LmscEngineOptions>(), 48);
+    let dir = common::contract();
+    let (code, msg) = open(
+        &dir,
+        (&v3(3, LMSC_VERIFY_STRICT) as *const OptionsV3).cast(),
+    );
+    assert_eq!(code, LMSC_OK, "{msg}");
+    // Its fields are read, not defaulted: verify = warn opens a lone graph, strict does not.
+    let lone = dir.join("lmsc_1_8.onnx");
+    let (code, msg) = open(&lone, (&v3(3, LMSC_VERIFY_WARN) as *const OptionsV3).cast());
+    assert_eq!(code, LMSC_OK, "{msg}");
+    let (code, msg) = open(
+        &lone,
+        (&v3(3, LMSC_VERIFY_STRICT) as *const OptionsV3).cast(),
+    );
+    assert_eq!(code, LMSC_ERROR_OPEN, "{msg}");
+    // A 40-byte struct that claims ABI 4 would have its gate read past the caller's memory.
+    let (code, msg) = open(&dir, (&v3(LMSC_ABI_VERSION, 0) as *const OptionsV3).cast());
+    assert_eq!(code, LMSC_ERROR_INVALID_ARGUMENT, "{msg}");
+    assert!(msg.contains("struct_size 40"), "{msg}");
+    let mut o = lmsc_engine_options_default();
+    o.abi_version = 3;
+    let (code, msg) = open(&dir, &o);
+    assert_eq!(code, LMSC_ERROR_INVALID_ARGUMENT, "{msg}");
+    assert!(
+        msg.contains("abi_version is 3 with struct_size 48"),
+        "{msg}"
+    );
 }
 
 #[test]

@@ -53,7 +53,7 @@ Semantic scene completion of LiDAR scans as a ROS 2 node (node lmsc_node).
 Subscribes: input (sensor_msgs/msg/PointCloud2, best effort or reliable); /tf, /tf_static with grid_frame.
 Publishes:  ~/voxels (PointCloud2), ~/markers (visualization_msgs/msg/MarkerArray), ~/status (std_msgs/msg/String).
 Parameters: models_dir (required), scale (4), deadline_ms (0: fixed scale), threads (2), observed (true),
-            sensor_to_grid (16 doubles, row-major), grid_frame (\"\"), ort_library (\"\").
+            gate (\"auto\", \"on\", \"off\"), sensor_to_grid (16 doubles, row-major), grid_frame (\"\"), ort_library (\"\").
 Example:    lmsc_ros2_node --ros-args -p models_dir:=models -p scale:=4 -r input:=/points";
 
 /// Parses the arguments after the program name.

@@ -46,6 +46,7 @@ pub fn open_engine(p: &Params) -> Result<Engine, Error> {
         spinning: Some(false),
         scales: (p.deadline_ms <= 0.0).then(|| vec![p.scale]),
         observed: p.observed,
+        gate: p.gate,
         // Unattended, as the C API: a graph without a manifest digest is refused, not run.
         verify: Verify::Strict,
         ..EngineOptions::default()

@@ -11,6 +11,7 @@ use crate::args::RosArgs;
 use crate::occupancy::{self, OccupancyParams};
 use crate::yaml::{number, show, string};
 use crate::Error;
+use lmsc_runtime::engine::Gate;
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::voxelize::SensorPose;
 use ros2_client::ParameterValue;
@@ -32,6 +33,8 @@ pub struct Params {
     pub threads: usize,
     /// The observed-voxel rule (no voxel the scan hit is labelled empty).
     pub observed: bool,
+    /// Whether the 1:1 head is computed only near what the coarse heads and the scan see.
+    pub gate: Gate,
     /// Sensor frame -> grid frame, row-major 4x4; `None`: mounted like KITTI's HDL-64E.
     pub sensor_to_grid: Option<[f64; 16]>,
     /// When set, the pose comes from tf (grid_frame <- the cloud's frame), this parameter's pose
@@ -52,6 +55,7 @@ impl Default for Params {
             deadline_ms: 0.0,
             threads: 2,
             observed: true,
+            gate: Gate::Auto,
             sensor_to_grid: None,
             grid_frame: String::new(),
             use_sim_time: false,
@@ -62,12 +66,13 @@ impl Default for Params {
 
 /// The names this node declares, in the order `--help` lists them: its own, then the occupancy
 /// grid's ([`occupancy::NAMES`]).
-pub const NAMES: [&str; 14] = [
+pub const NAMES: [&str; 15] = [
     "models_dir",
     "scale",
     "deadline_ms",
     "threads",
     "observed",
+    "gate",
     "sensor_to_grid",
     "grid_frame",
     "ort_library",
@@ -92,6 +97,7 @@ impl Params {
             ("deadline_ms", ParameterValue::Double(self.deadline_ms)),
             ("threads", ParameterValue::Integer(self.threads as i64)),
             ("observed", ParameterValue::Boolean(self.observed)),
+            ("gate", ParameterValue::String(self.gate.name().into())),
             (
                 "sensor_to_grid",
                 ParameterValue::DoubleArray(self.sensor_to_grid.map(Vec::from).unwrap_or_default()),
@@ -326,6 +332,17 @@ fn apply(p: &mut Params, name: &str, v: &Yaml, strict: bool, origin: &str) -> Re
                 .ok_or_else(|| bad(want))?;
         }
         "observed" => p.observed = v.as_bool().ok_or_else(|| bad("true or false"))?,
+        "gate" => {
+            let want = "\"auto\", \"on\" or \"off\"";
+            // rcl types an unquoted on/off as a bool: take it as the same word.
+            p.gate = match v {
+                Yaml::Boolean(true) => Gate::On,
+                Yaml::Boolean(false) => Gate::Off,
+                _ => string(v)
+                    .and_then(|s| s.parse().ok())
+                    .ok_or_else(|| bad(want))?,
+            };
+        }
         "use_sim_time" => p.use_sim_time = v.as_bool().ok_or_else(|| bad("true or false"))?,
         "sensor_to_grid" => {
             let want = "16 numbers (a row-major rigid 4x4), or [] for the KITTI mount";
@@ -377,11 +394,21 @@ mod tests {
 
     #[test]
     fn command_line_values_are_typed_like_rclcpp_reads_them() {
-        let p = load_args("--ros-args -p models_dir:=models -p scale:=8 -p deadline_ms:=100 -p threads:=1 -p observed:=false -p grid_frame:=/map").unwrap();
+        let p = load_args("--ros-args -p models_dir:=models -p scale:=8 -p deadline_ms:=100 -p threads:=1 -p observed:=false -p grid_frame:=/map -p gate:=off").unwrap();
         assert_eq!(p.models_dir, PathBuf::from("models"));
         assert_eq!(p.scale, Scale::S1_8);
         assert_eq!((p.deadline_ms, p.threads, p.observed), (100.0, 1, false));
         assert_eq!(p.grid_frame, "map");
+        assert_eq!(p.gate, Gate::Off);
+        let on = |v: &str| {
+            load_args(&format!("--ros-args -p models_dir:=m -p gate:={v}"))
+                .unwrap()
+                .gate
+        };
+        assert_eq!(
+            (on("true"), on("false"), on("on"), on("auto")),
+            (Gate::On, Gate::Off, Gate::On, Gate::Auto)
+        );
         let pose = "[1,0,0,0.5,0,1,0,0,0,0,1,-1.0,0,0,0,1]";
         let q = load_args(&format!(
             "--ros-args -p models_dir:=m -p sensor_to_grid:={pose}"
@@ -451,6 +478,10 @@ mod tests {
                 "true or false",
             ),
             (
+                "--ros-args -p models_dir:=m -p gate:=sometimes",
+                "parameter gate (-p gate:=sometimes): expected \"auto\", \"on\" or \"off\"",
+            ),
+            (
                 "--ros-args -p models_dir:=m -p sensor_to_grid:=[1,2,3]",
                 "16 numbers",
             ),
@@ -494,6 +525,7 @@ mod tests {
         assert!(d.iter().map(|(n, _)| *n).eq(NAMES));
         assert!(matches!(d[1].1, ParameterValue::Integer(4)));
         assert!(matches!(d[2].1, ParameterValue::Double(_)));
-        assert!(matches!(&d[5].1, ParameterValue::DoubleArray(v) if v.is_empty()));
+        assert!(matches!(&d[5].1, ParameterValue::String(g) if g == "auto"));
+        assert!(matches!(&d[6].1, ParameterValue::DoubleArray(v) if v.is_empty()));
     }
 }
