@@ -556,6 +556,15 @@ fn the_gate_option_selects_the_gated_1_1_head() {
         let e = Engine::open_with(common::models(), &opts).unwrap();
         let grid = ArrayView3::from_shape(e.grid().shape(), &input.grid).unwrap();
         let c = e.complete_one(grid, Scale::S1_1, Want::LABELS).unwrap();
+        // The stages the bench prints: each ran, and only the gated head built a gate.
+        let t = e
+            .last_stages(Scale::S1_1)
+            .expect("a native 1:1 call has stage times");
+        assert!(
+            !t.trunk.is_zero() && !t.coarse.is_zero() && !t.head.is_zero(),
+            "{t:?}"
+        );
+        assert_eq!(t.gate.is_zero(), gate == Gate::Off, "{gate:?}: {t:?}");
         c.labels.iter().copied().collect::<Vec<u8>>()
     };
     let (off, on) = (rust(Gate::Off), rust(Gate::On));

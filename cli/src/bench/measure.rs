@@ -32,6 +32,8 @@ pub fn random_occupancy(grid: GridDims, density: f64, seed: u64) -> Array4<u8> {
 struct Timing {
     p50_ms: f64,
     min_ms: f64,
+    /// Per stage, its median over the timed runs (native paths only): trunk, coarse heads, gate, head.
+    stages_ms: Option<[f64; 4]>,
 }
 
 fn time_runs(
@@ -43,18 +45,32 @@ fn time_runs(
 ) -> Result<Timing> {
     engine.complete(occ.view(), scale, want)?; // warm-up: first-run allocations and thread start
     let mut d: Vec<Duration> = Vec::with_capacity(iters);
+    let mut stages: [Vec<Duration>; 4] = Default::default();
     for _ in 0..iters.max(1) {
         let t = Instant::now();
         engine.complete(occ.view(), scale, want)?;
         d.push(t.elapsed());
+        if let Some(s) = engine.last_stages(scale) {
+            for (all, one) in stages.iter_mut().zip([s.trunk, s.coarse, s.gate, s.head]) {
+                all.push(one);
+            }
+        }
     }
+    let stages_ms = match stages.iter().all(|s| s.len() == d.len()) {
+        true => Some(stages.map(|s| percentile_ms(&s, 50.0).unwrap_or(0.0))),
+        false => None,
+    };
     let p50_ms = percentile_ms(&d, 50.0).context("no timings")?;
     let min_ms = d
         .iter()
         .min()
         .map(|m| m.as_secs_f64() * 1e3)
         .context("no timings")?;
-    Ok(Timing { p50_ms, min_ms })
+    Ok(Timing {
+        p50_ms,
+        min_ms,
+        stages_ms,
+    })
 }
 
 pub(super) fn resolved_threads(args: &BenchArgs) -> usize {
@@ -152,6 +168,19 @@ pub(super) fn measure_scale(
         peak_rss_mib: peak_rss_mib(),
         round: 0,
     }];
+    if let (Some([trunk, coarse, gate, head]), Record::Scale { kernels, .. }) =
+        (labels.stages_ms, &records[0])
+    {
+        let coarse = match scale {
+            Scale::S1_1 => format!(", coarse heads {coarse:.1}, gate {gate:.1}"),
+            _ => String::new(),
+        };
+        records.push(Record::Note {
+            text: format!(
+                "{scale} {kernels}: stages (p50 ms, labels only): trunk {trunk:.1}{coarse}, 3D head {head:.1}"
+            ),
+        });
+    }
     if let Some([active, conv0]) = engine.last_gate(scale) {
         records.push(Record::Note {
             text: format!(

@@ -29,7 +29,7 @@ mod tune;
 
 use child::{measure_in_child, ORT_ENCODER};
 pub use measure::random_occupancy;
-use measure::{bench_input, measure_scale, resolved_threads, NO_RULE};
+use measure::{bench_input, measure_scale, resolved_threads, GATE_OFF, NO_RULE};
 pub use record::{cpu_model, host, peak_rss_mib, process_cpu_s, Record};
 
 /// Options of `lmsc-runtime bench`.

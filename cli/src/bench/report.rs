@@ -124,6 +124,17 @@ pub(super) fn print_tables(records: &[Record]) {
                     ),
                 );
             }
+            for path in ["native (", "native-int8"] {
+                compare(
+                    scale,
+                    path,
+                    &format!("{}{path}", super::GATE_OFF),
+                    &format!(
+                        "{path}{}: gated 1:1 head / ungated",
+                        if path.ends_with('(') { "..)" } else { "" }
+                    ),
+                );
+            }
             compare(
                 scale,
                 "native (",

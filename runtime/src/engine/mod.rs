@@ -23,6 +23,7 @@ mod trust;
 mod tta;
 pub mod tuning;
 
+pub use crate::native::runner::StageTimes;
 pub use metadata::GraphInfo;
 pub use options::{
     EngineOptions, Gate, KernelOverrides, Kernels, Optimization, StageKernels, Verify, Want,
@@ -345,6 +346,12 @@ impl Engine {
     /// convolution on ([`Gate`]); `None` when that scale is not gated or ran no call yet.
     pub fn last_gate(&self, scale: Scale) -> Option<[f64; 2]> {
         self.graph(scale).ok()?.native.as_ref()?.last_gate()
+    }
+
+    /// Where the last call at `scale` spent its time, stage by stage; `None` for a graph ONNX Runtime
+    /// runs whole (no stages to tell apart) or before its first call.
+    pub fn last_stages(&self, scale: Scale) -> Option<StageTimes> {
+        self.graph(scale).ok()?.native.as_ref()?.last_stages()
     }
 
     /// Completes one grid [X, Y, Z]; see [`Engine::complete`].

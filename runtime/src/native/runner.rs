@@ -11,6 +11,7 @@ use ndarray::{Array4, Array5, ArrayView3, ArrayView4, Axis, Ix4};
 use ort::session::Session;
 use ort::value::TensorRef;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 /// One trunk session and the buffers a call through it reuses (the head's ~330 MB at 1:1 are
 /// allocated once, not per frame).
@@ -31,12 +32,27 @@ pub struct Slot {
     trunk_in: Vec<Array4<f32>>,
 }
 
+/// Where the last call's time went, summed over its batch ([`NativeRunner::last_stages`]): the
+/// bench prints it so a kernel change shows which stage it moved.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// The 2D trunk (native stem, encoder and decoder, and what ONNX Runtime runs), to the heads' inputs.
+    pub trunk: Duration,
+    /// The fused coarse heads of a 1:1 graph, whose output is the head's prior.
+    pub coarse: Duration,
+    /// Building the gated head's block sets (zero when ungated).
+    pub gate: Duration,
+    /// The 3D head: its convolutions, the arg-max and clearing what the gate skipped.
+    pub head: Duration,
+}
+
 pub struct NativeRunner {
     plan: NativePlan,
     slots: Pool<Slot>,
     pool: Arc<rayon::ThreadPool>,
     /// The last gated call's class-set and conv0-set fractions ([`NativeRunner::last_gate`]).
     last_gate: std::sync::Mutex<Option<[f64; 2]>>,
+    last_stages: std::sync::Mutex<Option<StageTimes>>,
 }
 
 impl NativeRunner {
@@ -63,6 +79,7 @@ impl NativeRunner {
             slots,
             pool,
             last_gate: std::sync::Mutex::new(None),
+            last_stages: std::sync::Mutex::new(None),
         }
     }
 
@@ -74,6 +91,11 @@ impl NativeRunner {
     /// set); `None` when no call was gated yet.
     pub fn last_gate(&self) -> Option<[f64; 2]> {
         self.last_gate.lock().ok().and_then(|g| *g)
+    }
+
+    /// The stage times of the last call that completed; `None` before the first.
+    pub fn last_stages(&self) -> Option<StageTimes> {
+        self.last_stages.lock().ok().and_then(|g| *g)
     }
 
     /// The chain on item `i`'s stem plane, its outputs copied to the trunk's inputs and to the heads'
@@ -143,6 +165,8 @@ impl NativeRunner {
         } = &mut *slot;
         let (n, gx, gy, _) = occupancy.dim();
         let plan = &self.plan;
+        let started = Instant::now();
+        let mut stages = StageTimes::default();
         let outputs = match &plan.stem {
             Some(stem) => {
                 let c = stem.channels();
@@ -290,6 +314,7 @@ impl NativeRunner {
             }
         }
         let [z, x, y] = self.plan.head.dims();
+        stages.trunk = started.elapsed();
 
         let mut labels = Array4::<u8>::zeros((n, x, y, z));
         let mut all_logits = logits.then(|| Array5::<f32>::zeros((n, classes, x, y, z)));
@@ -339,16 +364,25 @@ impl NativeRunner {
                 })
                 .collect::<Result<_>>()?;
             let fused = &self.plan.fused;
+            let t = Instant::now();
             let prior = self
                 .pool
                 .install(|| fusion::prior(fused, &maps, fusion_bufs))
                 .with_context(|| format!("{name}: the fused coarse heads"))?;
+            stages.coarse += t.elapsed();
             let head = &self.plan.head;
+            let t = Instant::now();
             self.pool
                 .install(|| head.run(m, scratch, l, lg, hit, prior))?;
+            let gate = scratch.last_gate_time();
+            stages.gate += gate;
+            stages.head += t.elapsed().saturating_sub(gate);
             if let (Some(g), Ok(mut last)) = (scratch.last_gate(), self.last_gate.lock()) {
                 *last = Some([g.active_fraction(), g.x0_fraction()]);
             }
+        }
+        if let Ok(mut last) = self.last_stages.lock() {
+            *last = Some(stages);
         }
         Ok((labels, all_logits))
     }

@@ -17,6 +17,7 @@ pub mod winograd;
 use super::simd::{Isa, IsaKind};
 use super::ConvWeights;
 use crate::error::{bail, ensure, rejected, Result};
+use std::time::{Duration, Instant};
 pub use store::Prior;
 use store::{arg_max_from, PriorPtr, Ptr, Store};
 use volume::Volume;
@@ -80,12 +81,19 @@ pub struct Scratch {
     /// The last call's gate, when it was gated.
     gate: gate::Sets,
     gated: bool,
+    /// How long the last call took to build `gate`.
+    gate_time: Duration,
 }
 
 impl Scratch {
     /// The sets the last [`Head::run`] computed, when it was gated.
     pub fn last_gate(&self) -> Option<&gate::Sets> {
         self.gated.then_some(&self.gate)
+    }
+
+    /// How long the last [`Head::run`] spent building its gate (zero when ungated).
+    pub fn last_gate_time(&self) -> Duration {
+        self.gate_time
     }
 }
 
@@ -178,6 +186,7 @@ impl Head {
             bufs,
             gate: gate::Sets::default(),
             gated: false,
+            gate_time: Duration::ZERO,
         })
     }
 
@@ -261,12 +270,15 @@ impl Head {
         scratch.input.fill_channel0(map);
         // The prior's size was checked above, so the seed reads it in bounds.
         scratch.gated = false;
+        scratch.gate_time = Duration::ZERO;
         if let Some((rule, values, factor)) = gate_seed {
+            let t = Instant::now();
             let seed = gate::seed(self.dims, values, factor, self.classes, hit, rule.threshold);
             scratch
                 .gate
                 .build(&seed, self.dims, rule, &self.dilations, self.algo);
             scratch.gated = true;
+            scratch.gate_time = t.elapsed();
         }
         let sets = scratch.gated.then_some(&scratch.gate);
         let mut logits = logits;
