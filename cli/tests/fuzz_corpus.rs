@@ -23,12 +23,26 @@ fn every_bag_target_replays_its_corpus() {
     }
 }
 
+/// Targets whose entry lives in a crate this one does not depend on, and the test there that
+/// replays their corpus (and checks the target calls that entry).
+const ELSEWHERE: &[(&str, &str)] = &[("capi_pointcloud2", "capi/tests/fuzz_corpus.rs")];
+
 #[test]
 fn every_fuzz_target_has_an_entry_and_a_corpus() {
+    for (name, test) in ELSEWHERE {
+        let path = fuzz_dir().join("..").join(test);
+        let text = std::fs::read_to_string(&path)
+            .unwrap_or_else(|e| panic!("{name}: its replay test {}: {e}", path.display()));
+        assert!(
+            text.contains(&format!("fuzz/corpus/{name}")),
+            "{test} does not replay {name}"
+        );
+    }
     let names: Vec<&str> = lmsc_runtime::fuzzing::TARGETS
         .iter()
         .chain(lmsc_cli::fuzzing::TARGETS)
         .map(|(n, _)| *n)
+        .chain(ELSEWHERE.iter().map(|(n, _)| *n))
         .collect();
     let mut found = 0;
     for e in std::fs::read_dir(fuzz_dir().join("fuzz_targets")).unwrap() {
