@@ -222,10 +222,19 @@ wait "$node" && fail "lmsc_node exited 0 with bad occupancy parameters"
 grep -q "occupancy options: .*class 1 is in both" "$tmp/node_badocc.log" || fail "no start-up error naming the bad class"
 echo "ros group: bad occupancy parameters: $(grep -o 'occupancy options: .*' "$tmp/node_badocc.log" | head -1 | sed 's/\x1b\[[0-9;]*m//g')"
 rosparam delete /lmsc_node/ground_classes
+# ~gate: a word it does not know stops the node at start-up, naming the parameter.
+start_node node_badgate.log _scale:=8 _gate:=sometimes
+for _ in $(seq 150); do kill -0 "$node" 2>/dev/null || break; sleep 0.1; done
+kill -0 "$node" 2>/dev/null && fail "lmsc_node still runs 15 s after starting with ~gate sometimes"
+wait "$node" && fail "lmsc_node exited 0 with ~gate sometimes"
+grep -q "~gate must be auto, on or off" "$tmp/node_badgate.log" || fail "no start-up error naming ~gate"
+rosparam delete /lmsc_node/gate
 # ~grid_frame that tf2 never has: the parameter pose places the scans, and every status line says so.
-start_node node_notf.log _scale:=8 _grid_frame:=lmsc_nowhere
+# (With _gate:=off, which rosparam reads as the bool false: taken as the word, not refused.)
+start_node node_notf.log _scale:=8 _grid_frame:=lmsc_nowhere _gate:=off
 /usr/bin/python3 ros/test/check.py notf "$tmp/scans.bag" "$tmp/ref" 8 || fail "replay with tf failing (parameter pose, status pose=param_tf_failed)"
 stop_node
+rosparam delete /lmsc_node/gate
 
 # The master killed and restarted: the node registers again (its /run_id watch), its tf listener too,
 # and completes a replay with the new master's transform (x + 4 m; the old one, x + 2 m, is forgotten).

@@ -86,6 +86,7 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
   LmscEngineOptions o = lmsc_engine_options_default();
   o.threads = opts.threads;
   o.observed = opts.observed ? 1 : 0;
+  o.gate = opts.gate;
   if (opts.deadline_ms <= 0) {
     if (!is_scale(opts.scale))
       throw std::invalid_argument("scale must be 1, 2, 4 or 8, not " + std::to_string(opts.scale));

@@ -25,6 +25,7 @@ struct CoreOptions {
   uint32_t scale = 4;              // fixed scale (1, 2, 4, 8); ignored when deadline_ms > 0
   double deadline_ms = 0;          // > 0: anytime mode, the finest scale whose latency fits
   bool observed = true;            // the observed-voxel rule: no voxel the scan hit is labelled empty
+  uint32_t gate = LMSC_GATE_AUTO;  // the gated 1:1 head: LMSC_GATE_OFF, _ON or _AUTO (on where measured faster)
   bool has_pose = false;           // false: the sensor sits like KITTI's HDL-64E
   std::array<double, 16> sensor_to_grid{};  // row-major rigid 4x4, sensor frame -> grid frame
   // The 2D occupancy grid (lmsc_occupancy_grid; the rule is at LmscOccupancyOptions in lmsc.h). Unset

@@ -10,7 +10,8 @@
 //   ~occupancy (nav_msgs/OccupancyGrid: the completion projected to 2D, 0 free, 100 occupied, -1 unknown;
 //     its origin is the grid's corner in the scan's frame; lmsc_occupancy_grid in lmsc.h has the rule)
 // Parameters: ~models_dir, ~ort_library, ~threads (2), ~scale (4), ~deadline_ms (0: fixed scale),
-//   ~observed (true: no voxel the scan hit is labelled empty; false: the graph's own arg-max),
+//   ~observed (true: no voxel the scan hit is labelled empty; false: the graph's own arg-max), ~gate (auto:
+//   the gated 1:1 head where measured faster; on; off: every voxel computed),
 //   ~sensor_to_grid (16 doubles, row-major; absent: mounted like KITTI's HDL-64E), ~grid_frame (when set
 //   and tf2 has grid_frame <- the scan's frame at its stamp, that transform is the pose; else the above),
 //   ~occupancy (true), ~obstacle_classes and ~ground_classes (lists of class ids), ~band_min and ~band_max
@@ -319,6 +320,18 @@ lmsc::CoreOptions read_params(ros::NodeHandle& pnh) {
   pnh.param("scale", scale, 4);
   pnh.param("deadline_ms", o.deadline_ms, 0.0);
   pnh.param("observed", o.observed, true);
+  if (pnh.hasParam("gate")) {
+    // rosparam reads YAML 1.1, where an unquoted on/off is a bool: take it as the same word.
+    XmlRpc::XmlRpcValue v;
+    pnh.getParam("gate", v);
+    std::string g = v.getType() == XmlRpc::XmlRpcValue::TypeBoolean  ? (static_cast<bool&>(v) ? "on" : "off")
+                    : v.getType() == XmlRpc::XmlRpcValue::TypeString ? static_cast<std::string&>(v)
+                                                                      : "";
+    if (g == "auto") o.gate = LMSC_GATE_AUTO;
+    else if (g == "on") o.gate = LMSC_GATE_ON;
+    else if (g == "off") o.gate = LMSC_GATE_OFF;
+    else throw std::invalid_argument("~gate must be auto, on or off");
+  }
   if (threads < 0 || scale < 1) throw std::invalid_argument("~threads must be >= 0 and ~scale one of 1, 2, 4, 8");
   o.threads = static_cast<uint32_t>(threads);
   o.scale = static_cast<uint32_t>(scale);
