@@ -215,6 +215,7 @@ fn bench_times_the_pytorch_peer_in_every_round() {
     assert!(
         table.contains("1_8: native kernels / the PyTorch user's torch.onnx + ORT")
             && table.contains("over 2 round(s)")
+            && table.contains("stages at 1_8, native (")
             && table.starts_with("CPU: "),
         "{table}"
     );

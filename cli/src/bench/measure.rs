@@ -177,7 +177,7 @@ pub(super) fn measure_scale(
         };
         records.push(Record::Note {
             text: format!(
-                "{scale} {kernels}: stages (p50 ms, labels only): trunk {trunk:.1}{coarse}, 3D head {head:.1}"
+                "stages at {scale}, {kernels} (p50 ms, labels only): trunk {trunk:.1}{coarse}, 3D head {head:.1}"
             ),
         });
     }

@@ -165,7 +165,18 @@ class Peer:
         before = len(self.got["status"])
         t0 = time.time()
         self.send(msg, s["reliable"])
-        if not self.wait_outputs(before + 1, s.get("timeout", 60)):
+        timeout = s.get("timeout", 60)
+        # Best effort may lose the sample, as a sensor's would: the writer can see the node's reader
+        # matched before the node has taken in the writer (under load, seconds later), and DDS drops
+        # data from a writer it does not know yet. Resent until the first output, as the next scan
+        # of a sensor would come.
+        resent = 0
+        while not s["reliable"] and not self.wait_outputs(before + 1, 5) and time.time() < t0 + timeout:
+            self.send(msg, False)
+            resent += 1
+        if resent:
+            say(f"{s['name']}: best-effort cloud resent {resent} time(s) before the node's first output")
+        if not self.wait_outputs(before + 1, max(0.0, t0 + timeout - time.time())):
             self.drain()
             fail(f"{s['name']}: no output within {s.get('timeout', 60)} s for a {size / 1e6:.1f} MB "
                  f"{'reliable' if s['reliable'] else 'best-effort'} cloud (got {len(self.got['status']) - before})")
