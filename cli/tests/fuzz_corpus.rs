@@ -75,3 +75,17 @@ fn mcap_string_longer_than_its_record_is_refused_unallocated() {
         "{msg}"
     );
 }
+
+/// The `bag_ros1` fuzz target's finding: a 7 KB bag whose chunk header declares ~4 GiB uncompressed,
+/// which the `rosbag` crate reserved before decompressing. The reader now refuses it first.
+#[test]
+fn ros1_chunk_larger_than_its_cap_is_refused_unallocated() {
+    let file = fuzz_dir().join("corpus/bag_ros1/oom_chunk_size.bag");
+    let err = lmsc_cli::bag::Bag::open(&file, None, false).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("oom_chunk_size.bag is damaged")
+            && msg.contains("more than 256 per stored byte"),
+        "{msg}"
+    );
+}

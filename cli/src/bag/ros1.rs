@@ -79,7 +79,8 @@ fn check_index_pos(path: &Path) -> Result<()> {
         .with_context(|| format!("cannot read {}", path.display()))?
         .len();
     let mut head = Vec::new();
-    file.take(64 << 10)
+    (&file)
+        .take(64 << 10)
         .read_to_end(&mut head)
         .with_context(|| format!("cannot read {}", path.display()))?;
     ensure!(
@@ -123,5 +124,58 @@ fn check_index_pos(path: &Path) -> Result<()> {
          (an interrupted copy or recording; `rosbag reindex` recovers the messages of a cut-off recording)",
         path.display()
     );
+    check_chunk_sizes(path, file, start, index_pos)
+}
+
+/// The `rosbag` crate reserves each chunk's declared uncompressed `size` (up to 4 GiB) before it
+/// decompresses, so a damaged 7 KB bag could make it allocate 4 GiB (found by the `bag_ros1` fuzz
+/// target). This walks the chunk section's record headers first and refuses a chunk that claims
+/// more than 256 bytes per stored byte (at least 1 MiB), the cap the `.mcap` reader uses.
+fn check_chunk_sizes(path: &Path, file: std::fs::File, start: u64, end: u64) -> Result<()> {
+    use std::io::{BufReader, Seek, SeekFrom};
+    let mut r = BufReader::new(file);
+    let damaged = |at: u64| {
+        format!(
+            "{} is damaged: its record at byte {at} runs past its index",
+            path.display()
+        )
+    };
+    let mut at = start;
+    while at < end {
+        r.seek(SeekFrom::Start(at)).with_context(|| damaged(at))?;
+        let mut n = [0u8; 4];
+        r.read_exact(&mut n).with_context(|| damaged(at))?;
+        let header_len = u64::from(u32::from_le_bytes(n));
+        ensure!(at + 8 + header_len <= end, damaged(at));
+        let mut header = vec![0u8; header_len as usize];
+        r.read_exact(&mut header).with_context(|| damaged(at))?;
+        r.read_exact(&mut n).with_context(|| damaged(at))?;
+        let data_len = u64::from(u32::from_le_bytes(n));
+        let (mut op, mut size) = (None, None);
+        let mut fields = header.as_slice();
+        while let Some((n, rest)) = fields.split_first_chunk::<4>() {
+            let n = (u32::from_le_bytes(*n) as usize).min(rest.len());
+            let field = &rest[..n];
+            if let Some(v) = field.strip_prefix(b"op=") {
+                op = v.first().copied();
+            } else if let Some(v) = field.strip_prefix(b"size=") {
+                size = v
+                    .try_into()
+                    .ok()
+                    .map(|v: [u8; 4]| u64::from(u32::from_le_bytes(v)));
+            }
+            fields = &rest[n..];
+        }
+        if let (Some(0x05), Some(size)) = (op, size) {
+            let cap = data_len.saturating_mul(256).max(1 << 20);
+            ensure!(
+                size <= cap,
+                "{} is damaged: the chunk at byte {at} declares {size} bytes uncompressed from {data_len} \
+                 stored (more than 256 per stored byte)",
+                path.display()
+            );
+        }
+        at += 8 + header_len + data_len;
+    }
     Ok(())
 }
