@@ -101,15 +101,11 @@ fn check_index_pos(path: &Path) -> Result<()> {
     let data_len = u32_at(at).with_context(short)?;
     let start = (at + 4) as u64 + data_len;
     let mut index_pos = None;
-    let mut fields = header;
-    while let Some((n, rest)) = fields.split_first_chunk::<4>() {
-        let n = u32::from_le_bytes(*n) as usize;
-        let field = rest.get(..n).with_context(short)?;
-        if let Some(v) = field.strip_prefix(b"index_pos=") {
+    for field in fields(header) {
+        if let Some(v) = field.with_context(short)?.strip_prefix(b"index_pos=") {
             let v: [u8; 8] = v.try_into().with_context(short)?;
             index_pos = Some(u64::from_le_bytes(v));
         }
-        fields = &rest[n..];
     }
     let index_pos = index_pos.with_context(short)?;
     ensure!(
@@ -152,10 +148,8 @@ fn check_chunk_sizes(path: &Path, file: std::fs::File, start: u64, end: u64) -> 
         r.read_exact(&mut n).with_context(|| damaged(at))?;
         let data_len = u64::from(u32::from_le_bytes(n));
         let (mut op, mut size) = (None, None);
-        let mut fields = header.as_slice();
-        while let Some((n, rest)) = fields.split_first_chunk::<4>() {
-            let n = (u32::from_le_bytes(*n) as usize).min(rest.len());
-            let field = &rest[..n];
+        // A field cut short is left to the rosbag crate, which reports the bag damaged.
+        for field in fields(&header).map_while(|f| f) {
             if let Some(v) = field.strip_prefix(b"op=") {
                 op = v.first().copied();
             } else if let Some(v) = field.strip_prefix(b"size=") {
@@ -164,7 +158,6 @@ fn check_chunk_sizes(path: &Path, file: std::fs::File, start: u64, end: u64) -> 
                     .ok()
                     .map(|v: [u8; 4]| u64::from(u32::from_le_bytes(v)));
             }
-            fields = &rest[n..];
         }
         if let (Some(0x05), Some(size)) = (op, size) {
             let cap = data_len.saturating_mul(256).max(1 << 20);
@@ -178,4 +171,19 @@ fn check_chunk_sizes(path: &Path, file: std::fs::File, start: u64, end: u64) -> 
         at += 8 + header_len + data_len;
     }
     Ok(())
+}
+
+/// The `name=value` fields of a record header (each a u32 length, then its bytes); `None` for a
+/// field whose length runs past the header, after which nothing more is read.
+fn fields(mut header: &[u8]) -> impl Iterator<Item = Option<&[u8]>> {
+    std::iter::from_fn(move || {
+        let (n, rest) = header.split_first_chunk::<4>()?;
+        let n = u32::from_le_bytes(*n) as usize;
+        let Some(field) = rest.get(..n) else {
+            header = &[];
+            return Some(None);
+        };
+        header = &rest[n..];
+        Some(Some(field))
+    })
 }
