@@ -4,7 +4,9 @@
 //! ```text
 //! cargo run --release -p lmsc-runtime --example gate_study -- models ROUNDS VOXELS.bin...
 //! ```
-//! `LMSC_GATE_MARGIN` / `LMSC_GATE_THRESHOLD` try another rule; `THREADS` (default 2).
+//! `LMSC_GATE_MARGIN` / `LMSC_GATE_THRESHOLD` try another rule; `LMSC_GATE_COARSE=0` gates the
+//! 1:1 head only (not the fused 1:2 head under the 1:4 one); `LMSC_BASELINE=gated` compares against
+//! that 1:1-only gate instead of the ungated head; `THREADS` (default 2).
 
 use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Want};
 use lmsc_runtime::formats::voxel::{read_occupancy, Release};
@@ -41,7 +43,22 @@ fn main() -> lmsc_runtime::Result<()> {
         "rule: margin {} threshold {}, {threads} threads",
         rule.margin, rule.threshold
     );
-    let open = |gate| {
+    let coarse = env("LMSC_GATE_COARSE").is_none_or(|v| v != 0.0);
+    let gated_base = std::env::var("LMSC_BASELINE").is_ok_and(|v| v == "gated");
+    println!(
+        "candidate: gated{}; baseline: {}",
+        if coarse {
+            ", fused 1:2 head too"
+        } else {
+            " 1:1 head only"
+        },
+        if gated_base {
+            "gated 1:1 head only"
+        } else {
+            "ungated"
+        }
+    );
+    let open = |gate, gate_coarse| {
         Engine::open_with(
             models,
             &EngineOptions {
@@ -49,11 +66,17 @@ fn main() -> lmsc_runtime::Result<()> {
                 scales: Some(vec![Scale::S1_1]),
                 gate,
                 gate_rule: Some(rule),
+                gate_coarse,
                 ..EngineOptions::default()
             },
         )
     };
-    let (off, on) = (open(Gate::Off)?, open(Gate::On)?);
+    let off = match gated_base {
+        true => open(Gate::On, false)?,
+        false => open(Gate::Off, false)?,
+    };
+    let on = open(Gate::On, coarse)?;
+    let (mut coarse_off, mut coarse_on) = (Vec::new(), Vec::new());
     let dims = GridDims::new(256, 256, 32);
     let frames: Vec<Vec<u8>> = files
         .iter()
@@ -82,9 +105,16 @@ fn main() -> lmsc_runtime::Result<()> {
                 let b = run(&on)?;
                 (run(&off)?, b)
             };
+            // Each engine keeps its own last call's stages.
+            let coarse_ms = |e: &Engine| {
+                e.last_stages(Scale::S1_1)
+                    .map_or(f64::NAN, |s| s.coarse.as_secs_f64() * 1e3)
+            };
             if round > 0 || rounds == 1 {
                 t_off.push(ta);
                 t_on.push(tb);
+                coarse_off.push(coarse_ms(&off));
+                coarse_on.push(coarse_ms(&on));
             }
             if round == 0 {
                 let agree = a.iter().zip(&b).filter(|(x, y)| x == y).count() as u64;
@@ -118,8 +148,10 @@ fn main() -> lmsc_runtime::Result<()> {
         v[v.len() / 2]
     };
     let (mo, mg) = (median(&mut t_off), median(&mut t_on));
+    let (co, cg) = (median(&mut coarse_off), median(&mut coarse_on));
+    println!("fused coarse heads, median: baseline {co:.0} ms, candidate {cg:.0} ms");
     println!(
-        "all {} frames: agreement {:.4}% (worst frame {:.4}%), occupied IoU {:.4}; 1:1 median ungated {mo:.0} ms, gated {mg:.0} ms: {:.2}x",
+        "all {} frames: agreement {:.4}% (worst frame {:.4}%), occupied IoU {:.4}; 1:1 median baseline {mo:.0} ms, candidate {mg:.0} ms: {:.2}x",
         frames.len(),
         100.0 * same as f64 / total as f64,
         100.0 * worst,

@@ -236,8 +236,14 @@ fn load_native(
     )
     .with_context(|| format!("{name}: cannot set up the native kernels"))?;
     if !plan.fused.is_empty() && options.gate.enabled(plan.isa) {
-        plan.head
-            .set_gate(Some(options.gate_rule.unwrap_or_default()));
+        let rule = options.gate_rule.unwrap_or_default();
+        plan.head.set_gate(Some(rule));
+        // Each fused head but the coarsest is gated by the ones before it.
+        if options.gate_coarse {
+            for f in plan.fused.iter_mut().skip(1) {
+                f.head.set_gate(Some(rule));
+            }
+        }
     }
     if int8 {
         ensure!(

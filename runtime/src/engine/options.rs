@@ -287,6 +287,9 @@ pub struct EngineOptions {
     pub gate: Gate,
     /// The gate's margin and threshold, instead of the measured default (for measuring another).
     pub gate_rule: Option<crate::native::head::gate::GateRule>,
+    /// Whether a gated 1:1 graph also gates its fused 1:2 head by the 1:4 head's output (the 1:4
+    /// head, the coarsest fused one, always runs whole).
+    pub gate_coarse: bool,
 }
 
 impl Default for EngineOptions {
@@ -307,6 +310,7 @@ impl Default for EngineOptions {
             overrides: KernelOverrides::default(),
             gate: Gate::default(),
             gate_rule: None,
+            gate_coarse: true,
         }
     }
 }

@@ -5,7 +5,7 @@
 //! The float operations follow the exported graph's (`Mul`, `LogSoftmax`, `Add` of the upsampled
 //! coarser sum), so the native path and ONNX Runtime agree to rounding.
 
-use super::head::{Head, Prior, Scratch};
+use super::head::{gate, Head, Prior, Scratch};
 use crate::error::{ensure, rejected, Result};
 use crate::native::par::*;
 
@@ -29,15 +29,24 @@ pub struct Buffers {
 }
 
 /// Runs the fused heads (coarsest first) on their inputs `maps` (`[Z'][X'][Y']` each) and returns
-/// the prior for the fine head, or `None` when there are none.
+/// the prior for the fine head, or `None` when there are none. A head after the first that was
+/// given a gate ([`Head::set_gate`]) computes only near what the sum so far (the coarser heads'
+/// weighted log-probabilities) calls non-empty or its `hits` entry (the scan's hits at its scale,
+/// [`crate::observed::hit_mask_into`]) marks; elsewhere its share says empty.
 pub fn prior<'b>(
     heads: &[FusedHead],
     maps: &[&[f32]],
+    hits: &[Option<&[u8]>],
     bufs: &'b mut Buffers,
 ) -> Result<Option<Prior<'b>>> {
     ensure!(
-        heads.len() == maps.len(),
-        rejected!("{} fused heads but {} inputs", heads.len(), maps.len())
+        heads.len() == maps.len() && heads.len() == hits.len(),
+        rejected!(
+            "{} fused heads but {} inputs and {} hit masks",
+            heads.len(),
+            maps.len(),
+            hits.len()
+        )
     );
     if heads.is_empty() {
         return Ok(None);
@@ -59,16 +68,33 @@ pub fn prior<'b>(
         let [z, x, y] = h.head.dims();
         let n = x * y * z;
         bufs.labels.resize(n, 0);
-        let scores = &mut bufs.scores[j];
+        let (done, rest) = bufs.scores.split_at_mut(j);
+        let scores = &mut rest[0];
         scores.resize(classes * n, 0.0);
-        h.head.run(
-            map,
-            &mut bufs.scratch[j],
-            &mut bufs.labels[..n],
-            Some(&mut scores[..]),
-            None,
-            None,
-        )?;
+        match (h.head.gate(), done.last()) {
+            (Some(rule), Some(coarser)) => {
+                let occupied = gate::occupied_class_major(coarser, classes, rule.threshold);
+                h.head.run_seeded(
+                    map,
+                    &mut bufs.scratch[j],
+                    &mut bufs.labels[..n],
+                    Some(&mut scores[..]),
+                    hits[j],
+                    gate::Coarse {
+                        occupied: &occupied,
+                        factor: heads[j - 1].factor / h.factor,
+                    },
+                )?
+            }
+            _ => h.head.run(
+                map,
+                &mut bufs.scratch[j],
+                &mut bufs.labels[..n],
+                Some(&mut scores[..]),
+                None,
+                None,
+            )?,
+        }
         weighted_log_softmax(scores, classes, h.weight);
         if j > 0 {
             let (done, rest) = bufs.scores.split_at_mut(j);
@@ -212,6 +238,136 @@ mod tests {
                             1.0 + coarse[c * cx * cy * cz + ((xi / r) * cy + yi / r) * cz + zi / r];
                         assert_eq!(fine[c * x * y * z + (xi * y + yi) * z + zi], want);
                     }
+                }
+            }
+        }
+    }
+
+    /// Two fused heads, the finer gated by the coarser: on the finer head's active set the prior is
+    /// bit-identical to the ungated heads'; elsewhere it calls the voxel empty. A coarse head that
+    /// sees nothing leaves only the hit voxel's neighbourhood computed; one that sees everything,
+    /// all of it.
+    #[test]
+    fn a_gated_finer_head_keeps_the_prior_on_its_set_and_empty_elsewhere() {
+        use crate::native::head::{gate::GateRule, tests::weights, HeadAlgo};
+        use crate::native::simd::Isa;
+        let classes = crate::grid::NUM_CLASSES;
+        // [Z][X][Y]: the finer head at 1:2 of a virtual 1:1 grid, the coarser at 1:4.
+        let (coarse, fine) = ([2usize, 3, 12], [4usize, 6, 24]);
+        let (cn, fnn) = (2 * 3 * 12, 4 * 6 * 24);
+        let cmap: Vec<f32> = (0..cn).map(|i| f32::from(i % 5 == 0)).collect();
+        let fmap: Vec<f32> = (0..fnn).map(|i| f32::from(i % 7 == 0)).collect();
+        // One voxel the scan hit, `[X][Y][Z]` of the finer grid.
+        let (hx, hy, hz) = (4, 19, 3);
+        let mut hit = vec![0u8; fnn];
+        hit[(hx * 24 + hy) * 4 + hz] = 1;
+        let build = |algo, empty_bias: f32, gated: bool| {
+            let mut seed = 5u64;
+            let mut head = |dims, bias: Option<f32>| {
+                let c0 = weights(8, 1, &mut seed);
+                let c1: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
+                let c2: Vec<_> = (0..3).map(|_| weights(8, 8, &mut seed)).collect();
+                let mut cc = weights(classes, 8, &mut seed);
+                if let Some(b) = bias {
+                    cc.bias[0] = b;
+                }
+                Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], Isa::detect())
+                    .unwrap()
+                    .with_algo(algo)
+            };
+            let c = head(coarse, Some(empty_bias));
+            let mut f = head(fine, None);
+            if gated {
+                f.set_gate(Some(GateRule::default()));
+            }
+            vec![
+                FusedHead {
+                    head: c,
+                    factor: 4,
+                    weight: 0.5,
+                },
+                FusedHead {
+                    head: f,
+                    factor: 2,
+                    weight: 1.0,
+                },
+            ]
+        };
+        for algo in HeadAlgo::ALL {
+            for empty_bias in [100.0f32, -100.0] {
+                let maps: [&[f32]; 2] = [&cmap, &fmap];
+                let mut bu = Buffers::default();
+                let ungated = build(algo, empty_bias, false);
+                let want = prior(&ungated, &maps, &[None, None], &mut bu)
+                    .unwrap()
+                    .unwrap()
+                    .values
+                    .to_vec();
+                let mut bg = Buffers::default();
+                let gated = build(algo, empty_bias, true);
+                let got = prior(&gated, &maps, &[None, Some(&hit)], &mut bg)
+                    .unwrap()
+                    .unwrap()
+                    .values
+                    .to_vec();
+                let sets = bg.scratch[1].last_gate().expect("the finer head was gated");
+                assert!(
+                    bg.scratch[0].last_gate().is_none(),
+                    "the coarsest head was gated"
+                );
+                let [nz, nx, ny] = fine;
+                for x in 0..nx {
+                    for y in 0..ny {
+                        for z in 0..nz {
+                            let at = ((x * ny + y) * nz + z) * classes;
+                            let (g, w) = (&got[at..at + classes], &want[at..at + classes]);
+                            if sets.is_active(z, x, y) {
+                                for c in 0..classes {
+                                    assert_eq!(
+                                        g[c].to_bits(),
+                                        w[c].to_bits(),
+                                        "{algo:?} ({x},{y},{z}) class {c}"
+                                    );
+                                }
+                            } else {
+                                let best = g[1..].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                                assert!(
+                                    g[0] > best,
+                                    "{algo:?} skipped ({x},{y},{z}) is not empty: {g:?}"
+                                );
+                            }
+                        }
+                    }
+                }
+                assert!(
+                    sets.is_active(hz, hx, hy),
+                    "{algo:?}: the hit voxel was skipped"
+                );
+                // A coarse mask of the wrong size or factor is an error, not a gate.
+                let fine_head = &gated[1].head;
+                let mut scratch = fine_head.scratch().unwrap();
+                let mut labels = vec![0u8; fnn];
+                for (occupied, factor) in
+                    [(vec![true; 3], 2), (vec![true; cn], 5), (vec![true; cn], 0)]
+                {
+                    let c = gate::Coarse {
+                        occupied: &occupied,
+                        factor,
+                    };
+                    let r = fine_head.run_seeded(&fmap, &mut scratch, &mut labels, None, None, c);
+                    assert!(
+                        r.is_err(),
+                        "{algo:?}: a mask of {} at 1:{factor} was taken",
+                        occupied.len()
+                    );
+                }
+                let frac = sets.active_fraction();
+                match empty_bias > 0.0 {
+                    true => assert!(
+                        frac > 0.0 && frac < 0.5,
+                        "{algo:?}: active {frac} with an empty coarse head"
+                    ),
+                    false => assert_eq!(frac, 1.0, "{algo:?}: a coarse head that sees everything"),
                 }
             }
         }

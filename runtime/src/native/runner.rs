@@ -28,6 +28,8 @@ pub struct Slot {
     occupied: Vec<u8>,
     /// The observed-voxel rule's hit mask at the head's scale, `[X][Y][Z]`.
     hit: Vec<u8>,
+    /// Per fused head, the scan's hits at its scale when it is gated (its gate's seeds).
+    fused_hit: Vec<Vec<u8>>,
     /// One buffer per trunk input, `[N, C, X', Y']`, in `plan.trunk_inputs` order.
     trunk_in: Vec<Array4<f32>>,
 }
@@ -72,6 +74,7 @@ impl NativeRunner {
             plane: None,
             occupied: Vec::new(),
             hit: Vec::new(),
+            fused_hit: Vec::new(),
             trunk_in: Vec::new(),
         }));
         NativeRunner {
@@ -161,6 +164,7 @@ impl NativeRunner {
             plane,
             occupied,
             hit,
+            fused_hit,
             trunk_in,
         } = &mut *slot;
         let (n, gx, gy, _) = occupancy.dim();
@@ -365,9 +369,26 @@ impl NativeRunner {
                 .collect::<Result<_>>()?;
             let fused = &self.plan.fused;
             let t = Instant::now();
+            fused_hit.resize_with(fused.len(), Vec::new);
+            for (f, buf) in fused.iter().zip(fused_hit.iter_mut()) {
+                if f.head.gate().is_some() {
+                    let [fz, fx, fy] = f.head.dims();
+                    crate::observed::hit_mask_into(
+                        occupancy.index_axis(Axis(0), i),
+                        [fx, fy, fz],
+                        buf,
+                    )
+                    .with_context(|| format!("{name}: the fused heads' gate"))?;
+                }
+            }
+            let hits: Vec<Option<&[u8]>> = fused
+                .iter()
+                .zip(fused_hit.iter())
+                .map(|(f, h)| f.head.gate().map(|_| h.as_slice()))
+                .collect();
             let prior = self
                 .pool
-                .install(|| fusion::prior(fused, &maps, fusion_bufs))
+                .install(|| fusion::prior(fused, &maps, &hits, fusion_bufs))
                 .with_context(|| format!("{name}: the fused coarse heads"))?;
             stages.coarse += t.elapsed();
             let head = &self.plan.head;

@@ -174,27 +174,54 @@ fn fraction(set: &[u64], blocks: usize) -> f64 {
     on as f64 / blocks.max(1) as f64
 }
 
-/// The seed rows `[X][Z]` of a `[Z][X][Y]` head: blocks holding a hit voxel (`hit` `[X][Y][Z]`) or a
-/// voxel whose coarse prior (`values` `[X/f][Y/f][Z/f][C]`) is within `threshold` of non-empty.
-/// Sizes were checked by [`super::Head::run`].
-pub(crate) fn seed(
-    dims: [usize; 3],
-    values: &[f32],
-    factor: usize,
-    classes: usize,
-    hit: Option<&[u8]>,
-    threshold: f32,
-) -> Vec<u64> {
-    let [nz, nx, ny] = dims;
-    let f = factor.max(1);
-    let (cy, cz) = (ny / f, nz / f);
-    let occupied: Vec<bool> = values
-        .chunks(classes)
+/// Which voxels of a coarse prior (`values` `[X'][Y'][Z'][C]`, classes last) may be non-empty: the
+/// best non-empty class within `threshold` of empty.
+pub(crate) fn occupied_classes_last(values: &[f32], classes: usize, threshold: f32) -> Vec<bool> {
+    values
+        .chunks(classes.max(1))
         .map(|v| {
             let best = v.iter().skip(1).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
             best - v.first().copied().unwrap_or(0.0) > -threshold
         })
-        .collect();
+        .collect()
+}
+
+/// As [`occupied_classes_last`] for class-major scores `[C][N]` (a fused coarse head's own), so a
+/// finer fused head is gated by the coarser one's output ([`crate::native::fusion`]).
+pub fn occupied_class_major(scores: &[f32], classes: usize, threshold: f32) -> Vec<bool> {
+    let n = scores.len() / classes.max(1);
+    let mut best = vec![f32::NEG_INFINITY; n];
+    for plane in scores
+        .chunks_exact(n.max(1))
+        .skip(1)
+        .take(classes.saturating_sub(1))
+    {
+        for (b, &v) in best.iter_mut().zip(plane) {
+            *b = b.max(v);
+        }
+    }
+    best.iter()
+        .zip(&scores[..n.min(scores.len())])
+        .map(|(&b, &empty)| b - empty > -threshold)
+        .collect()
+}
+
+/// Coarse voxels that may be non-empty, at 1:`factor` of the head's grid, `[X'][Y'][Z']`: what a
+/// gated call seeds from besides the scan's hits.
+#[derive(Clone, Copy)]
+pub struct Coarse<'a> {
+    pub occupied: &'a [bool],
+    pub factor: usize,
+}
+
+/// The seed rows `[X][Z]` of a `[Z][X][Y]` head: blocks holding a hit voxel (`hit` `[X][Y][Z]`) or a
+/// voxel inside a coarse voxel that may be non-empty. A coarse voxel outside `occupied` (a size
+/// [`super::Head::run`] did not check) seeds, so a short mask can only compute more.
+pub(crate) fn seed(dims: [usize; 3], coarse: Coarse<'_>, hit: Option<&[u8]>) -> Vec<u64> {
+    let [nz, nx, ny] = dims;
+    let f = coarse.factor.max(1);
+    let (cy, cz) = (ny / f, nz / f);
+    let occupied = coarse.occupied;
     let mut seed = vec![0u64; nz * nx];
     seed.par_chunks_mut(nz).enumerate().for_each(|(x, rows)| {
         for y in 0..ny {

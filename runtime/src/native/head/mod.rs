@@ -17,6 +17,7 @@ pub mod winograd;
 use super::simd::{Isa, IsaKind};
 use super::ConvWeights;
 use crate::error::{bail, ensure, rejected, Result};
+use gate::occupied_classes_last;
 use std::time::{Duration, Instant};
 pub use store::Prior;
 use store::{arg_max_from, PriorPtr, Ptr, Store};
@@ -204,6 +205,35 @@ impl Head {
         hit: Option<&[u8]>,
         prior: Option<Prior<'_>>,
     ) -> Result<()> {
+        self.run_with(map, scratch, labels, logits, hit, prior, None)
+    }
+
+    /// As [`Head::run`] without a prior, gated (after [`Head::set_gate`]) by `coarse` and `hit`: a
+    /// fused coarse head under the coarser one's output ([`crate::native::fusion`]). Its logits are
+    /// then the ungated head's on the gate's set and `0` / [`gate::SKIPPED_LOGIT`] elsewhere.
+    pub fn run_seeded(
+        &self,
+        map: &[f32],
+        scratch: &mut Scratch,
+        labels: &mut [u8],
+        logits: Option<&mut [f32]>,
+        hit: Option<&[u8]>,
+        coarse: gate::Coarse<'_>,
+    ) -> Result<()> {
+        self.run_with(map, scratch, labels, logits, hit, None, Some(coarse))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_with(
+        &self,
+        map: &[f32],
+        scratch: &mut Scratch,
+        labels: &mut [u8],
+        logits: Option<&mut [f32]>,
+        hit: Option<&[u8]>,
+        prior: Option<Prior<'_>>,
+        coarse: Option<gate::Coarse<'_>>,
+    ) -> Result<()> {
         let [z, x, y] = self.dims;
         let n = self.voxels;
         ensure!(
@@ -235,12 +265,25 @@ impl Head {
             scratch.input.dims == self.dims && scratch.input.c == 1,
             rejected!("scratch buffers were made for another head")
         );
-        let gate_seed = match (self.gate, &prior) {
-            (Some(rule), Some(p)) if p.factor >= 1 && x % p.factor == 0 => {
-                Some((rule, p.values, p.factor))
-            }
-            _ => None,
-        };
+        if let Some(c) = &coarse {
+            let f = c.factor;
+            ensure!(
+                f >= 1 && x % f == 0 && y % f == 0 && z % f == 0,
+                rejected!("a gate at 1:{f} of the head's {x}x{y}x{z} grid does not divide it")
+            );
+            ensure!(
+                c.occupied.len() == (x / f) * (y / f) * (z / f),
+                rejected!(
+                    "the gate's coarse mask holds {} voxels, expected {}",
+                    c.occupied.len(),
+                    (x / f) * (y / f) * (z / f)
+                )
+            );
+        }
+        let mut gate_time = Duration::ZERO;
+        // The gate seeds from the prior when no coarser mask is given.
+        let from_prior;
+        let mut coarse = coarse;
         let prior = match prior {
             None => None,
             Some(p) => {
@@ -258,6 +301,15 @@ impl Head {
                         self.classes
                     )
                 );
+                if let (Some(rule), None) = (self.gate, &coarse) {
+                    let t = Instant::now();
+                    from_prior = occupied_classes_last(p.values, self.classes, rule.threshold);
+                    gate_time += t.elapsed();
+                    coarse = Some(gate::Coarse {
+                        occupied: &from_prior,
+                        factor: f,
+                    });
+                }
                 Some(PriorPtr {
                     // Only read.
                     values: Ptr(p.values.as_ptr().cast_mut()),
@@ -268,17 +320,16 @@ impl Head {
             }
         };
         scratch.input.fill_channel0(map);
-        // The prior's size was checked above, so the seed reads it in bounds.
         scratch.gated = false;
         scratch.gate_time = Duration::ZERO;
-        if let Some((rule, values, factor)) = gate_seed {
+        if let (Some(rule), Some(c)) = (self.gate, coarse) {
             let t = Instant::now();
-            let seed = gate::seed(self.dims, values, factor, self.classes, hit, rule.threshold);
+            let seed = gate::seed(self.dims, c, hit);
             scratch
                 .gate
                 .build(&seed, self.dims, rule, &self.dilations, self.algo);
             scratch.gated = true;
-            scratch.gate_time = t.elapsed();
+            scratch.gate_time = gate_time + t.elapsed();
         }
         let sets = scratch.gated.then_some(&scratch.gate);
         let mut logits = logits;
