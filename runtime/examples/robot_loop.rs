@@ -9,12 +9,16 @@
 //!
 //! ```text
 //! cargo run --release -p lmsc-runtime --example robot_loop -- --models DIR [--scans DIR | --synthetic]
-//!     [--hz 10] [--deadline-ms 100] [--frames 30] [--threads N]
+//!     [--hz 10] [--deadline-ms 100] [--frames 30] [--threads N] [--chooser calibrated|anytime]
 //! ```
+//! `--chooser anytime` picks with the ROS nodes' deadline rule instead ([`lmsc_runtime::anytime`]:
+//! start coarsest, one finer per scan while the measured latency fits, one coarser after a miss),
+//! timing voxelization and inference as the nodes do.
 //! Without `--scans` it replays the real scans in `$LMSC_SHARED/data/semantickitti-mini/sequences/00/velodyne`.
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
+use lmsc_runtime::anytime::AnytimeScale;
 use lmsc_runtime::engine::{Engine, EngineOptions, Kernels, Want};
 use lmsc_runtime::formats::velodyne::read_scan;
 use lmsc_runtime::grid::Scale;
@@ -54,6 +58,15 @@ struct Args {
     /// native, native-int8 (faster coarse scales; graphs exported with --calibrate) or onnx.
     #[arg(long, default_value = "native")]
     kernels: Kernels,
+    /// How the scale is picked: this loop's calibrated latency model, or the ROS nodes' rule.
+    #[arg(long, value_enum, default_value_t = Chooser::Calibrated)]
+    chooser: Chooser,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum Chooser {
+    Calibrated,
+    Anytime,
 }
 
 /// Expected latency per scale: calibrated time x a shared load factor learned online.
@@ -187,7 +200,12 @@ fn main() -> Result<()> {
         load: 1.0,
         alpha: args.ema,
     };
-    for s in engine.scales() {
+    // The nodes' rule starts cold, as a node does.
+    let calibrate = match args.chooser {
+        Chooser::Calibrated => engine.scales(),
+        Chooser::Anytime => Vec::new(),
+    };
+    for s in calibrate {
         engine.complete_one(calib_view, s, Want::LABELS)?;
         let t = Instant::now();
         engine.complete_one(calib_view, s, Want::LABELS)?;
@@ -196,6 +214,10 @@ fn main() -> Result<()> {
         println!("calibration {s}: {ms:.1} ms");
     }
 
+    let mut anytime = match args.chooser {
+        Chooser::Anytime => Some(AnytimeScale::new(&engine.scales(), deadline_ms)?),
+        Chooser::Calibrated => None,
+    };
     let start = Instant::now();
     let mut next = 0usize;
     let (mut dropped, mut missed) = (0usize, 0usize);
@@ -219,13 +241,20 @@ fn main() -> Result<()> {
         let voxelize_ms = t0.elapsed().as_secs_f64() * 1e3;
         let spent_ms = (start.elapsed().saturating_sub(arrival)).as_secs_f64() * 1e3;
         let budget = (deadline_ms - spent_ms) * (1.0 - args.margin);
-        let scale = model.pick(budget).context("the engine has no scales")?;
+        let scale = match &anytime {
+            Some(a) => a.next(),
+            None => model.pick(budget).context("the engine has no scales")?,
+        };
         let view = ArrayView3::from_shape(grid.shape(), &v.grid)?;
         let estimate = model.estimate(scale).unwrap_or(f64::NAN);
         let t1 = Instant::now();
         let c = engine.complete_one(view, scale, Want::LABELS)?;
         let infer = t1.elapsed();
         model.update(scale, infer.as_secs_f64() * 1e3);
+        if let Some(a) = anytime.as_mut() {
+            // What the nodes time: the cloud's voxelization and the completion.
+            a.record(scale, voxelize_ms + infer.as_secs_f64() * 1e3);
+        }
         per_scale.entry(scale).or_default().push(infer);
         let total_ms = (start.elapsed().saturating_sub(arrival)).as_secs_f64() * 1e3;
         let ok = total_ms <= deadline_ms;
