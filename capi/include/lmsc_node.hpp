@@ -53,7 +53,9 @@ inline bool offers(uint32_t scales_mask, uint32_t scale) { return is_scale(scale
 // The anytime scale for a stream of scans under a per-scan deadline: start at the coarsest scale offered (1:8 is an early exit of the network, the cheapest graph); after
 // each scan go one offered scale coarser if it missed the deadline, else one finer if that graph's last
 // measured latency, or 3x this scan's when it has not run yet (a finer graph costs a few times more),
-// fits the deadline. Latency varies from scan to scan, so the choice follows what was measured.
+// fits the deadline. Latency varies from scan to scan, so the choice follows what was measured. What a
+// scale last measured fades by kFade for every scan run at another scale, so a cold first run or one slow
+// scan does not bar it for good (lmsc_runtime::anytime, the same rule).
 class AnytimeScale {
  public:
   AnytimeScale(uint32_t scales_mask, double deadline_ms) : mask_(scales_mask), deadline_ms_(deadline_ms) {
@@ -67,6 +69,8 @@ class AnytimeScale {
 
   // Records that a scan at `scale` took `ms` and picks the next scan's scale.
   void record(uint32_t scale, double ms) {
+    for (auto& [s, l] : latency_ms_)
+      if (s != scale) l *= kFade;
     latency_ms_[scale] = ms;
     if (ms > deadline_ms_) {
       for (uint32_t s = scale * 2; s <= 8; s *= 2)
@@ -85,6 +89,7 @@ class AnytimeScale {
   }
 
  private:
+  static constexpr double kFade = 0.98;
   uint32_t mask_;
   double deadline_ms_;
   uint32_t scale_ = 0;

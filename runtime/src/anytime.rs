@@ -7,9 +7,18 @@
 //! each scan, go one offered scale coarser if it missed the deadline; else go one finer if that graph's
 //! last measured latency, or 3x this scan's when it has not run yet (a finer graph costs a few times
 //! more), fits the deadline. Latency varies from scan to scan, so the choice follows what was measured.
+//!
+//! What a scale last measured fades by [`FADE`] for every scan run at another scale. A graph's first
+//! run is cold (its buffers allocated, its pages first touched: 524 ms against 281 ms warm for the
+//! gated 1:1 graph on a 2-core Zen 3), and one slow scan is jitter; without the fade either would bar
+//! that scale for good. With it a scale 1.75x over the deadline is tried again after 28 scans (under
+//! 3 s at 10 Hz), and one that truly does not fit costs one missed scan every `ln(ratio) / 0.02`.
 
 use crate::error::{ensure, invalid};
 use crate::grid::Scale;
+
+/// Factor by which a scale's remembered latency shrinks for each scan run at another scale.
+pub const FADE: f64 = 0.98;
 
 /// Finest to coarsest, the order of [`Scale::ALL`].
 fn slot(scale: Scale) -> usize {
@@ -71,6 +80,11 @@ impl AnytimeScale {
     /// Records that a scan at `scale` took `ms` and picks the next scan's scale.
     pub fn record(&mut self, scale: Scale, ms: f64) {
         let i = slot(scale);
+        for (j, l) in self.latency_ms.iter_mut().enumerate() {
+            if let (true, Some(v)) = (j != i, l.as_mut()) {
+                *v *= FADE;
+            }
+        }
         self.latency_ms[i] = Some(ms);
         if ms > self.deadline_ms || ms.is_nan() {
             // One offered scale coarser (higher slot), if there is one.
@@ -145,6 +159,65 @@ mod tests {
         };
         let mut a = AnytimeScale::new(&Scale::ALL, 100.0).unwrap();
         assert_eq!(run(&mut a, 6, cost), [8, 4, 2, 4, 4, 4]);
+    }
+
+    #[test]
+    fn a_cold_first_run_fades_and_the_scale_is_tried_again() {
+        // The gated 1:1 graph on 2 cores: 524 ms cold, 285 ms warm, against 300 ms.
+        let mut runs_1_1 = 0;
+        let mut cost = |s: Scale| match s {
+            Scale::S1_8 => 30.0,
+            Scale::S1_4 => 50.0,
+            Scale::S1_2 => 90.0,
+            Scale::S1_1 => {
+                runs_1_1 += 1;
+                if runs_1_1 == 1 {
+                    524.0
+                } else {
+                    285.0
+                }
+            }
+        };
+        let mut a = AnytimeScale::new(&Scale::ALL, 300.0).unwrap();
+        let mut chosen = Vec::new();
+        for _ in 0..60 {
+            let s = a.next();
+            a.record(s, cost(s));
+            chosen.push(s.factor());
+        }
+        assert_eq!(chosen[..5], [8, 4, 2, 1, 2], "{chosen:?}");
+        // 524 x 0.98^k <= 300 after k = 28 scans at 1:2; from then on 1:1 fits and stays.
+        let back = chosen.iter().skip(4).position(|&f| f == 1).unwrap() + 4;
+        assert_eq!(back, 4 + 28, "{chosen:?}");
+        assert!(chosen[back..].iter().all(|&f| f == 1), "{chosen:?}");
+    }
+
+    #[test]
+    fn a_scale_that_never_fits_costs_one_miss_now_and_then() {
+        let mut a = AnytimeScale::new(&Scale::ALL, 300.0).unwrap();
+        let cost = |s: Scale| if s == Scale::S1_1 { 900.0 } else { 90.0 };
+        let n = 1000;
+        let misses = run(&mut a, n, cost).iter().filter(|&&f| f == 1).count();
+        // ln(900 / 300) / -ln(0.98) = 54.4: one try in every ~56 scans.
+        assert!((15..=20).contains(&misses), "{misses} misses in {n} scans");
+    }
+
+    #[test]
+    fn the_fade_brings_a_missed_scale_back_as_the_cpp_rule_does() {
+        // capi/tests/cpp/node_helpers.cpp runs the same sequence through lmsc::AnytimeScale.
+        let mut a = AnytimeScale::new(&Scale::ALL, 10.0).unwrap();
+        for (ms, want) in [(2.0, 4), (3.0, 2), (12.0, 4)] {
+            let s = a.next();
+            a.record(s, ms);
+            assert_eq!(a.next().factor(), want);
+        }
+        let mut scans = 0;
+        while a.next() == Scale::S1_4 {
+            a.record(Scale::S1_4, 3.0);
+            scans += 1;
+        }
+        // 12 x 0.98^k <= 10 first at k = 10.
+        assert_eq!((scans, a.next()), (10, Scale::S1_2));
     }
 
     #[test]

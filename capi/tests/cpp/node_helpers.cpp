@@ -58,6 +58,20 @@ int main() {
     step(a, 50, 8, "1:8 missed: nothing coarser, stays");
   }
   {
+    // The fade (anytime.rs runs the same sequence): 1:2's missed 12 ms shrinks 2% per scan at 1:4 and
+    // fits the 10 ms deadline again after 10 scans.
+    lmsc::AnytimeScale a(0xF, 10.0);
+    step(a, 2, 4, "fade: 1:8 -> 1:4");
+    step(a, 3, 2, "fade: 1:4 -> 1:2");
+    step(a, 12, 4, "fade: 1:2 missed -> 1:4");
+    int scans = 0;
+    while (a.next() == 4 && scans < 100) {
+      a.record(4, 3);
+      ++scans;
+    }
+    expect(scans == 10 && a.next() == 2, "fade: 1:2 is tried again after 10 scans at 1:4");
+  }
+  {
     lmsc::AnytimeScale a(0x1 | 0x4 | 0x8, 10.0);  // no 1:2
     step(a, 1, 4, "no 1:2: 1:8 -> 1:4");
     step(a, 1, 1, "no 1:2: 1:4 -> 1:1, skipping 1:2");
