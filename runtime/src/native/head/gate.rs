@@ -176,7 +176,7 @@ fn fraction(set: &[u64], blocks: usize) -> f64 {
 
 /// Which voxels of a coarse prior (`values` `[X'][Y'][Z'][C]`, classes last) may be non-empty: the
 /// best non-empty class within `threshold` of empty.
-pub(crate) fn occupied_classes_last(values: &[f32], classes: usize, threshold: f32) -> Vec<bool> {
+pub fn occupied_classes_last(values: &[f32], classes: usize, threshold: f32) -> Vec<bool> {
     values
         .chunks(classes.max(1))
         .map(|v| {
