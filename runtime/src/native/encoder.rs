@@ -460,14 +460,31 @@ mod tests {
 
     /// Stem then this convolution on a sparse grid equals dense convolutions, on every ISA, for
     /// channel counts that do and do not fill a chunk, rows shorter and longer than a tile, odd sizes.
+    ///
+    /// Under Miri (interpreted) smaller grids with the same cases: an odd row count, a row of 18 (a
+    /// tile moved back at its end; two transpose blocks), 33 channels (a second, one-channel chunk)
+    /// and an empty grid (constant pixels inside the border); one run each, not two.
     #[test]
     fn sparse_equals_dense() {
-        for &(nx, ny, nz, c1, density) in &[
-            (9usize, 5usize, 4usize, 3usize, 40u32),
-            (14, 21, 8, 8, 25),
-            (20, 37, 8, 40, 6),
-            (16, 16, 6, 32, 0),
-        ] {
+        let cases: &[(usize, usize, usize, usize, u32)] = if cfg!(miri) {
+            &[
+                (9, 5, 4, 3, 40),
+                (3, 18, 2, 8, 40),
+                (2, 4, 2, 33, 50),
+                (6, 6, 2, 8, 0),
+            ]
+        } else {
+            &[
+                (9, 5, 4, 3, 40),
+                (14, 21, 8, 8, 25),
+                (20, 37, 8, 40, 6),
+                (16, 16, 6, 32, 0),
+                (3, 18, 2, 8, 40),
+                (2, 4, 2, 33, 50),
+                (6, 6, 2, 8, 0),
+            ]
+        };
+        for &(nx, ny, nz, c1, density) in cases {
             let mut seed = (nx * 31 + ny) as u32;
             let stem_w = weights([c1, nz, 3, 3], &mut seed);
             let conv_w = weights([c1, c1, 3, 3], &mut seed);
@@ -498,7 +515,7 @@ mod tests {
                 let conv = Conv3x3::new(&conv_w, &stem.constant(), isa).unwrap();
                 let mut full = vec![f32::NAN; c1 * nx * ny];
                 let mut pooled = vec![f32::NAN; c1 * px * py];
-                for _ in 0..2 {
+                for _ in 0..if cfg!(miri) { 1 } else { 2 } {
                     conv.run(
                         &plane,
                         &occupied,

@@ -156,8 +156,13 @@ fn heads_whose_grid_overflows_are_refused() {
 
 #[test]
 fn head_buffers_of_the_wrong_size_are_refused() {
-    let dims = [2, 3, 4];
-    let n = 24;
+    // One block per x row under Miri, where the one head call that succeeds takes minutes.
+    let (dims, other) = if cfg!(miri) {
+        ([1, 2, 3], [1, 2, 4])
+    } else {
+        ([2, 3, 4], [2, 3, 5])
+    };
+    let n: usize = dims.iter().product();
     let h = head(dims, false).unwrap();
     let mut scratch = h.scratch().unwrap();
     let map = vec![0.5; n];
@@ -191,7 +196,7 @@ fn head_buffers_of_the_wrong_size_are_refused() {
         ),
         "hit mask",
     );
-    let other = head([2, 3, 5], false).unwrap();
+    let other = head(other, false).unwrap();
     let mut wrong = other.scratch().unwrap();
     is_invalid(
         h.run(&map, &mut wrong, &mut labels, None, None, None),

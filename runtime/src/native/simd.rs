@@ -287,6 +287,21 @@ mod x86 {
     }
 }
 
+/// `[e(0), .., e(7)]` for lane expression `e` of `i`, as a plain index loop: a release build
+/// vectorises it as it does `std::array::from_fn`, and Miri runs it ~5x faster (it interprets
+/// `from_fn`'s generic layers one call at a time, for every lane of every vector operation).
+macro_rules! lanes8 {
+    (|$i:ident| $e:expr) => {{
+        let mut out = [0.0f32; 8];
+        let mut $i = 0;
+        while $i < 8 {
+            out[$i] = $e;
+            $i += 1;
+        }
+        out
+    }};
+}
+
 /// Eight lanes of plain f32 arithmetic (mul + add, not fused, so no libm call on targets without FMA).
 #[derive(Clone, Copy)]
 pub struct Portable;
@@ -314,27 +329,27 @@ impl Simd for Portable {
     }
     #[inline(always)]
     unsafe fn fma(a: [f32; 8], b: [f32; 8], c: [f32; 8]) -> [f32; 8] {
-        std::array::from_fn(|i| a[i] * b[i] + c[i])
+        lanes8!(|i| a[i] * b[i] + c[i])
     }
     #[inline(always)]
     unsafe fn add(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
-        std::array::from_fn(|i| a[i] + b[i])
+        lanes8!(|i| a[i] + b[i])
     }
     #[inline(always)]
     unsafe fn sub(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
-        std::array::from_fn(|i| a[i] - b[i])
+        lanes8!(|i| a[i] - b[i])
     }
     #[inline(always)]
     unsafe fn mul(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
-        std::array::from_fn(|i| a[i] * b[i])
+        lanes8!(|i| a[i] * b[i])
     }
     #[inline(always)]
     unsafe fn relu(a: [f32; 8]) -> [f32; 8] {
-        a.map(|x| x.max(0.0))
+        lanes8!(|i| a[i].max(0.0))
     }
     #[inline(always)]
     unsafe fn max(a: [f32; 8], b: [f32; 8]) -> [f32; 8] {
-        std::array::from_fn(|i| a[i].max(b[i]))
+        lanes8!(|i| a[i].max(b[i]))
     }
     #[inline(always)]
     unsafe fn argmax_step(

@@ -169,6 +169,11 @@ mod tests {
     /// Cut at Encoder_block1's output and its max-pool: the 1:8 trunk reads only the pooled map, the
     /// 1:1 trunk both (its decoder's skip connection reads the full-resolution map).
     #[test]
+    #[cfg_attr(
+        miri,
+        ignore = "reads the golden ONNX fixtures from disk (Miri isolates the host) and parses their \
+                  0.2-0.4 MB of protobuf several times: no unsafe code here, and slow interpreted"
+    )]
     fn trunks_read_only_the_cut_tensors_they_need() {
         for (scale, want_full) in [("1_8", false), ("1_1", true)] {
             let (bytes, spec) = fixture(scale);
@@ -198,6 +203,11 @@ mod tests {
     }
 
     #[test]
+    #[cfg_attr(
+        miri,
+        ignore = "reads the golden ONNX fixtures from disk (Miri isolates the host) and parses their \
+                  0.2-0.4 MB of protobuf several times: no unsafe code here, and slow interpreted"
+    )]
     fn a_cut_that_does_not_separate_the_graph_is_an_error() {
         // At 1:1 the decoder also reads the full-resolution map, so the pool alone does not cut the
         // head off the input.

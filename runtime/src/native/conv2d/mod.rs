@@ -416,13 +416,22 @@ mod tests {
     #[test]
     fn winograd_equals_direct_convolution() {
         println!("{}", crate::native::simd::coverage_line());
-        for isa in Isa::available() {
-            for &(cin, cout, nx, ny) in &[
+        // Under Miri, where the large shapes take many minutes, only small ones: 12 -> 24 channels
+        // (a partial input vector; register blocks of two output vectors and of one) over 7 tiles a
+        // row (a block of MR = 6 tiles and a remainder of one).
+        let shapes: &[(usize, usize, usize, usize)] = if cfg!(miri) {
+            &[(3, 5, 4, 6), (12, 24, 4, 14), (20, 9, 2, 2)]
+        } else {
+            &[
                 (3, 5, 4, 6),
                 (32, 48, 12, 10),
                 (20, 9, 2, 2),
                 (8, 16, 6, 18),
-            ] {
+                (12, 24, 4, 14),
+            ]
+        };
+        for isa in Isa::available() {
+            for &(cin, cout, nx, ny) in shapes {
                 let w = weights(cout, cin, (cin * 31 + cout) as u64);
                 let conv = Conv2d::new(&w, true, isa).unwrap();
                 let mut s = 7u64;
@@ -459,10 +468,19 @@ mod tests {
     /// masked run computes only the active tiles and still equals the dense convolution.
     #[test]
     fn masked_run_equals_the_dense_convolution() {
-        let (cin, cout, nx, ny) = (8, 16, 20, 14);
+        if !cfg!(miri) {
+            masked_run([8, 16, 20, 14], &[(3, 4), (12, 9), (17, 2)]);
+        }
+        // Under Miri (interpreted) only this: active tiles on the border and around one occupied
+        // column, and four inactive ones.
+        masked_run([8, 16, 12, 8], &[(3, 4)]);
+    }
+
+    /// The test above, `cin -> cout` channels over an `nx x ny` map occupied at `columns`.
+    fn masked_run([cin, cout, nx, ny]: [usize; 4], columns: &[(usize, usize)]) {
         let constant: Vec<f32> = (0..cin).map(|c| 0.1 * c as f32).collect();
         let mut occupied = vec![0u8; nx * ny];
-        for &(x, y) in &[(3usize, 4usize), (12, 9), (17, 2)] {
+        for &(x, y) in columns {
             occupied[x * ny + y] = 1;
         }
         let mut s = 3u64;

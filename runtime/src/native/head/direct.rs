@@ -484,8 +484,13 @@ mod tests {
     fn matches_reference_convolution_on_every_isa() {
         eprintln!("{}", crate::native::simd::coverage_line());
         let isas = Isa::available();
-        // Row lengths below, at and above a block, with a ragged tail.
-        for dims in [[4, 5, 3], [8, 6, 37], [5, 3, 64]] {
+        // Row lengths below, at and above a block, with a ragged tail. Under Miri, where a head call
+        // takes minutes, one x row of three z planes of 6 (a ragged portable 8-voxel block each): the
+        // smallest grid found where some voxels come out empty, which the observed-voxel rule's check
+        // needs; every x tap reads the zero margin there.
+        let all: &[[usize; 3]] = &[[4, 5, 3], [8, 6, 37], [5, 3, 64], [3, 1, 6]];
+        let dims = if cfg!(miri) { &all[3..] } else { all };
+        for &dims in dims {
             for &isa in &isas {
                 check(dims, isa, HeadAlgo::Direct, 1e-4);
             }

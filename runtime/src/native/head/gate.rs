@@ -325,20 +325,35 @@ mod tests {
     #[test]
     fn every_set_contains_its_readers_dilated() {
         let mut state = 99u64;
-        for (dims, algo) in [
-            ([6usize, 9, 40], HeadAlgo::Winograd),
-            ([7, 5, 17], HeadAlgo::Direct),
-            ([4, 12, 64], HeadAlgo::Direct),
-        ] {
-            for margin in [0, 1, 3] {
+        // Under Miri (safe code, but its dense checks take long interpreted) two small grids at
+        // margin 1, each with some seeds: one block in 4 there.
+        let grids: &[([usize; 3], HeadAlgo)] = if cfg!(miri) {
+            &[
+                ([2, 2, 17], HeadAlgo::Winograd),
+                ([3, 3, 9], HeadAlgo::Direct),
+            ]
+        } else {
+            &[
+                ([6, 9, 40], HeadAlgo::Winograd),
+                ([7, 5, 17], HeadAlgo::Direct),
+                ([4, 12, 64], HeadAlgo::Direct),
+            ]
+        };
+        let margins: &[usize] = if cfg!(miri) { &[1] } else { &[0, 1, 3] };
+        for &(dims, algo) in grids {
+            for &margin in margins {
                 let [nz, nx, _] = dims;
                 let nyb = dims[2].div_ceil(BLOCK);
                 let seed: Vec<u64> = (0..nz * nx)
                     .map(|_| {
                         state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
                         let w = state >> 7;
-                        // Sparse: about one block in 16.
-                        let sparse = w & (w >> 1) & (w >> 2) & (w >> 3);
+                        // Sparse: about one block in 16 (in 4 under Miri).
+                        let sparse = if cfg!(miri) {
+                            w & (w >> 1)
+                        } else {
+                            w & (w >> 1) & (w >> 2) & (w >> 3)
+                        };
                         sparse & ((1u64 << nyb) - 1)
                     })
                     .collect();
@@ -362,13 +377,34 @@ mod tests {
 
     /// The gated head against the ungated one, both algorithms, every ISA: on the active set labels
     /// and logits are bit-identical (the scratch first holds another frame's values), outside it
-    /// empty; every hit voxel is active; and something is skipped.
+    /// empty; every hit voxel is active; and something is skipped. Under Miri, where a head call
+    /// takes minutes, only the second grid: one x row of three blocks, the last ragged, under a 1:1
+    /// prior whose hot voxel seeds block 0 and a hit voxel block 2; at margin 0 block 1 is gated out.
     #[test]
     fn gated_head_equals_ungated_on_active_voxels() {
+        if !cfg!(miri) {
+            let far = [(11, 40, 6), (0, 0, 0)];
+            gated_equals_ungated([8, 12, 48], 2, (2, 3, 1), far, GateRule::default());
+        }
+        let rule = GateRule {
+            margin: 0,
+            ..GateRule::default()
+        };
+        gated_equals_ungated([1, 1, 20], 1, (0, 2, 0), [(0, 19, 0), (0, 0, 0)], rule);
+    }
+
+    /// The test above on a `[Z][X][Y]` grid with a prior at 1:`f` that is empty but at coarse voxel
+    /// `hot` (x, y, z), the `far` (x, y, z) voxels hit, and gate `rule`.
+    fn gated_equals_ungated(
+        dims: [usize; 3],
+        f: usize,
+        hot: (usize, usize, usize),
+        far: [(usize, usize, usize); 2],
+        rule: GateRule,
+    ) {
         use crate::native::head::tests::weights;
         use crate::native::head::{Head, Prior};
         use crate::native::simd::Isa;
-        let dims = [8usize, 12, 48];
         let [nz, nx, ny] = dims;
         let n = nz * nx * ny;
         let mut seed = 11u64;
@@ -378,24 +414,21 @@ mod tests {
         let cc = weights(20, 8, &mut seed);
         let map: Vec<f32> = (0..n).map(|i| f32::from(i % 29 == 0)).collect();
         let stale: Vec<f32> = (0..n).map(|i| ((i * 31 % 7) as f32) - 3.0).collect();
-        // A 1:2 prior: empty everywhere but one coarse voxel; everything occupied for the stale call.
-        let f = 2;
+        // A prior empty everywhere but one coarse voxel; everything occupied for the stale call.
         let pn = n / (f * f * f);
         let (cy, cz) = (ny / f, nz / f);
         let mut values = vec![0.0f32; pn * 20];
         for (i, v) in values.iter_mut().enumerate() {
             *v = if i % 20 == 0 { 0.0 } else { -20.0 };
         }
-        let hot = ((2 * cy) + 3) * cz + 1;
+        let hot = ((hot.0 * cy) + hot.1) * cz + hot.2;
         values[hot * 20 + 5] = 3.0;
         let all: Vec<f32> = vec![0.0; pn * 20];
         // Two hit voxels far from the hot coarse voxel.
         let mut hit = vec![0u8; n];
-        let far = [(11usize, 40usize, 6usize), (0, 0, 0)];
         for &(x, y, z) in &far {
             hit[(x * ny + y) * nz + z] = 1;
         }
-        let rule = GateRule::default();
         for isa in Isa::available() {
             for algo in HeadAlgo::ALL {
                 let plain = Head::new(dims, &c0, &c1, &c2, &cc, &[1, 2, 3], isa)

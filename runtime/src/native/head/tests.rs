@@ -115,8 +115,9 @@ pub(crate) fn check(
     let mut scratch = head.scratch().unwrap();
     let mut labels = vec![0u8; n];
     let mut logits = vec![0.0f32; 20 * n];
-    // Twice: the second call reuses the scratch and must not see the first call's values.
-    for _ in 0..2 {
+    // Twice: the second call reuses the scratch and must not see the first call's values. Once under
+    // Miri, where a head call is minutes: the calls below reuse the scratch all the same.
+    for _ in 0..if cfg!(miri) { 1 } else { 2 } {
         head.run(
             &map,
             &mut scratch,

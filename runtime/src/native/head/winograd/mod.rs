@@ -145,7 +145,10 @@ impl WConv {
                 for ic in 0..PLANES {
                     for o in 0..oc {
                         let k = ((o * PLANES + ic) * 9 + tap) * 3;
-                        let v: f64 = (0..3).map(|ky| g[ky] * cw.weight[k + ky] as f64).sum();
+                        let y = &cw.weight[k..k + 3];
+                        // `G g` for this point: three terms, written out (an iterator's `sum` adds
+                        // them in the same order, but Miri takes ~40 s a head to interpret it).
+                        let v = g[0] * y[0] as f64 + g[1] * y[1] as f64 + g[2] * y[2] as f64;
                         w[((p * 9 + tap) * PLANES + ic) * ocp + o] = v as f32;
                     }
                 }
@@ -423,14 +426,19 @@ mod tests {
         eprintln!("{}", crate::native::simd::coverage_line());
         let mut seed = 11u64;
         let mut worst_all = 0.0f32;
-        for dims in [
+        // Under Miri (interpreted) the first three only: for long rows one x row of 25 (several
+        // tiles of every residue class at every dilation, full and ragged).
+        let all: &[[usize; 3]] = &[
             [1, 1, 1],
             [2, 3, 2],
+            [1, 1, 25],
             [3, 4, 7],
             [4, 5, 13],
             [3, 3, 37],
             [2, 2, 64],
-        ] {
+        ];
+        let dims = if cfg!(miri) { &all[..3] } else { all };
+        for &dims in dims {
             let [nz, nx, ny] = dims;
             let n = nz * nx * ny;
             let input: Vec<f32> = (0..PLANES * n)
@@ -465,10 +473,18 @@ mod tests {
     fn winograd_head_matches_reference_and_direct_head() {
         eprintln!("{}", crate::native::simd::coverage_line());
         let mut worst_all = 0.0f32;
-        for dims in [[4, 5, 3], [8, 6, 37], [5, 3, 64], [3, 2, 25]] {
+        // Under Miri, where a head call takes minutes, the direct head's Miri grid (a full and a
+        // ragged tile at dilation 1, one ragged tile per residue class at 2 and 3), against the
+        // reference only: `direct::tests` runs the direct head on it.
+        let all: &[[usize; 3]] = &[[4, 5, 3], [8, 6, 37], [5, 3, 64], [3, 2, 25], [3, 1, 6]];
+        let dims = if cfg!(miri) { &all[4..] } else { all };
+        for &dims in dims {
             for isa in Isa::available() {
                 let (worst, labels, _) = check(dims, isa, HeadAlgo::Winograd, 2e-4);
                 worst_all = worst_all.max(worst);
+                if cfg!(miri) {
+                    continue;
+                }
                 let (_, dlabels, dlogits) = check(dims, isa, HeadAlgo::Direct, 1e-4);
                 let n = labels.len();
                 for v in 0..n {
