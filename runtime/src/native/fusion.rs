@@ -247,20 +247,46 @@ mod tests {
     /// bit-identical to the ungated heads'; elsewhere it calls the voxel empty. A coarse head that
     /// sees nothing leaves only the hit voxel's neighbourhood computed; one that sees everything,
     /// all of it.
+    ///
+    /// Under Miri, where a head call takes minutes, only the smallest grids (the finer head four
+    /// rows of two voxels) at margin 0, so that the hit voxel's row alone is computed, and only the
+    /// coarse head that sees nothing.
     #[test]
     fn a_gated_finer_head_keeps_the_prior_on_its_set_and_empty_elsewhere() {
-        use crate::native::head::{gate::GateRule, tests::weights, HeadAlgo};
+        use gate::GateRule;
+        let both = [100.0, -100.0];
+        if !cfg!(miri) {
+            let (coarse, fine) = ([2, 3, 12], [4, 6, 24]);
+            gated_finer_head(coarse, fine, (4, 19, 3), GateRule::default(), &both);
+        }
+        let margin0 = GateRule {
+            margin: 0,
+            ..GateRule::default()
+        };
+        let biases = if cfg!(miri) { &both[..1] } else { &both[..] };
+        gated_finer_head([1, 1, 1], [2, 2, 2], (1, 1, 1), margin0, biases);
+    }
+
+    /// The test above for a coarser head on grid `coarse` and a finer one on `fine` (`[Z][X][Y]`,
+    /// twice `coarse`), the scan's hit at `(hx, hy, hz)` of the finer grid, the finer head gated by
+    /// `rule`, and the coarse head's empty class biased by each of `biases`.
+    fn gated_finer_head(
+        coarse: [usize; 3],
+        fine: [usize; 3],
+        (hx, hy, hz): (usize, usize, usize),
+        rule: gate::GateRule,
+        biases: &[f32],
+    ) {
+        use crate::native::head::{tests::weights, HeadAlgo};
         use crate::native::simd::Isa;
         let classes = crate::grid::NUM_CLASSES;
         // [Z][X][Y]: the finer head at 1:2 of a virtual 1:1 grid, the coarser at 1:4.
-        let (coarse, fine) = ([2usize, 3, 12], [4usize, 6, 24]);
-        let (cn, fnn) = (2 * 3 * 12, 4 * 6 * 24);
+        let (cn, fnn): (usize, usize) = (coarse.iter().product(), fine.iter().product());
         let cmap: Vec<f32> = (0..cn).map(|i| f32::from(i % 5 == 0)).collect();
         let fmap: Vec<f32> = (0..fnn).map(|i| f32::from(i % 7 == 0)).collect();
         // One voxel the scan hit, `[X][Y][Z]` of the finer grid.
-        let (hx, hy, hz) = (4, 19, 3);
         let mut hit = vec![0u8; fnn];
-        hit[(hx * 24 + hy) * 4 + hz] = 1;
+        hit[(hx * fine[2] + hy) * fine[0] + hz] = 1;
         let build = |algo, empty_bias: f32, gated: bool| {
             let mut seed = 5u64;
             let mut head = |dims, bias: Option<f32>| {
@@ -278,7 +304,7 @@ mod tests {
             let c = head(coarse, Some(empty_bias));
             let mut f = head(fine, None);
             if gated {
-                f.set_gate(Some(GateRule::default()));
+                f.set_gate(Some(rule));
             }
             vec![
                 FusedHead {
@@ -294,7 +320,7 @@ mod tests {
             ]
         };
         for algo in HeadAlgo::ALL {
-            for empty_bias in [100.0f32, -100.0] {
+            for &empty_bias in biases {
                 let maps: [&[f32]; 2] = [&cmap, &fmap];
                 let mut bu = Buffers::default();
                 let ungated = build(algo, empty_bias, false);
