@@ -327,6 +327,15 @@ void lmsc_engine_free(struct LmscEngine *engine);
 int32_t lmsc_engine_scales(const struct LmscEngine *engine,
                            uint32_t *out_mask);
 
+// Runs every scale once on a full grid so the first real scan is not the cold one (its buffers
+// allocated, its pages first touched: about twice a warm run for the gated 1:1 graph). Call it once
+// after `lmsc_engine_open`, before a deadline matters; it takes about a second on 2 cores.
+// `out_ms`, when not NULL, receives the slowest scale's warm-up time in milliseconds.
+//
+// # Safety
+// `engine` comes from `lmsc_engine_open`; `out_ms` is NULL or points to a writable `double`.
+int32_t lmsc_engine_warm_up(const struct LmscEngine *engine, double *out_ms);
+
 // The input grid the engine expects (voxels along x, y, z; 256 x 256 x 32 for SemanticKITTI), for
 // `lmsc_complete_grid`.
 //

@@ -1,7 +1,7 @@
 //! Opening an engine from C: its options struct, the engine handle and its class table.
 
 use crate::args::{deref, text};
-use crate::status::{at_open, guard, null, Failure};
+use crate::status::{at_open, at_run, guard, null, Failure};
 use crate::{LMSC_ABI_VERSION, LMSC_VERIFY_STRICT, LMSC_VERIFY_WARN};
 use crate::{LMSC_GATE_AUTO, LMSC_GATE_OFF, LMSC_GATE_ON};
 use crate::{LMSC_KERNELS_AUTO, LMSC_KERNELS_NATIVE, LMSC_KERNELS_NATIVE_INT8, LMSC_KERNELS_ONNX};
@@ -318,6 +318,31 @@ pub unsafe extern "C" fn lmsc_engine_scales(engine: *const LmscEngine, out_mask:
             .map(|s| 1u32 << s.factor().trailing_zeros())
             .fold(0, |a, b| a | b);
         unsafe { out_mask.write_unaligned(mask) };
+        Ok(())
+    })
+}
+
+/// Runs every scale once on a full grid so the first real scan is not the cold one (its buffers
+/// allocated, its pages first touched: about twice a warm run for the gated 1:1 graph). Call it once
+/// after `lmsc_engine_open`, before a deadline matters; it takes about a second on 2 cores.
+/// `out_ms`, when not NULL, receives the slowest scale's warm-up time in milliseconds.
+///
+/// # Safety
+/// `engine` comes from `lmsc_engine_open`; `out_ms` is NULL or points to a writable `double`.
+#[no_mangle]
+pub unsafe extern "C" fn lmsc_engine_warm_up(engine: *const LmscEngine, out_ms: *mut f64) -> i32 {
+    guard(|| {
+        let e = unsafe { deref(engine, "engine") }?;
+        let slowest = e
+            .engine
+            .warm_up()
+            .map_err(at_run)?
+            .iter()
+            .map(|(_, t)| t.as_secs_f64() * 1e3)
+            .fold(0.0, f64::max);
+        if !out_ms.is_null() {
+            unsafe { out_ms.write_unaligned(slowest) };
+        }
         Ok(())
     })
 }

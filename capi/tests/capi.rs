@@ -146,6 +146,19 @@ fn real_scan_through_the_c_api_equals_the_rust_engine() {
         LMSC_OK
     );
     assert_eq!(dims, [256, 256, 32]);
+    // Warmed up first, so the comparisons below also check that the warm-up leaves no trace.
+    let mut warm_ms = -1.0f64;
+    assert_eq!(
+        unsafe { lmsc_engine_warm_up(e.0, &mut warm_ms) },
+        LMSC_OK,
+        "{}",
+        last_error()
+    );
+    assert!(
+        warm_ms > 0.0 && warm_ms.is_finite(),
+        "warm-up took {warm_ms} ms"
+    );
+    assert_eq!(unsafe { lmsc_engine_warm_up(e.0, null_mut()) }, LMSC_OK);
 
     let opts = EngineOptions {
         threads: Some(2),
@@ -360,6 +373,11 @@ fn hostile_calls_give_a_code_and_a_message() {
 
     // Queries.
     let mut v = 0u32;
+    fails(
+        unsafe { lmsc_engine_warm_up(null(), null_mut()) },
+        LMSC_ERROR_NULL_ARGUMENT,
+        "engine",
+    );
     fails(
         unsafe { lmsc_engine_scales(null(), &mut v) },
         LMSC_ERROR_NULL_ARGUMENT,

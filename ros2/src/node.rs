@@ -252,6 +252,14 @@ pub fn run(
         .unwrap_or(Level::Info);
     let log = Arc::new(Logger::new(&args.node_name, level));
     let engine = open_engine(&p)?;
+    // A graph's first run is cold (about twice a warm one at 1:1): pay it before the first scan.
+    let warm = engine
+        .warm_up()
+        .map_err(|e| Error::Engine(format!("warming up the engine: {e:#}")))?;
+    let warm_ms = warm
+        .iter()
+        .map(|(_, t)| t.as_secs_f64() * 1e3)
+        .fold(0.0, f64::max);
     let classes = ClassTable::of(&engine)?;
     let anytime = if p.deadline_ms > 0.0 {
         Some(
@@ -356,7 +364,8 @@ pub fn run(
         })
         .map_err(|e| Error::Engine(format!("cannot start the worker thread: {e}")))?;
     log.info(&format!(
-        "lmsc {} on {input_topic}, models {}, {}, pose {}; outputs {}/{{voxels,markers,status{}}}",
+        "lmsc {} on {input_topic}, models {} (warmed up in {warm_ms:.0} ms), {}, pose {}; outputs \
+         {}/{{voxels,markers,status{}}}",
         env!("CARGO_PKG_VERSION"),
         p.models_dir.display(),
         if p.deadline_ms > 0.0 {

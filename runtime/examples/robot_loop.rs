@@ -13,7 +13,7 @@
 //! ```
 //! `--chooser anytime` picks with the ROS nodes' deadline rule instead ([`lmsc_runtime::anytime`]:
 //! start coarsest, one finer per scan while the measured latency fits, one coarser after a miss),
-//! timing voxelization and inference as the nodes do.
+//! after the nodes' warm-up ([`Engine::warm_up`]), timing voxelization and inference as they do.
 //! Without `--scans` it replays the real scans in `$LMSC_SHARED/data/semantickitti-mini/sequences/00/velodyne`.
 
 use anyhow::{bail, Context, Result};
@@ -200,7 +200,13 @@ fn main() -> Result<()> {
         load: 1.0,
         alpha: args.ema,
     };
-    // The nodes' rule starts cold, as a node does.
+    // The nodes' rule starts with no latency known, as a node does, after the nodes' warm-up (a full
+    // grid through every scale, so no scale's first scan is its cold run).
+    if args.chooser == Chooser::Anytime {
+        for (s, t) in engine.warm_up()? {
+            println!("warm-up {s}: {:.1} ms", t.as_secs_f64() * 1e3);
+        }
+    }
     let calibrate = match args.chooser {
         Chooser::Calibrated => engine.scales(),
         Chooser::Anytime => Vec::new(),

@@ -13,6 +13,8 @@
 //! gated 1:1 graph on a 2-core Zen 3), and one slow scan is jitter; without the fade either would bar
 //! that scale for good. With it a scale 1.75x over the deadline is tried again after 28 scans (under
 //! 3 s at 10 Hz), and one that truly does not fit costs one missed scan every `ln(ratio) / 0.02`.
+//! The nodes also warm every graph up at start-up ([`crate::engine::Engine::warm_up`]), so the cold run
+//! is not a scan's.
 
 use crate::error::{ensure, invalid};
 use crate::grid::Scale;

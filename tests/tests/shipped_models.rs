@@ -199,3 +199,51 @@ fn shipped_models_agree_across_kernels_at_full_size() {
     }
     assert!(failures.is_empty(), "{failures:#?}");
 }
+
+/// `Engine::warm_up` (a full grid through every scale) leaves no trace: on a real scan each scale then
+/// gives bit for bit what a fresh engine gives, gated or not. A gated head that read the warm-up's
+/// scratch outside its sets would differ; the gate must have skipped part of the grid for that to
+/// mean anything.
+#[test]
+fn a_warmed_up_engine_gives_what_a_fresh_one_gives() {
+    if Isa::detect().is_portable() {
+        eprintln!("NOT exercised: this CPU has no AVX2+FMA, so nothing is gated");
+        return;
+    }
+    let grid = grid_of(&real_scan("000005"));
+    for gate in [Gate::On, Gate::Off] {
+        let (fresh, warmed) = (
+            open_gated(Kernels::Native, gate),
+            open_gated(Kernels::Native, gate),
+        );
+        let times = warmed.warm_up().unwrap();
+        let scales: Vec<Scale> = times.iter().map(|&(s, _)| s).collect();
+        assert_eq!(
+            scales,
+            warmed.scales(),
+            "{gate:?}: one warm-up run per scale"
+        );
+        for scale in warmed.scales() {
+            let want = fresh
+                .complete_one(grid.view(), scale, Want::LOGITS)
+                .unwrap();
+            let got = warmed
+                .complete_one(grid.view(), scale, Want::LOGITS)
+                .unwrap();
+            assert!(got.labels == want.labels, "{gate:?} {scale}: labels differ");
+            let bits = |c: &Completion| -> Vec<u32> {
+                c.logits
+                    .as_ref()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect()
+            };
+            assert!(bits(&got) == bits(&want), "{gate:?} {scale}: logits differ");
+        }
+        if gate == Gate::On {
+            let [labelled, _] = warmed.last_gate(Scale::S1_1).expect("1:1 was gated");
+            assert!(labelled < 0.5, "the gate labelled {labelled} of the grid");
+        }
+    }
+}

@@ -73,6 +73,8 @@ class SceneCompletionNode {
     classes_.resize(n);
     for (uint32_t c = 0; c < n; ++c)
       check(lmsc_engine_class(engine_.get(), c, &classes_[c]), "lmsc_engine_class");
+    // A graph's first run is cold (about twice a warm one at 1:1): pay it now, not on the first scan.
+    check(lmsc_engine_warm_up(engine_.get(), nullptr), "lmsc_engine_warm_up");
     // Starts coarse (1:8 is the cheapest graph) and moves finer while the deadline allows.
     scale_.emplace(scales_mask, deadline_ms);
   }

@@ -102,6 +102,8 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
   check(lmsc_engine_num_classes(engine_.get(), &n), "lmsc_engine_num_classes");
   classes_.resize(n);
   for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_.get(), c, &classes_[c]), "lmsc_engine_class");
+  // A graph's first run is cold (about twice a warm one at 1:1); pay it here, not on the first scan.
+  check(lmsc_engine_warm_up(engine_.get(), &warm_up_ms_), "lmsc_engine_warm_up");
   if (opts.deadline_ms > 0) {
     anytime_.emplace(scales_mask, opts.deadline_ms);  // starts at the coarsest (cheapest) graph
   } else if (!offers(scales_mask, opts.scale)) {

@@ -85,6 +85,9 @@ class Core {
   const LmscClass& cls(uint8_t id) const { return classes_.at(id); }
   size_t num_classes() const { return classes_.size(); }
   uint32_t next_scale() const { return anytime_ ? anytime_->next() : opts_.scale; }
+  // The start-up run of every loaded scale on a full grid (lmsc_engine_warm_up), slowest scale, ms: the
+  // first real scan is then not the cold one.
+  double warm_up_ms() const { return warm_up_ms_; }
 
  private:
   CoreOptions opts_;
@@ -93,6 +96,7 @@ class Core {
   std::vector<LmscClass> classes_;
   LmscOccupancyOptions occupancy_;            // points into the two lists below
   std::vector<uint8_t> obstacles_, ground_;
+  double warm_up_ms_ = 0;
 };
 
 }  // namespace lmsc

@@ -55,6 +55,7 @@ class Ros1Node {
     watch_ = nh_.createWallTimer(ros::WallDuration(1.0), &Ros1Node::watch_master, this);
   }
   ~Ros1Node() { stop(); }
+  double warm_up_ms() const { return core_.warm_up_ms(); }
 
   void stop() {
     watch_.stop();
@@ -366,10 +367,11 @@ int main(int argc, char** argv) {
     const lmsc::CoreOptions opts = read_params(pnh);
     {
       Ros1Node node(nh, pnh, opts);
-      ROS_INFO("lmsc_node: lmsc %s, onnxruntime %s, models %s, %s", lmsc_version(),
+      ROS_INFO("lmsc_node: lmsc %s, onnxruntime %s, models %s, %s, warmed up in %.0f ms", lmsc_version(),
                lmsc_ort_library() ? lmsc_ort_library() : "(not loaded)", opts.models_dir.c_str(),
                opts.deadline_ms > 0 ? ("deadline " + std::to_string(opts.deadline_ms) + " ms").c_str()
-                                    : ("scale 1:" + std::to_string(opts.scale)).c_str());
+                                    : ("scale 1:" + std::to_string(opts.scale)).c_str(),
+               node.warm_up_ms());
       ros::AsyncSpinner spinner(1);
       spinner.start();
       ros::waitForShutdown();

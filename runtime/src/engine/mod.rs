@@ -22,6 +22,7 @@ mod session;
 mod trust;
 mod tta;
 pub mod tuning;
+mod warm;
 
 pub use crate::native::runner::StageTimes;
 pub use metadata::GraphInfo;
