@@ -252,14 +252,6 @@ pub fn run(
         .unwrap_or(Level::Info);
     let log = Arc::new(Logger::new(&args.node_name, level));
     let engine = open_engine(&p)?;
-    // A graph's first run is cold (about twice a warm one at 1:1): pay it before the first scan.
-    let warm = engine
-        .warm_up()
-        .map_err(|e| Error::Engine(format!("warming up the engine: {e:#}")))?;
-    let warm_ms = warm
-        .iter()
-        .map(|(_, t)| t.as_secs_f64() * 1e3)
-        .fold(0.0, f64::max);
     let classes = ClassTable::of(&engine)?;
     let anytime = if p.deadline_ms > 0.0 {
         Some(
@@ -269,6 +261,15 @@ pub fn run(
     } else {
         None
     };
+    // Once the engine is known good: a graph's first run is cold (about twice a warm one at 1:1),
+    // so pay it before the first scan.
+    let warm = engine
+        .warm_up()
+        .map_err(|e| Error::Engine(format!("warming up the engine: {e:#}")))?;
+    let warm_ms = warm
+        .iter()
+        .map(|(_, t)| t.as_secs_f64() * 1e3)
+        .fold(0.0, f64::max);
 
     let participant = DomainParticipantBuilder::new(domain_id()?)
         .build()

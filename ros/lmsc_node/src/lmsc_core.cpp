@@ -102,8 +102,6 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
   check(lmsc_engine_num_classes(engine_.get(), &n), "lmsc_engine_num_classes");
   classes_.resize(n);
   for (uint32_t c = 0; c < n; ++c) check(lmsc_engine_class(engine_.get(), c, &classes_[c]), "lmsc_engine_class");
-  // A graph's first run is cold (about twice a warm one at 1:1); pay it here, not on the first scan.
-  check(lmsc_engine_warm_up(engine_.get(), &warm_up_ms_), "lmsc_engine_warm_up");
   if (opts.deadline_ms > 0) {
     anytime_.emplace(scales_mask, opts.deadline_ms);  // starts at the coarsest (cheapest) graph
   } else if (!offers(scales_mask, opts.scale)) {
@@ -137,6 +135,9 @@ Core::Core(const CoreOptions& opts) : opts_(opts) {
     if (lmsc_occupancy_grid(&probe, &occupancy_, &g.p) != LMSC_OK)
       throw std::invalid_argument(std::string("occupancy options: ") + lmsc_last_error());
   }
+  // Last, once every option is known good: a graph's first run is cold (about twice a warm one at
+  // 1:1), so pay it here, not on the first scan.
+  check(lmsc_engine_warm_up(engine_.get(), &warm_up_ms_), "lmsc_engine_warm_up");
 }
 
 Result Core::complete(const LmscPointCloud2& cloud, const double* sensor_to_grid) {
