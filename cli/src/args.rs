@@ -227,6 +227,11 @@ pub struct RunArgs {
     /// the scan see, the rest empty (docs/performance.md, "Gated 1:1 head"); off is the exact path.
     #[arg(long, default_value = "auto", value_parser = choice::<Gate>())]
     pub gate: Gate,
+    /// The gate's sets: `exact` (on them the labels are the ungated head's bit for bit) or lean by N
+    /// (the head's earlier convolutions computed at most N voxels out, zeros read past that; 1 is
+    /// 0.83x exact's time at 1:1, docs/performance.md, "Lean gate") [default: 1].
+    #[arg(long, value_name = "N|exact", value_parser = parse_lean)]
+    pub gate_lean: Option<Lean>,
     /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
     #[arg(long, value_name = "FILE")]
     pub ort_library: Option<PathBuf>,
@@ -301,6 +306,12 @@ impl RunArgs {
                 verify: self.verify,
                 observed: !self.no_observed,
                 gate: self.gate,
+                gate_rule: self.gate_lean.map(|Lean(r)| {
+                    lmsc_runtime::native::head::gate::GateRule {
+                        lean: r,
+                        ..Default::default()
+                    }
+                }),
                 overrides: kernel_overrides_from_env()?,
                 ..Default::default()
             },
@@ -309,6 +320,20 @@ impl RunArgs {
             tta: self.tta,
             ..RunConfig::new(model, input, output)
         })
+    }
+}
+
+/// `--gate-lean`: `exact` or a reach in voxels.
+#[derive(Clone, Copy, Debug)]
+pub struct Lean(pub Option<usize>);
+
+fn parse_lean(v: &str) -> Result<Lean, String> {
+    match v {
+        "exact" => Ok(Lean(None)),
+        n => n
+            .parse()
+            .map(|r| Lean(Some(r)))
+            .map_err(|_| format!("{n:?}: give `exact` or a number of voxels (1 is the default)")),
     }
 }
 

@@ -4,9 +4,9 @@
 //! ```text
 //! cargo run --release -p lmsc-runtime --example gate_study -- models ROUNDS VOXELS.bin...
 //! ```
-//! `LMSC_GATE_MARGIN` / `LMSC_GATE_THRESHOLD` try another rule; `LMSC_GATE_COARSE=0` gates the
+//! `LMSC_GATE_MARGIN` / `LMSC_GATE_THRESHOLD` / `LMSC_GATE_LEAN` (the lean reach, or `exact`) try another rule; `LMSC_GATE_COARSE=0` gates the
 //! 1:1 head only (not the fused 1:2 head under the 1:4 one); `LMSC_BASELINE=gated` compares against
-//! that 1:1-only gate instead of the ungated head; `THREADS` (default 2).
+//! that 1:1-only gate instead of the ungated head, `LMSC_BASELINE=exact` against the exact rule; `THREADS` (default 2).
 
 use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Want};
 use lmsc_runtime::formats::voxel::{read_occupancy, Release};
@@ -32,6 +32,11 @@ fn main() -> lmsc_runtime::Result<()> {
     if let Some(t) = env("LMSC_GATE_THRESHOLD") {
         rule.threshold = t as f32;
     }
+    match std::env::var("LMSC_GATE_LEAN").as_deref() {
+        Ok("exact") => rule.lean = None,
+        Ok(r) => rule.lean = r.parse().ok(),
+        Err(_) => {}
+    }
     let threads = env("THREADS").map_or(2, |t| t as usize);
     println!(
         "cpu: {} ({} cores visible), {}",
@@ -40,11 +45,13 @@ fn main() -> lmsc_runtime::Result<()> {
         lmsc_runtime::native::simd::coverage_line()
     );
     println!(
-        "rule: margin {} threshold {}, {threads} threads",
-        rule.margin, rule.threshold
+        "rule: margin {} threshold {} lean {:?}, {threads} threads",
+        rule.margin, rule.threshold, rule.lean
     );
     let coarse = env("LMSC_GATE_COARSE").is_none_or(|v| v != 0.0);
-    let gated_base = std::env::var("LMSC_BASELINE").is_ok_and(|v| v == "gated");
+    let base = std::env::var("LMSC_BASELINE").unwrap_or_default();
+    let gated_base = base == "gated";
+    let exact_base = base == "exact";
     println!(
         "candidate: gated{}; baseline: {}",
         if coarse {
@@ -54,11 +61,13 @@ fn main() -> lmsc_runtime::Result<()> {
         },
         if gated_base {
             "gated 1:1 head only"
+        } else if exact_base {
+            "the exact rule, fused 1:2 head too"
         } else {
             "ungated"
         }
     );
-    let open = |gate, gate_coarse| {
+    let open = |gate, gate_coarse, rule| {
         Engine::open_with(
             models,
             &EngineOptions {
@@ -71,11 +80,12 @@ fn main() -> lmsc_runtime::Result<()> {
             },
         )
     };
-    let off = match gated_base {
-        true => open(Gate::On, false)?,
-        false => open(Gate::Off, false)?,
+    let off = match (gated_base, exact_base) {
+        (true, _) => open(Gate::On, false, rule)?,
+        (_, true) => open(Gate::On, true, GateRule::exact())?,
+        _ => open(Gate::Off, false, rule)?,
     };
-    let on = open(Gate::On, coarse)?;
+    let on = open(Gate::On, coarse, rule)?;
     let (mut coarse_off, mut coarse_on) = (Vec::new(), Vec::new());
     let dims = GridDims::new(256, 256, 32);
     let frames: Vec<Vec<u8>> = files

@@ -257,11 +257,11 @@ mod tests {
         let both = [100.0, -100.0];
         if !cfg!(miri) {
             let (coarse, fine) = ([2, 3, 12], [4, 6, 24]);
-            gated_finer_head(coarse, fine, (4, 19, 3), GateRule::default(), &both);
+            gated_finer_head(coarse, fine, (4, 19, 3), GateRule::exact(), &both);
         }
         let margin0 = GateRule {
             margin: 0,
-            ..GateRule::default()
+            ..GateRule::exact()
         };
         let biases = if cfg!(miri) { &both[..1] } else { &both[..] };
         gated_finer_head([1, 1, 1], [2, 2, 2], (1, 1, 1), margin0, biases);

@@ -8,7 +8,10 @@
 //! set of every later one that reads it, grown by the reading convolution's radius (for the Winograd
 //! kernels, by the whole F(4,3) tile a read reaches, `4d` along y). Every value a computed voxel
 //! reads is then one this call wrote, never a previous frame's scratch, so on the final set the
-//! labels equal the ungated head's bit for bit. Voxels outside it are labelled empty.
+//! labels equal the ungated head's bit for bit ([`GateRule::exact`]). Voxels outside it are labelled
+//! empty. The default rule is lean ([`GateRule::lean`]): the earlier convolutions' sets grow by at
+//! most one voxel, and what their readers would read past that is written as zeros, so a call still
+//! reads only what it wrote; the labels then differ from the ungated head's on ~0.04% of voxels.
 //!
 //! Sets are bit rows: one `u64` per (x, z) row, bit `b` for y in `[b * BLOCK, (b + 1) * BLOCK)`, so a
 //! row holds at most 64 blocks ([`MAX_Y`] voxels); a wider grid runs ungated.
@@ -28,15 +31,37 @@ pub struct GateRule {
     pub margin: usize,
     /// A coarse voxel seeds when `max(non-empty) - empty > -threshold` in its prior (log-probabilities).
     pub threshold: f32,
+    /// `None`: exact, every earlier convolution's set grown by its reader's whole reach, so the set's
+    /// labels are the ungated head's bit for bit. `Some(r)`: lean, the branches' first convolutions
+    /// and conv0 grown by at most `r` voxels (z and x; along y what that reach needs), and the
+    /// voxels their readers would read past that written as zeros, as if the features were zero
+    /// there (Winograd head only; the direct head stays exact).
+    pub lean: Option<usize>,
 }
 
-impl Default for GateRule {
-    fn default() -> Self {
+impl GateRule {
+    /// The default seeds with exact sets: on them the labels are the ungated head's bit for bit.
+    pub const fn exact() -> GateRule {
         // Measured on sequence 00's ten frames: margin 1, threshold 0 kept 99.998% of the labels
         // with 16% of the grid labelled (margin 2, threshold 4: 100%, but 51% and no speed-up).
         GateRule {
             margin: 1,
             threshold: 0.0,
+            lean: None,
+        }
+    }
+}
+
+impl Default for GateRule {
+    /// [`GateRule::exact`]'s seeds, lean by 1: on 8 real frames of sequences 00, 03, 05 and 09,
+    /// 0.83x the exact rule's 1:1 time (conv0 computes 42-50% of the grid instead of 62-69%), 99.964%
+    /// of labels as the ungated head's (worst frame 99.932%); on the 20 eval frames 1:1 IoU 61.58 /
+    /// mIoU 14.52 against 61.54 / 14.55 exact (docs/performance.md, "Lean gate"). Lean by 2 kept
+    /// 99.995% but gained nothing.
+    fn default() -> Self {
+        GateRule {
+            lean: Some(1),
+            ..GateRule::exact()
         }
     }
 }
@@ -59,6 +84,10 @@ pub struct Sets {
     pub(crate) sum: Vec<u64>,
     /// The class convolution's (the labels computed).
     pub(crate) classes: Vec<u64>,
+    /// Lean rule only: blocks of conv0's output that are read but not computed, written as zeros.
+    pub(crate) x0_zero: Vec<u64>,
+    /// Lean rule only: the same per branch for its first convolution's output.
+    pub(crate) t_zero: Vec<Vec<u64>>,
 }
 
 /// Whether row mask `m` has a block holding a voxel of `[y0, y1)` (`y0 < y1`).
@@ -115,20 +144,38 @@ impl Sets {
         let m = rule.margin;
         self.classes = self.dilate(seed, m, m.div_ceil(BLOCK));
         self.sum = self.dilate(&self.classes, 1, reach_y(algo, 1).div_ceil(BLOCK));
+        // What a reader of dilation `d` needs around `set`, exactly, and what a lean rule computes.
+        let exact =
+            |s: &Sets, set: &[u64], d: usize| s.dilate(set, d, reach_y(algo, d).div_ceil(BLOCK));
+        let lean = rule.lean.filter(|_| algo == HeadAlgo::Winograd);
+        let grown = |s: &Sets, set: &[u64], d: usize| match lean {
+            Some(r) => exact(s, set, d.min(r)),
+            None => exact(s, set, d),
+        };
         self.t = dilations
             .iter()
-            .map(|&d| self.dilate(&self.sum, d, reach_y(algo, d).div_ceil(BLOCK)))
+            .map(|&d| grown(self, &self.sum, d))
             .collect();
         let mut x0 = self.sum.clone();
+        let mut x0_read = self.sum.clone();
         for (t, &d) in self.t.iter().zip(dilations) {
-            for (a, b) in x0
-                .iter_mut()
-                .zip(self.dilate(t, d, reach_y(algo, d).div_ceil(BLOCK)))
-            {
-                *a |= b;
+            or_into(&mut x0, &grown(self, t, d));
+            if lean.is_some() {
+                or_into(&mut x0_read, &exact(self, t, d));
             }
         }
         self.x0 = x0;
+        self.x0_zero.clear();
+        self.t_zero.clear();
+        if lean.is_some() {
+            self.x0_zero = and_not(&x0_read, &self.x0);
+            self.t_zero = self
+                .t
+                .iter()
+                .zip(dilations)
+                .map(|(t, &d)| and_not(&exact(self, &self.sum, d), t))
+                .collect();
+        }
     }
 
     /// `set` grown by `r` voxels in z and x and `ryb` blocks in y (a box: covers every tap offset).
@@ -167,6 +214,17 @@ impl Sets {
         }
         out
     }
+}
+
+fn or_into(a: &mut [u64], b: &[u64]) {
+    for (a, b) in a.iter_mut().zip(b) {
+        *a |= b;
+    }
+}
+
+/// The blocks of `a` not in `b`.
+fn and_not(a: &[u64], b: &[u64]) -> Vec<u64> {
+    a.iter().zip(b).map(|(a, b)| a & !b).collect()
 }
 
 fn fraction(set: &[u64], blocks: usize) -> f64 {
@@ -360,7 +418,7 @@ mod tests {
                 let mut s = Sets::default();
                 let rule = GateRule {
                     margin,
-                    threshold: 0.0,
+                    ..GateRule::exact()
                 };
                 s.build(&seed, dims, rule, &[1, 2, 3], algo);
                 contains_dilation(&s, &s.classes, &seed, margin, margin, "classes");
@@ -384,11 +442,11 @@ mod tests {
     fn gated_head_equals_ungated_on_active_voxels() {
         if !cfg!(miri) {
             let far = [(11, 40, 6), (0, 0, 0)];
-            gated_equals_ungated([8, 12, 48], 2, (2, 3, 1), far, GateRule::default());
+            gated_equals_ungated([8, 12, 48], 2, (2, 3, 1), far, GateRule::exact());
         }
         let rule = GateRule {
             margin: 0,
-            ..GateRule::default()
+            ..GateRule::exact()
         };
         gated_equals_ungated([1, 1, 20], 1, (0, 2, 0), [(0, 19, 0), (0, 0, 0)], rule);
     }

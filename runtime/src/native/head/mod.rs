@@ -8,6 +8,8 @@
 
 mod direct;
 pub mod gate;
+#[cfg(test)]
+mod lean_tests;
 mod store;
 #[cfg(test)]
 pub(crate) mod tests;

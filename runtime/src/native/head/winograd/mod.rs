@@ -287,7 +287,11 @@ impl Plan {
                     .into_iter()
                     .chain(&g.t)
                     .all(|s| s.len() == nz * nx)
-                && g.t.len() == self.branches.len()),
+                && g.t.len() == self.branches.len()
+                && (g.x0_zero.is_empty() || g.x0_zero.len() == nz * nx)
+                && (g.t_zero.is_empty()
+                    || (g.t_zero.len() == self.branches.len()
+                        && g.t_zero.iter().all(|s| s.len() == nz * nx)))),
             rejected!("the gate's sets were made for another head")
         );
         let Buffers { x0, t, sum } = bufs;
@@ -298,7 +302,15 @@ impl Plan {
         unsafe {
             let geom = &self.geom;
             let x0_set = gate.map(|g| &g.x0[..]);
-            self.each_x(|x| self.conv0_rows(isa, input, x0p, geom, x0_set, x));
+            // A lean gate's rings: read but not computed, so zeros (after the convolution, over
+            // whatever its tiles wrote past their set).
+            let x0_zero = gate.map(|g| &g.x0_zero[..]).filter(|z| !z.is_empty());
+            self.each_x(|x| {
+                self.conv0_rows(isa, input, x0p, geom, x0_set, x);
+                if let Some(z) = x0_zero {
+                    zero_blocks(x0p, geom, z, x);
+                }
+            });
             for (b, (c1, c2)) in self.branches.iter().enumerate() {
                 let store = Store::Volume {
                     out: tp,
@@ -306,7 +318,13 @@ impl Plan {
                     relu: true,
                 };
                 let set = gate.map(|g| &g.t[b][..]);
-                self.each_x(|x| conv_rows(isa, c1, x0p, geom, store, set, x));
+                let t_zero = gate.and_then(|g| g.t_zero.get(b)).map(|z| &z[..]);
+                self.each_x(|x| {
+                    conv_rows(isa, c1, x0p, geom, store, set, x);
+                    if let Some(z) = t_zero {
+                        zero_blocks(tp, geom, z, x);
+                    }
+                });
                 let store = Store::Volume {
                     out: sump,
                     addend: Some(if b == 0 { x0p } else { sump }),
@@ -354,6 +372,33 @@ impl Plan {
                 #[cfg(target_arch = "x86_64")]
                 IsaKind::Avx512 | IsaKind::Avx2 => avx2_conv0(self, input, out, geom, gate, x),
                 _ => conv0_generic::<Portable>(self, input, out, geom, gate, x),
+            }
+        }
+    }
+}
+
+/// Writes zeros over the blocks of row `x` that `mask` (`[X][Z]` bit rows, [`super::gate::BLOCK`]
+/// voxels along y per bit) marks, every channel.
+///
+/// # Safety
+/// `out` points at a buffer of geometry `geom`; `x < nx`; no other thread touches row `x`; `mask`
+/// holds `nz * nx` rows.
+unsafe fn zero_blocks(out: Ptr<f32>, geom: &Geom, mask: &[u64], x: usize) {
+    let [nz, _, ny] = geom.dims;
+    let block = super::gate::BLOCK;
+    for z in 0..nz {
+        let mut m = mask[x * nz + z];
+        while m != 0 {
+            let b = m.trailing_zeros() as usize;
+            m &= m - 1;
+            let (y0, y1) = (b * block, ((b + 1) * block).min(ny));
+            if y0 < y1 {
+                // SAFETY: (z, x, y0..y1) is interior, so its PLANES floats per voxel lie in the buffer.
+                unsafe {
+                    out.0
+                        .add(geom.at(z, x, y0))
+                        .write_bytes(0, (y1 - y0) * PLANES);
+                }
             }
         }
     }
