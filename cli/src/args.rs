@@ -228,8 +228,8 @@ pub struct RunArgs {
     #[arg(long, default_value = "auto", value_parser = choice::<Gate>())]
     pub gate: Gate,
     /// The gate's sets: `exact` (on them the labels are the ungated head's bit for bit) or lean by N
-    /// (the head's earlier convolutions computed at most N voxels out, zeros read past that; 1 is
-    /// 0.83x exact's time at 1:1, docs/performance.md, "Lean gate") [default: 1].
+    /// (the head's earlier convolutions computed at most N voxels out, zeros read past that; 1 ran
+    /// at 0.95-0.98x exact's time, docs/performance.md, "Lean gate") [default: exact].
     #[arg(long, value_name = "N|exact", value_parser = parse_lean)]
     pub gate_lean: Option<Lean>,
     /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
@@ -333,7 +333,7 @@ fn parse_lean(v: &str) -> Result<Lean, String> {
         n => n
             .parse()
             .map(|r| Lean(Some(r)))
-            .map_err(|_| format!("{n:?}: give `exact` or a number of voxels (1 is the default)")),
+            .map_err(|_| format!("{n:?}: give `exact` (the default) or a number of voxels")),
     }
 }
 

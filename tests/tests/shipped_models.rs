@@ -168,9 +168,7 @@ fn shipped_models_agree_across_kernels_at_full_size() {
                 "{name} {scale}: gated vs ungated labels {:.4}%",
                 100.0 * gated_equal
             );
-            // The default lean gate kept 99.93-99.99% on 8 real frames, 99.987% on both real scans
-            // here and 99.909% on the simulated one, whose clutter is denser (issue 41 asks 99.5%).
-            let floor = if scale == Scale::S1_1 { 0.998 } else { 1.0 };
+            let floor = if scale == Scale::S1_1 { 0.9995 } else { 1.0 };
             if gated_equal < floor {
                 failures.push(format!(
                     "{name} {scale}: gated vs ungated labels {gated_equal}"

@@ -9,9 +9,9 @@
 //! kernels, by the whole F(4,3) tile a read reaches, `4d` along y). Every value a computed voxel
 //! reads is then one this call wrote, never a previous frame's scratch, so on the final set the
 //! labels equal the ungated head's bit for bit ([`GateRule::exact`]). Voxels outside it are labelled
-//! empty. The default rule is lean ([`GateRule::lean`]): the earlier convolutions' sets grow by at
-//! most one voxel, and what their readers would read past that is written as zeros, so a call still
-//! reads only what it wrote; the labels then differ from the ungated head's on ~0.04% of voxels.
+//! empty. An opt-in lean rule ([`GateRule::lean`]) grows the earlier convolutions' sets by at most
+//! a voxel and writes zeros where their readers would read past that, so a call still reads only
+//! what it wrote; its labels differ from the ungated head's on ~0.04% of voxels.
 //!
 //! Sets are bit rows: one `u64` per (x, z) row, bit `b` for y in `[b * BLOCK, (b + 1) * BLOCK)`, so a
 //! row holds at most 64 blocks ([`MAX_Y`] voxels); a wider grid runs ungated.
@@ -40,7 +40,7 @@ pub struct GateRule {
 }
 
 impl GateRule {
-    /// The default seeds with exact sets: on them the labels are the ungated head's bit for bit.
+    /// The default: exact sets, on which the labels are the ungated head's bit for bit.
     pub const fn exact() -> GateRule {
         // Measured on sequence 00's ten frames: margin 1, threshold 0 kept 99.998% of the labels
         // with 16% of the grid labelled (margin 2, threshold 4: 100%, but 51% and no speed-up).
@@ -53,16 +53,11 @@ impl GateRule {
 }
 
 impl Default for GateRule {
-    /// [`GateRule::exact`]'s seeds, lean by 1: on 8 real frames of sequences 00, 03, 05 and 09,
-    /// 0.83x the exact rule's 1:1 time (conv0 computes 42-50% of the grid instead of 62-69%), 99.964%
-    /// of labels as the ungated head's (worst frame 99.932%); on the 20 eval frames 1:1 IoU 61.58 /
-    /// mIoU 14.52 against 61.54 / 14.55 exact (docs/performance.md, "Lean gate"). Lean by 2 kept
-    /// 99.995% but gained nothing.
+    /// [`GateRule::exact`]. Lean by 1 was measured too (docs/performance.md, "Lean gate"): on 20 real
+    /// frames 0.95-0.98x the exact rule's 1:1 time, labels 99.964% as the ungated head's, so not
+    /// worth giving up bit-identical labels by default.
     fn default() -> Self {
-        GateRule {
-            lean: Some(1),
-            ..GateRule::exact()
-        }
+        GateRule::exact()
     }
 }
 
