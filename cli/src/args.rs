@@ -411,6 +411,17 @@ mod tests {
     use super::*;
     use clap::CommandFactory;
 
+    /// `--gate-lean`: `exact` or a voxel count; anything else says what to give.
+    #[test]
+    fn gate_lean_takes_exact_or_a_number() {
+        assert_eq!(parse_lean("exact").unwrap().0, None);
+        assert_eq!(parse_lean("2").unwrap().0, Some(2));
+        for bad in ["", "-1", "one", "1.5"] {
+            let e = parse_lean(bad).unwrap_err();
+            assert!(e.contains("exact"), "{bad:?}: {e}");
+        }
+    }
+
     /// Every flag of every subcommand says what it does, and every `--help` renders.
     #[test]
     fn every_flag_has_help() {
