@@ -62,6 +62,9 @@ pub enum Command {
     /// A finished job's real-data protocol with the scans cut to 32, 16 and 8 layers (the LMSCNet
     /// paper's ablation): nested IoU / mIoU per scale and layer count.
     Beams(crate::pipeline::beams::BeamsArgs),
+    /// A finished job's folds, each exported with its nested choices, labelled by the runtime with the
+    /// gated and the ungated 1:1 head: the gate's cost on the real-data protocol.
+    GateCheck(crate::pipeline::gate_check::GateCheckArgs),
     /// Print a shell completion script (e.g. `trainer completions zsh > _trainer`).
     #[command(hide = true)]
     Completions(lmsc_cli::args::CompletionsArgs),

@@ -10,13 +10,15 @@
 //! `sim` (simulated data, pre-training), `real` (real frames, fine-tuning), `choices` (protocol,
 //! adjustment, fusion), `ship` (the shipped model's export), `checks` (the runtime on the graphs),
 //! [`stages`] (stage times), `card` and `summary` (what is written and printed at the end); [`beams`]
-//! scores a finished job's folds at fewer LiDAR layers (`trainer beams`).
+//! scores a finished job's folds at fewer LiDAR layers (`trainer beams`), [`gate_check`] with the
+//! runtime's gated 1:1 head (`trainer gate-check`).
 
 pub mod args;
 pub mod beams;
 mod card;
 mod checks;
 mod choices;
+pub mod gate_check;
 mod int8;
 mod real;
 mod ship;

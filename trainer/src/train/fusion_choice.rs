@@ -19,7 +19,7 @@ use crate::model::Fusion;
 use anyhow::{ensure, Context, Result};
 use lmsc_runtime::grid::{Scale, NUM_CLASSES};
 use lmsc_runtime::metrics::Confusion;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tch::{Kind, Tensor};
 
@@ -60,7 +60,7 @@ pub fn fine_settings() -> Vec<Setting> {
 }
 
 /// One candidate: the fusion weights and the 1:1 head's adjustment.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Candidate {
     pub w2: f32,
     pub w4: f32,
@@ -75,7 +75,7 @@ impl std::fmt::Display for Candidate {
 
 /// The outcome: per fold, the candidate chosen without it and its 1:1 (IoU, mIoU) with it; the
 /// shipped candidate; and each weight pair's best 1:1 setting under the shipped adjustment.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct FusionChoice {
     pub candidates: Vec<Candidate>,
     /// `[candidate][fold]` 1:1 (IoU, mIoU) under the shipped adjustment of the coarse heads.

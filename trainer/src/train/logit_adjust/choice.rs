@@ -5,10 +5,10 @@ use super::Setting;
 use anyhow::{ensure, Result};
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::metrics::Confusion;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The outcome for one scale: every fold's mIoU at every setting, and the nested choice.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ScaleChoice {
     pub scale: String,
     /// `[setting][fold]` 1:s mIoU and completion IoU, fractions.

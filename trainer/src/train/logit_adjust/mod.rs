@@ -152,7 +152,7 @@ pub fn apply(net: &Net, scale: Scale, bias: &[f32; NUM_CLASSES]) -> Result<()> {
 }
 
 /// The protocol's outcome with the adjustment: the choice per scale and the shipped shift.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Adjustment {
     pub settings: Vec<Setting>,
     pub scales: Vec<ScaleChoice>,
