@@ -267,6 +267,9 @@ impl RunArgs {
                 bail!("no model given: pass --model FILE.onnx or --models DIR (with --scale)")
             }
         };
+        if let (Gate::Off, Some(Lean(Some(n)))) = (self.gate, self.gate_lean) {
+            bail!("--gate-lean {n} shapes the gate, but --gate off turns it off: drop one of them");
+        }
         let ply_format = if self.ply_ascii {
             PlyFormat::Ascii
         } else {
@@ -420,6 +423,28 @@ mod tests {
             let e = parse_lean(bad).unwrap_err();
             assert!(e.contains("exact"), "{bad:?}: {e}");
         }
+    }
+
+    /// A lean gate under `--gate off` is a contradiction, refused with what to do; exact is fine.
+    #[test]
+    fn a_lean_gate_with_the_gate_off_is_refused() {
+        let config = |args: &[&str]| {
+            let base = [
+                "lmsc-runtime",
+                "--models",
+                "m",
+                "--input",
+                "i",
+                "--out",
+                "o",
+            ];
+            let cli = Cli::try_parse_from(base.iter().chain(args)).unwrap();
+            cli.run.config()
+        };
+        let e = config(&["--gate", "off", "--gate-lean", "1"]).unwrap_err();
+        assert!(e.to_string().contains("drop one"), "{e}");
+        assert!(config(&["--gate", "off", "--gate-lean", "exact"]).is_ok());
+        assert!(config(&["--gate", "on", "--gate-lean", "1"]).is_ok());
     }
 
     /// Every flag of every subcommand says what it does, and every `--help` renders.
