@@ -34,7 +34,13 @@ fn main() -> lmsc_runtime::Result<()> {
     }
     match std::env::var("LMSC_GATE_LEAN").as_deref() {
         Ok("exact") => rule.lean = None,
-        Ok(r) => rule.lean = r.parse().ok(),
+        Ok(r) => match r.parse() {
+            Ok(n) => rule.lean = Some(n),
+            Err(_) => {
+                eprintln!("LMSC_GATE_LEAN={r:?}: give `exact` or a number of voxels");
+                std::process::exit(2);
+            }
+        },
         Err(_) => {}
     }
     let threads = env("THREADS").map_or(2, |t| t as usize);

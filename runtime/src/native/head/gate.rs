@@ -19,8 +19,11 @@
 use super::HeadAlgo;
 use crate::native::par::*;
 
-/// Voxels along y per block: one AVX2 vector, two Winograd F(4,3) tiles at dilation 1.
-pub const BLOCK: usize = 8;
+/// Voxels along y per block: one Winograd F(4,3) tile at dilation 1. Measured against 8 (one AVX2
+/// vector) on 8 real frames (docs/performance.md, "Gated 1:1 head"): the class set shrinks by a
+/// quarter and conv0's by a tenth, the gated 1:1 time by ~10%; the cost is the widest gated row, 256
+/// voxels, which SemanticKITTI's grid fills exactly.
+pub const BLOCK: usize = 4;
 /// The widest y row a gate covers.
 pub const MAX_Y: usize = 64 * BLOCK;
 
@@ -431,8 +434,8 @@ mod tests {
     /// The gated head against the ungated one, both algorithms, every ISA: on the active set labels
     /// and logits are bit-identical (the scratch first holds another frame's values), outside it
     /// empty; every hit voxel is active; and something is skipped. Under Miri, where a head call
-    /// takes minutes, only the second grid: one x row of three blocks, the last ragged, under a 1:1
-    /// prior whose hot voxel seeds block 0 and a hit voxel block 2; at margin 0 block 1 is gated out.
+    /// takes minutes, only the second grid: one x row of five blocks, under a 1:1 prior whose hot
+    /// voxel seeds block 0 and a hit voxel block 4; at margin 0 the blocks between are gated out.
     #[test]
     fn gated_head_equals_ungated_on_active_voxels() {
         if !cfg!(miri) {
@@ -572,9 +575,10 @@ mod tests {
 
     #[test]
     fn any_covers_exactly_the_blocks_of_a_range() {
-        let m = 1u64 << 3; // y in 24..32
-        assert!(any(m, 24, 25) && any(m, 20, 25) && any(m, 31, 40));
-        assert!(!any(m, 16, 24) && !any(m, 32, 40));
-        assert!(any(u64::MAX, 0, 512));
+        let (a, b) = (3 * BLOCK, 4 * BLOCK);
+        let m = 1u64 << 3; // y in a..b
+        assert!(any(m, a, a + 1) && any(m, a - 2, a + 1) && any(m, b - 1, b + 8));
+        assert!(!any(m, a - BLOCK, a) && !any(m, b, b + 8));
+        assert!(any(u64::MAX, 0, MAX_Y));
     }
 }
