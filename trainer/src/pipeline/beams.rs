@@ -14,7 +14,6 @@ use crate::train::{fusion_choice, logit_adjust};
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use lmsc_runtime::formats::voxel::read_packed;
-use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::GridDims;
 use lmsc_runtime::kitti::Sequence;
 use serde::Serialize;
@@ -128,12 +127,9 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
         eprintln!("{}", markdown(std::slice::from_ref(&row)));
         rows.push(row);
     }
-    write_atomic(&dir.join("layers.md"), markdown(&rows).as_bytes())?;
-    write_atomic(
-        &dir.join("layers.json"),
-        &serde_json::to_vec_pretty(&rows).context("serializing layers.json")?,
-    )?;
-    print!("{}", markdown(&rows));
+    let table = markdown(&rows);
+    logit_adjust::write_report(&dir, "layers", &table, &rows)?;
+    print!("{table}");
     Ok(rows)
 }
 

@@ -18,7 +18,6 @@ use clap::Args;
 use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Want};
 use lmsc_runtime::eval::{list_frames, load_ground_truth};
 use lmsc_runtime::formats::voxel::{read_packed, Release};
-use lmsc_runtime::fsutil::write_atomic;
 use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_runtime::kitti::Sequence;
 use lmsc_runtime::metrics::Confusion;
@@ -169,12 +168,9 @@ pub fn run(g: &GateCheckArgs) -> Result<Vec<FoldGate>> {
         eprintln!("{}", markdown(std::slice::from_ref(&row)));
         rows.push(row);
     }
-    write_atomic(&dir.join("gate.md"), markdown(&rows).as_bytes())?;
-    write_atomic(
-        &dir.join("gate.json"),
-        &serde_json::to_vec_pretty(&rows).context("serializing gate.json")?,
-    )?;
-    print!("{}", markdown(&rows));
+    let table = markdown(&rows);
+    logit_adjust::write_report(&dir, "gate", &table, &rows)?;
+    print!("{table}");
     Ok(rows)
 }
 
