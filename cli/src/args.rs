@@ -425,22 +425,24 @@ mod tests {
         }
     }
 
+    /// The run mode's required flags (`--models m --input i --out o`) followed by `extra`.
+    fn run_args(extra: &[&str]) -> Result<Cli, clap::Error> {
+        let base = [
+            "lmsc-runtime",
+            "--models",
+            "m",
+            "--input",
+            "i",
+            "--out",
+            "o",
+        ];
+        Cli::try_parse_from(base.iter().chain(extra))
+    }
+
     /// A lean gate under `--gate off` is a contradiction, refused with what to do; exact is fine.
     #[test]
     fn a_lean_gate_with_the_gate_off_is_refused() {
-        let config = |args: &[&str]| {
-            let base = [
-                "lmsc-runtime",
-                "--models",
-                "m",
-                "--input",
-                "i",
-                "--out",
-                "o",
-            ];
-            let cli = Cli::try_parse_from(base.iter().chain(args)).unwrap();
-            cli.run.config()
-        };
+        let config = |args: &[&str]| run_args(args).unwrap().run.config();
         let e = config(&["--gate", "off", "--gate-lean", "1"]).unwrap_err();
         assert!(e.to_string().contains("drop one"), "{e}");
         assert!(config(&["--gate", "off", "--gate-lean", "exact"]).is_ok());
@@ -502,18 +504,7 @@ mod tests {
     /// `OccupancyOptions::default()`; the options need the output they shape.
     #[test]
     fn navigation_flags_default_to_the_library() {
-        let parse = |extra: &[&str]| {
-            let args = [
-                "lmsc-runtime",
-                "--models",
-                "m",
-                "--input",
-                "a",
-                "--out",
-                "o",
-            ];
-            Cli::try_parse_from(args.iter().chain(extra)).map(|c| c.run.config().unwrap().extras)
-        };
+        let parse = |extra: &[&str]| run_args(extra).map(|c| c.run.config().unwrap().extras);
         let e = parse(&["--occupancy", "--octomap"]).unwrap();
         assert_eq!(e.occupancy, Some(OccupancyOptions::default()));
         assert_eq!(e.octomap, Some(OctomapOptions::default()));
