@@ -63,8 +63,8 @@ pub fn run(g: &GateCheckArgs) -> Result<Vec<FoldGate>> {
     let data = real::prepare(&src, &work, &RealOptions::default(), true)?;
     let folds = protocol::folds(&data.sequences, a.folds)?;
     ensure!(
-        fc.nested_choice.len() == folds.len(),
-        "{} holds {} folds but --folds {} makes {}: pass the job's --folds",
+        fc.nested_choice.len() == folds.len() && fc.nested.len() == folds.len(),
+        "{} holds {} folds but --folds {} makes {}: pass the job's --folds (or rerun its fusion stage)",
         dir.join("fusion.json").display(),
         fc.nested_choice.len(),
         a.folds,
