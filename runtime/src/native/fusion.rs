@@ -95,7 +95,7 @@ pub fn prior<'b>(
                 None,
             )?,
         }
-        weighted_log_softmax(scores, classes, h.weight);
+        weighted_log_softmax(scores, classes, h.weight, bufs.scratch[j].last_gate());
         if j > 0 {
             let (done, rest) = bufs.scores.split_at_mut(j);
             let ratio = heads[j - 1].factor / h.factor;
@@ -110,10 +110,14 @@ pub fn prior<'b>(
         .par_chunks_mut(classes * 4096)
         .enumerate()
         .for_each(|(chunk, out)| {
-            for (i, voxel) in out.chunks_mut(classes).enumerate() {
-                let at = chunk * 4096 + i;
-                for (c, v) in voxel.iter_mut().enumerate() {
-                    *v = scores[c * n + at];
+            // Class by class: each read is one contiguous run, the strided writes stay within the
+            // chunk (~330 KB).
+            let at = chunk * 4096;
+            let len = out.len() / classes;
+            for c in 0..classes {
+                let src = &scores[c * n + at..][..len];
+                for (i, &v) in src.iter().enumerate() {
+                    out[i * classes + c] = v;
                 }
             }
         });
@@ -125,12 +129,21 @@ pub fn prior<'b>(
 
 /// `weight * log_softmax` over the classes of `[C][N]` logits, in place (per voxel: `x - max - ln
 /// sum exp(x - max)`, as ONNX LogSoftmax), on the rayon pool.
-pub fn weighted_log_softmax(logits: &mut [f32], classes: usize, weight: f32) {
+///
+/// `gated`: the sets of the gated head that wrote the logits (`[C][X][Y][Z]`). Outside its class set
+/// every voxel holds the same skipped logits, so their result is computed once, by the same
+/// arithmetic, and copied: bit-identical, and the `exp` calls (most of the time) only on the set.
+pub fn weighted_log_softmax(
+    logits: &mut [f32],
+    classes: usize,
+    weight: f32,
+    gated: Option<&gate::Sets>,
+) {
     let n = logits.len() / classes.max(1);
     const CHUNK: usize = 4096;
     let mut columns: Vec<&mut [f32]> = logits.chunks_mut(n.max(1)).collect();
-    // Per chunk of voxels, one sub-slice per class.
-    let mut jobs: Vec<Vec<&mut [f32]>> = Vec::new();
+    // Per chunk of voxels, its first voxel and one sub-slice per class.
+    let mut jobs: Vec<(usize, Vec<&mut [f32]>)> = Vec::new();
     let mut at = 0;
     while at < n {
         let len = CHUNK.min(n - at);
@@ -140,30 +153,95 @@ pub fn weighted_log_softmax(logits: &mut [f32], classes: usize, weight: f32) {
             job.push(head);
             *col = tail;
         }
-        jobs.push(job);
+        jobs.push((at, job));
         at += len;
     }
-    jobs.into_par_iter().for_each(|mut job| {
+    // Sets of another shape than the logits' (never made so) are ignored: every voxel is computed.
+    let gated = gated.filter(|g| {
+        let plane = g.nz * g.nx;
+        plane > 0 && n.is_multiple_of(plane) && (n / plane).div_ceil(gate::BLOCK) == g.nyb
+    });
+    let skipped: Vec<f32> = {
+        let mut v: Vec<f32> = (0..classes)
+            .map(|c| if c == 0 { 0.0 } else { gate::SKIPPED_LOGIT })
+            .collect();
+        let m = v.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+        let s = v.iter().fold(0.0f32, |s, &x| s + (x - m).exp());
+        let shift = m + s.ln();
+        for x in v.iter_mut() {
+            *x = (*x - shift) * weight;
+        }
+        v
+    };
+    jobs.into_par_iter().for_each(|(at, mut job)| {
         let len = job.first().map_or(0, |c| c.len());
-        let mut max = vec![f32::NEG_INFINITY; len];
-        for col in job.iter() {
-            for (m, &v) in max.iter_mut().zip(col.iter()) {
-                *m = m.max(v);
+        let Some(g) = gated else {
+            log_softmax_all(&mut job, len, weight);
+            return;
+        };
+        // Voxel `at + i` is `(x * ny + y) * nz + z`: decoded once, then counted up.
+        let (nz, ny) = (g.nz, n / (g.nx * g.nz));
+        let (mut z, mut y, mut x) = (at % nz, (at / nz) % ny, at / (nz * ny));
+        let mut active = Vec::with_capacity(len);
+        for i in 0..len {
+            if g.is_active(z, x, y) {
+                active.push(i);
+            }
+            z += 1;
+            if z == nz {
+                z = 0;
+                y += 1;
+                if y == ny {
+                    y = 0;
+                    x += 1;
+                }
             }
         }
-        let mut sum = vec![0.0f32; len];
-        for col in job.iter() {
-            for ((s, &v), &m) in sum.iter_mut().zip(col.iter()).zip(&max) {
-                *s += (v - m).exp();
+        if active.is_empty() {
+            for (col, &k) in job.iter_mut().zip(&skipped) {
+                col.fill(k);
+            }
+            return;
+        }
+        // The set's voxels packed class-major, computed as the ungated path does, and put back.
+        let m = active.len();
+        let mut packed = vec![0.0f32; classes * m];
+        for (dst, col) in packed.chunks_mut(m).zip(job.iter()) {
+            for (d, &i) in dst.iter_mut().zip(&active) {
+                *d = col[i];
             }
         }
-        let shift: Vec<f32> = max.iter().zip(&sum).map(|(m, s)| m + s.ln()).collect();
-        for col in job.iter_mut() {
-            for (v, &s) in col.iter_mut().zip(&shift) {
-                *v = (*v - s) * weight;
+        let mut cols: Vec<&mut [f32]> = packed.chunks_mut(m).collect();
+        log_softmax_all(&mut cols, m, weight);
+        for ((src, col), &k) in packed.chunks(m).zip(job.iter_mut()).zip(&skipped) {
+            col.fill(k);
+            for (&v, &i) in src.iter().zip(&active) {
+                col[i] = v;
             }
         }
     });
+}
+
+/// [`weighted_log_softmax`] on every voxel of one chunk (`len` voxels, one slice per class).
+fn log_softmax_all(job: &mut [&mut [f32]], len: usize, weight: f32) {
+    let mut max = vec![f32::NEG_INFINITY; len];
+    for col in job.iter() {
+        for (m, &v) in max.iter_mut().zip(col.iter()) {
+            *m = m.max(v);
+        }
+    }
+    let mut sum = vec![0.0f32; len];
+    for col in job.iter() {
+        for ((s, &v), &m) in sum.iter_mut().zip(col.iter()).zip(&max) {
+            *s += (v - m).exp();
+        }
+    }
+    let shift: Vec<f32> = max.iter().zip(&sum).map(|(m, s)| m + s.ln()).collect();
+    for col in job.iter_mut() {
+        for (v, &s) in col.iter_mut().zip(&shift) {
+            *v = (*v - s) * weight;
+        }
+    }
 }
 
 /// `fine += up(coarse)`: each `[C][X/r][Y/r][Z/r]` value added to the `r^3` voxels of the
@@ -185,11 +263,13 @@ pub fn add_upsampled(
                 return;
             }
             let src = &coarse[c * cn + (xi / r) * cy * cz..][..cy * cz];
-            for yi in 0..y {
+            for (yi, o) in out.chunks_mut(z).enumerate() {
                 let s = &src[(yi / r) * cz..][..cz];
-                let o = &mut out[yi * z..][..z];
-                for (zi, v) in o.iter_mut().enumerate() {
-                    *v += s[zi / r];
+                // Each coarse value covers `r` consecutive z voxels (dims are multiples of `r`).
+                for (run, &c) in o.chunks_mut(r).zip(s) {
+                    for v in run {
+                        *v += c;
+                    }
                 }
             }
         });
@@ -207,7 +287,7 @@ mod tests {
             .map(|i| ((i * 37 % 11) as f32) - 5.0)
             .collect();
         let orig = v.clone();
-        weighted_log_softmax(&mut v, classes, 0.5);
+        weighted_log_softmax(&mut v, classes, 0.5, None);
         for at in [0, 1, 4095, 4096, 4999] {
             let p: f64 = (0..classes)
                 .map(|c| (2.0 * v[c * n + at] as f64).exp())
@@ -221,6 +301,60 @@ mod tests {
             let want = 0.5 * (orig[n + at] - orig[at]);
             assert!((d - want).abs() < 1e-5, "voxel {at}: {d} vs {want}");
         }
+    }
+
+    /// Outside a gated head's class set the logits are the skipped constants; the gated softmax
+    /// copies their result instead of computing it, and must give the same bits everywhere. Dims
+    /// whose rows do not fill the 4096-voxel chunks, a set that starts and ends mid-chunk.
+    #[test]
+    fn gated_log_softmax_is_bit_identical_to_the_whole_grid() {
+        use crate::native::head::gate::{GateRule, Sets, BLOCK, SKIPPED_LOGIT};
+        use crate::native::head::HeadAlgo;
+        let (classes, [nz, nx, ny]): (usize, [usize; 3]) = (5, [6, 9, 75]);
+        let n = nz * nx * ny;
+        let nyb = ny.div_ceil(BLOCK);
+        let mut seed = vec![0u64; nz * nx];
+        seed[3 * nz + 2] = 1 << 4;
+        seed[8 * nz + 5] = 1 << (nyb - 1);
+        let mut sets = Sets::default();
+        sets.build(
+            &seed,
+            [nz, nx, ny],
+            GateRule::exact(),
+            &[1],
+            HeadAlgo::Direct,
+        );
+        let (on, off) = (sets.active_fraction(), 1.0 - sets.active_fraction());
+        assert!(
+            on > 0.0 && off > 0.0,
+            "the set must be neither empty nor the grid"
+        );
+        let mut v = vec![0.0f32; classes * n];
+        for x in 0..nx {
+            for y in 0..ny {
+                for z in 0..nz {
+                    let at = (x * ny + y) * nz + z;
+                    for c in 0..classes {
+                        v[c * n + at] = if sets.is_active(z, x, y) {
+                            ((at * 31 + c * 7) % 13) as f32 * 0.37 - 2.0
+                        } else if c == 0 {
+                            0.0
+                        } else {
+                            SKIPPED_LOGIT
+                        };
+                    }
+                }
+            }
+        }
+        let mut whole = v.clone();
+        weighted_log_softmax(&mut whole, classes, 0.75, None);
+        weighted_log_softmax(&mut v, classes, 0.75, Some(&sets));
+        let differ = whole
+            .iter()
+            .zip(&v)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(differ, 0, "{differ} of {} values differ", v.len());
     }
 
     #[test]
