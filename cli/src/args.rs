@@ -232,6 +232,11 @@ pub struct RunArgs {
     /// at 0.95-0.98x exact's time, docs/performance.md, "Lean gate") [default: exact].
     #[arg(long, value_name = "N|exact", value_parser = parse_lean)]
     pub gate_lean: Option<Lean>,
+    /// Voxels the gate's seeds grow by before the class convolution's set (docs/performance.md,
+    /// "Gated 1:1 head"): less computes less and keeps fewer of the ungated labels [default: the
+    /// measured rule's].
+    #[arg(long, value_name = "N")]
+    pub gate_margin: Option<usize>,
     /// Path to libonnxruntime.so [default: ORT_DYLIB_PATH, then .lmsc/ and the LMSC venv].
     #[arg(long, value_name = "FILE")]
     pub ort_library: Option<PathBuf>,
@@ -269,6 +274,11 @@ impl RunArgs {
         };
         if let (Gate::Off, Some(Lean(Some(n)))) = (self.gate, self.gate_lean) {
             bail!("--gate-lean {n} shapes the gate, but --gate off turns it off: drop one of them");
+        }
+        if let (Gate::Off, Some(m)) = (self.gate, self.gate_margin) {
+            bail!(
+                "--gate-margin {m} shapes the gate, but --gate off turns it off: drop one of them"
+            );
         }
         let ply_format = if self.ply_ascii {
             PlyFormat::Ascii
@@ -309,10 +319,12 @@ impl RunArgs {
                 verify: self.verify,
                 observed: !self.no_observed,
                 gate: self.gate,
-                gate_rule: self.gate_lean.map(|Lean(r)| {
+                gate_rule: (self.gate_lean.is_some() || self.gate_margin.is_some()).then(|| {
+                    let default = lmsc_runtime::native::head::gate::GateRule::default();
                     lmsc_runtime::native::head::gate::GateRule {
-                        lean: r,
-                        ..Default::default()
+                        lean: self.gate_lean.map_or(default.lean, |Lean(r)| r),
+                        margin: self.gate_margin.unwrap_or(default.margin),
+                        ..default
                     }
                 }),
                 overrides: kernel_overrides_from_env()?,
@@ -447,6 +459,26 @@ mod tests {
         assert!(e.to_string().contains("drop one"), "{e}");
         assert!(config(&["--gate", "off", "--gate-lean", "exact"]).is_ok());
         assert!(config(&["--gate", "on", "--gate-lean", "1"]).is_ok());
+    }
+
+    /// `--gate-margin` reaches the engine's rule, keeps the lean choice beside it, and is refused
+    /// with the gate off.
+    #[test]
+    fn a_gate_margin_shapes_the_rule_and_is_refused_with_the_gate_off() {
+        let config = |args: &[&str]| run_args(args).unwrap().run.config();
+        let rule = |args: &[&str]| config(args).unwrap().engine.gate_rule;
+        let default = lmsc_runtime::native::head::gate::GateRule::default();
+        assert_eq!(rule(&[]), None);
+        let r = rule(&["--gate-margin", "0"]).unwrap();
+        assert_eq!(
+            (r.margin, r.lean, r.threshold),
+            (0, default.lean, default.threshold)
+        );
+        let r = rule(&["--gate-margin", "2", "--gate-lean", "1"]).unwrap();
+        assert_eq!((r.margin, r.lean), (2, Some(1)));
+        assert_eq!(rule(&["--gate-lean", "1"]).unwrap().margin, default.margin);
+        let e = config(&["--gate", "off", "--gate-margin", "0"]).unwrap_err();
+        assert!(e.to_string().contains("drop one"), "{e}");
     }
 
     /// Every flag of every subcommand says what it does, and every `--help` renders.

@@ -140,7 +140,9 @@ impl Sets {
         self.nx = nx;
         self.nyb = ny.div_ceil(BLOCK);
         let m = rule.margin;
-        self.classes = self.dilate(seed, m, m.div_ceil(BLOCK));
+        // Along y the seed rows already hold the margin, voxel by voxel ([`seed`]): grown here by
+        // whole blocks it would cost 4 voxels a side where 1 is asked.
+        self.classes = self.dilate(seed, m, 0);
         self.sum = self.dilate(&self.classes, 1, reach_y(algo, 1).div_ceil(BLOCK));
         // What a reader of dilation `d` needs around `set`, exactly, and what a lean rule computes.
         let exact =
@@ -271,17 +273,32 @@ pub struct Coarse<'a> {
 }
 
 /// The seed rows `[X][Z]` of a `[Z][X][Y]` head: blocks holding a hit voxel (`hit` `[X][Y][Z]`) or a
-/// voxel inside a coarse voxel that may be non-empty. A coarse voxel outside `occupied` (a size
-/// [`super::Head::run`] did not check) seeds, so a short mask can only compute more.
-pub(crate) fn seed(dims: [usize; 3], coarse: Coarse<'_>, hit: Option<&[u8]>) -> Vec<u64> {
+/// voxel inside a coarse voxel that may be non-empty, or within `margin_y` voxels of one along y
+/// (the rule's margin there; z and x grow in [`Sets::build`]). A coarse voxel outside `occupied` (a
+/// size [`super::Head::run`] did not check) seeds, so a short mask can only compute more.
+pub(crate) fn seed(
+    dims: [usize; 3],
+    coarse: Coarse<'_>,
+    hit: Option<&[u8]>,
+    margin_y: usize,
+) -> Vec<u64> {
     let [nz, nx, ny] = dims;
     let f = coarse.factor.max(1);
     let (cy, cz) = (ny / f, nz / f);
     let occupied = coarse.occupied;
+    // The blocks voxel y and its `margin_y` neighbours each side lie in.
+    let reach: Vec<u64> = (0..ny)
+        .map(|y| {
+            let (a, b) = (
+                y.saturating_sub(margin_y) / BLOCK,
+                (y + margin_y).min(ny - 1) / BLOCK,
+            );
+            (a..=b.min(63)).fold(0, |m, k| m | 1u64 << k)
+        })
+        .collect();
     let mut seed = vec![0u64; nz * nx];
     seed.par_chunks_mut(nz).enumerate().for_each(|(x, rows)| {
-        for y in 0..ny {
-            let bit = 1u64 << (y / BLOCK);
+        for (y, &bit) in reach.iter().enumerate() {
             let c_row = ((x / f) * cy + y / f) * cz;
             let h_row = (x * ny + y) * nz;
             for (z, r) in rows.iter_mut().enumerate() {
@@ -378,6 +395,41 @@ mod tests {
         }
     }
 
+    /// A hit voxel seeds its own block and, with a margin, the blocks its `margin` y neighbours lie
+    /// in: one block more only when it sits within `margin` of a block's edge.
+    #[test]
+    fn seeds_reach_the_margin_along_y_voxel_by_voxel() {
+        let dims = [2, 3, 16];
+        let n = 2 * 3 * 16;
+        let occupied = vec![false; n];
+        let coarse = Coarse {
+            occupied: &occupied,
+            factor: 1,
+        };
+        // (y, margin) -> blocks of row (z 1, x 2).
+        for (y, margin, want) in [
+            (5, 0, 0b0010),
+            (5, 1, 0b0010),
+            (4, 1, 0b0011),
+            (7, 1, 0b0110),
+            (0, 1, 0b0001),
+            (15, 1, 0b1000),
+            (5, 2, 0b0011),
+            (6, 2, 0b0110),
+            (5, 6, 0b0111),
+        ] {
+            let mut hit = vec![0u8; n];
+            hit[(2 * 16 + y) * 2 + 1] = 1;
+            let seed = seed(dims, coarse, Some(&hit), margin);
+            assert_eq!(seed[2 * 2 + 1], want, "y {y}, margin {margin}");
+            assert_eq!(
+                seed.iter().filter(|&&r| r != 0).count(),
+                1,
+                "y {y}, margin {margin}"
+            );
+        }
+    }
+
     #[test]
     fn every_set_contains_its_readers_dilated() {
         let mut state = 99u64;
@@ -419,7 +471,8 @@ mod tests {
                     ..GateRule::exact()
                 };
                 s.build(&seed, dims, rule, &[1, 2, 3], algo);
-                contains_dilation(&s, &s.classes, &seed, margin, margin, "classes");
+                // Along y the margin is in the seed rows ([`seed`]).
+                contains_dilation(&s, &s.classes, &seed, margin, 0, "classes");
                 contains_dilation(&s, &s.sum, &s.classes, 1, reach_y(algo, 1), "sum");
                 for (t, d) in s.t.iter().zip([1, 2, 3]) {
                     contains_dilation(&s, t, &s.sum, d, reach_y(algo, d), "t");

@@ -326,7 +326,7 @@ impl Head {
         scratch.gate_time = Duration::ZERO;
         if let (Some(rule), Some(c)) = (self.gate, coarse) {
             let t = Instant::now();
-            let seed = gate::seed(self.dims, c, hit);
+            let seed = gate::seed(self.dims, c, hit, rule.margin);
             scratch
                 .gate
                 .build(&seed, self.dims, rule, &self.dilations, self.algo);
