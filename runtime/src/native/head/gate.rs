@@ -47,6 +47,7 @@ impl GateRule {
     pub const fn exact() -> GateRule {
         // Measured on sequence 00's ten frames: margin 1, threshold 0 kept 99.998% of the labels
         // with 16% of the grid labelled (margin 2, threshold 4: 100%, but 51% and no speed-up).
+        // Margin 0 was faster again but cost 0.24 IoU points on the eval frames (performance.md).
         GateRule {
             margin: 1,
             threshold: 0.0,
