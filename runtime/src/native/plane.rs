@@ -2,6 +2,7 @@
 
 use super::alloc;
 use crate::error::{ensure, invalid, rejected, Result};
+use crate::native::par::*;
 
 /// `[X + 2][Y + 2][C]` floats: channels contiguous per pixel, with a one-pixel zero margin so a 3x3
 /// convolution reads its padding like any other pixel. The margin is written once, at allocation.
@@ -66,15 +67,21 @@ impl Plane {
     pub fn channels_to_channel_major(&self, k: usize, out: &mut [f32]) -> Result<()> {
         let (nx, ny, c) = (self.nx, self.ny, self.c);
         self.check_channel_major(k, out.len())?;
-        for x in 0..nx {
-            let row = &self.data[self.at(x, 0)..][..ny * c];
-            for o in 0..k {
-                let dst = &mut out[(o * nx + x) * ny..][..ny];
-                for (y, d) in dst.iter_mut().enumerate() {
-                    *d = row[y * c + o];
-                }
-            }
+        if nx * ny == 0 {
+            return Ok(());
         }
+        // One channel per job: its `[X][Y]` block of `out` is contiguous (the 1:1 head's input is
+        // 32 channels of 256 x 256, ~1.5 ms on one thread).
+        out.par_chunks_mut(nx * ny)
+            .enumerate()
+            .for_each(|(o, block)| {
+                for (x, dst) in block.chunks_exact_mut(ny).enumerate() {
+                    let row = &self.data[self.at(x, 0)..][..ny * c];
+                    for (y, d) in dst.iter_mut().enumerate() {
+                        *d = row[y * c + o];
+                    }
+                }
+            });
         Ok(())
     }
 
@@ -124,15 +131,81 @@ impl Plane {
                 self.dims()
             )
         );
-        for x in 0..self.nx {
-            let (d0, s0) = (self.at(x, 0), src.at(x, 0));
-            let (dc, sc) = (self.c, src.c);
-            let dst = &mut self.data[d0..d0 + self.ny * dc];
-            let from = &src.data[s0..s0 + self.ny * sc];
+        let (ny, dc, sc) = (self.ny, self.c, src.c);
+        if self.nx * ny * dc == 0 {
+            return Ok(());
+        }
+        // Row by row on the pool (the concatenations before the 1:1 head move ~16 MB): padded row
+        // `x + 1` of each plane, its interior `ny` pixels after the one-pixel margin.
+        let (ds, ss) = (self.row_stride(), src.row_stride());
+        let rows = &mut self.data[ds..(self.nx + 1) * ds];
+        rows.par_chunks_mut(ds).enumerate().for_each(|(x, row)| {
+            let from = &src.data[(x + 1) * ss + sc..][..ny * sc];
+            let dst = &mut row[dc..][..ny * dc];
             for (d, s) in dst.chunks_exact_mut(dc).zip(from.chunks_exact(sc)) {
                 d[at..at + k].copy_from_slice(&s[..k]);
             }
-        }
+        });
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plane(c: usize, nx: usize, ny: usize, salt: f32) -> Plane {
+        let mut p = Plane::zeros(c, nx, ny).unwrap();
+        for x in 0..nx {
+            for y in 0..ny {
+                let at = p.at(x, y);
+                for k in 0..c {
+                    p.data[at + k] = salt + (x * 1000 + y * 10 + k) as f32;
+                }
+            }
+        }
+        p
+    }
+
+    /// The row- and channel-parallel copies against their per-element definitions, on planes
+    /// whose channel counts differ, and the margins stay zero.
+    #[test]
+    fn concatenation_and_channel_major_copies_match_their_definition() {
+        let (nx, ny) = (5, 7);
+        let src = plane(3, nx, ny, 0.5);
+        let mut dst = plane(8, nx, ny, -1.0);
+        let before = dst.data.clone();
+        dst.copy_channels(4, &src, 2).unwrap();
+        for x in 0..nx {
+            for y in 0..ny {
+                for k in 0..8 {
+                    let want = if (4..6).contains(&k) {
+                        src.data[src.at(x, y) + k - 4]
+                    } else {
+                        before[dst.at(x, y) + k]
+                    };
+                    assert_eq!(dst.data[dst.at(x, y) + k], want, "({x}, {y}) channel {k}");
+                }
+            }
+        }
+        let nonzero_margin = dst
+            .data
+            .iter()
+            .enumerate()
+            .filter(|&(i, v)| {
+                let (px, py) = (i / 8 / (ny + 2), i / 8 % (ny + 2));
+                (px == 0 || px == nx + 1 || py == 0 || py == ny + 1) && *v != 0.0
+            })
+            .count();
+        assert_eq!(nonzero_margin, 0, "a margin was written");
+        let mut out = vec![0.0; 5 * nx * ny];
+        dst.channels_to_channel_major(5, &mut out).unwrap();
+        for o in 0..5 {
+            for x in 0..nx {
+                for y in 0..ny {
+                    assert_eq!(out[(o * nx + x) * ny + y], dst.data[dst.at(x, y) + o]);
+                }
+            }
+        }
     }
 }
