@@ -70,18 +70,22 @@ impl Plane {
         if nx * ny == 0 {
             return Ok(());
         }
-        // One channel per job: its `[X][Y]` block of `out` is contiguous (the 1:1 head's input is
-        // 32 channels of 256 x 256, ~1.5 ms on one thread).
-        out.par_chunks_mut(nx * ny)
-            .enumerate()
-            .for_each(|(o, block)| {
-                for (x, dst) in block.chunks_exact_mut(ny).enumerate() {
-                    let row = &self.data[self.at(x, 0)..][..ny * c];
-                    for (y, d) in dst.iter_mut().enumerate() {
-                        *d = row[y * c + o];
-                    }
+        // One x row per job, each writing its `ny` floats in every channel's block (a job per
+        // channel instead would read the whole plane once per channel).
+        let mut by_x: Vec<Vec<&mut [f32]>> = (0..nx).map(|_| Vec::with_capacity(k)).collect();
+        for block in out.chunks_exact_mut(nx * ny) {
+            for (x, dst) in block.chunks_exact_mut(ny).enumerate() {
+                by_x[x].push(dst);
+            }
+        }
+        by_x.into_par_iter().enumerate().for_each(|(x, dsts)| {
+            let row = &self.data[self.at(x, 0)..][..ny * c];
+            for (o, dst) in dsts.into_iter().enumerate() {
+                for (y, d) in dst.iter_mut().enumerate() {
+                    *d = row[y * c + o];
                 }
-            });
+            }
+        });
         Ok(())
     }
 
