@@ -316,6 +316,7 @@ impl Head {
                     // Only read.
                     values: Ptr(p.values.as_ptr().cast_mut()),
                     factor: f,
+                    shift: f.is_power_of_two().then(|| f.trailing_zeros()),
                     dims,
                     classes: self.classes,
                 })

@@ -37,6 +37,10 @@ pub struct Prior<'a> {
 pub(super) struct PriorPtr {
     pub(super) values: Ptr<f32>,
     pub(super) factor: usize,
+    /// `log2(factor)` when the factor is a power of two (every shipped graph's is 2): the arg-max
+    /// of every computed voxel looks its prior up, and three divisions there cost about a quarter
+    /// of what the class convolution spends on the voxel.
+    pub(super) shift: Option<u32>,
     /// `[X/f, Y/f, Z/f]`.
     pub(super) dims: [usize; 3],
     pub(super) classes: usize,
@@ -50,8 +54,11 @@ impl PriorPtr {
     #[inline(always)]
     pub(super) unsafe fn add_to(&self, x: usize, y: usize, z: usize, classes: &mut [f32]) {
         let [_, py, pz] = self.dims;
-        let f = self.factor;
-        let at = (((x / f) * py + y / f) * pz + z / f) * self.classes;
+        let (cx, cy, cz) = match self.shift {
+            Some(s) => (x >> s, y >> s, z >> s),
+            None => (x / self.factor, y / self.factor, z / self.factor),
+        };
+        let at = ((cx * py + cy) * pz + cz) * self.classes;
         for (c, v) in classes.iter_mut().enumerate().take(self.classes) {
             // SAFETY: `Head::run` checked `values` holds `classes` values per `[X/f][Y/f][Z/f]`
             // voxel, and the caller that `(x, y, z)` is inside the head's grid.
