@@ -297,13 +297,15 @@ pub(crate) fn seed(
             (a..=b.min(63)).fold(0, |m, k| m | 1u64 << k)
         })
         .collect();
+    // The coarse z of every z, once, not a division per voxel.
+    let cz_of: Vec<usize> = (0..nz).map(|z| z / f).collect();
     let mut seed = vec![0u64; nz * nx];
     seed.par_chunks_mut(nz).enumerate().for_each(|(x, rows)| {
         for (y, &bit) in reach.iter().enumerate() {
             let c_row = ((x / f) * cy + y / f) * cz;
             let h_row = (x * ny + y) * nz;
-            for (z, r) in rows.iter_mut().enumerate() {
-                let coarse = occupied.get(c_row + z / f).copied().unwrap_or(true);
+            for ((z, r), &zc) in rows.iter_mut().enumerate().zip(&cz_of) {
+                let coarse = occupied.get(c_row + zc).copied().unwrap_or(true);
                 let h = hit.is_some_and(|h| h.get(h_row + z).is_some_and(|&v| v != 0));
                 if coarse || h {
                     *r |= bit;
