@@ -136,7 +136,8 @@ impl Plane {
             )
         );
         let (ny, dc, sc) = (self.ny, self.c, src.c);
-        if self.nx * ny * dc == 0 {
+        // Nothing to copy; a source without channels (`k == 0`) has no pixels to step over.
+        if self.nx * ny * dc == 0 || k == 0 {
             return Ok(());
         }
         // Row by row on the pool (the concatenations before the 1:1 head move ~16 MB): padded row
@@ -171,7 +172,7 @@ mod tests {
         p
     }
 
-    /// The row- and channel-parallel copies against their per-element definitions, on planes
+    /// The row-parallel copies against their per-element definitions, on planes
     /// whose channel counts differ, and the margins stay zero.
     #[test]
     fn concatenation_and_channel_major_copies_match_their_definition() {
