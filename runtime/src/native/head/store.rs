@@ -38,8 +38,8 @@ pub(super) struct PriorPtr {
     pub(super) values: Ptr<f32>,
     pub(super) factor: usize,
     /// `log2(factor)` when the factor is a power of two (every shipped graph's is 2): the arg-max
-    /// of every computed voxel looks its prior up, and three divisions there cost about a quarter
-    /// of what the class convolution spends on the voxel.
+    /// of every computed voxel looks its prior up, so shifts replace three divisions there (not
+    /// timed on its own).
     pub(super) shift: Option<u32>,
     /// `[X/f, Y/f, Z/f]`.
     pub(super) dims: [usize; 3],
