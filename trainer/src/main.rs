@@ -21,6 +21,7 @@ fn keep_freed_memory() {
 
 fn main() {
     keep_freed_memory();
+    lmsc_trainer::train::parallel::mark_reentrant();
     let cli = Cli::parse();
     let result: Result<()> = match cli.command {
         None => commands::default_pipeline(),

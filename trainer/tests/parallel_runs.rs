@@ -92,7 +92,11 @@ fn runs_side_by_side_match_the_same_runs_in_process_and_are_not_trained_twice() 
 /// run its tests, not `train`.
 #[test]
 fn a_process_that_is_not_the_trainer_trains_in_process() {
-    assert!(Workers::detect(2, 3).is_none());
+    let why = Workers::detect(2, 3).unwrap_err();
+    assert!(
+        why.contains("not the trainer binary") || why.contains("CUDA"),
+        "{why}"
+    );
 }
 
 #[test]

@@ -145,17 +145,17 @@ fn fine_tune(
     }
     let workers = parallel::Workers::detect(a.jobs, runs.len());
     st.start(&match &workers {
-        Some(w) => format!(
+        Ok(w) => format!(
             "fine-tuning: the shipped model and {} folds, {} at a time",
             runs.len() - 1,
             w.jobs
         ),
-        None => format!(
-            "fine-tuning: the shipped model and {} folds, one after another",
+        Err(why) => format!(
+            "fine-tuning: the shipped model and {} folds, one after another ({why})",
             runs.len() - 1
         ),
     });
-    parallel::train_all(&runs, workers.as_ref())?;
+    parallel::train_all(&runs, workers.as_ref().ok())?;
     Ok(())
 }
 

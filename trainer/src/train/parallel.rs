@@ -16,6 +16,7 @@ use std::fs::File;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 /// How to train runs side by side: `jobs` child processes of `exe` at a time, `threads` each.
@@ -26,33 +27,69 @@ pub struct Workers {
     pub threads: usize,
 }
 
+/// Set by the `trainer` binary's `main`: this process parses `trainer train --resume DIR`, so it can
+/// start its own runs as children of [`std::env::current_exe`], whatever the file is called (a copy
+/// of the binary kept for a long job is usually renamed). A test harness or another binary linking
+/// this library never sets it, and trains one run after another.
+static REENTRANT: AtomicBool = AtomicBool::new(false);
+
+/// Marks this process as the `trainer` command line ([`REENTRANT`]); called first thing in its `main`.
+pub fn mark_reentrant() {
+    REENTRANT.store(true, Ordering::Relaxed);
+}
+
 impl Workers {
-    /// Side by side only where it pays and can work: this process is the `trainer` binary (a test
-    /// harness cannot be re-entered as one), the device is the CPU (one GPU is shared better by one
-    /// run at a time) and there are cores for two runs. `jobs` 0 picks one run per core.
-    pub fn detect(jobs: usize, runs: usize) -> Option<Workers> {
+    /// Side by side only where it pays and can work: this process is the `trainer` binary
+    /// ([`mark_reentrant`]), the device is the CPU (one GPU is shared better by one run at a time) and
+    /// there are cores for two runs. `jobs` 0 picks one run per core. `Err` says why the runs go one
+    /// after another, for the job's log.
+    pub fn detect(jobs: usize, runs: usize) -> std::result::Result<Workers, &'static str> {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let jobs = match jobs {
-            0 => cores,
-            n => n,
-        }
-        .min(runs);
-        if jobs < 2 || tch::Cuda::is_available() {
-            return None;
-        }
-        let exe = std::env::current_exe().ok()?;
-        if exe.file_stem()? != "trainer" {
-            return None;
-        }
+        let (jobs, threads) = split_runs(
+            jobs,
+            runs,
+            cores,
+            tch::Cuda::is_available(),
+            REENTRANT.load(Ordering::Relaxed),
+        )?;
         // This very binary even when a build replaces the file during the job (an hour or more), so
         // every run of one job trains with the same code.
         let this = PathBuf::from("/proc/self/exe");
-        Some(Workers {
-            exe: if this.exists() { this } else { exe },
-            jobs,
-            threads: (cores / jobs).max(1),
-        })
+        let exe = match this.exists() {
+            true => this,
+            false => std::env::current_exe().map_err(|_| {
+                "the path of this binary is unknown, so it cannot start runs as its children"
+            })?,
+        };
+        Ok(Workers { exe, jobs, threads })
     }
+}
+
+/// [`Workers::detect`]'s rule: how many runs at a time and threads each, or why one after another.
+fn split_runs(
+    jobs: usize,
+    runs: usize,
+    cores: usize,
+    cuda: bool,
+    reentrant: bool,
+) -> std::result::Result<(usize, usize), &'static str> {
+    let jobs = match jobs {
+        0 => cores,
+        n => n,
+    }
+    .min(runs);
+    if jobs < 2 {
+        return Err("one core or one run");
+    }
+    if cuda {
+        return Err("they share the CUDA device");
+    }
+    if !reentrant {
+        return Err(
+            "this process is not the trainer binary, so it cannot start runs as its children",
+        );
+    }
+    Ok((jobs, (cores / jobs).max(1)))
 }
 
 /// A run's log of its child process.
@@ -205,4 +242,29 @@ fn side_by_side(runs: &[&TrainOptions], w: &Workers) -> Result<()> {
     }
     pb.finish_and_clear();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs go side by side on a CPU with cores to spare, from the trainer binary under any file
+    /// name; otherwise the job's log says why they go one after another.
+    #[test]
+    fn runs_go_side_by_side_only_from_the_trainer_binary_on_a_multicore_cpu() {
+        assert_eq!(split_runs(0, 6, 2, false, true), Ok((2, 1)));
+        assert_eq!(split_runs(0, 6, 16, false, true), Ok((6, 2)));
+        assert_eq!(split_runs(3, 6, 16, false, true), Ok((3, 5)));
+        assert_eq!(
+            split_runs(0, 1, 16, false, true),
+            Err("one core or one run")
+        );
+        assert_eq!(split_runs(0, 6, 1, false, true), Err("one core or one run"));
+        assert_eq!(
+            split_runs(0, 6, 2, true, true),
+            Err("they share the CUDA device")
+        );
+        let harness = split_runs(0, 6, 2, false, false).unwrap_err();
+        assert!(harness.contains("not the trainer binary"), "{harness}");
+    }
 }
