@@ -33,7 +33,8 @@ pub const PLANES: usize = 8;
 pub enum HeadAlgo {
     /// Direct convolution (`head/direct.rs`), the reference path.
     Direct,
-    /// 1D Winograd F(4,3) along y ([`winograd`]): half the multiplies, slightly different rounding.
+    /// Winograd F(4,3) along y times F(2,3) along x ([`winograd`]): a third of the multiplies,
+    /// slightly different rounding.
     Winograd,
 }
 
@@ -48,9 +49,10 @@ impl HeadAlgo {
     }
 
     /// What runs unless [`crate::engine::KernelOverrides::head`] says otherwise, from measurement (runtime/benches/kernels.rs, the
-    /// two alternated in one process): on AVX2 (Zen 3) Winograd took 0.71-0.75x the direct head's time
-    /// at 1:1 and 1:2 and tied at 1:8, so it runs at every scale. AVX-512 keeps its 16-lane direct
-    /// kernel (Winograd runs as AVX2 there, not yet measured against it); portable code keeps direct
+    /// two alternated in one process): on AVX2 (Zen 3, 2026-12-25) Winograd took 0.60-0.62x the direct
+    /// head's time at 1:1, 0.56-0.58x at 1:2 and 0.78-0.82x at 1:8, so it runs at every scale. AVX-512
+    /// keeps its 16-lane direct kernel (Winograd runs as AVX2 there, not yet measured against it,
+    /// although a third of the multiplies may now win there too); portable code keeps direct
     /// too (not measured; the engine runs ORT alone on such CPUs anyway).
     pub fn default_for(isa: Isa) -> HeadAlgo {
         match isa.kind() {

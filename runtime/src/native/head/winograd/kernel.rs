@@ -1,25 +1,25 @@
-//! The Winograd head's kernels: conv0 (direct) and the per-row F(4,3) convolution, its transforms and
-//! its fused stores, for one x row at a time.
+//! The Winograd head's kernels: conv0 (direct, one x row at a time) and the F(4,3) x F(2,3)
+//! convolution, its transforms and its fused stores, for one pair of x rows at a time.
 
-use super::{Geom, Plan, WConv, LANES, MAX_TILES, M_LEN, OUTS, POINTS, U_LEN};
+use super::{Geom, Plan, WConv, LANES, MAX_TILES, M_LEN, OUTS, OUTS_X, POINTS, POINTS_X, U_LEN};
 use crate::native::head::gate::any;
 use crate::native::head::volume::Volume;
 use crate::native::head::{arg_max_from, Ptr, Store, PLANES};
 use crate::native::simd::{Isa, IsaKind, Portable, Simd};
 
-/// One Winograd convolution for one x row.
+/// One Winograd convolution for x tile `i`: rows `x0 = tile_x0(i, d)` and `x0 + d` (when inside).
 ///
 /// # Safety
-/// `input` and the store's buffers have geometry `geom` (this plan's dims); `x < nx`, and no other
-/// thread writes row `x`.
-pub(super) unsafe fn conv_rows(
+/// `input` and the store's buffers have geometry `geom` (this plan's dims); `i < x_tiles(nx, d)`, and
+/// no other thread writes the tile's rows.
+pub(super) unsafe fn conv_tile(
     isa: Isa,
     conv: &WConv,
     input: Ptr<f32>,
     geom: &Geom,
     store: Store,
     gate: Option<&[u64]>,
-    x: usize,
+    i: usize,
 ) {
     let job = Job {
         conv,
@@ -32,11 +32,11 @@ pub(super) unsafe fn conv_rows(
     unsafe {
         match (isa.kind(), matches!(store, Store::Classes { .. })) {
             #[cfg(target_arch = "x86_64")]
-            (IsaKind::Avx512 | IsaKind::Avx2, false) => avx2_rows::<1, 8>(&job, x),
+            (IsaKind::Avx512 | IsaKind::Avx2, false) => avx2_rows::<1, 8>(&job, i),
             #[cfg(target_arch = "x86_64")]
-            (IsaKind::Avx512 | IsaKind::Avx2, true) => avx2_rows::<3, 4>(&job, x),
-            (_, false) => job.rows::<Portable, 1, 8>(x),
-            (_, true) => job.rows::<Portable, 3, 4>(x),
+            (IsaKind::Avx512 | IsaKind::Avx2, true) => avx2_rows::<3, 4>(&job, i),
+            (_, false) => job.rows::<Portable, 1, 8>(i),
+            (_, true) => job.rows::<Portable, 3, 4>(i),
         }
     }
 }
@@ -58,9 +58,9 @@ pub(super) unsafe fn avx2_conv0(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn avx2_rows<const OV: usize, const NT: usize>(job: &Job, x: usize) {
+unsafe fn avx2_rows<const OV: usize, const NT: usize>(job: &Job, i: usize) {
     // SAFETY: as for `avx2_conv0`.
-    unsafe { job.rows::<crate::native::simd::Avx2, OV, NT>(x) }
+    unsafe { job.rows::<crate::native::simd::Avx2, OV, NT>(i) }
 }
 
 /// conv0 + ReLU: eight y voxels at a time, each an 8-channel accumulator, 27 broadcast taps.
@@ -125,6 +125,43 @@ pub(super) fn tile_y0(i: usize, d: usize) -> usize {
     OUTS * d * (i / d) + i % d
 }
 
+/// Tiles along x for dilation `d`: blocks of `2d` rows, `d` interleaved pairs `x0, x0 + d` each.
+pub fn x_tiles(nx: usize, d: usize) -> usize {
+    nx.div_ceil(OUTS_X * d) * d
+}
+
+/// First row of x tile `i` (may lie past the grid for a ragged last block: such a tile is empty).
+pub(super) fn tile_x0(i: usize, d: usize) -> usize {
+    OUTS_X * d * (i / d) + i % d
+}
+
+/// `B^T d` for F(2,3).
+#[inline(always)]
+unsafe fn input_transform_x<S: Simd>(d: [S::V; POINTS_X]) -> [S::V; POINTS_X] {
+    // SAFETY: register arithmetic only; the caller runs on a CPU with `S`'s instruction set.
+    unsafe {
+        [
+            S::sub(d[0], d[2]),
+            S::add(d[1], d[2]),
+            S::sub(d[2], d[1]),
+            S::sub(d[1], d[3]),
+        ]
+    }
+}
+
+/// `A^T m` for F(2,3): output 0 never reads point 3, output 1 never point 0, so a row the tile does
+/// not store may read anything.
+#[inline(always)]
+unsafe fn output_transform_x<S: Simd>(m: [S::V; POINTS_X]) -> [S::V; OUTS_X] {
+    // SAFETY: register arithmetic only; the caller runs on a CPU with `S`'s instruction set.
+    unsafe {
+        [
+            S::add(S::add(m[0], m[1]), m[2]),
+            S::sub(S::sub(m[1], m[2]), m[3]),
+        ]
+    }
+}
+
 /// `B^T d` for F(4,3).
 #[inline(always)]
 unsafe fn input_transform<S: Simd>(d: [S::V; POINTS]) -> [S::V; POINTS] {
@@ -166,78 +203,97 @@ unsafe fn output_transform<S: Simd>(m: [S::V; POINTS]) -> [S::V; OUTS] {
 }
 
 impl Job<'_> {
-    /// All (z, tile) outputs of row `x`: `OV` vectors of output channels, `NT` tiles in flight.
+    /// All (z, y tile) outputs of x tile `i`: `OV` vectors of output channels, `NT` tiles in flight.
+    /// A tile is 4 y outputs (F(4,3), `d` apart) times 2 x rows (F(2,3), `d` apart), read from 6 x 4
+    /// inputs per z tap; its 24 Winograd points are independent 3-tap (z) convolutions.
     ///
     /// # Safety
-    /// `input` and the store's buffers have geometry `geom`; `x < nx`, and only this thread writes row
-    /// `x`; `S::LANES == 8`.
+    /// `input` and the store's buffers have geometry `geom`; `i < x_tiles(nx, d)`, and only this
+    /// thread writes the tile's rows; `S::LANES == 8`.
     #[inline(always)]
     // Register-blocked loops over two small constant dimensions read clearest as indices.
     #[allow(clippy::needless_range_loop)]
-    unsafe fn rows<S: Simd, const OV: usize, const NT: usize>(&self, x: usize) {
+    unsafe fn rows<S: Simd, const OV: usize, const NT: usize>(&self, i: usize) {
         const { assert!(NT <= MAX_TILES && OV <= 3) };
-        let [nz, _, ny] = self.geom.dims;
+        let [nz, nx, ny] = self.geom.dims;
         let d = self.conv.dilation;
+        let x0 = tile_x0(i, d);
+        if x0 >= nx {
+            return;
+        }
+        let x1 = x0 + d;
+        let two = x1 < nx;
         let nt = tiles(ny, d);
         let (row, plane) = (self.geom.row as isize, self.geom.plane as isize);
-        let mut offs = [0isize; 9];
-        for (i, o) in offs.iter_mut().enumerate() {
-            let (dz, dx) = (i as isize / 3 - 1, i as isize % 3 - 1);
-            *o = d as isize * (dz * plane + dx * row);
-        }
+        let di = d as isize;
+        // The four x inputs relative to row x0; without a second row, its last input (read only by the
+        // second row's output) repeats row x1, which lies in the margin.
+        let xin: [isize; POINTS_X] = [-di, 0, di, if two { 2 * di } else { di }].map(|k| k * row);
+        let zin: [isize; 3] = [-di, 0, di].map(|k| k * plane);
         let mut u = [0.0f32; U_LEN];
         let mut m = [0.0f32; M_LEN];
         // The gated tiles of one z row, or `None` for all of them.
         let mut active: Vec<usize> = Vec::new();
-        // SAFETY: every load is at an interior voxel's (z, x) row shifted by at most `d <= PAD` rows and
-        // planes, and at a y in `[y0 - d, y0 + 4d]` with `y0 < 4d * ceil(ny / 4d)`, i.e. within
-        // `[-PAD, ny + 5d - 2] ⊂ [-PAD, ny + TAIL)`: inside the margins. `u` and `m` are indexed below
-        // `9 * NT * 48` and `6 * NT * OV * 8`, within their lengths (`NT <= MAX_TILES`, `OV <= 3`).
-        // Stores go to `y < ny` of row `x` only (`store`).
+        // SAFETY: every load is at row x0 shifted by `d * [-1, 2]` rows (only when row x0 + d is
+        // interior, so at most row nx - 1 + d; else by at most `d`) and `d * [-1, 1]` planes, at a y in
+        // `[y0 - d, y0 + 4d]` with `y0 < 4d * ceil(ny / 4d)`, i.e. within `[-PAD, ny + 5d - 2] ⊂
+        // [-PAD, ny + TAIL)`: inside the margins (`d <= PAD`). `u` and `m` are indexed below
+        // `3 * NT * 192` and `24 * NT * OV * 8`, within their lengths (`NT <= MAX_TILES`, `OV <= 3`).
+        // Stores go to `y < ny` of rows x0 and x1 (when `two`) only (`store`).
         unsafe {
             let w0 = self.conv.w.as_ptr();
             for z in 0..nz {
-                let src = self.input.add(self.geom.at(z, x, 0));
-                let gated = self.gate.map(|g| g[x * nz + z]);
-                if let Some(mask) = gated {
-                    if mask == 0 {
+                let src = self.input.add(self.geom.at(z, x0, 0));
+                let masks = self.gate.map(|g| {
+                    let m1 = if two { g[x1 * nz + z] } else { 0 };
+                    [g[x0 * nz + z], m1]
+                });
+                if let Some([m0, m1]) = masks {
+                    if m0 | m1 == 0 {
                         continue;
                     }
                     active.clear();
-                    active.extend((0..nt).filter(|&i| {
-                        let y0 = tile_y0(i, d);
-                        y0 < ny && any(mask, y0, (y0 + (OUTS - 1) * d + 1).min(ny))
+                    active.extend((0..nt).filter(|&t| {
+                        let y0 = tile_y0(t, d);
+                        y0 < ny && any(m0 | m1, y0, (y0 + (OUTS - 1) * d + 1).min(ny))
                     }));
                 }
-                let count = if gated.is_some() { active.len() } else { nt };
-                let tile = |k: usize| if gated.is_some() { active[k] } else { k };
+                let count = if masks.is_some() { active.len() } else { nt };
+                let tile = |k: usize| if masks.is_some() { active[k] } else { k };
                 for g in (0..count).step_by(NT) {
                     let cnt = (count - g).min(NT);
                     // Tiles past `cnt` keep the last group's (finite) transforms; their sums are dropped.
-                    for (tap, &off) in offs.iter().enumerate() {
+                    for (dz, &zo) in zin.iter().enumerate() {
                         for t in 0..cnt {
                             let y0 = tile_y0(tile(g + t), d) as isize;
-                            let q = src.offset(off + (y0 - d as isize) * PLANES as isize);
-                            let dv: [S::V; POINTS] =
-                                std::array::from_fn(|j| S::load(q.add(j * d * PLANES)));
-                            let uv = input_transform::<S>(dv);
-                            let dst = u.as_mut_ptr().add((tap * NT + t) * POINTS * PLANES);
-                            for (p, v) in uv.iter().enumerate() {
-                                S::store(dst.add(p * PLANES), *v);
+                            let q = src.offset(zo + (y0 - di) * PLANES as isize);
+                            let ex: [[S::V; POINTS_X]; POINTS] = std::array::from_fn(|j| {
+                                input_transform_x::<S>(std::array::from_fn(|k| {
+                                    S::load(q.offset(xin[k]).add(j * d * PLANES))
+                                }))
+                            });
+                            let dst = u
+                                .as_mut_ptr()
+                                .add((dz * NT + t) * POINTS * POINTS_X * PLANES);
+                            for k in 0..POINTS_X {
+                                let uy = input_transform::<S>(std::array::from_fn(|j| ex[j][k]));
+                                for (p, v) in uy.iter().enumerate() {
+                                    S::store(dst.add((p * POINTS_X + k) * PLANES), *v);
+                                }
                             }
                         }
                     }
-                    for p in 0..POINTS {
+                    for pt in 0..POINTS * POINTS_X {
                         let mut acc = [[S::zero(); NT]; OV];
-                        let mut w = w0.add(p * 9 * PLANES * OV * LANES);
-                        for tap in 0..9 {
-                            let ub = u.as_ptr().add(tap * NT * POINTS * PLANES + p * PLANES);
+                        let mut w = w0.add(pt * 3 * PLANES * OV * LANES);
+                        for dz in 0..3 {
+                            let ub = u.as_ptr().add((dz * NT * POINTS * POINTS_X + pt) * PLANES);
                             for ic in 0..PLANES {
                                 let wv: [S::V; OV] =
                                     std::array::from_fn(|o| S::load(w.add(o * LANES)));
                                 w = w.add(OV * LANES);
                                 for t in 0..NT {
-                                    let b = S::splat(*ub.add(t * POINTS * PLANES + ic));
+                                    let b = S::splat(*ub.add(t * POINTS * POINTS_X * PLANES + ic));
                                     for o in 0..OV {
                                         acc[o][t] = S::fma(b, wv[o], acc[o][t]);
                                     }
@@ -246,26 +302,46 @@ impl Job<'_> {
                         }
                         for t in 0..NT {
                             for (o, a) in acc.iter().enumerate() {
-                                S::store(m.as_mut_ptr().add(((p * NT + t) * OV + o) * LANES), a[t]);
+                                S::store(
+                                    m.as_mut_ptr().add(((pt * NT + t) * OV + o) * LANES),
+                                    a[t],
+                                );
                             }
                         }
                     }
                     for t in 0..cnt {
                         let y0 = tile_y0(tile(g + t), d);
-                        let mut outv = [[S::zero(); OV]; OUTS];
+                        let mut outv = [[[S::zero(); OV]; OUTS]; OUTS_X];
                         for o in 0..OV {
-                            let mp: [S::V; POINTS] = std::array::from_fn(|p| {
-                                S::load(m.as_ptr().add(((p * NT + t) * OV + o) * LANES))
-                            });
                             let bias = S::load(self.conv.bias.as_ptr().add(o * LANES));
-                            for (k, y) in output_transform::<S>(mp).iter().enumerate() {
-                                outv[k][o] = S::add(*y, bias);
+                            // A^T along x for each y point, then A^T along y for each x output.
+                            let mx: [[S::V; OUTS_X]; POINTS] = std::array::from_fn(|p| {
+                                output_transform_x::<S>(std::array::from_fn(|k| {
+                                    let pt = p * POINTS_X + k;
+                                    S::load(m.as_ptr().add(((pt * NT + t) * OV + o) * LANES))
+                                }))
+                            });
+                            for r in 0..OUTS_X {
+                                let ys = output_transform::<S>(std::array::from_fn(|p| mx[p][r]));
+                                for (k, y) in ys.iter().enumerate() {
+                                    outv[r][k][o] = S::add(*y, bias);
+                                }
                             }
                         }
-                        for (k, v) in outv.iter().enumerate() {
-                            let y = y0 + k * d;
-                            if y < ny {
-                                self.store::<S, OV>(z, x, y, v);
+                        let y_end = (y0 + (OUTS - 1) * d + 1).min(ny);
+                        for (r, x) in [x0, x1].into_iter().enumerate() {
+                            if r == 1 && !two {
+                                break;
+                            }
+                            // A row stores only the tiles its own set holds.
+                            if masks.is_some_and(|ms| !any(ms[r], y0, y_end)) {
+                                continue;
+                            }
+                            for (k, v) in outv[r].iter().enumerate() {
+                                let y = y0 + k * d;
+                                if y < ny {
+                                    self.store::<S, OV>(z, x, y, v);
+                                }
                             }
                         }
                     }

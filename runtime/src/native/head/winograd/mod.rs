@@ -1,20 +1,26 @@
-//! The head's 3x3x3 convolutions with half the multiplies: 1D Winograd F(4,3) along y, direct along z
-//! and x.
+//! The head's 3x3x3 convolutions with a third of the multiplies: Winograd F(4,3) along y times F(2,3)
+//! along x, direct along z.
 //!
 //! Why: direct convolution cannot bring the 1:1 head under the FMA bound (~62 GFLOP); the same
-//! outputs, exactly in real arithmetic, cost 13.5 instead of 27 multiplies per input-output channel pair
-//! this way. For dilation `d` the taps `y - d, y, y + d` only ever meet voxels of one residue of `y`
-//! mod `d`, so a tile is four outputs `y0, y0 + d, y0 + 2d, y0 + 3d` read from six inputs `d` apart:
-//! dilation costs nothing extra. Each tile's six inputs become six Winograd points (`B^T d`); every
-//! point is then an independent 9-tap (z, x) convolution with the y kernels folded in (`W_p = G g`),
-//! and `A^T` turns the six sums back into four outputs, fused with bias, residual, ReLU or arg-max.
+//! outputs, exactly in real arithmetic, cost 9 instead of 27 multiplies per input-output channel pair
+//! this way (F(4,3) along y alone: 13.5). For dilation `d` the taps `y - d, y, y + d` only ever meet
+//! voxels of one residue of `y` mod `d`, and likewise along x, so a tile is four outputs `y0 + k d`
+//! times two rows `x0, x0 + d`, read from 6 x 4 inputs `d` apart: dilation costs nothing extra. For
+//! each z tap a tile's inputs become 24 Winograd points (`B_y^T d B_x`); every point is then an
+//! independent 3-tap (z) convolution with the y and x kernels folded in (`W_pq = G_y g G_x^T`), and
+//! `A^T` turns the 24 sums back into eight outputs, fused with bias, residual, ReLU or arg-max. An x
+//! tile's two rows belong to one job, so rows are still written by one thread each. A row stores a
+//! y tile only when its own set holds it; F(2,3)'s first output never reads the fourth input row and
+//! its second never the first, so a row's stored values read only its own `x +- d` neighbours, as
+//! the direct convolution's do, and the gate's sets ([`super::gate`]) need no reach along x.
 //!
 //! The activations are channel-last (`[Z][X][Y][8]`, one 8-lane vector per voxel), so the transforms
 //! are plain vector adds over 8 channels and the multiplies broadcast one transformed input against the
 //! 8 (or 24) output channels of one weight: no transposes anywhere. The input transform is redone for
-//! each of the 9 (z, x) taps that read a tile instead of stored: it runs on the adder pipes beside the
-//! FMAs and keeps the working set in L1, where a stored transform would move 1.5x the volume through
-//! memory. conv0 (one input channel) stays direct. Only 8-lane code exists: on AVX-512 CPUs it runs as
+//! each of the 3 z taps that read a tile instead of stored: it runs on the adder pipes beside the
+//! FMAs and keeps the working set near L1. Against F(4,3) along y alone (the 9 (z, x) taps each
+//! transforming 6 inputs) the 1:1 head took 0.84x the time (`runtime/benches/kernels.rs`, 2026-12-25).
+//! conv0 (one input channel) stays direct. Only 8-lane code exists: on AVX-512 CPUs it runs as
 //! AVX2 (an AVX-512 `Isa` implies AVX2+FMA), which is why the default there stays direct.
 
 mod kernel;
@@ -27,22 +33,25 @@ use crate::native::alloc;
 use crate::native::par::*;
 use crate::native::simd::{Isa, IsaKind, Portable};
 use crate::native::ConvWeights;
-use kernel::{avx2_conv0, conv0_generic, conv_rows};
+use kernel::{avx2_conv0, conv0_generic, conv_tile, x_tiles};
 
 /// Zero margin before z, x and y: the largest dilation.
 const PAD: usize = 3;
 /// Zero margin after each y row: the last tile of a row reads up to `5d - 2` voxels past it.
 const TAIL: usize = 16;
-/// Winograd points per tile and outputs per tile, F(4,3).
+/// Winograd points per tile and outputs per tile along y, F(4,3).
 const POINTS: usize = 6;
 const OUTS: usize = 4;
+/// The same along x, F(2,3).
+const POINTS_X: usize = 4;
+const OUTS_X: usize = 2;
 /// Tiles in flight per multiply loop: 8 (8-channel convolutions) or 4 (24-lane class convolution),
 /// so accumulators stay within the 16 vector registers.
 const MAX_TILES: usize = 8;
 /// Lanes of one output-channel vector.
 const LANES: usize = 8;
-const U_LEN: usize = 9 * MAX_TILES * POINTS * PLANES;
-const M_LEN: usize = POINTS * MAX_TILES * 3 * LANES;
+const U_LEN: usize = 3 * MAX_TILES * POINTS * POINTS_X * PLANES;
+const M_LEN: usize = POINTS * POINTS_X * MAX_TILES * 3 * LANES;
 
 /// `G`, F(4,3): the y kernel `g` becomes six points `G g`.
 const G: [[f64; 3]; POINTS] = [
@@ -51,6 +60,14 @@ const G: [[f64; 3]; POINTS] = [
     [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
     [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
     [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// `G`, F(2,3): the x kernel becomes four points.
+const G_X: [[f64; 3]; POINTS_X] = [
+    [1.0, 0.0, 0.0],
+    [0.5, 0.5, 0.5],
+    [0.5, -0.5, 0.5],
     [0.0, 0.0, 1.0],
 ];
 
@@ -119,7 +136,8 @@ struct Conv0 {
     bias: Vec<f32>,
 }
 
-/// One 8-input-channel convolution in Winograd form: `w[p][tap][ic][oc]` with `oc` padded to `ocp`
+/// One 8-input-channel convolution in Winograd form: `w[p][q][dz][ic][oc]` (y point, x point, z tap)
+/// with `oc` padded to `ocp`
 /// (8, or 24 for the 20 classes; the padding is zero and never read back).
 struct WConv {
     dilation: usize,
@@ -139,17 +157,25 @@ impl WConv {
             (1..=PAD).contains(&dilation),
             rejected!("head dilation {dilation} outside 1..={PAD}")
         );
-        let mut w = vec![0.0f32; POINTS * 9 * PLANES * ocp];
-        for (p, g) in G.iter().enumerate() {
-            for tap in 0..9 {
-                for ic in 0..PLANES {
-                    for o in 0..oc {
-                        let k = ((o * PLANES + ic) * 9 + tap) * 3;
-                        let y = &cw.weight[k..k + 3];
-                        // `G g` for this point: three terms, written out (an iterator's `sum` adds
-                        // them in the same order, but Miri takes ~40 s a head to interpret it).
-                        let v = g[0] * y[0] as f64 + g[1] * y[1] as f64 + g[2] * y[2] as f64;
-                        w[((p * 9 + tap) * PLANES + ic) * ocp + o] = v as f32;
+        let mut w = vec![0.0f32; POINTS * POINTS_X * 3 * PLANES * ocp];
+        for (p, gy) in G.iter().enumerate() {
+            for (q, gx) in G_X.iter().enumerate() {
+                let pt = p * POINTS_X + q;
+                for dz in 0..3 {
+                    for ic in 0..PLANES {
+                        for o in 0..oc {
+                            // `G_y g G_x^T` for this point, the nine terms written out in one order
+                            // (an iterator's `sum` is slow under Miri).
+                            let mut v = 0.0f64;
+                            for (kx, &cx) in gx.iter().enumerate() {
+                                let k = ((o * PLANES + ic) * 9 + dz * 3 + kx) * 3;
+                                let y = &cw.weight[k..k + 3];
+                                let r =
+                                    gy[0] * y[0] as f64 + gy[1] * y[1] as f64 + gy[2] * y[2] as f64;
+                                v += cx * r;
+                            }
+                            w[((pt * 3 + dz) * PLANES + ic) * ocp + o] = v as f32;
+                        }
                     }
                 }
             }
@@ -319,10 +345,12 @@ impl Plan {
                 };
                 let set = gate.map(|g| &g.t[b][..]);
                 let t_zero = gate.and_then(|g| g.t_zero.get(b)).map(|z| &z[..]);
-                self.each_x(|x| {
-                    conv_rows(isa, c1, x0p, geom, store, set, x);
+                self.each_x_tile(c1.dilation, |i, rows| {
+                    conv_tile(isa, c1, x0p, geom, store, set, i);
                     if let Some(z) = t_zero {
-                        zero_blocks(tp, geom, z, x);
+                        for x in rows {
+                            zero_blocks(tp, geom, z, x);
+                        }
                     }
                 });
                 let store = Store::Volume {
@@ -331,7 +359,9 @@ impl Plan {
                     relu: b == last,
                 };
                 let set = gate.map(|g| &g.sum[..]);
-                self.each_x(|x| conv_rows(isa, c2, tp, geom, store, set, x));
+                self.each_x_tile(c2.dilation, |i, _| {
+                    conv_tile(isa, c2, tp, geom, store, set, i)
+                });
             }
             let store = Store::Classes {
                 labels: Ptr(labels.as_mut_ptr()),
@@ -341,7 +371,9 @@ impl Plan {
                 prior,
             };
             let set = gate.map(|g| &g.classes[..]);
-            self.each_x(|x| conv_rows(isa, &self.classes, sump, geom, store, set, x));
+            self.each_x_tile(self.classes.dilation, |i, _| {
+                conv_tile(isa, &self.classes, sump, geom, store, set, i)
+            });
         }
         Ok(())
     }
@@ -349,6 +381,23 @@ impl Plan {
     /// Runs `f` for every x row on the rayon pool.
     fn each_x(&self, f: impl Fn(usize) + Sync + Send) {
         (0..self.dims[1]).into_par_iter().for_each(f);
+    }
+
+    /// Runs `f` for every x tile of dilation `d` on the rayon pool, with the tile's rows inside the
+    /// grid (the tiles partition the rows, so each job owns its rows).
+    fn each_x_tile(&self, d: usize, f: impl Fn(usize, TileRows) + Sync + Send) {
+        let nx = self.dims[1];
+        (0..x_tiles(nx, d)).into_par_iter().for_each(|i| {
+            let x0 = kernel::tile_x0(i, d);
+            f(
+                i,
+                TileRows {
+                    next: x0,
+                    step: d,
+                    left: usize::from(x0 < nx) + usize::from(x0 + d < nx),
+                },
+            )
+        });
     }
 
     /// conv0 + ReLU for one x row, into `out` (channel-last, geometry `geom`).
@@ -374,6 +423,25 @@ impl Plan {
                 _ => conv0_generic::<Portable>(self, input, out, geom, gate, x),
             }
         }
+    }
+}
+
+/// The rows of one x tile inside the grid.
+struct TileRows {
+    next: usize,
+    step: usize,
+    left: usize,
+}
+
+impl Iterator for TileRows {
+    type Item = usize;
+    fn next(&mut self) -> Option<usize> {
+        (self.left > 0).then(|| {
+            self.left -= 1;
+            let x = self.next;
+            self.next += self.step;
+            x
+        })
     }
 }
 
@@ -406,7 +474,7 @@ unsafe fn zero_blocks(out: Ptr<f32>, geom: &Geom, mask: &[u64], x: usize) {
 
 #[cfg(test)]
 mod tests {
-    use super::kernel::{tile_y0, tiles};
+    use super::kernel::{tile_x0, tile_y0, tiles};
     use super::*;
     use crate::native::head::tests::{check, conv3d_ref, weights};
     use crate::native::head::HeadAlgo;
@@ -439,9 +507,9 @@ mod tests {
             addend: None,
             relu: false,
         };
-        for x in 0..nx {
+        for i in 0..x_tiles(nx, d) {
             // SAFETY: both volumes have geometry `g`; one thread.
-            unsafe { conv_rows(isa, &conv, Ptr(inp.data.as_mut_ptr()), &g, store, None, x) };
+            unsafe { conv_tile(isa, &conv, Ptr(inp.data.as_mut_ptr()), &g, store, None, i) };
         }
         let mut dense = vec![0.0; PLANES * n];
         for c in 0..PLANES {
@@ -558,6 +626,13 @@ mod tests {
                     }
                 }
                 assert!(seen[..ny].iter().all(|&c| c == 1), "d={d} ny={ny}");
+                let mut seen = vec![0; ny + 2 * d];
+                for i in 0..x_tiles(ny, d) {
+                    for k in 0..OUTS_X {
+                        seen[tile_x0(i, d) + k * d] += 1;
+                    }
+                }
+                assert!(seen[..ny].iter().all(|&c| c == 1), "x: d={d} nx={ny}");
             }
         }
     }
