@@ -71,10 +71,15 @@ impl PriorPtr {
 /// rule); strictly greater, so the first maximum wins as in ONNX ArgMax.
 #[inline(always)]
 pub(super) fn arg_max_from(classes: &[f32], from: usize) -> u8 {
-    let mut best = from;
+    // The best value kept in a register: comparing against `classes[best]` made every step wait for
+    // a load whose address the previous step chose (`perf annotate`: a fifth of the class stores).
+    let Some(&first) = classes.get(from) else {
+        return from as u8;
+    };
+    let (mut best, mut top) = (from, first);
     for (c, &l) in classes.iter().enumerate().skip(from + 1) {
-        if l > classes[best] {
-            best = c;
+        if l > top {
+            (best, top) = (c, l);
         }
     }
     best as u8

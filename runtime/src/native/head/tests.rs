@@ -239,3 +239,34 @@ pub(crate) fn check(
     );
     (worst, labels, logits)
 }
+
+/// The first maximum wins (ONNX ArgMax), counting from `from`; a NaN never wins over a number.
+#[test]
+fn arg_max_takes_the_first_maximum_from_its_start() {
+    assert_eq!(arg_max_from(&[0.5, 2.0, 1.0, 2.0], 0), 1);
+    assert_eq!(arg_max_from(&[9.0, 2.0, 1.0, 2.0], 0), 0);
+    assert_eq!(arg_max_from(&[9.0, 2.0, 1.0, 3.0], 1), 3);
+    assert_eq!(arg_max_from(&[1.0, 1.0, 1.0], 1), 1);
+    assert_eq!(arg_max_from(&[0.0, f32::NAN, 4.0, 3.0], 0), 2);
+    assert_eq!(arg_max_from(&[-1.0, -2.0, f32::NAN], 0), 0);
+    assert_eq!(arg_max_from(&[-1.0], 1), 1);
+    // Against the definition on pseudo-random rows with ties.
+    let mut s = 7u64;
+    for _ in 0..2000 {
+        let row: Vec<f32> = (0..20)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+                ((s >> 60) as f32) - 8.0
+            })
+            .collect();
+        for from in [0, 1] {
+            let top = row[from..].iter().copied().fold(f32::MIN, f32::max);
+            let want = from + row[from..].iter().position(|&v| v == top).unwrap();
+            assert_eq!(
+                arg_max_from(&row, from) as usize,
+                want,
+                "{row:?} from {from}"
+            );
+        }
+    }
+}
