@@ -33,7 +33,8 @@ pub struct Workers {
 /// this library never sets it, and trains one run after another.
 static REENTRANT: AtomicBool = AtomicBool::new(false);
 
-/// Marks this process as the `trainer` command line ([`REENTRANT`]); called first thing in its `main`.
+/// Marks this process as the `trainer` command line, which can start its runs as its own children;
+/// called first thing in its `main`.
 pub fn mark_reentrant() {
     REENTRANT.store(true, Ordering::Relaxed);
 }
