@@ -126,7 +126,7 @@ pub(super) fn tile_y0(i: usize, d: usize) -> usize {
 }
 
 /// Tiles along x for dilation `d`: blocks of `2d` rows, `d` interleaved pairs `x0, x0 + d` each.
-pub fn x_tiles(nx: usize, d: usize) -> usize {
+pub(super) fn x_tiles(nx: usize, d: usize) -> usize {
     nx.div_ceil(OUTS_X * d) * d
 }
 
