@@ -80,7 +80,7 @@ fn split_runs(
     }
     .min(runs);
     if jobs < 2 {
-        return Err("one core or one run");
+        return Err("one job at a time: --jobs 1, one core, or one run");
     }
     if cuda {
         return Err("they share the CUDA device");
@@ -258,9 +258,12 @@ mod tests {
         assert_eq!(split_runs(3, 6, 16, false, true), Ok((3, 5)));
         assert_eq!(
             split_runs(0, 1, 16, false, true),
-            Err("one core or one run")
+            Err("one job at a time: --jobs 1, one core, or one run")
         );
-        assert_eq!(split_runs(0, 6, 1, false, true), Err("one core or one run"));
+        assert_eq!(
+            split_runs(0, 6, 1, false, true),
+            Err("one job at a time: --jobs 1, one core, or one run")
+        );
         assert_eq!(
             split_runs(0, 6, 2, true, true),
             Err("they share the CUDA device")
