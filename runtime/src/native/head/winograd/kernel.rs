@@ -135,6 +135,11 @@ pub(super) fn tile_x0(i: usize, d: usize) -> usize {
     OUTS_X * d * (i / d) + i % d
 }
 
+/// The rows of x tile `i` inside an `nx`-row grid: `x0` and `x0 + d`, or fewer at the edge.
+pub(super) fn tile_rows(i: usize, d: usize, nx: usize) -> impl Iterator<Item = usize> {
+    (tile_x0(i, d)..nx).step_by(d).take(OUTS_X)
+}
+
 /// `B^T d` for F(2,3).
 #[inline(always)]
 unsafe fn input_transform_x<S: Simd>(d: [S::V; POINTS_X]) -> [S::V; POINTS_X] {

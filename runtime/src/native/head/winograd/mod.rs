@@ -33,7 +33,7 @@ use crate::native::alloc;
 use crate::native::par::*;
 use crate::native::simd::{Isa, IsaKind, Portable};
 use crate::native::ConvWeights;
-use kernel::{avx2_conv0, conv0_generic, conv_tile, x_tiles};
+use kernel::{avx2_conv0, conv0_generic, conv_tile, tile_rows, x_tiles};
 
 /// Zero margin before z, x and y: the largest dilation.
 const PAD: usize = 3;
@@ -345,10 +345,10 @@ impl Plan {
                 };
                 let set = gate.map(|g| &g.t[b][..]);
                 let t_zero = gate.and_then(|g| g.t_zero.get(b)).map(|z| &z[..]);
-                self.each_x_tile(c1.dilation, |i, rows| {
+                self.each_x_tile(c1.dilation, |i| {
                     conv_tile(isa, c1, x0p, geom, store, set, i);
                     if let Some(z) = t_zero {
-                        for x in rows {
+                        for x in tile_rows(i, c1.dilation, self.dims[1]) {
                             zero_blocks(tp, geom, z, x);
                         }
                     }
@@ -359,9 +359,7 @@ impl Plan {
                     relu: b == last,
                 };
                 let set = gate.map(|g| &g.sum[..]);
-                self.each_x_tile(c2.dilation, |i, _| {
-                    conv_tile(isa, c2, tp, geom, store, set, i)
-                });
+                self.each_x_tile(c2.dilation, |i| conv_tile(isa, c2, tp, geom, store, set, i));
             }
             let store = Store::Classes {
                 labels: Ptr(labels.as_mut_ptr()),
@@ -371,7 +369,7 @@ impl Plan {
                 prior,
             };
             let set = gate.map(|g| &g.classes[..]);
-            self.each_x_tile(self.classes.dilation, |i, _| {
+            self.each_x_tile(self.classes.dilation, |i| {
                 conv_tile(isa, &self.classes, sump, geom, store, set, i)
             });
         }
@@ -383,21 +381,10 @@ impl Plan {
         (0..self.dims[1]).into_par_iter().for_each(f);
     }
 
-    /// Runs `f` for every x tile of dilation `d` on the rayon pool, with the tile's rows inside the
-    /// grid (the tiles partition the rows, so each job owns its rows).
-    fn each_x_tile(&self, d: usize, f: impl Fn(usize, TileRows) + Sync + Send) {
-        let nx = self.dims[1];
-        (0..x_tiles(nx, d)).into_par_iter().for_each(|i| {
-            let x0 = kernel::tile_x0(i, d);
-            f(
-                i,
-                TileRows {
-                    next: x0,
-                    step: d,
-                    left: usize::from(x0 < nx) + usize::from(x0 + d < nx),
-                },
-            )
-        });
+    /// Runs `f` for every x tile of dilation `d` on the rayon pool (the tiles partition the rows,
+    /// so each job owns its rows: [`kernel::tile_rows`]).
+    fn each_x_tile(&self, d: usize, f: impl Fn(usize) + Sync + Send) {
+        (0..x_tiles(self.dims[1], d)).into_par_iter().for_each(f);
     }
 
     /// conv0 + ReLU for one x row, into `out` (channel-last, geometry `geom`).
@@ -423,25 +410,6 @@ impl Plan {
                 _ => conv0_generic::<Portable>(self, input, out, geom, gate, x),
             }
         }
-    }
-}
-
-/// The rows of one x tile inside the grid.
-struct TileRows {
-    next: usize,
-    step: usize,
-    left: usize,
-}
-
-impl Iterator for TileRows {
-    type Item = usize;
-    fn next(&mut self) -> Option<usize> {
-        (self.left > 0).then(|| {
-            self.left -= 1;
-            let x = self.next;
-            self.next += self.step;
-            x
-        })
     }
 }
 
@@ -474,7 +442,7 @@ unsafe fn zero_blocks(out: Ptr<f32>, geom: &Geom, mask: &[u64], x: usize) {
 
 #[cfg(test)]
 mod tests {
-    use super::kernel::{tile_x0, tile_y0, tiles};
+    use super::kernel::{tile_y0, tiles};
     use super::*;
     use crate::native::head::tests::{check, conv3d_ref, weights};
     use crate::native::head::HeadAlgo;
@@ -628,8 +596,8 @@ mod tests {
                 assert!(seen[..ny].iter().all(|&c| c == 1), "d={d} ny={ny}");
                 let mut seen = vec![0; ny + 2 * d];
                 for i in 0..x_tiles(ny, d) {
-                    for k in 0..OUTS_X {
-                        seen[tile_x0(i, d) + k * d] += 1;
+                    for x in tile_rows(i, d, ny) {
+                        seen[x] += 1;
                     }
                 }
                 assert!(seen[..ny].iter().all(|&c| c == 1), "x: d={d} nx={ny}");
