@@ -6,7 +6,7 @@ use lmsc_runtime::grid::{GridDims, Scale};
 use lmsc_trainer::bench::random_occupancy;
 use lmsc_trainer::model::{ModelConfig, Net, Variant};
 use lmsc_trainer::train::evaluate::trained_scales;
-use lmsc_trainer::train::loss::{class_weight_tensor, total_loss};
+use lmsc_trainer::train::loss::{class_weight_tensor, total_loss, Lovasz};
 use lmsc_trainer::train::optim::Adam;
 use ndarray::{Array4, Array5, ArrayView4, ArrayView5, Axis};
 use tch::{Device, Kind, Tensor};
@@ -50,7 +50,7 @@ pub fn briefly_train(net: &Net, steps: usize, batch: usize, seed: i64) -> Result
             })
             .collect::<Result<Vec<_>>>()?;
         let outs = net.forward(&x, &scales, true)?;
-        let (loss, _) = total_loss(&outs, &targets, &weights, 0.0)?;
+        let (loss, _) = total_loss(&outs, &targets, &weights, Lovasz::OFF)?;
         adam.zero_grad();
         loss.backward();
         adam.step();

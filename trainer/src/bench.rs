@@ -4,7 +4,7 @@
 use crate::model::{ModelConfig, Net, Variant};
 use crate::train::checkpoint;
 use crate::train::evaluate::trained_scales;
-use crate::train::loss::{class_weight_tensor, total_loss};
+use crate::train::loss::{class_weight_tensor, total_loss, Lovasz};
 use crate::train::optim::Adam;
 use anyhow::Result;
 use lmsc_runtime::grid::{GridDims, Scale};
@@ -127,7 +127,7 @@ pub fn bench_train(batch: usize, iters: usize, grid: GridDims) -> Result<TrainSt
     for k in 0..=iters.max(1) {
         let t = Instant::now();
         let outs = net.forward(&x, &scales, true)?;
-        let (loss, _) = total_loss(&outs, &targets, &w, 0.0)?;
+        let (loss, _) = total_loss(&outs, &targets, &w, Lovasz::OFF)?;
         adam.zero_grad();
         loss.backward();
         adam.step();

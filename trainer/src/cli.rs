@@ -1,6 +1,7 @@
 //! Command-line arguments of the `trainer` binary (parsed in main.rs, run by the library modules).
 
 use crate::model::Variant;
+use crate::train::loss::LovaszClasses;
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Args, Parser, Subcommand};
 use lmsc_runtime::formats::voxel::Release;
@@ -147,6 +148,9 @@ pub struct TrainArgs {
     /// weighs every class alike (0 = the reference loss).
     #[arg(long, value_name = "W", default_value_t = 0.0)]
     pub lovasz: f64,
+    /// The classes the Lovász term averages over (semantic: without empty, as mIoU).
+    #[arg(long, value_enum, default_value_t = LovaszClasses::All)]
+    pub lovasz_classes: LovaszClasses,
     /// In full epochs the 1:1 head runs on a random N x N window of each crop only (the rest of the
     /// network sees the whole crop): about (N / crop)^2 of its cost.
     #[arg(long, value_name = "N")]

@@ -93,6 +93,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
             coarse_epochs: a.coarse_epochs,
             observed_loss: a.observed_loss,
             lovasz: a.lovasz,
+            lovasz_classes: a.lovasz_classes,
             head_window: a.head_window,
             val_every: a.val_every,
             progress: true,

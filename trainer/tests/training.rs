@@ -9,7 +9,7 @@ use lmsc_trainer::data::dataset::Dataset;
 use lmsc_trainer::model::{ModelConfig, Net, Variant};
 use lmsc_trainer::train::evaluate::{batch_tensors, trained_scales};
 use lmsc_trainer::train::fit;
-use lmsc_trainer::train::loss::{class_weight_tensor, total_loss};
+use lmsc_trainer::train::loss::{class_weight_tensor, total_loss, Lovasz};
 use lmsc_trainer::train::optim::Adam;
 use tch::Device;
 
@@ -65,7 +65,7 @@ fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
     } = fixed_batch();
     let mut adam = Adam::new(net.trainable_named(), 1e-3);
     let loss =
-        |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w, 0.0).unwrap();
+        |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w, Lovasz::OFF).unwrap();
     let (l0, _) = loss(&net);
     adam.zero_grad();
     l0.backward();
@@ -95,7 +95,7 @@ fn adam_overfits_two_tiny_samples_to_train_miou_above_0_9() {
     let mut miou = 0.0;
     for step in 1..=steps {
         let outs = net.forward(&x, &scales, true).unwrap();
-        let (loss, _) = total_loss(&outs, &t, &w, 0.0).unwrap();
+        let (loss, _) = total_loss(&outs, &t, &w, Lovasz::OFF).unwrap();
         adam.zero_grad();
         loss.backward();
         adam.step();

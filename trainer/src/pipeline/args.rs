@@ -1,6 +1,7 @@
 //! The default job's knobs (`trainer pipeline --help`), the fine-tuning recipes, and the checks that
 //! refuse a contradictory set before any stage runs.
 
+use crate::train::loss::LovaszClasses;
 use anyhow::{ensure, Result};
 use clap::Args;
 use lmsc_runtime::grid::GridDims;
@@ -126,6 +127,9 @@ pub struct PipelineArgs {
     /// `trainer train --lovasz`).
     #[arg(long, value_name = "W", default_value_t = 0.0)]
     pub real_lovasz: f64,
+    /// The classes the fine-tuning's Lovász term averages over (`trainer train --lovasz-classes`).
+    #[arg(long, value_enum, default_value_t = LovaszClasses::All)]
+    pub real_lovasz_classes: LovaszClasses,
     /// Fine-tuning's full epochs run the 1:1 head on a random N x N window of each crop
     /// (`trainer train --head-window`; 0: on the whole crop). A 32 window of the 64 crop costs a
     /// third of the time, so the schedule's 34 full epochs take what 12 took without it.
@@ -188,6 +192,10 @@ impl PipelineArgs {
             self.sequences
         );
         ensure!(
+            self.real_lovasz > 0.0 || self.real_lovasz_classes == LovaszClasses::All,
+            "--real-lovasz-classes needs a Lovász term: give it a weight with --real-lovasz W"
+        );
+        ensure!(
             self.real_head_window <= self.real_crop,
             "--real-head-window {}: must be at most --real-crop {} (0: no window)",
             self.real_head_window,
@@ -221,5 +229,35 @@ impl Default for PipelineArgs {
             a: PipelineArgs,
         }
         P::parse_from(["pipeline"]).a
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: PipelineArgs,
+    }
+
+    fn args(flags: &[&str]) -> PipelineArgs {
+        Cli::try_parse_from(std::iter::once("pipeline").chain(flags.iter().copied()))
+            .unwrap()
+            .a
+    }
+
+    #[test]
+    fn a_lovasz_class_set_without_a_lovasz_weight_is_refused() {
+        assert!(args(&[]).validate().is_ok());
+        let err = args(&["--real-lovasz-classes", "semantic"])
+            .validate()
+            .unwrap_err();
+        assert!(err.to_string().contains("--real-lovasz W"), "{err}");
+        let a = args(&["--real-lovasz", "0.5", "--real-lovasz-classes", "semantic"]);
+        assert!(a.validate().is_ok());
+        assert_eq!(a.real_lovasz_classes, LovaszClasses::Semantic);
     }
 }

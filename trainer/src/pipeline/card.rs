@@ -2,6 +2,7 @@
 //! schedule, the real-data protocol table, simulated validation, stage times.
 
 use super::{Outcome, PipelineArgs, RealOutcome};
+use crate::train::loss::LovaszClasses;
 use crate::train::run_log::ScaleMetrics;
 use anyhow::Result;
 use lmsc_runtime::fsutil::write_atomic;
@@ -217,8 +218,12 @@ fn fine_tuning(a: &PipelineArgs, r: &RealOutcome) -> String {
     }
     if f.lovasz > 0.0 {
         s += &format!(
-            "  Loss: each scale's weighted cross-entropy plus {} x its Lovász-softmax (`--real-lovasz`).\n",
-            f.lovasz
+            "  Loss: each scale's weighted cross-entropy plus {} x its Lovász-softmax (`--real-lovasz`){}.\n",
+            f.lovasz,
+            match f.lovasz_classes {
+                LovaszClasses::All => "",
+                LovaszClasses::Semantic => " over the 19 semantic classes, empty left out",
+            }
         );
     }
     if f.observed_loss {

@@ -105,6 +105,7 @@ pub(super) fn schedule(a: &PipelineArgs, sim_ckpt: &Path) -> FineTune {
         lr_decay,
         observed_loss: a.real_observed_loss,
         lovasz: a.real_lovasz,
+        lovasz_classes: a.real_lovasz_classes,
         head_window: (a.real_head_window > 0).then_some(a.real_head_window),
         repeat: a.real_repeat,
         mix: (a.mix_sim > 0).then(|| MixData {

@@ -95,12 +95,58 @@ pub fn scale_loss(logits: &Tensor, target: &Tensor, weights: &Tensor) -> Tensor 
     )
 }
 
+/// Which classes the Lovász-softmax term averages over.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum LovaszClasses {
+    /// Every class, empty included.
+    #[default]
+    All,
+    /// The 19 semantic classes only, the ones mIoU averages: empty's own Jaccard term, which
+    /// rewards calling more voxels occupied to cover its huge class, is left out.
+    Semantic,
+}
+
+impl LovaszClasses {
+    fn first(self) -> i64 {
+        match self {
+            LovaszClasses::All => 0,
+            LovaszClasses::Semantic => 1,
+        }
+    }
+}
+
+/// The Lovász-softmax term of a loss: its weight (0 = off) and its classes.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Lovasz {
+    pub weight: f64,
+    pub classes: LovaszClasses,
+}
+
+impl Lovasz {
+    /// No Lovász term: the reference loss.
+    pub const OFF: Lovasz = Lovasz {
+        weight: 0.0,
+        classes: LovaszClasses::All,
+    };
+}
+
 /// Lovász-softmax (Berman, Rannen Triki and Blaschko, CVPR 2018) of logits `[B, K, ...]` against int64
-/// targets `[B, ...]`: per class present in the batch, the Lovász extension of its Jaccard loss at the
-/// voxels' errors `|[t = c] - p_c|`, averaged over those classes; 255 is ignored. It is a convex
-/// surrogate of `1 - IoU_c` (exact on hard predictions), so it scores what the benchmark scores,
+/// targets `[B, ...]`: per class of `classes` present in the batch, the Lovász extension of its Jaccard
+/// loss at the voxels' errors `|[t = c] - p_c|`, averaged over those classes; 255 is ignored. It is a
+/// convex surrogate of `1 - IoU_c` (exact on hard predictions), so it scores what the benchmark scores,
 /// every class alike, where the cross-entropy rewards accuracy and so the large classes.
-pub fn lovasz_softmax(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
+pub fn lovasz_softmax(logits: &Tensor, target: &Tensor, classes: LovaszClasses) -> Result<Tensor> {
     let k = logits.size()[1];
     let probs = logits
         .f_softmax(1, Kind::Float)?
@@ -110,7 +156,7 @@ pub fn lovasz_softmax(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     let keep = t.f_ne(IGNORE_LABEL as i64)?.f_nonzero()?.f_squeeze_dim(1)?;
     let (probs, t) = (probs.f_index_select(0, &keep)?, t.f_index_select(0, &keep)?);
     let mut parts = Vec::new();
-    for c in 0..k {
+    for c in classes.first()..k {
         let fg = t.f_eq(c)?.to_kind(Kind::Float);
         if fg.f_sum(Kind::Float)?.double_value(&[]) == 0.0 {
             continue;
@@ -142,13 +188,13 @@ fn lovasz_grad(fg_sorted: &Tensor) -> Result<Tensor> {
     Ok(Tensor::f_cat(&[jaccard.f_narrow(0, 0, 1)?, steps], 0)?)
 }
 
-/// Mean of the per-scale losses (each the weighted cross-entropy, plus `lovasz` times the
-/// Lovász-softmax when positive); also returns each scale's value for logging.
+/// Mean of the per-scale losses (each the weighted cross-entropy, plus the Lovász-softmax times
+/// its weight when positive); also returns each scale's value for logging.
 pub fn total_loss(
     logits: &[Tensor],
     targets: &[Tensor],
     weights: &Tensor,
-    lovasz: f64,
+    lovasz: Lovasz,
 ) -> Result<(Tensor, Vec<f64>)> {
     ensure!(
         !logits.is_empty() && logits.len() == targets.len(),
@@ -159,8 +205,8 @@ pub fn total_loss(
         .zip(targets)
         .map(|(l, t)| -> Result<Tensor> {
             let ce = scale_loss(l, t, weights);
-            Ok(match lovasz > 0.0 {
-                true => ce + lovasz_softmax(l, t)? * lovasz,
+            Ok(match lovasz.weight > 0.0 {
+                true => ce + lovasz_softmax(l, t, lovasz.classes)? * lovasz.weight,
                 false => ce,
             })
         })
@@ -233,7 +279,7 @@ mod tests {
             &[logits.shallow_clone(), logits],
             &[target.shallow_clone(), target],
             &w,
-            0.0,
+            Lovasz::OFF,
         )
         .unwrap();
         assert!((total.double_value(&[]) - want).abs() < 1e-5 && parts.len() == 2);
@@ -271,7 +317,11 @@ mod tests {
         }
         let logits = Tensor::from_slice(&logits).view([1, k, n as i64]);
         let t = Tensor::from_slice(&target).view([1, n as i64]);
-        let got = lovasz_softmax(&logits, &t).unwrap().double_value(&[]);
+        let lovasz = |classes| {
+            lovasz_softmax(&logits, &t, classes)
+                .unwrap()
+                .double_value(&[])
+        };
         let mut ious = Vec::new();
         for c in 0..k {
             let (mut tp, mut fp, mut fneg) = (0, 0, 0);
@@ -287,13 +337,23 @@ mod tests {
                 }
             }
             if tp + fneg > 0 {
-                ious.push(tp as f64 / (tp + fp + fneg) as f64);
+                ious.push((c, tp as f64 / (tp + fp + fneg) as f64));
             }
         }
-        let want = 1.0 - ious.iter().sum::<f64>() / ious.len() as f64;
+        let jaccard = |from: i64| {
+            let kept: Vec<f64> = ious.iter().filter(|p| p.0 >= from).map(|p| p.1).collect();
+            1.0 - kept.iter().sum::<f64>() / kept.len() as f64
+        };
+        let (got, want) = (lovasz(LovaszClasses::All), jaccard(0));
         assert!(
             ious.len() == 4 && (got - want).abs() < 1e-5,
             "{got} vs {want} ({ious:?})"
+        );
+        // Semantic: empty's term left out, so the mean over the three others.
+        let (got, want) = (lovasz(LovaszClasses::Semantic), jaccard(1));
+        assert!(
+            (got - want).abs() < 1e-5 && (want - jaccard(0)).abs() > 1e-3,
+            "{got} vs {want}"
         );
         // A perfect prediction costs nothing, and soft logits carry a gradient.
         let mut perfect = vec![-30f32; k as usize * n];
@@ -301,14 +361,14 @@ mod tests {
             perfect[(if t == 255 { 0 } else { t }) as usize * n + i] = 30.0;
         }
         let perfect = Tensor::from_slice(&perfect).view([1, k, n as i64]);
-        assert!(lovasz_softmax(&perfect, &t).unwrap().double_value(&[]) < 1e-6);
+        assert!(lovasz_softmax(&perfect, &t, LovaszClasses::All).unwrap().double_value(&[]) < 1e-6);
         let soft =
             Tensor::randn([1, k, n as i64], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        lovasz_softmax(&soft, &t).unwrap().backward();
+        lovasz_softmax(&soft, &t, LovaszClasses::Semantic).unwrap().backward();
         assert!(soft.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
         // All ignored: zero, still differentiable.
         let none = Tensor::from_slice(&[255i64; 64]).view([1, 64]);
-        let z = lovasz_softmax(&soft, &none).unwrap();
+        let z = lovasz_softmax(&soft, &none, LovaszClasses::All).unwrap();
         assert_eq!(z.double_value(&[]), 0.0);
     }
 }

@@ -8,7 +8,7 @@ use crate::data::dataset::{TRAIN_SEQUENCES, VAL_SEQUENCES};
 use crate::data::loader::LoaderOptions;
 use crate::data::sensor::SensorAugment;
 use crate::model::Variant;
-use crate::train::loss::ClassWeighting;
+use crate::train::loss::{ClassWeighting, LovaszClasses};
 use anyhow::{bail, ensure, Context, Result};
 use lmsc_runtime::grid::GridDims;
 use serde::{Deserialize, Serialize};
@@ -82,6 +82,9 @@ pub struct TrainOptions {
     /// an IoU surrogate, every class alike ([`super::loss::lovasz_softmax`]).
     #[serde(default)]
     pub lovasz: f64,
+    /// The classes the Lovász term averages over.
+    #[serde(default)]
+    pub lovasz_classes: LovaszClasses,
     /// In epochs that train it, the 1:1 head runs on a random window of this side of each batch's
     /// crop ([`crate::model::HeadWindow`]), at about (side / crop)^2 of its cost; the rest of the network, and
     /// every coarser head, still sees the whole crop.
@@ -146,6 +149,7 @@ impl TrainOptions {
             coarse_epochs: 0,
             observed_loss: false,
             lovasz: 0.0,
+            lovasz_classes: LovaszClasses::All,
             head_window: None,
             val_every: 1,
             progress: false,
@@ -166,6 +170,10 @@ impl TrainOptions {
             self.lovasz >= 0.0 && self.lovasz.is_finite(),
             "--lovasz {}: must be a weight >= 0 (0: cross-entropy only)",
             self.lovasz
+        );
+        ensure!(
+            self.lovasz > 0.0 || self.lovasz_classes == LovaszClasses::All,
+            "--lovasz-classes needs a Lovász term: give it a weight with --lovasz W"
         );
         ensure!(
             self.val_every >= 1,

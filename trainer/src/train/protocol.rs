@@ -8,6 +8,7 @@
 use super::checkpoint;
 use super::evaluate::evaluate_into;
 use super::fit;
+use super::loss::LovaszClasses;
 use super::options::{MixData, TrainOptions};
 use super::run_log::RunPaths;
 use crate::data::dataset::Dataset;
@@ -69,6 +70,9 @@ pub struct FineTune {
     /// [`TrainOptions::lovasz`].
     #[serde(default)]
     pub lovasz: f64,
+    /// [`TrainOptions::lovasz_classes`].
+    #[serde(default)]
+    pub lovasz_classes: LovaszClasses,
     /// [`TrainOptions::head_window`].
     #[serde(default)]
     pub head_window: Option<usize>,
@@ -125,6 +129,7 @@ impl FineTune {
             coarse_epochs: self.coarse_epochs,
             observed_loss: self.observed_loss,
             lovasz: self.lovasz,
+            lovasz_classes: self.lovasz_classes,
             head_window: self.head_window,
             progress: self.progress,
             ..TrainOptions::new(real.train_root.clone(), out)
@@ -457,6 +462,7 @@ mod tests {
                 crop: 8,
                 observed_loss: false,
                 lovasz: 0.0,
+                lovasz_classes: Default::default(),
                 head_window: None,
                 crop_candidates: 1,
                 crop_focus: Default::default(),

@@ -2,7 +2,7 @@
 //! epoch's heads, the loss (with the observed-voxel rule when the run trains for it) and the update.
 
 use super::evaluate::{batch_tensors, labels_of};
-use super::loss::total_loss;
+use super::loss::{total_loss, Lovasz};
 use super::optim::Adam;
 use super::options::TrainOptions;
 use crate::data::dataset::Sample;
@@ -49,12 +49,16 @@ pub(super) fn step(
         Some(w) => net.forward_windowed(&x, scales, true, w)?,
         None => net.forward(&x, scales, true)?,
     };
+    let lovasz = Lovasz {
+        weight: opts.lovasz,
+        classes: opts.lovasz_classes,
+    };
     let (loss, _) = match opts.observed_loss {
         true => {
             let (outs, targets) = observed_targets(&outs, &targets, &x, scales)?;
-            total_loss(&outs, &targets, weights, opts.lovasz)?
+            total_loss(&outs, &targets, weights, lovasz)?
         }
-        false => total_loss(&outs, &targets, weights, opts.lovasz)?,
+        false => total_loss(&outs, &targets, weights, lovasz)?,
     };
     adam.zero_grad();
     loss.backward();
