@@ -64,8 +64,15 @@ fn one_adam_step_lowers_the_loss_on_a_fixed_batch() {
         w,
     } = fixed_batch();
     let mut adam = Adam::new(net.trainable_named(), 1e-3);
-    let loss =
-        |net: &Net| total_loss(&net.forward(&x, &scales, true).unwrap(), &t, &w, Lovasz::OFF).unwrap();
+    let loss = |net: &Net| {
+        total_loss(
+            &net.forward(&x, &scales, true).unwrap(),
+            &t,
+            &w,
+            Lovasz::OFF,
+        )
+        .unwrap()
+    };
     let (l0, _) = loss(&net);
     adam.zero_grad();
     l0.backward();

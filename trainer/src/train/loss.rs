@@ -361,10 +361,17 @@ mod tests {
             perfect[(if t == 255 { 0 } else { t }) as usize * n + i] = 30.0;
         }
         let perfect = Tensor::from_slice(&perfect).view([1, k, n as i64]);
-        assert!(lovasz_softmax(&perfect, &t, LovaszClasses::All).unwrap().double_value(&[]) < 1e-6);
+        assert!(
+            lovasz_softmax(&perfect, &t, LovaszClasses::All)
+                .unwrap()
+                .double_value(&[])
+                < 1e-6
+        );
         let soft =
             Tensor::randn([1, k, n as i64], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        lovasz_softmax(&soft, &t, LovaszClasses::Semantic).unwrap().backward();
+        lovasz_softmax(&soft, &t, LovaszClasses::Semantic)
+            .unwrap()
+            .backward();
         assert!(soft.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
         // All ignored: zero, still differentiable.
         let none = Tensor::from_slice(&[255i64; 64]).view([1, 64]);
