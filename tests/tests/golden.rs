@@ -151,27 +151,35 @@ fn briefly_trained_matches_tch_at_every_scale() {
 
 /// The 1:1 graph with the 1:2 and 1:4 heads' log-probabilities fused in: the Reshape-Expand
 /// upsampling and LogSoftmax in ORT, the fused arg-max of the native head (with a decoder that has
-/// three outputs on 32 x 32, an ORT trunk that has three on 24 x 24), all against tch.
+/// three outputs on 32 x 32, an ORT trunk that has three on 24 x 24), all against tch; and with the
+/// 1:8 head's as well (the 1:4 head then gated by it on the native path).
 #[test]
 fn fused_coarse_heads_match_tch() {
     use lmsc_trainer::model::Fusion;
-    for (grid, seed) in [(GRID, 6), (GridDims::new(24, 24, 16), 7)] {
+    let two = [(Scale::S1_2, 1.5), (Scale::S1_4, 0.5)];
+    let three = [(Scale::S1_2, 1.5), (Scale::S1_4, 0.5), (Scale::S1_8, 0.75)];
+    for (grid, seed, terms) in [
+        (GRID, 6, &two[..]),
+        (GridDims::new(24, 24, 16), 7, &two[..]),
+        (GRID, 8, &three[..]),
+    ] {
         let mut net = random_net(grid, Variant::Multiscale, seed).unwrap();
         briefly_train(&net, 2, 2, 30).unwrap();
-        let fusion = Fusion::new(&[(Scale::S1_2, 1.5), (Scale::S1_4, 0.5)]);
-        net.set_fusion(fusion).unwrap();
-        // The fusion must change the 1:1 output, or the test compares nothing new.
+        net.set_fusion(Fusion::new(terms)).unwrap();
+        // The fusion, and its last term, must change the 1:1 output, or the test compares nothing new.
         let (x, _) = occupancy(1, grid, 0.02, 3).unwrap();
         let fused = tch_logits(&net, &x, Scale::S1_1).unwrap();
-        let plain = {
+        let with = |terms: &[(Scale, f32)]| {
             let mut p = random_net(grid, Variant::Multiscale, seed).unwrap();
             p.vs.copy(&net.vs).unwrap();
-            p.set_fusion(Fusion::default()).unwrap();
-            tch_logits(&p, &x, Scale::S1_1).unwrap()
+            p.set_fusion(Fusion::new(terms)).unwrap();
+            argmax_classes(tch_logits(&p, &x, Scale::S1_1).unwrap().view())
         };
-        assert_ne!(argmax_classes(fused.view()), argmax_classes(plain.view()));
+        let fused = argmax_classes(fused.view());
+        assert_ne!(fused, with(&[]));
+        assert_ne!(fused, with(&terms[..terms.len() - 1]));
         for lower in &lowerings()[..2] {
-            assert_golden_on(&net, grid, *lower, &format!("fused, {grid}"));
+            assert_golden_on(&net, grid, *lower, &format!("fused {terms:?}, {grid}"));
         }
     }
 }

@@ -7,7 +7,6 @@
 
 use crate::data::real::{self, RealOptions};
 use crate::export::{export_net, ExportOptions, Provenance};
-use crate::model::Fusion;
 use crate::train::checkpoint;
 use crate::train::fusion_choice::FusionChoice;
 use crate::train::logit_adjust::{self, Adjustment};
@@ -83,7 +82,7 @@ pub fn run(g: &GateCheckArgs) -> Result<Vec<FoldGate>> {
         let (mut net, meta) = checkpoint::load(&ckpt, tch::Device::Cpu)
             .with_context(|| format!("loading {}", ckpt.display()))?;
         let cand = fc.nested_choice[k];
-        let fusion = Fusion::new(&[(Scale::S1_2, cand.w2), (Scale::S1_4, cand.w4)]);
+        let fusion = cand.fusion();
         ensure!(
             !fusion.is_identity(),
             "fold {}'s nested choice fuses nothing, so its 1:1 graph is never gated",
@@ -91,7 +90,7 @@ pub fn run(g: &GateCheckArgs) -> Result<Vec<FoldGate>> {
         );
         net.set_fusion(fusion)?;
         let q = logit_adjust::occupied_shares(&logit_adjust::training_counts(&data, &f.train)?);
-        for scale in [Scale::S1_2, Scale::S1_4] {
+        for scale in [Scale::S1_2, Scale::S1_4, Scale::S1_8] {
             let s = adj
                 .scales
                 .iter()

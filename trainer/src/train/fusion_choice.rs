@@ -1,11 +1,11 @@
 //! Choosing the coarse-head fusion of the shipped 1:1 output ([`crate::model::fusion`]) on the
 //! protocol's folds, nested like the logit adjustment it follows.
 //!
-//! A candidate is a pair of weights of [`PAIRS`] and a 1:1 logit adjustment of
-//! [`fine_settings`]: the 1:1 head's setting is chosen again on the fused scores, since the coarse
+//! A candidate is a pair of weights of [`PAIRS`], a 1:8 weight of [`W8`] and a 1:1 logit adjustment
+//! of [`fine_settings`]: the 1:1 head's setting is chosen again on the fused scores, since the coarse
 //! terms bring rare-class boosts and completed space of their own (on the `runs/r18` folds, fused
 //! scores wanted a stronger tau and a positive empty shift where the plain 1:1 head wanted neither).
-//! The 1:2 and 1:4 heads keep the adjustment the previous stage chose for them. Each fold's last
+//! The 1:2, 1:4 and 1:8 heads keep the adjustment the previous stage chose for them. Each fold's last
 //! checkpoint scores its held-out frames at every candidate; fold `f`'s own figure uses the coarse
 //! heads' *nested* adjustment (chosen by the other folds) and the candidate the other folds score best
 //! with under it; the shipped candidate is the best over every fold under the shipped adjustment. So
@@ -36,19 +36,28 @@ pub const PAIRS: [(f32, f32); 6] = [
     (0.5, 1.0),
 ];
 
-/// Every weight pair tried.
-pub fn grid() -> Vec<(f32, f32)> {
-    PAIRS.to_vec()
+/// The 1:8 weights tried with every pair, 0 first. The 1:8 head costs ~1/512 of the 1:1 head and
+/// the 1:1 graph computes its input anyway; on the `runs/r22` folds the 1:4 weight climbed to 0.75
+/// as the 1:2 one stayed at 0.5, so the next coarser head may add more (2026-12-25).
+pub const W8: [f32; 3] = [0.0, 0.25, 0.5];
+
+/// Every weight triple `(w_1:2, w_1:4, w_1:8)` tried: each pair of [`PAIRS`] with each of [`W8`],
+/// the 1:8-free ones first (so a tie keeps the earlier grid's choice).
+pub fn grid() -> Vec<(f32, f32, f32)> {
+    W8.iter()
+        .flat_map(|&w8| PAIRS.iter().map(move |&(w2, w4)| (w2, w4, w8)))
+        .collect()
 }
 
 /// The 1:1 adjustments tried with each weight pair: tau from the plain head's choice (0.75 on the
 /// `runs/r17` folds) up, the floor it chose, empty shifts from 0 up (`runs/r18` chose tau 1 with +0.75,
-/// the edge of its grid then, so the shifts reach further now). Each (tau, floor) is one ranking of the
-/// occupied classes for all its shifts, so taus cost and shifts hardly do.
+/// the edge of its grid then, so the shifts reach further now; `runs/r22` and `runs/r24` chose +1.25,
+/// the edge again, and one r22 fold tau 1.25, so both grids grew on 2026-12-25). Each (tau, floor) is
+/// one ranking of the occupied classes for all its shifts, so taus cost and shifts hardly do.
 pub fn fine_settings() -> Vec<Setting> {
     let mut v = Vec::new();
-    for tau in [0.75, 1.0, 1.25] {
-        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25] {
+    for tau in [0.75, 1.0, 1.25, 1.5] {
+        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0] {
             v.push(Setting {
                 tau,
                 floor: 3e-2,
@@ -64,12 +73,30 @@ pub fn fine_settings() -> Vec<Setting> {
 pub struct Candidate {
     pub w2: f32,
     pub w4: f32,
+    /// Candidates chosen before the 1:8 term existed read as 0.
+    #[serde(default)]
+    pub w8: f32,
     pub fine: Setting,
+}
+
+impl Candidate {
+    /// The fusion these weights make.
+    pub fn fusion(&self) -> Fusion {
+        Fusion::new(&[
+            (Scale::S1_2, self.w2),
+            (Scale::S1_4, self.w4),
+            (Scale::S1_8, self.w8),
+        ])
+    }
 }
 
 impl std::fmt::Display for Candidate {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "w_1:2 {}, w_1:4 {}, 1:1 {}", self.w2, self.w4, self.fine)
+        write!(f, "w_1:2 {}, w_1:4 {}, ", self.w2, self.w4)?;
+        if self.w8 != 0.0 {
+            write!(f, "w_1:8 {}, ", self.w8)?;
+        }
+        write!(f, "1:1 {}", self.fine)
     }
 }
 
@@ -98,7 +125,7 @@ fn mean(v: &[(f64, f64)]) -> (f64, f64) {
 
 impl FusionChoice {
     pub fn fusion(&self) -> Fusion {
-        Fusion::new(&[(Scale::S1_2, self.chosen.w2), (Scale::S1_4, self.chosen.w4)])
+        self.chosen.fusion()
     }
 
     pub fn nested_mean(&self) -> (f64, f64) {
@@ -114,14 +141,14 @@ impl FusionChoice {
     pub fn markdown(&self) -> String {
         let mut s = String::from(
             "1:1 IoU / mIoU (%), mean over folds, coarse heads with the shipped adjustment; per weight \
-             pair its best 1:1 adjustment\n\n| w_1:2 | w_1:4 | best 1:1 adjustment | IoU / mIoU |\n|---|---|---|---|\n",
+             triple its best 1:1 adjustment\n\n| w_1:2 | w_1:4 | w_1:8 | best 1:1 adjustment | IoU / mIoU |\n|---|---|---|---|---|\n",
         );
-        for (w2, w4) in grid() {
+        for (w2, w4, w8) in grid() {
             let best = self
                 .candidates
                 .iter()
                 .enumerate()
-                .filter(|(_, c)| c.w2 == w2 && c.w4 == w4)
+                .filter(|(_, c)| c.w2 == w2 && c.w4 == w4 && c.w8 == w8)
                 .map(|(i, c)| (c, mean(&self.shipped_adjustment[i])))
                 .fold(None::<(&Candidate, (f64, f64))>, |b, x| match b {
                     Some(b) if b.1 .1 >= x.1 .1 => Some(b),
@@ -129,7 +156,7 @@ impl FusionChoice {
                 });
             if let Some((c, (u, m))) = best {
                 s += &format!(
-                    "| {w2} | {w4} | {} | {:.1} / {:.2} |\n",
+                    "| {w2} | {w4} | {w8} | {} | {:.1} / {:.2} |\n",
                     c.fine,
                     100.0 * u,
                     100.0 * m
@@ -162,6 +189,28 @@ fn add_up(a: &Tensor, b: &Tensor, f: i64) -> Result<Tensor> {
     crate::model::net::add_upsampled(a, b, f)
 }
 
+/// `fine + up(w_2 lp_2 + up(w_4 lp_4 + ...))` over `terms` (finest first, each half the next's
+/// resolution), summed coarsest first as the fused graph sums; zero-weight terms are left out, as
+/// [`Fusion::active`] leaves them out of the graph.
+fn fused_sum(fine: &Tensor, terms: &[(&Tensor, f32)]) -> Result<Tensor> {
+    let mut acc: Option<(Tensor, i64)> = None;
+    for (i, &(lp, w)) in terms.iter().enumerate().rev() {
+        if w == 0.0 {
+            continue;
+        }
+        let term = lp * f64::from(w);
+        let f = 2i64 << i;
+        acc = Some(match acc {
+            None => (term, f),
+            Some((a, fa)) => (add_up(&term, &a, fa / f)?, f),
+        });
+    }
+    match acc {
+        None => Ok(fine.shallow_clone()),
+        Some((prior, f)) => add_up(fine, &prior, f),
+    }
+}
+
 /// The setting an adjustment gives `scale` (nested for `fold`, or the shipped one).
 fn setting(adj: &Adjustment, scale: Scale, fold: Option<usize>) -> Result<(Setting, (f64, f64))> {
     let c = adj
@@ -190,16 +239,23 @@ pub fn run(
 ) -> Result<FusionChoice> {
     let k = report.folds.len();
     ensure!(k >= 2, "a nested choice needs at least two folds");
-    let pairs = grid();
+    let triples = grid();
     let fine = fine_settings();
-    let candidates: Vec<Candidate> = pairs
+    let candidates: Vec<Candidate> = triples
         .iter()
-        .flat_map(|&(w2, w4)| fine.iter().map(move |&s| Candidate { w2, w4, fine: s }))
+        .flat_map(|&(w2, w4, w8)| {
+            fine.iter().map(move |&s| Candidate {
+                w2,
+                w4,
+                w8,
+                fine: s,
+            })
+        })
         .collect();
-    let scales = [Scale::S1_1, Scale::S1_2, Scale::S1_4];
+    let scales = [Scale::S1_1, Scale::S1_2, Scale::S1_4, Scale::S1_8];
     // The coarse heads' adjustments: each fold's nested one, then the shipped one; alike ones once.
     let adjustments: Vec<Option<usize>> = (0..k).map(Some).chain([None]).collect();
-    let mut distinct: Vec<[Setting; 2]> = Vec::new();
+    let mut distinct: Vec<[Setting; 3]> = Vec::new();
     let mut which = Vec::with_capacity(adjustments.len());
     let mut unfused = Vec::with_capacity(k);
     for a in &adjustments {
@@ -209,6 +265,7 @@ pub fn run(
         let s = [
             setting(adj, Scale::S1_2, *a)?.0,
             setting(adj, Scale::S1_4, *a)?.0,
+            setting(adj, Scale::S1_8, *a)?.0,
         ];
         which.push(match distinct.iter().position(|d| *d == s) {
             Some(i) => i,
@@ -218,7 +275,7 @@ pub fn run(
             }
         });
     }
-    // conf[distinct adjustment][fold][candidate], the candidates pair-major as `candidates`.
+    // conf[distinct adjustment][fold][candidate], the candidates triple-major as `candidates`.
     let mut conf = vec![vec![vec![Confusion::new(); candidates.len()]; k]; distinct.len()];
     for (g, f) in report.folds.iter().enumerate() {
         let HeldOut {
@@ -238,15 +295,15 @@ pub fn run(
             let (x, targets) = batch_tensors(&b, &scales, device)?;
             let gt = to_u8(&targets[0])?;
             let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
-            for (ai, [s12, s14]) in distinct.iter().enumerate() {
+            for (ai, [s12, s14, s18]) in distinct.iter().enumerate() {
                 tch::no_grad(|| -> Result<()> {
                     let lp2 = (&outs[1] + bias(s12)).f_log_softmax(1, Kind::Float)?;
                     let lp4 = (&outs[2] + bias(s14)).f_log_softmax(1, Kind::Float)?;
-                    for (pi, &(w2, w4)) in pairs.iter().enumerate() {
-                        // As the fused graph sums: l_1:1 + up(w2 lp2 + up(w4 lp4)); the scorer
-                        // adds each 1:1 setting's bias.
-                        let prior = add_up(&(&lp2 * f64::from(w2)), &(&lp4 * f64::from(w4)), 2)?;
-                        let scores = add_up(&outs[0], &prior, 2)?;
+                    let lp8 = (&outs[3] + bias(s18)).f_log_softmax(1, Kind::Float)?;
+                    for (pi, &(w2, w4, w8)) in triples.iter().enumerate() {
+                        // As the fused graph sums: l_1:1 + up(w2 lp2 + up(w4 lp4 + up(w8 lp8)));
+                        // the scorer adds each 1:1 setting's bias.
+                        let scores = fused_sum(&outs[0], &[(&lp2, w2), (&lp4, w4), (&lp8, w8)])?;
                         let at = pi * fine.len();
                         let confs = &mut conf[ai][g][at..at + fine.len()];
                         scorer.score(&scores, &x, Scale::S1_1, &gt, confs)?;
@@ -256,10 +313,10 @@ pub fn run(
             }
         }
         eprintln!(
-            "fold {}: scored {} candidates ({} weight pairs x {} 1:1 adjustments) under {} coarse adjustments",
+            "fold {}: scored {} candidates ({} weight triples x {} 1:1 adjustments) under {} coarse adjustments",
             f.fold.index,
             candidates.len(),
-            pairs.len(),
+            triples.len(),
             fine.len(),
             distinct.len()
         );
@@ -348,10 +405,13 @@ mod tests {
     }
 
     #[test]
-    fn the_grid_starts_from_no_fusion_and_tries_each_pair_once() {
+    fn the_grid_starts_from_no_fusion_and_tries_each_triple_once() {
         let g = grid();
-        assert_eq!(g[0], (0.0, 0.0));
-        assert!(g.contains(&(0.5, 0.5)) && g.contains(&(0.0, 0.5)));
+        assert_eq!(g[0], (0.0, 0.0, 0.0));
+        assert!(g.contains(&(0.5, 0.5, 0.0)) && g.contains(&(0.0, 0.5, 0.0)));
+        assert!(g.contains(&(0.5, 0.75, 0.25)) && g.len() == PAIRS.len() * W8.len());
+        // The earlier grid's pairs come first, so a tie keeps its choice.
+        assert!(g[..PAIRS.len()].iter().all(|t| t.2 == 0.0));
         for (i, p) in g.iter().enumerate() {
             assert!(!g[..i].contains(p), "{p:?} twice");
         }
@@ -371,19 +431,31 @@ mod tests {
             .ge(0.9)
             .to_kind(Kind::Float);
         let outs = net
-            .forward(&x, &[Scale::S1_1, Scale::S1_2, Scale::S1_4], false)
+            .forward(
+                &x,
+                &[Scale::S1_1, Scale::S1_2, Scale::S1_4, Scale::S1_8],
+                false,
+            )
             .unwrap();
-        let (w2, w4) = (1.5f32, 0.5f32);
-        let lp2 = outs[1].log_softmax(1, Kind::Float);
-        let lp4 = outs[2].log_softmax(1, Kind::Float);
-        let prior = add_up(&(&lp2 * f64::from(w2)), &(&lp4 * f64::from(w4)), 2).unwrap();
-        let here = add_up(&outs[0], &prior, 2).unwrap();
-        net.set_fusion(Fusion::new(&[(Scale::S1_2, w2), (Scale::S1_4, w4)]))
-            .unwrap();
-        let graph = &net.forward(&x, &[Scale::S1_1], false).unwrap()[0];
-        let err = (&here - graph).abs().max().double_value(&[]);
-        assert!(err < 1e-5, "{err}");
-        let moved = (&here - &outs[0]).abs().max().double_value(&[]);
-        assert!(moved > 0.1, "the fusion moved nothing: {moved}");
+        let lp: Vec<Tensor> = outs[1..]
+            .iter()
+            .map(|o| o.log_softmax(1, Kind::Float))
+            .collect();
+        // Every term, a gap in the middle, and the 1:8 term alone.
+        for (w2, w4, w8) in [(1.5f32, 0.5f32, 0.25f32), (0.5, 0.0, 0.5), (0.0, 0.0, 1.0)] {
+            let here = fused_sum(&outs[0], &[(&lp[0], w2), (&lp[1], w4), (&lp[2], w8)]).unwrap();
+            let c = Candidate {
+                w2,
+                w4,
+                w8,
+                fine: Setting::NONE,
+            };
+            net.set_fusion(c.fusion()).unwrap();
+            let graph = &net.forward(&x, &[Scale::S1_1], false).unwrap()[0];
+            let err = (&here - graph).abs().max().double_value(&[]);
+            assert!(err < 1e-5, "{c}: {err}");
+            let moved = (&here - &outs[0]).abs().max().double_value(&[]);
+            assert!(moved > 0.1, "{c}: the fusion moved nothing: {moved}");
+        }
     }
 }
