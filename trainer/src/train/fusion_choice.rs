@@ -113,7 +113,28 @@ pub struct FusionChoice {
     /// Per fold, the previous stage's nested 1:1 figure (no fusion): what this stage starts from.
     pub unfused: Vec<(f64, f64)>,
     pub chosen: Candidate,
+    /// Per fold, the 1:1 per-class IoU of its nested figure (`nested`), classes in label order.
+    #[serde(default)]
+    pub nested_class_iou: Vec<Vec<f64>>,
+    /// The same, every fold's held-out frames in one confusion matrix.
+    #[serde(default)]
+    pub nested_class_iou_pooled: Vec<f64>,
 }
+
+/// The LMSCNet paper's 1:1 per-class IoU (%, SemanticKITTI test set, Table 1) for the classes issue
+/// 40 compares against; the others are left out rather than quoted from memory.
+pub const PAPER_CLASS_IOU: [(&str, f64); 10] = [
+    ("road", 64.0),
+    ("sidewalk", 33.1),
+    ("parking", 24.9),
+    ("building", 38.7),
+    ("car", 29.5),
+    ("vegetation", 40.5),
+    ("trunk", 19.0),
+    ("terrain", 30.8),
+    ("fence", 20.5),
+    ("pole", 15.7),
+];
 
 fn mean(v: &[(f64, f64)]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
@@ -180,6 +201,37 @@ impl FusionChoice {
                 .join(", "),
             self.chosen
         );
+        s += &self.class_markdown();
+        s
+    }
+
+    /// The nested figure per class beside the paper's (empty for a choice written before it was kept).
+    pub fn class_markdown(&self) -> String {
+        if self.nested_class_iou.is_empty() || self.nested_class_iou_pooled.len() != NUM_CLASSES {
+            return String::new();
+        }
+        let mut s = String::from(
+            "\n1:1 per-class IoU of the nested figure, % (mean ± sd over folds, and pooled over their \
+             held-out frames), beside the LMSCNet paper's 1:1 row (SemanticKITTI test set, Table 1: other \
+             frames, the same classes and metric) and half of it:\n\n\
+             | class | nested, folds | nested, pooled | paper | half the paper |\n|---|---|---|---|---|\n",
+        );
+        for c in 1..NUM_CLASSES {
+            let name = lmsc_runtime::labels::CLASS_NAMES[c];
+            let v: Vec<f64> = self
+                .nested_class_iou
+                .iter()
+                .filter_map(|f| f.get(c).map(|x| 100.0 * x))
+                .collect();
+            let (m, sd) = super::protocol::mean_sd(&v);
+            let paper = PAPER_CLASS_IOU.iter().find(|p| p.0 == name).map(|p| p.1);
+            s += &format!(
+                "| {name} | {m:.1} ± {sd:.1} | {:.1} | {} | {} |\n",
+                100.0 * self.nested_class_iou_pooled[c],
+                paper.map_or("-".into(), |p| format!("{p:.1}")),
+                paper.map_or("-".into(), |p| format!("{:.1}", p / 2.0)),
+            );
+        }
         s
     }
 }
@@ -329,6 +381,16 @@ pub fn run(
         .enumerate()
         .map(|(f, &c)| figure(&conf[which[f]][f][c]))
         .collect();
+    let mut pooled = Confusion::new();
+    let nested_class_iou = picks
+        .iter()
+        .enumerate()
+        .map(|(f, &c)| {
+            let m = &conf[which[f]][f][c];
+            pooled.merge(m);
+            m.class_iou().to_vec()
+        })
+        .collect();
     let shipped = adjustments.len() - 1;
     let chosen = candidates[ship];
     let choice = FusionChoice {
@@ -344,6 +406,8 @@ pub fn run(
         nested,
         unfused,
         chosen,
+        nested_class_iou,
+        nested_class_iou_pooled: pooled.class_iou().to_vec(),
     };
     write_report(dir, "fusion", &choice.markdown(), &choice)?;
     Ok(choice)
@@ -402,6 +466,46 @@ mod tests {
         assert_eq!(shipped, 1);
         // A tie keeps the first candidate (no fusion).
         assert_eq!(nested_choice(2, 3, |_, _, _| 0.3), (vec![0, 0], 0));
+    }
+
+    /// The per-class table puts each class's nested figure beside the paper's and half of it, and a
+    /// choice written before the per-class figures were kept renders none.
+    #[test]
+    fn the_class_table_sets_the_nested_figure_beside_the_paper() {
+        let c = Candidate {
+            w2: 0.5,
+            w4: 0.5,
+            w8: 0.0,
+            fine: Setting::NONE,
+        };
+        let mut fc = FusionChoice {
+            candidates: vec![c],
+            shipped_adjustment: vec![vec![(0.6, 0.1); 2]],
+            nested_choice: vec![c; 2],
+            nested: vec![(0.6, 0.1); 2],
+            unfused: vec![(0.6, 0.1); 2],
+            chosen: c,
+            nested_class_iou: Vec::new(),
+            nested_class_iou_pooled: Vec::new(),
+        };
+        assert!(fc.class_markdown().is_empty());
+        let road = lmsc_runtime::labels::CLASS_NAMES
+            .iter()
+            .position(|n| *n == "road")
+            .unwrap();
+        let mut a = vec![0.0; NUM_CLASSES];
+        let mut b = vec![0.0; NUM_CLASSES];
+        (a[road], b[road]) = (0.40, 0.50);
+        fc.nested_class_iou = vec![a, b];
+        fc.nested_class_iou_pooled = vec![0.0; NUM_CLASSES];
+        fc.nested_class_iou_pooled[road] = 0.46;
+        let md = fc.class_markdown();
+        assert!(
+            md.contains("| road | 45.0 ± 5.0 | 46.0 | 64.0 | 32.0 |"),
+            "{md}"
+        );
+        assert!(md.contains("| bicycle | 0.0 ± 0.0 | 0.0 | - | - |"), "{md}");
+        assert!(!md.contains("| empty |") && fc.markdown().ends_with(&md));
     }
 
     #[test]

@@ -272,7 +272,7 @@ pub fn score_fold(real: &RealData, fold: Fold, ckpt: &Path, dir: &Path) -> Resul
 }
 
 /// Mean and (population) standard deviation.
-fn mean_sd(v: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_sd(v: &[f64]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
     let m = v.iter().sum::<f64>() / n;
     (
