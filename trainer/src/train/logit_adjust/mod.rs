@@ -51,8 +51,9 @@ pub const FLOORS: [f64; 5] = [1e-4, 1e-3, 1e-2, 3e-2, 1e-1];
 
 /// Shifts of the empty logit tried with every (tau, floor); negative completes more. 0 comes first so
 /// that a tie keeps the network's own empty-or-not decision. `runs/r22` and `runs/r24` chose +0.25,
-/// the edge of the grid then, at 1:4 and 1:8 on every fold, so the grid reaches +0.75.
-pub const EMPTIES: [f64; 7] = [0.0, -0.25, -0.5, -1.0, 0.25, 0.5, 0.75];
+/// the edge of the grid then, at 1:4 and 1:8 on every fold, and `runs/r24` then +0.75 at every scale
+/// on a grid that stopped there, so it reaches +2 now.
+pub const EMPTIES: [f64; 10] = [0.0, -0.25, -0.5, -1.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0];
 
 /// One adjustment: strength, share floor and the empty logit's shift.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
