@@ -52,12 +52,13 @@ pub fn grid() -> Vec<(f32, f32, f32)> {
 /// The 1:1 adjustments tried with each weight pair: tau from the plain head's choice (0.75 on the
 /// `runs/r17` folds) up, the floor it chose, empty shifts from 0 up (`runs/r18` chose tau 1 with +0.75,
 /// the edge of its grid then, so the shifts reach further now; `runs/r22` and `runs/r24` chose +1.25,
-/// the edge again, and one r22 fold tau 1.25, so both grids grew on 2026-12-25). Each (tau, floor) is
-/// one ranking of the occupied classes for all its shifts, so taus cost and shifts hardly do.
+/// the edge again, and one r22 fold tau 1.25, so both grids grew on 2026-12-25; `runs/r24` then chose
+/// tau 0.75 and +2, both edges of that grid). Each (tau, floor) is one ranking of the occupied classes
+/// for all its shifts, so taus cost and shifts hardly do.
 pub fn fine_settings() -> Vec<Setting> {
     let mut v = Vec::new();
-    for tau in [0.75, 1.0, 1.25, 1.5] {
-        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0] {
+    for tau in [0.5, 0.75, 1.0, 1.25, 1.5] {
+        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0] {
             v.push(Setting {
                 tau,
                 floor: 3e-2,
