@@ -5,6 +5,7 @@
 use anyhow::{ensure, Result};
 use lmsc_runtime::grid::IGNORE_LABEL;
 use lmsc_runtime::labels::VOXEL_COUNTS;
+use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Reduction, Tensor};
 
 /// `1 / ln(count + 0.001)` in float64, as the reference computes them (nearly flat: 0.045 to 0.086).
@@ -96,17 +97,7 @@ pub fn scale_loss(logits: &Tensor, target: &Tensor, weights: &Tensor) -> Tensor 
 }
 
 /// Which classes the Lovász-softmax term averages over.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum LovaszClasses {
     /// Every class, empty included.
