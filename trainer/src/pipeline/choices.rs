@@ -42,7 +42,7 @@ pub(super) fn on_folds(
     eprint!("{}", adj.markdown());
     let mut fusion = None;
     if !a.no_fusion && p.folds.len() >= 2 {
-        st.start("fusing the 1:2 and 1:4 heads into 1:1: weights nested over the folds");
+        st.start("fusing the coarse heads into 1:1: weights nested over the folds");
         let fc = fusion_choice::run(data, &p, &adj, dir)?;
         eprint!("{}", fc.markdown());
         fusion = Some(fc);

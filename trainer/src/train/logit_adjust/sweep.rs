@@ -90,20 +90,71 @@ impl<'a> Scorer<'a> {
                     .flatten(0, -1)
                     .to_device(tch::Device::Cpu),
             )?;
-            let mut pred = vec![0u8; label.len()];
-            for (v, s) in self.settings.iter().enumerate() {
-                if self.which[v] != r {
-                    continue;
-                }
-                let e = s.empty as f32;
-                for ((p, &l), &m) in pred.iter_mut().zip(&label).zip(&margin) {
-                    *p = if m > e { l } else { 0 };
-                }
-                confs[v].add(&pred, gt, None)?;
+            let mine: Vec<usize> = (0..self.settings.len())
+                .filter(|&v| self.which[v] == r)
+                .collect();
+            let shifts: Vec<f32> = mine
+                .iter()
+                .map(|&v| self.settings[v].empty as f32)
+                .collect();
+            let by_shift = confusions_by_shift(&label, &margin, gt, &shifts)?;
+            for (&v, c) in mine.iter().zip(&by_shift) {
+                confs[v].merge(c);
             }
         }
         Ok(())
     }
+}
+
+/// Per empty shift `e` of `shifts`, the confusion of the labels `l` where `margin > e` and 0
+/// elsewhere, against `gt` (255 skipped), in one pass over the voxels: a voxel is labelled exactly
+/// for the shifts below its margin, so it counts once, in the bucket of how many shifts that is, and
+/// each shift's matrix is a sum over buckets. The fused 1:1 grid's ~50 shifts per ranking cost what
+/// one did (2026-12-25: the per-shift passes took ~10 min a fold).
+fn confusions_by_shift(
+    label: &[u8],
+    margin: &[f32],
+    gt: &[u8],
+    shifts: &[f32],
+) -> Result<Vec<Confusion>> {
+    ensure!(
+        label.len() == gt.len() && margin.len() == gt.len(),
+        "{} labels and {} margins for {} voxels",
+        label.len(),
+        margin.len(),
+        gt.len()
+    );
+    let mut order: Vec<usize> = (0..shifts.len()).collect();
+    order.sort_by(|&a, &b| shifts[a].total_cmp(&shifts[b]));
+    let sorted: Vec<f32> = order.iter().map(|&i| shifts[i]).collect();
+    // bucket[k][l][g]: voxels labelled `l` under exactly the k lowest shifts.
+    let mut bucket = vec![[[0u64; NUM_CLASSES]; NUM_CLASSES]; sorted.len() + 1];
+    for ((&l, &m), &g) in label.iter().zip(margin).zip(gt) {
+        if g == lmsc_runtime::grid::IGNORE_LABEL {
+            continue;
+        }
+        ensure!(
+            (l as usize) < NUM_CLASSES && (g as usize) < NUM_CLASSES,
+            "label {l}, truth {g}: scored voxels hold classes 0..{}",
+            NUM_CLASSES - 1
+        );
+        // `m > e` for the k lowest shifts; a NaN margin beats none.
+        let k = sorted.partition_point(|&e| m > e);
+        bucket[k][l as usize][g as usize] += 1;
+    }
+    let mut out = vec![Confusion::new(); shifts.len()];
+    for (j, &i) in order.iter().enumerate() {
+        let c = &mut out[i].conf;
+        for (k, b) in bucket.iter().enumerate() {
+            for (l, row) in b.iter().enumerate() {
+                for (g, &n) in row.iter().enumerate() {
+                    // Labelled under shift j when it is among the k lowest.
+                    c[if j < k { l } else { 0 }][g] += n;
+                }
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// One eval-mode pass over `ds`: for each of `settings` (outer, over the class `shares`) and each
@@ -146,6 +197,30 @@ pub struct FoldSweep {
 mod tests {
     use super::super::{occupied_shares, EMPTIES};
     use super::*;
+
+    /// The bucketed confusions equal one pass per shift, with a margin equal to a shift (not
+    /// labelled: `m > e` is strict), a NaN margin, an infinite one (a hit voxel), ignored truth and
+    /// shifts given out of order.
+    #[test]
+    fn confusions_by_shift_equal_one_pass_per_shift() {
+        let label = [3u8, 5, 1, 19, 7, 2, 9, 4];
+        let margin = [0.5f32, -1.0, 1.0, f32::NAN, f32::INFINITY, 2.5, 0.0, 1.5];
+        let gt = [3u8, 0, 1, 19, 255, 2, 0, 4];
+        let shifts = [1.0f32, -0.5, 0.0, 2.0, 1.0];
+        let got = confusions_by_shift(&label, &margin, &gt, &shifts).unwrap();
+        for (e, c) in shifts.iter().zip(&got) {
+            let pred: Vec<u8> = label
+                .iter()
+                .zip(&margin)
+                .map(|(&l, &m)| if m > *e { l } else { 0 })
+                .collect();
+            let mut want = Confusion::new();
+            want.add(&pred, &gt, None).unwrap();
+            assert_eq!(c, &want, "shift {e}");
+        }
+        assert_ne!(got[1], got[3], "the shifts must change something");
+        assert!(confusions_by_shift(&[20], &[0.0], &[1], &[0.0]).is_err());
+    }
 
     #[test]
     fn the_sweep_labels_every_setting_as_its_bias_added_to_the_logits_would() {
