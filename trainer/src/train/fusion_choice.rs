@@ -36,10 +36,12 @@ pub const PAIRS: [(f32, f32); 6] = [
     (0.5, 1.0),
 ];
 
-/// The 1:8 weights tried with every pair, 0 first. The 1:8 head costs ~1/512 of the 1:1 head and
-/// the 1:1 graph computes its input anyway; on the `runs/r22` folds the 1:4 weight climbed to 0.75
-/// as the 1:2 one stayed at 0.5, so the next coarser head may add more (2026-12-25).
-pub const W8: [f32; 3] = [0.0, 0.25, 0.5];
+/// The 1:8 weights tried with every pair. Only 0: on the `runs/r22` folds (2026-12-25) 1:8 weights
+/// of 0.25 and 0.5 never beat the best pair without one (10.16 against 10.20 mIoU, shipped
+/// adjustment), and the three times larger grid lowered the nested figure to 60.6 / 9.97 (60.9 /
+/// 10.14 without them): more candidates, more choosing on noise. The fused graph and the runtime
+/// take a 1:8 term; the grid can try one again here.
+pub const W8: [f32; 1] = [0.0];
 
 /// Every weight triple `(w_1:2, w_1:4, w_1:8)` tried: each pair of [`PAIRS`] with each of [`W8`],
 /// the 1:8-free ones first (so a tie keeps the earlier grid's choice).
@@ -52,13 +54,14 @@ pub fn grid() -> Vec<(f32, f32, f32)> {
 /// The 1:1 adjustments tried with each weight pair: tau from the plain head's choice (0.75 on the
 /// `runs/r17` folds) up, the floor it chose, empty shifts from 0 up (`runs/r18` chose tau 1 with +0.75,
 /// the edge of its grid then, so the shifts reach further now; `runs/r22` and `runs/r24` chose +1.25,
-/// the edge again, and one r22 fold tau 1.25, so both grids grew on 2026-12-25; `runs/r24` then chose
-/// tau 0.75 and +2, both edges of that grid). Each (tau, floor) is one ranking of the occupied classes
-/// for all its shifts, so taus cost and shifts hardly do.
+/// the edge again, and one r22 fold tau 1.25, so both grids grew on 2026-12-25: `runs/r24`'s Lovász
+/// heads went from 58.9 / 10.16 to 61.2 / 10.64 nested with it; tau from 0.5 and shifts to +3, tried
+/// with the 1:8 weights, are not kept). Each (tau, floor) is one ranking of the occupied classes for
+/// all its shifts, so taus cost and shifts hardly do.
 pub fn fine_settings() -> Vec<Setting> {
     let mut v = Vec::new();
-    for tau in [0.5, 0.75, 1.0, 1.25, 1.5] {
-        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0] {
+    for tau in [0.75, 1.0, 1.25, 1.5] {
+        for empty in [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0] {
             v.push(Setting {
                 tau,
                 floor: 3e-2,
@@ -514,7 +517,7 @@ mod tests {
         let g = grid();
         assert_eq!(g[0], (0.0, 0.0, 0.0));
         assert!(g.contains(&(0.5, 0.5, 0.0)) && g.contains(&(0.0, 0.5, 0.0)));
-        assert!(g.contains(&(0.5, 0.75, 0.25)) && g.len() == PAIRS.len() * W8.len());
+        assert!(g.contains(&(0.5, 0.75, 0.0)) && g.len() == PAIRS.len() * W8.len());
         // The earlier grid's pairs come first, so a tie keeps its choice.
         assert!(g[..PAIRS.len()].iter().all(|t| t.2 == 0.0));
         for (i, p) in g.iter().enumerate() {
