@@ -286,8 +286,9 @@ fn real_data(a: &PipelineArgs, o: &Outcome) -> String {
                       The shipped 1:1 output is `l_1:1 + up(w_1:2 lp_1:2 + up(w_1:4 lp_1:4 + up(w_1:8 lp_1:8)))`:\n\
                       the coarse heads' log-probabilities (after their logit adjustment) added to the 1:1 logits\n\
                       of the fine voxels each coarse voxel covers (`trainer/src/model/fusion.rs`; the 1:1 graph\n\
-                      runs the small heads too; a zero weight leaves its head out). The weights and the 1:1 head's adjustment (chosen again on the\n\
-                      fused scores; the shipped 1:1 head carries this one, not the table above's) are chosen\n\
+                      runs the small heads too; a zero weight leaves its head out). The weights and the 1:1\n\
+                      head's adjustment (chosen again on the fused scores; the shipped 1:1 head carries this one,\n\
+                      not the table above's) are chosen\n\
                       after the adjustment, nested the same way: a fold is scored with the coarse heads' nested\n\
                       adjustment and the candidate the other folds chose under it.\n\n";
                 s += &fc.markdown();
