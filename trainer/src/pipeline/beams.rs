@@ -2,15 +2,18 @@
 //! finished job's fold models score their held-out frames with the inputs cut to 32, 16 and 8 layers
 //! ([`crate::data::layers`]; ground truth unchanged), and the logit adjustment and the fusion are
 //! chosen nested over the folds on those inputs as the job chose them on the full ones, so each row
-//! is the job's own nested figure at that layer count (64 reproduces the job's). Not a stage of the
-//! default job: ~6 min per layer count on 2 cores.
+//! is the job's own nested figure at that layer count (64 reproduces the job's). The shipped graphs
+//! carry the 64-layer choices for every sensor, so each count is also scored with those
+//! ([`crate::train::fixed_choice`]): what a thinner sensor gets from the graphs as shipped. Not a
+//! stage of the default job: ~6 min per layer count on 2 cores.
 
 use super::PipelineArgs;
 use crate::data::layers::{self, LAYER_COUNTS};
 use crate::data::real::{self, RealData, RealOptions};
+use crate::train::logit_adjust::Adjustment;
 use crate::train::protocol::{self, ProtocolReport};
 use crate::train::run_log::RunPaths;
-use crate::train::{fusion_choice, logit_adjust};
+use crate::train::{fixed_choice, fusion_choice, logit_adjust};
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use lmsc_runtime::formats::voxel::read_packed;
@@ -36,8 +39,11 @@ pub struct LayerRow {
     pub frames: usize,
     /// Mean occupied share of the input grids.
     pub input_occupied: f64,
-    /// (scale, nested IoU, nested mIoU): 1:1 with the fusion, the coarser scales adjusted.
+    /// (scale, nested IoU, nested mIoU): 1:1 with the fusion, the coarser scales adjusted, both
+    /// chosen again on this count's inputs.
     pub scales: Vec<(String, f64, f64)>,
+    /// The same with each fold's adjustment and fusion as the job chose them (on 64 layers).
+    pub job_choices: Vec<(String, f64, f64)>,
 }
 
 /// Scores every requested layer count; writes `RUN/real/layers.{md,json}` and the stages' reports in
@@ -71,6 +77,8 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
             a.run.display()
         );
     }
+    let job_adj: Adjustment = read_stage(&dir, "adjust")?;
+    let job_fusion: fusion_choice::FusionChoice = read_stage(&dir, "fusion")?;
     let schedule = super::real::schedule(a, Path::new(super::COMMITTED_PRETRAINED));
     let mut rows = Vec::new();
     for &n in &b.layers {
@@ -117,12 +125,43 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
                 c.nested.iter().map(|x| x.1).sum::<f64>() / k,
             ));
         }
+        let fused = fixed_choice::fused_confusions(&real_n, &report, &job_adj, &job_fusion, &out)?;
+        let mut job_choices = vec![(
+            "1:1".to_string(),
+            mean(fused.iter().map(|c| c.completion().0)),
+            mean(fused.iter().map(|c| c.miou())),
+        )];
+        for (scale, figures) in fixed_choice::coarse_figures(&job_adj, &adj)? {
+            job_choices.push((
+                scale,
+                mean(figures.iter().map(|x| x.0)),
+                mean(figures.iter().map(|x| x.1)),
+            ));
+        }
+        if n == 64 {
+            // The same folds, inputs and choices as the job's: its nested figure again, or the
+            // folds or their reports changed since the job ran.
+            let (u, m) = job_fusion.nested_mean();
+            eprintln!(
+                "64 layers with the job's choices: 1:1 {:.2} / {:.2}; the job's nested figure: {:.2} / {:.2}{}",
+                100.0 * job_choices[0].1,
+                100.0 * job_choices[0].2,
+                100.0 * u,
+                100.0 * m,
+                if (u - job_choices[0].1).abs() + (m - job_choices[0].2).abs() > 1e-9 {
+                    " (they differ: were the folds trained or chosen again after the job?)"
+                } else {
+                    ""
+                }
+            );
+        }
         let (frames, input_occupied) = occupancy(&real_n.eval_root, &data.sequences)?;
         let row = LayerRow {
             layers: n,
             frames,
             input_occupied,
             scales,
+            job_choices,
         };
         eprintln!("{}", markdown(std::slice::from_ref(&row)));
         rows.push(row);
@@ -131,6 +170,28 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
     logit_adjust::write_report(&dir, "layers", &table, &rows)?;
     print!("{table}");
     Ok(rows)
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    s / n.max(1) as f64
+}
+
+/// A stage's `NAME.json` the job wrote into `dir`.
+fn read_stage<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<T> {
+    let path = dir.join(format!("{name}.json"));
+    let bytes = std::fs::read(&path).with_context(|| {
+        format!(
+            "reading {}: run the job first (`trainer pipeline` with the same --out), then this",
+            path.display()
+        )
+    })?;
+    serde_json::from_slice(&bytes).with_context(|| {
+        format!(
+            "{} is not this build's: run the job's choices again (`trainer pipeline` with the same --out)",
+            path.display()
+        )
+    })
 }
 
 /// `out/fold_K` -> `dir/fold_K`: the stages find each fold's checkpoint where they look, and write
@@ -165,17 +226,31 @@ fn occupancy(root: &Path, sequences: &[String]) -> Result<(usize, f64)> {
     Ok((frames, sum / frames.max(1) as f64))
 }
 
-/// The study's table: one row per layer count, IoU / mIoU per scale (percent).
+/// The study's tables, one row per layer count, IoU / mIoU per scale (percent): first with the job's
+/// choices (the graphs as shipped), then with the choices made again at each count.
 pub fn markdown(rows: &[LayerRow]) -> String {
+    if rows.is_empty() {
+        return String::new();
+    }
+    format!(
+        "Each fold with the adjustment and fusion the job chose for it on 64 layers (the shipped graphs):\n\n{}\n\
+         The adjustment and fusion chosen again, nested, on each count's inputs (a per-sensor choice the \
+         graphs do not carry):\n\n{}",
+        table(rows, |r| &r.job_choices),
+        table(rows, |r| &r.scales)
+    )
+}
+
+fn table(rows: &[LayerRow], figures: impl Fn(&LayerRow) -> &[(String, f64, f64)]) -> String {
     let Some(first) = rows.first() else {
         return String::new();
     };
     let mut s = String::from("| layers | frames | input occupied |");
-    for (scale, _, _) in &first.scales {
-        s += &format!(" {scale} IoU / mIoU |");
+    for (scale, _, _) in figures(first) {
+        s += &format!(" {} IoU / mIoU |", scale.replace('_', ":"));
     }
     s += "\n|---|---|---|";
-    s += &"---|".repeat(first.scales.len());
+    s += &"---|".repeat(figures(first).len());
     s += "\n";
     for r in rows {
         s += &format!(
@@ -184,7 +259,7 @@ pub fn markdown(rows: &[LayerRow]) -> String {
             r.frames,
             100.0 * r.input_occupied
         );
-        for (_, iou, miou) in &r.scales {
+        for (_, iou, miou) in figures(r) {
             s += &format!(" {:.1} / {:.2} |", 100.0 * iou, 100.0 * miou);
         }
         s += "\n";
@@ -197,22 +272,35 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_table_has_a_row_per_count_and_a_column_per_scale() {
+    fn the_tables_have_a_row_per_count_and_a_column_per_scale() {
         let row = |layers, iou| LayerRow {
             layers,
             frames: 20,
             input_occupied: 0.0061,
-            scales: vec![("1:1".into(), iou, 0.101), ("1:2".into(), 0.67, 0.1)],
+            scales: vec![("1:1".into(), iou, 0.101), ("1_2".into(), 0.67, 0.1)],
+            job_choices: vec![("1:1".into(), iou - 0.1, 0.09), ("1_2".into(), 0.6, 0.1)],
         };
         let t = markdown(&[row(64, 0.612), row(8, 0.3)]);
-        let lines: Vec<&str> = t.lines().collect();
-        assert_eq!(lines.len(), 4, "{t}");
-        assert!(lines[0].contains("1:1 IoU / mIoU") && lines[0].contains("1:2 IoU / mIoU"));
+        let lines: Vec<&str> = t.lines().filter(|l| l.starts_with('|')).collect();
+        assert_eq!(lines.len(), 8, "{t}");
         assert!(
-            lines[2].starts_with("| 64 | 20 | 0.61% | 61.2 / 10.10 |"),
+            lines[0].contains("1:1 IoU / mIoU") && lines[0].contains("1:2 IoU / mIoU"),
+            "{t}"
+        );
+        // The job's choices first, then the choices made again.
+        assert!(
+            lines[2].starts_with("| 64 | 20 | 0.61% | 51.2 / 9.00 | 60.0 / 10.00 |"),
             "{t}"
         );
         assert!(lines[3].starts_with("| 8 |"), "{t}");
+        assert!(
+            lines[6].starts_with("| 64 | 20 | 0.61% | 61.2 / 10.10 |"),
+            "{t}"
+        );
+        assert!(
+            t.find("on 64 layers").unwrap() < t.find("chosen again").unwrap(),
+            "{t}"
+        );
         assert_eq!(markdown(&[]), "");
     }
 }

@@ -248,7 +248,7 @@ fn add_up(a: &Tensor, b: &Tensor, f: i64) -> Result<Tensor> {
 /// `fine + up(w_2 lp_2 + up(w_4 lp_4 + ...))` over `terms` (finest first, each half the next's
 /// resolution), summed coarsest first as the fused graph sums; zero-weight terms are left out, as
 /// [`Fusion::active`] leaves them out of the graph.
-fn fused_sum(fine: &Tensor, terms: &[(&Tensor, f32)]) -> Result<Tensor> {
+pub(crate) fn fused_sum(fine: &Tensor, terms: &[(&Tensor, f32)]) -> Result<Tensor> {
     let mut acc: Option<(Tensor, i64)> = None;
     for (i, &(lp, w)) in terms.iter().enumerate().rev() {
         if w == 0.0 {
@@ -268,7 +268,11 @@ fn fused_sum(fine: &Tensor, terms: &[(&Tensor, f32)]) -> Result<Tensor> {
 }
 
 /// The setting an adjustment gives `scale` (nested for `fold`, or the shipped one).
-fn setting(adj: &Adjustment, scale: Scale, fold: Option<usize>) -> Result<(Setting, (f64, f64))> {
+pub(crate) fn setting(
+    adj: &Adjustment,
+    scale: Scale,
+    fold: Option<usize>,
+) -> Result<(Setting, (f64, f64))> {
     let c = adj
         .scales
         .iter()

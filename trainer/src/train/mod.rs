@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod curve;
 pub mod evaluate;
 pub mod fit;
+pub mod fixed_choice;
 pub mod fusion_choice;
 pub mod logit_adjust;
 pub mod loss;
