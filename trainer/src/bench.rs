@@ -98,8 +98,14 @@ pub struct TrainStepTiming {
     pub peak_rss_mib: Option<f64>,
 }
 
-/// Full training steps (forward over all heads, the 4-scale loss, backward, Adam) on random data.
-pub fn bench_train(batch: usize, iters: usize, grid: GridDims) -> Result<TrainStepTiming> {
+/// Full training steps (forward over all heads, the 4-scale loss, backward, Adam) on random data:
+/// every class present in the targets, the Lovász term's dearest case.
+pub fn bench_train(
+    batch: usize,
+    iters: usize,
+    grid: GridDims,
+    lovasz: Lovasz,
+) -> Result<TrainStepTiming> {
     tch::manual_seed(0);
     let cfg = ModelConfig {
         grid,
@@ -127,7 +133,7 @@ pub fn bench_train(batch: usize, iters: usize, grid: GridDims) -> Result<TrainSt
     for k in 0..=iters.max(1) {
         let t = Instant::now();
         let outs = net.forward(&x, &scales, true)?;
-        let (loss, _) = total_loss(&outs, &targets, &w, Lovasz::OFF)?;
+        let (loss, _) = total_loss(&outs, &targets, &w, lovasz)?;
         adam.zero_grad();
         loss.backward();
         adam.step();

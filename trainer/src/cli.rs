@@ -284,6 +284,13 @@ pub struct BenchTrainArgs {
     /// libtorch intra-op threads, 0 = automatic [default: automatic, one per physical core].
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Also time the step with a Lovász-softmax term of this weight at every scale (every class,
+    /// as `train --lovasz W`), alternating with the plain step round by round (issue 40's cost).
+    #[arg(long, default_value_t = 0.0)]
+    pub lovasz: f64,
+    /// Rounds of the alternation with `--lovasz`.
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
 }
 
 impl TrainArgs {

@@ -7,6 +7,7 @@ use crate::model::info::{default_variants, model_info};
 use crate::model::{ModelConfig, Variant};
 use crate::train::checkpoint;
 use crate::train::fit;
+use crate::train::loss::{Lovasz, LovaszClasses};
 use crate::train::options::{parse_device, MixData, TrainOptions};
 use anyhow::{bail, Context, Result};
 use lmsc_runtime::grid::NUM_CLASSES;
@@ -166,15 +167,46 @@ pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
     if let Some(t) = crate::cli::threads(a.threads) {
         tch::set_num_threads(t as i32);
     }
-    for &b in &a.batch {
-        let t = bench::bench_train(b, a.iters, a.grid)?;
+    println!(
+        "CPU: {}, {} libtorch threads",
+        lmsc_runtime::engine::tuning::cpu_model(),
+        tch::get_num_threads()
+    );
+    let line = |b: usize, t: &bench::TrainStepTiming, what: &str| {
         let rss = t
             .peak_rss_mib
             .map(|m| format!("{m:.0} MiB"))
             .unwrap_or_else(|| "n/a".into());
         println!(
-            "training step, batch {b}, grid {}: median {:.3} s, peak RSS so far {rss}",
+            "training step{what}, batch {b}, grid {}: median {:.3} s, peak RSS so far {rss}",
             a.grid, t.median_s
+        );
+    };
+    let lovasz = Lovasz {
+        weight: a.lovasz,
+        classes: LovaszClasses::All,
+    };
+    for &b in &a.batch {
+        if a.lovasz <= 0.0 {
+            line(b, &bench::bench_train(b, a.iters, a.grid, Lovasz::OFF)?, "");
+            continue;
+        }
+        let mut ratios = Vec::new();
+        for r in 1..=a.rounds.max(1) {
+            let off = bench::bench_train(b, a.iters, a.grid, Lovasz::OFF)?;
+            let on = bench::bench_train(b, a.iters, a.grid, lovasz)?;
+            line(b, &off, &format!(" (round {r}, cross-entropy only)"));
+            line(b, &on, &format!(" (round {r}, + Lovász x {})", a.lovasz));
+            ratios.push(on.median_s / off.median_s);
+        }
+        ratios.sort_by(f64::total_cmp);
+        println!(
+            "batch {b}: with Lovász / without, per round: {}",
+            ratios
+                .iter()
+                .map(|r| format!("{r:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     Ok(())
