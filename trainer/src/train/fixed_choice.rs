@@ -11,10 +11,10 @@ use super::logit_adjust::{Adjustment, HeldOut, Scorer, Setting};
 use super::protocol::ProtocolReport;
 use crate::data::real::RealData;
 use anyhow::{ensure, Context, Result};
-use lmsc_runtime::grid::{Scale, NUM_CLASSES};
+use lmsc_runtime::grid::Scale;
 use lmsc_runtime::metrics::Confusion;
 use std::path::Path;
-use tch::{Kind, Tensor};
+use tch::Kind;
 
 /// A scale's name and each fold's (IoU, mIoU), fractions.
 pub type ScaleFigures = (String, Vec<(f64, f64)>);
@@ -89,26 +89,18 @@ pub fn fused_confusions(
                 coarse(Scale::S1_4)?,
                 coarse(Scale::S1_8)?,
             );
-            let HeldOut {
-                net,
-                shares: q,
-                frames: ds,
-            } = HeldOut::load(real, &f.fold, dir)?;
-            let device = net.device();
-            let bias = |s: &Setting| {
-                Tensor::from_slice(&s.bias(&q))
-                    .view([1, NUM_CLASSES as i64, 1, 1, 1])
-                    .to_device(device)
-            };
+            let held = HeldOut::load(real, &f.fold, dir)?;
+            let device = held.net.device();
+            let bias = |s: &Setting| s.bias_tensor(&held.shares, device);
             let fine = [cand.fine];
-            let scorer = Scorer::new(&fine, &q, device);
+            let scorer = Scorer::new(&fine, &held.shares, device);
             let mut conf = [Confusion::new()];
-            for b in eval_loader(&ds, None, 1) {
+            for b in eval_loader(&held.frames, None, 1) {
                 let b = b?;
                 let (x, targets) = batch_tensors(&b, &scales, device)?;
                 let gt = to_u8(&targets[0])?;
                 tch::no_grad(|| -> Result<()> {
-                    let outs = net.forward(&x, &scales, false)?;
+                    let outs = held.net.forward(&x, &scales, false)?;
                     let lp =
                         |i: usize, s: &Setting| (&outs[i] + bias(s)).f_log_softmax(1, Kind::Float);
                     let Candidate { w2, w4, w8, .. } = *cand;

@@ -344,11 +344,7 @@ pub fn run(
             frames: ds,
         } = HeldOut::load(real, &f.fold, dir)?;
         let device = net.device();
-        let bias = |s: &Setting| {
-            Tensor::from_slice(&s.bias(&q))
-                .view([1, NUM_CLASSES as i64, 1, 1, 1])
-                .to_device(device)
-        };
+        let bias = |s: &Setting| s.bias_tensor(&q, device);
         let scorer = Scorer::new(&fine, &q, device);
         for b in eval_loader(&ds, None, 1) {
             let b = b?;

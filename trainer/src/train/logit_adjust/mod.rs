@@ -104,6 +104,13 @@ impl Setting {
         b
     }
 
+    /// [`Setting::bias`] as a `[1, C, 1, 1, 1]` tensor on `device`, to add to a head's logits.
+    pub(crate) fn bias_tensor(&self, shares: &[f64; NUM_CLASSES], device: tch::Device) -> Tensor {
+        Tensor::from_slice(&self.bias(shares))
+            .view([1, NUM_CLASSES as i64, 1, 1, 1])
+            .to_device(device)
+    }
+
     /// The same setting with the empty logit unshifted: what the occupied classes' ranking depends on.
     fn occupied_only(&self) -> Setting {
         Setting {

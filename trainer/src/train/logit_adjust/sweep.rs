@@ -41,11 +41,7 @@ impl<'a> Scorer<'a> {
             .collect();
         let shifts = ranks
             .iter()
-            .map(|r| {
-                Tensor::from_slice(&r.bias(shares))
-                    .view([1, NUM_CLASSES as i64, 1, 1, 1])
-                    .to_device(device)
-            })
+            .map(|r| r.bias_tensor(shares, device))
             .collect();
         Scorer {
             settings,
