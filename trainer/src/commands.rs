@@ -167,6 +167,12 @@ pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
     if let Some(t) = crate::cli::threads(a.threads) {
         tch::set_num_threads(t as i32);
     }
+    if !(a.lovasz.is_finite() && a.lovasz >= 0.0) {
+        bail!(
+            "--lovasz {}: the term's weight must be 0 (off) or positive",
+            a.lovasz
+        );
+    }
     println!(
         "CPU: {}, {} libtorch threads",
         lmsc_runtime::engine::tuning::cpu_model(),
@@ -214,4 +220,26 @@ pub fn bench_train(a: &BenchTrainArgs) -> Result<()> {
 
 pub fn default_pipeline() -> Result<()> {
     crate::pipeline::run_pipeline(&crate::pipeline::PipelineArgs::default())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A negative or NaN Lovász weight is refused before any step runs (0 means off).
+    #[test]
+    fn bench_train_refuses_a_negative_lovasz_weight() {
+        for w in [-1.0, f64::NAN] {
+            let a = BenchTrainArgs {
+                batch: vec![1],
+                iters: 1,
+                grid: "8x8x8".parse().unwrap(),
+                threads: Some(1),
+                lovasz: w,
+                rounds: 1,
+            };
+            let e = bench_train(&a).unwrap_err().to_string();
+            assert!(e.contains("--lovasz") && e.contains("positive"), "{e}");
+        }
+    }
 }
