@@ -5,7 +5,8 @@
 //! is the job's own nested figure at that layer count (64 reproduces the job's). The shipped graphs
 //! carry the 64-layer choices for every sensor, so each count is also scored with those
 //! ([`crate::train::fixed_choice`]): what a thinner sensor gets from the graphs as shipped. Not a
-//! stage of the default job: ~6 min per layer count on 2 cores.
+//! stage of the default job: ~6 min per layer count on 2 cores with the grids of 2026-12-24; 23 min
+//! for one count on 2026-12-25 (the wider coarse grid and the second scoring, beside builds).
 
 use super::PipelineArgs;
 use crate::data::layers::{self, LAYER_COUNTS};
