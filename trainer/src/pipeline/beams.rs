@@ -20,6 +20,7 @@ use clap::Args;
 use lmsc_runtime::formats::voxel::read_packed;
 use lmsc_runtime::grid::GridDims;
 use lmsc_runtime::kitti::Sequence;
+use lmsc_runtime::metrics::Confusion;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -112,7 +113,11 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
         };
         report.write(&out)?;
         let adj = logit_adjust::run(&real_n, &report, &out)?;
-        let fc = fusion_choice::run(&real_n, &report, &adj, &out)?;
+        let picks = fixed_choice::fixed_picks(&job_adj, &job_fusion, report.folds.len())?;
+        let mut fused = vec![Confusion::new(); picks.len()];
+        let fc = fusion_choice::run_observed(&real_n, &report, &adj, &out, |g, b| {
+            picks[g].score(b, &mut fused[g])
+        })?;
         let mut scales = vec![("1:1".to_string(), fc.nested_mean().0, fc.nested_mean().1)];
         for c in adj
             .scales
@@ -126,7 +131,6 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
                 c.nested.iter().map(|x| x.1).sum::<f64>() / k,
             ));
         }
-        let fused = fixed_choice::fused_confusions(&real_n, &report, &job_adj, &job_fusion, &out)?;
         let mut job_choices = vec![(
             "1:1".to_string(),
             mean(fused.iter().map(|c| c.completion().0)),

@@ -5,16 +5,12 @@
 //! 64-layer choices. `trainer beams` reports these figures beside the ones chosen again at each layer
 //! count, which a sensor-specific adjustment would give but the graphs do not (issue 42).
 
-use super::evaluate::{batch_tensors, eval_loader, to_u8};
-use super::fusion_choice::{self, Candidate, FusionChoice};
-use super::logit_adjust::{Adjustment, HeldOut, Scorer, Setting};
-use super::protocol::ProtocolReport;
-use crate::data::real::RealData;
+use super::fusion_choice::{self, Candidate, FusionChoice, HeldOutBatch};
+use super::logit_adjust::{Adjustment, Scorer, Setting};
 use anyhow::{ensure, Context, Result};
 use lmsc_runtime::grid::Scale;
 use lmsc_runtime::metrics::Confusion;
-use std::path::Path;
-use tch::Kind;
+use tch::{Kind, Tensor};
 
 /// A scale's name and each fold's (IoU, mIoU), fractions.
 pub type ScaleFigures = (String, Vec<(f64, f64)>);
@@ -61,71 +57,79 @@ fn index_of(settings: &[Setting], s: &Setting) -> Result<usize> {
     })
 }
 
-/// Each fold's fused 1:1 confusion on `report`'s scores, with the fusion candidate and the coarse
-/// heads' adjustment `job` / `fusion` chose for that fold.
-pub fn fused_confusions(
-    real: &RealData,
-    report: &ProtocolReport,
+/// One fold's fusion as its job chose it: the weights and 1:1 adjustment, and the coarse heads'
+/// settings their terms are adjusted with.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FixedPick {
+    pub candidate: Candidate,
+    /// The 1:2, 1:4 and 1:8 settings.
+    pub coarse: [Setting; 3],
+}
+
+/// Per fold, the pick `job` / `fusion` made for it; `folds` is how many the new scores have.
+pub fn fixed_picks(
     job: &Adjustment,
     fusion: &FusionChoice,
-    dir: &Path,
-) -> Result<Vec<Confusion>> {
+    folds: usize,
+) -> Result<Vec<FixedPick>> {
     ensure!(
-        fusion.nested_choice.len() == report.folds.len(),
-        "the job's fusion has {} folds, these scores {}: score the job's own folds",
+        fusion.nested_choice.len() == folds,
+        "the job's fusion has {} folds, these scores {folds}: score the job's own folds",
         fusion.nested_choice.len(),
-        report.folds.len()
     );
-    let scales = [Scale::S1_1, Scale::S1_2, Scale::S1_4, Scale::S1_8];
-    report
-        .folds
+    fusion
+        .nested_choice
         .iter()
-        .zip(&fusion.nested_choice)
         .enumerate()
-        .map(|(g, (f, cand))| {
+        .map(|(g, &candidate)| {
             let coarse = |s| fusion_choice::setting(job, s, Some(g)).map(|x| x.0);
-            let (s12, s14, s18) = (
-                coarse(Scale::S1_2)?,
-                coarse(Scale::S1_4)?,
-                coarse(Scale::S1_8)?,
-            );
-            let held = HeldOut::load(real, &f.fold, dir)?;
-            let device = held.net.device();
-            let bias = |s: &Setting| s.bias_tensor(&held.shares, device);
-            let fine = [cand.fine];
-            let scorer = Scorer::new(&fine, &held.shares, device);
-            let mut conf = [Confusion::new()];
-            for b in eval_loader(&held.frames, None, 1) {
-                let b = b?;
-                let (x, targets) = batch_tensors(&b, &scales, device)?;
-                let gt = to_u8(&targets[0])?;
-                tch::no_grad(|| -> Result<()> {
-                    let outs = held.net.forward(&x, &scales, false)?;
-                    let lp =
-                        |i: usize, s: &Setting| (&outs[i] + bias(s)).f_log_softmax(1, Kind::Float);
-                    let Candidate { w2, w4, w8, .. } = *cand;
-                    let scores = fusion_choice::fused_sum(
-                        &outs[0],
-                        &[
-                            (&lp(1, &s12)?, w2),
-                            (&lp(2, &s14)?, w4),
-                            (&lp(3, &s18)?, w8),
-                        ],
-                    )?;
-                    scorer.score(&scores, &x, Scale::S1_1, &gt, &mut conf)?;
-                    Ok(())
-                })?;
-            }
-            let [c] = conf;
-            Ok(c)
+            Ok(FixedPick {
+                candidate,
+                coarse: [
+                    coarse(Scale::S1_2)?,
+                    coarse(Scale::S1_4)?,
+                    coarse(Scale::S1_8)?,
+                ],
+            })
         })
         .collect()
+}
+
+impl FixedPick {
+    /// Adds this pick's fused 1:1 labels of one held-out batch to `conf`.
+    pub fn score(&self, b: &HeldOutBatch, conf: &mut Confusion) -> Result<()> {
+        let HeldOutBatch {
+            outs,
+            x,
+            gt,
+            shares,
+        } = *b;
+        ensure!(outs.len() == 4, "a fused 1:1 needs the four heads' logits");
+        let device = outs[0].device();
+        let Candidate { w2, w4, w8, fine } = self.candidate;
+        // A zero-weight term is left out of the sum, so its log-softmax is not worth computing.
+        let lp = |i: usize, w: f32| -> Result<Tensor> {
+            if w == 0.0 {
+                return Ok(outs[i].shallow_clone());
+            }
+            let bias = self.coarse[i - 1].bias_tensor(shares, device);
+            Ok((&outs[i] + bias).f_log_softmax(1, Kind::Float)?)
+        };
+        let scores = fusion_choice::fused_sum(
+            &outs[0],
+            &[(&lp(1, w2)?, w2), (&lp(2, w4)?, w4), (&lp(3, w8)?, w8)],
+        )?;
+        let fine = [fine];
+        let scorer = Scorer::new(&fine, shares, device);
+        scorer.score(&scores, x, Scale::S1_1, gt, std::slice::from_mut(conf))
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::train::logit_adjust::ScaleChoice;
+    use lmsc_runtime::grid::NUM_CLASSES;
 
     fn choice(scale: &str, nested: Vec<Setting>, iou: Vec<Vec<f64>>) -> ScaleChoice {
         let miou = iou
@@ -142,6 +146,83 @@ mod tests {
             class_iou_before: vec![],
             class_iou_chosen: vec![],
         }
+    }
+
+    /// A pick's fused 1:1 labels, written out term by term: each coarse head's log-softmax under its
+    /// own setting, weighted and upsampled by repetition, the 1:1 setting's shift, and the
+    /// observed-voxel rule. Distinct settings per scale, so a head adjusted with another's setting
+    /// shows; the zero 1:2 weight checks that a left-out term is left out.
+    #[test]
+    fn a_pick_scores_the_fused_labels_its_settings_and_weights_make() {
+        use crate::train::evaluate::{hit_mask, to_u8};
+        use tch::{Device, Tensor};
+        tch::manual_seed(7);
+        let (c, d) = (NUM_CLASSES as i64, [16i64, 16, 8]);
+        let at = |f: i64| [1, c, d[0] / f, d[1] / f, d[2] / f];
+        let outs: Vec<Tensor> = [1, 2, 4, 8]
+            .iter()
+            .map(|&f| Tensor::randn(at(f), (Kind::Float, Device::Cpu)) * 3.0)
+            .collect();
+        let x = Tensor::rand([1, d[0], d[1], d[2]], (Kind::Float, Device::Cpu)).gt(0.9);
+        let gt = to_u8(&Tensor::randint(
+            c,
+            [1, d[0], d[1], d[2]],
+            (Kind::Int64, Device::Cpu),
+        ))
+        .unwrap();
+        let mut shares = [0.0; NUM_CLASSES];
+        for (k, q) in shares.iter_mut().enumerate() {
+            *q = (k as f64 + 1.0) / 210.0;
+        }
+        let set = |tau, empty| Setting {
+            tau,
+            floor: 1e-2,
+            empty,
+        };
+        let pick = FixedPick {
+            candidate: Candidate {
+                w2: 0.0,
+                w4: 0.75,
+                w8: 0.25,
+                fine: set(1.0, 0.5),
+            },
+            coarse: [set(0.25, 2.0), set(0.5, -1.0), set(0.75, 1.5)],
+        };
+        let batch = HeldOutBatch {
+            outs: &outs,
+            x: &x,
+            gt: &gt,
+            shares: &shares,
+        };
+        let mut got = Confusion::new();
+        pick.score(&batch, &mut got).unwrap();
+
+        let up = |t: Tensor, f: i64| {
+            t.repeat_interleave_self_int(f, 2, None)
+                .repeat_interleave_self_int(f, 3, None)
+                .repeat_interleave_self_int(f, 4, None)
+        };
+        let term = |i: usize, w: f64| {
+            let lp = (&outs[i] + pick.coarse[i - 1].bias_tensor(&shares, Device::Cpu))
+                .log_softmax(1, Kind::Float);
+            up(lp * w, 1 << i)
+        };
+        let fused = &outs[0]
+            + term(2, 0.75)
+            + term(3, 0.25)
+            + pick.candidate.fine.bias_tensor(&shares, Device::Cpu);
+        let (top, arg) = fused.narrow(1, 1, c - 1).max_dim(1, false);
+        let keep = top
+            .gt_tensor(&fused.select(1, 0))
+            .logical_or(&hit_mask(&x, Scale::S1_1).unwrap());
+        let labels = (arg + 1) * keep.to_kind(Kind::Int64);
+        let mut want = Confusion::new();
+        want.add(&to_u8(&labels).unwrap(), &gt, None).unwrap();
+        assert_eq!(got, want);
+        assert!(
+            want.conf[0].iter().sum::<u64>() > 0 && want.miou() > 0.0,
+            "the frame should have both empty and occupied labels"
+        );
     }
 
     /// Each fold takes the job's setting for it, looked up in the new sweep, whatever the new sweep's

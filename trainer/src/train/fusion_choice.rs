@@ -297,6 +297,30 @@ pub fn run(
     adj: &Adjustment,
     dir: &Path,
 ) -> Result<FusionChoice> {
+    run_observed(real, report, adj, dir, |_, _| Ok(()))
+}
+
+/// One held-out batch as the fusion stage sees it, for a caller that scores more in the same pass.
+pub struct HeldOutBatch<'a> {
+    /// The logits at 1:1, 1:2, 1:4 and 1:8.
+    pub outs: &'a [Tensor],
+    /// The input occupancy.
+    pub x: &'a Tensor,
+    /// The 1:1 labels.
+    pub gt: &'a [u8],
+    /// The fold's class shares, which the adjustments are made of.
+    pub shares: &'a [f64; NUM_CLASSES],
+}
+
+/// [`run`], handing each fold's batches to `also(fold, batch)` after their forward pass, so a caller
+/// scoring other choices on the same folds (`trainer beams`) does not run the folds again.
+pub fn run_observed(
+    real: &RealData,
+    report: &ProtocolReport,
+    adj: &Adjustment,
+    dir: &Path,
+    mut also: impl FnMut(usize, &HeldOutBatch) -> Result<()>,
+) -> Result<FusionChoice> {
     let k = report.folds.len();
     ensure!(k >= 2, "a nested choice needs at least two folds");
     let triples = grid();
@@ -351,6 +375,13 @@ pub fn run(
             let (x, targets) = batch_tensors(&b, &scales, device)?;
             let gt = to_u8(&targets[0])?;
             let outs = tch::no_grad(|| net.forward(&x, &scales, false))?;
+            let batch = HeldOutBatch {
+                outs: &outs,
+                x: &x,
+                gt: &gt,
+                shares: &q,
+            };
+            tch::no_grad(|| also(g, &batch))?;
             for (ai, [s12, s14, s18]) in distinct.iter().enumerate() {
                 tch::no_grad(|| -> Result<()> {
                     let lp2 = (&outs[1] + bias(s12)).f_log_softmax(1, Kind::Float)?;
