@@ -66,6 +66,9 @@ pub enum Command {
     /// A finished job's folds, each exported with its nested choices, labelled by the runtime with the
     /// gated and the ungated 1:1 head: the gate's cost on the real-data protocol.
     GateCheck(crate::pipeline::gate_check::GateCheckArgs),
+    /// A finished job's folds, each exported with its nested choices, labelled by the runtime in one
+    /// pass and flip-averaged (`lmsc-runtime --tta`): the average's gain on the real-data protocol.
+    TtaCheck(crate::pipeline::tta_check::TtaCheckArgs),
     /// Print a shell completion script (e.g. `trainer completions zsh > _trainer`).
     #[command(hide = true)]
     Completions(lmsc_cli::args::CompletionsArgs),

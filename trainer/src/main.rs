@@ -37,6 +37,7 @@ fn main() {
         Some(Command::Pipeline(a)) => lmsc_trainer::pipeline::run_pipeline(&a),
         Some(Command::Beams(a)) => lmsc_trainer::pipeline::beams::run(&a).map(|_| ()),
         Some(Command::GateCheck(a)) => lmsc_trainer::pipeline::gate_check::run(&a).map(|_| ()),
+        Some(Command::TtaCheck(a)) => lmsc_trainer::pipeline::tta_check::run(&a).map(|_| ()),
         Some(Command::Completions(a)) => {
             lmsc_cli::args::write_completions(Cli::command(), a.shell, &mut std::io::stdout());
             Ok(())

@@ -5,24 +5,15 @@
 //! same weights, so the ungated column checks the export, and gated against ungated is the gate's
 //! cost in the protocol's terms. Not a stage of the default job: ~1 min per fold on 2 cores.
 
-use crate::data::real::{self, RealOptions};
-use crate::export::{export_net, ExportOptions, Provenance};
-use crate::train::checkpoint;
-use crate::train::fusion_choice::FusionChoice;
-use crate::train::logit_adjust::{self, Adjustment};
-use crate::train::protocol;
-use crate::train::run_log::RunPaths;
-use anyhow::{bail, ensure, Context, Result};
+use super::fold_graphs::{mean, FoldGraphs};
+use crate::train::logit_adjust;
+use anyhow::{ensure, Context, Result};
 use clap::Args;
 use lmsc_runtime::engine::{Engine, EngineOptions, Gate, Want};
-use lmsc_runtime::eval::{list_frames, load_ground_truth};
-use lmsc_runtime::formats::voxel::{read_packed, Release};
 use lmsc_runtime::grid::{GridDims, Scale};
-use lmsc_runtime::kitti::Sequence;
 use lmsc_runtime::metrics::Confusion;
 use ndarray::ArrayView3;
 use serde::Serialize;
-use std::path::Path;
 use std::time::Instant;
 
 #[derive(Args, Debug, Clone)]
@@ -51,67 +42,16 @@ pub struct FoldGate {
 
 /// Runs the check; writes `RUN/real/gate.{md,json}` and each fold's graph under `RUN/real/gate/`.
 pub fn run(g: &GateCheckArgs) -> Result<Vec<FoldGate>> {
-    let a = &g.job;
-    let Some(src) = super::real_source(a) else {
-        bail!("no real labelled scans: pass --real ROOT (the job's), or put ../shared beside the project");
-    };
-    let dir = a.run.join("real");
-    let adj: Adjustment = read_json(&dir.join("adjust.json"), a)?;
-    let fc: FusionChoice = read_json(&dir.join("fusion.json"), a)?;
-    let work = a.data.with_file_name("real");
-    let data = real::prepare(&src, &work, &RealOptions::default(), true)?;
-    let folds = protocol::folds(&data.sequences, a.folds)?;
-    ensure!(
-        fc.nested_choice.len() == folds.len() && fc.nested.len() == folds.len(),
-        "{} holds {} folds but --folds {} makes {}: pass the job's --folds (or rerun its fusion stage)",
-        dir.join("fusion.json").display(),
-        fc.nested_choice.len(),
-        a.folds,
-        folds.len()
-    );
-    let dims = GridDims::SEMANTIC_KITTI;
+    let job = FoldGraphs::load(&g.job)?;
     let mut rows = Vec::new();
-    for (k, f) in folds.iter().enumerate() {
-        let ckpt = RunPaths::new(&protocol::fold_dir(&dir, f.index)).last;
+    for (k, f) in job.folds.iter().enumerate() {
         ensure!(
-            ckpt.is_file(),
-            "{} is missing: run the job first (`trainer pipeline` with the same --out {})",
-            ckpt.display(),
-            a.run.display()
-        );
-        let (mut net, meta) = checkpoint::load(&ckpt, tch::Device::Cpu)
-            .with_context(|| format!("loading {}", ckpt.display()))?;
-        let cand = fc.nested_choice[k];
-        let fusion = cand.fusion();
-        ensure!(
-            !fusion.is_identity(),
+            !job.fc.nested_choice[k].fusion().is_identity(),
             "fold {}'s nested choice fuses nothing, so its 1:1 graph is never gated",
             f.index
         );
-        net.set_fusion(fusion)?;
-        let q = logit_adjust::occupied_shares(&logit_adjust::training_counts(&data, &f.train)?);
-        for scale in [Scale::S1_2, Scale::S1_4, Scale::S1_8] {
-            let s = adj
-                .scales
-                .iter()
-                .find(|c| c.scale == scale.name())
-                .and_then(|c| c.nested_setting.get(k))
-                .with_context(|| {
-                    format!(
-                        "adjust.json has no nested {scale} setting for fold {}",
-                        f.index
-                    )
-                })?;
-            logit_adjust::apply(&net, scale, &s.bias(&q))?;
-        }
-        logit_adjust::apply(&net, Scale::S1_1, &cand.fine.bias(&q))?;
-        let out = dir.join("gate").join(format!("fold_{}", f.index));
-        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-        let opts = ExportOptions {
-            scales: Some(vec![Scale::S1_1]),
-            ..ExportOptions::default()
-        };
-        export_net(&net, &Provenance::of_checkpoint(&ckpt, &meta), &out, &opts)?;
+        let out = job.dir.join("gate").join(format!("fold_{}", f.index));
+        job.export(k, &out)?;
         let open = |gate| {
             Engine::open_with(
                 &out,
@@ -127,72 +67,45 @@ pub fn run(g: &GateCheckArgs) -> Result<Vec<FoldGate>> {
         let engines = [open(Gate::Off)?, open(Gate::On)?];
         let mut confs = [Confusion::new(), Confusion::new()];
         let mut secs = [0f64; 2];
-        let (mut same, mut total, mut frames) = (0u64, 0u64, 0usize);
-        for seq in &f.test {
-            let s = Sequence::in_root(&data.eval_root, seq);
-            for id in list_frames(&s.voxels())? {
-                let grid = read_packed(&s.voxel_file(&id, "bin"), dims)?;
-                let view = ArrayView3::from_shape((dims.x, dims.y, dims.z), &grid)?;
-                let (gt, _) =
-                    load_ground_truth(&s.voxels(), &id, Scale::S1_1, Release::V1_1, dims)?;
-                let mut labels = Vec::with_capacity(2);
-                for (i, e) in engines.iter().enumerate() {
-                    let t = Instant::now();
-                    let c = e.complete_one(view, Scale::S1_1, Want::LABELS)?;
-                    secs[i] += t.elapsed().as_secs_f64();
-                    let l: Vec<u8> = c.labels.iter().copied().collect();
-                    confs[i].add(&l, &gt, None)?;
-                    labels.push(l);
-                }
-                same += labels[0]
-                    .iter()
-                    .zip(&labels[1])
-                    .filter(|(a, b)| a == b)
-                    .count() as u64;
-                total += labels[0].len() as u64;
-                frames += 1;
+        let (mut same, mut total) = (0u64, 0u64);
+        let frames = job.frames(k)?;
+        for fr in &frames {
+            let dims = GridDims::SEMANTIC_KITTI;
+            let view = ArrayView3::from_shape((dims.x, dims.y, dims.z), &fr.grid)?;
+            let mut labels = Vec::with_capacity(2);
+            for (i, e) in engines.iter().enumerate() {
+                let t = Instant::now();
+                let c = e.complete_one(view, Scale::S1_1, Want::LABELS)?;
+                secs[i] += t.elapsed().as_secs_f64();
+                let l: Vec<u8> = c.labels.iter().copied().collect();
+                confs[i].add(&l, &fr.gt, None)?;
+                labels.push(l);
             }
+            same += labels[0]
+                .iter()
+                .zip(&labels[1])
+                .filter(|(a, b)| a == b)
+                .count() as u64;
+            total += labels[0].len() as u64;
         }
-        ensure!(frames > 0, "fold {} has no held-out frames", f.index);
+        let n = frames.len();
         let fig = |c: &Confusion| (c.completion().0, c.miou());
         let row = FoldGate {
             fold: f.index,
-            frames,
-            tch: fc.nested[k],
+            frames: n,
+            tch: job.fc.nested[k],
             ungated: fig(&confs[0]),
             gated: fig(&confs[1]),
             agreement: same as f64 / total as f64,
-            seconds: (secs[0] / frames as f64, secs[1] / frames as f64),
+            seconds: (secs[0] / n as f64, secs[1] / n as f64),
         };
         eprintln!("{}", markdown(std::slice::from_ref(&row)));
         rows.push(row);
     }
     let table = markdown(&rows);
-    logit_adjust::write_report(&dir, "gate", &table, &rows)?;
+    logit_adjust::write_report(&job.dir, "gate", &table, &rows)?;
     print!("{table}");
     Ok(rows)
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(
-    path: &Path,
-    a: &crate::pipeline::PipelineArgs,
-) -> Result<T> {
-    let bytes = std::fs::read(path).with_context(|| {
-        format!(
-            "reading {}: run the job first (`trainer pipeline` with --out {} and its real stages)",
-            path.display(),
-            a.run.display()
-        )
-    })?;
-    serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
-}
-
-fn mean(rows: &[FoldGate], f: impl Fn(&FoldGate) -> (f64, f64)) -> (f64, f64) {
-    let n = rows.len().max(1) as f64;
-    (
-        rows.iter().map(|r| f(r).0).sum::<f64>() / n,
-        rows.iter().map(|r| f(r).1).sum::<f64>() / n,
-    )
 }
 
 /// One row per fold and their mean (the protocol's figure), IoU / mIoU in percent.

@@ -11,13 +11,15 @@
 //! adjustment, fusion), `ship` (the shipped model's export), `checks` (the runtime on the graphs),
 //! [`stages`] (stage times), `card` and `summary` (what is written and printed at the end); [`beams`]
 //! scores a finished job's folds at fewer LiDAR layers (`trainer beams`), [`gate_check`] with the
-//! runtime's gated 1:1 head (`trainer gate-check`).
+//! runtime's gated 1:1 head (`trainer gate-check`), [`tta_check`] with its flip average (`trainer
+//! tta-check`); both export the folds through [`fold_graphs`].
 
 pub mod args;
 pub mod beams;
 mod card;
 mod checks;
 mod choices;
+pub mod fold_graphs;
 pub mod gate_check;
 mod int8;
 mod real;
@@ -25,6 +27,7 @@ mod ship;
 mod sim;
 pub mod stages;
 mod summary;
+pub mod tta_check;
 
 pub use args::{PipelineArgs, Recipe};
 pub use real::RealOutcome;
