@@ -8,6 +8,7 @@
 //! stage of the default job: ~6 min per layer count on 2 cores with the grids of 2026-12-24; 23 min
 //! for one count on 2026-12-25 (the wider coarse grid and the second scoring, beside builds).
 
+use super::fold_graphs::read_stage;
 use super::PipelineArgs;
 use crate::data::layers::{self, LAYER_COUNTS};
 use crate::data::real::{self, RealData, RealOptions};
@@ -183,22 +184,6 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// A stage's `NAME.json` the job wrote into `dir`.
-fn read_stage<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<T> {
-    let path = dir.join(format!("{name}.json"));
-    let bytes = std::fs::read(&path).with_context(|| {
-        format!(
-            "reading {}: run the job first (`trainer pipeline` with the same --out), then this",
-            path.display()
-        )
-    })?;
-    serde_json::from_slice(&bytes).with_context(|| {
-        format!(
-            "{} is not this build's: run the job's choices again (`trainer pipeline` with the same --out)",
-            path.display()
-        )
-    })
-}
-
 /// `out/fold_K` -> `dir/fold_K`: the stages find each fold's checkpoint where they look, and write
 /// their reports into `out`, not over the job's.
 fn link_folds(dir: &Path, out: &Path, folds: &[protocol::Fold]) -> Result<()> {

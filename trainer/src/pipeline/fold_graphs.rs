@@ -45,8 +45,8 @@ impl FoldGraphs {
             );
         };
         let dir = a.run.join("real");
-        let adj: Adjustment = read_json(&dir.join("adjust.json"), &a.run)?;
-        let fc: FusionChoice = read_json(&dir.join("fusion.json"), &a.run)?;
+        let adj: Adjustment = read_stage(&dir, "adjust")?;
+        let fc: FusionChoice = read_stage(&dir, "fusion")?;
         let work = a.data.with_file_name("real");
         let data = real::prepare(&src, &work, &RealOptions::default(), true)?;
         let folds = protocol::folds(&data.sequences, a.folds)?;
@@ -132,15 +132,21 @@ impl FoldGraphs {
     }
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path, run: &Path) -> Result<T> {
-    let bytes = std::fs::read(path).with_context(|| {
+/// A stage's `NAME.json` in `dir`; an error says which run makes it.
+pub(crate) fn read_stage<T: serde::de::DeserializeOwned>(dir: &Path, name: &str) -> Result<T> {
+    let path = dir.join(format!("{name}.json"));
+    let bytes = std::fs::read(&path).with_context(|| {
         format!(
-            "reading {}: run the job first (`trainer pipeline` with --out {} and its real stages)",
-            path.display(),
-            run.display()
+            "reading {}: run the job first (`trainer pipeline` with the same --out), then this",
+            path.display()
         )
     })?;
-    serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
+    serde_json::from_slice(&bytes).with_context(|| {
+        format!(
+            "{} is not this build's: run the job's choices again (`trainer pipeline` with the same --out)",
+            path.display()
+        )
+    })
 }
 
 /// The mean over rows of a per-row (IoU, mIoU).
