@@ -47,6 +47,8 @@ pub struct TtaCheck {
     pub folds: Vec<FoldTta>,
     /// Pooled per-class IoU, classes in label order: one pass, averaged.
     pub class_iou: (Vec<f64>, Vec<f64>),
+    /// The pooled one-pass confusion, `[predicted][true]` voxel counts: where each class's voxels go.
+    pub confusion: Vec<Vec<u64>>,
 }
 
 /// Runs the check; writes `RUN/real/tta.{md,json}` and each fold's graph under `RUN/real/tta/`.
@@ -106,6 +108,7 @@ pub fn run(t: &TtaCheckArgs) -> Result<TtaCheck> {
             pooled[0].class_iou().to_vec(),
             pooled[1].class_iou().to_vec(),
         ),
+        confusion: pooled[0].conf.iter().map(|r| r.to_vec()).collect(),
     };
     let md = check.markdown();
     logit_adjust::write_report(&job.dir, "tta", &md, &check)?;
@@ -202,6 +205,7 @@ mod tests {
         let check = TtaCheck {
             folds: vec![row(1, (0.62, 0.11)), row(2, (0.60, 0.10))],
             class_iou: (plain, averaged),
+            confusion: vec![],
         };
         let t = check.markdown();
         let lines: Vec<&str> = t.lines().collect();
