@@ -127,6 +127,10 @@ pub struct TrainArgs {
     /// frames have those inputs (`pipeline` prepares them for the real frames) (0 = off).
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub layer_drop: f32,
+    /// The first epoch that --layer-drop applies in (0: every epoch): the run is the same as without
+    /// it until then.
+    #[arg(long, value_name = "EPOCH", default_value_t = 0)]
+    pub layer_drop_from: usize,
     /// Pitch each training sample by an angle drawn from +-DEG about the sensor's lateral axis, as
     /// when the road climbs or falls (0 = off).
     #[arg(long, value_name = "DEG", default_value_t = 0.0)]

@@ -67,6 +67,7 @@ pub fn train_options(a: &TrainArgs) -> Result<(TrainOptions, bool)> {
                 beam_drop: a.beam_drop,
                 pitch_deg: a.pitch,
                 layer_drop: a.layer_drop,
+                layer_drop_from: a.layer_drop_from,
             },
             class_weights: a.class_weights,
             lr: a.lr,

@@ -108,6 +108,10 @@ pub struct EpochLoader {
 
 impl EpochLoader {
     pub fn new(ds: Arc<Dataset>, opts: LoaderOptions, epoch: usize) -> EpochLoader {
+        let opts = LoaderOptions {
+            sensor: opts.sensor.at_epoch(epoch),
+            ..opts
+        };
         let order = Arc::new(epoch_order(ds.len(), &opts, epoch));
         let total = order.len();
         let workers = opts.workers.max(1);

@@ -30,6 +30,10 @@ pub struct SensorAugment {
     /// where the dataset has those inputs ([`super::layers`]: the real frames); others keep theirs.
     #[serde(default)]
     pub layer_drop: f32,
+    /// The first epoch (from 1) that `layer_drop` applies in; 0 and 1 both mean every epoch. Until
+    /// then nothing is drawn for it, so the earlier epochs are those of the same run without it.
+    #[serde(default)]
+    pub layer_drop_from: usize,
 }
 
 impl SensorAugment {
@@ -55,7 +59,24 @@ impl SensorAugment {
             "--layer-drop {}: must be a probability in 0..=1",
             self.layer_drop
         );
+        anyhow::ensure!(
+            self.layer_drop_from <= 1 || self.layer_drop > 0.0,
+            "--layer-drop-from {} needs layer dropout to start: give it a chance with --layer-drop P",
+            self.layer_drop_from
+        );
         Ok(())
+    }
+
+    /// What applies in epoch `epoch`: all of it, but no layer dropout before `layer_drop_from`.
+    pub fn at_epoch(&self, epoch: usize) -> SensorAugment {
+        SensorAugment {
+            layer_drop: if epoch < self.layer_drop_from {
+                0.0
+            } else {
+                self.layer_drop
+            },
+            ..*self
+        }
     }
 
     /// Applies what is switched on; draws from `rng` only then, so runs without it stay as they were.
@@ -307,7 +328,7 @@ mod tests {
                 yaw_deg,
                 beam_drop,
                 pitch_deg,
-                layer_drop: 0.0,
+                ..SensorAugment::default()
             };
             let err = aug.validate().unwrap_err();
             assert!(err.to_string().contains("must be"), "{err}");
@@ -320,6 +341,44 @@ mod tests {
             let err = aug.validate().unwrap_err();
             assert!(err.to_string().contains("--layer-drop"), "{err}");
         }
+        let late_without_drop = SensorAugment {
+            layer_drop_from: 40,
+            ..SensorAugment::default()
+        };
+        let err = late_without_drop.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("--layer-drop-from 40") && err.contains("--layer-drop P"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn layer_dropout_starts_at_its_epoch_and_nothing_else_waits() {
+        let aug = SensorAugment {
+            yaw_deg: 5.0,
+            pitch_deg: 1.5,
+            layer_drop: 0.2,
+            layer_drop_from: 61,
+            ..SensorAugment::default()
+        };
+        for epoch in [1, 60] {
+            assert_eq!(
+                aug.at_epoch(epoch),
+                SensorAugment {
+                    layer_drop: 0.0,
+                    ..aug
+                },
+                "epoch {epoch}"
+            );
+        }
+        for epoch in [61, 74] {
+            assert_eq!(aug.at_epoch(epoch), aug, "epoch {epoch}");
+        }
+        let always = SensorAugment {
+            layer_drop: 0.2,
+            ..SensorAugment::default()
+        };
+        assert_eq!(always.at_epoch(1), always);
     }
 
     #[test]

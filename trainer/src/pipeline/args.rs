@@ -110,6 +110,10 @@ pub struct PipelineArgs {
     /// or 8th ring of the scan, as the LMSCNet paper's ablation; 0 = off) (docs/training.md, "Fewer beams").
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub real_layer_drop: f32,
+    /// The first fine-tuning epoch that --real-layer-drop applies in (0: every epoch); the epochs
+    /// before it are those of the same job without dropout.
+    #[arg(long, value_name = "EPOCH", default_value_t = 0)]
+    pub real_layer_drop_from: usize,
     /// Fine-tuning pitch about the sensor's lateral axis, +-DEG per sample (0 = off). Real roads climb
     /// and fall (sequence 09 climbs ~4 degrees, 10 falls below the grid). +-1.5 (`runs/r14`, shipped)
     /// mends fold 09+10 (1:1 IoU 31.1 -> 49.7) and keeps the mIoU; +-3 (`runs/r13`) lifts IoU further
@@ -196,6 +200,17 @@ impl PipelineArgs {
             "--real-lovasz-classes needs a Lovász term: give it a weight with --real-lovasz W"
         );
         ensure!(
+            self.real_layer_drop_from <= 1 || self.real_layer_drop > 0.0,
+            "--real-layer-drop-from {} needs layer dropout to start: give it a chance with --real-layer-drop P",
+            self.real_layer_drop_from
+        );
+        ensure!(
+            self.real_layer_drop_from <= self.real_schedule().0,
+            "--real-layer-drop-from {} is after the fine-tuning's last epoch ({}): the dropout would never apply",
+            self.real_layer_drop_from,
+            self.real_schedule().0
+        );
+        ensure!(
             self.real_head_window <= self.real_crop,
             "--real-head-window {}: must be at most --real-crop {} (0: no window)",
             self.real_head_window,
@@ -247,6 +262,34 @@ mod tests {
         Cli::try_parse_from(std::iter::once("pipeline").chain(flags.iter().copied()))
             .unwrap()
             .a
+    }
+
+    #[test]
+    fn late_layer_dropout_needs_a_chance_and_an_epoch_the_schedule_reaches() {
+        let ok = args(&[
+            "--recipe",
+            "full",
+            "--real-layer-drop",
+            "0.2",
+            "--real-layer-drop-from",
+            "61",
+        ]);
+        assert!(ok.validate().is_ok());
+        let err = args(&["--real-layer-drop-from", "61"])
+            .validate()
+            .unwrap_err();
+        assert!(err.to_string().contains("--real-layer-drop P"), "{err}");
+        let err = args(&[
+            "--recipe",
+            "full",
+            "--real-layer-drop",
+            "0.2",
+            "--real-layer-drop-from",
+            "75",
+        ])
+        .validate()
+        .unwrap_err();
+        assert!(err.to_string().contains("last epoch (74)"), "{err}");
     }
 
     #[test]

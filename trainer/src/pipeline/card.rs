@@ -240,8 +240,15 @@ fn fine_tuning(a: &PipelineArgs, r: &RealOutcome) -> String {
     }
     if f.sensor != Default::default() {
         s += &format!(
-            "  Sensor augmentation: yaw drawn from +-{} degrees, pitch from +-{} degrees, every other beam dropped with probability {}, the input at 32, 16 or 8 layers (of the scan's 64) with probability {}.\n",
-            f.sensor.yaw_deg, f.sensor.pitch_deg, f.sensor.beam_drop, f.sensor.layer_drop
+            "  Sensor augmentation: yaw drawn from +-{} degrees, pitch from +-{} degrees, every other beam dropped with probability {}, the input at 32, 16 or 8 layers (of the scan's 64) with probability {}{}.\n",
+            f.sensor.yaw_deg,
+            f.sensor.pitch_deg,
+            f.sensor.beam_drop,
+            f.sensor.layer_drop,
+            match f.sensor.layer_drop_from {
+                0 | 1 => String::new(),
+                e => format!(" from epoch {e} on"),
+            }
         );
     }
     s

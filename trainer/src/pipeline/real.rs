@@ -99,6 +99,7 @@ pub(super) fn schedule(a: &PipelineArgs, sim_ckpt: &Path) -> FineTune {
             beam_drop: a.real_beam_drop,
             pitch_deg: a.real_pitch,
             layer_drop: a.real_layer_drop,
+            layer_drop_from: a.real_layer_drop_from,
         },
         class_weights: a.real_class_weights,
         lr: a.real_lr,

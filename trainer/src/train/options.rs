@@ -167,6 +167,12 @@ impl TrainOptions {
         }
         self.sensor.validate()?;
         ensure!(
+            self.sensor.layer_drop_from <= self.epochs,
+            "--layer-drop-from {} is after the last epoch ({}): the dropout would never apply",
+            self.sensor.layer_drop_from,
+            self.epochs
+        );
+        ensure!(
             self.lovasz >= 0.0 && self.lovasz.is_finite(),
             "--lovasz {}: must be a weight >= 0 (0: cross-entropy only)",
             self.lovasz
