@@ -82,6 +82,8 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
     }
     let job_adj: Adjustment = read_stage(&dir, "adjust")?;
     let job_fusion: fusion_choice::FusionChoice = read_stage(&dir, "fusion")?;
+    // Each fold's 64-layer choices, the same at every count.
+    let picks = fixed_choice::fixed_picks(&job_adj, &job_fusion, folds.len())?;
     let schedule = super::real::schedule(a, Path::new(super::COMMITTED_PRETRAINED));
     let mut rows = Vec::new();
     for &n in &b.layers {
@@ -114,7 +116,6 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
         };
         report.write(&out)?;
         let adj = logit_adjust::run(&real_n, &report, &out)?;
-        let picks = fixed_choice::fixed_picks(&job_adj, &job_fusion, report.folds.len())?;
         let mut fused = vec![Confusion::new(); picks.len()];
         let fc = fusion_choice::run_observed(&real_n, &report, &adj, &out, |g, b| {
             picks[g].score(b, &mut fused[g])
@@ -183,7 +184,6 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
     s / n.max(1) as f64
 }
 
-/// A stage's `NAME.json` the job wrote into `dir`.
 /// `out/fold_K` -> `dir/fold_K`: the stages find each fold's checkpoint where they look, and write
 /// their reports into `out`, not over the job's.
 fn link_folds(dir: &Path, out: &Path, folds: &[protocol::Fold]) -> Result<()> {
