@@ -152,6 +152,11 @@ pub struct PipelineArgs {
     /// weights chosen on the folds, `trainer/src/train/fusion_choice.rs`).
     #[arg(long)]
     pub no_fusion: bool,
+    /// Choose the fusion by the best 1:1 mIoU among the candidates within this many IoU points of
+    /// the best candidate's IoU (default: the best mIoU of all; docs/experiments.md, "A fusion choice
+    /// that keeps the IoU").
+    #[arg(long, value_name = "POINTS")]
+    pub fusion_iou_tolerance: Option<f64>,
     /// Grid (tests use a small one; the default is SemanticKITTI's).
     #[arg(long, default_value = "256x256x32", hide = true)]
     pub grid: GridDims,
@@ -188,8 +193,21 @@ impl PipelineArgs {
         )
     }
 
+    /// What the fusion stage's choice maximizes.
+    pub fn fusion_objective(&self) -> crate::train::fusion_choice::Objective {
+        crate::train::fusion_choice::Objective {
+            iou_tolerance: self.fusion_iou_tolerance.map(|t| t / 100.0),
+        }
+    }
+
     /// Refuses knobs that contradict each other, before anything is generated or trained.
     pub fn validate(&self) -> Result<()> {
+        if let Some(t) = self.fusion_iou_tolerance {
+            ensure!(
+                t >= 0.0 && t.is_finite(),
+                "--fusion-iou-tolerance {t}: must be IoU points >= 0"
+            );
+        }
         ensure!(
             self.sequences >= 2,
             "--num-sequences {}: need at least one training and one validation sequence",
@@ -262,6 +280,19 @@ mod tests {
         Cli::try_parse_from(std::iter::once("pipeline").chain(flags.iter().copied()))
             .unwrap()
             .a
+    }
+
+    #[test]
+    fn the_fusion_tolerance_is_iou_points_and_never_negative() {
+        assert_eq!(args(&[]).fusion_objective().iou_tolerance, None);
+        let a = args(&["--fusion-iou-tolerance", "0.5"]);
+        assert!(a.validate().is_ok());
+        assert_eq!(a.fusion_objective().iou_tolerance, Some(0.005));
+        for bad in ["-0.5", "NaN", "inf"] {
+            let flag = format!("--fusion-iou-tolerance={bad}");
+            let err = args(&[flag.as_str()]).validate().unwrap_err();
+            assert!(err.to_string().contains("IoU points >= 0"), "{bad}: {err}");
+        }
     }
 
     #[test]

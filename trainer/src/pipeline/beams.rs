@@ -117,9 +117,14 @@ pub fn run(b: &BeamsArgs) -> Result<Vec<LayerRow>> {
         report.write(&out)?;
         let adj = logit_adjust::run(&real_n, &report, &out)?;
         let mut fused = vec![Confusion::new(); picks.len()];
-        let fc = fusion_choice::run_observed(&real_n, &report, &adj, &out, |g, b| {
-            picks[g].score(b, &mut fused[g])
-        })?;
+        let fc = fusion_choice::run_observed(
+            &real_n,
+            &report,
+            &adj,
+            a.fusion_objective(),
+            &out,
+            |g, b| picks[g].score(b, &mut fused[g]),
+        )?;
         let mut scales = vec![("1:1".to_string(), fc.nested_mean().0, fc.nested_mean().1)];
         for c in adj
             .scales

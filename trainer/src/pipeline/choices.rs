@@ -43,7 +43,7 @@ pub(super) fn on_folds(
     let mut fusion = None;
     if !a.no_fusion && p.folds.len() >= 2 {
         st.start("fusing the coarse heads into 1:1: weights nested over the folds");
-        let fc = fusion_choice::run(data, &p, &adj, dir)?;
+        let fc = fusion_choice::run(data, &p, &adj, a.fusion_objective(), dir)?;
         eprint!("{}", fc.markdown());
         fusion = Some(fc);
     }

@@ -72,6 +72,28 @@ pub fn fine_settings() -> Vec<Setting> {
     v
 }
 
+/// What the choice maximizes: the 1:1 mIoU, over every candidate or (with `iou_tolerance`, a
+/// fraction) over those whose IoU is within that of the best candidate's IoU. The mIoU alone walks
+/// the Lovász heads to the grid's strongest coarse terms, where IoU falls (docs/experiments.md, "A
+/// fusion choice that keeps the IoU").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Objective {
+    pub iou_tolerance: Option<f64>,
+}
+
+impl std::fmt::Display for Objective {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.iou_tolerance {
+            None => write!(f, "the best mIoU"),
+            Some(t) => write!(
+                f,
+                "the best mIoU within {} IoU points of the best IoU",
+                100.0 * t
+            ),
+        }
+    }
+}
+
 /// One candidate: the fusion weights and the 1:1 head's adjustment.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Candidate {
@@ -123,6 +145,9 @@ pub struct FusionChoice {
     /// The same, every fold's held-out frames in one confusion matrix.
     #[serde(default)]
     pub nested_class_iou_pooled: Vec<f64>,
+    /// What chose it (choices written before it existed read as the best mIoU, which they were).
+    #[serde(default)]
+    pub objective: Objective,
 }
 
 /// The LMSCNet paper's 1:1 per-class IoU (%, SemanticKITTI test set, Table 1) for the classes issue
@@ -191,9 +216,10 @@ impl FusionChoice {
         let (nu, nm) = self.nested_mean();
         let (uu, um) = self.unfused_mean();
         s += &format!(
-            "\nnested (each fold scored with the candidate the other folds chose): 1:1 {:.1} / {:.2}, \
+            "\nnested (each fold scored with the candidate the other folds chose, by {}): 1:1 {:.1} / {:.2}, \
              against {:.1} / {:.2} unfused (the adjustment stage's nested figure); per fold: {}\n\n\
              shipped: {}\n",
+            self.objective,
             100.0 * nu,
             100.0 * nm,
             100.0 * uu,
@@ -295,9 +321,10 @@ pub fn run(
     real: &RealData,
     report: &ProtocolReport,
     adj: &Adjustment,
+    objective: Objective,
     dir: &Path,
 ) -> Result<FusionChoice> {
-    run_observed(real, report, adj, dir, |_, _| Ok(()))
+    run_observed(real, report, adj, objective, dir, |_, _| Ok(()))
 }
 
 /// One held-out batch as the fusion stage sees it, for a caller that scores more in the same pass.
@@ -318,6 +345,7 @@ pub fn run_observed(
     real: &RealData,
     report: &ProtocolReport,
     adj: &Adjustment,
+    objective: Objective,
     dir: &Path,
     mut also: impl FnMut(usize, &HeldOutBatch) -> Result<()>,
 ) -> Result<FusionChoice> {
@@ -409,7 +437,12 @@ pub fn run_observed(
         );
     }
     let figure = |c: &Confusion| (c.completion().0, c.miou());
-    let (picks, ship) = nested_choice(k, candidates.len(), |a, g, c| conf[which[a]][g][c].miou());
+    let (picks, ship) = nested_choice(
+        k,
+        candidates.len(),
+        |a, g, c| figure(&conf[which[a]][g][c]),
+        objective.iou_tolerance,
+    );
     let nested_choice = picks.iter().map(|&c| candidates[c]).collect();
     let nested = picks
         .iter()
@@ -443,31 +476,42 @@ pub fn run_observed(
         chosen,
         nested_class_iou,
         nested_class_iou_pooled: pooled.class_iou().to_vec(),
+        objective,
     };
     write_report(dir, "fusion", &choice.markdown(), &choice)?;
     Ok(choice)
 }
 
-/// Which candidate each fold is scored with, and which one ships, from `miou(adjustment, fold,
-/// candidate)` over `k` folds and `n` candidates (adjustment `f < k`: fold f's nested one of the coarse
-/// heads; `k`: the shipped one). Fold f gets the best mean over the *other* folds under its own nested
-/// adjustment; the shipped candidate is the best mean over every fold under the shipped adjustment.
-/// The first best wins a tie, so candidate 0 (no fusion) stays unless another beats it.
+/// Which candidate each fold is scored with, and which one ships, from `figure(adjustment, fold,
+/// candidate)` = (IoU, mIoU) over `k` folds and `n` candidates (adjustment `f < k`: fold f's nested
+/// one of the coarse heads; `k`: the shipped one). Fold f gets the best mean over the *other* folds
+/// under its own nested adjustment; the shipped candidate is the best mean over every fold under the
+/// shipped adjustment. Best is the highest mIoU, among the candidates whose mean IoU is within
+/// `iou_tolerance` of the highest when one is given. The first best wins a tie, so candidate 0 (no
+/// fusion) stays unless another beats it.
 fn nested_choice(
     k: usize,
     n: usize,
-    miou: impl Fn(usize, usize, usize) -> f64,
+    figure: impl Fn(usize, usize, usize) -> (f64, f64),
+    iou_tolerance: Option<f64>,
 ) -> (Vec<usize>, usize) {
     let best = |a: usize, use_fold: &dyn Fn(usize) -> bool| {
+        let means: Vec<(f64, f64)> = (0..n)
+            .map(|c| {
+                let v: Vec<(f64, f64)> = (0..k)
+                    .filter(|&g| use_fold(g))
+                    .map(|g| figure(a, g, c))
+                    .collect();
+                mean(&v)
+            })
+            .collect();
+        let floor = iou_tolerance.map_or(f64::NEG_INFINITY, |t| {
+            means.iter().map(|m| m.0).fold(f64::NEG_INFINITY, f64::max) - t - 1e-12
+        });
         let mut b = (0, f64::NEG_INFINITY);
-        for c in 0..n {
-            let v: Vec<f64> = (0..k)
-                .filter(|&g| use_fold(g))
-                .map(|g| miou(a, g, c))
-                .collect();
-            let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
-            if m > b.1 + 1e-12 {
-                b = (c, m);
+        for (c, &(iou, miou)) in means.iter().enumerate() {
+            if iou >= floor && miou > b.1 + 1e-12 {
+                b = (c, miou);
             }
         }
         b.0
@@ -494,13 +538,34 @@ mod tests {
             (_, _, 0) => 0.5,
             (_, _, _) => 0.4,
         };
-        let (picks, shipped) = nested_choice(3, 3, miou);
+        let (picks, shipped) = nested_choice(3, 3, |a, g, c| (0.0, miou(a, g, c)), None);
         // Fold 0 (others 1, 2): 0.5 > 0.4 -> 0. Fold 1 (others 0, 2): (0.1+0.5)/2 < (0.9+0.4)/2 -> 1.
         assert_eq!(picks, vec![0, 1, 2]);
         // Shipped (adjustment 3), every fold: (0.1+0.5+0.5)/3 < (0.9+0.4+0.4)/3 -> 1.
         assert_eq!(shipped, 1);
         // A tie keeps the first candidate (no fusion).
-        assert_eq!(nested_choice(2, 3, |_, _, _| 0.3), (vec![0, 0], 0));
+        assert_eq!(
+            nested_choice(2, 3, |_, _, _| (0.0, 0.3), None),
+            (vec![0, 0], 0)
+        );
+    }
+
+    /// With a tolerance the mIoU is maximized only among candidates near the best IoU: candidate 2
+    /// has the most mIoU (fold 2's frames above all) but 1.5 points less IoU than candidate 0, so 0.5
+    /// points leave it out and 2 points let it in.
+    #[test]
+    fn an_iou_tolerance_keeps_the_choice_near_the_best_iou() {
+        let fig = |_a: usize, g: usize, c: usize| match (g, c) {
+            (2, 2) => (0.605, 0.90),
+            (_, 0) => (0.620, 0.100),
+            (_, 1) => (0.617, 0.103),
+            (_, _) => (0.605, 0.110),
+        };
+        assert_eq!(nested_choice(3, 3, fig, None), (vec![2, 2, 2], 2));
+        assert_eq!(nested_choice(3, 3, fig, Some(0.005)), (vec![1, 1, 1], 1));
+        assert_eq!(nested_choice(3, 3, fig, Some(0.02)), (vec![2, 2, 2], 2));
+        // Zero tolerance: the best IoU alone.
+        assert_eq!(nested_choice(3, 3, fig, Some(0.0)), (vec![0, 0, 0], 0));
     }
 
     /// The per-class table puts each class's nested figure beside the paper's and half of it, and a
@@ -522,6 +587,7 @@ mod tests {
             chosen: c,
             nested_class_iou: Vec::new(),
             nested_class_iou_pooled: Vec::new(),
+            objective: Objective::default(),
         };
         assert!(fc.class_markdown().is_empty());
         let road = lmsc_runtime::labels::CLASS_NAMES
