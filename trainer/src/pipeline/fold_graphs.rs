@@ -149,6 +149,16 @@ pub(crate) fn read_stage<T: serde::de::DeserializeOwned>(dir: &Path, name: &str)
     })
 }
 
+/// An (IoU, mIoU) pair of fractions as the checks' tables print it, in percent.
+pub fn pct((iou, miou): (f64, f64)) -> String {
+    format!("{:.2} / {:.2}", 100.0 * iou, 100.0 * miou)
+}
+
+/// `a - b` of two (IoU, mIoU) pairs, signed, in percent points.
+pub fn delta(a: (f64, f64), b: (f64, f64)) -> String {
+    format!("{:+.2} / {:+.2}", 100.0 * (a.0 - b.0), 100.0 * (a.1 - b.1))
+}
+
 /// The mean over rows of a per-row (IoU, mIoU).
 pub fn mean<R>(rows: &[R], f: impl Fn(&R) -> (f64, f64)) -> (f64, f64) {
     let n = rows.len().max(1) as f64;

@@ -5,7 +5,7 @@
 //! same weights, so the ungated column checks the export, and gated against ungated is the gate's
 //! cost in the protocol's terms. Not a stage of the default job: ~1 min per fold on 2 cores.
 
-use super::fold_graphs::{mean, FoldGraphs};
+use super::fold_graphs::{delta, mean, pct, FoldGraphs};
 use crate::train::logit_adjust;
 use anyhow::{ensure, Context, Result};
 use clap::Args;
@@ -114,10 +114,6 @@ pub fn markdown(rows: &[FoldGate]) -> String {
         "| fold | frames | tch (the job's) | runtime ungated | runtime gated | gated - ungated | labels agree | s/frame ungated / gated |\n\
          |---|---|---|---|---|---|---|---|\n",
     );
-    let pct = |(u, m): (f64, f64)| format!("{:.2} / {:.2}", 100.0 * u, 100.0 * m);
-    let delta = |a: (f64, f64), b: (f64, f64)| {
-        format!("{:+.2} / {:+.2}", 100.0 * (a.0 - b.0), 100.0 * (a.1 - b.1))
-    };
     for r in rows {
         s += &format!(
             "| {} | {} | {} | {} | {} | {} | {:.3}% | {:.2} / {:.2} |\n",

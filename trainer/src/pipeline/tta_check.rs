@@ -5,7 +5,7 @@
 //! again for the averaged logits). Exact path: the gate is off for both. Not a stage of the default
 //! job: ~2 min per fold on 2 cores.
 
-use super::fold_graphs::{mean, FoldGraphs};
+use super::fold_graphs::{delta, mean, pct, FoldGraphs};
 use crate::train::fusion_choice::PAPER_CLASS_IOU;
 use crate::train::logit_adjust;
 use anyhow::{Context, Result};
@@ -147,10 +147,6 @@ fn fold_table(rows: &[FoldTta]) -> String {
         "| fold | frames | tch (the job's) | runtime, one pass | runtime, flip-averaged | averaged - one pass | s/frame one pass / averaged |\n\
          |---|---|---|---|---|---|---|\n",
     );
-    let pct = |(u, m): (f64, f64)| format!("{:.2} / {:.2}", 100.0 * u, 100.0 * m);
-    let delta = |a: (f64, f64), b: (f64, f64)| {
-        format!("{:+.2} / {:+.2}", 100.0 * (a.0 - b.0), 100.0 * (a.1 - b.1))
-    };
     for r in rows {
         s += &format!(
             "| {} | {} | {} | {} | {} | {} | {:.2} / {:.2} |\n",
